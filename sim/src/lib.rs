@@ -4,11 +4,13 @@
 //!   clock, and the trilinear truth every simulated drone flies through.
 //! - [`synthetic`]: a field drawn exactly from the separable GP, for scenarios where the model is right.
 //! - [`variogram`]: kernel hyperparameters from data by the empirical semi-variogram.
+//! - [`drone`]: simulated drones implementing the agents' `Vehicle`: tracking, wind, sensor, battery.
 //! - [`plot`]: comparison plots of runs (SVG line charts: mean clarity, RMSE against mission time).
 //! - [`record`]: a Rerun `.rrd` recording of a run (maps, drones, plans and series on mission time).
 //!
 //! The `clarity-sim` binary is thin glue over these (`clarity-sim fit-kernel FILE`).
 
+pub mod drone;
 pub mod plot;
 pub mod record;
 pub mod synthetic;
