@@ -3,6 +3,12 @@
 //! real: it reads the vehicle's state estimate, plans on the planning model, and hands the vehicle
 //! only committed (robustly valid) trajectories to track. No network code: the fleet's shared data
 //! (clarity map, visit history, neighbours' commitments) arrive as arguments.
+//!
+//! A step has two phases so that the server can arbitrate separation between them
+//! (`clarity_server::plan`): [`Agent::propose`] runs gatekeeper, and a new commitment is held back
+//! from the vehicle until [`Agent::settle`] says whether the server accepted it; a refused one is
+//! reverted and the vehicle keeps following the previous commitment. [`Agent::step`] is both phases
+//! with acceptance, for a fleet that serialises its commitments some other way.
 
 use crate::backup::BackupController;
 use crate::coverage::policy::{CoveragePolicy, VelocityTracking};
@@ -47,6 +53,10 @@ pub enum AgentError {
     /// `step` was called before a successful `initialize`.
     #[error("the agent has no committed trajectory; call initialize first")]
     NotInitialized,
+    /// `propose` was called while the previous proposal was neither accepted nor refused: either
+    /// guess could leave the vehicle and the server's record of this agent disagreeing.
+    #[error("the previous proposal is not settled; call settle first")]
+    ProposalPending,
 }
 
 /// What one agent step did.
@@ -68,6 +78,8 @@ pub struct Agent<M: VelocityTracking, B, C, V> {
     controller: C,
     vehicle: V,
     inner_gain: f64,
+    /// `propose` committed and `settle` has not been called yet.
+    pending: bool,
 }
 
 impl<M, B, C, V> Agent<M, B, C, V>
@@ -90,6 +102,7 @@ where
             controller,
             vehicle,
             inner_gain: crate::coverage::positive("inner_loop_gain", inner_gain)?,
+            pending: false,
         })
     }
 
@@ -112,8 +125,25 @@ where
 
     /// One iteration at `t`: the controller on the current maps proposes the nominal, gatekeeper
     /// commits a robustly valid candidate or holds, and the vehicle is given the (new or held)
-    /// committed trajectory. Then the newest measurement is read.
+    /// committed trajectory. Then the newest measurement is read. `propose` then `settle(true)`.
     pub fn step<S: SafeSet + ?Sized>(
+        &mut self,
+        t: f64,
+        maps: CoverageMaps<'_>,
+        fleet: FleetView<'_>,
+        safe: &S,
+        neighbours: &[NeighbourPlan],
+    ) -> Result<AgentStep, AgentError> {
+        let mut step = self.propose(t, maps, fleet, safe, neighbours)?;
+        step.decision = self.settle(true);
+        Ok(step)
+    }
+
+    /// First phase of an iteration at `t`: the controller on the current maps proposes the nominal
+    /// and gatekeeper commits a robustly valid candidate or holds. A new commitment is *not* handed to
+    /// the vehicle yet: it is the [`Agent::proposal`] for the server's arbiter, and [`Agent::settle`]
+    /// must be called before the next `propose`. Then the newest measurement is read.
+    pub fn propose<S: SafeSet + ?Sized>(
         &mut self,
         t: f64,
         maps: CoverageMaps<'_>,
@@ -123,6 +153,9 @@ where
     ) -> Result<AgentStep, AgentError> {
         if self.gatekeeper.committed().is_none() {
             return Err(AgentError::NotInitialized);
+        }
+        if self.pending {
+            return Err(AgentError::ProposalPending);
         }
         let x_hat = self.vehicle.state();
         let mut policy = CoveragePolicy::new(
@@ -136,16 +169,41 @@ where
             .gatekeeper
             .step(t, x_hat, &mut policy, safe, neighbours)
             .decision;
-        if let (Decision::Committed { .. }, Some(c)) = (decision, self.gatekeeper.committed()) {
-            self.vehicle.follow(c);
-        }
+        self.pending = matches!(decision, Decision::Committed { .. });
         Ok(AgentStep {
             decision,
             reading: self.vehicle.read_sensor(),
         })
     }
 
-    /// What the fleet needs to keep clear of this agent.
+    /// Second phase: whether the server accepted the proposal. Accepted, the vehicle follows the new
+    /// commitment; refused, gatekeeper reverts to the previous one ([`Gatekeeper::revert`]), which
+    /// the vehicle is still following. Returns the final decision ([`Decision::Held`] after a
+    /// refusal). With no proposal pending (the step held) nothing changes.
+    pub fn settle(&mut self, accepted: bool) -> Decision {
+        if std::mem::take(&mut self.pending) {
+            if accepted {
+                if let Some(c) = self.gatekeeper.committed() {
+                    self.vehicle.follow(c);
+                }
+            } else {
+                self.gatekeeper.revert();
+            }
+        }
+        self.gatekeeper.report().decision
+    }
+
+    /// The commitment awaiting the server's decision, if `propose` made one that is not settled.
+    pub fn proposal(&self) -> Option<NeighbourPlan> {
+        if self.pending {
+            self.neighbour_plan()
+        } else {
+            None
+        }
+    }
+
+    /// What the fleet needs to keep clear of this agent: gatekeeper's committed plan (between
+    /// `propose` and `settle`, the proposal).
     pub fn neighbour_plan(&self) -> Option<NeighbourPlan> {
         self.gatekeeper.committed().map(|c| c.neighbour_plan())
     }

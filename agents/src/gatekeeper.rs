@@ -22,15 +22,21 @@
 //!   Because an agent commits only against the neighbours' *current* commitments, and commitments are
 //!   made one at a time (the fleet must serialise them, e.g. through the server), every pair of current
 //!   commitments was checked by whichever of the two came later: two agents that each stay within their
-//!   tube never come closer than d_sep.
+//!   tube never come closer than d_sep. The separation geometry is `clarity_server::plan`'s
+//!   ([`segment_gap`](crate::trajectory::PositionTrack::segment_gap) and
+//!   [`rest_gap`](crate::trajectory::PositionTrack::rest_gap)), so the server's arbiter
+//!   (`Plan::separation_from`) accepts whatever gatekeeper accepted against the same neighbours; when
+//!   the arbiter refuses a commitment anyway (a neighbour committed in between), [`Gatekeeper::revert`]
+//!   restores the previous committed trajectory, which is what (3.55) would have kept.
 //!
-//! The hot path allocates nothing after the first commit: nominal, candidate and committed
-//! trajectories live in buffers owned by the [`Gatekeeper`].
+//! The hot path allocates nothing after the first two commits: nominal, candidate, committed and
+//! previous committed trajectories live in buffers owned by the [`Gatekeeper`].
 
 use crate::backup::BackupController;
 use crate::model::RobotModel;
 use crate::safe_set::SafeSet;
-use crate::trajectory::{Disc, PositionTrack, Trajectory};
+use crate::trajectory::{Disc, Trajectory};
+use clarity_server::plan::Conflict;
 use nalgebra::Vector2;
 use std::time::{Duration, Instant};
 use thiserror::Error;
@@ -166,14 +172,8 @@ impl<M: RobotModel, F: FnMut(f64, &M::State) -> M::Input> NominalPolicy<M> for F
 }
 
 /// Another agent's committed trajectory as shared by the fleet: its reference positions and its tube
-/// radius R_j (its true position stays within R_j of the reference).
-#[derive(Debug, Clone, PartialEq)]
-pub struct NeighbourPlan {
-    /// Reference positions, with its rest region after the end.
-    pub track: PositionTrack,
-    /// The neighbour's tube radius R_j (m).
-    pub tube_radius: f64,
-}
+/// radius R_j (its true position stays within R_j of the reference). The wire type of the server.
+pub use clarity_server::plan::Plan as NeighbourPlan;
 
 /// A committed trajectory p_k^com.
 #[derive(Debug, Clone, PartialEq)]
@@ -302,6 +302,11 @@ pub struct Gatekeeper<M: RobotModel, B> {
     tail: Vec<M::State>,
     tail_pos: Vec<Vector2<f64>>,
     committed: Option<Committed<M::State>>,
+    /// The committed trajectory before the last commit (and, once two commits were made, the buffer
+    /// the next commit is written into: the two are swapped on commit).
+    previous: Option<Committed<M::State>>,
+    /// Whether the last commit was made by `step` and not yet reverted.
+    revertible: bool,
     report: GatekeeperReport,
     /// Per neighbour, a disc containing its whole reference from t_k on (a cheap far-away test).
     neighbour_bounds: Vec<Option<Disc>>,
@@ -339,6 +344,8 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
             tail: Vec::with_capacity(n_b + 1),
             tail_pos: Vec::with_capacity(n_b + 1),
             committed: None,
+            previous: None,
+            revertible: false,
             neighbour_bounds: Vec::new(),
             report: GatekeeperReport {
                 time: f64::NAN,
@@ -370,6 +377,11 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
     pub fn report(&self) -> &GatekeeperReport {
         &self.report
     }
+    /// The positions of the last nominal rollout (from the step's estimate, every dt), whether or not
+    /// a candidate built on it was committed: what the agent wanted to do.
+    pub fn nominal_positions(&self) -> &[Vector2<f64>] {
+        &self.nominal_pos
+    }
     /// The switch durations searched, largest first: T_S = (1 − i/N) T_H on the step grid.
     pub fn switch_steps(&self) -> impl Iterator<Item = usize> + '_ {
         let n = self.config.candidates;
@@ -395,7 +407,9 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         self.nominal_pos.push(self.model.position(&x0));
         self.bound_neighbours(t0, neighbours);
         self.check_tail(t0, 0, safe, neighbours)?;
-        self.commit(t0, 0)
+        self.commit(t0, 0)?;
+        self.revertible = false;
+        Ok(())
     }
 
     /// One iteration of Algorithm 3.1 at time `t_k` from the estimate `x_hat`.
@@ -414,10 +428,34 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         let start = Instant::now();
         self.report.time = t_k;
         self.report.candidates.clear();
+        self.revertible = false;
         let decision = self.search(t_k, x_hat, policy, safe, neighbours);
         self.report.decision = decision;
         self.report.compute_time = start.elapsed();
         &self.report
+    }
+
+    /// Undoes the last commit made by [`Gatekeeper::step`] (the server's arbiter refused it): the
+    /// previous committed trajectory is restored exactly and the report's decision becomes
+    /// [`Decision::Held`] ([`Decision::NoneValid`] if that step had made the first commit ever).
+    /// Returns `false`, changing nothing, if there is nothing to undo: no commit by `step` since the
+    /// last revert or `initialize`, or the last step held.
+    ///
+    /// Thm 3.8 still holds: the previous committed trajectory was robustly valid for all future time
+    /// when it was committed, so holding it is what (3.55) does when no candidate is valid. Allocates
+    /// nothing (the two trajectories are swapped).
+    pub fn revert(&mut self) -> bool {
+        if !self.revertible {
+            return false;
+        }
+        std::mem::swap(&mut self.committed, &mut self.previous);
+        self.revertible = false;
+        self.report.decision = if self.committed.is_some() {
+            Decision::Held
+        } else {
+            Decision::NoneValid
+        };
+        true
     }
 
     fn search<P, S>(
@@ -488,6 +526,7 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
                 rejection,
             });
             if rejection.is_none() {
+                self.revertible = true;
                 return Decision::Committed { switch_time };
             }
         }
@@ -520,29 +559,17 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         if short_of(clearance, tube) {
             return Err(Rejection::LeavesSafeSet { time: t, clearance });
         }
+        let segment = Disc {
+            center: mid,
+            radius: half,
+        };
         for (idx, nb) in neighbours.iter().enumerate() {
             let required = self.config.separation + tube + nb.tube_radius;
-            // Far from everything the neighbour will ever do: no finer test needed.
-            if let Some(Some(all)) = self.neighbour_bounds.get(idx)
-                && (mid - all.center).norm() - half - all.radius >= required
-            {
-                continue;
-            }
-            let Some(env) = nb.track.envelope(t, t + dt) else {
-                return Err(Rejection::NeighbourUnknown {
-                    neighbour: idx,
-                    time: t,
-                });
-            };
-            let distance = (mid - env.center).norm() - half - env.radius;
-            if short_of(distance, required) {
-                return Err(Rejection::TooCloseToNeighbour {
-                    neighbour: idx,
-                    time: t,
-                    distance,
-                    required,
-                });
-            }
+            // The bound on everything the neighbour does from t_k on skips the finer test when far.
+            let bound = self.neighbour_bounds.get(idx).and_then(Option::as_ref);
+            nb.track
+                .segment_gap(segment, t, t + dt, bound, required)
+                .map_err(|c| neighbour_rejection(idx, c))?;
         }
         Ok(())
     }
@@ -557,7 +584,6 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         neighbours: &[NeighbourPlan],
     ) -> Result<(), Rejection> {
         let dt = self.config.dt;
-        let t_s = t_k + n_s as f64 * dt;
         let x_s = self.nominal[n_s];
         self.tail.clear();
         self.tail_pos.clear();
@@ -565,7 +591,8 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         self.tail_pos.push(self.nominal_pos[n_s]);
         let mut x = x_s;
         for j in 0..self.n_b {
-            let t = t_s + j as f64 * dt;
+            // Sample times on the committed trajectory's own grid t_k + i dt, as the arbiter steps it.
+            let t = t_k + (n_s + j) as f64 * dt;
             let u = self.backup.input(&self.model, t, &x, dt);
             let next = self.model.step(t, &x, u, dt);
             if !self.model.is_finite(&next) {
@@ -577,7 +604,7 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
             self.check_segment(t, a, b, safe, neighbours)?;
             x = next;
         }
-        let t_b = t_s + self.n_b as f64 * dt;
+        let t_b = t_k + (n_s + self.n_b) as f64 * dt;
         if !self.backup.is_settled(&self.model, &x) {
             return Err(Rejection::BackupNotSettled { time: t_b });
         }
@@ -593,25 +620,9 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         let tube = self.config.margins.tube();
         for (idx, nb) in neighbours.iter().enumerate() {
             let required = self.config.separation + tube + nb.tube_radius;
-            let mut worst = f64::INFINITY;
-            let known = nb.track.cover_from(t_b, |d: Disc| {
-                worst = worst.min((rest.center - d.center).norm() - rest.radius - d.radius);
-                worst >= required
-            });
-            if !known {
-                return Err(Rejection::NeighbourUnknown {
-                    neighbour: idx,
-                    time: t_b,
-                });
-            }
-            if short_of(worst, required) {
-                return Err(Rejection::TooCloseToNeighbour {
-                    neighbour: idx,
-                    time: t_b,
-                    distance: worst,
-                    required,
-                });
-            }
+            nb.track
+                .rest_gap(rest, t_b, required)
+                .map_err(|c| neighbour_rejection(idx, c))?;
         }
         Ok(())
     }
@@ -626,26 +637,35 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         }
     }
 
-    /// Commits nominal[0..=n_s] followed by the tail (3.54), reusing the committed buffers.
+    /// Commits nominal[0..=n_s] followed by the tail (3.54). The new trajectory is written into the
+    /// spare buffer (the one before the previous commit), which is then swapped in, so the previous
+    /// committed trajectory stays intact for [`Gatekeeper::revert`]. On error the committed trajectory
+    /// is unchanged.
     fn commit(&mut self, t_k: f64, n_s: usize) -> Result<(), Rejection> {
         let dt = self.config.dt;
         let x_end = self.tail[self.tail.len() - 1];
         let rest = self.rest_of(&x_end);
         let tube_radius = self.config.margins.tube();
         let switch_time = n_s as f64 * dt;
-        match &mut self.committed {
+        // Every sample was checked finite by the rollouts above, so writing cannot fail; if it somehow
+        // did, the candidate is rejected rather than committed unchecked.
+        let invalid = |_| Rejection::NonFinite { time: t_k };
+        match &mut self.previous {
             Some(c) => {
-                c.trajectory.assign(
-                    t_k,
-                    dt,
-                    &self.nominal[..=n_s],
-                    &self.nominal_pos[..=n_s],
-                    rest,
-                );
-                c.trajectory.extend(&self.tail[1..], &self.tail_pos[1..]);
+                c.trajectory
+                    .assign(
+                        t_k,
+                        dt,
+                        &self.nominal[..=n_s],
+                        &self.nominal_pos[..=n_s],
+                        rest,
+                    )
+                    .map_err(invalid)?;
+                c.trajectory
+                    .extend(&self.tail[1..], &self.tail_pos[1..])
+                    .map_err(invalid)?;
                 c.switch_time = switch_time;
                 c.tube_radius = tube_radius;
-                Ok(())
             }
             None => {
                 let mut states = Vec::with_capacity(self.n_h + self.n_b + 1);
@@ -654,17 +674,36 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
                 let mut positions = Vec::with_capacity(self.n_h + self.n_b + 1);
                 positions.extend_from_slice(&self.nominal_pos[..=n_s]);
                 positions.extend_from_slice(&self.tail_pos[1..]);
-                // Every sample was checked finite by the rollouts above, so this cannot fail; if it
-                // somehow did, the candidate is rejected rather than committed unchecked.
-                let trajectory = Trajectory::new(t_k, dt, states, positions, rest)
-                    .map_err(|_| Rejection::NonFinite { time: t_k })?;
-                self.committed = Some(Committed {
+                let trajectory =
+                    Trajectory::new(t_k, dt, states, positions, rest).map_err(invalid)?;
+                self.previous = Some(Committed {
                     trajectory,
                     switch_time,
                     tube_radius,
                 });
-                Ok(())
             }
         }
+        std::mem::swap(&mut self.committed, &mut self.previous);
+        Ok(())
+    }
+}
+
+/// A separation conflict with neighbour `idx` as a candidate rejection.
+fn neighbour_rejection(idx: usize, conflict: Conflict) -> Rejection {
+    match conflict {
+        Conflict::TooClose {
+            time,
+            distance,
+            required,
+        } => Rejection::TooCloseToNeighbour {
+            neighbour: idx,
+            time,
+            distance,
+            required,
+        },
+        Conflict::Unknown { time } => Rejection::NeighbourUnknown {
+            neighbour: idx,
+            time,
+        },
     }
 }

@@ -336,3 +336,78 @@ fn agent_refuses_to_step_before_initialize_and_rejects_mismatched_maps() {
         Err(AgentError::NoInitialCommitment(_))
     ));
 }
+
+#[test]
+fn a_refused_proposal_leaves_the_vehicle_on_the_previous_trajectory() {
+    let model = SingleIntegrator::new(15.0).unwrap();
+    let cfg = GatekeeperConfig {
+        horizon: 20.0,
+        backup_horizon: 1.0,
+        dt: 1.0,
+        candidates: 10,
+        margins: RobustMargins::new(R_EST + D_BAR / K, R_EST).unwrap(),
+        separation: D_SEP,
+    };
+    let grid = Grid::regular(Domain::from_size(2_000.0, 1_500.0).unwrap(), 100.0, 100.0).unwrap();
+    let region = SafeRegion::new(Boundary::Rectangle(
+        Geofence::new(Vector2::zeros(), Vector2::new(2_000.0, 1_500.0)).unwrap(),
+    ));
+    let gk = Gatekeeper::new(model.clone(), HoverSingle::new(&model).unwrap(), cfg).unwrap();
+    let mut a = Agent::new(
+        gk,
+        direct(&grid),
+        ToyVehicle::new(Vector2::new(500.0, 500.0), 3),
+        1.0,
+    )
+    .unwrap();
+    a.initialize(0.0, &region, &[]).unwrap();
+    let initial = a.neighbour_plan().unwrap();
+    let followed = |a: &Agent<_, _, _, ToyVehicle>| a.vehicle().reference.clone().unwrap();
+    let first = followed(&a);
+    assert_eq!(a.proposal(), None);
+
+    // Low clarity everywhere: the controller moves, so gatekeeper commits something new.
+    let q = vec![sensing().prior_clarity(); grid.len()];
+    let target = vec![0.8; grid.len()];
+    let maps = CoverageMaps::new(
+        ClarityView::new("clarity", &grid, &q).unwrap(),
+        ClarityView::new("target clarity", &grid, &target).unwrap(),
+    )
+    .unwrap();
+    let step = a
+        .propose(0.0, maps, FleetView::single(), &region, &[])
+        .unwrap();
+    assert!(matches!(step.decision, Decision::Committed { .. }));
+    let proposal = a.proposal().expect("a pending proposal");
+    assert_ne!(proposal, initial);
+    assert_eq!(a.neighbour_plan(), Some(proposal));
+    assert_eq!(
+        followed(&a),
+        first,
+        "the vehicle must not see an unsettled proposal"
+    );
+    assert_eq!(
+        a.propose(0.0, maps, FleetView::single(), &region, &[]),
+        Err(AgentError::ProposalPending)
+    );
+
+    // Refused: gatekeeper reverts, the vehicle keeps following the previous commitment.
+    assert_eq!(a.settle(false), Decision::Held);
+    assert_eq!(followed(&a), first);
+    assert_eq!(a.neighbour_plan(), Some(initial.clone()));
+    assert_eq!(a.gatekeeper().committed(), Some(&first));
+    assert_eq!(a.proposal(), None);
+    assert_eq!(a.settle(true), Decision::Held, "nothing left to settle");
+    assert_eq!(followed(&a), first);
+
+    // Accepted: the vehicle follows the new commitment.
+    let step = a
+        .propose(5.0, maps, FleetView::single(), &region, &[])
+        .unwrap();
+    assert!(matches!(step.decision, Decision::Committed { .. }));
+    let accepted = a.proposal().unwrap();
+    assert!(matches!(a.settle(true), Decision::Committed { .. }));
+    assert_eq!(a.neighbour_plan(), Some(accepted));
+    assert_eq!(Some(&followed(&a)), a.gatekeeper().committed());
+    assert_ne!(followed(&a), first);
+}

@@ -272,3 +272,211 @@ fn committed_trajectory_is_always_robustly_valid_stress() {
     }
     eprintln!("{tally:?}");
 }
+
+/// Every number of a committed trajectory, as bits.
+fn committed_bits(c: &clarity_agents::gatekeeper::Committed<Vector2<f64>>) -> Vec<u64> {
+    let tr = c.trajectory();
+    let rest = tr.track().rest();
+    let mut b = vec![
+        tr.t0().to_bits(),
+        tr.dt().to_bits(),
+        c.switch_time().to_bits(),
+        rest.center.x.to_bits(),
+        rest.center.y.to_bits(),
+        rest.radius.to_bits(),
+    ];
+    for (x, p) in tr.states().iter().zip(tr.track().positions()) {
+        b.extend([x.x, x.y, p.x, p.y].map(f64::to_bits));
+    }
+    b
+}
+
+#[test]
+fn revert_restores_the_previous_commitment_bit_for_bit() {
+    let margins = RobustMargins::new(0.2, 0.1).unwrap();
+    let m = SingleIntegrator::new(1.0).unwrap();
+    let mut gk = Gatekeeper::new(
+        m.clone(),
+        HoverSingle::new(&m).unwrap(),
+        config(2.0, 1.0, margins),
+    )
+    .unwrap();
+    let region = open_field();
+    let mut east = |_: f64, _: &Vector2<f64>| Vector2::new(1.0, 0.2);
+    // Nothing to undo before anything was committed, nor after initialize.
+    assert!(!gk.revert());
+    gk.initialize(0.0, Vector2::new(50.0, 50.0), &region, &[])
+        .unwrap();
+    assert!(!gk.revert());
+    let initial = committed_bits(gk.committed().unwrap());
+
+    // Commit, revert: back to the initial commitment exactly, reported as held.
+    let d = gk
+        .step(0.0, Vector2::new(50.1, 50.0), &mut east, &region, &[])
+        .decision;
+    assert!(matches!(d, Decision::Committed { .. }));
+    assert_ne!(committed_bits(gk.committed().unwrap()), initial);
+    assert!(gk.revert());
+    assert_eq!(committed_bits(gk.committed().unwrap()), initial);
+    assert_eq!(gk.report().decision, Decision::Held);
+    assert!(!gk.revert(), "revert twice");
+    assert_eq!(committed_bits(gk.committed().unwrap()), initial);
+
+    // The two buffers keep their roles over commit/commit/revert/commit/revert cycles.
+    let mut x = 50.0;
+    let mut step = |gk: &mut Gatekeeper<SingleIntegrator, HoverSingle>, t: f64| {
+        x += 0.3;
+        let d = gk
+            .step(t, Vector2::new(x, 50.0), &mut east, &region, &[])
+            .decision;
+        assert!(matches!(d, Decision::Committed { .. }));
+        committed_bits(gk.committed().unwrap())
+    };
+    let _c1 = step(&mut gk, 1.0);
+    let c2 = step(&mut gk, 2.0);
+    let _c3 = step(&mut gk, 3.0);
+    assert!(gk.revert());
+    assert_eq!(committed_bits(gk.committed().unwrap()), c2);
+    let _c4 = step(&mut gk, 4.0);
+    assert!(gk.revert());
+    assert_eq!(committed_bits(gk.committed().unwrap()), c2);
+    let c5 = step(&mut gk, 5.0);
+    let c6 = step(&mut gk, 6.0);
+    assert_ne!(c5, c6);
+    assert!(gk.revert());
+    assert_eq!(committed_bits(gk.committed().unwrap()), c5);
+
+    // Nothing to undo after a step that held.
+    let mut west = |_: f64, _: &Vector2<f64>| Vector2::new(-1.0, 0.0);
+    let held = gk
+        .step(7.0, Vector2::new(0.1, 50.0), &mut west, &region, &[])
+        .decision;
+    assert_eq!(held, Decision::Held);
+    assert!(!gk.revert());
+    assert_eq!(committed_bits(gk.committed().unwrap()), c5);
+}
+
+#[test]
+fn reverting_the_first_commitment_ever_leaves_nothing_committed() {
+    let margins = RobustMargins::new(0.2, 0.1).unwrap();
+    let m = SingleIntegrator::new(1.0).unwrap();
+    let mut gk = Gatekeeper::new(m.clone(), HoverSingle, config(2.0, 1.0, margins)).unwrap();
+    let mut east = |_: f64, _: &Vector2<f64>| Vector2::new(1.0, 0.0);
+    let d = gk
+        .step(0.0, Vector2::new(50.0, 50.0), &mut east, &open_field(), &[])
+        .decision;
+    assert!(matches!(d, Decision::Committed { .. }));
+    assert!(gk.revert());
+    assert!(gk.committed().is_none());
+    assert_eq!(gk.report().decision, Decision::NoneValid);
+}
+
+/// Up to three neighbours within a few metres of `p`, slow, on their own grids, started at or before
+/// `t_now`: commitments among them are cut short by separation, close to the arbiter's boundary.
+fn crowd(rng: &mut rand::rngs::StdRng, p: Vector2<f64>, t_now: f64) -> Vec<NeighbourPlan> {
+    use rand::Rng;
+    (0..rng.random_range(1..4))
+        .map(|_| {
+            let dt = [0.1, 0.05, 0.13, 0.2][rng.random_range(0..4)];
+            let n = rng.random_range(1..40);
+            let p0 = p + in_ball(rng, 4.0);
+            let v = unit(rng) * rng.random_range(0.0..1.0);
+            let positions: Vec<_> = (0..n).map(|k| p0 + v * (k as f64 * dt)).collect();
+            let last = positions[n - 1];
+            let rest = clarity_agents::trajectory::Disc {
+                center: last,
+                radius: rng.random_range(0.0..0.5),
+            };
+            NeighbourPlan {
+                track: clarity_agents::trajectory::PositionTrack::new(
+                    t_now - rng.random_range(0.0..1.0),
+                    dt,
+                    positions,
+                    rest,
+                )
+                .unwrap(),
+                tube_radius: rng.random_range(0.0..0.3),
+            }
+        })
+        .collect()
+}
+
+/// One random case for the arbiter: gatekeeper iterations among random neighbours; every commitment
+/// must pass the server's arbiter against every neighbour it was checked against. Returns how many
+/// commitments were checked against at least one neighbour, and how many of those had a longer
+/// candidate refused for coming too close to one (so the commitment is near the boundary).
+fn arbiter_case<M: ScenarioModel>(seed: u64) -> Result<(usize, usize), String> {
+    use rand::Rng;
+    let mut rng = rng(seed);
+    let (model, backup) = M::build();
+    let margins = RobustMargins::new(0.2, 0.1).unwrap();
+    let cfg = config(2.0, 2.0, margins);
+    let region = random_region(&mut rng);
+    let (lo, hi) = bbox(&region);
+    let p0 = point_in(&mut rng, lo, hi);
+    let neighbours = if rng.random_bool(0.5) {
+        crowd(&mut rng, p0, 0.0)
+    } else {
+        random_neighbours(&mut rng, &region, 0.0)
+    };
+    let policy = M::policy(&mut rng, lo, hi, &model);
+    let mut gk = Gatekeeper::new(model.clone(), backup, cfg).unwrap();
+    let x0 = M::start(&mut rng, p0, &model);
+    let (mut x_hat, mut t, mut checked, mut cut) = (x0, 0.0, 0, 0);
+    for _ in 0..5 {
+        let mut pol = |tt: f64, x: &M::State| policy(tt, x);
+        let report = gk.step(t, x_hat, &mut pol, &region, &neighbours);
+        let decision = report.decision;
+        let near = report
+            .candidates
+            .iter()
+            .any(|c| matches!(c.rejection, Some(Rejection::TooCloseToNeighbour { .. })));
+        if let (Decision::Committed { .. }, Some(c)) = (decision, gk.committed()) {
+            let proposal = c.neighbour_plan();
+            for (j, nb) in neighbours.iter().enumerate() {
+                proposal
+                    .separation_from(nb, t, cfg.separation)
+                    .map_err(|e| format!("seed {seed}: arbiter refused against {j}: {e}"))?;
+            }
+            checked += usize::from(!neighbours.is_empty());
+            cut += usize::from(near);
+        }
+        t += 0.5;
+        x_hat = match gk.committed() {
+            Some(c) => {
+                let x = c.trajectory().state_at_or_before(t + 1e-9).unwrap();
+                M::estimate(&mut rng, &x, margins.estimation(), &model)
+            }
+            None => x0,
+        };
+    }
+    Ok((checked, cut))
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 300, ..ProptestConfig::default() })]
+
+    #[test]
+    fn a_commitment_gatekeeper_accepts_is_accepted_by_the_arbiter(seed in any::<u64>()) {
+        arbiter_case::<SingleIntegrator>(seed).map_err(TestCaseError::fail)?;
+        arbiter_case::<DoubleIntegrator>(seed).map_err(TestCaseError::fail)?;
+        arbiter_case::<Unicycle>(seed).map_err(TestCaseError::fail)?;
+    }
+}
+
+/// Non-vacuity: the arbiter cases do check commitments against neighbours.
+#[test]
+fn arbiter_cases_check_commitments_against_neighbours() {
+    let (mut checked, mut cut) = (0, 0);
+    for seed in 0..200 {
+        for (c, n) in [
+            arbiter_case::<SingleIntegrator>(seed).unwrap(),
+            arbiter_case::<Unicycle>(seed).unwrap(),
+        ] {
+            checked += c;
+            cut += n;
+        }
+    }
+    eprintln!("{checked} commitments checked against neighbours, {cut} cut short by one");
+    assert!(checked > 300 && cut > 50, "{checked} checked, {cut} cut");
+}

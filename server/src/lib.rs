@@ -6,6 +6,10 @@
 //!   (MATH §1, §4).
 //! - [`grid`]: the domain rectangle and the grid the field is estimated on.
 //! - [`estimator`]: the spatiotemporal GP as a Kalman filter in the field basis (MATH §3).
+//! - [`plan`]: agents' committed plans (position tracks with tube radii) as the fleet shares them,
+//!   and the separation arbiter that accepts or refuses each newly committed one (MATH §7).
+//! - [`mission`]: what a mission step means — canonical batch assimilation, arbitration of
+//!   commitments, clarity statistics — shared by the HTTP service and the headless runner.
 //! - [`error`]: the one error type; every variant names the field that was wrong.
 //! - `http` (feature `http`, default on): the HTTP routes; the `clarity-server` binary serves them.
 //!
@@ -17,6 +21,8 @@ pub mod error;
 pub mod estimator;
 pub mod grid;
 pub mod kernel;
+pub mod mission;
+pub mod plan;
 
 #[cfg(feature = "http")]
 pub mod http;

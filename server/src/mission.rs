@@ -1,0 +1,187 @@
+//! What one mission step means, shared by the HTTP service and the headless runner in `clarity-sim`,
+//! so that a multi-process mission and an in-process one are the same computation (DESIGN "Data flow"):
+//!
+//! - [`Reading`] and [`assimilate_batch`]: a step's measurements are put in one canonical order,
+//!   (time, agent, sequence), and each distinct time is assimilated in one batch update (MATH §3);
+//!   the order in which they arrived over the network does not change a single bit of the result.
+//! - [`Arbiter`]: the fleet's committed plans; a new commitment is accepted only if it keeps
+//!   separation from every other agent's current one (DESIGN "Safety, in layers"), so after every
+//!   round of proposals all pairs are separated, whatever order they came in.
+//! - [`ClarityStats`]: the summary of a clarity map both report (mean, 5th percentile, minimum,
+//!   fraction at or above target).
+
+use crate::error::{ModelError, Result};
+use crate::estimator::{Estimator, Measurement};
+use crate::plan::{Conflict, Plan};
+use serde::{Deserialize, Serialize};
+
+/// One measurement as an agent reports it: who took it, its per-agent sequence number (for
+/// idempotency), when and where.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Reading {
+    /// Agent index within the mission.
+    pub agent: u32,
+    /// Per-agent sequence number, strictly increasing for that agent.
+    pub sequence: u64,
+    /// Mission time (s).
+    pub time: f64,
+    /// Position (m).
+    pub position: [f64; 2],
+    /// One value per field component.
+    pub values: Vec<f64>,
+}
+
+/// Sorts `batch` into the canonical order and assimilates it: the filter is predicted to each distinct
+/// time in turn and that time's readings go in one update. On error the readings before the failing
+/// time have been assimilated; callers validate readings first (the estimator refuses bad ones
+/// without changing state, so a batch of valid readings never fails half way).
+pub fn assimilate_batch(estimator: &mut Estimator, batch: &mut [Reading]) -> Result<()> {
+    if let Some(r) = batch.iter().find(|r| !r.time.is_finite()) {
+        return Err(ModelError::NotFinite {
+            field: "reading.time",
+            value: r.time,
+        });
+    }
+    batch.sort_by(|a, b| {
+        a.time
+            .total_cmp(&b.time)
+            .then(a.agent.cmp(&b.agent))
+            .then(a.sequence.cmp(&b.sequence))
+    });
+    let mut scratch: Vec<Measurement> = Vec::new();
+    for group in batch.chunk_by(|a, b| a.time == b.time) {
+        scratch.clear();
+        scratch.extend(group.iter().map(|r| Measurement {
+            position: r.position,
+            values: r.values.clone(),
+        }));
+        estimator.assimilate(group[0].time, &scratch)?;
+    }
+    Ok(())
+}
+
+/// The committed plan of every agent of a mission, and the separation they must keep.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Arbiter {
+    plans: Vec<Option<Plan>>,
+    separation: f64,
+}
+
+/// Why the arbiter refused a commitment.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Refusal {
+    #[error("agent {agent} is not in this mission of {agents} agents")]
+    UnknownAgent { agent: usize, agents: usize },
+    #[error("conflicts with agent {other}'s committed plan: {conflict}")]
+    Conflict { other: usize, conflict: Conflict },
+}
+
+impl Arbiter {
+    /// `agents` slots, none committed yet; `separation` (m, ≥ 0) between tubes.
+    pub fn new(agents: usize, separation: f64) -> Result<Self> {
+        if !(separation.is_finite() && separation >= 0.0) {
+            return Err(ModelError::OutOfRange {
+                field: "separation",
+                value: separation,
+                range: "[0, inf)",
+            });
+        }
+        Ok(Self {
+            plans: vec![None; agents],
+            separation,
+        })
+    }
+
+    /// Adds a slot for a new agent; returns its index.
+    pub fn add_agent(&mut self) -> usize {
+        self.plans.push(None);
+        self.plans.len() - 1
+    }
+
+    /// Every agent's current plan, by index.
+    pub fn plans(&self) -> impl Iterator<Item = &Option<Plan>> {
+        self.plans.iter()
+    }
+
+    /// Agent `agent`'s current plan.
+    pub fn plan(&self, agent: usize) -> Option<&Plan> {
+        self.plans.get(agent).and_then(Option::as_ref)
+    }
+
+    /// The separation (m).
+    pub fn separation(&self) -> f64 {
+        self.separation
+    }
+
+    /// Accepts `plan` as agent `agent`'s commitment from time `t` if, from `t` on, it keeps the
+    /// separation from every other agent's current plan (the same test gatekeeper applied against
+    /// them, so an agent that planned against the current plans is accepted). A refused plan changes
+    /// nothing: the agent's previous commitment stays reserved.
+    pub fn propose(&mut self, agent: usize, plan: Plan, t: f64) -> Result<(), Refusal> {
+        let agents = self.plans.len();
+        if agent >= agents {
+            return Err(Refusal::UnknownAgent { agent, agents });
+        }
+        for (other, p) in self.plans.iter().enumerate() {
+            if let (true, Some(p)) = (other != agent, p) {
+                plan.separation_from(p, t, self.separation)
+                    .map_err(|conflict| Refusal::Conflict { other, conflict })?;
+            }
+        }
+        self.plans[agent] = Some(plan);
+        Ok(())
+    }
+}
+
+/// Summary of a clarity map against a target map.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ClarityStats {
+    /// Mean clarity.
+    pub mean: f64,
+    /// 5th percentile (nearest rank).
+    pub p5: f64,
+    /// Minimum.
+    pub min: f64,
+    /// Fraction of cells whose clarity is at or above their target.
+    pub fraction_at_target: f64,
+}
+
+impl ClarityStats {
+    /// Statistics of `values` (cells) against `target` (one per cell), or `None` when empty or of
+    /// different lengths.
+    pub fn of(values: &[f64], target: &[f64]) -> Option<Self> {
+        if values.is_empty() || values.len() != target.len() {
+            return None;
+        }
+        let n = values.len();
+        let mut sorted = values.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        // Nearest rank: the smallest value with at least 5% of the cells at or below it.
+        let rank = ((0.05 * n as f64).ceil() as usize).clamp(1, n);
+        let met = values.iter().zip(target).filter(|(q, t)| q >= t).count();
+        Some(Self {
+            mean: values.iter().sum::<f64>() / n as f64,
+            p5: sorted[rank - 1],
+            min: sorted[0],
+            fraction_at_target: met as f64 / n as f64,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stats_use_nearest_rank_and_count_targets_met() {
+        let values: Vec<f64> = (0..40).map(|i| i as f64 / 40.0).collect();
+        let target = vec![0.5; 40];
+        let s = ClarityStats::of(&values, &target).unwrap();
+        assert_eq!(s.min, 0.0);
+        assert_eq!(s.p5, 1.0 / 40.0); // rank ceil(2) = 2
+        assert!((s.mean - 19.5 / 40.0).abs() < 1e-15);
+        assert_eq!(s.fraction_at_target, 0.5);
+        assert!(ClarityStats::of(&[], &[]).is_none());
+        assert!(ClarityStats::of(&[0.1], &[0.1, 0.2]).is_none());
+    }
+}
