@@ -42,6 +42,7 @@ use nalgebra::Vector2;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
+use serde::Serialize;
 use std::f64::consts::TAU;
 use thiserror::Error;
 
@@ -151,7 +152,7 @@ fn whole_steps(span: f64, step: f64) -> Option<u64> {
 /// commanded air velocity. The constant is the induced power of hovering (plus avionics and the
 /// sensor); the quadratic term a simple, conservative fit of the growth with airspeed (measured
 /// multirotor power first dips slightly and then rises steeply above ~10 m/s; the dip is ignored).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct PowerModel {
     /// Power at hover (W), > 0.
     pub hover: f64,
@@ -178,8 +179,9 @@ impl PowerModel {
 }
 
 /// Parameters of a [`SimDrone`]; plain data, checked by [`DroneConfig::validate`] (and so by
-/// [`SimDrone::new`]). `Default` is the thesis demo drone (see each field).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// [`SimDrone::new`]). `Default` is the thesis demo drone (see each field). Serialisable so that a
+/// run's report can record the drones it flew.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct DroneConfig {
     /// Bound on the commanded air velocity ‖u‖ (m/s). Default 20: must be at least
     /// `planning_speed + k (R + r)` = 15 + 0.5 · (3.28 + 2) = 17.64 so that tracking never saturates.

@@ -2,9 +2,17 @@
 
 use std::path::PathBuf;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
+use clarity_server::estimator::FieldModel;
+use clarity_sim::compare::markdown_table;
+use clarity_sim::plot::plot_comparison;
+use clarity_sim::record::Recorder;
+use clarity_sim::runner::{self, ControllerKind, Frame, Observer, RunOptions, RunReport};
+use clarity_sim::scenario::{DEMO_PLACEMENT, DataPlacement, Scenario};
 use clarity_sim::variogram::{EmpiricalVariogram, fit_all};
 use clarity_sim::wind::WindDataset;
+use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Parser)]
 #[command(version, about = "Clarity's simulated world")]
@@ -13,8 +21,106 @@ struct Cli {
     command: Command,
 }
 
+#[derive(clap::Args, Clone)]
+struct MissionArgs {
+    /// A named scenario: `thesis` (synthetic truth from the thesis model) or `demo` (the 1996
+    /// blizzard on the thesis geometry, kernel fitted by variogram).
+    #[arg(long, default_value = "demo", conflicts_with = "data")]
+    scenario: String,
+    /// Fly through any CF netCDF-3 wind file instead, laid onto the thesis geometry.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// With --data: data metres per mission metre, data seconds per mission second, and the data
+    /// time (hours after its first step) at mission start. Default: the demo's placement.
+    #[arg(long, requires = "data")]
+    spatial_scale: Option<f64>,
+    #[arg(long, requires = "data")]
+    time_scale: Option<f64>,
+    #[arg(long, requires = "data")]
+    start_hours: Option<f64>,
+    /// With --data: the field model as JSON (`FieldModel`), instead of fitting it by variogram.
+    #[arg(long, requires = "data")]
+    model: Option<PathBuf>,
+    /// Mission length (s); default: the scenario's (2 h).
+    #[arg(long)]
+    duration: Option<f64>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl MissionArgs {
+    fn scenario(&self) -> anyhow::Result<Scenario> {
+        let Some(path) = &self.data else {
+            return Ok(Scenario::preset(&self.scenario)?);
+        };
+        let placement = DataPlacement {
+            spatial_scale: self.spatial_scale.unwrap_or(DEMO_PLACEMENT.spatial_scale),
+            time_scale: self.time_scale.unwrap_or(DEMO_PLACEMENT.time_scale),
+            start_s: self
+                .start_hours
+                .map_or(DEMO_PLACEMENT.start_s, |h| h * 3600.0),
+            ..DEMO_PLACEMENT
+        };
+        let model: Option<FieldModel> = match &self.model {
+            Some(m) => Some(
+                serde_json::from_str(&std::fs::read_to_string(m)?)
+                    .with_context(|| format!("reading the field model {}", m.display()))?,
+            ),
+            None => None,
+        };
+        let name = path
+            .file_stem()
+            .map_or("data".into(), |s| s.to_string_lossy().into_owned());
+        Ok(Scenario::from_dataset(path, placement, model, &name)?)
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
+    /// Run one mission headless: estimator, fleet and world in one process.
+    Run {
+        #[command(flatten)]
+        mission: MissionArgs,
+        /// Number of drones; default: the scenario's (10).
+        #[arg(long)]
+        agents: Option<usize>,
+        /// direct, ergodic, lawnmower, greedy or random.
+        #[arg(long, default_value = "direct")]
+        controller: ControllerKind,
+        /// Write series.csv, report.json and maps.json here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Write the run as a Rerun recording (open with `rerun FILE.rrd`).
+        #[arg(long)]
+        record: Option<PathBuf>,
+    },
+    /// Fly every controller with 3 and 10 drones on the demo and the thesis scenarios; print the
+    /// Markdown table and write plots of mean clarity and RMSE against time.
+    Compare {
+        /// Scenarios to compare on.
+        #[arg(long, value_delimiter = ',', default_value = "demo,thesis")]
+        scenarios: Vec<String>,
+        #[arg(long, value_delimiter = ',', default_value = "3,10")]
+        agents: Vec<usize>,
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "direct,ergodic,lawnmower,greedy,random"
+        )]
+        controllers: Vec<ControllerKind>,
+        #[arg(long)]
+        duration: Option<f64>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Where the table (comparison.md), plots and each run's report go.
+        #[arg(long, default_value = "compare-out")]
+        out: PathBuf,
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Fit σ, ℓ_t, ℓ_s of every temporal × spatial kernel pair to a CF netCDF wind file by its
     /// empirical semi-variogram, and say which pair fits best.
     FitKernel {
@@ -38,8 +144,173 @@ enum Command {
     },
 }
 
+/// A progress bar over mission steps showing simulated time and the speed-up over real time.
+fn progress(steps: usize, label: &str, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(label.to_string());
+    bar
+}
+
+fn tick(bar: &ProgressBar, f: &Frame<'_>) {
+    bar.set_position(f.step as u64);
+    let wall = f.elapsed.as_secs_f64().max(1e-9);
+    bar.set_message(format!(
+        "t = {:.1} min, {:.0}x real time, mean clarity {:.3}",
+        f.record.t / 60.0,
+        f.record.t / wall,
+        f.record.mean_clarity
+    ));
+}
+
+fn run_one(
+    scenario: &Scenario,
+    options: &RunOptions,
+    record: Option<&PathBuf>,
+    label: &str,
+    quiet: bool,
+) -> anyhow::Result<RunReport> {
+    let steps = (options.duration / scenario.sample_period).round() as usize;
+    let bar = progress(steps, label, quiet);
+    let mut recorder = match record {
+        Some(p) => Some(Recorder::create(p, "clarity-sim")?),
+        None => None,
+    };
+    let mut observer = |f: &Frame<'_>| -> Result<(), String> {
+        tick(&bar, f);
+        match &mut recorder {
+            Some(r) => r.observe(f),
+            None => Ok(()),
+        }
+    };
+    let report = runner::run(scenario, options, &mut observer)?;
+    bar.finish_and_clear();
+    Ok(report)
+}
+
+fn print_summary(r: &RunReport) {
+    let m = &r.summary;
+    println!(
+        "{} x{} on {}: time-averaged mean clarity {:.3}, final {:.3}; time-averaged RMSE {:.3} m/s, final {:.3}; \
+         {} commits, {} holds, {} refused; closest approach {:.1} m; wall {:.2} s (filter {:.2}, agents {:.2}, world {:.2})",
+        r.options.controller.name(),
+        r.options.agents,
+        r.scenario.name,
+        m.time_avg_mean_clarity,
+        m.final_mean_clarity,
+        m.time_avg_rmse,
+        m.final_rmse,
+        m.commits,
+        m.holds,
+        m.refused,
+        m.min_separation,
+        m.wall_s,
+        m.filter_s,
+        m.agents_s,
+        m.world_s
+    );
+}
+
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
+        Command::Run {
+            mission,
+            agents,
+            controller,
+            out,
+            record,
+        } => {
+            let scenario = mission.scenario()?;
+            let options = RunOptions {
+                agents: agents.unwrap_or(scenario.agents),
+                controller,
+                duration: mission.duration.unwrap_or(scenario.duration),
+                seed: mission.seed,
+                fleet: Default::default(),
+            };
+            let m = &scenario.model;
+            eprintln!(
+                "scenario {}: {:?} x {:?}, σ = {:.2} m/s, ℓ_t = {:.1} min, ℓ_s = {:.2} km (kernel from {})",
+                scenario.name,
+                m.temporal.smoothness(),
+                m.spatial.shape(),
+                m.temporal.sigma(),
+                m.temporal.lengthscale() / 60.0,
+                m.spatial.lengthscale() / 1000.0,
+                scenario.kernel_source
+            );
+            let report = run_one(
+                &scenario,
+                &options,
+                record.as_ref(),
+                controller.name(),
+                mission.quiet,
+            )?;
+            print_summary(&report);
+            if let Some(dir) = out {
+                report.write(&dir)?;
+                println!("wrote {}", dir.display());
+            }
+            if let Some(p) = record {
+                println!(
+                    "recorded {} (open with `rerun {}`)",
+                    p.display(),
+                    p.display()
+                );
+            }
+            Ok(())
+        }
+        Command::Compare {
+            scenarios,
+            agents,
+            controllers,
+            duration,
+            seed,
+            out,
+            quiet,
+        } => {
+            std::fs::create_dir_all(&out)?;
+            let mut markdown = String::new();
+            for name in &scenarios {
+                let scenario = Scenario::preset(name)?;
+                let mut reports = Vec::new();
+                for &n in &agents {
+                    for &c in &controllers {
+                        let options = RunOptions {
+                            agents: n,
+                            controller: c,
+                            duration: duration.unwrap_or(scenario.duration),
+                            seed,
+                            fleet: Default::default(),
+                        };
+                        let label = format!("{name} {} x{n}", c.name());
+                        let report = run_one(&scenario, &options, None, &label, quiet)?;
+                        report.write(&out.join(format!("{name}_{}_{n}", c.name())))?;
+                        reports.push(report);
+                    }
+                }
+                let refs: Vec<&RunReport> = reports.iter().collect();
+                let table = markdown_table(&refs);
+                let section = format!(
+                    "## {name} (kernel: {})\n\n{table}\n",
+                    scenario.kernel_source
+                );
+                println!("{section}");
+                markdown.push_str(&section);
+                for p in plot_comparison(&out, name, &refs)? {
+                    println!("plot: {}", p.display());
+                }
+            }
+            std::fs::write(out.join("comparison.md"), markdown)?;
+            Ok(())
+        }
         Command::FitKernel {
             file,
             max_lag_hours,

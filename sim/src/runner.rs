@@ -1,0 +1,862 @@
+//! The headless mission runner: the server's estimator, N agents and the simulated world in one
+//! process, stepping exactly as a lockstep mission of the HTTP service does (DESIGN "Time"):
+//!
+//! at step k (t_k = k ΔT) every agent reads the clarity map q(t_k) and proposes a gatekeeper
+//! commitment against the others' current ones (in parallel, rayon); the arbiter accepts them in
+//! agent order ([`clarity_server::mission`]); the drones fly to t_{k+1} through the true wind and
+//! measure; the step's readings are assimilated in one canonical batch. Deterministic for a seed:
+//! nothing depends on thread timing.
+
+use crate::drone::{DroneConfig, SimDrone};
+use crate::scenario::{Scenario, ScenarioError};
+use crate::wind::WindField;
+use clarity_agents::agent::{Agent, AgentError, Vehicle};
+use clarity_agents::backup::HoverSingle;
+use clarity_agents::coverage::baselines::{
+    GreedyController, LawnmowerConfig, LawnmowerController, RandomWaypoints,
+};
+use clarity_agents::coverage::direct::{DirectConfig, DirectController};
+use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitHistory};
+use clarity_agents::coverage::{
+    ClarityView, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView,
+};
+use clarity_agents::gatekeeper::{
+    Decision, Gatekeeper, GatekeeperConfig, NeighbourPlan, RobustMargins,
+};
+use clarity_agents::model::SingleIntegrator;
+use clarity_agents::safe_set::{Boundary, CircularZone, Geofence, NoFlyZone, SafeRegion};
+use clarity_server::estimator::{Estimator, EstimatorConfig};
+use clarity_server::grid::Grid;
+use clarity_server::mission::{Arbiter, ClarityStats, Reading, assimilate_batch};
+use nalgebra::Vector2;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::str::FromStr;
+use std::time::{Duration, Instant};
+use thiserror::Error;
+
+/// Why a run failed.
+#[derive(Debug, Error)]
+pub enum RunError {
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+    #[error(transparent)]
+    Model(#[from] clarity_server::ModelError),
+    #[error(transparent)]
+    Coverage(#[from] CoverageError),
+    #[error("agent {agent}: {source}")]
+    Agent { agent: usize, source: AgentError },
+    #[error("{0}")]
+    Setup(String),
+    #[error("observer: {0}")]
+    Observer(String),
+}
+
+/// The coverage controllers a fleet can fly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerKind {
+    Direct,
+    Ergodic,
+    Lawnmower,
+    Greedy,
+    Random,
+}
+
+impl ControllerKind {
+    pub const ALL: [ControllerKind; 5] = [
+        ControllerKind::Direct,
+        ControllerKind::Ergodic,
+        ControllerKind::Lawnmower,
+        ControllerKind::Greedy,
+        ControllerKind::Random,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            ControllerKind::Direct => "direct",
+            ControllerKind::Ergodic => "ergodic",
+            ControllerKind::Lawnmower => "lawnmower",
+            ControllerKind::Greedy => "greedy",
+            ControllerKind::Random => "random",
+        }
+    }
+}
+
+impl FromStr for ControllerKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| {
+                format!("unknown controller {s:?} (direct, ergodic, lawnmower, greedy, random)")
+            })
+    }
+}
+
+/// Any of the controllers, behind one type so a fleet is one `Vec`.
+#[derive(Debug, Clone)]
+pub enum AnyController {
+    Direct(DirectController),
+    Ergodic(ErgodicController),
+    Lawnmower(LawnmowerController),
+    Greedy(GreedyController),
+    Random(RandomWaypoints),
+}
+
+macro_rules! each {
+    ($self:expr, $c:ident => $e:expr) => {
+        match $self {
+            AnyController::Direct($c) => $e,
+            AnyController::Ergodic($c) => $e,
+            AnyController::Lawnmower($c) => $e,
+            AnyController::Greedy($c) => $e,
+            AnyController::Random($c) => $e,
+        }
+    };
+}
+
+impl CoverageController for AnyController {
+    fn u_max(&self) -> f64 {
+        each!(self, c => c.u_max())
+    }
+    fn check(&self, maps: &CoverageMaps<'_>, fleet: &FleetView<'_>) -> Result<(), CoverageError> {
+        each!(self, c => c.check(maps, fleet))
+    }
+    fn command(
+        &mut self,
+        t: f64,
+        position: Vector2<f64>,
+        maps: &CoverageMaps<'_>,
+        fleet: &FleetView<'_>,
+    ) -> Vector2<f64> {
+        each!(self, c => c.command(t, position, maps, fleet))
+    }
+}
+
+/// Fleet and planning parameters; the defaults are the demo's.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct FleetConfig {
+    /// gatekeeper's nominal horizon T_H (s), step (s) and candidates N.
+    pub horizon: f64,
+    pub plan_step: f64,
+    pub candidates: usize,
+    /// Minimum distance between drones (m).
+    pub separation: f64,
+    /// Cosine modes K of the direct and ergodic controllers (at most; capped at what the grid resolves).
+    pub modes: usize,
+    /// Forgetting time of the ergodic visit history (s).
+    pub forgetting: f64,
+    /// Random-waypoint period (s) and lawnmower lane spacing (m).
+    pub waypoint_period: f64,
+    pub lane_spacing: f64,
+    pub drone: DroneConfig,
+}
+
+impl Default for FleetConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 30.0,
+            plan_step: 5.0,
+            candidates: 6,
+            separation: 50.0,
+            modes: 20,
+            forgetting: 1_800.0,
+            waypoint_period: 300.0,
+            lane_spacing: 600.0,
+            drone: DroneConfig::default(),
+        }
+    }
+}
+
+/// What to run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunOptions {
+    pub agents: usize,
+    pub controller: ControllerKind,
+    /// Mission length (s), a whole number of steps ΔT.
+    pub duration: f64,
+    pub seed: u64,
+    pub fleet: FleetConfig,
+}
+
+/// One row of the time series, at the end of a step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StepRecord {
+    /// Mission time (s).
+    pub t: f64,
+    pub mean_clarity: f64,
+    pub p5_clarity: f64,
+    pub min_clarity: f64,
+    pub fraction_at_target: f64,
+    /// RMSE of the estimate against the truth on the grid (m/s): u, v, the wind vector and speed.
+    pub rmse_u: f64,
+    pub rmse_v: f64,
+    pub rmse: f64,
+    pub rmse_speed: f64,
+    /// gatekeeper decisions in this step: commits the arbiter accepted, holds, commits it refused.
+    pub commits: u32,
+    pub holds: u32,
+    pub refused: u32,
+    /// Smallest distance between two drones at this time (m; ∞ for one drone).
+    pub min_separation: f64,
+    /// Wall time (ms): filter (predict, assimilate, maps), agents (controllers + gatekeeper, in
+    /// parallel), world (drones and wind), whole step.
+    pub filter_ms: f64,
+    pub agents_ms: f64,
+    pub world_ms: f64,
+    pub step_ms: f64,
+}
+
+impl StepRecord {
+    /// The CSV header matching [`StepRecord::csv_row`].
+    pub const CSV_HEADER: &'static str = "t_s,mean_clarity,p5_clarity,min_clarity,fraction_at_target,\
+rmse_u,rmse_v,rmse,rmse_speed,commits,holds,refused,min_separation_m,filter_ms,agents_ms,world_ms,step_ms";
+
+    pub fn csv_row(&self) -> String {
+        format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.4}",
+            self.t,
+            self.mean_clarity,
+            self.p5_clarity,
+            self.min_clarity,
+            self.fraction_at_target,
+            self.rmse_u,
+            self.rmse_v,
+            self.rmse,
+            self.rmse_speed,
+            self.commits,
+            self.holds,
+            self.refused,
+            self.min_separation,
+            self.filter_ms,
+            self.agents_ms,
+            self.world_ms,
+            self.step_ms
+        )
+    }
+}
+
+/// A drone as observers see it at a step.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DroneFrame {
+    pub position: [f64; 2],
+    pub velocity: [f64; 2],
+    /// State of charge in [0, 1].
+    pub battery: f64,
+    /// The committed trajectory's reference positions from its start time, every `plan_dt` s.
+    pub committed: Vec<[f64; 2]>,
+    pub committed_t0: f64,
+    pub plan_dt: f64,
+    /// T_S: when the committed trajectory hands over to the backup (mission time, s).
+    pub switch_at: f64,
+    /// The last nominal plan gatekeeper rolled out (from the step time, every `plan_dt` s).
+    pub nominal: Vec<[f64; 2]>,
+    pub commits: u64,
+    pub holds: u64,
+}
+
+/// Everything an observer (progress bar, recorder) can see after a step.
+#[derive(Debug)]
+pub struct Frame<'a> {
+    pub step: usize,
+    pub steps: usize,
+    pub record: &'a StepRecord,
+    pub grid: &'a Grid,
+    pub clarity: &'a [f64],
+    pub variance: &'a [f64],
+    /// Estimated and true u and v, on the grid.
+    pub mean: [&'a [f64]; 2],
+    pub truth: [&'a [f64]; 2],
+    pub drones: &'a [DroneFrame],
+    pub zones: &'a [crate::scenario::Zone],
+    /// Wall time since the run started.
+    pub elapsed: Duration,
+}
+
+/// Receives every frame of a run.
+pub trait Observer {
+    fn observe(&mut self, frame: &Frame<'_>) -> Result<(), String>;
+}
+
+impl<F: FnMut(&Frame<'_>) -> Result<(), String>> Observer for F {
+    fn observe(&mut self, frame: &Frame<'_>) -> Result<(), String> {
+        self(frame)
+    }
+}
+
+/// Final maps on the grid (row-major, x fastest).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FinalMaps {
+    pub origin: [f64; 2],
+    pub shape: [usize; 2],
+    pub cell: [f64; 2],
+    pub clarity: Vec<f64>,
+    pub variance: Vec<f64>,
+    pub mean_u: Vec<f64>,
+    pub mean_v: Vec<f64>,
+    pub truth_u: Vec<f64>,
+    pub truth_v: Vec<f64>,
+}
+
+/// Figures of a whole run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Summary {
+    /// Time averages over the mission (trapezoid rule).
+    pub time_avg_mean_clarity: f64,
+    pub time_avg_rmse: f64,
+    /// Mean clarity at 30, 60 and 120 min (the last record at or before; NaN past the end).
+    pub mean_clarity_30min: f64,
+    pub mean_clarity_60min: f64,
+    pub mean_clarity_120min: f64,
+    pub final_mean_clarity: f64,
+    pub final_rmse: f64,
+    pub commits: u64,
+    pub holds: u64,
+    pub refused: u64,
+    pub min_separation: f64,
+    /// Total wall time (s) and its parts.
+    pub wall_s: f64,
+    pub filter_s: f64,
+    pub agents_s: f64,
+    pub world_s: f64,
+}
+
+/// The result of a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    pub scenario: Scenario,
+    pub options: RunOptions,
+    pub summary: Summary,
+    pub series: Vec<StepRecord>,
+    #[serde(skip)]
+    pub maps: FinalMaps,
+}
+
+type FleetAgent = Agent<SingleIntegrator, HoverSingle, AnyController, SimDrone>;
+
+/// The fleet's safe set: the domain as geofence and the scenario's no-fly zones.
+pub fn safe_region(scenario: &Scenario) -> Result<SafeRegion, RunError> {
+    let [x0, y0] = scenario.domain.origin();
+    let [w, h] = scenario.domain.size();
+    let fence = Geofence::new(Vector2::new(x0, y0), Vector2::new(x0 + w, y0 + h))
+        .map_err(|e| RunError::Setup(e.to_string()))?;
+    let mut region = SafeRegion::new(Boundary::Rectangle(fence));
+    for z in &scenario.zones {
+        let zone = CircularZone::new(Vector2::new(z.centre[0], z.centre[1]), z.radius)
+            .map_err(|e| RunError::Setup(e.to_string()))?;
+        region = region.with_zone(NoFlyZone::Circle(zone));
+    }
+    Ok(region)
+}
+
+/// Start positions "from base": spread along the domain's southern edge, 5% of the height inside.
+pub fn start_positions(scenario: &Scenario, n: usize) -> Vec<Vector2<f64>> {
+    let [x0, y0] = scenario.domain.origin();
+    let [w, h] = scenario.domain.size();
+    (0..n)
+        .map(|i| Vector2::new(x0 + (i as f64 + 0.5) * w / n as f64, y0 + 0.05 * h))
+        .collect()
+}
+
+/// Builds agent `i` of `n`'s controller.
+pub fn controller(
+    kind: ControllerKind,
+    scenario: &Scenario,
+    grid: &Grid,
+    fleet: &FleetConfig,
+    i: usize,
+    n: usize,
+    seed: u64,
+) -> Result<AnyController, RunError> {
+    let sensing = scenario.model.sensing(scenario.sample_period)?;
+    let modes = resolved_modes(fleet.modes, grid);
+    let u = scenario.speed;
+    let tau = fleet.plan_step;
+    Ok(match kind {
+        ControllerKind::Direct => AnyController::Direct(DirectController::new(
+            sensing,
+            grid,
+            DirectConfig {
+                u_max: u,
+                modes,
+                sobolev_length: None,
+                boundary_time: tau,
+            },
+        )?),
+        ControllerKind::Ergodic => AnyController::Ergodic(ErgodicController::new(
+            sensing,
+            grid,
+            ErgodicConfig {
+                u_max: u,
+                modes,
+                sobolev_length: None,
+                boundary_time: tau,
+                unreachable_factor: 2.0,
+            },
+        )?),
+        ControllerKind::Lawnmower => AnyController::Lawnmower(LawnmowerController::new(
+            &scenario.domain,
+            i,
+            n,
+            LawnmowerConfig {
+                u_max: u,
+                lane_spacing: fleet.lane_spacing,
+                lookahead: 2.0 * u * tau,
+                boundary_time: tau,
+            },
+        )?),
+        ControllerKind::Greedy => {
+            AnyController::Greedy(GreedyController::new(&scenario.domain, u, tau)?)
+        }
+        ControllerKind::Random => AnyController::Random(RandomWaypoints::new(
+            &scenario.domain,
+            u,
+            fleet.waypoint_period,
+            seed,
+            tau,
+        )?),
+    })
+}
+
+/// The seed of drone `i`'s noise in a mission seeded `seed`.
+pub fn drone_seed(seed: u64, i: usize) -> u64 {
+    seed.wrapping_mul(1_000_003).wrapping_add(i as u64)
+}
+
+/// Agent `i` of the fleet of `options` at `start`, not yet initialised: its simulated drone, its
+/// controller and its gatekeeper with the drone's tube as margins. The headless runner and the agent
+/// process (`clarity-agent`) both build agents here, so they fly the same fleet.
+pub fn build_agent(
+    scenario: &Scenario,
+    grid: &Grid,
+    options: &RunOptions,
+    i: usize,
+    start: Vector2<f64>,
+) -> Result<FleetAgent, RunError> {
+    let fleet = &options.fleet;
+    let setup =
+        |what: &str, e: &dyn std::fmt::Display| RunError::Setup(format!("agent {i}: {what}: {e}"));
+    let drone_cfg = DroneConfig {
+        planning_speed: scenario.speed,
+        sensor_period: scenario.sample_period,
+        sensor_noise: scenario.model.noise_std,
+        seed: drone_seed(options.seed, i),
+        ..fleet.drone
+    };
+    let drone = SimDrone::new(drone_cfg, start, 0.0).map_err(|e| setup("drone", &e))?;
+    let model = SingleIntegrator::new(scenario.speed).map_err(|e| setup("model", &e))?;
+    let margins = RobustMargins::new(drone.tube_radius(), drone_cfg.estimation_error)
+        .map_err(|e| setup("margins", &e))?;
+    let gk_cfg = GatekeeperConfig {
+        horizon: fleet.horizon,
+        backup_horizon: fleet.plan_step,
+        dt: fleet.plan_step,
+        candidates: fleet.candidates,
+        margins,
+        separation: fleet.separation,
+    };
+    let backup = HoverSingle::new(&model).map_err(|e| setup("backup", &e))?;
+    let gk = Gatekeeper::new(model, backup, gk_cfg).map_err(|e| setup("gatekeeper", &e))?;
+    let c = controller(
+        options.controller,
+        scenario,
+        grid,
+        fleet,
+        i,
+        options.agents,
+        options.seed,
+    )?;
+    Agent::new(gk, c, drone, 1.0 / fleet.plan_step)
+        .map_err(|source| RunError::Agent { agent: i, source })
+}
+
+/// K capped at the smaller grid dimension: the DCT-II on the cell centres resolves no more modes.
+fn resolved_modes(modes: usize, grid: &Grid) -> usize {
+    grid.regular_shape()
+        .map_or(modes, |s| modes.min(s.nx.min(s.ny)))
+}
+
+fn rmse(a: &[f64], b: &[f64]) -> f64 {
+    (a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
+}
+
+/// Runs the mission, calling `observer` after the initial state and after every step.
+pub fn run(
+    scenario: &Scenario,
+    options: &RunOptions,
+    observer: &mut dyn Observer,
+) -> Result<RunReport, RunError> {
+    let started = Instant::now();
+    let dt = scenario.sample_period;
+    let steps_f = options.duration / dt;
+    if !(options.duration > 0.0 && (steps_f - steps_f.round()).abs() < 1e-9) {
+        return Err(RunError::Setup(format!(
+            "duration {} s must be a positive whole number of steps ΔT = {dt} s",
+            options.duration
+        )));
+    }
+    let steps = steps_f.round() as usize;
+    let n = options.agents;
+    if n == 0 {
+        return Err(RunError::Setup("agents must be >= 1".into()));
+    }
+    let fleet_cfg = &options.fleet;
+    let grid = scenario.grid()?;
+    let wind = scenario.wind(options.duration, options.seed)?;
+    let region = safe_region(scenario)?;
+    let mut estimator = Estimator::new(
+        grid.clone(),
+        scenario.model,
+        EstimatorConfig::default(),
+        0.0,
+    )?;
+
+    let mut agents: Vec<FleetAgent> = Vec::with_capacity(n);
+    let mut arbiter = Arbiter::new(n, fleet_cfg.separation)?;
+    for (i, p) in start_positions(scenario, n).into_iter().enumerate() {
+        let mut agent = build_agent(scenario, &grid, options, i, p)?;
+        let others: Vec<NeighbourPlan> = arbiter.plans().flatten().cloned().collect();
+        agent
+            .initialize(0.0, &region, &others)
+            .map_err(|source| RunError::Agent { agent: i, source })?;
+        let plan = agent
+            .neighbour_plan()
+            .ok_or_else(|| RunError::Setup(format!("agent {i} has no plan after initialize")))?;
+        arbiter
+            .propose(i, plan, 0.0)
+            .map_err(|c| RunError::Setup(format!("agent {i}'s initial plan conflicts: {c}")))?;
+        agents.push(agent);
+    }
+
+    let basis = CosineBasis::new(&grid, resolved_modes(fleet_cfg.modes, &grid))?;
+    let mut history = VisitHistory::new(&basis, Some(fleet_cfg.forgetting))?;
+    let use_history = options.controller == ControllerKind::Ergodic;
+    let target = vec![scenario.target; grid.len()];
+    let cells = grid.len();
+    let (mut q, mut var) = (vec![0.0; cells], vec![0.0; cells]);
+    let (mut mu, mut mv, mut tu, mut tv) = (
+        vec![0.0; cells],
+        vec![0.0; cells],
+        vec![0.0; cells],
+        vec![0.0; cells],
+    );
+    let mut series = Vec::with_capacity(steps + 1);
+    let mut frames: Vec<DroneFrame> = Vec::with_capacity(n);
+    let mut totals = (0u64, 0u64, 0u64);
+    let mut counts = vec![(0u64, 0u64); n];
+    let (mut filter_total, mut agents_total, mut world_total) = (0.0, 0.0, 0.0);
+
+    let mut step_counts = (0u32, 0u32, 0u32);
+    let mut timings = (0.0, 0.0, 0.0, 0.0);
+    for k in 0..=steps {
+        let t = k as f64 * dt;
+        // Maps and metrics at t_k (after the step's assimilation).
+        let filter_start = Instant::now();
+        estimator.clarity_map_into(&mut q)?;
+        estimator.variance_map_into(&mut var)?;
+        estimator.mean_map_into(0, &mut mu)?;
+        estimator.mean_map_into(1, &mut mv)?;
+        let map_ms = filter_start.elapsed().as_secs_f64() * 1e3;
+        timings.0 += map_ms;
+        wind.truth_map(t, &grid, &mut tu, &mut tv);
+        let stats =
+            ClarityStats::of(&q, &target).ok_or_else(|| RunError::Setup("empty grid".into()))?;
+        let speed = |a: &[f64], b: &[f64]| -> Vec<f64> {
+            a.iter().zip(b).map(|(x, y)| x.hypot(*y)).collect()
+        };
+        let positions: Vec<Vector2<f64>> = agents.iter().map(|a| a.vehicle().position()).collect();
+        let mut min_sep = f64::INFINITY;
+        for i in 0..n {
+            for j in 0..i {
+                min_sep = min_sep.min((positions[i] - positions[j]).norm());
+            }
+        }
+        let (ru, rv) = (rmse(&mu, &tu), rmse(&mv, &tv));
+        let record = StepRecord {
+            t,
+            mean_clarity: stats.mean,
+            p5_clarity: stats.p5,
+            min_clarity: stats.min,
+            fraction_at_target: stats.fraction_at_target,
+            rmse_u: ru,
+            rmse_v: rv,
+            rmse: ru.hypot(rv),
+            rmse_speed: rmse(&speed(&mu, &mv), &speed(&tu, &tv)),
+            commits: step_counts.0,
+            holds: step_counts.1,
+            refused: step_counts.2,
+            min_separation: min_sep,
+            filter_ms: timings.0,
+            agents_ms: timings.1,
+            world_ms: timings.2,
+            step_ms: timings.3 + map_ms,
+        };
+        filter_total += timings.0;
+        agents_total += timings.1;
+        world_total += timings.2;
+        frames.clear();
+        for (a, c) in agents.iter().zip(&counts) {
+            frames.push(drone_frame(a, c));
+        }
+        series.push(record);
+        observer
+            .observe(&Frame {
+                step: k,
+                steps,
+                record: &series[k],
+                grid: &grid,
+                clarity: &q,
+                variance: &var,
+                mean: [&mu, &mv],
+                truth: [&tu, &tv],
+                drones: &frames,
+                zones: &scenario.zones,
+                elapsed: started.elapsed(),
+            })
+            .map_err(RunError::Observer)?;
+        if k == steps {
+            break;
+        }
+
+        // Agents: propose in parallel against a snapshot of the others' commitments.
+        let step_start = Instant::now();
+        let maps = CoverageMaps::new(
+            ClarityView::new("clarity", &grid, &q)?,
+            ClarityView::new("target clarity", &grid, &target)?,
+        )?;
+        let snapshot: Vec<Option<NeighbourPlan>> = arbiter.plans().cloned().collect();
+        let history_ref = use_history.then_some(&history);
+        let proposals: Vec<Result<Decision, RunError>> = agents
+            .par_iter_mut()
+            .enumerate()
+            .map(|(i, agent)| {
+                let others: Vec<NeighbourPlan> = snapshot
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != i)
+                    .filter_map(|(_, p)| p.clone())
+                    .collect();
+                let fleet = FleetView::new(i, n, history_ref)?;
+                agent
+                    .propose(t, maps, fleet, &region, &others)
+                    .map(|s| s.decision)
+                    .map_err(|source| RunError::Agent { agent: i, source })
+            })
+            .collect();
+        // Arbitration in agent order: a commit is accepted only if it keeps separation from every
+        // other agent's current commitment.
+        step_counts = (0, 0, 0);
+        for (i, proposal) in proposals.into_iter().enumerate() {
+            let decision = proposal?;
+            let agent = &mut agents[i];
+            match decision {
+                Decision::Committed { .. } => {
+                    let plan = agent.neighbour_plan().ok_or_else(|| {
+                        RunError::Setup(format!("agent {i} committed without a plan"))
+                    })?;
+                    let accepted = arbiter.propose(i, plan, t).is_ok();
+                    agent.settle(accepted);
+                    if accepted {
+                        step_counts.0 += 1;
+                        counts[i].0 += 1;
+                    } else {
+                        step_counts.2 += 1;
+                        counts[i].1 += 1;
+                    }
+                }
+                Decision::Held | Decision::NoneValid => {
+                    agent.settle(false);
+                    step_counts.1 += 1;
+                    counts[i].1 += 1;
+                }
+            }
+        }
+        totals.0 += step_counts.0 as u64;
+        totals.1 += step_counts.1 as u64;
+        totals.2 += step_counts.2 as u64;
+        let agents_ms = step_start.elapsed().as_secs_f64() * 1e3;
+
+        // World: every drone flies to t_{k+1} through the true wind and measures.
+        let world_start = Instant::now();
+        let t_next = (k + 1) as f64 * dt;
+        let wind_ref: &dyn WindField = wind.as_ref();
+        let flown: Vec<Result<(), String>> = agents
+            .par_iter_mut()
+            .map(|a| {
+                a.vehicle_mut()
+                    .advance_to(t_next, wind_ref)
+                    .map_err(|e| e.to_string())
+            })
+            .collect();
+        let mut batch = Vec::with_capacity(n);
+        let mut measured = Vec::with_capacity(n);
+        for (i, (a, r)) in agents.iter_mut().zip(flown).enumerate() {
+            r.map_err(|e| RunError::Setup(format!("drone {i}: {e}")))?;
+            if let Some(reading) = a.vehicle_mut().read_sensor() {
+                measured.push(reading.position);
+                batch.push(Reading {
+                    agent: i as u32,
+                    // One reading per drone and step: its sequence number is the step it ends.
+                    sequence: (k + 1) as u64,
+                    time: reading.time,
+                    position: [reading.position.x, reading.position.y],
+                    values: vec![reading.value.x, reading.value.y],
+                });
+            }
+        }
+        if use_history && !measured.is_empty() {
+            history.record(&measured, dt);
+        }
+        let world_ms = world_start.elapsed().as_secs_f64() * 1e3;
+
+        let filter_start = Instant::now();
+        estimator.predict_to(t_next)?;
+        assimilate_batch(&mut estimator, &mut batch)?;
+        let filter_ms = filter_start.elapsed().as_secs_f64() * 1e3;
+        timings = (
+            filter_ms,
+            agents_ms,
+            world_ms,
+            step_start.elapsed().as_secs_f64() * 1e3,
+        );
+    }
+
+    let summary = summarise(
+        &series,
+        totals,
+        started.elapsed(),
+        (filter_total, agents_total, world_total),
+    );
+    let shape = grid
+        .regular_shape()
+        .ok_or_else(|| RunError::Setup("grid is not regular".into()))?;
+    let maps = FinalMaps {
+        origin: scenario.domain.origin(),
+        shape: [shape.nx, shape.ny],
+        cell: [shape.dx, shape.dy],
+        clarity: q,
+        variance: var,
+        mean_u: mu,
+        mean_v: mv,
+        truth_u: tu,
+        truth_v: tv,
+    };
+    Ok(RunReport {
+        scenario: scenario.clone(),
+        options: options.clone(),
+        summary,
+        series,
+        maps,
+    })
+}
+
+fn drone_frame(a: &FleetAgent, counts: &(u64, u64)) -> DroneFrame {
+    let v = a.vehicle();
+    let p = v.position();
+    let vel = v.ground_velocity();
+    let (committed, committed_t0, plan_dt, switch_at) = match a.gatekeeper().committed() {
+        Some(c) => (
+            c.trajectory()
+                .track()
+                .positions()
+                .iter()
+                .map(|p| [p.x, p.y])
+                .collect(),
+            c.trajectory().t0(),
+            c.trajectory().dt(),
+            c.switch_at(),
+        ),
+        None => (Vec::new(), 0.0, 0.0, 0.0),
+    };
+    DroneFrame {
+        position: [p.x, p.y],
+        velocity: [vel.x, vel.y],
+        battery: v.battery(),
+        committed,
+        committed_t0,
+        plan_dt,
+        switch_at,
+        nominal: a
+            .gatekeeper()
+            .nominal_positions()
+            .iter()
+            .map(|p| [p.x, p.y])
+            .collect(),
+        commits: counts.0,
+        holds: counts.1,
+    }
+}
+
+fn summarise(
+    series: &[StepRecord],
+    totals: (u64, u64, u64),
+    wall: Duration,
+    parts_ms: (f64, f64, f64),
+) -> Summary {
+    let time_avg = |f: fn(&StepRecord) -> f64| -> f64 {
+        if series.len() < 2 {
+            return series.first().map_or(f64::NAN, f);
+        }
+        let mut area = 0.0;
+        for w in series.windows(2) {
+            area += 0.5 * (f(&w[0]) + f(&w[1])) * (w[1].t - w[0].t);
+        }
+        area / (series[series.len() - 1].t - series[0].t)
+    };
+    let at = |minutes: f64| -> f64 {
+        let t = minutes * 60.0;
+        match series.last() {
+            Some(last) if last.t + 1e-9 >= t => series
+                .iter()
+                .rev()
+                .find(|r| r.t <= t + 1e-9)
+                .map_or(f64::NAN, |r| r.mean_clarity),
+            _ => f64::NAN,
+        }
+    };
+    let last = series.last();
+    Summary {
+        time_avg_mean_clarity: time_avg(|r| r.mean_clarity),
+        time_avg_rmse: time_avg(|r| r.rmse),
+        mean_clarity_30min: at(30.0),
+        mean_clarity_60min: at(60.0),
+        mean_clarity_120min: at(120.0),
+        final_mean_clarity: last.map_or(f64::NAN, |r| r.mean_clarity),
+        final_rmse: last.map_or(f64::NAN, |r| r.rmse),
+        commits: totals.0,
+        holds: totals.1,
+        refused: totals.2,
+        min_separation: series
+            .iter()
+            .map(|r| r.min_separation)
+            .fold(f64::INFINITY, f64::min),
+        wall_s: wall.as_secs_f64(),
+        filter_s: parts_ms.0 / 1e3,
+        agents_s: parts_ms.1 / 1e3,
+        world_s: parts_ms.2 / 1e3,
+    }
+}
+
+impl RunReport {
+    /// Writes `series.csv`, `report.json` (scenario, options, summary, series) and `maps.json`
+    /// (final clarity, variance, estimate and truth) into `dir`, creating it.
+    pub fn write(&self, dir: &std::path::Path) -> std::io::Result<()> {
+        std::fs::create_dir_all(dir)?;
+        let mut csv = String::from(StepRecord::CSV_HEADER);
+        csv.push('\n');
+        for r in &self.series {
+            csv.push_str(&r.csv_row());
+            csv.push('\n');
+        }
+        std::fs::write(dir.join("series.csv"), csv)?;
+        std::fs::write(dir.join("report.json"), to_json(self)?)?;
+        std::fs::write(dir.join("maps.json"), to_json(&self.maps)?)?;
+        Ok(())
+    }
+}
+
+/// Pretty JSON; non-finite numbers (an ∞ separation for one drone) become `null`, as serde_json does.
+fn to_json<T: Serialize>(v: &T) -> std::io::Result<String> {
+    serde_json::to_string_pretty(v).map_err(std::io::Error::other)
+}
