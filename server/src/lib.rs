@@ -10,12 +10,16 @@
 //!   and the separation arbiter that accepts or refuses each newly committed one (MATH §7).
 //! - [`mission`]: what a mission step means — canonical batch assimilation, arbitration of
 //!   commitments, clarity statistics — shared by the HTTP service and the headless runner.
+//! - [`api`]: the wire types of the HTTP API (plain serde data with OpenAPI schemas), so that an
+//!   agent speaks exactly the shapes the server does.
 //! - [`error`]: the one error type; every variant names the field that was wrong.
-//! - `http` (feature `http`, default on): the HTTP routes; the `clarity-server` binary serves them.
+//! - `http` (feature `http`, default on): the HTTP service (server/docs/api.md); the
+//!   `clarity-server` binary serves it.
 //!
 //! The information model builds without the HTTP stack (`default-features = false`), so agents link
 //! the same formulas the server runs.
 
+pub mod api;
 pub mod clarity;
 pub mod error;
 pub mod estimator;

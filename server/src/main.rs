@@ -1,10 +1,16 @@
-//! `clarity-server`: serves the API and the dashboard. `--help` lists the options.
+//! `clarity-server`: serves the mission API and the dashboard. `--help` lists the options.
+//!
+//! At start it prints `listening on http://ADDR` and, when it generated the admin token,
+//! `admin token: TOKEN` on the next line (launchers and tests read both). Ctrl-C or SIGTERM stops
+//! every launched agent process before the server exits.
 
-use std::net::SocketAddr;
+use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::path::PathBuf;
+use std::time::Duration;
 
 use clap::Parser;
-use clarity_server::http::{AppState, router};
+use clarity_server::http::auth::new_token;
+use clarity_server::http::{App, ServerConfig, router};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -15,26 +21,115 @@ struct Args {
     /// Address to listen on.
     #[arg(long, default_value = "127.0.0.1:8080")]
     bind: SocketAddr,
+    /// The admin token (mission setup, fleet launch); default: $CLARITY_ADMIN_TOKEN, else a
+    /// random one printed at start.
+    #[arg(long, env = "CLARITY_ADMIN_TOKEN", hide_env_values = true)]
+    admin_token: Option<String>,
+    /// The agent binary the fleet launcher runs; default: `clarity-agent` next to this binary.
+    #[arg(long)]
+    agent_bin: Option<PathBuf>,
     /// Folder of the dashboard's static files.
     #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../web"))]
     web: PathBuf,
+    /// Answer read-only GETs without a token from any address (default: only from loopback).
+    #[arg(long)]
+    open_reads: bool,
+    /// Bytes of filter memory all missions may take together.
+    #[arg(long, default_value_t = 8u64 << 30)]
+    memory_budget: u64,
+}
+
+/// A line on stderr; a closed stderr is not a reason to stop.
+fn note(line: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "{line}");
+}
+
+async fn terminated() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(_) => {
+                    let _ = ctrl_c.await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = ctrl_c => {},
+            _ = term.recv() => {},
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
 }
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let index = std::fs::read_to_string(args.web.join("index.html"))
-        .map_err(|e| anyhow::anyhow!("cannot read {}/index.html: {e}", args.web.display()))?;
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
-    // Tests and launchers read the bound address (the port may be ephemeral) from this line.
-    println!("listening on http://{}", listener.local_addr()?);
-    let app = router(AppState {
-        index_html: index.into(),
-    });
-    axum::serve(listener, app)
-        .with_graceful_shutdown(async {
-            let _ = tokio::signal::ctrl_c().await;
-        })
-        .await?;
+    let local = listener.local_addr()?;
+    let (admin_token, generated) = match args.admin_token.filter(|t| !t.trim().is_empty()) {
+        Some(t) => (t, false),
+        None => (new_token(), true),
+    };
+    // Tests and launchers read the bound address (the port may be ephemeral) from this line. A
+    // reader that stops reading (a closed pipe) must not stop the server: errors are ignored.
+    {
+        use std::io::Write;
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "listening on http://{local}");
+        if generated {
+            let _ = writeln!(out, "admin token: {admin_token}");
+        }
+        let _ = out.flush();
+    }
+    if !args.web.join("index.html").is_file() {
+        note(&format!(
+            "warning: no dashboard at {}/index.html (--web DIR)",
+            args.web.display()
+        ));
+    }
+    let agent_bin = match args.agent_bin {
+        Some(p) => p,
+        None => std::env::current_exe()?.with_file_name("clarity-agent"),
+    };
+    // Agents are told an address they can reach: loopback when bound to every interface.
+    let public_addr = if local.ip().is_unspecified() {
+        SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), local.port())
+    } else {
+        local
+    };
+    let mut config = ServerConfig::new(admin_token, public_addr);
+    config.agent_bin = agent_bin;
+    config.web_dir = args.web;
+    config.open_reads = args.open_reads;
+    config.total_budget = args.memory_budget;
+    config.mission_budget = config.mission_budget.min(args.memory_budget);
+    let app = App::new(config);
+    let service = router(app.clone()).into_make_service_with_connect_info::<SocketAddr>();
+    let mut shutdown = app.shutdown.subscribe();
+    let mut server = tokio::spawn(
+        axum::serve(listener, service)
+            .with_graceful_shutdown(async move {
+                let _ = shutdown.wait_for(|v| *v).await;
+            })
+            .into_future(),
+    );
+    tokio::select! {
+        _ = terminated() => {},
+        r = &mut server => {
+            // The listener failed: still stop every agent process before exiting.
+            app.shutdown().await;
+            r??;
+            return Ok(());
+        }
+    }
+    note("stopping: agent processes first");
+    // Ends long polls and event streams, stops every fleet (SIGTERM, SIGKILL after 5 s).
+    app.shutdown().await;
+    let _ = tokio::time::timeout(Duration::from_secs(5), server).await;
     Ok(())
 }

@@ -1,0 +1,1197 @@
+//! The state of one mission and every change to it (DESIGN "Data flow of one mission", "Time").
+//!
+//! [`MissionCore`] is plain data behind the mission's lock: no I/O, no awaiting, nothing slow. Every
+//! change of state is a [`Change`] passed to [`MissionCore::apply`], the one place a store will
+//! journal (issue 6), and only after a `check_*` function validated the request against the current
+//! state: a refused request builds no change and so changes nothing.
+//!
+//! The estimator is not here. When a step closes, [`Change::CloseStep`] hands the runtime the
+//! step's readings as a [`StepJob`]; the runtime steps the filter off the async workers and brings
+//! back the maps as [`Change::StepReady`], which publishes an immutable [`StepSnapshot`] that every
+//! query reads.
+//!
+//! # The lockstep barrier
+//!
+//! Step k (t_k = k ΔT) is *ready* when its snapshot is published. Then:
+//! 1. **Proposing k**: every participant (an active agent whose `first_step` ≤ k) proposes once for
+//!    step k. When all have, or `deadline_s` after the *first* proposal, the silent ones are marked
+//!    lost and all proposals are arbitrated in agent-index order with `Arbiter::propose(i, plan, t_k)`.
+//! 2. **Measuring k+1**: every participant reports step k+1 (a measurement batch with
+//!    `step: Some(k+1)`). When all have, or `deadline_s` after the arbitration, the silent ones are
+//!    marked lost and the step closes: the pending readings with time ≤ t_{k+1} are taken.
+//! 3. **Assimilating k+1**: the runtime runs the filter; the snapshot of step k+1 makes it ready.
+//!
+//! A phase with no participant waits (no deadline runs): a mission whose agents have not yet
+//! proposed is not pushed forward by the clock. An agent that registers or rejoins takes part from
+//! the current step if its proposals are still being collected, else from the next one.
+//!
+//! # The timed clocks
+//!
+//! `realtime` and `accelerated`: step k closes at wall time t_k / factor after the start (pauses
+//! excluded) with the readings of time ≤ t_k that have arrived; proposals are arbitrated on arrival
+//! at t_k of the current step; an agent silent for max(3 ΔT / factor, 10 s) is marked lost.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crate::api::{
+    AgentBrief, AgentCredentials, AgentStatus, AgentSummary, AgentView, ClockSpec, CommitBrief,
+    GridInfo, HistoryPoint, MeasurementAck, MeasurementBatch, MissionSpec, MissionStatus,
+    MissionView, Phase, ProposalOutcome, StatsView, StepEvent, StepState, Telemetry, TruthUpload,
+};
+use crate::grid::Grid;
+use crate::mission::{Arbiter, ClarityStats, Reading};
+use crate::plan::Plan;
+
+use super::error::{ApiError, ApiResult};
+
+/// Positions kept in an agent's trail.
+pub const TRAIL: usize = 200;
+/// Step snapshots (and truths) kept for `GET .../steps/{k}` and the error maps; older steps answer
+/// 410.
+pub const KEPT_STEPS: usize = 16;
+/// Most agents in one mission.
+pub const MAX_AGENTS: usize = 256;
+/// Most seconds a reading may lie beyond the next step time.
+pub const MAX_FUTURE_S: f64 = 1.0;
+
+/// One agent of the mission.
+#[derive(Debug, Clone)]
+pub struct AgentRecord {
+    pub name: Option<String>,
+    /// The agent's bearer token (kept only in memory; issue 6 stores a hash).
+    pub token: String,
+    pub status: AgentStatus,
+    /// The first step whose proposal the agent takes part in.
+    pub first_step: u64,
+    pub telemetry: Option<Telemetry>,
+    pub trail: VecDeque<[f64; 2]>,
+    pub readings: u64,
+    pub commits: u64,
+    pub refusals: u64,
+    pub holds: u64,
+    /// Last request from the agent (runtime only: not state, not journaled).
+    pub last_contact: Instant,
+}
+
+/// The filter's maps after a step, computed by the runtime.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepMaps {
+    pub step: u64,
+    pub time_s: f64,
+    pub clarity: Vec<f64>,
+    pub variance: Vec<f64>,
+    /// One map per component.
+    pub mean: Vec<Vec<f64>>,
+    /// Positions of the readings assimilated, in canonical order.
+    pub visits: Vec<[f64; 2]>,
+    /// Wall time of the filter work (s).
+    pub seconds: f64,
+}
+
+/// Everything known about a ready step; immutable once published.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepSnapshot {
+    pub step: u64,
+    pub time_s: f64,
+    pub clarity: Vec<f64>,
+    pub variance: Vec<f64>,
+    pub mean: Vec<Vec<f64>>,
+    pub stats: ClarityStats,
+    pub plans: Vec<Option<Plan>>,
+    pub visits: Vec<[f64; 2]>,
+    pub statuses: Vec<AgentStatus>,
+    pub truth_wanted: Option<u32>,
+    /// The decisions on the proposals that led to this step.
+    pub commits: Vec<CommitBrief>,
+}
+
+impl StepSnapshot {
+    pub fn state(&self) -> StepState {
+        StepState {
+            step: self.step,
+            time_s: self.time_s,
+            clarity: self.clarity.clone(),
+            plans: self.plans.clone(),
+            visits: self.visits.clone(),
+            statuses: self.statuses.clone(),
+            truth_wanted: self.truth_wanted,
+        }
+    }
+}
+
+/// The true field at a step, one map per component (grid order).
+pub type TruthMaps = Arc<Vec<Vec<f64>>>;
+
+/// The readings of a closed step, for the runtime to assimilate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepJob {
+    pub step: u64,
+    pub time_s: f64,
+    pub batch: Vec<Reading>,
+}
+
+/// Every change of a mission's state.
+#[derive(Debug, Clone)]
+pub enum Change {
+    RegisterAgent {
+        name: Option<String>,
+        token: String,
+    },
+    Heartbeat {
+        agent: u32,
+        telemetry: Telemetry,
+    },
+    /// New readings only (the check filtered out the `duplicates`).
+    Readings {
+        agent: u32,
+        step: Option<u64>,
+        readings: Vec<Reading>,
+        duplicates: u32,
+    },
+    /// Contact from an agent that changes nothing else (a repeated proposal).
+    Touch {
+        agent: u32,
+    },
+    Propose {
+        agent: u32,
+        step: u64,
+        plan: Option<Plan>,
+    },
+    /// Lockstep: arbitrate every proposal of the current step.
+    Arbitrate,
+    MarkLost {
+        agents: Vec<u32>,
+    },
+    Rejoin {
+        agent: u32,
+    },
+    /// Take the pending readings up to the next step time.
+    CloseStep,
+    StepReady(StepMaps),
+    Truth {
+        step: u64,
+        components: Vec<Vec<f64>>,
+    },
+    Pause,
+    Resume,
+    Finish {
+        error: Option<String>,
+    },
+}
+
+/// What a change produced.
+#[derive(Debug, Clone)]
+pub enum Effect {
+    Nothing,
+    Registered(AgentCredentials),
+    Ack(MeasurementAck),
+    /// The proposal's outcome if it was decided at once (timed clocks).
+    Proposed(Option<ProposalOutcome>),
+    /// The first step the rejoined agent takes part in.
+    Rejoined(u64),
+    Job(StepJob),
+    Ready(Arc<StepSnapshot>, StepEvent),
+}
+
+/// What the runtime should do next.
+#[derive(Debug)]
+pub enum Poll {
+    /// Nothing until something changes or the instant passes.
+    Wait(Option<Instant>),
+    /// Assimilate this step.
+    Run(StepJob),
+}
+
+/// What a proposal check found.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ProposalCheck {
+    /// A new proposal to apply.
+    New,
+    /// The same proposal is already waiting for arbitration.
+    Waiting,
+    /// Already decided: the same answer again.
+    Decided(ProposalOutcome),
+}
+
+/// Per-mission counters for `/metrics`.
+#[derive(Debug, Clone, Default)]
+pub struct MissionMetrics {
+    pub steps: u64,
+    pub measurements: u64,
+    pub duplicates: u64,
+    pub assimilated: u64,
+    /// Filter seconds per step: histogram counts per bucket of [`BUCKETS`], sum and count.
+    pub buckets: [u64; BUCKETS.len()],
+    pub seconds_sum: f64,
+    pub seconds_count: u64,
+}
+
+/// Upper bounds (s) of the assimilation histogram's buckets.
+pub const BUCKETS: [f64; 9] = [0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0, 5.0];
+
+impl MissionMetrics {
+    fn observe(&mut self, seconds: f64) {
+        for (b, le) in self.buckets.iter_mut().zip(BUCKETS) {
+            if seconds <= le {
+                *b += 1;
+            }
+        }
+        self.seconds_sum += seconds;
+        self.seconds_count += 1;
+    }
+}
+
+/// One mission's state.
+pub struct MissionCore {
+    pub id: u64,
+    pub spec: MissionSpec,
+    pub grid: Grid,
+    pub grid_info: GridInfo,
+    pub target: Vec<f64>,
+    pub status: MissionStatus,
+    pub error: Option<String>,
+    pub agents: Vec<AgentRecord>,
+    arbiter: Arbiter,
+    /// The latest ready step.
+    pub step: u64,
+    pub phase: Phase,
+    /// Proposals for the current step (lockstep), by agent.
+    proposals: BTreeMap<u32, Option<Plan>>,
+    /// Decided proposals of the last steps, for idempotent answers.
+    outcomes: BTreeMap<u64, BTreeMap<u32, (Option<Plan>, ProposalOutcome)>>,
+    /// Agents that reported step `step + 1`.
+    reported: BTreeSet<u32>,
+    deadline: Option<Instant>,
+    /// Readings must be later than this: the time of the latest closed step.
+    closed_time: f64,
+    /// Every accepted reading, by (agent, sequence).
+    known: HashMap<(u32, u64), Reading>,
+    /// Accepted, not yet assimilated.
+    pending: Vec<Reading>,
+    snapshots: VecDeque<Arc<StepSnapshot>>,
+    truths: BTreeMap<u64, TruthMaps>,
+    pub history: Vec<HistoryPoint>,
+    last_commits: Vec<CommitBrief>,
+    /// Timed clocks: wall instant of mission time 0 (moved on by pauses).
+    origin: Instant,
+    paused_at: Option<Instant>,
+    pub metrics: MissionMetrics,
+}
+
+fn same_reading(a: &Reading, b: &Reading) -> bool {
+    a.agent == b.agent
+        && a.sequence == b.sequence
+        && a.time.to_bits() == b.time.to_bits()
+        && a.position[0].to_bits() == b.position[0].to_bits()
+        && a.position[1].to_bits() == b.position[1].to_bits()
+        && a.values.len() == b.values.len()
+        && a.values
+            .iter()
+            .zip(&b.values)
+            .all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+impl MissionCore {
+    /// A new mission waiting for its step-0 maps (phase `Assimilating`). `spec` is validated and
+    /// `grid` is `spec.grid(..)`.
+    pub fn new(id: u64, spec: MissionSpec, grid: Grid, now: Instant) -> ApiResult<Self> {
+        let shape = grid
+            .regular_shape()
+            .ok_or_else(|| ApiError::internal("mission grids are regular"))?;
+        let [x0, y0] = grid.domain().origin();
+        let arbiter = Arbiter::new(0, spec.safety.separation_m)
+            .map_err(|e| ApiError::invalid("safety.separation_m", e.to_string()))?;
+        Ok(Self {
+            id,
+            target: spec.target_map(&grid),
+            grid_info: GridInfo {
+                x0_m: x0,
+                y0_m: y0,
+                nx: shape.nx,
+                ny: shape.ny,
+                dx_m: shape.dx,
+                dy_m: shape.dy,
+            },
+            grid,
+            spec,
+            status: MissionStatus::Running,
+            error: None,
+            agents: Vec::new(),
+            arbiter,
+            step: 0,
+            phase: Phase::Assimilating,
+            proposals: BTreeMap::new(),
+            outcomes: BTreeMap::new(),
+            reported: BTreeSet::new(),
+            deadline: None,
+            closed_time: 0.0,
+            known: HashMap::new(),
+            pending: Vec::new(),
+            snapshots: VecDeque::new(),
+            truths: BTreeMap::new(),
+            history: Vec::new(),
+            last_commits: Vec::new(),
+            origin: now,
+            paused_at: None,
+            metrics: MissionMetrics::default(),
+        })
+    }
+
+    fn dt(&self) -> f64 {
+        self.spec.sample_period_s
+    }
+
+    fn lockstep_deadline(&self) -> Option<Duration> {
+        match self.spec.clock {
+            ClockSpec::Lockstep { deadline_s } => Some(Duration::from_secs_f64(deadline_s)),
+            _ => None,
+        }
+    }
+
+    fn time_of(&self, step: u64) -> f64 {
+        step as f64 * self.dt()
+    }
+
+    /// The latest snapshot (there is one once the mission is in the registry).
+    pub fn latest(&self) -> Option<Arc<StepSnapshot>> {
+        self.snapshots.back().cloned()
+    }
+
+    /// The snapshot of step `k`: `Ok(None)` if not ready yet, 410 if no longer kept.
+    pub fn snapshot(&self, k: u64) -> ApiResult<Option<Arc<StepSnapshot>>> {
+        match (self.snapshots.front(), self.snapshots.back()) {
+            (Some(first), _) if k < first.step => Err(ApiError::gone(format!(
+                "step {k} is no longer kept (oldest kept: {})",
+                first.step
+            ))),
+            (_, Some(last)) if k <= last.step => {
+                Ok(self.snapshots.iter().find(|s| s.step == k).cloned())
+            }
+            _ => {
+                if let (MissionStatus::Finished, Some(n)) = (self.status, self.spec.steps())
+                    && k > n
+                {
+                    return Err(ApiError::gone(format!(
+                        "the mission finished at step {n}; step {k} will never be ready"
+                    )));
+                }
+                if self.status == MissionStatus::Finished && k > self.step {
+                    return Err(ApiError::gone(format!(
+                        "the mission finished at step {}; step {k} will never be ready",
+                        self.step
+                    )));
+                }
+                Ok(None)
+            }
+        }
+    }
+
+    /// The truth of step `k`, if posted and still kept.
+    pub fn truth(&self, k: u64) -> Option<TruthMaps> {
+        self.truths.get(&k).cloned()
+    }
+
+    /// The latest step with both a kept snapshot and its truth.
+    pub fn latest_with_truth(&self) -> Option<(Arc<StepSnapshot>, TruthMaps)> {
+        self.snapshots
+            .iter()
+            .rev()
+            .find_map(|s| self.truths.get(&s.step).map(|t| (s.clone(), t.clone())))
+    }
+
+    pub fn view(&self) -> MissionView {
+        MissionView {
+            id: self.id,
+            spec: self.spec.clone(),
+            status: self.status,
+            step: self.step,
+            time_s: self.time_of(self.step),
+            phase: self.phase,
+            agents: self
+                .agents
+                .iter()
+                .enumerate()
+                .map(|(i, a)| AgentSummary {
+                    agent: i as u32,
+                    name: a.name.clone(),
+                    status: a.status,
+                    first_step: a.first_step,
+                })
+                .collect(),
+            error: self.error.clone(),
+        }
+    }
+
+    pub fn agent_views(&self) -> Vec<AgentView> {
+        self.agents
+            .iter()
+            .enumerate()
+            .map(|(i, a)| AgentView {
+                agent: i as u32,
+                name: a.name.clone(),
+                status: a.status,
+                first_step: a.first_step,
+                telemetry: a.telemetry.clone(),
+                plan: self.arbiter.plan(i).cloned(),
+                trail: a.trail.iter().copied().collect(),
+                readings: a.readings,
+                commits: a.commits,
+                refusals: a.refusals,
+                holds: a.holds,
+            })
+            .collect()
+    }
+
+    fn agent(&self, agent: u32) -> ApiResult<&AgentRecord> {
+        self.agents.get(agent as usize).ok_or_else(|| {
+            ApiError::not_found(format!(
+                "mission {} has no agent {agent} ({} registered)",
+                self.id,
+                self.agents.len()
+            ))
+        })
+    }
+
+    /// The token of `agent`, if it exists.
+    pub fn token(&self, agent: u32) -> Option<&str> {
+        self.agents.get(agent as usize).map(|a| a.token.as_str())
+    }
+
+    /// Marks contact from `agent` (runtime bookkeeping for the timed clocks' silence rule).
+    pub fn touch(&mut self, agent: u32, now: Instant) {
+        if let Some(a) = self.agents.get_mut(agent as usize) {
+            a.last_contact = now;
+        }
+    }
+
+    fn not_finished(&self) -> ApiResult<()> {
+        if self.status == MissionStatus::Finished {
+            Err(ApiError::conflict(format!(
+                "mission {} is finished",
+                self.id
+            )))
+        } else {
+            Ok(())
+        }
+    }
+
+    /// The step a newly (re)joining agent first takes part in.
+    fn joining_step(&self) -> u64 {
+        match (self.lockstep_deadline(), self.phase) {
+            (Some(_), Phase::Proposing) => self.step,
+            _ => self.step + 1,
+        }
+    }
+
+    fn participants(&self) -> Vec<u32> {
+        self.agents
+            .iter()
+            .enumerate()
+            .filter(|(_, a)| a.status == AgentStatus::Active && a.first_step <= self.step)
+            .map(|(i, _)| i as u32)
+            .collect()
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Checks: validate a request against the current state; they change nothing.
+    // -----------------------------------------------------------------------------------------
+
+    pub fn check_register(&self, name: Option<&str>) -> ApiResult<()> {
+        self.not_finished()?;
+        if self.agents.len() >= MAX_AGENTS {
+            return Err(ApiError::conflict(format!(
+                "mission {} already has the maximum of {MAX_AGENTS} agents",
+                self.id
+            )));
+        }
+        if let Some(n) = name
+            && (n.chars().count() > 200 || n.chars().any(char::is_control))
+        {
+            return Err(ApiError::invalid(
+                "name",
+                "at most 200 characters, no control characters",
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn check_heartbeat(&self, agent: u32, telemetry: &Telemetry) -> ApiResult<()> {
+        self.agent(agent)?;
+        telemetry.validate().map_err(ApiError::from)
+    }
+
+    /// Validates a batch; returns its new readings (in batch order) and the number of duplicates.
+    pub fn check_readings(&self, batch: &MeasurementBatch) -> ApiResult<(Vec<Reading>, u32)> {
+        self.not_finished()?;
+        let agent = batch.agent;
+        let record = self.agent(agent)?;
+        if record.status == AgentStatus::Finished {
+            return Err(ApiError::conflict(format!("agent {agent} has finished")));
+        }
+        if batch.readings.len() > crate::api::MAX_BATCH {
+            return Err(ApiError::invalid(
+                "readings",
+                format!("at most {} readings per batch", crate::api::MAX_BATCH),
+            ));
+        }
+        if let (Some(s), Some(_)) = (batch.step, self.lockstep_deadline())
+            && s > self.step + 1
+        {
+            return Err(ApiError::invalid(
+                "step",
+                format!(
+                    "step {s} is beyond the step being measured ({})",
+                    self.step + 1
+                ),
+            ));
+        }
+        let components = self.spec.model.components;
+        let domain = self.grid.domain();
+        let latest = self.closed_time + self.dt() + MAX_FUTURE_S.min(0.5 * self.dt());
+        let mut fresh: Vec<Reading> = Vec::new();
+        let mut in_batch: HashMap<u64, usize> = HashMap::new();
+        let mut duplicates = 0;
+        for (i, r) in batch.readings.iter().enumerate() {
+            let f = |name: &str| format!("readings[{i}].{name}");
+            if let Some(a) = r.agent
+                && a != agent
+            {
+                return Err(ApiError::invalid(
+                    f("agent"),
+                    format!("reading of agent {a} in a batch of agent {agent}"),
+                ));
+            }
+            let reading = Reading {
+                agent,
+                sequence: r.sequence,
+                time: r.time,
+                position: r.position,
+                values: r.values.clone(),
+            };
+            // A duplicate is a duplicate whatever the state: retries must stay idempotent.
+            let earlier = self
+                .known
+                .get(&(agent, r.sequence))
+                .or_else(|| in_batch.get(&r.sequence).map(|&j| &fresh[j]));
+            if let Some(known) = earlier {
+                if same_reading(known, &reading) {
+                    duplicates += 1;
+                    continue;
+                }
+                return Err(ApiError::conflict(format!(
+                    "reading ({agent}, {}) was already received with different content",
+                    r.sequence
+                ))
+                .with_field(f("sequence")));
+            }
+            if !r.time.is_finite() {
+                return Err(ApiError::invalid(f("time"), "must be finite"));
+            }
+            domain
+                .check("position", r.position)
+                .map_err(|e| ApiError::invalid(f("position"), e.to_string()))?;
+            if r.values.len() != components {
+                return Err(ApiError::invalid(
+                    f("values"),
+                    format!("expected {components} values, got {}", r.values.len()),
+                ));
+            }
+            if let Some(j) = r.values.iter().position(|v| !v.is_finite()) {
+                return Err(ApiError::invalid(
+                    format!("readings[{i}].values[{j}]"),
+                    "must be finite",
+                ));
+            }
+            if r.time <= self.closed_time {
+                return Err(ApiError::invalid(
+                    f("time"),
+                    format!(
+                        "time {} s is not after the last closed step time {} s (too late)",
+                        r.time, self.closed_time
+                    ),
+                ));
+            }
+            if r.time > latest {
+                return Err(ApiError::invalid(
+                    f("time"),
+                    format!(
+                        "time {} s is in the future (latest accepted now: {latest} s)",
+                        r.time
+                    ),
+                ));
+            }
+            in_batch.insert(r.sequence, fresh.len());
+            fresh.push(reading);
+        }
+        Ok((fresh, duplicates))
+    }
+
+    pub fn check_propose(
+        &self,
+        agent: u32,
+        step: u64,
+        plan: &Option<Plan>,
+    ) -> ApiResult<ProposalCheck> {
+        let record = self.agent(agent)?;
+        if let Some((p, outcome)) = self.outcomes.get(&step).and_then(|m| m.get(&agent)) {
+            return if p == plan {
+                Ok(ProposalCheck::Decided(outcome.clone()))
+            } else {
+                Err(ApiError::conflict(format!(
+                    "agent {agent} already proposed a different plan for step {step}"
+                )))
+            };
+        }
+        self.not_finished()?;
+        match record.status {
+            AgentStatus::Active => {}
+            AgentStatus::Lost => {
+                return Err(ApiError::conflict(format!(
+                    "agent {agent} is lost; POST .../agents/{agent}/rejoin first"
+                )));
+            }
+            AgentStatus::Finished => {
+                return Err(ApiError::conflict(format!("agent {agent} has finished")));
+            }
+        }
+        let lockstep = self.lockstep_deadline().is_some();
+        if step > self.step || (lockstep && step == self.step && self.phase == Phase::Assimilating)
+        {
+            return Err(ApiError::conflict(format!(
+                "step {step} is not ready (latest ready: {})",
+                self.step
+            )));
+        }
+        if step < self.step || (lockstep && self.phase != Phase::Proposing) {
+            return Err(ApiError::conflict(format!(
+                "the proposals of step {step} were already arbitrated without agent {agent}'s"
+            )));
+        }
+        if lockstep {
+            if record.first_step > step {
+                return Err(ApiError::conflict(format!(
+                    "agent {agent} takes part from step {}",
+                    record.first_step
+                )));
+            }
+            if let Some(p) = self.proposals.get(&agent) {
+                return if p == plan {
+                    Ok(ProposalCheck::Waiting)
+                } else {
+                    Err(ApiError::conflict(format!(
+                        "agent {agent} already proposed a different plan for step {step}"
+                    )))
+                };
+            }
+        }
+        Ok(ProposalCheck::New)
+    }
+
+    /// The decision on `agent`'s proposal for `step`, once made.
+    pub fn outcome(&self, agent: u32, step: u64) -> Option<ProposalOutcome> {
+        self.outcomes
+            .get(&step)
+            .and_then(|m| m.get(&agent))
+            .map(|(_, o)| o.clone())
+    }
+
+    /// Whether `agent`'s proposal for `step` will never be decided (the mission finished or moved
+    /// on without it).
+    pub fn proposal_dropped(&self, agent: u32, step: u64) -> bool {
+        self.outcome(agent, step).is_none()
+            && (self.step > step || self.status == MissionStatus::Finished)
+    }
+
+    pub fn check_rejoin(&self, agent: u32) -> ApiResult<()> {
+        self.not_finished()?;
+        if self.agent(agent)?.status == AgentStatus::Finished {
+            return Err(ApiError::conflict(format!("agent {agent} has finished")));
+        }
+        Ok(())
+    }
+
+    pub fn check_truth(&self, upload: &TruthUpload) -> ApiResult<()> {
+        if !self.spec.is_simulated() {
+            return Err(ApiError::conflict(format!(
+                "mission {} is not simulated (it has no source): it has no truth",
+                self.id
+            )));
+        }
+        if self.snapshot(upload.step)?.is_none() {
+            return Err(
+                ApiError::conflict(format!("step {} is not ready yet", upload.step))
+                    .with_field("step"),
+            );
+        }
+        let n = self.spec.model.components;
+        if upload.components.len() != n {
+            return Err(ApiError::invalid(
+                "components",
+                format!("expected {n} maps, got {}", upload.components.len()),
+            ));
+        }
+        for (c, map) in upload.components.iter().enumerate() {
+            if map.len() != self.grid.len() {
+                return Err(ApiError::invalid(
+                    format!("components[{c}]"),
+                    format!("expected {} values, got {}", self.grid.len(), map.len()),
+                ));
+            }
+            if let Some(j) = map.iter().position(|v| !v.is_finite()) {
+                return Err(ApiError::invalid(
+                    format!("components[{c}][{j}]"),
+                    "must be finite",
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn check_pause(&self) -> ApiResult<()> {
+        self.not_finished()
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // The one place the state changes.
+    // -----------------------------------------------------------------------------------------
+
+    /// Applies a checked change.
+    pub fn apply(&mut self, change: Change, now: Instant) -> Effect {
+        match change {
+            Change::RegisterAgent { name, token } => {
+                let first_step = self.joining_step();
+                let index = self.arbiter.add_agent() as u32;
+                self.agents.push(AgentRecord {
+                    name,
+                    token: token.clone(),
+                    status: AgentStatus::Active,
+                    first_step,
+                    telemetry: None,
+                    trail: VecDeque::with_capacity(TRAIL),
+                    readings: 0,
+                    commits: 0,
+                    refusals: 0,
+                    holds: 0,
+                    last_contact: now,
+                });
+                Effect::Registered(AgentCredentials {
+                    agent: index,
+                    token,
+                    first_step,
+                })
+            }
+            Change::Heartbeat { agent, telemetry } => {
+                if let Some(a) = self.agents.get_mut(agent as usize) {
+                    a.telemetry = Some(telemetry);
+                    a.last_contact = now;
+                }
+                Effect::Nothing
+            }
+            Change::Touch { agent } => {
+                self.touch(agent, now);
+                Effect::Nothing
+            }
+            Change::Readings {
+                agent,
+                step,
+                readings,
+                duplicates,
+            } => {
+                self.metrics.duplicates += u64::from(duplicates);
+                let accepted = readings.len() as u32;
+                if let Some(a) = self.agents.get_mut(agent as usize) {
+                    a.last_contact = now;
+                    a.readings += readings.len() as u64;
+                    for r in &readings {
+                        if a.trail.len() == TRAIL {
+                            a.trail.pop_front();
+                        }
+                        a.trail.push_back(r.position);
+                    }
+                }
+                self.metrics.measurements += readings.len() as u64;
+                for r in readings {
+                    self.known.insert((r.agent, r.sequence), r.clone());
+                    self.pending.push(r);
+                }
+                if step == Some(self.step + 1) && self.phase != Phase::Assimilating {
+                    self.reported.insert(agent);
+                }
+                Effect::Ack(MeasurementAck {
+                    accepted,
+                    duplicates,
+                })
+            }
+            Change::Propose { agent, step, plan } => {
+                if let Some(a) = self.agents.get_mut(agent as usize) {
+                    a.last_contact = now;
+                }
+                if self.lockstep_deadline().is_some() {
+                    if self.deadline.is_none() {
+                        self.deadline = self.lockstep_deadline().map(|d| now + d);
+                    }
+                    self.proposals.insert(agent, plan);
+                    Effect::Proposed(None)
+                } else {
+                    // Timed clocks: decided on arrival, from the later of t_k and the plan's start.
+                    let t = plan
+                        .as_ref()
+                        .map_or(0.0, |p| p.track.t0())
+                        .max(self.time_of(step));
+                    let outcome = self.decide(agent, step, plan, t);
+                    self.last_commits.push(CommitBrief {
+                        agent,
+                        accepted: outcome.accepted,
+                    });
+                    Effect::Proposed(Some(outcome))
+                }
+            }
+            Change::Arbitrate => {
+                let proposals = std::mem::take(&mut self.proposals);
+                let step = self.step;
+                self.last_commits.clear();
+                let t = self.time_of(step);
+                for (agent, plan) in proposals {
+                    let outcome = self.decide(agent, step, plan, t);
+                    self.last_commits.push(CommitBrief {
+                        agent,
+                        accepted: outcome.accepted,
+                    });
+                }
+                self.phase = Phase::Measuring;
+                self.deadline = self.lockstep_deadline().map(|d| now + d);
+                Effect::Nothing
+            }
+            Change::MarkLost { agents } => {
+                for i in agents {
+                    if let Some(a) = self.agents.get_mut(i as usize)
+                        && a.status == AgentStatus::Active
+                    {
+                        a.status = AgentStatus::Lost;
+                    }
+                }
+                Effect::Nothing
+            }
+            Change::Rejoin { agent } => {
+                let first = self.joining_step();
+                match self.agents.get_mut(agent as usize) {
+                    Some(a) if a.status == AgentStatus::Lost => {
+                        a.status = AgentStatus::Active;
+                        a.first_step = first;
+                        a.last_contact = now;
+                        Effect::Rejoined(first)
+                    }
+                    Some(a) => {
+                        a.last_contact = now;
+                        Effect::Rejoined(a.first_step.max(self.step))
+                    }
+                    None => Effect::Nothing,
+                }
+            }
+            Change::CloseStep => {
+                let step = self.step + 1;
+                let time_s = self.time_of(step);
+                let (batch, rest): (Vec<Reading>, Vec<Reading>) = std::mem::take(&mut self.pending)
+                    .into_iter()
+                    .partition(|r| r.time <= time_s);
+                self.pending = rest;
+                self.closed_time = time_s;
+                self.phase = Phase::Assimilating;
+                self.reported.clear();
+                self.deadline = None;
+                Effect::Job(StepJob {
+                    step,
+                    time_s,
+                    batch,
+                })
+            }
+            Change::StepReady(maps) => self.step_ready(maps, now),
+            Change::Truth { step, components } => {
+                let rmse = self.snapshots.iter().find(|s| s.step == step).map(|s| {
+                    let cells = s.clarity.len() as f64;
+                    s.mean
+                        .iter()
+                        .zip(&components)
+                        .map(|(m, t)| {
+                            m.iter().zip(t).map(|(a, b)| (a - b) * (a - b)).sum::<f64>() / cells
+                        })
+                        .sum::<f64>()
+                        .sqrt()
+                });
+                if let Some(h) = self.history.get_mut(step as usize) {
+                    h.rmse = rmse;
+                }
+                self.truths.insert(step, Arc::new(components));
+                Effect::Nothing
+            }
+            Change::Pause => {
+                if self.status == MissionStatus::Running {
+                    self.status = MissionStatus::Paused;
+                    self.paused_at = Some(now);
+                }
+                Effect::Nothing
+            }
+            Change::Resume => {
+                if self.status == MissionStatus::Paused {
+                    self.status = MissionStatus::Running;
+                    if let Some(p) = self.paused_at.take() {
+                        self.origin += now.saturating_duration_since(p);
+                    }
+                    if self.deadline.is_some() {
+                        self.deadline = self.lockstep_deadline().map(|d| now + d);
+                    }
+                    for a in &mut self.agents {
+                        a.last_contact = now;
+                    }
+                }
+                Effect::Nothing
+            }
+            Change::Finish { error } => {
+                self.finish(error);
+                Effect::Nothing
+            }
+        }
+    }
+
+    fn finish(&mut self, error: Option<String>) {
+        self.status = MissionStatus::Finished;
+        if error.is_some() {
+            self.error = error;
+        }
+        self.deadline = None;
+        for a in &mut self.agents {
+            a.status = AgentStatus::Finished;
+        }
+    }
+
+    /// The arbiter's decision on one proposal, recorded for idempotent answers.
+    fn decide(&mut self, agent: u32, step: u64, plan: Option<Plan>, t: f64) -> ProposalOutcome {
+        let outcome = match &plan {
+            None => ProposalOutcome {
+                accepted: false,
+                reason: Some("held: no new plan proposed".into()),
+            },
+            Some(p) => match self.arbiter.propose(agent as usize, p.clone(), t) {
+                Ok(()) => ProposalOutcome {
+                    accepted: true,
+                    reason: None,
+                },
+                Err(r) => ProposalOutcome {
+                    accepted: false,
+                    reason: Some(r.to_string()),
+                },
+            },
+        };
+        if let Some(a) = self.agents.get_mut(agent as usize) {
+            match (&plan, outcome.accepted) {
+                (None, _) => a.holds += 1,
+                (Some(_), true) => a.commits += 1,
+                (Some(_), false) => a.refusals += 1,
+            }
+        }
+        self.outcomes
+            .entry(step)
+            .or_default()
+            .insert(agent, (plan, outcome.clone()));
+        outcome
+    }
+
+    fn step_ready(&mut self, maps: StepMaps, _now: Instant) -> Effect {
+        let stats = ClarityStats::of(&maps.clarity, &self.target).unwrap_or(ClarityStats {
+            mean: f64::NAN,
+            p5: f64::NAN,
+            min: f64::NAN,
+            fraction_at_target: f64::NAN,
+        });
+        let statuses: Vec<AgentStatus> = self.agents.iter().map(|a| a.status).collect();
+        let truth_wanted = self
+            .spec
+            .is_simulated()
+            .then(|| statuses.iter().position(|s| *s == AgentStatus::Active))
+            .flatten()
+            .map(|i| i as u32);
+        let commits = std::mem::take(&mut self.last_commits);
+        self.metrics.steps += u64::from(maps.step > 0);
+        if maps.step > 0 {
+            self.metrics.observe(maps.seconds);
+        }
+        self.metrics.assimilated += maps.visits.len() as u64;
+        let snapshot = Arc::new(StepSnapshot {
+            step: maps.step,
+            time_s: maps.time_s,
+            clarity: maps.clarity,
+            variance: maps.variance,
+            mean: maps.mean,
+            stats,
+            plans: self.arbiter.plans().cloned().collect(),
+            visits: maps.visits,
+            statuses,
+            truth_wanted,
+            commits: commits.clone(),
+        });
+        self.step = snapshot.step;
+        self.phase = Phase::Proposing;
+        self.proposals.clear();
+        self.deadline = None;
+        self.snapshots.push_back(snapshot.clone());
+        while self.snapshots.len() > KEPT_STEPS {
+            self.snapshots.pop_front();
+        }
+        let oldest = self.snapshots.front().map_or(0, |s| s.step);
+        self.truths.retain(|k, _| *k >= oldest);
+        self.outcomes
+            .retain(|k, _| *k + KEPT_STEPS as u64 >= self.step);
+        self.history.push(HistoryPoint {
+            step: snapshot.step,
+            time_s: snapshot.time_s,
+            mean: stats.mean,
+            p5: stats.p5,
+            min: stats.min,
+            fraction_at_target: stats.fraction_at_target,
+            rmse: None,
+        });
+        let event = StepEvent {
+            step: snapshot.step,
+            time_s: snapshot.time_s,
+            stats: self.stats_view(&snapshot, stats, snapshot.clarity.len()),
+            agents: self
+                .agents
+                .iter()
+                .enumerate()
+                .map(|(i, a)| AgentBrief {
+                    agent: i as u32,
+                    status: a.status,
+                    position: a.telemetry.as_ref().map(|t| t.position),
+                    battery: a.telemetry.as_ref().map(|t| t.battery),
+                    commits: a.commits,
+                    holds: a.holds,
+                })
+                .collect(),
+            commits,
+        };
+        if let Some(n) = self.spec.steps()
+            && self.step >= n
+        {
+            self.finish(None);
+        }
+        Effect::Ready(snapshot, event)
+    }
+
+    pub fn stats_view(&self, s: &StepSnapshot, stats: ClarityStats, cells: usize) -> StatsView {
+        StatsView {
+            step: s.step,
+            time_s: s.time_s,
+            mean: stats.mean,
+            p5: stats.p5,
+            min: stats.min,
+            fraction_at_target: stats.fraction_at_target,
+            cells,
+        }
+    }
+
+    /// Advances the clock as far as it can go now: marks silent agents lost, arbitrates, closes
+    /// the step. Returns the step to assimilate, or when to look again.
+    pub fn poll(&mut self, now: Instant) -> Poll {
+        if self.status != MissionStatus::Running || self.phase == Phase::Assimilating {
+            return Poll::Wait(None);
+        }
+        match self.spec.clock.factor() {
+            None => self.poll_lockstep(now),
+            Some(factor) => self.poll_timed(now, factor),
+        }
+    }
+
+    fn poll_lockstep(&mut self, now: Instant) -> Poll {
+        let expired = self.deadline.is_some_and(|d| now >= d);
+        if self.phase == Phase::Proposing {
+            let participants = self.participants();
+            if participants.is_empty() {
+                return Poll::Wait(None);
+            }
+            let missing: Vec<u32> = participants
+                .into_iter()
+                .filter(|a| !self.proposals.contains_key(a))
+                .collect();
+            if !missing.is_empty() {
+                if !expired {
+                    return Poll::Wait(self.deadline);
+                }
+                self.apply(Change::MarkLost { agents: missing }, now);
+            }
+            self.apply(Change::Arbitrate, now);
+        }
+        let expired = self.deadline.is_some_and(|d| now >= d);
+        let participants = self.participants();
+        let missing: Vec<u32> = participants
+            .iter()
+            .copied()
+            .filter(|a| !self.reported.contains(a))
+            .collect();
+        if !missing.is_empty() {
+            if !expired {
+                return Poll::Wait(self.deadline);
+            }
+            self.apply(Change::MarkLost { agents: missing }, now);
+        } else if participants.is_empty()
+            && !self.agents.iter().any(|a| a.status == AgentStatus::Active)
+        {
+            return Poll::Wait(None);
+        }
+        match self.apply(Change::CloseStep, now) {
+            Effect::Job(job) => Poll::Run(job),
+            _ => Poll::Wait(None),
+        }
+    }
+
+    fn poll_timed(&mut self, now: Instant, factor: f64) -> Poll {
+        let dt = self.dt();
+        let silence = Duration::from_secs_f64((3.0 * dt / factor).max(10.0));
+        let silent: Vec<u32> = self
+            .agents
+            .iter()
+            .enumerate()
+            .filter(|(_, a)| {
+                a.status == AgentStatus::Active
+                    && now.saturating_duration_since(a.last_contact) > silence
+            })
+            .map(|(i, _)| i as u32)
+            .collect();
+        if !silent.is_empty() {
+            self.apply(Change::MarkLost { agents: silent }, now);
+        }
+        let due = self.origin + Duration::from_secs_f64(self.time_of(self.step + 1) / factor);
+        if now >= due {
+            return match self.apply(Change::CloseStep, now) {
+                Effect::Job(job) => Poll::Run(job),
+                _ => Poll::Wait(None),
+            };
+        }
+        let next_silence = self
+            .agents
+            .iter()
+            .filter(|a| a.status == AgentStatus::Active)
+            .map(|a| a.last_contact + silence)
+            .min();
+        Poll::Wait(Some(next_silence.map_or(due, |s| s.min(due))))
+    }
+
+    /// Pending readings (accepted, not yet assimilated).
+    pub fn pending(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Agents by status: (active, lost, finished).
+    pub fn agent_counts(&self) -> [usize; 3] {
+        let mut c = [0; 3];
+        for a in &self.agents {
+            c[match a.status {
+                AgentStatus::Active => 0,
+                AgentStatus::Lost => 1,
+                AgentStatus::Finished => 2,
+            }] += 1;
+        }
+        c
+    }
+}

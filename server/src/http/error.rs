@@ -1,0 +1,264 @@
+//! The one error type of the HTTP service and the extractors that turn malformed requests into it.
+//!
+//! Every refusal is a JSON [`ErrorBody`] `{"error", "field"}`: 400 for a body that is not JSON,
+//! 422 for JSON that does not make a valid value (the field is its JSON path, e.g.
+//! `model.temporal.lengthscale_s`), 401/403 for missing or wrong tokens, 404/409/410 for the state
+//! of the mission. Handlers only ever see valid values.
+
+use axum::body::Bytes;
+use axum::extract::rejection::{BytesRejection, PathRejection, QueryRejection};
+use axum::extract::{FromRequest, FromRequestParts, Path, Query, Request};
+use axum::http::StatusCode;
+use axum::http::request::Parts;
+use axum::response::{IntoResponse, Response};
+use serde::de::DeserializeOwned;
+
+use crate::api::{ErrorBody, FieldError};
+
+/// An error answer: status, message and the offending field.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ApiError {
+    pub status: StatusCode,
+    pub message: String,
+    pub field: Option<String>,
+}
+
+impl ApiError {
+    pub fn new(status: StatusCode, message: impl Into<String>) -> Self {
+        Self {
+            status,
+            message: message.into(),
+            field: None,
+        }
+    }
+
+    pub fn with_field(mut self, field: impl Into<String>) -> Self {
+        self.field = Some(field.into());
+        self
+    }
+
+    /// 422 naming `field`.
+    pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::new(StatusCode::UNPROCESSABLE_ENTITY, message).with_field(field)
+    }
+
+    pub fn bad_request(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::BAD_REQUEST, message)
+    }
+
+    pub fn unauthorized(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::UNAUTHORIZED, message)
+    }
+
+    pub fn forbidden(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::FORBIDDEN, message)
+    }
+
+    pub fn not_found(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::NOT_FOUND, message)
+    }
+
+    pub fn conflict(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::CONFLICT, message)
+    }
+
+    pub fn gone(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::GONE, message)
+    }
+
+    pub fn unavailable(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::SERVICE_UNAVAILABLE, message)
+    }
+
+    pub fn internal(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::INTERNAL_SERVER_ERROR, message)
+    }
+}
+
+impl From<FieldError> for ApiError {
+    fn from(e: FieldError) -> Self {
+        ApiError::invalid(e.field, e.message)
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = ErrorBody {
+            error: self.message,
+            field: self.field,
+        };
+        let mut res = (self.status, axum::Json(body)).into_response();
+        if self.status == StatusCode::UNAUTHORIZED {
+            res.headers_mut().insert(
+                axum::http::header::WWW_AUTHENTICATE,
+                axum::http::HeaderValue::from_static("Bearer"),
+            );
+        }
+        res
+    }
+}
+
+pub type ApiResult<T> = Result<T, ApiError>;
+
+/// The field a deserialisation error is about: the JSON path where it happened, extended by the
+/// field the message names (`missing field `x``, or a model error's own field name).
+pub fn field_of(path: &str, message: &str) -> Option<String> {
+    let path = if path == "." { "" } else { path };
+    let quoted = |prefix: &str| -> Option<String> {
+        let rest = message.strip_prefix(prefix)?;
+        let end = rest.find('`')?;
+        Some(rest[..end].to_string())
+    };
+    let leaf = quoted("missing field `")
+        .or_else(|| quoted("unknown field `"))
+        .or_else(|| {
+            // Model errors start with their field: "temporal_kernel.lengthscale_s must be > 0".
+            let (first, rest) = message.split_once(' ')?;
+            let first = first.trim_end_matches(':');
+            let named = rest.starts_with("must ")
+                || rest.starts_with("lies ")
+                || message.split_once(':').is_some_and(|(f, _)| f == first);
+            let ident = !first.is_empty()
+                && first
+                    .chars()
+                    .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '.');
+            (named && ident).then(|| first.rsplit('.').next().unwrap_or(first).to_string())
+        });
+    match (path.is_empty(), leaf) {
+        (true, None) => None,
+        (true, Some(leaf)) => Some(leaf),
+        (false, None) => Some(path.to_string()),
+        (false, Some(leaf)) if path.rsplit('.').next() == Some(leaf.as_str()) => {
+            Some(path.to_string())
+        }
+        (false, Some(leaf)) => Some(format!("{path}.{leaf}")),
+    }
+}
+
+/// Parses a JSON body into `T`: 400 if it is not JSON, 422 naming the field if it is not a `T`.
+pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> ApiResult<T> {
+    let mut de = serde_json::Deserializer::from_slice(body);
+    let value = serde_path_to_error::deserialize::<_, T>(&mut de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        let message = inner.to_string();
+        match inner.classify() {
+            serde_json::error::Category::Data => ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                format!("invalid request body: {message}"),
+            )
+            .with_field_opt(field_of(&path, &message)),
+            _ => ApiError::bad_request(format!("request body is not valid JSON: {message}"))
+                .with_field_opt(field_of(&path, "")),
+        }
+    })?;
+    de.end()
+        .map_err(|e| ApiError::bad_request(format!("request body is not valid JSON: {e}")))?;
+    Ok(value)
+}
+
+impl ApiError {
+    fn with_field_opt(mut self, field: Option<String>) -> Self {
+        self.field = field;
+        self
+    }
+}
+
+/// A JSON body, parsed with [`parse_json`].
+#[derive(Debug, Clone)]
+pub struct Body<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for Body<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        let bytes = Bytes::from_request(req, state)
+            .await
+            .map_err(|e: BytesRejection| ApiError::new(e.status(), e.body_text()))?;
+        parse_json(&bytes).map(Body)
+    }
+}
+
+/// Path parameters; a malformed one is a 400 naming the parameter.
+#[derive(Debug, Clone)]
+pub struct PathParams<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned + Send> FromRequestParts<S> for PathParams<T> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        Path::<T>::from_request_parts(parts, state)
+            .await
+            .map(|Path(t)| PathParams(t))
+            .map_err(|e: PathRejection| ApiError::bad_request(e.body_text()))
+    }
+}
+
+/// Query parameters; a malformed one is a 400 naming the parameter.
+#[derive(Debug, Clone)]
+pub struct QueryParams<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned> FromRequestParts<S> for QueryParams<T> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        Query::<T>::from_request_parts(parts, state)
+            .await
+            .map(|Query(t)| QueryParams(t))
+            .map_err(|e: QueryRejection| ApiError::bad_request(e.body_text()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::api::MissionSpec;
+
+    #[test]
+    fn fields_are_json_paths_extended_by_the_named_leaf() {
+        assert_eq!(
+            field_of(
+                "model.temporal",
+                "temporal_kernel.lengthscale_s must be > 0, got -1"
+            )
+            .as_deref(),
+            Some("model.temporal.lengthscale_s")
+        );
+        assert_eq!(
+            field_of("model.temporal", "missing field `sigma`").as_deref(),
+            Some("model.temporal.sigma")
+        );
+        assert_eq!(
+            field_of(
+                "readings[2].time",
+                "invalid type: string \"x\", expected f64"
+            )
+            .as_deref(),
+            Some("readings[2].time")
+        );
+        assert_eq!(
+            field_of(".", "missing field `name`").as_deref(),
+            Some("name")
+        );
+        assert_eq!(
+            field_of("plan", "tube_radius must be in [0, inf), got -1").as_deref(),
+            Some("plan.tube_radius")
+        );
+        assert_eq!(
+            field_of("plan.track", "track.dt must be > 0, got 0").as_deref(),
+            Some("plan.track.dt")
+        );
+        assert_eq!(field_of(".", "trailing characters"), None);
+    }
+
+    #[test]
+    fn a_negative_lengthscale_in_a_spec_names_its_json_path() {
+        let spec = crate::api::tests_support::example_json()
+            .replace("\"lengthscale_s\":600.0", "\"lengthscale_s\":-1.0");
+        let e = parse_json::<MissionSpec>(spec.as_bytes()).unwrap_err();
+        assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY);
+        assert_eq!(e.field.as_deref(), Some("model.temporal.lengthscale_s"));
+        let e = parse_json::<MissionSpec>(b"{\"name\": ").unwrap_err();
+        assert_eq!(e.status, StatusCode::BAD_REQUEST);
+    }
+}

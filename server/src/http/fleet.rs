@@ -1,0 +1,219 @@
+//! Agent processes launched by the server (`POST /api/missions/{id}/fleet`), each supervised by a
+//! task that records its exit and stops it cleanly on request: SIGTERM, then SIGKILL after
+//! [`GRACE`].
+//!
+//! No orphans: every child is stopped when its mission is deleted and when the server shuts down;
+//! `kill_on_drop` covers a supervisor that is dropped, and on Linux each child also asks the kernel
+//! for SIGTERM when the server dies (`PR_SET_PDEATHSIG`; the parent is the spawning thread, a
+//! runtime worker that lives as long as the server).
+
+use std::net::SocketAddr;
+use std::path::Path;
+use std::process::Stdio;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio::process::{Child, Command};
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+use crate::api::{ControllerName, FleetProcess, ProcessState};
+
+/// Time between SIGTERM and SIGKILL.
+pub const GRACE: Duration = Duration::from_secs(5);
+
+#[derive(Debug, Clone, Copy)]
+struct Exit {
+    state: ProcessState,
+    code: Option<i32>,
+}
+
+struct Proc {
+    agent: u32,
+    pid: Option<u32>,
+    exit: Arc<Mutex<Exit>>,
+    stop: Option<oneshot::Sender<()>>,
+    task: Option<JoinHandle<()>>,
+}
+
+/// A mission's launched processes.
+#[derive(Default)]
+pub struct Fleet {
+    procs: Mutex<Vec<Proc>>,
+}
+
+/// What one launched agent is told.
+#[derive(Debug, Clone)]
+pub struct Launch {
+    pub server: SocketAddr,
+    pub mission: u64,
+    pub agent: u32,
+    pub token: String,
+    pub controller: ControllerName,
+    pub start: Option<[f64; 2]>,
+}
+
+impl Launch {
+    /// The command line (without the binary).
+    pub fn args(&self) -> Vec<String> {
+        let mut args = vec![
+            "--server".into(),
+            format!("http://{}", self.server),
+            "--mission".into(),
+            self.mission.to_string(),
+            "--agent".into(),
+            self.agent.to_string(),
+            "--token".into(),
+            self.token.clone(),
+            "--controller".into(),
+            self.controller.as_str().into(),
+        ];
+        if let Some([x, y]) = self.start {
+            args.push("--start".into());
+            args.push(format!("{x},{y}"));
+        }
+        args
+    }
+}
+
+/// Whether `bin` is an executable file.
+pub fn is_executable(bin: &Path) -> bool {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::metadata(bin).is_ok_and(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Sends SIGTERM to `pid`.
+fn terminate(pid: u32) {
+    if let Ok(pid) = i32::try_from(pid) {
+        // SAFETY: kill(2) has no memory-safety preconditions; the pid is our own child's, which
+        // is not reaped before this (its supervisor reaps it only after this call returns).
+        unsafe {
+            libc::kill(pid, libc::SIGTERM);
+        }
+    }
+}
+
+fn record(exit: &Mutex<Exit>, status: std::io::Result<std::process::ExitStatus>) {
+    let code = status.ok().and_then(|s| s.code());
+    *lock(exit) = Exit {
+        state: ProcessState::Exited,
+        code,
+    };
+}
+
+async fn supervise(
+    mut child: Child,
+    pid: Option<u32>,
+    exit: Arc<Mutex<Exit>>,
+    stop: oneshot::Receiver<()>,
+) {
+    // A dropped sender (the fleet is gone) also means stop.
+    let exited = tokio::select! {
+        status = child.wait() => Some(status),
+        _ = stop => None,
+    };
+    match exited {
+        Some(status) => record(&exit, status),
+        None => {
+            if let Some(pid) = pid {
+                terminate(pid);
+            }
+            match tokio::time::timeout(GRACE, child.wait()).await {
+                Ok(status) => record(&exit, status),
+                Err(_) => {
+                    let _ = child.start_kill();
+                    record(&exit, child.wait().await);
+                }
+            }
+        }
+    }
+}
+
+impl Fleet {
+    /// Starts `bin` with `launch`'s arguments; its output goes to the server's stderr.
+    pub fn spawn(&self, bin: &Path, launch: &Launch) -> std::io::Result<u32> {
+        let mut cmd = Command::new(bin);
+        cmd.args(launch.args())
+            .stdin(Stdio::null())
+            .stdout(stderr_stdio())
+            .stderr(Stdio::inherit())
+            .kill_on_drop(true);
+        #[cfg(target_os = "linux")]
+        // SAFETY: the closure runs in the forked child before exec and only calls the
+        // async-signal-safe prctl(2) and getppid(2).
+        unsafe {
+            let parent = std::process::id() as libc::pid_t;
+            cmd.pre_exec(move || {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                if libc::getppid() != parent {
+                    // The server died between fork and prctl.
+                    libc::_exit(1);
+                }
+                Ok(())
+            });
+        }
+        let child = cmd.spawn()?;
+        let pid = child.id();
+        let exit = Arc::new(Mutex::new(Exit {
+            state: ProcessState::Running,
+            code: None,
+        }));
+        let (tx, rx) = oneshot::channel();
+        let task = tokio::spawn(supervise(child, pid, exit.clone(), rx));
+        lock(&self.procs).push(Proc {
+            agent: launch.agent,
+            pid,
+            exit,
+            stop: Some(tx),
+            task: Some(task),
+        });
+        Ok(pid.unwrap_or(0))
+    }
+
+    pub fn list(&self) -> Vec<FleetProcess> {
+        lock(&self.procs)
+            .iter()
+            .map(|p| {
+                let e = *lock(&p.exit);
+                FleetProcess {
+                    agent: p.agent,
+                    pid: p.pid,
+                    state: e.state,
+                    code: e.code,
+                }
+            })
+            .collect()
+    }
+
+    /// Stops every running process (SIGTERM, SIGKILL after [`GRACE`]) and waits for them.
+    pub async fn stop_all(&self) {
+        let tasks: Vec<JoinHandle<()>> = {
+            let mut procs = lock(&self.procs);
+            procs
+                .iter_mut()
+                .filter_map(|p| {
+                    if let Some(stop) = p.stop.take() {
+                        let _ = stop.send(());
+                    }
+                    p.task.take()
+                })
+                .collect()
+        };
+        futures_util::future::join_all(tasks).await;
+    }
+}
+
+/// A handle to the server's stderr for a child's stdout (so the agents' output never fills a pipe
+/// that nobody reads), or null if it cannot be duplicated.
+fn stderr_stdio() -> Stdio {
+    use std::os::fd::AsFd;
+    std::io::stderr()
+        .as_fd()
+        .try_clone_to_owned()
+        .map(Stdio::from)
+        .unwrap_or_else(|_| Stdio::null())
+}

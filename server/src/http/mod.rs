@@ -1,0 +1,265 @@
+//! The HTTP face of the server (feature `http`): the mission API of server/docs/api.md, the
+//! dashboard's static files, `/healthz`, `/metrics` and `/api/openapi.json`.
+//!
+//! - [`runtime`]: the registry of missions and each mission's driver (clock, filter steps).
+//! - [`core`]: one mission's state and every change to it, in one place.
+//! - [`missions`], [`agents`], [`queries`]: the handlers; [`auth`]: tokens; [`error`]: the one
+//!   error type and the extractors that validate requests; [`fleet`]: launched agent processes.
+//!
+//! Invariants: handlers never block a worker on the filter (it runs on the blocking pool); a
+//! refused request changes nothing; every route is declared once, with its OpenAPI description,
+//! through `utoipa_axum::routes!`.
+
+pub mod agents;
+pub mod auth;
+pub mod core;
+pub mod error;
+pub mod fleet;
+pub mod missions;
+pub mod queries;
+pub mod runtime;
+
+use std::fmt::Write as _;
+use std::sync::Arc;
+
+use axum::Json;
+use axum::Router;
+use axum::extract::{DefaultBodyLimit, State};
+use axum::http::header;
+use axum::response::IntoResponse;
+use axum::routing::get;
+use serde::Serialize;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+pub use runtime::{App, ServerConfig};
+
+use error::ApiError;
+
+/// Largest request body (bytes): a truth upload of a large grid fits.
+pub const BODY_LIMIT: usize = 16 << 20;
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "Clarity",
+        description = "Multi-robot information-gathering missions: the mission server's API (server/docs/api.md)."
+    ),
+    modifiers(&BearerAuth),
+    tags(
+        (name = "missions", description = "Mission setup (admin token)"),
+        (name = "agents", description = "Agent registration and status"),
+        (name = "lockstep", description = "Measurements, steps, proposals, truth (agent tokens)"),
+        (name = "queries", description = "Maps, points, statistics, history, events"),
+        (name = "fleet", description = "Agent processes launched by the server"),
+        (name = "ops", description = "Health and metrics"),
+    )
+)]
+struct ApiDoc;
+
+struct BearerAuth;
+
+impl Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+#[derive(Serialize, utoipa::ToSchema)]
+struct Health {
+    status: &'static str,
+    version: &'static str,
+}
+
+/// Liveness.
+#[utoipa::path(get, path = "/healthz", tag = "ops", responses((status = 200, body = Health)))]
+async fn healthz() -> impl IntoResponse {
+    (
+        [(header::CACHE_CONTROL, "no-store")],
+        Json(Health {
+            status: "ok",
+            version: env!("CARGO_PKG_VERSION"),
+        }),
+    )
+}
+
+/// Prometheus text: steps, measurements, assimilation time and agents by state, per mission.
+#[utoipa::path(get, path = "/metrics", tag = "ops",
+    responses((status = 200, description = "Prometheus text format", content_type = "text/plain", body = String)))]
+async fn metrics(State(app): State<Arc<App>>) -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        metrics_text(&app),
+    )
+}
+
+fn metrics_text(app: &App) -> String {
+    let mut out = String::new();
+    let missions: Vec<_> = app
+        .missions()
+        .iter()
+        .map(|m| {
+            let c = m.core();
+            (m.id, c.metrics.clone(), c.agent_counts(), c.pending())
+        })
+        .collect();
+    let mut family = |name: &str, kind: &str, help: &str, rows: &mut dyn FnMut(&mut String)| {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
+        rows(&mut out);
+    };
+    family(
+        "clarity_steps_total",
+        "counter",
+        "Steps assimilated.",
+        &mut |o| {
+            for (id, m, _, _) in &missions {
+                let _ = writeln!(o, "clarity_steps_total{{mission=\"{id}\"}} {}", m.steps);
+            }
+        },
+    );
+    family(
+        "clarity_measurements_total",
+        "counter",
+        "Readings accepted (duplicates not counted).",
+        &mut |o| {
+            for (id, m, _, _) in &missions {
+                let _ = writeln!(
+                    o,
+                    "clarity_measurements_total{{mission=\"{id}\"}} {}",
+                    m.measurements
+                );
+            }
+        },
+    );
+    family(
+        "clarity_duplicate_measurements_total",
+        "counter",
+        "Readings received again with the same content (ignored).",
+        &mut |o| {
+            for (id, m, _, _) in &missions {
+                let _ = writeln!(
+                    o,
+                    "clarity_duplicate_measurements_total{{mission=\"{id}\"}} {}",
+                    m.duplicates
+                );
+            }
+        },
+    );
+    family(
+        "clarity_pending_measurements",
+        "gauge",
+        "Readings accepted and not yet assimilated.",
+        &mut |o| {
+            for (id, _, _, pending) in &missions {
+                let _ = writeln!(
+                    o,
+                    "clarity_pending_measurements{{mission=\"{id}\"}} {pending}"
+                );
+            }
+        },
+    );
+    family(
+        "clarity_assimilation_seconds",
+        "histogram",
+        "Wall time of one step of the filter (assimilation, prediction, maps).",
+        &mut |o| {
+            for (id, m, _, _) in &missions {
+                for (le, count) in core::BUCKETS.iter().zip(m.buckets) {
+                    let _ = writeln!(
+                        o,
+                        "clarity_assimilation_seconds_bucket{{mission=\"{id}\",le=\"{le}\"}} {count}"
+                    );
+                }
+                let _ = writeln!(
+                    o,
+                    "clarity_assimilation_seconds_bucket{{mission=\"{id}\",le=\"+Inf\"}} {}\n\
+                     clarity_assimilation_seconds_sum{{mission=\"{id}\"}} {}\n\
+                     clarity_assimilation_seconds_count{{mission=\"{id}\"}} {}",
+                    m.seconds_count, m.seconds_sum, m.seconds_count
+                );
+            }
+        },
+    );
+    family("clarity_agents", "gauge", "Agents by state.", &mut |o| {
+        for (id, _, counts, _) in &missions {
+            for (state, n) in ["active", "lost", "finished"].iter().zip(counts) {
+                let _ = writeln!(
+                    o,
+                    "clarity_agents{{mission=\"{id}\",state=\"{state}\"}} {n}"
+                );
+            }
+        }
+    });
+    out
+}
+
+async fn api_not_found() -> ApiError {
+    ApiError::not_found("no such API route")
+}
+
+/// The routes and their OpenAPI document (the source of truth for the wire types).
+pub fn routes() -> (Router<Arc<App>>, utoipa::openapi::OpenApi) {
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(healthz))
+        .routes(routes!(metrics))
+        .routes(routes!(missions::create_mission, missions::list_missions))
+        .routes(routes!(missions::get_mission, missions::delete_mission))
+        .routes(routes!(missions::pause_mission))
+        .routes(routes!(missions::resume_mission))
+        .routes(routes!(
+            missions::launch_fleet,
+            missions::get_fleet,
+            missions::stop_fleet
+        ))
+        .routes(routes!(agents::register_agent, agents::list_agents))
+        .routes(routes!(agents::rejoin))
+        .routes(routes!(agents::heartbeat))
+        .routes(routes!(agents::propose))
+        .routes(routes!(agents::post_measurements))
+        .routes(routes!(agents::get_step))
+        .routes(routes!(agents::put_truth))
+        .routes(routes!(queries::clarity_map))
+        .routes(routes!(queries::mean_map))
+        .routes(routes!(queries::variance_map))
+        .routes(routes!(queries::truth_map))
+        .routes(routes!(queries::error_map))
+        .routes(routes!(queries::point))
+        .routes(routes!(queries::stats))
+        .routes(routes!(queries::history))
+        .routes(routes!(queries::events))
+        .split_for_parts()
+}
+
+/// The OpenAPI document.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    routes().1
+}
+
+/// The whole service: API, OpenAPI document, dashboard files, read access control.
+pub fn router(app: Arc<App>) -> Router {
+    let (api, doc) = routes();
+    let doc = Arc::new(doc);
+    let web = tower_http::services::ServeDir::new(&app.config.web_dir);
+    api.route(
+        "/api/openapi.json",
+        get(move || {
+            let doc = doc.clone();
+            async move { Json((*doc).clone()) }
+        }),
+    )
+    .route("/api", axum::routing::any(api_not_found))
+    .route("/api/{*rest}", axum::routing::any(api_not_found))
+    .fallback_service(web)
+    .layer(DefaultBodyLimit::max(BODY_LIMIT))
+    .layer(axum::middleware::from_fn_with_state(
+        app.clone(),
+        auth::read_guard,
+    ))
+    .with_state(app)
+}

@@ -1,0 +1,369 @@
+//! Read-only queries: maps, the estimate at a point, statistics over a rectangle, the history of
+//! a mission, and its event stream. Maps and statistics answer from the latest published step
+//! snapshot and never wait for the filter.
+
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::Json;
+use axum::extract::State;
+use axum::http::{HeaderMap, HeaderName, HeaderValue, header};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use futures_util::Stream;
+use futures_util::StreamExt;
+use serde::Deserialize;
+use tokio_stream::wrappers::BroadcastStream;
+use tokio_stream::wrappers::errors::BroadcastStreamRecvError;
+use utoipa::IntoParams;
+
+use crate::api::{ErrorBody, GridInfo, HistoryPoint, MapView, PointView, StatsView, StepEvent};
+use crate::mission::ClarityStats;
+
+use super::core::{StepSnapshot, TruthMaps};
+use super::error::{ApiError, ApiResult, PathParams, QueryParams};
+use super::runtime::App;
+
+/// `?format=` of a map.
+#[derive(Debug, Clone, Copy, Default, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum MapFormat {
+    /// `MapView` JSON with exact f64 values.
+    #[default]
+    Json,
+    /// Little-endian f32 values, grid and step in `x-grid-*`, `x-step`, `x-time-s` headers.
+    F32,
+}
+
+/// Query of a map.
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct MapQuery {
+    /// `json` (default) or `f32`.
+    #[serde(default)]
+    pub format: MapFormat,
+    /// Field component (mean, truth and error maps), default 0.
+    #[serde(default)]
+    pub component: usize,
+}
+
+fn map_response(
+    grid: GridInfo,
+    step: u64,
+    time_s: f64,
+    values: &[f64],
+    format: MapFormat,
+) -> Response {
+    match format {
+        MapFormat::Json => Json(MapView {
+            grid,
+            step,
+            time_s,
+            values: values.to_vec(),
+        })
+        .into_response(),
+        MapFormat::F32 => {
+            let mut bytes = Vec::with_capacity(values.len() * 4);
+            for v in values {
+                bytes.extend_from_slice(&(*v as f32).to_le_bytes());
+            }
+            let mut headers = HeaderMap::new();
+            headers.insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/octet-stream"),
+            );
+            let mut put = |name: &'static str, v: String| {
+                if let Ok(v) = HeaderValue::from_str(&v) {
+                    headers.insert(HeaderName::from_static(name), v);
+                }
+            };
+            put("x-grid-nx", grid.nx.to_string());
+            put("x-grid-ny", grid.ny.to_string());
+            put("x-grid-x0", grid.x0_m.to_string());
+            put("x-grid-y0", grid.y0_m.to_string());
+            put("x-grid-dx", grid.dx_m.to_string());
+            put("x-grid-dy", grid.dy_m.to_string());
+            put("x-step", step.to_string());
+            put("x-time-s", time_s.to_string());
+            (headers, bytes).into_response()
+        }
+    }
+}
+
+fn latest(app: &App, id: u64) -> ApiResult<(GridInfo, Arc<StepSnapshot>, usize)> {
+    let m = app.mission(id)?;
+    let core = m.core();
+    let s = core
+        .latest()
+        .ok_or_else(|| ApiError::unavailable("the mission has no step yet"))?;
+    Ok((core.grid_info, s, core.spec.model.components))
+}
+
+fn component(c: usize, n: usize) -> ApiResult<()> {
+    if c < n {
+        Ok(())
+    } else {
+        Err(ApiError::invalid(
+            "component",
+            format!("the field has {n} components (0..{n}), got {c}"),
+        ))
+    }
+}
+
+/// The clarity map at the latest step.
+#[utoipa::path(get, path = "/api/missions/{id}/maps/clarity", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), MapQuery),
+    responses(
+        (status = 200, description = "JSON, or little-endian f32 with `?format=f32`", content(
+            (MapView = "application/json"),
+            (Vec<u8> = "application/octet-stream"),
+        )),
+    ))]
+pub async fn clarity_map(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<MapQuery>,
+) -> ApiResult<Response> {
+    let (grid, s, _) = latest(&app, id)?;
+    Ok(map_response(grid, s.step, s.time_s, &s.clarity, q.format))
+}
+
+/// The posterior mean of a component at the latest step.
+#[utoipa::path(get, path = "/api/missions/{id}/maps/mean", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), MapQuery),
+    responses((status = 200, body = MapView), (status = 422, body = ErrorBody)))]
+pub async fn mean_map(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<MapQuery>,
+) -> ApiResult<Response> {
+    let (grid, s, n) = latest(&app, id)?;
+    component(q.component, n)?;
+    Ok(map_response(
+        grid,
+        s.step,
+        s.time_s,
+        &s.mean[q.component],
+        q.format,
+    ))
+}
+
+/// The posterior variance (shared by all components) at the latest step.
+#[utoipa::path(get, path = "/api/missions/{id}/maps/variance", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), MapQuery),
+    responses((status = 200, body = MapView)))]
+pub async fn variance_map(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<MapQuery>,
+) -> ApiResult<Response> {
+    let (grid, s, _) = latest(&app, id)?;
+    Ok(map_response(grid, s.step, s.time_s, &s.variance, q.format))
+}
+
+fn truth_of(app: &App, id: u64, c: usize) -> ApiResult<(GridInfo, Arc<StepSnapshot>, TruthMaps)> {
+    let m = app.mission(id)?;
+    let core = m.core();
+    component(c, core.spec.model.components)?;
+    if !core.spec.is_simulated() {
+        return Err(ApiError::not_found(format!(
+            "mission {id} is not simulated: it has no truth"
+        )));
+    }
+    let (s, t) = core.latest_with_truth().ok_or_else(|| {
+        ApiError::not_found(format!(
+            "no truth has been posted for the kept steps of mission {id} yet"
+        ))
+    })?;
+    Ok((core.grid_info, s, t))
+}
+
+/// The truth of a simulated mission at the latest step whose truth was posted.
+#[utoipa::path(get, path = "/api/missions/{id}/maps/truth", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), MapQuery),
+    responses((status = 200, body = MapView), (status = 404, description = "no truth", body = ErrorBody)))]
+pub async fn truth_map(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<MapQuery>,
+) -> ApiResult<Response> {
+    let (grid, s, t) = truth_of(&app, id, q.component)?;
+    Ok(map_response(
+        grid,
+        s.step,
+        s.time_s,
+        &t[q.component],
+        q.format,
+    ))
+}
+
+/// Estimate − truth of a simulated mission at the latest step whose truth was posted.
+#[utoipa::path(get, path = "/api/missions/{id}/maps/error", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), MapQuery),
+    responses((status = 200, body = MapView), (status = 404, description = "no truth", body = ErrorBody)))]
+pub async fn error_map(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<MapQuery>,
+) -> ApiResult<Response> {
+    let (grid, s, t) = truth_of(&app, id, q.component)?;
+    let error: Vec<f64> = s.mean[q.component]
+        .iter()
+        .zip(&t[q.component])
+        .map(|(m, t)| m - t)
+        .collect();
+    Ok(map_response(grid, s.step, s.time_s, &error, q.format))
+}
+
+/// A point of the domain.
+#[derive(Debug, Clone, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct PointQuery {
+    pub x: f64,
+    pub y: f64,
+}
+
+/// The estimate anywhere in the domain (off the grid too), through the filter's kriging weights.
+#[utoipa::path(get, path = "/api/missions/{id}/point", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), PointQuery),
+    responses((status = 200, body = PointView), (status = 422, body = ErrorBody)))]
+pub async fn point(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<PointQuery>,
+) -> ApiResult<Json<PointView>> {
+    let m = app.mission(id)?;
+    let p = [q.x, q.y];
+    let truth = {
+        let core = m.core();
+        core.grid
+            .domain()
+            .check("position", p)
+            .map_err(|e| ApiError::invalid("x", e.to_string()))?;
+        core.latest_with_truth().map(|(_, t)| {
+            let mut nearest = Vec::with_capacity(1);
+            core.grid.nearest(p, 1, &mut nearest);
+            let i = nearest.first().copied().unwrap_or(0);
+            t.iter().map(|c| c[i]).collect::<Vec<f64>>()
+        })
+    };
+    let est = m.estimator.clone();
+    let dt = m.core().spec.sample_period_s;
+    let estimate = tokio::task::spawn_blocking(move || {
+        let est = est
+            .lock()
+            .map_err(|_| ApiError::internal("the estimator failed earlier"))?;
+        let e = est
+            .estimate_at(p)
+            .map_err(|e| ApiError::invalid("x", e.to_string()))?;
+        Ok::<_, ApiError>((e, est.time()))
+    })
+    .await
+    .map_err(|e| ApiError::internal(e.to_string()))??;
+    let (e, time_s) = estimate;
+    let std = e.variance.sqrt();
+    Ok(Json(PointView {
+        step: (time_s / dt).round() as u64,
+        time_s,
+        clarity: e.clarity,
+        std: vec![std; e.mean.len()],
+        mean: e.mean,
+        truth,
+    }))
+}
+
+/// An optional rectangle [x0, x1] × [y0, y1] (m); missing sides extend to the domain's.
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct RectQuery {
+    pub x0: Option<f64>,
+    pub y0: Option<f64>,
+    pub x1: Option<f64>,
+    pub y1: Option<f64>,
+}
+
+/// Clarity statistics over the grid cells whose centre lies in the rectangle.
+#[utoipa::path(get, path = "/api/missions/{id}/stats", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), RectQuery),
+    responses((status = 200, body = StatsView), (status = 422, body = ErrorBody)))]
+pub async fn stats(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<RectQuery>,
+) -> ApiResult<Json<StatsView>> {
+    let m = app.mission(id)?;
+    let core = m.core();
+    let s = core
+        .latest()
+        .ok_or_else(|| ApiError::unavailable("the mission has no step yet"))?;
+    let [dx0, dy0] = core.grid.domain().origin();
+    let [w, h] = core.grid.domain().size();
+    let side = |name: &str, v: Option<f64>, default: f64| -> ApiResult<f64> {
+        match v {
+            Some(v) if !v.is_finite() => Err(ApiError::invalid(name, "must be finite")),
+            Some(v) => Ok(v),
+            None => Ok(default),
+        }
+    };
+    let (x0, y0) = (side("x0", q.x0, dx0)?, side("y0", q.y0, dy0)?);
+    let (x1, y1) = (side("x1", q.x1, dx0 + w)?, side("y1", q.y1, dy0 + h)?);
+    let (mut values, mut target) = (Vec::new(), Vec::new());
+    for (i, p) in core.grid.points().iter().enumerate() {
+        if p[0] >= x0 && p[0] <= x1 && p[1] >= y0 && p[1] <= y1 {
+            values.push(s.clarity[i]);
+            target.push(core.target[i]);
+        }
+    }
+    let stats = ClarityStats::of(&values, &target)
+        .ok_or_else(|| ApiError::invalid("x0", "the rectangle contains no grid cell centre"))?;
+    Ok(Json(core.stats_view(&s, stats, values.len())))
+}
+
+/// Per-step series for charts: mean, 5th percentile and minimum clarity, fraction at target, and
+/// the RMSE against the truth once it is known.
+#[utoipa::path(get, path = "/api/missions/{id}/history", tag = "queries",
+    params(("id" = u64, Path, description = "mission id")),
+    responses((status = 200, body = Vec<HistoryPoint>)))]
+pub async fn history(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+) -> ApiResult<Json<Vec<HistoryPoint>>> {
+    Ok(Json(app.mission(id)?.core().history.clone()))
+}
+
+/// Server-sent events: `step` (a `StepEvent`) after every step; `lagged` (`{"missed": n}`) when
+/// this client fell behind and events were dropped for it; the stream then goes on.
+#[utoipa::path(get, path = "/api/missions/{id}/events", tag = "queries",
+    params(("id" = u64, Path, description = "mission id")),
+    responses((status = 200, description = "an SSE stream of `step` events", content_type = "text/event-stream", body = StepEvent)))]
+pub async fn events(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+    let m = app.mission(id)?;
+    let rx = m.events.subscribe();
+    let mut shutdown = app.shutdown.subscribe();
+    let mut deleted = m.deleted_watch();
+    let ended = async move {
+        tokio::select! {
+            _ = shutdown.wait_for(|v| *v) => {},
+            _ = deleted.wait_for(|v| *v) => {},
+        }
+    };
+    let stream = BroadcastStream::new(rx)
+        .map(|item| {
+            Ok(match item {
+                Ok(ev) => Event::default()
+                    .event("step")
+                    .id(ev.step.to_string())
+                    .json_data(&*ev)
+                    .unwrap_or_else(|_| Event::default().event("error")),
+                Err(BroadcastStreamRecvError::Lagged(n)) => Event::default()
+                    .event("lagged")
+                    .data(format!("{{\"missed\":{n}}}")),
+            })
+        })
+        .take_until(ended);
+    Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
+}

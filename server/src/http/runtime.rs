@@ -1,0 +1,385 @@
+//! The running service: the registry of missions, each with its state ([`MissionCore`]) behind
+//! one lock, its estimator behind another, and a driver task that advances its clock.
+//!
+//! Locks: the core lock is held only for checks and changes (microseconds to a millisecond),
+//! never across an `.await`. The estimator lock is taken only on the blocking pool, by the step
+//! job and by point queries, so async workers never wait on the filter; every map query answers
+//! from the latest published [`StepSnapshot`].
+
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, RwLock};
+use std::time::{Duration, Instant};
+
+use tokio::sync::{Notify, broadcast, watch};
+
+use crate::api::{MissionSpec, StepEvent};
+use crate::estimator::{DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig};
+use crate::mission::assimilate_batch;
+
+use super::core::{Change, Effect, MissionCore, Poll, StepJob, StepMaps};
+use super::error::{ApiError, ApiResult};
+use super::fleet::Fleet;
+
+/// How the server was started.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    pub admin_token: String,
+    /// The agent binary the fleet launcher runs.
+    pub agent_bin: PathBuf,
+    /// The address agents are told to reach the server at.
+    pub public_addr: SocketAddr,
+    /// Read-only GETs need no token from anywhere (default: only from loopback).
+    pub open_reads: bool,
+    /// Bytes one mission's filter may take.
+    pub mission_budget: u64,
+    /// Bytes all missions' filters may take together.
+    pub total_budget: u64,
+    /// The dashboard's static files.
+    pub web_dir: PathBuf,
+}
+
+impl ServerConfig {
+    /// Defaults for `admin_token` and `public_addr`.
+    pub fn new(admin_token: String, public_addr: SocketAddr) -> Self {
+        Self {
+            admin_token,
+            agent_bin: PathBuf::from("clarity-agent"),
+            public_addr,
+            open_reads: false,
+            mission_budget: DEFAULT_MEMORY_BUDGET,
+            total_budget: 4 * DEFAULT_MEMORY_BUDGET,
+            web_dir: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../web")),
+        }
+    }
+}
+
+/// Most missions at once.
+pub const MAX_MISSIONS: usize = 64;
+
+/// The whole service's state.
+pub struct App {
+    pub config: ServerConfig,
+    missions: RwLock<BTreeMap<u64, Arc<MissionHandle>>>,
+    next_id: AtomicU64,
+    /// Set once when the server shuts down: ends event streams and long polls.
+    pub shutdown: watch::Sender<bool>,
+}
+
+/// One mission at run time.
+pub struct MissionHandle {
+    pub id: u64,
+    core: Mutex<MissionCore>,
+    pub estimator: Arc<Mutex<Estimator>>,
+    /// Bumped on every change waiters may care about (step ready, arbitration, deletion).
+    changed: watch::Sender<u64>,
+    /// Wakes the driver.
+    wake: Notify,
+    /// Step events for SSE subscribers (a slow subscriber lags; it never slows the mission).
+    pub events: broadcast::Sender<Arc<StepEvent>>,
+    deleted: watch::Sender<bool>,
+    pub fleet: Fleet,
+    pub dense_bytes: u64,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic while holding a core lock cannot leave a half-applied change (changes do not
+    // panic); recover the guard rather than poisoning the mission forever.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl App {
+    pub fn new(config: ServerConfig) -> Arc<Self> {
+        Arc::new(Self {
+            config,
+            missions: RwLock::new(BTreeMap::new()),
+            next_id: AtomicU64::new(1),
+            shutdown: watch::channel(false).0,
+        })
+    }
+
+    pub fn mission(&self, id: u64) -> ApiResult<Arc<MissionHandle>> {
+        self.missions
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&id)
+            .cloned()
+            .ok_or_else(|| ApiError::not_found(format!("no mission {id}")))
+    }
+
+    pub fn missions(&self) -> Vec<Arc<MissionHandle>> {
+        self.missions
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .values()
+            .cloned()
+            .collect()
+    }
+
+    /// Validates `spec`, builds its estimator and step-0 maps off the async workers, registers the
+    /// mission and starts its driver.
+    pub async fn create(self: &Arc<Self>, spec: MissionSpec) -> ApiResult<Arc<MissionHandle>> {
+        spec.validate()?;
+        let grid = spec.grid(self.config.mission_budget)?;
+        let n = (grid.len() * spec.model.temporal.order()) as u64;
+        let bytes = n * n * 8;
+        {
+            let missions = self.missions.read().unwrap_or_else(|e| e.into_inner());
+            if missions.len() >= MAX_MISSIONS {
+                return Err(ApiError::conflict(format!(
+                    "the server already runs the maximum of {MAX_MISSIONS} missions"
+                )));
+            }
+            let used: u64 = missions.values().map(|m| m.dense_bytes).sum();
+            if used + bytes > self.config.total_budget {
+                return Err(ApiError::invalid(
+                    "grid",
+                    format!(
+                        "the mission's filter needs {bytes} bytes; the server has {} of its {} bytes left",
+                        self.config.total_budget.saturating_sub(used),
+                        self.config.total_budget
+                    ),
+                ));
+            }
+        }
+        let config = EstimatorConfig {
+            memory_budget: self.config.mission_budget,
+            ..EstimatorConfig::default()
+        };
+        let model = spec.model;
+        let g = grid.clone();
+        let built =
+            tokio::task::spawn_blocking(move || -> Result<(Estimator, StepMaps), String> {
+                let est = Estimator::new(g, model, config, 0.0).map_err(|e| e.to_string())?;
+                let maps = maps_of(&est, 0, 0.0, Vec::new(), 0.0)?;
+                Ok((est, maps))
+            })
+            .await
+            .map_err(|e| ApiError::internal(format!("building the estimator failed: {e}")))?
+            .map_err(|e| ApiError::invalid("grid", e))?;
+        let (estimator, maps) = built;
+        let id = self.next_id.fetch_add(1, Ordering::Relaxed);
+        let now = Instant::now();
+        let mut core = MissionCore::new(id, spec, grid, now)?;
+        core.apply(Change::StepReady(maps), now);
+        let handle = Arc::new(MissionHandle {
+            id,
+            core: Mutex::new(core),
+            estimator: Arc::new(Mutex::new(estimator)),
+            changed: watch::channel(0).0,
+            wake: Notify::new(),
+            events: broadcast::channel(64).0,
+            deleted: watch::channel(false).0,
+            fleet: Fleet::default(),
+            dense_bytes: bytes,
+        });
+        self.missions
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(id, handle.clone());
+        tokio::spawn(drive(handle.clone()));
+        Ok(handle)
+    }
+
+    /// Removes a mission: stops its driver and its fleet, and wakes everyone waiting on it.
+    pub async fn delete(&self, id: u64) -> ApiResult<()> {
+        let handle = self
+            .missions
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(&id)
+            .ok_or_else(|| ApiError::not_found(format!("no mission {id}")))?;
+        handle.deleted.send_replace(true);
+        handle.notify();
+        handle.fleet.stop_all().await;
+        Ok(())
+    }
+
+    /// Stops every fleet and ends every stream (server shutdown).
+    pub async fn shutdown(&self) {
+        self.shutdown.send_replace(true);
+        let missions = self.missions();
+        for m in &missions {
+            m.deleted.send_replace(true);
+            m.notify();
+        }
+        let stops = missions.iter().map(|m| m.fleet.stop_all());
+        futures_util::future::join_all(stops).await;
+    }
+}
+
+impl MissionHandle {
+    /// The core, locked (briefly: never hold it across an await).
+    pub fn core(&self) -> MutexGuard<'_, MissionCore> {
+        lock(&self.core)
+    }
+
+    /// Watches the deletion flag.
+    pub fn deleted_watch(&self) -> watch::Receiver<bool> {
+        self.deleted.subscribe()
+    }
+
+    pub fn is_deleted(&self) -> bool {
+        *self.deleted.borrow()
+    }
+
+    /// Applies a change and wakes the driver and the waiters.
+    pub fn change(&self, change: Change) -> Effect {
+        let effect = self.core().apply(change, Instant::now());
+        self.notify();
+        effect
+    }
+
+    /// Checks a request and applies the change it makes under one hold of the lock, so nothing
+    /// can happen between the check and the change. A refused request changes nothing.
+    pub fn check_and_change(
+        &self,
+        check: impl FnOnce(&MissionCore) -> ApiResult<Change>,
+    ) -> ApiResult<Effect> {
+        let effect = {
+            let mut core = self.core();
+            let change = check(&core)?;
+            core.apply(change, Instant::now())
+        };
+        self.notify();
+        Ok(effect)
+    }
+
+    /// Wakes the driver and every waiter.
+    pub fn notify(&self) {
+        self.wake.notify_one();
+        self.changed.send_modify(|v| *v = v.wrapping_add(1));
+    }
+
+    /// Waits until `check` answers (`Some`), the mission is deleted (404), the server shuts down
+    /// (503) or `timeout` passes (`Ok(None)`).
+    pub async fn wait_for<T>(
+        &self,
+        app: &App,
+        timeout: Duration,
+        mut check: impl FnMut(&MissionCore) -> ApiResult<Option<T>>,
+    ) -> ApiResult<Option<T>> {
+        let until = tokio::time::Instant::now() + timeout;
+        let mut changed = self.changed.subscribe();
+        let mut shutdown = app.shutdown.subscribe();
+        loop {
+            changed.borrow_and_update();
+            if self.is_deleted() {
+                return Err(ApiError::not_found(format!(
+                    "mission {} was deleted",
+                    self.id
+                )));
+            }
+            if *shutdown.borrow_and_update() {
+                return Err(ApiError::unavailable("the server is shutting down"));
+            }
+            if let Some(v) = check(&self.core())? {
+                return Ok(Some(v));
+            }
+            tokio::select! {
+                r = changed.changed() => if r.is_err() { return Ok(None) },
+                _ = shutdown.changed() => {},
+                _ = tokio::time::sleep_until(until) => return Ok(None),
+            }
+        }
+    }
+
+    fn publish(&self, effect: Effect) {
+        if let Effect::Ready(_, event) = effect {
+            // No subscriber is not an error.
+            let _ = self.events.send(Arc::new(event));
+        }
+    }
+}
+
+/// The filter's maps after a step.
+fn maps_of(
+    est: &Estimator,
+    step: u64,
+    time_s: f64,
+    visits: Vec<[f64; 2]>,
+    seconds: f64,
+) -> Result<StepMaps, String> {
+    let n = est.grid().len();
+    let mut clarity = vec![0.0; n];
+    let mut variance = vec![0.0; n];
+    est.clarity_map_into(&mut clarity)
+        .map_err(|e| e.to_string())?;
+    est.variance_map_into(&mut variance)
+        .map_err(|e| e.to_string())?;
+    let mean = (0..est.model().components)
+        .map(|c| est.mean_map(c).map_err(|e| e.to_string()))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(StepMaps {
+        step,
+        time_s,
+        clarity,
+        variance,
+        mean,
+        visits,
+        seconds,
+    })
+}
+
+/// One step of the filter, on the blocking pool: the step's readings in canonical order, one
+/// batch update per distinct time (`mission::assimilate_batch`), then the prediction to the step
+/// time. When every reading is at the step time (as the headless runner's are) this is exactly the
+/// runner's `predict_to(t) ; assimilate_batch`, bit for bit: `assimilate` predicts to its time
+/// first, and a prediction by zero is the identity.
+pub fn run_step(estimator: &Mutex<Estimator>, job: StepJob) -> Result<StepMaps, String> {
+    let started = Instant::now();
+    let mut est = estimator
+        .lock()
+        .map_err(|_| "the estimator was poisoned by an earlier failure".to_string())?;
+    let mut batch = job.batch;
+    assimilate_batch(&mut est, &mut batch).map_err(|e| e.to_string())?;
+    est.predict_to(job.time_s).map_err(|e| e.to_string())?;
+    let seconds = started.elapsed().as_secs_f64();
+    let visits = batch.iter().map(|r| r.position).collect();
+    maps_of(&est, job.step, job.time_s, visits, seconds)
+}
+
+/// The mission's driver: advances the clock whenever the core says it can.
+async fn drive(handle: Arc<MissionHandle>) {
+    let mut deleted = handle.deleted.subscribe();
+    loop {
+        if handle.is_deleted() {
+            return;
+        }
+        let poll = handle.core().poll(Instant::now());
+        // poll may have arbitrated or marked agents lost: wake the waiters.
+        handle.changed.send_modify(|v| *v = v.wrapping_add(1));
+        match poll {
+            Poll::Wait(until) => {
+                let sleep = async {
+                    match until {
+                        Some(t) => tokio::time::sleep_until(t.into()).await,
+                        None => std::future::pending().await,
+                    }
+                };
+                tokio::select! {
+                    _ = handle.wake.notified() => {},
+                    _ = sleep => {},
+                    _ = deleted.changed() => {},
+                }
+            }
+            Poll::Run(job) => {
+                let est = handle.estimator.clone();
+                let result = tokio::task::spawn_blocking(move || run_step(&est, job)).await;
+                let change = match result {
+                    Ok(Ok(maps)) => Change::StepReady(maps),
+                    Ok(Err(e)) => Change::Finish {
+                        error: Some(format!("the filter refused a step: {e}")),
+                    },
+                    Err(e) => Change::Finish {
+                        error: Some(format!("the filter step failed: {e}")),
+                    },
+                };
+                let effect = handle.change(change);
+                handle.publish(effect);
+            }
+        }
+    }
+}

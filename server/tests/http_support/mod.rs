@@ -1,0 +1,304 @@
+//! Shared by the `http_*` tests: the real `clarity-server` binary on 127.0.0.1 with an ephemeral
+//! port, a blocking client, and scripted agents.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::Duration;
+
+use reqwest::StatusCode;
+use reqwest::blocking::{Client, Response};
+use serde::de::DeserializeOwned;
+use serde_json::{Value, json};
+
+/// A running server, killed on drop.
+pub struct Server {
+    child: Child,
+    pub base: String,
+    pub admin: String,
+    pub client: Client,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The answer of a request: status and JSON body (`Null` if empty or not JSON).
+#[derive(Debug)]
+pub struct Answer {
+    pub status: StatusCode,
+    pub body: Value,
+}
+
+impl Answer {
+    fn of(r: Response) -> Answer {
+        let status = r.status();
+        let text = r.text().unwrap_or_default();
+        let body = serde_json::from_str(&text).unwrap_or(Value::Null);
+        Answer { status, body }
+    }
+
+    pub fn ok(self) -> Value {
+        assert!(self.status.is_success(), "{:?}", self);
+        self.body
+    }
+
+    pub fn parse<T: DeserializeOwned>(self) -> T {
+        serde_json::from_value(self.ok()).expect("response shape")
+    }
+
+    /// Asserts a refusal with this status naming this field.
+    pub fn refused(&self, status: u16, field: Option<&str>) {
+        assert_eq!(self.status.as_u16(), status, "{self:?}");
+        assert!(self.body["error"].is_string(), "{self:?}");
+        if let Some(f) = field {
+            assert_eq!(self.body["field"], f, "{self:?}");
+        }
+    }
+}
+
+impl Server {
+    /// Starts the server with `args`, reading the address and admin token lines.
+    pub fn start(args: &[&str]) -> Server {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_clarity-server"))
+            .args(["--bind", "127.0.0.1:0"])
+            .args(args)
+            .env_remove("CLARITY_ADMIN_TOKEN")
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("start clarity-server");
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            // Keeps draining stdout so the server never blocks on it.
+            for line in BufReader::new(stdout).lines() {
+                let Ok(line) = line else { break };
+                let _ = tx.send(line);
+            }
+        });
+        let next = || {
+            rx.recv_timeout(Duration::from_secs(30))
+                .expect("a start line from the server")
+        };
+        let base = next()
+            .strip_prefix("listening on ")
+            .expect("address line")
+            .to_string();
+        let admin = next()
+            .strip_prefix("admin token: ")
+            .expect("admin token line")
+            .to_string();
+        let client = Client::builder()
+            .timeout(Duration::from_secs(60))
+            .build()
+            .unwrap();
+        Server {
+            child,
+            base,
+            admin,
+            client,
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    pub fn get(&self, path: &str) -> Answer {
+        Answer::of(self.client.get(self.url(path)).send().expect("GET"))
+    }
+
+    pub fn get_raw(&self, path: &str) -> Response {
+        self.client.get(self.url(path)).send().expect("GET")
+    }
+
+    pub fn send(
+        &self,
+        method: &str,
+        path: &str,
+        token: Option<&str>,
+        body: Option<&Value>,
+    ) -> Answer {
+        let mut req = self.client.request(method.parse().unwrap(), self.url(path));
+        if let Some(t) = token {
+            req = req.bearer_auth(t);
+        }
+        if let Some(b) = body {
+            req = req.json(b);
+        }
+        Answer::of(req.send().expect("request"))
+    }
+
+    pub fn send_text(&self, method: &str, path: &str, token: Option<&str>, body: &str) -> Answer {
+        let mut req = self
+            .client
+            .request(method.parse().unwrap(), self.url(path))
+            .header("content-type", "application/json")
+            .body(body.to_string());
+        if let Some(t) = token {
+            req = req.bearer_auth(t);
+        }
+        Answer::of(req.send().expect("request"))
+    }
+
+    pub fn admin(&self, method: &str, path: &str, body: Option<&Value>) -> Answer {
+        self.send(method, path, Some(&self.admin.clone()), body)
+    }
+
+    /// Creates a mission; returns its id.
+    pub fn mission(&self, spec: &Value) -> u64 {
+        let v = self.admin("POST", "/api/missions", Some(spec)).ok();
+        v["id"].as_u64().expect("mission id")
+    }
+
+    /// Registers an agent.
+    pub fn agent(&self, mission: u64) -> AgentClient {
+        let v = self
+            .admin(
+                "POST",
+                &format!("/api/missions/{mission}/agents"),
+                Some(&json!({})),
+            )
+            .ok();
+        AgentClient {
+            base: self.base.clone(),
+            client: self.client.clone(),
+            mission,
+            agent: v["agent"].as_u64().unwrap() as u32,
+            token: v["token"].as_str().unwrap().to_string(),
+        }
+    }
+}
+
+/// A small mission: 1000 × 800 m, 100 m grid (10 × 8 cells), Matérn-1/2 in time and space,
+/// two components, ΔT = 5 s, lockstep with `deadline_s`.
+pub fn spec(deadline_s: f64) -> Value {
+    json!({
+        "name": "test",
+        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 1000.0, "height_m": 800.0},
+        "grid": {"dx_m": 100.0, "dy_m": 100.0},
+        "model": {
+            "temporal": {"kind": "matern12", "sigma": 2.0, "lengthscale_s": 600.0},
+            "spatial": {"kind": "matern12", "lengthscale_m": 300.0},
+            "noise_std": 0.5,
+            "components": 2
+        },
+        "sample_period_s": 5.0,
+        "target": {"default": 0.7, "regions": [
+            {"x0_m": 0.0, "y0_m": 0.0, "width_m": 300.0, "height_m": 300.0, "target": 0.9}
+        ]},
+        "safety": {
+            "no_fly": [{"kind": "circle", "center": [500.0, 700.0], "radius_m": 50.0}],
+            "separation_m": 20.0,
+            "base": [50.0, 50.0]
+        },
+        "clock": {"mode": "lockstep", "deadline_s": deadline_s}
+    })
+}
+
+/// A scripted agent.
+#[derive(Clone)]
+pub struct AgentClient {
+    pub base: String,
+    pub client: Client,
+    pub mission: u64,
+    pub agent: u32,
+    pub token: String,
+}
+
+impl AgentClient {
+    fn url(&self, path: &str) -> String {
+        format!("{}/api/missions/{}{path}", self.base, self.mission)
+    }
+
+    pub fn send(&self, method: &str, path: &str, body: &Value) -> Answer {
+        Answer::of(
+            self.client
+                .request(method.parse().unwrap(), self.url(path))
+                .bearer_auth(&self.token)
+                .json(body)
+                .send()
+                .expect("request"),
+        )
+    }
+
+    /// Waits for step k (the server long-polls; 204 means ask again).
+    pub fn step(&self, k: u64) -> Value {
+        for _ in 0..10 {
+            let r = self
+                .client
+                .get(self.url(&format!("/steps/{k}")))
+                .send()
+                .expect("GET step");
+            if r.status() == StatusCode::NO_CONTENT {
+                continue;
+            }
+            return Answer::of(r).ok();
+        }
+        panic!("step {k} never became ready");
+    }
+
+    pub fn propose(&self, k: u64, plan: Value) -> Answer {
+        self.send(
+            "POST",
+            &format!("/agents/{}/proposals", self.agent),
+            &json!({"step": k, "plan": plan}),
+        )
+    }
+
+    /// Posts readings `(sequence, time, position, values)` reported as step `step`.
+    pub fn measure(
+        &self,
+        step: Option<u64>,
+        readings: &[(u64, f64, [f64; 2], [f64; 2])],
+    ) -> Answer {
+        let readings: Vec<Value> = readings
+            .iter()
+            .map(|(s, t, p, v)| json!({"sequence": s, "time": t, "position": p, "values": v}))
+            .collect();
+        self.send(
+            "POST",
+            "/measurements",
+            &json!({"agent": self.agent, "step": step, "readings": readings}),
+        )
+    }
+
+    pub fn rejoin(&self) -> Answer {
+        self.send(
+            "POST",
+            &format!("/agents/{}/rejoin", self.agent),
+            &json!({}),
+        )
+    }
+}
+
+/// A straight plan from `a` to `b` over `n` one-second segments from `t0`, resting at `b`.
+pub fn line_plan(t0: f64, a: [f64; 2], b: [f64; 2], n: usize, tube: f64) -> Value {
+    let positions: Vec<[f64; 2]> = (0..=n)
+        .map(|i| {
+            let s = i as f64 / n as f64;
+            [a[0] + s * (b[0] - a[0]), a[1] + s * (b[1] - a[1])]
+        })
+        .collect();
+    json!({
+        "track": {"t0": t0, "dt": 1.0, "positions": positions, "rest": {"center": b, "radius": 0.0}},
+        "tube_radius": tube
+    })
+}
+
+/// f64 values of a JSON array.
+pub fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .expect("array")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
+}
