@@ -347,3 +347,40 @@ fn a_mission_with_a_duration_finishes_and_later_steps_are_gone() {
         .refused(410, None);
     a.propose(2, Value::Null).refused(409, None);
 }
+
+#[test]
+fn an_accelerated_mission_steps_on_its_own_and_decides_proposals_on_arrival() {
+    let server = Server::start(&[]);
+    let mut s = spec(20.0);
+    // ΔT = 5 s of mission time every 0.1 s of wall time.
+    s["clock"] = json!({"mode": "accelerated", "factor": 50.0});
+    let id = server.mission(&s);
+    let a = server.agent(id);
+    let b = server.agent(id);
+    let state = a.step(0);
+    assert_eq!(state["step"], 0);
+    // Decided at once, in arrival order: a first, so b's crossing plan is refused.
+    let pa = line_plan(0.0, [100.0, 400.0], [900.0, 400.0], 8, 5.0);
+    let pb = line_plan(0.0, [500.0, 0.0], [500.0, 800.0], 8, 5.0);
+    let oa = a.propose(0, pa);
+    let ob = b.propose(0, pb);
+    if oa.status.is_success() && ob.status.is_success() {
+        assert_eq!(oa.body["accepted"], true, "{oa:?}");
+        assert_eq!(ob.body["accepted"], false, "{ob:?}");
+    } else {
+        // The clock moved on between the two: a stale step is refused, never decided late.
+        assert!(oa.status.as_u16() == 409 || ob.status.as_u16() == 409);
+    }
+    // The clock advances without any report.
+    let started = Instant::now();
+    let s3 = a.step(3);
+    assert_eq!(s3["time_s"], 15.0);
+    assert!(started.elapsed() < Duration::from_secs(5));
+    // A reading between two step times waits for the later one, then is assimilated there.
+    let view = server.get(&format!("/api/missions/{id}")).ok();
+    let k = view["step"].as_u64().unwrap();
+    let t = (k + 1) as f64 * DT + 0.5;
+    a.measure(None, &[(0, t, [300.0, 300.0], [1.0, 1.0])]).ok();
+    let later = a.step(k + 2);
+    assert_eq!(later["visits"], json!([[300.0, 300.0]]));
+}

@@ -186,7 +186,7 @@ pub async fn propose(
     auth::agent(&headers, &m, agent)?;
     let step = proposal.step;
     let deadline = match m.core().spec.clock {
-        ClockSpec::Lockstep { deadline_s } => Duration::from_secs_f64(deadline_s),
+        ClockSpec::Lockstep { deadline_s } => super::core::seconds(deadline_s),
         _ => Duration::ZERO,
     };
     let mut decided = None;

@@ -280,6 +280,17 @@ pub struct MissionCore {
     pub metrics: MissionMetrics,
 }
 
+/// `s` seconds as a duration, saturating (never panics: NaN and negatives are zero, huge values a
+/// century).
+pub fn seconds(s: f64) -> Duration {
+    const CENTURY: f64 = 100.0 * 365.25 * 86_400.0;
+    if s.is_nan() || s <= 0.0 {
+        Duration::ZERO
+    } else {
+        Duration::from_secs_f64(s.min(CENTURY))
+    }
+}
+
 fn same_reading(a: &Reading, b: &Reading) -> bool {
     a.agent == b.agent
         && a.sequence == b.sequence
@@ -345,7 +356,7 @@ impl MissionCore {
 
     fn lockstep_deadline(&self) -> Option<Duration> {
         match self.spec.clock {
-            ClockSpec::Lockstep { deadline_s } => Some(Duration::from_secs_f64(deadline_s)),
+            ClockSpec::Lockstep { deadline_s } => Some(seconds(deadline_s)),
             _ => None,
         }
     }
@@ -830,7 +841,7 @@ impl MissionCore {
                 }
                 if self.lockstep_deadline().is_some() {
                     if self.deadline.is_none() {
-                        self.deadline = self.lockstep_deadline().map(|d| now + d);
+                        self.deadline = self.lockstep_deadline().and_then(|d| now.checked_add(d));
                     }
                     self.proposals.insert(agent, plan);
                     Effect::Proposed(None)
@@ -861,7 +872,7 @@ impl MissionCore {
                     });
                 }
                 self.phase = Phase::Measuring;
-                self.deadline = self.lockstep_deadline().map(|d| now + d);
+                self.deadline = self.lockstep_deadline().and_then(|d| now.checked_add(d));
                 Effect::Nothing
             }
             Change::MarkLost { agents } => {
@@ -940,7 +951,7 @@ impl MissionCore {
                         self.origin += now.saturating_duration_since(p);
                     }
                     if self.deadline.is_some() {
-                        self.deadline = self.lockstep_deadline().map(|d| now + d);
+                        self.deadline = self.lockstep_deadline().and_then(|d| now.checked_add(d));
                     }
                     for a in &mut self.agents {
                         a.last_contact = now;
@@ -1147,7 +1158,7 @@ impl MissionCore {
 
     fn poll_timed(&mut self, now: Instant, factor: f64) -> Poll {
         let dt = self.dt();
-        let silence = Duration::from_secs_f64((3.0 * dt / factor).max(10.0));
+        let silence = seconds((3.0 * dt / factor).max(10.0));
         let silent: Vec<u32> = self
             .agents
             .iter()
@@ -1161,7 +1172,13 @@ impl MissionCore {
         if !silent.is_empty() {
             self.apply(Change::MarkLost { agents: silent }, now);
         }
-        let due = self.origin + Duration::from_secs_f64(self.time_of(self.step + 1) / factor);
+        // A due time past what an Instant can hold never comes.
+        let Some(due) = self
+            .origin
+            .checked_add(seconds(self.time_of(self.step + 1) / factor))
+        else {
+            return Poll::Wait(None);
+        };
         if now >= due {
             return match self.apply(Change::CloseStep, now) {
                 Effect::Job(job) => Poll::Run(job),
@@ -1172,7 +1189,7 @@ impl MissionCore {
             .agents
             .iter()
             .filter(|a| a.status == AgentStatus::Active)
-            .map(|a| a.last_contact + silence)
+            .filter_map(|a| a.last_contact.checked_add(silence))
             .min();
         Poll::Wait(Some(next_silence.map_or(due, |s| s.min(due))))
     }

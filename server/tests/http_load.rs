@@ -1,0 +1,136 @@
+//! Loopback figures (ignored by default; `cargo test --release -p clarity-server --test http_load
+//! -- --ignored --nocapture`): measurement ingest throughput, clarity-map query latency under
+//! concurrent readers, and the wall time of lockstep steps with scripted agents. Bounded in count
+//! and time; prints the figures.
+
+mod http_support;
+
+use std::time::{Duration, Instant};
+
+use http_support::{Server, spec};
+use serde_json::Value;
+
+fn percentile(sorted: &[Duration], p: f64) -> Duration {
+    let i = ((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1;
+    sorted[i]
+}
+
+#[test]
+#[ignore]
+fn loopback_ingest_query_and_step_figures() {
+    let server = Server::start(&[]);
+    let id = server.mission(&spec(30.0));
+    let agents: Vec<_> = (0..10).map(|_| server.agent(id)).collect();
+
+    // Ingest: 10 agents, 50 batches of 100 readings each, inside step 1's window (never assimilated).
+    let started = Instant::now();
+    let threads: Vec<_> = agents
+        .iter()
+        .cloned()
+        .map(|a| {
+            std::thread::spawn(move || {
+                for b in 0..50u64 {
+                    let readings: Vec<(u64, f64, [f64; 2], [f64; 2])> = (0..100u64)
+                        .map(|i| {
+                            let s = b * 100 + i;
+                            (
+                                s,
+                                0.001 * (s + 1) as f64,
+                                [10.0 + (s % 900) as f64, 400.0],
+                                [0.1, 0.2],
+                            )
+                        })
+                        .collect();
+                    let ack = a.measure(None, &readings).ok();
+                    assert_eq!(ack["accepted"], 100);
+                }
+            })
+        })
+        .collect();
+    for t in threads {
+        t.join().unwrap();
+    }
+    let ingest = started.elapsed();
+    let readings = 10.0 * 50.0 * 100.0;
+    println!(
+        "ingest: {readings} readings in 500 batches of 100 over 10 clients: {:.0} readings/s, {:.0} requests/s",
+        readings / ingest.as_secs_f64(),
+        500.0 / ingest.as_secs_f64()
+    );
+
+    // Query latency: 20 readers, 200 clarity maps each (JSON, 80 cells).
+    let path = server.url(&format!("/api/missions/{id}/maps/clarity"));
+    let readers: Vec<_> = (0..20)
+        .map(|_| {
+            let client = server.client.clone();
+            let path = path.clone();
+            std::thread::spawn(move || {
+                let mut lat = Vec::with_capacity(200);
+                for _ in 0..200 {
+                    let t = Instant::now();
+                    let r = client.get(&path).send().unwrap();
+                    assert_eq!(r.status(), 200);
+                    let _ = r.bytes().unwrap();
+                    lat.push(t.elapsed());
+                }
+                lat
+            })
+        })
+        .collect();
+    let started = Instant::now();
+    let mut lat: Vec<Duration> = readers
+        .into_iter()
+        .flat_map(|t| t.join().unwrap())
+        .collect();
+    let wall = started.elapsed();
+    lat.sort();
+    println!(
+        "clarity map queries: {} over 20 clients, {:.0}/s, p50 {:?}, p99 {:?}",
+        lat.len(),
+        lat.len() as f64 / wall.as_secs_f64(),
+        percentile(&lat, 0.5),
+        percentile(&lat, 0.99)
+    );
+
+    // Lockstep: a fresh mission, 3 agents, 40 steps of propose (hold) + one reading each.
+    let id = server.mission(&spec(30.0));
+    let agents: Vec<_> = (0..3).map(|_| server.agent(id)).collect();
+    let steps = 40u64;
+    let started = Instant::now();
+    let threads: Vec<_> = agents
+        .iter()
+        .cloned()
+        .map(|a| {
+            std::thread::spawn(move || {
+                for k in 0..steps {
+                    a.step(k);
+                    a.propose(k, Value::Null).ok();
+                    let t = (k + 1) as f64 * 5.0;
+                    let x = 100.0 + 300.0 * a.agent as f64;
+                    a.measure(Some(k + 1), &[(k, t, [x, 400.0], [0.0, 0.0])])
+                        .ok();
+                }
+                a.step(steps);
+            })
+        })
+        .collect();
+    for t in threads {
+        t.join().unwrap();
+    }
+    let wall = started.elapsed();
+    println!(
+        "lockstep: {steps} steps with 3 agents in {wall:?}: {:.2} ms per step",
+        wall.as_secs_f64() * 1e3 / steps as f64
+    );
+    let metrics = server.get_raw("/metrics").text().unwrap();
+    let line = metrics
+        .lines()
+        .find(|l| {
+            l.starts_with(&format!(
+                "clarity_assimilation_seconds_sum{{mission=\"{id}\"}}"
+            ))
+        })
+        .unwrap()
+        .to_string();
+    println!("{line}");
+}
