@@ -180,7 +180,12 @@ fn run_one(
     let steps = (options.duration / scenario.sample_period).round() as usize;
     let bar = progress(steps, label, quiet);
     let mut recorder = match record {
-        Some(p) => Some(Recorder::create(p, "clarity-sim")?),
+        Some(p) => {
+            if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)?;
+            }
+            Some(Recorder::create(p, "clarity-sim")?)
+        }
         None => None,
     };
     let mut observer = |f: &Frame<'_>| -> Result<(), String> {

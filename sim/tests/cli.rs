@@ -38,3 +38,67 @@ fn fit_kernel_refuses_a_file_that_is_not_netcdf() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("cannot read as netCDF-3"));
 }
+
+fn sim(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_clarity-sim"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn run_writes_series_maps_and_a_recording_and_compare_writes_table_and_plots() {
+    let dir = std::env::temp_dir().join(format!("clarity-cli-test-{}", std::process::id()));
+    let out = dir.join("run");
+    let rrd = dir.join("run.rrd");
+    let text = sim(&[
+        "run",
+        "--scenario",
+        "demo",
+        "--agents",
+        "2",
+        "--duration",
+        "60",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+        "--record",
+        rrd.to_str().unwrap(),
+    ]);
+    assert!(text.contains("direct x2 on demo"), "{text}");
+    for f in ["series.csv", "report.json", "maps.json"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    assert!(std::fs::read(&rrd).unwrap().starts_with(b"RRF2"));
+
+    let cmp = dir.join("compare");
+    let text = sim(&[
+        "compare",
+        "--scenarios",
+        "thesis",
+        "--agents",
+        "2",
+        "--controllers",
+        "direct,random",
+        "--duration",
+        "30",
+        "--quiet",
+        "--out",
+        cmp.to_str().unwrap(),
+    ]);
+    assert!(
+        text.contains("| direct | 2 |") && text.contains("| random | 2 |"),
+        "{text}"
+    );
+    for f in ["comparison.md", "thesis_clarity.svg", "thesis_rmse.svg"] {
+        assert!(cmp.join(f).is_file(), "{f} missing");
+    }
+    assert!(sim(&["run", "--help"]).contains("--controller"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
