@@ -133,6 +133,20 @@ impl Arbiter {
     }
 }
 
+/// Mean squared difference between an estimate map and the truth on the same cells (0 when empty).
+/// The wind-vector RMSE both the runner and the server report is √(Σ over components of this).
+pub fn mean_squared_error(estimate: &[f64], truth: &[f64]) -> f64 {
+    if estimate.is_empty() {
+        return 0.0;
+    }
+    estimate
+        .iter()
+        .zip(truth)
+        .map(|(a, b)| (a - b) * (a - b))
+        .sum::<f64>()
+        / estimate.len() as f64
+}
+
 /// Summary of a clarity map against a target map.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ClarityStats {

@@ -27,7 +27,9 @@ use clarity_agents::model::SingleIntegrator;
 use clarity_agents::safe_set::{Boundary, CircularZone, Geofence, NoFlyZone, SafeRegion};
 use clarity_server::estimator::{Estimator, EstimatorConfig};
 use clarity_server::grid::Grid;
-use clarity_server::mission::{Arbiter, ClarityStats, Reading, assimilate_batch};
+use clarity_server::mission::{
+    Arbiter, ClarityStats, Reading, assimilate_batch, mean_squared_error,
+};
 use nalgebra::Vector2;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -478,7 +480,7 @@ fn resolved_modes(modes: usize, grid: &Grid) -> usize {
 }
 
 fn rmse(a: &[f64], b: &[f64]) -> f64 {
-    (a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
+    mean_squared_error(a, b).sqrt()
 }
 
 /// Runs the mission, calling `observer` after the initial state and after every step.

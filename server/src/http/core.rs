@@ -921,13 +921,10 @@ impl MissionCore {
             Change::StepReady(maps) => self.step_ready(maps, now),
             Change::Truth { step, components } => {
                 let rmse = self.snapshots.iter().find(|s| s.step == step).map(|s| {
-                    let cells = s.clarity.len() as f64;
                     s.mean
                         .iter()
                         .zip(&components)
-                        .map(|(m, t)| {
-                            m.iter().zip(t).map(|(a, b)| (a - b) * (a - b)).sum::<f64>() / cells
-                        })
+                        .map(|(m, t)| crate::mission::mean_squared_error(m, t))
                         .sum::<f64>()
                         .sqrt()
                 });
