@@ -273,14 +273,30 @@ impl SensingModel {
         self.sensing_of_correlation(self.spatial.correlation(r, p))
     }
 
+    /// (∇_r S(r, p), ‖∇_r S(r, p)‖) in one pass: ∇_r ρ is dρ/dd along r − p, so the norm is
+    /// |dS/dρ · dρ/dd| and needs no square root (the direct controller's inner loop, MATH §5).
+    pub fn sensing_gradient_and_norm(&self, r: [f64; 2], p: [f64; 2]) -> ([f64; 2], f64) {
+        let (dx, dy) = (r[0] - p[0], r[1] - p[1]);
+        let d = (dx * dx + dy * dy).sqrt();
+        if d == 0.0 {
+            return ([0.0, 0.0], 0.0);
+        }
+        let (rho, drho_dd) = self.spatial.correlation_and_derivative_at(d);
+        let s2 = self.temporal.variance();
+        let m2 = self.noise_std * self.noise_std;
+        let denom = m2 + s2 * (1.0 - rho * rho);
+        let ds_dd = 2.0 * rho * (m2 + s2) / (self.sample_period * denom * denom) * drho_dd;
+        let g = ds_dd / d;
+        ([g * dx, g * dy], ds_dd.abs())
+    }
+
     /// ∇_r S(r, p) = dS/dρ · ∇_r ρ(r, p).
     pub fn sensing_gradient(&self, r: [f64; 2], p: [f64; 2]) -> [f64; 2] {
-        let rho = self.spatial.correlation(r, p);
+        let (rho, g) = self.spatial.correlation_with_gradient(r, p);
         let s2 = self.temporal.variance();
         let m2 = self.noise_std * self.noise_std;
         let denom = m2 + s2 * (1.0 - rho * rho);
         let ds_drho = 2.0 * rho * (m2 + s2) / (self.sample_period * denom * denom);
-        let g = self.spatial.correlation_gradient(r, p);
         [ds_drho * g[0], ds_drho * g[1]]
     }
 

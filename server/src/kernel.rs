@@ -52,6 +52,30 @@ impl Matern {
         }
     }
 
+    /// The correlation and its z-derivative with one exponential (the controllers' inner loop).
+    fn correlation_and_derivative(self, z: f64) -> (f64, f64) {
+        match self {
+            Matern::Half => {
+                let e = (-z).exp();
+                (e, -e)
+            }
+            Matern::ThreeHalves => {
+                let s = 3f64.sqrt();
+                let e = (-s * z).exp();
+                ((1.0 + s * z) * e, -3.0 * z * e)
+            }
+            Matern::FiveHalves => {
+                let s = 5f64.sqrt();
+                let a = s * z;
+                let e = (-a).exp();
+                (
+                    (1.0 + a + a * a / 3.0) * e,
+                    -(5.0 / 3.0) * z * (1.0 + a) * e,
+                )
+            }
+        }
+    }
+
     /// d/dz of [`Matern::correlation`].
     fn correlation_derivative(self, z: f64) -> f64 {
         match self {
@@ -337,6 +361,34 @@ impl SpatialKernel {
         dz / self.lengthscale
     }
 
+    /// (ρ, dρ/dd) at distance d ≥ 0, sharing one exponential; equal to
+    /// ([`Self::correlation_at`], [`Self::correlation_derivative_at`]).
+    pub fn correlation_and_derivative_at(&self, d: f64) -> (f64, f64) {
+        let z = d / self.lengthscale;
+        let (c, dz) = match self.shape {
+            SpatialShape::Matern12 => Matern::Half.correlation_and_derivative(z),
+            SpatialShape::Matern32 => Matern::ThreeHalves.correlation_and_derivative(z),
+            SpatialShape::Matern52 => Matern::FiveHalves.correlation_and_derivative(z),
+            SpatialShape::SquaredExponential => {
+                let e = (-0.5 * z * z).exp();
+                (e, -z * e)
+            }
+        };
+        (c, dz / self.lengthscale)
+    }
+
+    /// (ρ(p, q), ∇_p ρ(p, q)) with one distance and one exponential; the gradient is zero at p = q
+    /// as in [`Self::correlation_gradient`].
+    pub fn correlation_with_gradient(&self, p: [f64; 2], q: [f64; 2]) -> (f64, [f64; 2]) {
+        let d = distance(p, q);
+        let (c, dd) = self.correlation_and_derivative_at(d);
+        if d == 0.0 {
+            return (c, [0.0, 0.0]);
+        }
+        let g = dd / d;
+        (c, [g * (p[0] - q[0]), g * (p[1] - q[1])])
+    }
+
     /// ρ(p, q) for two points in metres.
     pub fn correlation(&self, p: [f64; 2], q: [f64; 2]) -> f64 {
         self.correlation_at(distance(p, q))
@@ -354,6 +406,9 @@ impl SpatialKernel {
     }
 }
 
+/// Euclidean distance. Not `hypot`: coordinates are metres on a mission domain, far from overflow,
+/// and libm's `hypot` was a quarter of a headless run's time.
 pub(crate) fn distance(p: [f64; 2], q: [f64; 2]) -> f64 {
-    (p[0] - q[0]).hypot(p[1] - q[1])
+    let (dx, dy) = (p[0] - q[0], p[1] - q[1]);
+    (dx * dx + dy * dy).sqrt()
 }

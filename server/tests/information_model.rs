@@ -186,6 +186,12 @@ fn sensing_gradient_matches_finite_differences_for_every_shape() {
         let p = [4000.0, 3000.0];
         for r in [[4500.0, 3200.0], [1000.0, 5000.0], [4000.0, 2000.0]] {
             let g = m.sensing_gradient(r, p);
+            // The fused form the direct controller uses agrees with the plain one and its norm.
+            let (gf, norm) = m.sensing_gradient_and_norm(r, p);
+            for axis in 0..2 {
+                assert!((gf[axis] - g[axis]).abs() <= 1e-12 * g[axis].abs().max(1e-300));
+            }
+            assert!((norm - g[0].hypot(g[1])).abs() <= 1e-12 * norm);
             let h = 1e-3;
             for axis in 0..2 {
                 let mut a = r;

@@ -11,13 +11,19 @@
 //! - [`compare`]: the controller comparison table.
 //! - [`plot`]: comparison plots of runs (SVG line charts: mean clarity, RMSE against mission time).
 //! - [`record`]: a Rerun `.rrd` recording of a run (maps, drones, plans and series on mission time).
+//! - [`remote`]: one simulated agent of a mission served over HTTP, stepping as the runner does.
+//! - [`launch`]: starting a server process, a simulated mission on it and its fleet (the demo and the
+//!   end-to-end tests).
 //!
-//! The `clarity-sim` binary is thin glue over these (`clarity-sim fit-kernel FILE`).
+//! The binaries are thin glue over these: `clarity-sim` (fit-kernel, run, compare, demo) and
+//! `clarity-agent` (one agent process, [`remote`]).
 
 pub mod compare;
 pub mod drone;
+pub mod launch;
 pub mod plot;
 pub mod record;
+pub mod remote;
 pub mod runner;
 pub mod scenario;
 pub mod synthetic;

@@ -4,15 +4,20 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use clarity_server::api::ClockSpec;
 use clarity_server::estimator::FieldModel;
 use clarity_sim::compare::markdown_table;
+use clarity_sim::launch::ServerProcess;
 use clarity_sim::plot::plot_comparison;
 use clarity_sim::record::Recorder;
-use clarity_sim::runner::{self, ControllerKind, Frame, Observer, RunOptions, RunReport};
+use clarity_sim::runner::{
+    self, ControllerKind, FleetConfig, Frame, Observer, RunOptions, RunReport,
+};
 use clarity_sim::scenario::{DEMO_PLACEMENT, DataPlacement, Scenario};
 use clarity_sim::variogram::{EmpiricalVariogram, fit_all};
 use clarity_sim::wind::WindDataset;
 use indicatif::{ProgressBar, ProgressStyle};
+use std::time::Duration;
 
 #[derive(Parser)]
 #[command(version, about = "Clarity's simulated world")]
@@ -46,6 +51,10 @@ struct MissionArgs {
     duration: Option<f64>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Analysis idealisation: move each reading to the nearest grid node (no kriging residual, as in
+    /// the thesis's results; see sim/docs/runner.md).
+    #[arg(long)]
+    readings_on_grid: bool,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -115,11 +124,39 @@ enum Command {
         duration: Option<f64>,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Move each reading to the nearest grid node, as `run --readings-on-grid`.
+        #[arg(long)]
+        readings_on_grid: bool,
         /// Where the table (comparison.md), plots and each run's report go.
         #[arg(long, default_value = "compare-out")]
         out: PathBuf,
         #[arg(long)]
         quiet: bool,
+    },
+    /// The whole system on this machine: starts `clarity-server`, creates the scenario's mission,
+    /// launches the fleet of `clarity-agent` processes and prints the dashboard's address and the
+    /// admin token. Ctrl-C stops the server and every agent.
+    Demo {
+        /// Preset: demo (the 1996 blizzard) or thesis (synthetic GP truth).
+        #[arg(long, default_value = "demo")]
+        scenario: String,
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        bind: String,
+        #[arg(long, default_value_t = 10)]
+        agents: usize,
+        #[arg(long, default_value = "direct")]
+        controller: ControllerKind,
+        /// Mission seconds per wall second.
+        #[arg(long, default_value_t = 30.0, conflicts_with = "lockstep")]
+        speedup: f64,
+        /// Step as fast as the fleet computes (lockstep clock) instead of a timed one.
+        #[arg(long)]
+        lockstep: bool,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// The server binary; default: `clarity-server` next to this one.
+        #[arg(long)]
+        server_bin: Option<PathBuf>,
     },
     /// Fit σ, ℓ_t, ℓ_s of every temporal × spatial kernel pair to a CF netCDF wind file by its
     /// empirical semi-variogram, and say which pair fits best.
@@ -223,8 +260,89 @@ fn print_summary(r: &RunReport) {
     );
 }
 
+#[allow(clippy::too_many_arguments)]
+fn demo(
+    scenario: &str,
+    bind: &str,
+    agents: usize,
+    controller: ControllerKind,
+    speedup: f64,
+    lockstep: bool,
+    seed: u64,
+    server_bin: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    if !(speedup.is_finite() && speedup > 0.0) {
+        anyhow::bail!("--speedup must be a positive number");
+    }
+    let server_bin = match server_bin {
+        Some(p) => p,
+        None => clarity_sim::launch::sibling_binary("clarity-server")?,
+    };
+    clarity_sim::launch::sibling_binary("clarity-agent")?;
+    eprintln!("preparing the {scenario} scenario ...");
+    let scenario = Scenario::preset(scenario)?;
+    let (stop_tx, stop_rx) = std::sync::mpsc::channel::<()>();
+    ctrlc::set_handler(move || {
+        let _ = stop_tx.send(());
+    })?;
+    let mut server = ServerProcess::start(
+        &server_bin,
+        &["--bind".to_string(), bind.to_string()],
+        false,
+    )?;
+    let admin = server.admin()?;
+    let clock = if lockstep {
+        ClockSpec::Lockstep { deadline_s: 30.0 }
+    } else {
+        ClockSpec::Accelerated { factor: speedup }
+    };
+    let separation = FleetConfig::default().separation;
+    let mission = admin.create_mission(&scenario, seed, separation, clock)?;
+    admin.launch_fleet(mission.id, agents, controller)?;
+    println!();
+    println!(
+        "Clarity demo: {} drones ({}) over the {} scenario",
+        agents,
+        controller.name(),
+        scenario.name
+    );
+    println!("  dashboard:   {}/?mission={}", server.url, mission.id);
+    println!("  admin token: {}", server.admin_token);
+    println!(
+        "  API:         {}/api/missions/{}  (server/docs/api.md)",
+        server.url, mission.id
+    );
+    println!("Ctrl-C stops the server and the fleet.");
+    loop {
+        match stop_rx.recv_timeout(Duration::from_millis(500)) {
+            Ok(()) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                if let Some(status) = server.try_wait()? {
+                    anyhow::bail!("the server exited: {status}");
+                }
+            }
+        }
+    }
+    eprintln!("stopping the server and the fleet ...");
+    let status = server.stop(Duration::from_secs(15))?;
+    eprintln!("server stopped ({status})");
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
+        Command::Demo {
+            scenario,
+            bind,
+            agents,
+            controller,
+            speedup,
+            lockstep,
+            seed,
+            server_bin,
+        } => demo(
+            &scenario, &bind, agents, controller, speedup, lockstep, seed, server_bin,
+        ),
         Command::Run {
             mission,
             agents,
@@ -238,7 +356,10 @@ fn main() -> anyhow::Result<()> {
                 controller,
                 duration: mission.duration.unwrap_or(scenario.duration),
                 seed: mission.seed,
-                fleet: Default::default(),
+                fleet: FleetConfig {
+                    readings_on_grid: mission.readings_on_grid,
+                    ..Default::default()
+                },
             };
             let m = &scenario.model;
             eprintln!(
@@ -278,6 +399,7 @@ fn main() -> anyhow::Result<()> {
             controllers,
             duration,
             seed,
+            readings_on_grid,
             out,
             quiet,
         } => {
@@ -293,7 +415,10 @@ fn main() -> anyhow::Result<()> {
                             controller: c,
                             duration: duration.unwrap_or(scenario.duration),
                             seed,
-                            fleet: Default::default(),
+                            fleet: FleetConfig {
+                                readings_on_grid,
+                                ..Default::default()
+                            },
                         };
                         let label = format!("{name} {} x{n}", c.name());
                         let report = run_one(&scenario, &options, None, &label, quiet)?;

@@ -13,7 +13,7 @@
 //!     the first frame's maximum unless [`RecorderOptions`] fixes them; `maps/legend` states the
 //!     scales). Row 0 is the northern row. Each carries a static transform (translation, scale) that
 //!     lays its pixels onto the grid's cells, so images and the world share one space.
-//!   - `world/domain` (outline) and `world/zones` (no-fly circles as polygons), static.
+//!   - `world/domain` (outline) and `world/zones` (no-fly zones as outlines), static.
 //!   - `world/drones`: points, one fixed colour per drone index, labelled by index.
 //!   - `world/trails/<i>`: the last positions of drone i; `world/committed/<i>`: its committed
 //!     trajectory; `world/nominal/<i>`: the last nominal plan gatekeeper rolled out.
@@ -24,6 +24,7 @@
 //! the time series.
 
 use crate::runner::{Frame, Observer};
+use crate::scenario::Zone;
 use rerun::blueprint::{Blueprint, ContainerLike, Grid, Horizontal, Spatial2DView, TimeSeriesView};
 use rerun::blueprint::{TextDocumentView, Vertical};
 use rerun::{
@@ -317,16 +318,21 @@ impl Recorder {
         let circles: Vec<Vec<[f32; 2]>> = frame
             .zones
             .iter()
-            .map(|z| {
-                (0..=64)
+            .map(|z| match z {
+                Zone::Circle { center, radius_m } => (0..=64)
                     .map(|k| {
                         let a = std::f64::consts::TAU * k as f64 / 64.0;
                         scene([
-                            z.centre[0] + z.radius * a.cos(),
-                            z.centre[1] + z.radius * a.sin(),
+                            center[0] + radius_m * a.cos(),
+                            center[1] + radius_m * a.sin(),
                         ])
                     })
-                    .collect()
+                    .collect(),
+                Zone::Polygon { vertices } => vertices
+                    .iter()
+                    .chain(vertices.first())
+                    .map(|p| scene(*p))
+                    .collect(),
             })
             .collect();
         rec.log_static(

@@ -8,7 +8,7 @@
 //! nothing depends on thread timing.
 
 use crate::drone::{DroneConfig, SimDrone};
-use crate::scenario::{Scenario, ScenarioError};
+use crate::scenario::{Scenario, ScenarioError, Zone};
 use crate::wind::WindField;
 use clarity_agents::agent::{Agent, AgentError, Vehicle};
 use clarity_agents::backup::HoverSingle;
@@ -24,7 +24,9 @@ use clarity_agents::gatekeeper::{
     Decision, Gatekeeper, GatekeeperConfig, NeighbourPlan, RobustMargins,
 };
 use clarity_agents::model::SingleIntegrator;
-use clarity_agents::safe_set::{Boundary, CircularZone, Geofence, NoFlyZone, SafeRegion};
+use clarity_agents::safe_set::{
+    Boundary, CircularZone, Geofence, NoFlyZone, PolygonZone, SafeRegion,
+};
 use clarity_server::estimator::{Estimator, EstimatorConfig};
 use clarity_server::grid::Grid;
 use clarity_server::mission::{
@@ -152,6 +154,11 @@ pub struct FleetConfig {
     /// Random-waypoint period (s) and lawnmower lane spacing (m).
     pub waypoint_period: f64,
     pub lane_spacing: f64,
+    /// An analysis idealisation, off by default: each reading is moved to the grid node nearest the
+    /// drone, keeping its noise draw (value − truth(r) + truth(node)). With every reading on the grid
+    /// the filter has no kriging residual (MATH §3), as in the thesis's results; sim/docs/runner.md
+    /// measures how much of the clarity gap to the thesis this explains.
+    pub readings_on_grid: bool,
     pub drone: DroneConfig,
 }
 
@@ -166,6 +173,7 @@ impl Default for FleetConfig {
             forgetting: 1_800.0,
             waypoint_period: 300.0,
             lane_spacing: 600.0,
+            readings_on_grid: false,
             drone: DroneConfig::default(),
         }
     }
@@ -335,7 +343,8 @@ pub struct RunReport {
     pub maps: FinalMaps,
 }
 
-type FleetAgent = Agent<SingleIntegrator, HoverSingle, AnyController, SimDrone>;
+/// An agent of the simulated fleet.
+pub type FleetAgent = Agent<SingleIntegrator, HoverSingle, AnyController, SimDrone>;
 
 /// The fleet's safe set: the domain as geofence and the scenario's no-fly zones.
 pub fn safe_region(scenario: &Scenario) -> Result<SafeRegion, RunError> {
@@ -344,10 +353,18 @@ pub fn safe_region(scenario: &Scenario) -> Result<SafeRegion, RunError> {
     let fence = Geofence::new(Vector2::new(x0, y0), Vector2::new(x0 + w, y0 + h))
         .map_err(|e| RunError::Setup(e.to_string()))?;
     let mut region = SafeRegion::new(Boundary::Rectangle(fence));
-    for z in &scenario.zones {
-        let zone = CircularZone::new(Vector2::new(z.centre[0], z.centre[1]), z.radius)
-            .map_err(|e| RunError::Setup(e.to_string()))?;
-        region = region.with_zone(NoFlyZone::Circle(zone));
+    let v = |p: &[f64; 2]| Vector2::new(p[0], p[1]);
+    for (i, z) in scenario.zones.iter().enumerate() {
+        let zone = match z {
+            Zone::Circle { center, radius_m } => {
+                CircularZone::new(v(center), *radius_m).map(NoFlyZone::Circle)
+            }
+            Zone::Polygon { vertices } => {
+                PolygonZone::new(vertices.iter().map(v).collect()).map(NoFlyZone::Polygon)
+            }
+        }
+        .map_err(|e| RunError::Setup(format!("no-fly zone {i}: {e}")))?;
+        region = region.with_zone(zone);
     }
     Ok(region)
 }
@@ -426,15 +443,16 @@ pub fn drone_seed(seed: u64, i: usize) -> u64 {
     seed.wrapping_mul(1_000_003).wrapping_add(i as u64)
 }
 
-/// Agent `i` of the fleet of `options` at `start`, not yet initialised: its simulated drone, its
-/// controller and its gatekeeper with the drone's tube as margins. The headless runner and the agent
-/// process (`clarity-agent`) both build agents here, so they fly the same fleet.
+/// Agent `i` of the fleet of `options` at `start` at mission time `t0`, not yet initialised: its
+/// simulated drone, its controller and its gatekeeper with the drone's tube as margins. The headless
+/// runner and the agent process (`clarity-agent`) both build agents here, so they fly the same fleet.
 pub fn build_agent(
     scenario: &Scenario,
     grid: &Grid,
     options: &RunOptions,
     i: usize,
     start: Vector2<f64>,
+    t0: f64,
 ) -> Result<FleetAgent, RunError> {
     let fleet = &options.fleet;
     let setup =
@@ -446,7 +464,7 @@ pub fn build_agent(
         seed: drone_seed(options.seed, i),
         ..fleet.drone
     };
-    let drone = SimDrone::new(drone_cfg, start, 0.0).map_err(|e| setup("drone", &e))?;
+    let drone = SimDrone::new(drone_cfg, start, t0).map_err(|e| setup("drone", &e))?;
     let model = SingleIntegrator::new(scenario.speed).map_err(|e| setup("model", &e))?;
     let margins = RobustMargins::new(drone.tube_radius(), drone_cfg.estimation_error)
         .map_err(|e| setup("margins", &e))?;
@@ -473,8 +491,109 @@ pub fn build_agent(
         .map_err(|source| RunError::Agent { agent: i, source })
 }
 
+/// How one agent's step ended after the arbiter's answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepOutcome {
+    /// Its first step: the initial commitment (the backup from where it stands) was accepted.
+    Joined,
+    Committed,
+    Held,
+    /// gatekeeper committed, the arbiter refused; the agent keeps its previous commitment.
+    Refused,
+}
+
+/// Agent's proposal at `t` for the arbiter. At the step it joins (`joining`) that is its initial
+/// commitment, the backup from where it stands (Thm 3.8's p_0), against `others`; after that
+/// gatekeeper's new commitment from the controller on `maps`, or `None` when it holds. The headless
+/// runner and `clarity-agent` both step agents through [`propose_step`], [`settle_step`] and
+/// [`fly_step`], so a fleet of processes flies exactly the headless fleet.
+pub fn propose_step(
+    agent: &mut FleetAgent,
+    joining: bool,
+    t: f64,
+    maps: CoverageMaps<'_>,
+    fleet: FleetView<'_>,
+    region: &SafeRegion,
+    others: &[NeighbourPlan],
+) -> Result<Option<NeighbourPlan>, AgentError> {
+    if joining {
+        agent.initialize(t, region, others)?;
+        return Ok(agent.neighbour_plan());
+    }
+    let step = agent.propose(t, maps, fleet, region, others)?;
+    Ok(match step.decision {
+        Decision::Committed { .. } => agent.proposal(),
+        Decision::Held | Decision::NoneValid => None,
+    })
+}
+
+/// Applies the arbiter's answer to the proposal [`propose_step`] made (`proposed`: it was not
+/// `None`). An initial commitment that is refused is an error: the agent has no plan the fleet
+/// knows, so it must not fly.
+pub fn settle_step(
+    agent: &mut FleetAgent,
+    joining: bool,
+    proposed: bool,
+    accepted: bool,
+) -> Result<StepOutcome, String> {
+    if joining {
+        return if accepted {
+            Ok(StepOutcome::Joined)
+        } else {
+            Err("its initial commitment conflicts with another agent's plan".into())
+        };
+    }
+    agent.settle(proposed && accepted);
+    Ok(match (proposed, accepted) {
+        (false, _) => StepOutcome::Held,
+        (true, true) => StepOutcome::Committed,
+        (true, false) => StepOutcome::Refused,
+    })
+}
+
+/// Flies agent `agent` through the true wind from t_k to `t_next` and returns the reading it took,
+/// as the server receives it: sequence number k + 1, the step it ends. With `on_grid`
+/// ([`FleetConfig::readings_on_grid`]) the reading is moved to the nearest node of that grid.
+pub fn fly_step(
+    vehicle: &mut SimDrone,
+    agent: u32,
+    k: u64,
+    t_next: f64,
+    wind: &dyn WindField,
+    on_grid: Option<&Grid>,
+) -> Result<Option<Reading>, String> {
+    vehicle
+        .advance_to(t_next, wind)
+        .map_err(|e| format!("drone {agent}: {e}"))?;
+    let Some(reading) = vehicle.read_sensor() else {
+        return Ok(None);
+    };
+    let mut position = [reading.position.x, reading.position.y];
+    let mut values = vec![reading.value.x, reading.value.y];
+    if let Some(grid) = on_grid {
+        let mut nearest = Vec::with_capacity(1);
+        grid.nearest(position, 1, &mut nearest);
+        let node = grid.points()[nearest[0]];
+        let (at_r, at_node) = (
+            wind.wind(reading.time, position),
+            wind.wind(reading.time, node),
+        );
+        for (c, v) in values.iter_mut().enumerate() {
+            *v += at_node[c] - at_r[c];
+        }
+        position = node;
+    }
+    Ok(Some(Reading {
+        agent,
+        sequence: k + 1,
+        time: reading.time,
+        position,
+        values,
+    }))
+}
+
 /// K capped at the smaller grid dimension: the DCT-II on the cell centres resolves no more modes.
-fn resolved_modes(modes: usize, grid: &Grid) -> usize {
+pub fn resolved_modes(modes: usize, grid: &Grid) -> usize {
     grid.regular_shape()
         .map_or(modes, |s| modes.min(s.nx.min(s.ny)))
 }
@@ -514,22 +633,13 @@ pub fn run(
         0.0,
     )?;
 
-    let mut agents: Vec<FleetAgent> = Vec::with_capacity(n);
+    // Every agent joins at step 0: its proposal there is its initial commitment.
+    let mut agents: Vec<FleetAgent> = start_positions(scenario, n)
+        .into_iter()
+        .enumerate()
+        .map(|(i, p)| build_agent(scenario, &grid, options, i, p, 0.0))
+        .collect::<Result<_, _>>()?;
     let mut arbiter = Arbiter::new(n, fleet_cfg.separation)?;
-    for (i, p) in start_positions(scenario, n).into_iter().enumerate() {
-        let mut agent = build_agent(scenario, &grid, options, i, p)?;
-        let others: Vec<NeighbourPlan> = arbiter.plans().flatten().cloned().collect();
-        agent
-            .initialize(0.0, &region, &others)
-            .map_err(|source| RunError::Agent { agent: i, source })?;
-        let plan = agent
-            .neighbour_plan()
-            .ok_or_else(|| RunError::Setup(format!("agent {i} has no plan after initialize")))?;
-        arbiter
-            .propose(i, plan, 0.0)
-            .map_err(|c| RunError::Setup(format!("agent {i}'s initial plan conflicts: {c}")))?;
-        agents.push(agent);
-    }
 
     let basis = CosineBasis::new(&grid, resolved_modes(fleet_cfg.modes, &grid))?;
     let mut history = VisitHistory::new(&basis, Some(fleet_cfg.forgetting))?;
@@ -629,7 +739,8 @@ pub fn run(
         )?;
         let snapshot: Vec<Option<NeighbourPlan>> = arbiter.plans().cloned().collect();
         let history_ref = use_history.then_some(&history);
-        let proposals: Vec<Result<Decision, RunError>> = agents
+        let joining = k == 0;
+        let proposals: Vec<Result<Option<NeighbourPlan>, RunError>> = agents
             .par_iter_mut()
             .enumerate()
             .map(|(i, agent)| {
@@ -640,9 +751,7 @@ pub fn run(
                     .filter_map(|(_, p)| p.clone())
                     .collect();
                 let fleet = FleetView::new(i, n, history_ref)?;
-                agent
-                    .propose(t, maps, fleet, &region, &others)
-                    .map(|s| s.decision)
+                propose_step(agent, joining, t, maps, fleet, &region, &others)
                     .map_err(|source| RunError::Agent { agent: i, source })
             })
             .collect();
@@ -650,26 +759,23 @@ pub fn run(
         // other agent's current commitment.
         step_counts = (0, 0, 0);
         for (i, proposal) in proposals.into_iter().enumerate() {
-            let decision = proposal?;
-            let agent = &mut agents[i];
-            match decision {
-                Decision::Committed { .. } => {
-                    let plan = agent.neighbour_plan().ok_or_else(|| {
-                        RunError::Setup(format!("agent {i} committed without a plan"))
-                    })?;
-                    let accepted = arbiter.propose(i, plan, t).is_ok();
-                    agent.settle(accepted);
-                    if accepted {
-                        step_counts.0 += 1;
-                        counts[i].0 += 1;
-                    } else {
-                        step_counts.2 += 1;
-                        counts[i].1 += 1;
-                    }
+            let plan = proposal?;
+            let proposed = plan.is_some();
+            let accepted = plan.is_some_and(|p| arbiter.propose(i, p, t).is_ok());
+            let outcome = settle_step(&mut agents[i], joining, proposed, accepted)
+                .map_err(|e| RunError::Setup(format!("agent {i}: {e}")))?;
+            match outcome {
+                StepOutcome::Joined => {}
+                StepOutcome::Committed => {
+                    step_counts.0 += 1;
+                    counts[i].0 += 1;
                 }
-                Decision::Held | Decision::NoneValid => {
-                    agent.settle(false);
+                StepOutcome::Held => {
                     step_counts.1 += 1;
+                    counts[i].1 += 1;
+                }
+                StepOutcome::Refused => {
+                    step_counts.2 += 1;
                     counts[i].1 += 1;
                 }
             }
@@ -683,31 +789,32 @@ pub fn run(
         let world_start = Instant::now();
         let t_next = (k + 1) as f64 * dt;
         let wind_ref: &dyn WindField = wind.as_ref();
-        let flown: Vec<Result<(), String>> = agents
+        let on_grid = fleet_cfg.readings_on_grid.then_some(&grid);
+        let flown: Vec<Result<Option<Reading>, String>> = agents
             .par_iter_mut()
-            .map(|a| {
-                a.vehicle_mut()
-                    .advance_to(t_next, wind_ref)
-                    .map_err(|e| e.to_string())
+            .enumerate()
+            .map(|(i, a)| {
+                fly_step(
+                    a.vehicle_mut(),
+                    i as u32,
+                    k as u64,
+                    t_next,
+                    wind_ref,
+                    on_grid,
+                )
             })
             .collect();
         let mut batch = Vec::with_capacity(n);
-        let mut measured = Vec::with_capacity(n);
-        for (i, (a, r)) in agents.iter_mut().zip(flown).enumerate() {
-            r.map_err(|e| RunError::Setup(format!("drone {i}: {e}")))?;
-            if let Some(reading) = a.vehicle_mut().read_sensor() {
-                measured.push(reading.position);
-                batch.push(Reading {
-                    agent: i as u32,
-                    // One reading per drone and step: its sequence number is the step it ends.
-                    sequence: (k + 1) as u64,
-                    time: reading.time,
-                    position: [reading.position.x, reading.position.y],
-                    values: vec![reading.value.x, reading.value.y],
-                });
-            }
+        for reading in flown {
+            batch.extend(reading.map_err(RunError::Setup)?);
         }
-        if use_history && !measured.is_empty() {
+        // The ergodic history records the step's reading positions in agent order, as the
+        // server's `visits` gives them to agent processes.
+        if use_history && !batch.is_empty() {
+            let measured: Vec<Vector2<f64>> = batch
+                .iter()
+                .map(|r| Vector2::new(r.position[0], r.position[1]))
+                .collect();
             history.record(&measured, dt);
         }
         let world_ms = world_start.elapsed().as_secs_f64() * 1e3;

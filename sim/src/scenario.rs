@@ -12,6 +12,9 @@ use crate::synthetic::sample_gp_wind;
 use crate::variogram::{EmpiricalVariogram, KernelFit, fit_all};
 use crate::wind::{GriddedWind, WindDataset, WindError, WindField, blizzard_1996_path};
 use clarity_server::ModelError;
+use clarity_server::api::{
+    ClockSpec, GridSpacing, MissionSpec, Placement, SafetySpec, SimulationSource, TargetSpec,
+};
 use clarity_server::estimator::FieldModel;
 use clarity_server::grid::{Domain, Grid};
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
@@ -69,12 +72,8 @@ pub enum Truth {
     },
 }
 
-/// A circular no-fly zone (m).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Zone {
-    pub centre: [f64; 2],
-    pub radius: f64,
-}
+/// A no-fly zone (m): the server's wire type, so a mission's zones reach the agents unchanged.
+pub use clarity_server::api::NoFlyZone as Zone;
 
 /// Everything that defines a mission apart from the controller and the seed.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -152,9 +151,9 @@ impl Scenario {
             path: path.to_path_buf(),
             placement,
         };
-        s.zones = vec![Zone {
-            centre: [8_500.0, 3_800.0],
-            radius: 600.0,
+        s.zones = vec![Zone::Circle {
+            center: [8_500.0, 3_800.0],
+            radius_m: 600.0,
         }];
         match model {
             Some(m) => {
@@ -228,6 +227,123 @@ impl Scenario {
                 )?))
             }
         }
+    }
+}
+
+/// How the demo's base sits: the middle of the line the fleet starts from "from base"
+/// ([`crate::runner::start_positions`]), 5% of the height inside the southern edge.
+fn base_of(domain: &Domain) -> [f64; 2] {
+    let [x0, y0] = domain.origin();
+    let [w, h] = domain.size();
+    [x0 + 0.5 * w, y0 + 0.05 * h]
+}
+
+impl From<DataPlacement> for Placement {
+    fn from(p: DataPlacement) -> Self {
+        Placement {
+            spatial_scale: p.spatial_scale,
+            time_scale: p.time_scale,
+            start_s: p.start_s,
+            centre_fraction: p.centre_fraction,
+        }
+    }
+}
+
+impl From<Placement> for DataPlacement {
+    fn from(p: Placement) -> Self {
+        DataPlacement {
+            centre_fraction: p.centre_fraction,
+            spatial_scale: p.spatial_scale,
+            time_scale: p.time_scale,
+            start_s: p.start_s,
+        }
+    }
+}
+
+impl Scenario {
+    /// The server's description of this scenario as a simulated mission (`POST /api/missions`):
+    /// the geometry, model and zones as they are, the truth as a `source` an agent process turns
+    /// back into this scenario with [`Scenario::from_mission_spec`].
+    pub fn mission_spec(&self, seed: u64, separation_m: f64, clock: ClockSpec) -> MissionSpec {
+        let source = match &self.truth {
+            Truth::Synthetic { .. } => SimulationSource {
+                scenario: "thesis".into(),
+                seed,
+                placement: None,
+            },
+            Truth::Dataset { path, placement } => SimulationSource {
+                scenario: if self.name == "demo" && *path == blizzard_1996_path() {
+                    "demo".into()
+                } else {
+                    path.display().to_string()
+                },
+                seed,
+                placement: Some((*placement).into()),
+            },
+        };
+        MissionSpec {
+            name: self.name.clone(),
+            domain: self.domain.into(),
+            geo: None,
+            grid: GridSpacing {
+                dx_m: self.cell[0],
+                dy_m: self.cell[1],
+            },
+            model: self.model,
+            sample_period_s: self.sample_period,
+            target: TargetSpec {
+                default: self.target,
+                regions: Vec::new(),
+            },
+            safety: SafetySpec {
+                no_fly: self.zones.clone(),
+                separation_m,
+                base: base_of(&self.domain),
+            },
+            source: Some(source),
+            clock,
+            duration_s: Some(self.duration),
+        }
+    }
+
+    /// The scenario of a simulated mission, and its seed: `source.scenario` says where the truth
+    /// comes from (`thesis`: drawn from the mission's own model; `demo` or a file path: a wind
+    /// dataset laid on by `source.placement`, by default the demo's), and everything else is the
+    /// spec's. The kernel is the spec's, never refitted, so every agent process builds the same
+    /// world. The target is the spec's default; its regions are in `MissionSpec::target_map`.
+    pub fn from_mission_spec(spec: &MissionSpec) -> Result<(Self, u64), ScenarioError> {
+        let invalid = |field: &'static str, reason: &str| ScenarioError::Invalid {
+            field,
+            reason: reason.into(),
+        };
+        let source = spec
+            .source
+            .as_ref()
+            .ok_or_else(|| invalid("source", "the mission is not simulated (no source)"))?;
+        let placement = source.placement.map_or(DEMO_PLACEMENT, DataPlacement::from);
+        let mut s = match source.scenario.as_str() {
+            "thesis" => Self::thesis(),
+            "demo" => {
+                Self::from_dataset(&blizzard_1996_path(), placement, Some(spec.model), "demo")?
+            }
+            path => Self::from_dataset(Path::new(path), placement, Some(spec.model), "dataset")?,
+        };
+        s.name = spec.name.clone();
+        s.domain = Domain::try_from(spec.domain)?;
+        s.cell = [spec.grid.dx_m, spec.grid.dy_m];
+        spec.model.validate()?;
+        s.model = spec.model;
+        s.sample_period = spec.sample_period_s;
+        s.duration = spec.duration_s.ok_or_else(|| {
+            invalid(
+                "duration_s",
+                "a simulated mission needs a duration (its truth is made for it)",
+            )
+        })?;
+        s.target = spec.target.default;
+        s.zones = spec.safety.no_fly.clone();
+        s.kernel_source = "the mission's".into();
+        Ok((s, source.seed))
     }
 }
 

@@ -46,9 +46,9 @@ impl World {
             mean: [vec![0.0; n], vec![0.0; n]],
             truth: [vec![0.0; n], vec![0.0; n]],
             drones: Vec::new(),
-            zones: vec![Zone {
-                centre: [0.5 * width, 0.5 * height],
-                radius: 0.1 * width,
+            zones: vec![Zone::Circle {
+                center: [0.5 * width, 0.5 * height],
+                radius_m: 0.1 * width,
             }],
             record: StepRecord {
                 t: 0.0,
@@ -286,9 +286,9 @@ fn a_real_mission_records_every_step() {
         spacing: 400.0,
         dt: 60.0,
     };
-    scenario.zones = vec![Zone {
-        centre: [3_000.0, 1_500.0],
-        radius: 300.0,
+    scenario.zones = vec![Zone::Circle {
+        center: [3_000.0, 1_500.0],
+        radius_m: 300.0,
     }];
     let options = RunOptions {
         agents: 2,

@@ -11,9 +11,9 @@ fn small() -> Scenario {
     let mut s = Scenario::thesis();
     s.domain = Domain::from_size(4_000.0, 3_000.0).unwrap();
     s.cell = [250.0, 250.0];
-    s.zones = vec![Zone {
-        centre: [2_000.0, 1_600.0],
-        radius: 400.0,
+    s.zones = vec![Zone::Circle {
+        center: [2_000.0, 1_600.0],
+        radius_m: 400.0,
     }];
     s
 }

@@ -1,2 +1,64 @@
 //! `clarity-tests`: end-to-end tests of Clarity across processes and the browser. The tests live in
-//! `tests/tests/`; this library holds what they share.
+//! `tests/tests/`; this library holds what they share: real servers on an ephemeral loopback port
+//! and small simulated scenarios that run in seconds.
+//!
+//! The binaries (`clarity-server`, `clarity-agent`) are the workspace's own, found next to the test
+//! executable: `cargo test --workspace` builds them.
+
+use clarity_server::grid::Domain;
+use clarity_sim::launch::{ServerProcess, sibling_binary};
+use clarity_sim::scenario::{Scenario, Zone};
+use std::process::{Child, Command, Stdio};
+
+/// A `clarity-server` on 127.0.0.1 with an ephemeral port. Its log goes to this stderr when
+/// `CLARITY_TEST_LOG` is set.
+pub fn start_server() -> anyhow::Result<ServerProcess> {
+    let quiet = std::env::var_os("CLARITY_TEST_LOG").is_none();
+    ServerProcess::start(
+        &sibling_binary("clarity-server")?,
+        &["--bind".into(), "127.0.0.1:0".into()],
+        quiet,
+    )
+}
+
+/// The thesis mission shrunk to 4 × 3 km on a 250 m grid (16 × 12 cells) for `duration` s, with the
+/// thesis's model and synthetic truth, and optionally one no-fly zone in the middle.
+pub fn small_scenario(duration: f64, zone: bool) -> anyhow::Result<Scenario> {
+    let mut s = Scenario::thesis();
+    s.name = "small".into();
+    s.domain = Domain::from_size(4_000.0, 3_000.0)?;
+    s.cell = [250.0, 250.0];
+    s.duration = duration;
+    s.zones = if zone {
+        vec![Zone::Circle {
+            center: [2_000.0, 1_600.0],
+            radius_m: 400.0,
+        }]
+    } else {
+        Vec::new()
+    };
+    Ok(s)
+}
+
+/// Starts one `clarity-agent` process by hand (as the fleet launcher would), with `extra` options.
+pub fn spawn_agent(
+    url: &str,
+    mission: u64,
+    agent: u32,
+    token: &str,
+    extra: &[&str],
+) -> anyhow::Result<Child> {
+    let quiet = std::env::var_os("CLARITY_TEST_LOG").is_none();
+    Ok(Command::new(sibling_binary("clarity-agent")?)
+        .args(["--server", url, "--mission", &mission.to_string()])
+        .args(["--agent", &agent.to_string(), "--token", token])
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(if quiet {
+            Stdio::null()
+        } else {
+            Stdio::inherit()
+        })
+        .spawn()?)
+}

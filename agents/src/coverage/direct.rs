@@ -159,10 +159,10 @@ impl DirectController {
             if *cw == 0.0 {
                 continue;
             }
-            let g = self.sensing.sensing_gradient(r, *p);
+            let (g, norm) = self.sensing.sensing_gradient_and_norm(r, *p);
             l.x += cw * g[0];
             l.y += cw * g[1];
-            bound += cw.abs() * g[0].hypot(g[1]);
+            bound += cw.abs() * norm;
         }
         (l, bound)
     }

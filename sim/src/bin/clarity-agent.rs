@@ -1,0 +1,89 @@
+//! `clarity-agent`: one simulated drone of a mission served by `clarity-server`, joined by URL and
+//! token; the fleet launcher (`POST /api/missions/{id}/fleet`) starts these. `--help` lists the
+//! options. Exit code 0 when the mission finished, 1 on an error (printed).
+
+use clap::Parser;
+use clarity_sim::remote::{RemoteConfig, run};
+use clarity_sim::runner::ControllerKind;
+use std::time::Duration;
+
+#[derive(Parser, Debug)]
+#[command(version, about = "One simulated agent of a Clarity mission")]
+struct Args {
+    /// The server's base URL.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    server: String,
+    /// The mission's id.
+    #[arg(long)]
+    mission: u64,
+    /// This agent's index in the mission (from its registration).
+    #[arg(long)]
+    agent: u32,
+    /// The agent's token (from its registration); default: $CLARITY_AGENT_TOKEN.
+    #[arg(long, env = "CLARITY_AGENT_TOKEN", hide_env_values = true)]
+    token: String,
+    /// Coverage controller: direct, ergodic, lawnmower, greedy or random.
+    #[arg(long, default_value = "direct")]
+    controller: ControllerKind,
+    /// Start position "X,Y" in metres; default: the fleet's line "from base".
+    #[arg(long, value_parser = parse_point)]
+    start: Option<[f64; 2]>,
+    /// Fleet size the controllers split work by; default: the agents registered so far.
+    #[arg(long)]
+    fleet_size: Option<usize>,
+    /// Drone speed (m/s); default: the scenario's.
+    #[arg(long)]
+    speed: Option<f64>,
+    /// Seconds to keep retrying a server that does not answer.
+    #[arg(long, default_value_t = 120.0)]
+    give_up_s: f64,
+}
+
+fn parse_point(s: &str) -> Result<[f64; 2], String> {
+    let parts: Vec<&str> = s.split(',').collect();
+    let [x, y] = parts.as_slice() else {
+        return Err(format!("expected X,Y, got {s:?}"));
+    };
+    let num = |v: &str| {
+        v.trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|f| f.is_finite())
+            .ok_or_else(|| format!("{v:?} is not a finite number"))
+    };
+    Ok([num(x)?, num(y)?])
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    if !(args.give_up_s.is_finite() && args.give_up_s >= 0.0) {
+        eprintln!("clarity-agent: --give-up-s must be a non-negative number");
+        return std::process::ExitCode::FAILURE;
+    }
+    let config = RemoteConfig {
+        server: args.server,
+        mission: args.mission,
+        agent: args.agent,
+        token: args.token,
+        controller: args.controller,
+        start: args.start,
+        fleet_size: args.fleet_size,
+        speed: args.speed,
+        give_up: Duration::from_secs_f64(args.give_up_s),
+    };
+    let tag = format!("agent {}", config.agent);
+    let mut log = |line: &str| eprintln!("[{tag}] {line}");
+    match run(&config, &mut log) {
+        Ok(s) => {
+            log(&format!(
+                "mission over: {} steps, {} commits, {} holds, {} refused, {} readings",
+                s.steps, s.commits, s.holds, s.refused, s.readings
+            ));
+            std::process::ExitCode::SUCCESS
+        }
+        Err(e) => {
+            log(&format!("stopped: {e}"));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

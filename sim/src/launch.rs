@@ -1,0 +1,304 @@
+//! Starting the real system: a `clarity-server` process, a simulated mission on it and a fleet of
+//! `clarity-agent` processes. The one-command demo (`clarity-sim demo`) and the end-to-end tests
+//! (tests/) both start missions through here.
+//!
+//! The server is a child process that reports its address and generated admin token on stdout (see
+//! server/docs/api.md). On Linux it is asked to receive SIGTERM if this process dies
+//! (`PR_SET_PDEATHSIG`), and it does the same for the agents it launches, so no process outlives
+//! the launcher.
+
+use crate::runner::ControllerKind;
+use crate::scenario::Scenario;
+use anyhow::{Context, anyhow, bail};
+use clarity_server::api::{ClockSpec, MissionSpec, MissionView};
+use reqwest::blocking::Client;
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+/// A binary of this workspace built next to the running executable: the same folder, or its
+/// parent when the executable is a test in `target/<profile>/deps`.
+pub fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the running executable")?;
+    let dir = exe
+        .parent()
+        .ok_or_else(|| anyhow!("{} has no folder", exe.display()))?;
+    let candidates = [dir.join(name), dir.join("..").join(name)];
+    candidates
+        .iter()
+        .find(|p| p.is_file())
+        .cloned()
+        .ok_or_else(|| {
+            anyhow!(
+                "{name} is not built next to {} (run `cargo build --workspace --bins`, or \
+             `cargo build --release --bins` for the release profile)",
+                dir.display()
+            )
+        })
+}
+
+/// A running `clarity-server`.
+pub struct ServerProcess {
+    child: Child,
+    /// `http://ADDR` as the server reported it.
+    pub url: String,
+    pub admin_token: String,
+}
+
+impl ServerProcess {
+    /// Starts `bin` with `args` (`--bind` among them; port 0 for an ephemeral one) and waits until it
+    /// reports its address. `quiet` sends its log (stderr) to /dev/null instead of this stderr.
+    pub fn start(bin: &Path, args: &[String], quiet: bool) -> anyhow::Result<Self> {
+        let mut cmd = Command::new(bin);
+        cmd.args(args)
+            .env_remove("CLARITY_ADMIN_TOKEN")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(if quiet {
+                Stdio::null()
+            } else {
+                Stdio::inherit()
+            });
+        die_with_parent(&mut cmd);
+        let mut child = cmd
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))?;
+        let stdout = child
+            .stdout
+            .take()
+            .ok_or_else(|| anyhow!("no stdout pipe"))?;
+        let mut lines = BufReader::new(stdout).lines();
+        let mut next = || -> anyhow::Result<String> {
+            lines
+                .next()
+                .ok_or_else(|| anyhow!("{} exited before reporting its address", bin.display()))?
+                .context("reading the server's stdout")
+        };
+        let first = next()?;
+        let url = first
+            .strip_prefix("listening on ")
+            .ok_or_else(|| anyhow!("unexpected first line from the server: {first:?}"))?
+            .trim()
+            .to_string();
+        let second = next()?;
+        let admin_token = second
+            .strip_prefix("admin token: ")
+            .ok_or_else(|| anyhow!("unexpected second line from the server: {second:?}"))?
+            .trim()
+            .to_string();
+        // Keep draining stdout so the server never blocks on a full pipe.
+        std::thread::spawn(move || for _ in lines {});
+        Ok(Self {
+            child,
+            url,
+            admin_token,
+        })
+    }
+
+    /// The server's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Asks the server to stop (SIGTERM: it stops its fleet first) and waits up to `grace`, then
+    /// kills it.
+    pub fn stop(&mut self, grace: Duration) -> anyhow::Result<ExitStatus> {
+        if let Some(status) = self.child.try_wait()? {
+            return Ok(status);
+        }
+        terminate(self.child.id());
+        let until = Instant::now() + grace;
+        while Instant::now() < until {
+            if let Some(status) = self.child.try_wait()? {
+                return Ok(status);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        self.child.kill()?;
+        Ok(self.child.wait()?)
+    }
+
+    /// SIGKILL, as a crash would.
+    pub fn kill(&mut self) -> anyhow::Result<ExitStatus> {
+        self.child.kill()?;
+        Ok(self.child.wait()?)
+    }
+
+    /// Whether it has exited (and how).
+    pub fn try_wait(&mut self) -> anyhow::Result<Option<ExitStatus>> {
+        Ok(self.child.try_wait()?)
+    }
+
+    /// A client holding the admin token.
+    pub fn admin(&self) -> anyhow::Result<AdminClient> {
+        AdminClient::new(&self.url, &self.admin_token)
+    }
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        let _ = self.stop(Duration::from_secs(10));
+    }
+}
+
+#[cfg(target_os = "linux")]
+fn die_with_parent(cmd: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    let parent = std::process::id() as libc::pid_t;
+    // SAFETY: only async-signal-safe calls (prctl(2), getppid(2), _exit(2)) between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            if libc::getppid() != parent {
+                libc::_exit(1);
+            }
+            Ok(())
+        });
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn die_with_parent(_cmd: &mut Command) {}
+
+#[cfg(unix)]
+fn terminate(pid: u32) {
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe {
+        libc::kill(pid as libc::pid_t, libc::SIGTERM);
+    }
+}
+
+#[cfg(not(unix))]
+fn terminate(_pid: u32) {}
+
+/// A blocking client of the mission API holding the admin token.
+pub struct AdminClient {
+    http: Client,
+    url: String,
+    token: String,
+}
+
+impl AdminClient {
+    pub fn new(url: &str, token: &str) -> anyhow::Result<Self> {
+        Ok(Self {
+            http: Client::builder().timeout(Duration::from_secs(60)).build()?,
+            url: url.trim_end_matches('/').to_string(),
+            token: token.to_string(),
+        })
+    }
+
+    /// GET `path` (under the base URL) as JSON.
+    pub fn get<T: DeserializeOwned>(&self, path: &str) -> anyhow::Result<T> {
+        let resp = self
+            .http
+            .get(format!("{}{path}", self.url))
+            .bearer_auth(&self.token)
+            .send()
+            .with_context(|| format!("GET {path}"))?;
+        answer(path, resp)
+    }
+
+    /// POST `body` to `path` and parse the JSON answer.
+    pub fn post<B: Serialize, T: DeserializeOwned>(
+        &self,
+        path: &str,
+        body: &B,
+    ) -> anyhow::Result<T> {
+        let resp = self
+            .http
+            .post(format!("{}{path}", self.url))
+            .bearer_auth(&self.token)
+            .json(body)
+            .send()
+            .with_context(|| format!("POST {path}"))?;
+        answer(path, resp)
+    }
+
+    /// DELETE `path`; the answer's body is ignored.
+    pub fn delete(&self, path: &str) -> anyhow::Result<()> {
+        let resp = self
+            .http
+            .delete(format!("{}{path}", self.url))
+            .bearer_auth(&self.token)
+            .send()
+            .with_context(|| format!("DELETE {path}"))?;
+        if !resp.status().is_success() {
+            bail!(
+                "DELETE {path}: {}: {}",
+                resp.status(),
+                resp.text().unwrap_or_default()
+            );
+        }
+        Ok(())
+    }
+
+    /// Creates the simulated mission of `scenario`.
+    pub fn create_mission(
+        &self,
+        scenario: &Scenario,
+        seed: u64,
+        separation_m: f64,
+        clock: ClockSpec,
+    ) -> anyhow::Result<MissionView> {
+        self.post(
+            "/api/missions",
+            &scenario.mission_spec(seed, separation_m, clock),
+        )
+    }
+
+    /// Creates a mission from a spec.
+    pub fn create(&self, spec: &MissionSpec) -> anyhow::Result<MissionView> {
+        self.post("/api/missions", spec)
+    }
+
+    /// Launches `count` agent processes flying `controller` "from base".
+    pub fn launch_fleet(
+        &self,
+        mission: u64,
+        count: usize,
+        controller: ControllerKind,
+    ) -> anyhow::Result<serde_json::Value> {
+        self.post(
+            &format!("/api/missions/{mission}/fleet"),
+            &serde_json::json!({
+                "count": count,
+                "robot": "single_integrator",
+                "controller": controller.name(),
+                "start": "from_base",
+            }),
+        )
+    }
+
+    /// Polls the mission until it has finished or `timeout` passes.
+    pub fn wait_finished(&self, mission: u64, timeout: Duration) -> anyhow::Result<MissionView> {
+        let until = Instant::now() + timeout;
+        loop {
+            let view: MissionView = self.get(&format!("/api/missions/{mission}"))?;
+            if view.status == clarity_server::api::MissionStatus::Finished {
+                return Ok(view);
+            }
+            if Instant::now() >= until {
+                bail!(
+                    "mission {mission} did not finish within {:.0} s (at step {})",
+                    timeout.as_secs_f64(),
+                    view.step
+                );
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+fn answer<T: DeserializeOwned>(path: &str, resp: reqwest::blocking::Response) -> anyhow::Result<T> {
+    let status = resp.status();
+    let body = resp
+        .bytes()
+        .with_context(|| format!("reading the answer of {path}"))?;
+    if !status.is_success() {
+        bail!("{path}: {status}: {}", String::from_utf8_lossy(&body));
+    }
+    serde_json::from_slice(&body).with_context(|| format!("parsing the answer of {path}"))
+}

@@ -1,0 +1,228 @@
+//! The whole system as separate processes: a real `clarity-server` on loopback and fleets of real
+//! `clarity-agent` processes, against the headless runner that is the reference.
+
+use clarity_server::api::{
+    AgentCredentials, AgentStatus, AgentView, ClockSpec, FleetView, MapView, MissionStatus,
+    MissionView, ProcessState,
+};
+use clarity_sim::runner::{ControllerKind, FleetConfig, Frame, RunOptions, run};
+use clarity_tests::{small_scenario, spawn_agent, start_server};
+use std::time::{Duration, Instant};
+
+const LOCKSTEP: ClockSpec = ClockSpec::Lockstep { deadline_s: 30.0 };
+
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+/// A fleet of processes launched through the API flies exactly the headless mission: same maps.
+#[test]
+fn a_fleet_of_processes_reproduces_the_headless_run() -> anyhow::Result<()> {
+    let server = start_server()?;
+    let admin = server.admin()?;
+    for controller in [ControllerKind::Direct, ControllerKind::Ergodic] {
+        let scenario = small_scenario(150.0, true)?;
+        let seed = 7;
+        let separation = FleetConfig::default().separation;
+        let mission = admin.create_mission(&scenario, seed, separation, LOCKSTEP)?;
+        let id = mission.id;
+        let launched: FleetView = admin.post(
+            &format!("/api/missions/{id}/fleet"),
+            &serde_json::json!({"count": 3, "robot": "single_integrator",
+                                "controller": controller.name(), "start": "from_base"}),
+        )?;
+        assert_eq!(launched.processes.len(), 3);
+        let done = admin.wait_finished(id, Duration::from_secs(120))?;
+        assert_eq!(done.step, 30, "{controller:?}: {:?}", done.error);
+
+        let options = RunOptions {
+            agents: 3,
+            controller,
+            duration: scenario.duration,
+            seed,
+            fleet: FleetConfig::default(),
+        };
+        let headless = run(&scenario, &options, &mut |_: &Frame<'_>| {
+            Ok::<(), String>(())
+        })?;
+        let clarity: MapView = admin.get(&format!("/api/missions/{id}/maps/clarity"))?;
+        let mean_u: MapView = admin.get(&format!("/api/missions/{id}/maps/mean?component=0"))?;
+        let mean_v: MapView = admin.get(&format!("/api/missions/{id}/maps/mean?component=1"))?;
+        let truth_u: MapView = admin.get(&format!("/api/missions/{id}/maps/truth?component=0"))?;
+        assert_eq!(clarity.step, 30);
+        let d = [
+            max_abs_diff(&clarity.values, &headless.maps.clarity),
+            max_abs_diff(&mean_u.values, &headless.maps.mean_u),
+            max_abs_diff(&mean_v.values, &headless.maps.mean_v),
+            max_abs_diff(&truth_u.values, &headless.maps.truth_u),
+        ];
+        assert!(
+            d.iter().all(|x| *x <= 1e-9),
+            "{controller:?}: processes vs headless differ by {d:?} (clarity, u, v, truth)"
+        );
+        // The maps changed: the comparison is not between two priors.
+        let prior = headless
+            .maps
+            .clarity
+            .iter()
+            .cloned()
+            .fold(f64::INFINITY, f64::min);
+        let best = headless.maps.clarity.iter().cloned().fold(0.0, f64::max);
+        assert!(best > prior + 0.2, "{controller:?}: clarity barely moved");
+
+        // Every process exited cleanly once the mission finished.
+        let until = Instant::now() + Duration::from_secs(20);
+        loop {
+            let fleet: FleetView = admin.get(&format!("/api/missions/{id}/fleet"))?;
+            if fleet
+                .processes
+                .iter()
+                .all(|p| p.state == ProcessState::Exited)
+            {
+                assert!(
+                    fleet.processes.iter().all(|p| p.code == Some(0)),
+                    "{controller:?}: {:?}",
+                    fleet.processes
+                );
+                break;
+            }
+            assert!(Instant::now() < until, "agents still running: {fleet:?}");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    Ok(())
+}
+
+fn agents(admin: &clarity_sim::launch::AdminClient, id: u64) -> anyhow::Result<Vec<AgentView>> {
+    admin.get(&format!("/api/missions/{id}/agents"))
+}
+
+fn wait_until(
+    what: &str,
+    timeout: Duration,
+    mut ok: impl FnMut() -> anyhow::Result<bool>,
+) -> anyhow::Result<()> {
+    let until = Instant::now() + timeout;
+    while !ok()? {
+        anyhow::ensure!(Instant::now() < until, "timed out waiting until {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(())
+}
+
+/// An agent process killed mid-mission is marked lost at the deadline, the mission goes on without
+/// it, and a new process with the same token rejoins from where its drone was and finishes.
+#[test]
+fn a_killed_agent_is_lost_then_rejoins_and_the_mission_finishes() -> anyhow::Result<()> {
+    let server = start_server()?;
+    let admin = server.admin()?;
+    let scenario = small_scenario(6_000.0, false)?;
+    let clock = ClockSpec::Lockstep { deadline_s: 0.5 };
+    let mission = admin.create_mission(&scenario, 3, 50.0, clock)?;
+    let id = mission.id;
+    let mut creds = Vec::new();
+    for _ in 0..2 {
+        let c: AgentCredentials = admin.post(
+            &format!("/api/missions/{id}/agents"),
+            &serde_json::json!({}),
+        )?;
+        creds.push(c);
+    }
+    let mut first = Vec::new();
+    for c in &creds {
+        first.push(spawn_agent(
+            &server.url,
+            id,
+            c.agent,
+            &c.token,
+            &["--fleet-size", "2"],
+        )?);
+    }
+    wait_until("step 40", Duration::from_secs(60), || {
+        let m: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+        Ok(m.step >= 40)
+    })?;
+    first[1].kill()?;
+    first[1].wait()?;
+    wait_until("agent 1 is lost", Duration::from_secs(30), || {
+        Ok(agents(&admin, id)?[1].status == AgentStatus::Lost)
+    })?;
+    let lost_at: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    let readings_before = agents(&admin, id)?[1].readings;
+    // The mission went on with agent 0 alone.
+    wait_until("the mission goes on", Duration::from_secs(30), || {
+        let m: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+        Ok(m.step >= lost_at.step + 5 || m.status == MissionStatus::Finished)
+    })?;
+    let mut second = spawn_agent(
+        &server.url,
+        id,
+        creds[1].agent,
+        &creds[1].token,
+        &["--fleet-size", "2"],
+    )?;
+    let done = admin.wait_finished(id, Duration::from_secs(120))?;
+    assert_eq!(done.step, 1_200, "{:?}", done.error);
+    let status0 = first[0].wait()?;
+    let status1 = second.wait()?;
+    assert!(
+        status0.success() && status1.success(),
+        "{status0} {status1}"
+    );
+    let end = agents(&admin, id)?;
+    assert!(
+        end[1].readings > readings_before + 100,
+        "agent 1 read {} before the kill and {} in all",
+        readings_before,
+        end[1].readings
+    );
+    assert!(end.iter().all(|a| a.status == AgentStatus::Finished));
+    Ok(())
+}
+
+/// Two drones started on a head-on course (each one's lawnmower strip is on the other's side) cross
+/// without ever coming closer than the separation: gatekeeper and the server's arbiter hold them
+/// apart. Their readings, one per step, are where they were.
+#[test]
+fn drones_on_a_collision_course_keep_their_separation() -> anyhow::Result<()> {
+    let server = start_server()?;
+    let admin = server.admin()?;
+    let scenario = small_scenario(300.0, false)?;
+    let separation = 120.0;
+    let mission = admin.create_mission(&scenario, 5, separation, LOCKSTEP)?;
+    let id = mission.id;
+    let _: FleetView = admin.post(
+        &format!("/api/missions/{id}/fleet"),
+        &serde_json::json!({"count": 2, "robot": "single_integrator", "controller": "lawnmower",
+                            "start": {"positions": [[2000.0, 2850.0], [2000.0, 150.0]]}}),
+    )?;
+    let done = admin.wait_finished(id, Duration::from_secs(120))?;
+    assert_eq!(done.step, 60, "{:?}", done.error);
+    let a = agents(&admin, id)?;
+    let (t0, t1) = (&a[0].trail, &a[1].trail);
+    assert_eq!(t0.len(), 60);
+    assert_eq!(t1.len(), 60);
+    let closest = t0
+        .iter()
+        .zip(t1)
+        .map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1]))
+        .fold(f64::INFINITY, f64::min);
+    let start_gap = 2_700.0;
+    assert!(
+        closest >= separation,
+        "closest approach {closest:.1} m < separation {separation} m"
+    );
+    // They did meet: each crossed the other's start row, so the guarantee was exercised.
+    assert!(closest < start_gap / 2.0, "closest approach {closest:.1} m");
+    assert!(
+        t0.last().is_some_and(|p| p[1] < 1_500.0) && t1.last().is_some_and(|p| p[1] > 1_500.0),
+        "the drones did not swap sides: {:?} {:?}",
+        t0.last(),
+        t1.last()
+    );
+    Ok(())
+}
