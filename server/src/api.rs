@@ -582,6 +582,9 @@ pub struct Telemetry {
     pub controller: String,
     pub commits: u64,
     pub holds: u64,
+    /// Mission time T_S at which the committed trajectory switches from the nominal to the backup.
+    #[serde(default)]
+    pub switch_time_s: Option<f64>,
 }
 
 /// The most nominal positions a heartbeat may carry.
@@ -604,6 +607,9 @@ impl Telemetry {
         for (i, p) in self.nominal.iter().enumerate() {
             finite(&format!("nominal[{i}][0]"), p[0])?;
             finite(&format!("nominal[{i}][1]"), p[1])?;
+        }
+        if let Some(t) = self.switch_time_s {
+            finite("switch_time_s", t)?;
         }
         text("controller", &self.controller, 64, true)
     }

@@ -10,6 +10,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use clarity_server::http::auth::new_token;
+use clarity_server::http::store::Store;
 use clarity_server::http::{App, ServerConfig, router};
 
 #[derive(Parser, Debug)]
@@ -37,6 +38,10 @@ struct Args {
     /// Bytes of filter memory all missions may take together.
     #[arg(long, default_value_t = 8u64 << 30)]
     memory_budget: u64,
+    /// The SQLite database missions are journaled to; its missions are restored at start. Default:
+    /// a fresh temporary file (missions then last as long as the server).
+    #[arg(long)]
+    db: Option<PathBuf>,
 }
 
 /// A line on stderr; a closed stderr is not a reason to stop.
@@ -108,7 +113,24 @@ async fn main() -> anyhow::Result<()> {
     config.open_reads = args.open_reads;
     config.total_budget = args.memory_budget;
     config.mission_budget = config.mission_budget.min(args.memory_budget);
-    let app = App::new(config);
+    let db = match args.db {
+        Some(p) => p,
+        None => std::env::temp_dir().join(format!(
+            "clarity-{}-{}.sqlite",
+            std::process::id(),
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos())
+        )),
+    };
+    let (store, stored) = Store::open(&db)?;
+    note(&format!("database: {}", db.display()));
+    let app = App::new(config, store);
+    let restored =
+        tokio::task::block_in_place(|| app.restore(stored)).map_err(anyhow::Error::msg)?;
+    if restored > 0 {
+        note(&format!("restored {restored} mission(s) from the database"));
+    }
     let service = router(app.clone()).into_make_service_with_connect_info::<SocketAddr>();
     let mut shutdown = app.shutdown.subscribe();
     let mut server = tokio::spawn(

@@ -50,7 +50,8 @@ pub struct ServerProcess {
 
 impl ServerProcess {
     /// Starts `bin` with `args` (`--bind` among them; port 0 for an ephemeral one) and waits until it
-    /// reports its address. `quiet` sends its log (stderr) to /dev/null instead of this stderr.
+    /// reports its address (a restored database is replayed before that). `quiet` sends its log
+    /// (stderr) to /dev/null instead of this stderr.
     pub fn start(bin: &Path, args: &[String], quiet: bool) -> anyhow::Result<Self> {
         let mut cmd = Command::new(bin);
         cmd.args(args)
@@ -83,12 +84,22 @@ impl ServerProcess {
             .ok_or_else(|| anyhow!("unexpected first line from the server: {first:?}"))?
             .trim()
             .to_string();
-        let second = next()?;
-        let admin_token = second
-            .strip_prefix("admin token: ")
-            .ok_or_else(|| anyhow!("unexpected second line from the server: {second:?}"))?
-            .trim()
-            .to_string();
+        // A token given with --admin-token is not printed; a generated one is, on the next line.
+        let given = args
+            .iter()
+            .position(|a| a == "--admin-token")
+            .and_then(|i| args.get(i + 1));
+        let admin_token = match given {
+            Some(t) => t.clone(),
+            None => {
+                let second = next()?;
+                second
+                    .strip_prefix("admin token: ")
+                    .ok_or_else(|| anyhow!("unexpected second line from the server: {second:?}"))?
+                    .trim()
+                    .to_string()
+            }
+        };
         // Keep draining stdout so the server never blocks on a full pipe.
         std::thread::spawn(move || for _ in lines {});
         Ok(Self {

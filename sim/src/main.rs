@@ -157,6 +157,9 @@ enum Command {
         /// The server binary; default: `clarity-server` next to this one.
         #[arg(long)]
         server_bin: Option<PathBuf>,
+        /// Stop when the mission finishes and print its wall time (a benchmark of the whole system).
+        #[arg(long)]
+        until_finished: bool,
     },
     /// Fit σ, ℓ_t, ℓ_s of every temporal × spatial kernel pair to a CF netCDF wind file by its
     /// empirical semi-variogram, and say which pair fits best.
@@ -270,6 +273,7 @@ fn demo(
     lockstep: bool,
     seed: u64,
     server_bin: Option<PathBuf>,
+    until_finished: bool,
 ) -> anyhow::Result<()> {
     if !(speedup.is_finite() && speedup > 0.0) {
         anyhow::bail!("--speedup must be a positive number");
@@ -299,6 +303,7 @@ fn demo(
     let separation = FleetConfig::default().separation;
     let mission = admin.create_mission(&scenario, seed, separation, clock)?;
     admin.launch_fleet(mission.id, agents, controller)?;
+    let launched = std::time::Instant::now();
     println!();
     println!(
         "Clarity demo: {} drones ({}) over the {} scenario",
@@ -320,6 +325,18 @@ fn demo(
                 if let Some(status) = server.try_wait()? {
                     anyhow::bail!("the server exited: {status}");
                 }
+                if until_finished {
+                    let view: clarity_server::api::MissionView =
+                        admin.get(&format!("/api/missions/{}", mission.id))?;
+                    if view.status == clarity_server::api::MissionStatus::Finished {
+                        println!(
+                            "mission finished at step {} in {:.2} s of wall time from the launch",
+                            view.step,
+                            launched.elapsed().as_secs_f64()
+                        );
+                        break;
+                    }
+                }
             }
         }
     }
@@ -340,8 +357,17 @@ fn main() -> anyhow::Result<()> {
             lockstep,
             seed,
             server_bin,
+            until_finished,
         } => demo(
-            &scenario, &bind, agents, controller, speedup, lockstep, seed, server_bin,
+            &scenario,
+            &bind,
+            agents,
+            controller,
+            speedup,
+            lockstep,
+            seed,
+            server_bin,
+            until_finished,
         ),
         Command::Run {
             mission,

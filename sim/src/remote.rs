@@ -524,6 +524,7 @@ fn heartbeat(
         controller: controller.name().into(),
         commits: summary.commits,
         holds: summary.holds + summary.refused,
+        switch_time_s: agent.gatekeeper().committed().map(|c| c.switch_at()),
     };
     let path = format!("{m}/agents/{me}/heartbeat");
     let answer = api.call_raw("POST", &path, Some(&telemetry))?;

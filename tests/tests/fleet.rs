@@ -19,13 +19,14 @@ fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// A fleet of processes launched through the API flies exactly the headless mission: same maps.
+/// A fleet of 3 processes launched through the API flies exactly the headless mission (10 simulated
+/// minutes, lockstep): the same maps.
 #[test]
 fn a_fleet_of_processes_reproduces_the_headless_run() -> anyhow::Result<()> {
     let server = start_server()?;
     let admin = server.admin()?;
     for controller in [ControllerKind::Direct, ControllerKind::Ergodic] {
-        let scenario = small_scenario(150.0, true)?;
+        let scenario = small_scenario(600.0, true)?;
         let seed = 7;
         let separation = FleetConfig::default().separation;
         let mission = admin.create_mission(&scenario, seed, separation, LOCKSTEP)?;
@@ -37,7 +38,7 @@ fn a_fleet_of_processes_reproduces_the_headless_run() -> anyhow::Result<()> {
         )?;
         assert_eq!(launched.processes.len(), 3);
         let done = admin.wait_finished(id, Duration::from_secs(120))?;
-        assert_eq!(done.step, 30, "{controller:?}: {:?}", done.error);
+        assert_eq!(done.step, 120, "{controller:?}: {:?}", done.error);
 
         let options = RunOptions {
             agents: 3,
@@ -53,7 +54,7 @@ fn a_fleet_of_processes_reproduces_the_headless_run() -> anyhow::Result<()> {
         let mean_u: MapView = admin.get(&format!("/api/missions/{id}/maps/mean?component=0"))?;
         let mean_v: MapView = admin.get(&format!("/api/missions/{id}/maps/mean?component=1"))?;
         let truth_u: MapView = admin.get(&format!("/api/missions/{id}/maps/truth?component=0"))?;
-        assert_eq!(clarity.step, 30);
+        assert_eq!(clarity.step, 120);
         let d = [
             max_abs_diff(&clarity.values, &headless.maps.clarity),
             max_abs_diff(&mean_u.values, &headless.maps.mean_u),
@@ -224,5 +225,155 @@ fn drones_on_a_collision_course_keep_their_separation() -> anyhow::Result<()> {
         t0.last(),
         t1.last()
     );
+    Ok(())
+}
+
+/// One hand-driven agent's report of a step: (sequence, time, position, values).
+type Report = Vec<(u64, f64, [f64; 2], [f64; 2])>;
+
+fn readings_of(agent: u32, k: u64, dt: f64) -> Report {
+    let t = (k + 1) as f64 * dt;
+    let p = |s: f64| {
+        [
+            500.0 + 900.0 * agent as f64 + 60.0 * k as f64 + s,
+            700.0 + 40.0 * k as f64,
+        ]
+    };
+    let v = |s: f64| [(k as f64 + s).sin() * 3.0, (agent as f64 - s).cos()];
+    // Agent 1 reads twice a step: mid-step and at its end.
+    match agent {
+        0 => vec![(k + 1, t, p(0.0), v(0.0))],
+        _ => vec![
+            (2 * k + 1, t - 0.5 * dt, p(-30.0), v(0.5)),
+            (2 * k + 2, t, p(0.0), v(0.0)),
+        ],
+    }
+}
+
+fn batch(
+    agent: u32,
+    step: Option<u64>,
+    readings: &[(u64, f64, [f64; 2], [f64; 2])],
+) -> serde_json::Value {
+    serde_json::json!({
+        "agent": agent,
+        "step": step,
+        "readings": readings.iter().map(|(seq, t, p, v)| serde_json::json!({
+            "sequence": seq, "time": t, "position": p, "values": v
+        })).collect::<Vec<_>>(),
+    })
+}
+
+/// Measurements posted twice, split, reordered, or again long after their step was assimilated
+/// change nothing: two missions fed the same readings, one cleanly and one messily, end with the
+/// same maps bit for bit.
+#[test]
+fn duplicate_and_reordered_batches_change_nothing() -> anyhow::Result<()> {
+    let server = start_server()?;
+    let admin = server.admin()?;
+    let scenario = small_scenario(50.0, false)?;
+    let dt = scenario.sample_period;
+    let steps = 10;
+    let http = reqwest::blocking::Client::new();
+    let mut missions = Vec::new();
+    for _ in 0..2 {
+        let m = admin.create_mission(&scenario, 1, 50.0, LOCKSTEP)?;
+        let mut creds = Vec::new();
+        for _ in 0..2 {
+            let c: AgentCredentials = admin.post(
+                &format!("/api/missions/{}/agents", m.id),
+                &serde_json::json!({}),
+            )?;
+            creds.push(c);
+        }
+        missions.push((m.id, creds));
+    }
+    let post = |id: u64,
+                token: &str,
+                path: &str,
+                body: &serde_json::Value|
+     -> anyhow::Result<serde_json::Value> {
+        let resp = http
+            .post(format!("{}/api/missions/{id}{path}", server.url))
+            .bearer_auth(token)
+            .json(body)
+            .send()?;
+        let status = resp.status();
+        let text = resp.text()?;
+        anyhow::ensure!(status.is_success(), "{path}: {status}: {text}");
+        Ok(serde_json::from_str(&text)?)
+    };
+    for k in 0..steps {
+        for (mi, (id, creds)) in missions.iter().enumerate() {
+            let _: serde_json::Value = admin.get(&format!("/api/missions/{id}/steps/{k}"))?;
+            // Both agents hold (no plan); a proposal waits for the other, so propose concurrently.
+            std::thread::scope(|s| -> anyhow::Result<()> {
+                let handles: Vec<_> = creds
+                    .iter()
+                    .map(|c| {
+                        s.spawn(|| {
+                            post(
+                                *id,
+                                &c.token,
+                                &format!("/agents/{}/proposals", c.agent),
+                                &serde_json::json!({"step": k, "plan": null}),
+                            )
+                        })
+                    })
+                    .collect();
+                for h in handles {
+                    h.join()
+                        .map_err(|_| anyhow::anyhow!("proposal thread panicked"))??;
+                }
+                Ok(())
+            })?;
+            let (r0, r1) = (readings_of(0, k, dt), readings_of(1, k, dt));
+            let (t0, t1) = (&creds[0].token, &creds[1].token);
+            if mi == 0 {
+                post(*id, t0, "/measurements", &batch(0, Some(k + 1), &r0))?;
+                post(*id, t1, "/measurements", &batch(1, Some(k + 1), &r1))?;
+            } else {
+                // Agent 1 first, its later reading before its earlier one, in two batches; agent 0
+                // twice; and a batch of step 1 again, long assimilated.
+                post(*id, t1, "/measurements", &batch(1, None, &r1[1..]))?;
+                let ack = post(*id, t1, "/measurements", &batch(1, None, &r1[1..]))?;
+                assert_eq!(ack["duplicates"], 1, "{ack}");
+                post(*id, t0, "/measurements", &batch(0, None, &r0))?;
+                let ack = post(*id, t0, "/measurements", &batch(0, None, &r0))?;
+                assert_eq!(
+                    (ack["accepted"].as_u64(), ack["duplicates"].as_u64()),
+                    (Some(0), Some(1))
+                );
+                if k > 2 {
+                    let old = post(
+                        *id,
+                        t0,
+                        "/measurements",
+                        &batch(0, None, &readings_of(0, 1, dt)),
+                    )?;
+                    assert_eq!(old["duplicates"], 1, "{old}");
+                }
+                post(*id, t0, "/measurements", &batch(0, Some(k + 1), &[]))?;
+                post(*id, t1, "/measurements", &batch(1, Some(k + 1), &r1[..1]))?;
+            }
+        }
+    }
+    let mut maps = Vec::new();
+    for (id, _) in &missions {
+        admin.wait_finished(*id, Duration::from_secs(30))?;
+        let c: MapView = admin.get(&format!("/api/missions/{id}/maps/clarity"))?;
+        let u: MapView = admin.get(&format!("/api/missions/{id}/maps/mean?component=0"))?;
+        let v: MapView = admin.get(&format!("/api/missions/{id}/maps/mean?component=1"))?;
+        assert_eq!(c.step, steps);
+        maps.push((c.values, u.values, v.values));
+    }
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let (a, b) = (&maps[0], &maps[1]);
+    assert_eq!(bits(&a.0), bits(&b.0), "clarity differs");
+    assert_eq!(bits(&a.1), bits(&b.1), "mean u differs");
+    assert_eq!(bits(&a.2), bits(&b.2), "mean v differs");
+    // The readings did something.
+    let prior = 1.0 / (1.0 + scenario.model.temporal.variance());
+    assert!(a.0.iter().any(|q| *q > prior + 0.2));
     Ok(())
 }

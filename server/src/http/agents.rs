@@ -14,7 +14,7 @@ use crate::api::{
     ProposalOutcome, RegisterAgent, Rejoined, StepState, Telemetry, TruthUpload,
 };
 
-use super::auth::{self, Admin, new_token};
+use super::auth::{self, Admin, hash_token, new_token};
 use super::core::{Change, Effect, ProposalCheck};
 use super::error::{ApiError, ApiResult, Body, PathParams};
 use super::runtime::App;
@@ -37,15 +37,25 @@ pub async fn register_agent(
     Body(req): Body<RegisterAgent>,
 ) -> ApiResult<(StatusCode, Json<AgentCredentials>)> {
     let m = app.mission(id)?;
-    let effect = m.check_and_change(|core| {
-        core.check_register(req.name.as_deref())?;
-        Ok(Change::RegisterAgent {
-            name: req.name,
-            token: new_token(),
+    let token = new_token();
+    let effect = m
+        .check_and_change(|core| {
+            core.check_register(req.name.as_deref())?;
+            Ok(Change::RegisterAgent {
+                name: req.name,
+                token_hash: hash_token(&token),
+            })
         })
-    })?;
+        .await?;
     match effect {
-        Effect::Registered(c) => Ok((StatusCode::CREATED, Json(c))),
+        Effect::Registered { agent, first_step } => Ok((
+            StatusCode::CREATED,
+            Json(AgentCredentials {
+                agent,
+                token,
+                first_step,
+            }),
+        )),
         _ => Err(ApiError::internal("registration produced no credentials")),
     }
 }
@@ -73,10 +83,12 @@ pub async fn rejoin(
 ) -> ApiResult<Json<Rejoined>> {
     let m = app.mission(id)?;
     auth::agent(&headers, &m, agent)?;
-    let effect = m.check_and_change(|core| {
-        core.check_rejoin(agent)?;
-        Ok(Change::Rejoin { agent })
-    })?;
+    let effect = m
+        .check_and_change(|core| {
+            core.check_rejoin(agent)?;
+            Ok(Change::Rejoin { agent })
+        })
+        .await?;
     match effect {
         Effect::Rejoined(first_step) => Ok(Json(Rejoined { agent, first_step })),
         _ => Err(ApiError::internal("rejoin produced no step")),
@@ -100,7 +112,8 @@ pub async fn heartbeat(
     m.check_and_change(|core| {
         core.check_heartbeat(agent, &telemetry)?;
         Ok(Change::Heartbeat { agent, telemetry })
-    })?;
+    })
+    .await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -126,15 +139,17 @@ pub async fn post_measurements(
 ) -> ApiResult<Json<MeasurementAck>> {
     let m = app.mission(id)?;
     auth::agent(&headers, &m, batch.agent)?;
-    let effect = m.check_and_change(|core| {
-        let (readings, duplicates) = core.check_readings(&batch)?;
-        Ok(Change::Readings {
-            agent: batch.agent,
-            step: batch.step,
-            readings,
-            duplicates,
+    let effect = m
+        .check_and_change(|core| {
+            let (readings, duplicates) = core.check_readings(&batch)?;
+            Ok(Change::Readings {
+                agent: batch.agent,
+                step: batch.step,
+                readings,
+                duplicates,
+            })
         })
-    })?;
+        .await?;
     match effect {
         Effect::Ack(ack) => Ok(Json(ack)),
         _ => Err(ApiError::internal(
@@ -190,20 +205,22 @@ pub async fn propose(
         _ => Duration::ZERO,
     };
     let mut decided = None;
-    let effect = m.check_and_change(|core| {
-        Ok(match core.check_propose(agent, step, &proposal.plan)? {
-            ProposalCheck::Decided(o) => {
-                decided = Some(o);
-                Change::Touch { agent }
-            }
-            ProposalCheck::Waiting => Change::Touch { agent },
-            ProposalCheck::New => Change::Propose {
-                agent,
-                step,
-                plan: proposal.plan,
-            },
+    let effect = m
+        .check_and_change(|core| {
+            Ok(match core.check_propose(agent, step, &proposal.plan)? {
+                ProposalCheck::Decided(o) => {
+                    decided = Some(o);
+                    Change::Touch { agent }
+                }
+                ProposalCheck::Waiting => Change::Touch { agent },
+                ProposalCheck::New => Change::Propose {
+                    agent,
+                    step,
+                    plan: proposal.plan,
+                },
+            })
         })
-    })?;
+        .await?;
     if let Some(o) = decided {
         return Ok(Json(o));
     }
@@ -255,6 +272,7 @@ pub async fn put_truth(
             step: upload.step,
             components: upload.components,
         })
-    })?;
+    })
+    .await?;
     Ok(StatusCode::NO_CONTENT)
 }

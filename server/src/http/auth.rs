@@ -22,6 +22,15 @@ pub fn new_token() -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// SHA-256 of a token, hex: what the server keeps and stores instead of the token.
+pub fn hash_token(token: &str) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(token.as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
 /// Constant-time equality (the length is not secret).
 pub fn same(a: &str, b: &str) -> bool {
     a.as_bytes().ct_eq(b.as_bytes()).into()
@@ -59,14 +68,14 @@ impl FromRequestParts<Arc<App>> for Admin {
 
 /// Checks that the request carries `agent`'s token of this mission.
 pub fn agent(headers: &HeaderMap, mission: &MissionHandle, agent: u32) -> Result<(), ApiError> {
-    let token = require_bearer(headers)?;
+    let hash = hash_token(require_bearer(headers)?);
     let core = mission.core();
-    match core.token(agent) {
-        Some(t) if same(token, t) => Ok(()),
+    match core.token_hash(agent) {
+        Some(t) if same(&hash, t) => Ok(()),
         _ => {
             // Say whose token it is when it belongs to another agent of the mission.
             let owner = (0..core.agents.len() as u32)
-                .find(|&i| core.token(i).is_some_and(|t| same(token, t)));
+                .find(|&i| core.token_hash(i).is_some_and(|t| same(&hash, t)));
             Err(match owner {
                 Some(o) => ApiError::forbidden(format!(
                     "this is agent {o}'s token; it cannot act as agent {agent}"
@@ -86,11 +95,12 @@ pub fn any_agent(app: &App, headers: &HeaderMap, mission: &MissionHandle) -> Res
     if same(token, &app.config.admin_token) {
         return Ok(());
     }
+    let hash = hash_token(token);
     let core = mission.core();
     let mut ok = false;
     for i in 0..core.agents.len() as u32 {
         // No early exit: the time taken does not depend on which agent matched.
-        ok |= core.token(i).is_some_and(|t| same(token, t));
+        ok |= core.token_hash(i).is_some_and(|t| same(&hash, t));
     }
     if ok {
         Ok(())

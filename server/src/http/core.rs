@@ -36,14 +36,15 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crate::api::{
-    AgentBrief, AgentCredentials, AgentStatus, AgentSummary, AgentView, ClockSpec, CommitBrief,
-    GridInfo, HistoryPoint, MeasurementAck, MeasurementBatch, MissionSpec, MissionStatus,
-    MissionView, Phase, ProposalOutcome, StatsView, StepEvent, StepState, Telemetry, TruthUpload,
+    AgentBrief, AgentStatus, AgentSummary, AgentView, ClockSpec, CommitBrief, GridInfo,
+    HistoryPoint, MeasurementAck, MeasurementBatch, MissionSpec, MissionStatus, MissionView, Phase,
+    ProposalOutcome, StatsView, StepEvent, StepState, Telemetry, TruthUpload,
 };
 use crate::grid::Grid;
 use crate::mission::{Arbiter, ClarityStats, Reading};
 use crate::plan::Plan;
 
+use super::archive::{ARCHIVE_BUDGET, Archive};
 use super::error::{ApiError, ApiResult};
 
 /// Positions kept in an agent's trail.
@@ -60,8 +61,8 @@ pub const MAX_FUTURE_S: f64 = 1.0;
 #[derive(Debug, Clone)]
 pub struct AgentRecord {
     pub name: Option<String>,
-    /// The agent's bearer token (kept only in memory; issue 6 stores a hash).
-    pub token: String,
+    /// SHA-256 of the agent's bearer token, hex: the token itself is never kept.
+    pub token_hash: String,
     pub status: AgentStatus,
     /// The first step whose proposal the agent takes part in.
     pub first_step: u64,
@@ -132,12 +133,15 @@ pub struct StepJob {
     pub batch: Vec<Reading>,
 }
 
-/// Every change of a mission's state.
-#[derive(Debug, Clone)]
+/// Every change of a mission's state. The journaled ones ([`super::store::journaled`]) are what
+/// the store writes and a restart replays, so their serialised form is the storage format.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "change", rename_all = "snake_case")]
 pub enum Change {
     RegisterAgent {
         name: Option<String>,
-        token: String,
+        /// SHA-256 of the agent's token, hex ([`super::auth::hash_token`]).
+        token_hash: String,
     },
     Heartbeat {
         agent: u32,
@@ -169,7 +173,15 @@ pub enum Change {
     },
     /// Take the pending readings up to the next step time.
     CloseStep,
+    /// Derived (the filter's maps): never stored, recomputed by a replay. The journal records
+    /// where it happened as [`Change::Assimilated`].
+    #[serde(skip)]
     StepReady(StepMaps),
+    /// Journal marker: the maps of `step` were published here (a replay applies the recomputed
+    /// [`Change::StepReady`] at this point). Applying it changes nothing.
+    Assimilated {
+        step: u64,
+    },
     Truth {
         step: u64,
         components: Vec<Vec<f64>>,
@@ -185,7 +197,11 @@ pub enum Change {
 #[derive(Debug, Clone)]
 pub enum Effect {
     Nothing,
-    Registered(AgentCredentials),
+    /// The new agent's index and first step (the caller holds its token).
+    Registered {
+        agent: u32,
+        first_step: u64,
+    },
     Ack(MeasurementAck),
     /// The proposal's outcome if it was decided at once (timed clocks).
     Proposed(Option<ProposalOutcome>),
@@ -272,6 +288,10 @@ pub struct MissionCore {
     pending: Vec<Reading>,
     snapshots: VecDeque<Arc<StepSnapshot>>,
     truths: BTreeMap<u64, TruthMaps>,
+    /// Every step's maps as f32, for replay.
+    pub archive: Archive,
+    /// Journaled changes applied since the runtime last took them for the store.
+    pub journal: Vec<Change>,
     pub history: Vec<HistoryPoint>,
     last_commits: Vec<CommitBrief>,
     /// Timed clocks: wall instant of mission time 0 (moved on by pauses).
@@ -342,6 +362,8 @@ impl MissionCore {
             pending: Vec::new(),
             snapshots: VecDeque::new(),
             truths: BTreeMap::new(),
+            archive: Archive::new(ARCHIVE_BUDGET),
+            journal: Vec::new(),
             history: Vec::new(),
             last_commits: Vec::new(),
             origin: now,
@@ -352,6 +374,26 @@ impl MissionCore {
 
     fn dt(&self) -> f64 {
         self.spec.sample_period_s
+    }
+
+    /// After a replay at `now`: the clock goes on from the restored step (timed clocks: mission
+    /// time t_step now; a paused mission stays paused) and every agent gets a full deadline to
+    /// reconnect before it can be marked lost.
+    pub fn restarted(&mut self, now: Instant) {
+        if let Some(factor) = self.spec.clock.factor() {
+            let elapsed = seconds(self.time_of(self.step) / factor);
+            self.origin = now.checked_sub(elapsed).unwrap_or(now);
+        }
+        if self.status == MissionStatus::Paused {
+            self.paused_at = Some(now);
+        }
+        for a in &mut self.agents {
+            a.last_contact = now;
+        }
+        self.deadline = match self.status {
+            MissionStatus::Running => self.lockstep_deadline().and_then(|d| now.checked_add(d)),
+            _ => None,
+        };
     }
 
     fn lockstep_deadline(&self) -> Option<Duration> {
@@ -465,9 +507,11 @@ impl MissionCore {
         })
     }
 
-    /// The token of `agent`, if it exists.
-    pub fn token(&self, agent: u32) -> Option<&str> {
-        self.agents.get(agent as usize).map(|a| a.token.as_str())
+    /// The hash of `agent`'s token, if the agent exists.
+    pub fn token_hash(&self, agent: u32) -> Option<&str> {
+        self.agents
+            .get(agent as usize)
+            .map(|a| a.token_hash.as_str())
     }
 
     /// Marks contact from `agent` (runtime bookkeeping for the timed clocks' silence rule).
@@ -768,15 +812,20 @@ impl MissionCore {
     // The one place the state changes.
     // -----------------------------------------------------------------------------------------
 
-    /// Applies a checked change.
+    /// Applies a checked change, and queues it for the store if it is journaled.
     pub fn apply(&mut self, change: Change, now: Instant) -> Effect {
+        if let Change::StepReady(maps) = &change {
+            self.journal.push(Change::Assimilated { step: maps.step });
+        } else if super::store::journaled(&change) {
+            self.journal.push(change.clone());
+        }
         match change {
-            Change::RegisterAgent { name, token } => {
+            Change::RegisterAgent { name, token_hash } => {
                 let first_step = self.joining_step();
                 let index = self.arbiter.add_agent() as u32;
                 self.agents.push(AgentRecord {
                     name,
-                    token: token.clone(),
+                    token_hash,
                     status: AgentStatus::Active,
                     first_step,
                     telemetry: None,
@@ -787,11 +836,10 @@ impl MissionCore {
                     holds: 0,
                     last_contact: now,
                 });
-                Effect::Registered(AgentCredentials {
+                Effect::Registered {
                     agent: index,
-                    token,
                     first_step,
-                })
+                }
             }
             Change::Heartbeat { agent, telemetry } => {
                 if let Some(a) = self.agents.get_mut(agent as usize) {
@@ -919,6 +967,7 @@ impl MissionCore {
                 })
             }
             Change::StepReady(maps) => self.step_ready(maps, now),
+            Change::Assimilated { .. } => Effect::Nothing,
             Change::Truth { step, components } => {
                 let rmse = self.snapshots.iter().find(|s| s.step == step).map(|s| {
                     s.mean
@@ -931,6 +980,7 @@ impl MissionCore {
                 if let Some(h) = self.history.get_mut(step as usize) {
                     h.rmse = rmse;
                 }
+                self.archive.put_truth(step, &components);
                 self.truths.insert(step, Arc::new(components));
                 Effect::Nothing
             }
@@ -1039,6 +1089,12 @@ impl MissionCore {
             truth_wanted,
             commits: commits.clone(),
         });
+        self.archive.push(
+            snapshot.step,
+            snapshot.time_s,
+            &snapshot.clarity,
+            &snapshot.mean,
+        );
         self.step = snapshot.step;
         self.phase = Phase::Proposing;
         self.proposals.clear();

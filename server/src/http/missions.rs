@@ -8,7 +8,7 @@ use axum::http::StatusCode;
 
 use crate::api::{ErrorBody, FleetRequest, FleetStart, FleetView, MissionSpec, MissionView};
 
-use super::auth::{Admin, new_token};
+use super::auth::{Admin, hash_token, new_token};
 use super::core::{Change, Effect};
 use super::error::{ApiError, ApiResult, Body, PathParams};
 use super::fleet::{Launch, is_executable};
@@ -78,7 +78,8 @@ pub async fn pause_mission(
     PathParams(id): PathParams<u64>,
 ) -> ApiResult<Json<MissionView>> {
     let m = app.mission(id)?;
-    m.check_and_change(|core| core.check_pause().map(|()| Change::Pause))?;
+    m.check_and_change(|core| core.check_pause().map(|()| Change::Pause))
+        .await?;
     Ok(Json(m.core().view()))
 }
 
@@ -93,7 +94,8 @@ pub async fn resume_mission(
     PathParams(id): PathParams<u64>,
 ) -> ApiResult<Json<MissionView>> {
     let m = app.mission(id)?;
-    m.check_and_change(|core| core.check_pause().map(|()| Change::Resume))?;
+    m.check_and_change(|core| core.check_pause().map(|()| Change::Resume))
+        .await?;
     Ok(Json(m.core().view()))
 }
 
@@ -130,23 +132,29 @@ pub async fn launch_fleet(
     if !is_executable(bin) {
         return Err(ApiError::unavailable(format!(
             "the agent binary {} does not exist or is not executable: build it with \
-             `cargo build --release -p clarity-agents --bin clarity-agent` (next to clarity-server), \
+             `cargo build --release --bins` (clarity-agent next to clarity-server), \
              or start the server with --agent-bin PATH",
             bin.display()
         )));
     }
     for i in 0..req.count as usize {
-        let Effect::Registered(cred) = m.change(Change::RegisterAgent {
-            name: Some(format!("fleet-{i}")),
-            token: new_token(),
-        }) else {
+        let token = new_token();
+        let Effect::Registered { agent, .. } = m
+            .check_and_change(|_| {
+                Ok(Change::RegisterAgent {
+                    name: Some(format!("fleet-{i}")),
+                    token_hash: hash_token(&token),
+                })
+            })
+            .await?
+        else {
             return Err(ApiError::internal("registration produced no credentials"));
         };
         let launch = Launch {
             server: app.config.public_addr,
             mission: id,
-            agent: cred.agent,
-            token: cred.token,
+            agent,
+            token,
             controller: req.controller,
             start: match &req.start {
                 FleetStart::FromBase => None,
@@ -157,7 +165,7 @@ pub async fn launch_fleet(
             ApiError::internal(format!(
                 "starting {} for agent {} failed: {e}",
                 bin.display(),
-                cred.agent
+                agent
             ))
         })?;
     }

@@ -2,15 +2,18 @@
 //! dashboard's static files, `/healthz`, `/metrics` and `/api/openapi.json`.
 //!
 //! - [`runtime`]: the registry of missions and each mission's driver (clock, filter steps).
-//! - [`core`]: one mission's state and every change to it, in one place.
+//! - [`core`]: one mission's state and every change to it, in one place; [`archive`]: every past
+//!   step's maps, for replay.
 //! - [`missions`], [`agents`], [`queries`]: the handlers; [`auth`]: tokens; [`error`]: the one
 //!   error type and the extractors that validate requests; [`fleet`]: launched agent processes.
+//! - [`store`]: the SQLite journal every mission is written to and restored from.
 //!
 //! Invariants: handlers never block a worker on the filter (it runs on the blocking pool); a
 //! refused request changes nothing; every route is declared once, with its OpenAPI description,
 //! through `utoipa_axum::routes!`.
 
 pub mod agents;
+pub mod archive;
 pub mod auth;
 pub mod core;
 pub mod error;
@@ -18,6 +21,7 @@ pub mod fleet;
 pub mod missions;
 pub mod queries;
 pub mod runtime;
+pub mod store;
 
 use std::fmt::Write as _;
 use std::sync::Arc;
@@ -232,6 +236,7 @@ pub fn routes() -> (Router<Arc<App>>, utoipa::openapi::OpenApi) {
         .routes(routes!(queries::point))
         .routes(routes!(queries::stats))
         .routes(routes!(queries::history))
+        .routes(routes!(queries::series_csv))
         .routes(routes!(queries::events))
         .split_for_parts()
 }

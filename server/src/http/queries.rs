@@ -21,7 +21,6 @@ use utoipa::IntoParams;
 use crate::api::{ErrorBody, GridInfo, HistoryPoint, MapView, PointView, StatsView, StepEvent};
 use crate::mission::ClarityStats;
 
-use super::core::{StepSnapshot, TruthMaps};
 use super::error::{ApiError, ApiResult, PathParams, QueryParams};
 use super::runtime::App;
 
@@ -46,6 +45,9 @@ pub struct MapQuery {
     /// Field component (mean, truth and error maps), default 0.
     #[serde(default)]
     pub component: usize,
+    /// A past step (replay); default the latest.
+    #[serde(default)]
+    pub step: Option<u64>,
 }
 
 fn map_response(
@@ -91,15 +93,6 @@ fn map_response(
     }
 }
 
-fn latest(app: &App, id: u64) -> ApiResult<(GridInfo, Arc<StepSnapshot>, usize)> {
-    let m = app.mission(id)?;
-    let core = m.core();
-    let s = core
-        .latest()
-        .ok_or_else(|| ApiError::unavailable("the mission has no step yet"))?;
-    Ok((core.grid_info, s, core.spec.model.components))
-}
-
 fn component(c: usize, n: usize) -> ApiResult<()> {
     if c < n {
         Ok(())
@@ -111,7 +104,110 @@ fn component(c: usize, n: usize) -> ApiResult<()> {
     }
 }
 
-/// The clarity map at the latest step.
+/// What a map route draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Layer {
+    Clarity,
+    Mean,
+    Variance,
+    Truth,
+    Error,
+}
+
+/// A map of `layer`: at the latest step (the latest with a truth for truth and error), exact; or
+/// with `?step=k` at step k — exact while the step is kept, else from the archive (f32; the nearest
+/// earlier archived step if k was thinned away; the answer says which step it is).
+fn layer_map(app: &App, id: u64, layer: Layer, q: &MapQuery) -> ApiResult<Response> {
+    let m = app.mission(id)?;
+    let core = m.core();
+    let needs_truth = matches!(layer, Layer::Truth | Layer::Error);
+    if matches!(layer, Layer::Mean | Layer::Truth | Layer::Error) {
+        component(q.component, core.spec.model.components)?;
+    }
+    if needs_truth && !core.spec.is_simulated() {
+        return Err(ApiError::not_found(format!(
+            "mission {id} is not simulated: it has no truth"
+        )));
+    }
+    let c = q.component;
+    let exact = match q.step {
+        None if needs_truth => Some(core.latest_with_truth().ok_or_else(|| {
+            ApiError::not_found(format!(
+                "no truth has been posted for the kept steps of mission {id} yet"
+            ))
+        })?),
+        None => {
+            let s = core
+                .latest()
+                .ok_or_else(|| ApiError::unavailable("the mission has no step yet"))?;
+            Some((s, Arc::new(Vec::new())))
+        }
+        Some(k) if k > core.step => {
+            return Err(ApiError::not_found(format!(
+                "step {k} is not ready (the latest is {})",
+                core.step
+            ))
+            .with_field("step"));
+        }
+        Some(k) => core.snapshot(k).ok().flatten().and_then(|s| {
+            if needs_truth {
+                core.truth(k).map(|t| (s, t))
+            } else {
+                Some((s, Arc::new(Vec::new())))
+            }
+        }),
+    };
+    if let Some((s, t)) = exact {
+        let values: std::borrow::Cow<'_, [f64]> = match layer {
+            Layer::Clarity => (&s.clarity[..]).into(),
+            Layer::Mean => (&s.mean[c][..]).into(),
+            Layer::Variance => (&s.variance[..]).into(),
+            Layer::Truth => (&t[c][..]).into(),
+            Layer::Error => s.mean[c].iter().zip(&t[c]).map(|(m, t)| m - t).collect(),
+        };
+        return Ok(map_response(
+            core.grid_info,
+            s.step,
+            s.time_s,
+            &values,
+            q.format,
+        ));
+    }
+    let k = q.step.unwrap_or(core.step);
+    let a = core.archive.at(k).ok_or_else(|| {
+        ApiError::not_found(format!("step {k} is not archived")).with_field("step")
+    })?;
+    let f64s = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
+    let truth = || {
+        a.truth.as_ref().map(|t| f64s(&t[c])).ok_or_else(|| {
+            ApiError::not_found(format!("no truth was posted for step {}", a.step))
+                .with_field("step")
+        })
+    };
+    let values = match layer {
+        Layer::Clarity => f64s(&a.clarity),
+        Layer::Mean => f64s(&a.mean[c]),
+        Layer::Variance => a.variance(),
+        Layer::Truth => truth()?,
+        Layer::Error => {
+            let t = truth()?;
+            a.mean[c]
+                .iter()
+                .zip(&t)
+                .map(|(m, t)| *m as f64 - t)
+                .collect()
+        }
+    };
+    Ok(map_response(
+        core.grid_info,
+        a.step,
+        a.time_s,
+        &values,
+        q.format,
+    ))
+}
+
+/// The clarity map at the latest step (or `?step=k`).
 #[utoipa::path(get, path = "/api/missions/{id}/maps/clarity", tag = "queries",
     params(("id" = u64, Path, description = "mission id"), MapQuery),
     responses(
@@ -119,67 +215,41 @@ fn component(c: usize, n: usize) -> ApiResult<()> {
             (MapView = "application/json"),
             (Vec<u8> = "application/octet-stream"),
         )),
+        (status = 404, body = ErrorBody),
     ))]
 pub async fn clarity_map(
     State(app): State<Arc<App>>,
     PathParams(id): PathParams<u64>,
     QueryParams(q): QueryParams<MapQuery>,
 ) -> ApiResult<Response> {
-    let (grid, s, _) = latest(&app, id)?;
-    Ok(map_response(grid, s.step, s.time_s, &s.clarity, q.format))
+    layer_map(&app, id, Layer::Clarity, &q)
 }
 
-/// The posterior mean of a component at the latest step.
+/// The posterior mean of a component at the latest step (or `?step=k`).
 #[utoipa::path(get, path = "/api/missions/{id}/maps/mean", tag = "queries",
     params(("id" = u64, Path, description = "mission id"), MapQuery),
-    responses((status = 200, body = MapView), (status = 422, body = ErrorBody)))]
+    responses((status = 200, body = MapView), (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
 pub async fn mean_map(
     State(app): State<Arc<App>>,
     PathParams(id): PathParams<u64>,
     QueryParams(q): QueryParams<MapQuery>,
 ) -> ApiResult<Response> {
-    let (grid, s, n) = latest(&app, id)?;
-    component(q.component, n)?;
-    Ok(map_response(
-        grid,
-        s.step,
-        s.time_s,
-        &s.mean[q.component],
-        q.format,
-    ))
+    layer_map(&app, id, Layer::Mean, &q)
 }
 
-/// The posterior variance (shared by all components) at the latest step.
+/// The posterior variance (shared by all components) at the latest step (or `?step=k`).
 #[utoipa::path(get, path = "/api/missions/{id}/maps/variance", tag = "queries",
     params(("id" = u64, Path, description = "mission id"), MapQuery),
-    responses((status = 200, body = MapView)))]
+    responses((status = 200, body = MapView), (status = 404, body = ErrorBody)))]
 pub async fn variance_map(
     State(app): State<Arc<App>>,
     PathParams(id): PathParams<u64>,
     QueryParams(q): QueryParams<MapQuery>,
 ) -> ApiResult<Response> {
-    let (grid, s, _) = latest(&app, id)?;
-    Ok(map_response(grid, s.step, s.time_s, &s.variance, q.format))
+    layer_map(&app, id, Layer::Variance, &q)
 }
 
-fn truth_of(app: &App, id: u64, c: usize) -> ApiResult<(GridInfo, Arc<StepSnapshot>, TruthMaps)> {
-    let m = app.mission(id)?;
-    let core = m.core();
-    component(c, core.spec.model.components)?;
-    if !core.spec.is_simulated() {
-        return Err(ApiError::not_found(format!(
-            "mission {id} is not simulated: it has no truth"
-        )));
-    }
-    let (s, t) = core.latest_with_truth().ok_or_else(|| {
-        ApiError::not_found(format!(
-            "no truth has been posted for the kept steps of mission {id} yet"
-        ))
-    })?;
-    Ok((core.grid_info, s, t))
-}
-
-/// The truth of a simulated mission at the latest step whose truth was posted.
+/// The truth of a simulated mission at the latest step whose truth was posted (or `?step=k`).
 #[utoipa::path(get, path = "/api/missions/{id}/maps/truth", tag = "queries",
     params(("id" = u64, Path, description = "mission id"), MapQuery),
     responses((status = 200, body = MapView), (status = 404, description = "no truth", body = ErrorBody)))]
@@ -188,17 +258,11 @@ pub async fn truth_map(
     PathParams(id): PathParams<u64>,
     QueryParams(q): QueryParams<MapQuery>,
 ) -> ApiResult<Response> {
-    let (grid, s, t) = truth_of(&app, id, q.component)?;
-    Ok(map_response(
-        grid,
-        s.step,
-        s.time_s,
-        &t[q.component],
-        q.format,
-    ))
+    layer_map(&app, id, Layer::Truth, &q)
 }
 
-/// Estimate − truth of a simulated mission at the latest step whose truth was posted.
+/// Estimate − truth of a simulated mission at the latest step whose truth was posted (or
+/// `?step=k`).
 #[utoipa::path(get, path = "/api/missions/{id}/maps/error", tag = "queries",
     params(("id" = u64, Path, description = "mission id"), MapQuery),
     responses((status = 200, body = MapView), (status = 404, description = "no truth", body = ErrorBody)))]
@@ -207,13 +271,7 @@ pub async fn error_map(
     PathParams(id): PathParams<u64>,
     QueryParams(q): QueryParams<MapQuery>,
 ) -> ApiResult<Response> {
-    let (grid, s, t) = truth_of(&app, id, q.component)?;
-    let error: Vec<f64> = s.mean[q.component]
-        .iter()
-        .zip(&t[q.component])
-        .map(|(m, t)| m - t)
-        .collect();
-    Ok(map_response(grid, s.step, s.time_s, &error, q.format))
+    layer_map(&app, id, Layer::Error, &q)
 }
 
 /// A point of the domain.
@@ -330,6 +388,40 @@ pub async fn history(
     PathParams(id): PathParams<u64>,
 ) -> ApiResult<Json<Vec<HistoryPoint>>> {
     Ok(Json(app.mission(id)?.core().history.clone()))
+}
+
+/// The same series as CSV (`step,time_s,mean_clarity,p5_clarity,min_clarity,fraction_at_target,rmse`;
+/// the RMSE is empty until the step's truth is known), for download.
+#[utoipa::path(get, path = "/api/missions/{id}/series.csv", tag = "queries",
+    params(("id" = u64, Path, description = "mission id")),
+    responses((status = 200, description = "CSV with a header row", content_type = "text/csv", body = String)))]
+pub async fn series_csv(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+) -> ApiResult<Response> {
+    use std::fmt::Write as _;
+    let m = app.mission(id)?;
+    let history = m.core().history.clone();
+    let mut csv =
+        String::from("step,time_s,mean_clarity,p5_clarity,min_clarity,fraction_at_target,rmse\n");
+    for h in &history {
+        let rmse = h.rmse.map_or(String::new(), |r| r.to_string());
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{},{},{rmse}",
+            h.step, h.time_s, h.mean, h.p5, h.min, h.fraction_at_target
+        );
+    }
+    let disposition = format!("attachment; filename=\"mission-{id}-series.csv\"");
+    let mut headers = HeaderMap::new();
+    headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("text/csv; charset=utf-8"),
+    );
+    if let Ok(v) = HeaderValue::from_str(&disposition) {
+        headers.insert(header::CONTENT_DISPOSITION, v);
+    }
+    Ok((headers, csv).into_response())
 }
 
 /// Server-sent events: `step` (a `StepEvent`) after every step; `lagged` (`{"missed": n}`) when

@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 use std::time::{Duration, Instant};
 
-use tokio::sync::{Notify, broadcast, watch};
+use tokio::sync::{Notify, broadcast, oneshot, watch};
 
 use crate::api::{MissionSpec, StepEvent};
 use crate::estimator::{DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig};
@@ -22,6 +22,7 @@ use crate::mission::assimilate_batch;
 use super::core::{Change, Effect, MissionCore, Poll, StepJob, StepMaps};
 use super::error::{ApiError, ApiResult};
 use super::fleet::Fleet;
+use super::store::{Store, StoredMission};
 
 /// How the server was started.
 #[derive(Debug, Clone)]
@@ -62,6 +63,8 @@ pub const MAX_MISSIONS: usize = 64;
 /// The whole service's state.
 pub struct App {
     pub config: ServerConfig,
+    /// Where every mission is journaled.
+    pub store: Arc<Store>,
     missions: RwLock<BTreeMap<u64, Arc<MissionHandle>>>,
     next_id: AtomicU64,
     /// Set once when the server shuts down: ends event streams and long polls.
@@ -82,6 +85,7 @@ pub struct MissionHandle {
     deleted: watch::Sender<bool>,
     pub fleet: Fleet,
     pub dense_bytes: u64,
+    store: Arc<Store>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -91,13 +95,64 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 }
 
 impl App {
-    pub fn new(config: ServerConfig) -> Arc<Self> {
+    /// The service over `store`, with no missions yet (see [`App::restore`]).
+    pub fn new(config: ServerConfig, store: Store) -> Arc<Self> {
         Arc::new(Self {
             config,
+            store: Arc::new(store),
             missions: RwLock::new(BTreeMap::new()),
             next_id: AtomicU64::new(1),
             shutdown: watch::channel(false).0,
         })
+    }
+
+    /// Rebuilds stored missions by replaying their journals: a fresh core and estimator for each,
+    /// every journaled change applied in order, and the filter run on every step the journal closed
+    /// (its maps published where the journal says they were). The same readings in the same order
+    /// give the same numbers, so the maps equal those before the restart. Blocking (the filter
+    /// runs): call before serving. Returns how many missions were restored.
+    pub fn restore(self: &Arc<Self>, stored: Vec<StoredMission>) -> Result<usize, String> {
+        let count = stored.len();
+        for m in stored {
+            let id = m.id;
+            let handle = self
+                .build(id, m.spec)
+                .map_err(|e| format!("mission {id}: {}", e.message))?;
+            {
+                let now = Instant::now();
+                let mut core = handle.core();
+                let mut running: Option<StepMaps> = None;
+                for change in m.journal {
+                    if let Change::Assimilated { step } = change {
+                        if let Some(maps) = running.take().filter(|s| s.step == step) {
+                            core.apply(Change::StepReady(maps), now);
+                        }
+                        continue;
+                    }
+                    if let Effect::Job(job) = core.apply(change, now) {
+                        running = Some(
+                            run_step(&handle.estimator, job)
+                                .map_err(|e| format!("mission {id}: {e}"))?,
+                        );
+                    }
+                }
+                // What was replayed is stored already.
+                core.journal.clear();
+                // A step the server was assimilating when it stopped: publish it now (its marker
+                // goes to the store with the driver's first flush).
+                if let Some(maps) = running {
+                    core.apply(Change::StepReady(maps), now);
+                }
+                core.restarted(now);
+            }
+            self.next_id.fetch_max(id + 1, Ordering::Relaxed);
+            self.missions
+                .write()
+                .unwrap_or_else(|e| e.into_inner())
+                .insert(id, handle.clone());
+            tokio::spawn(drive(handle));
+        }
+        Ok(count)
     }
 
     pub fn mission(&self, id: u64) -> ApiResult<Arc<MissionHandle>> {
@@ -118,8 +173,9 @@ impl App {
             .collect()
     }
 
-    /// Validates `spec`, builds its estimator and step-0 maps off the async workers, registers the
-    /// mission and starts its driver.
+    /// Validates `spec` against the per-mission and the server's memory budgets, builds its
+    /// estimator and step-0 maps off the async workers, stores it, registers the mission and starts
+    /// its driver.
     pub async fn create(self: &Arc<Self>, spec: MissionSpec) -> ApiResult<Arc<MissionHandle>> {
         spec.validate()?;
         let grid = spec.grid(self.config.mission_budget)?;
@@ -144,43 +200,51 @@ impl App {
                 ));
             }
         }
-        let config = EstimatorConfig {
-            memory_budget: self.config.mission_budget,
-            ..EstimatorConfig::default()
-        };
-        let model = spec.model;
-        let g = grid.clone();
-        let built =
-            tokio::task::spawn_blocking(move || -> Result<(Estimator, StepMaps), String> {
-                let est = Estimator::new(g, model, config, 0.0).map_err(|e| e.to_string())?;
-                let maps = maps_of(&est, 0, 0.0, Vec::new(), 0.0)?;
-                Ok((est, maps))
-            })
-            .await
-            .map_err(|e| ApiError::internal(format!("building the estimator failed: {e}")))?
-            .map_err(|e| ApiError::invalid("grid", e))?;
-        let (estimator, maps) = built;
         let id = self.next_id.fetch_add(1, Ordering::Relaxed);
-        let now = Instant::now();
-        let mut core = MissionCore::new(id, spec, grid, now)?;
-        core.apply(Change::StepReady(maps), now);
-        let handle = Arc::new(MissionHandle {
-            id,
-            core: Mutex::new(core),
-            estimator: Arc::new(Mutex::new(estimator)),
-            changed: watch::channel(0).0,
-            wake: Notify::new(),
-            events: broadcast::channel(64).0,
-            deleted: watch::channel(false).0,
-            fleet: Fleet::default(),
-            dense_bytes: bytes,
-        });
+        let app = self.clone();
+        let stored_spec = spec.clone();
+        let handle = tokio::task::spawn_blocking(move || app.build(id, spec))
+            .await
+            .map_err(|e| ApiError::internal(format!("building the estimator failed: {e}")))??;
+        durable(self.store.create(id, &stored_spec)).await?;
         self.missions
             .write()
             .unwrap_or_else(|e| e.into_inner())
             .insert(id, handle.clone());
         tokio::spawn(drive(handle.clone()));
         Ok(handle)
+    }
+
+    /// A mission's handle with its step-0 state: estimator, prior maps, core. Blocking (it builds
+    /// the filter). Not registered, not stored, no driver.
+    fn build(&self, id: u64, spec: MissionSpec) -> ApiResult<Arc<MissionHandle>> {
+        spec.validate()?;
+        let grid = spec.grid(self.config.mission_budget)?;
+        let n = (grid.len() * spec.model.temporal.order()) as u64;
+        let config = EstimatorConfig {
+            memory_budget: self.config.mission_budget,
+            ..EstimatorConfig::default()
+        };
+        let est = Estimator::new(grid.clone(), spec.model, config, 0.0)
+            .map_err(|e| ApiError::invalid("grid", e.to_string()))?;
+        let maps = maps_of(&est, 0, 0.0, Vec::new(), 0.0).map_err(ApiError::internal)?;
+        let now = Instant::now();
+        let mut core = MissionCore::new(id, spec, grid, now)?;
+        core.apply(Change::StepReady(maps), now);
+        // Step 0 is part of creation, not of the journal.
+        core.journal.clear();
+        Ok(Arc::new(MissionHandle {
+            id,
+            core: Mutex::new(core),
+            estimator: Arc::new(Mutex::new(est)),
+            changed: watch::channel(0).0,
+            wake: Notify::new(),
+            events: broadcast::channel(64).0,
+            deleted: watch::channel(false).0,
+            fleet: Fleet::default(),
+            dense_bytes: n * n * 8,
+            store: self.store.clone(),
+        }))
     }
 
     /// Removes a mission: stops its driver and its fleet, and wakes everyone waiting on it.
@@ -194,7 +258,7 @@ impl App {
         handle.deleted.send_replace(true);
         handle.notify();
         handle.fleet.stop_all().await;
-        Ok(())
+        durable(self.store.delete(id)).await
     }
 
     /// Stops every fleet and ends every stream (server shutdown).
@@ -225,26 +289,62 @@ impl MissionHandle {
         *self.deleted.borrow()
     }
 
-    /// Applies a change and wakes the driver and the waiters.
+    /// Applies a change and wakes the driver and the waiters (the driver's changes).
     pub fn change(&self, change: Change) -> Effect {
-        let effect = self.core().apply(change, Instant::now());
+        let effect = {
+            let mut core = self.core();
+            let effect = core.apply(change, Instant::now());
+            let _ = self.flush(&mut core);
+            effect
+        };
         self.notify();
         effect
     }
 
     /// Checks a request and applies the change it makes under one hold of the lock, so nothing
-    /// can happen between the check and the change. A refused request changes nothing.
-    pub fn check_and_change(
+    /// can happen between the check and the change. A refused request changes nothing. Answers
+    /// only once the change is durable in the store.
+    pub async fn check_and_change(
         &self,
         check: impl FnOnce(&MissionCore) -> ApiResult<Change>,
     ) -> ApiResult<Effect> {
         let effect = {
             let mut core = self.core();
             let change = check(&core)?;
-            core.apply(change, Instant::now())
+            let effect = core.apply(change, Instant::now());
+            self.flush(&mut core)?;
+            effect
         };
         self.notify();
         Ok(effect)
+    }
+
+    /// Writes the core's new journal entries to the store and waits until they are committed,
+    /// still holding the core's lock: no one sees a state the store does not hold, so a restart
+    /// never goes back on an answer. A store that fails stops the mission (503 to the request).
+    fn flush(&self, core: &mut MissionCore) -> ApiResult<()> {
+        if core.journal.is_empty() {
+            return Ok(());
+        }
+        let entries = std::mem::take(&mut core.journal);
+        let written = self.store.append(self.id, entries);
+        let result = match tokio::runtime::Handle::try_current() {
+            Ok(_) => tokio::task::block_in_place(|| written.blocking_recv()),
+            Err(_) => written.blocking_recv(),
+        };
+        let failure = match result {
+            Ok(Ok(())) => return Ok(()),
+            Ok(Err(e)) => format!("the store failed: {e}"),
+            Err(_) => "the store stopped".to_string(),
+        };
+        core.apply(
+            Change::Finish {
+                error: Some(failure.clone()),
+            },
+            Instant::now(),
+        );
+        core.journal.clear();
+        Err(ApiError::unavailable(failure))
     }
 
     /// Wakes the driver and every waiter.
@@ -348,7 +448,13 @@ async fn drive(handle: Arc<MissionHandle>) {
         if handle.is_deleted() {
             return;
         }
-        let poll = handle.core().poll(Instant::now());
+        let poll = {
+            let mut core = handle.core();
+            let poll = core.poll(Instant::now());
+            // A failed store finished the mission: the next poll waits.
+            let _ = handle.flush(&mut core);
+            poll
+        };
         // poll may have arbitrated or marked agents lost: wake the waiters.
         handle.changed.send_modify(|v| *v = v.wrapping_add(1));
         match poll {
@@ -381,5 +487,14 @@ async fn drive(handle: Arc<MissionHandle>) {
                 handle.publish(effect);
             }
         }
+    }
+}
+
+/// Waits until the store has committed (503 if it failed: the request may be repeated).
+async fn durable(written: oneshot::Receiver<Result<(), String>>) -> ApiResult<()> {
+    match written.await {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(e)) => Err(ApiError::unavailable(format!("the store failed: {e}"))),
+        Err(_) => Err(ApiError::unavailable("the store stopped")),
     }
 }

@@ -1,0 +1,149 @@
+//! The maps of every past step of a mission, for replay (`?step=k` on the map routes).
+//!
+//! The kept snapshots hold the last [`super::core::KEPT_STEPS`] steps exactly; the archive holds
+//! every step as f32, which is what a dashboard draws. The variance is not stored: it is
+//! 1/clarity − 1. When an archive outgrows its byte budget it drops every other step (oldest
+//! first stays), so a long mission keeps an evenly thinned history instead of failing; a query for a
+//! dropped step answers the nearest earlier one, and says which.
+
+/// One archived step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArchivedStep {
+    pub step: u64,
+    pub time_s: f64,
+    pub clarity: Box<[f32]>,
+    /// One map per component.
+    pub mean: Vec<Box<[f32]>>,
+    /// The truth, once posted (simulated missions).
+    pub truth: Option<Vec<Box<[f32]>>>,
+}
+
+impl ArchivedStep {
+    fn bytes(&self) -> usize {
+        let maps = 1 + self.mean.len() + self.truth.as_ref().map_or(0, Vec::len);
+        maps * self.clarity.len() * 4
+    }
+
+    /// The variance map, 1/q − 1.
+    pub fn variance(&self) -> Vec<f64> {
+        self.clarity.iter().map(|q| 1.0 / *q as f64 - 1.0).collect()
+    }
+}
+
+/// Default byte budget of one mission's archive: a 2 h, 1600-cell, 2-component simulated mission
+/// takes 46 MB.
+pub const ARCHIVE_BUDGET: usize = 256 << 20;
+
+fn to_f32(v: &[f64]) -> Box<[f32]> {
+    v.iter().map(|x| *x as f32).collect()
+}
+
+/// Every step's maps, in step order.
+#[derive(Debug, Clone, Default)]
+pub struct Archive {
+    steps: Vec<ArchivedStep>,
+    bytes: usize,
+    budget: usize,
+}
+
+impl Archive {
+    pub fn new(budget: usize) -> Self {
+        Self {
+            steps: Vec::new(),
+            bytes: 0,
+            budget,
+        }
+    }
+
+    /// Archives a published step (steps arrive in order).
+    pub fn push(&mut self, step: u64, time_s: f64, clarity: &[f64], mean: &[Vec<f64>]) {
+        let entry = ArchivedStep {
+            step,
+            time_s,
+            clarity: to_f32(clarity),
+            mean: mean.iter().map(|m| to_f32(m)).collect(),
+            truth: None,
+        };
+        self.bytes += entry.bytes();
+        self.steps.push(entry);
+        self.thin();
+    }
+
+    /// Adds the truth of an archived step (ignored if the step was thinned away).
+    pub fn put_truth(&mut self, step: u64, components: &[Vec<f64>]) {
+        if let Ok(i) = self.steps.binary_search_by_key(&step, |s| s.step) {
+            let s = &mut self.steps[i];
+            self.bytes -= s.bytes();
+            s.truth = Some(components.iter().map(|c| to_f32(c)).collect());
+            self.bytes += s.bytes();
+            self.thin();
+        }
+    }
+
+    /// The archived step k, or the nearest earlier one kept.
+    pub fn at(&self, k: u64) -> Option<&ArchivedStep> {
+        match self.steps.binary_search_by_key(&k, |s| s.step) {
+            Ok(i) => Some(&self.steps[i]),
+            Err(0) => None,
+            Err(i) => Some(&self.steps[i - 1]),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.steps.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.bytes
+    }
+
+    /// Drops every other step but the newest until the archive fits its budget.
+    fn thin(&mut self) {
+        while self.bytes > self.budget && self.steps.len() > 2 {
+            let last = self.steps.len() - 1;
+            let mut i = 0;
+            self.steps.retain(|_| {
+                let keep = i % 2 == 0 || i == last;
+                i += 1;
+                keep
+            });
+            self.bytes = self.steps.iter().map(ArchivedStep::bytes).sum();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn answers_the_nearest_earlier_step_and_thins_within_budget() {
+        let cells = 10;
+        let one = (1 + 2) * cells * 4;
+        let mut a = Archive::new(20 * one);
+        for k in 0..100u64 {
+            a.push(
+                k,
+                k as f64 * 5.0,
+                &vec![0.5; cells],
+                &[vec![k as f64; cells], vec![0.0; cells]],
+            );
+            assert!(a.bytes() <= 20 * one, "step {k}: {} bytes", a.bytes());
+        }
+        // The newest step is always kept, and every answer is at or before the asked step.
+        assert_eq!(a.at(99).map(|s| s.step), Some(99));
+        for k in 0..100 {
+            let s = a.at(k).expect("step 0 is kept");
+            assert!(s.step <= k);
+            assert_eq!(s.mean[0][0], s.step as f32);
+        }
+        assert!(a.len() >= 10, "thinned to {}", a.len());
+        a.put_truth(99, &[vec![1.0; cells], vec![2.0; cells]]);
+        assert!(a.at(99).and_then(|s| s.truth.as_ref()).is_some());
+        assert!((a.at(5).map_or(0.0, |s| s.variance()[0]) - 1.0).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,329 @@
+//! Durable missions (DESIGN "Storage"): every mission's spec and the journal of its changes in one
+//! SQLite file (WAL, `synchronous = FULL`), written by one thread.
+//!
+//! The journal is the source of truth: the [`Change`]s a mission's core applied, in the order it
+//! applied them, except the ones that are derived or runtime-only (the filter's maps, which a replay
+//! recomputes, and heartbeats). Replaying a journal through a fresh core, running the filter on
+//! every step it closes, rebuilds the mission exactly: the same readings in the same order give the
+//! same numbers. Agents' tokens are journaled as SHA-256 hashes only.
+//!
+//! Besides the journal the store keeps two tables for people and tools that read the file:
+//! `measurements` (every accepted reading, by (mission, agent, sequence)) and `agents` (index, name,
+//! token hash).
+//!
+//! Durability: [`Store::append`] returns a receiver that resolves once the entries are committed;
+//! the HTTP handlers answer only then, so an acknowledged measurement survives a crash. Entries
+//! queued while the writer commits go into its next transaction (group commit).
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+
+use rusqlite::{Connection, params};
+use tokio::sync::oneshot;
+
+use super::core::Change;
+use crate::api::MissionSpec;
+
+/// A mission as stored: its spec and journal, for replay at start.
+#[derive(Debug)]
+pub struct StoredMission {
+    pub id: u64,
+    pub spec: MissionSpec,
+    pub journal: Vec<Change>,
+}
+
+/// What the writer thread is asked to do.
+enum Job {
+    Create { id: u64, spec: String },
+    Append { mission: u64, entries: Vec<Change> },
+    Delete { mission: u64 },
+}
+
+type Reply = oneshot::Sender<Result<(), String>>;
+
+/// The store: a handle to its writer thread.
+pub struct Store {
+    tx: std::sync::Mutex<mpsc::Sender<(Job, Option<Reply>)>>,
+    path: PathBuf,
+}
+
+/// Why the store could not be opened.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database {path}: {source}")]
+    Sqlite {
+        path: String,
+        source: rusqlite::Error,
+    },
+    #[error("database {path}: mission {id}: {reason}")]
+    Corrupt {
+        path: String,
+        id: u64,
+        reason: String,
+    },
+}
+
+const SCHEMA: &str = "
+    PRAGMA journal_mode = WAL;
+    PRAGMA synchronous = FULL;
+    CREATE TABLE IF NOT EXISTS missions (
+        id INTEGER PRIMARY KEY,
+        spec TEXT NOT NULL,
+        next_seq INTEGER NOT NULL DEFAULT 0
+    );
+    CREATE TABLE IF NOT EXISTS journal (
+        mission INTEGER NOT NULL,
+        seq INTEGER NOT NULL,
+        change TEXT NOT NULL,
+        PRIMARY KEY (mission, seq)
+    ) WITHOUT ROWID;
+    CREATE TABLE IF NOT EXISTS measurements (
+        mission INTEGER NOT NULL,
+        agent INTEGER NOT NULL,
+        sequence INTEGER NOT NULL,
+        time REAL NOT NULL,
+        x REAL NOT NULL,
+        y REAL NOT NULL,
+        vals TEXT NOT NULL,
+        PRIMARY KEY (mission, agent, sequence)
+    ) WITHOUT ROWID;
+    CREATE TABLE IF NOT EXISTS agents (
+        mission INTEGER NOT NULL,
+        agent INTEGER NOT NULL,
+        name TEXT,
+        token_sha256 TEXT NOT NULL,
+        PRIMARY KEY (mission, agent)
+    ) WITHOUT ROWID;
+";
+
+fn sqlite(path: &Path) -> impl Fn(rusqlite::Error) -> StoreError + '_ {
+    move |source| StoreError::Sqlite {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+impl Store {
+    /// Opens (or creates) the database at `path` and reads back every stored mission.
+    pub fn open(path: &Path) -> Result<(Self, Vec<StoredMission>), StoreError> {
+        let err = sqlite(path);
+        let conn = Connection::open(path).map_err(&err)?;
+        conn.execute_batch(SCHEMA).map_err(&err)?;
+        let missions = load(&conn, path)?;
+        let (tx, rx) = mpsc::channel();
+        let writer_path = path.to_path_buf();
+        std::thread::Builder::new()
+            .name("clarity-store".into())
+            .spawn(move || write_loop(conn, rx, &writer_path))
+            .map_err(|e| StoreError::Corrupt {
+                path: path.display().to_string(),
+                id: 0,
+                reason: format!("cannot start the writer thread: {e}"),
+            })?;
+        Ok((
+            Self {
+                tx: std::sync::Mutex::new(tx),
+                path: path.to_path_buf(),
+            },
+            missions,
+        ))
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn send(&self, job: Job) -> oneshot::Receiver<Result<(), String>> {
+        let (reply, rx) = oneshot::channel();
+        let tx = self.tx.lock().unwrap_or_else(|e| e.into_inner());
+        // A dead writer drops the reply: the receiver then reports the store as gone.
+        let _ = tx.send((job, Some(reply)));
+        rx
+    }
+
+    /// Stores a new mission's spec.
+    pub fn create(&self, id: u64, spec: &MissionSpec) -> oneshot::Receiver<Result<(), String>> {
+        match serde_json::to_string(spec) {
+            Ok(spec) => self.send(Job::Create { id, spec }),
+            Err(e) => failed(format!("mission {id}'s spec does not serialise: {e}")),
+        }
+    }
+
+    /// Appends journal entries (in the order the core applied them; call under the core's lock).
+    pub fn append(
+        &self,
+        mission: u64,
+        entries: Vec<Change>,
+    ) -> oneshot::Receiver<Result<(), String>> {
+        self.send(Job::Append { mission, entries })
+    }
+
+    /// Forgets a deleted mission.
+    pub fn delete(&self, mission: u64) -> oneshot::Receiver<Result<(), String>> {
+        self.send(Job::Delete { mission })
+    }
+}
+
+fn failed(reason: String) -> oneshot::Receiver<Result<(), String>> {
+    let (tx, rx) = oneshot::channel();
+    let _ = tx.send(Err(reason));
+    rx
+}
+
+/// Whether a change goes into the journal: everything but the derived maps and heartbeats.
+pub fn journaled(change: &Change) -> bool {
+    !matches!(
+        change,
+        Change::StepReady(_) | Change::Heartbeat { .. } | Change::Touch { .. }
+    )
+}
+
+fn load(conn: &Connection, path: &Path) -> Result<Vec<StoredMission>, StoreError> {
+    let err = sqlite(path);
+    let mut missions = Vec::new();
+    let mut stmt = conn
+        .prepare("SELECT id, spec FROM missions ORDER BY id")
+        .map_err(&err)?;
+    let rows = stmt
+        .query_map([], |r| Ok((r.get::<_, i64>(0)?, r.get::<_, String>(1)?)))
+        .map_err(&err)?;
+    let mut specs = Vec::new();
+    for row in rows {
+        specs.push(row.map_err(&err)?);
+    }
+    let mut entries = conn
+        .prepare("SELECT change FROM journal WHERE mission = ?1 ORDER BY seq")
+        .map_err(&err)?;
+    for (id, spec) in specs {
+        let id = id as u64;
+        let corrupt = |reason: String| StoreError::Corrupt {
+            path: path.display().to_string(),
+            id,
+            reason,
+        };
+        let spec: MissionSpec =
+            serde_json::from_str(&spec).map_err(|e| corrupt(format!("spec: {e}")))?;
+        let rows = entries
+            .query_map(params![id as i64], |r| r.get::<_, String>(0))
+            .map_err(&err)?;
+        let mut journal = Vec::new();
+        for row in rows {
+            let text = row.map_err(&err)?;
+            journal
+                .push(serde_json::from_str(&text).map_err(|e| corrupt(format!("journal: {e}")))?);
+        }
+        missions.push(StoredMission { id, spec, journal });
+    }
+    Ok(missions)
+}
+
+fn write_loop(mut conn: Connection, rx: mpsc::Receiver<(Job, Option<Reply>)>, path: &Path) {
+    while let Ok(first) = rx.recv() {
+        // Group commit: everything queued so far goes into one transaction.
+        let mut jobs = vec![first];
+        while let Ok(more) = rx.try_recv() {
+            jobs.push(more);
+        }
+        let result =
+            commit(&mut conn, &jobs).map_err(|e| format!("database {}: {e}", path.display()));
+        for (_, reply) in jobs {
+            if let Some(reply) = reply {
+                let _ = reply.send(result.clone());
+            }
+        }
+    }
+}
+
+fn commit(conn: &mut Connection, jobs: &[(Job, Option<Reply>)]) -> Result<(), String> {
+    let tx = conn.transaction().map_err(|e| e.to_string())?;
+    for (job, _) in jobs {
+        match job {
+            Job::Create { id, spec } => {
+                tx.execute(
+                    "INSERT INTO missions (id, spec, next_seq) VALUES (?1, ?2, 0)",
+                    params![*id as i64, spec],
+                )
+                .map_err(|e| e.to_string())?;
+            }
+            Job::Append { mission, entries } => {
+                let m = *mission as i64;
+                let mut seq: i64 = tx
+                    .query_row(
+                        "SELECT next_seq FROM missions WHERE id = ?1",
+                        params![m],
+                        |r| r.get(0),
+                    )
+                    .map_err(|e| format!("mission {mission}: {e}"))?;
+                for change in entries {
+                    let text = serde_json::to_string(change).map_err(|e| e.to_string())?;
+                    tx.execute(
+                        "INSERT INTO journal (mission, seq, change) VALUES (?1, ?2, ?3)",
+                        params![m, seq, text],
+                    )
+                    .map_err(|e| e.to_string())?;
+                    seq += 1;
+                    side_tables(&tx, m, change)?;
+                }
+                tx.execute(
+                    "UPDATE missions SET next_seq = ?2 WHERE id = ?1",
+                    params![m, seq],
+                )
+                .map_err(|e| e.to_string())?;
+            }
+            Job::Delete { mission } => {
+                let m = *mission as i64;
+                for table in ["journal", "measurements", "agents"] {
+                    tx.execute(
+                        &format!("DELETE FROM {table} WHERE mission = ?1"),
+                        params![m],
+                    )
+                    .map_err(|e| e.to_string())?;
+                }
+                tx.execute("DELETE FROM missions WHERE id = ?1", params![m])
+                    .map_err(|e| e.to_string())?;
+            }
+        }
+    }
+    tx.commit().map_err(|e| e.to_string())
+}
+
+/// The readable copies of readings and agents.
+fn side_tables(tx: &rusqlite::Transaction<'_>, m: i64, change: &Change) -> Result<(), String> {
+    match change {
+        Change::Readings { readings, .. } => {
+            for r in readings {
+                let vals = serde_json::to_string(&r.values).map_err(|e| e.to_string())?;
+                tx.execute(
+                    "INSERT OR IGNORE INTO measurements (mission, agent, sequence, time, x, y, vals)
+                     VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+                    params![
+                        m,
+                        r.agent as i64,
+                        r.sequence as i64,
+                        r.time,
+                        r.position[0],
+                        r.position[1],
+                        vals
+                    ],
+                )
+                .map_err(|e| e.to_string())?;
+            }
+        }
+        Change::RegisterAgent { name, token_hash } => {
+            let agent: i64 = tx
+                .query_row(
+                    "SELECT COUNT(*) FROM agents WHERE mission = ?1",
+                    params![m],
+                    |r| r.get(0),
+                )
+                .map_err(|e| e.to_string())?;
+            tx.execute(
+                "INSERT INTO agents (mission, agent, name, token_sha256) VALUES (?1, ?2, ?3, ?4)",
+                params![m, agent, name, token_hash],
+            )
+            .map_err(|e| e.to_string())?;
+        }
+        _ => {}
+    }
+    Ok(())
+}
