@@ -1,0 +1,1090 @@
+// The Clarity dashboard: one mission at a time, live by default, any past moment on the scrubber.
+//
+// Data flow: `GET /api/missions/{id}` for the spec; the SSE `step` events for the latest step, the
+// clarity statistics and the agents' positions (kept per step in `Tracks` for trails and replay);
+// the binary f32 maps of the active layer (and, while the server cannot answer `?step=k`, of
+// every layer, kept in the bounded `FrameStore` for replay); `GET .../agents` for plans, nominal
+// plans and telemetry; `GET .../history` for the RMSE and the steps that have a truth. Drawing
+// happens in one requestAnimationFrame loop, only for what changed.
+
+import * as api from './api.js';
+import { lut, droneColour } from './colors.js';
+import { MapView, drawColorbar, niceStep } from './map.js';
+import { drawChart } from './charts.js';
+import { FrameStore, Tracks } from './frames.js';
+import { initSetup, openSetup } from './setup.js';
+
+const $ = (id) => document.getElementById(id);
+
+/** Replay buffer while the server cannot answer `?step=k` (bytes of f32 maps). */
+const BUFFER_BUDGET = 24 << 20;
+/** Frames kept as a cache once it can. */
+const CACHE_FRAMES = 48;
+const AGENTS_PERIOD_MS = 1000;
+const HISTORY_PERIOD_MS = 3000;
+const MISSION_PERIOD_MS = 2000;
+const LIST_PERIOD_MS = 10000;
+const PROBE_PERIOD_MS = 10000;
+/** `?replay=buffer`: replay from the page's own buffer even if the server answers `?step=`. */
+const FORCE_BUFFER = new URL(window.location.href).searchParams.get('replay') === 'buffer';
+
+const S = {
+  id: null,
+  view: null,
+  spec: null,
+  grid: null,
+  latest: { step: -1, time_s: 0 },
+  hist: [], // HistoryPoint by step
+  agents: [], // AgentView by index
+  briefs: [], // the latest SSE AgentBrief by index
+  tracks: new Tracks(),
+  frames: new FrameStore(BUFFER_BUDGET),
+  serverSteps: false,
+  mode: 'live',
+  replayStep: 0,
+  replayTime: 0,
+  playing: false,
+  layer: 'clarity',
+  highlight: null,
+  pin: null,
+  hover: null,
+  shown: null, // {step, mapStep, layer} of the drawn field
+  stop: null, // ends the SSE subscription
+  dirty: { field: true, overlay: true, charts: true, table: true },
+  stats: { events: 0, lagged: 0, mapsFetched: 0, fieldDraws: 0, overlayDraws: 0, drawnStep: -1, errors: 0, mapMs: 0 },
+  live: { fetching: false, fetched: -1 },
+  replay: { fetching: false },
+  timers: { agents: 0, history: 0, mission: 0, list: 0, probe: 0 },
+  inflight: { agents: false, history: false, mission: false, list: false, point: false },
+};
+
+const map = new MapView($('map-field'), $('map-overlay'));
+map.onResize = () => markDirty('field', 'overlay', 'charts');
+
+function markDirty(...what) {
+  for (const w of what) S.dirty[w] = true;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Formatting
+// ---------------------------------------------------------------------------------------------
+
+function clock(t) {
+  if (!Number.isFinite(t)) return '–';
+  const s = Math.round(t);
+  const h = Math.floor(s / 3600);
+  const m = Math.floor((s % 3600) / 60);
+  const sec = s % 60;
+  return `${String(h).padStart(2, '0')}:${String(m).padStart(2, '0')}:${String(sec).padStart(2, '0')}`;
+}
+
+const km = (m) => (m / 1000).toFixed(2);
+const f2 = (v) => (v === null || v === undefined || !Number.isFinite(v) ? '–' : v.toFixed(2));
+
+function message(text, kind = '') {
+  const el = $('action-message');
+  el.textContent = text;
+  el.className = `message ${kind}`;
+}
+
+function mapMessage(text) {
+  const el = $('map-message');
+  el.hidden = !text;
+  el.textContent = text || '';
+}
+
+function escapeHtml(s) {
+  return String(s).replace(/[&<>"']/g, (c) => ({ '&': '&amp;', '<': '&lt;', '>': '&gt;', '"': '&quot;', "'": '&#39;' })[c]);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Layers
+// ---------------------------------------------------------------------------------------------
+
+function hypot(a, b) {
+  const out = new Float32Array(a.length);
+  for (let i = 0; i < a.length; i++) out[i] = Math.hypot(a[i], b[i]);
+  return out;
+}
+
+function sqrt(a) {
+  const out = new Float32Array(a.length);
+  for (let i = 0; i < a.length; i++) out[i] = Math.sqrt(Math.max(0, a[i]));
+  return out;
+}
+
+function ticks(lo, hi) {
+  const step = niceStep((hi - lo) / 5);
+  const out = [];
+  for (let t = Math.ceil(lo / step) * step; t <= hi + 1e-9; t += step) out.push(Math.round(t * 1e6) / 1e6);
+  return out;
+}
+
+/** What a layer draws: its maps, colour map, fixed range, title (with units) and values. */
+function layerDef(name) {
+  const spec = S.spec;
+  const sigma = spec.model.temporal.sigma;
+  const vector = spec.model.components >= 2;
+  const speedMax = Math.max(1, Math.ceil(3 * sigma));
+  const errMax = Math.max(0.5, Math.ceil(4 * sigma) / 2);
+  const speedLayer = (base, title) => (vector
+    ? {
+      maps: [`${base}0`, `${base}1`], lut: 'plasma', range: [0, speedMax], title: `${title} speed (m/s)`,
+      value: (m) => hypot(m[`${base}0`], m[`${base}1`]),
+      arrows: (m) => ({ u: m[`${base}0`], v: m[`${base}1`], max: speedMax }),
+    }
+    : {
+      maps: [`${base}0`], lut: 'coolwarm', range: [-speedMax, speedMax], title: `${title} (m/s)`,
+      value: (m) => m[`${base}0`],
+    });
+  switch (name) {
+    case 'clarity':
+      return { maps: ['clarity'], lut: 'viridis', range: [0, 1], title: 'clarity q = 1/(1+σ²) (unitless)', value: (m) => m.clarity };
+    case 'wind':
+      return speedLayer('mean', 'estimated wind');
+    case 'truth':
+      return { ...speedLayer('truth', 'true wind'), truth: true };
+    case 'sigma':
+      return { maps: ['variance'], lut: 'magma', range: [0, Math.ceil(sigma * 10) / 10], title: 'uncertainty σ = √variance (m/s)', value: (m) => sqrt(m.variance) };
+    case 'error':
+      return vector
+        ? { maps: ['error0', 'error1'], lut: 'inferno', range: [0, errMax], title: '|estimate − truth| (m/s)', value: (m) => hypot(m.error0, m.error1), truth: true }
+        : { maps: ['error0'], lut: 'coolwarm', range: [-errMax, errMax], title: 'estimate − truth (m/s)', value: (m) => m.error0, truth: true };
+    default:
+      throw new Error(`unknown layer ${name}`);
+  }
+}
+
+const isTruthMap = (name) => name.startsWith('truth') || name.startsWith('error');
+
+/** The latest step whose truth is known (from the history's RMSE), or -1. */
+function latestTruthStep() {
+  for (let k = S.hist.length - 1; k >= 0; k--) if (S.hist[k] && S.hist[k].rmse !== null && S.hist[k].rmse !== undefined) return k;
+  return -1;
+}
+
+function hasTruth(step) {
+  const h = S.hist[step];
+  return !!h && h.rmse !== null && h.rmse !== undefined;
+}
+
+/** The maps fetched live: the active layer's, and while replay comes from the buffer, every layer's. */
+function liveNames() {
+  const names = new Set(layerDef(S.layer).maps);
+  if (!S.serverSteps) {
+    for (const l of ['clarity', 'wind', 'sigma']) for (const n of layerDef(l).maps) names.add(n);
+    if (S.spec.source) for (const l of ['truth', 'error']) for (const n of layerDef(l).maps) names.add(n);
+  }
+  // Truth maps only once a truth of a kept step is known (else the server answers 404).
+  const t = latestTruthStep();
+  const fresh = t >= 0 && (S.serverSteps || t >= S.latest.step - 12);
+  return [...names].filter((n) => !isTruthMap(n) || fresh);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Map frames: live, and replay
+// ---------------------------------------------------------------------------------------------
+
+async function fetchInto(step, names, { live }) {
+  const id = S.id;
+  const truthStep = latestTruthStep();
+  const got = await Promise.all(names.map(async (n) => {
+    // Live truth maps come from the latest step with a truth; with `?step=` support that step
+    // is asked for by number so that it is the archived one even when no kept step has a truth.
+    let at = live ? null : step;
+    if (live && isTruthMap(n) && S.serverSteps) at = truthStep;
+    const m = await api.getMap(id, n, { step: at });
+    S.stats.mapsFetched++;
+    return [n, m];
+  }));
+  if (id !== S.id) return null;
+  if (!S.grid) {
+    S.grid = got[0][1].grid;
+  }
+  // A live frame is filed under the step of its first non-truth map.
+  const main = got.find(([n]) => !isTruthMap(n)) || got[0];
+  const key = live ? main[1].step : step;
+  for (const [n, m] of got) S.frames.put(key, live ? main[1].time_s : m.time_s, n, m.values, m.step);
+  if (S.serverSteps) S.frames.trim(CACHE_FRAMES, S.mode === 'live' ? key : S.replayStep);
+  return key;
+}
+
+/** Fetches the latest maps whenever a newer step exists; one fetch at a time, newest wins. */
+async function pumpLive() {
+  if (S.live.fetching || S.id === null) return;
+  S.live.fetching = true;
+  try {
+    while (S.id !== null && S.live.fetched < S.latest.step) {
+      const want = S.latest.step;
+      const names = liveNames();
+      const key = await fetchInto(want, names, { live: true });
+      if (key === null) break;
+      S.live.fetched = Math.max(want, key);
+      if (S.mode === 'live') markDirty('field');
+    }
+  } catch (e) {
+    S.stats.errors++;
+    mapMessage(`map: ${e.message}`);
+  } finally {
+    S.live.fetching = false;
+  }
+}
+
+/** With `?step=` support: fetches the replayed step's maps of the active layer if not cached. */
+async function pumpReplay() {
+  if (S.replay.fetching || !S.serverSteps || S.mode !== 'replay') return;
+  S.replay.fetching = true;
+  try {
+    for (;;) {
+      const k = S.replayStep;
+      const def = layerDef(S.layer);
+      if (def.truth && !hasTruth(k)) break;
+      if (S.frames.exact(k, def.maps)) break;
+      await fetchInto(k, def.maps, { live: false });
+      markDirty('field');
+      if (S.mode !== 'replay' || S.replayStep === k) break;
+    }
+  } catch (e) {
+    S.stats.errors++;
+    mapMessage(`replay: ${e.message}`);
+  } finally {
+    S.replay.fetching = false;
+  }
+}
+
+/** Whether the server answers `?step=k` with the maps of step k (an older one ignores it). */
+async function probeSteps() {
+  if (S.serverSteps || S.latest.step < 1 || S.id === null || FORCE_BUFFER) return;
+  try {
+    const m = await api.getMap(S.id, 'clarity', { step: 0 });
+    if (m.step === 0) {
+      S.serverSteps = true;
+      S.frames.trim(CACHE_FRAMES, S.latest.step);
+      if (S.mode === 'replay') pumpReplay();
+    }
+  } catch {
+    // Not supported (or not now): ask again later.
+  }
+}
+
+/** The frame to draw now, or null and why not. */
+function currentFrame(def) {
+  if (S.mode === 'live') {
+    return S.frames.atOrBefore(Number.MAX_SAFE_INTEGER, def.maps);
+  }
+  const k = S.replayStep;
+  if (S.serverSteps) return S.frames.exact(k, def.maps);
+  return S.frames.atOrBefore(k, def.maps);
+}
+
+function drawField() {
+  if (!S.spec) return;
+  const def = layerDef(S.layer);
+  const f = currentFrame(def);
+  const table = lut(def.lut);
+  drawColorbar($('colorbar'), table, def.range, ticks(...def.range), (v) => (Math.abs(v) < 10 && !Number.isInteger(v) ? v.toFixed(1) : String(v)));
+  $('colorbar-title').textContent = def.title;
+  if (!f) {
+    map.drawField({ grid: null });
+    S.shown = null;
+    if (def.truth && !S.spec.source) mapMessage('not a simulated mission: no truth');
+    else if (def.truth) mapMessage(S.mode === 'replay' ? 'no truth at this step' : 'waiting for the first truth');
+    else if (S.mode === 'replay' && !S.serverSteps) mapMessage('no frame buffered this early: the page keeps the frames received since it loaded');
+    else mapMessage(S.mode === 'replay' ? 'loading…' : 'waiting for the first map…');
+    return;
+  }
+  const m = {};
+  for (const n of def.maps) m[n] = f.maps[n].values;
+  const grid = S.grid;
+  map.drawField({ grid, values: def.value(m), table, range: def.range, arrows: def.arrows ? def.arrows(m) : null });
+  const mapStep = f.maps[def.maps[0]].step;
+  S.shown = { step: f.step, mapStep, layer: S.layer };
+  S.stats.fieldDraws++;
+  S.stats.drawnStep = f.step;
+  if (S.mode === 'replay' && mapStep !== S.replayStep) {
+    mapMessage(`showing step ${mapStep} (the nearest kept at or before step ${S.replayStep})`);
+  } else if (def.truth && mapStep !== f.step) {
+    mapMessage(`truth of step ${mapStep}`);
+  } else {
+    mapMessage('');
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Drones
+// ---------------------------------------------------------------------------------------------
+
+function agentCount() {
+  return Math.max(S.agents.length, S.briefs.length, S.tracks.agents);
+}
+
+/** Where the committed plan is at mission time `t` (interpolated; clamped to its ends). */
+function planAt(track, t) {
+  const ps = track.positions;
+  const f = (t - track.t0) / track.dt;
+  if (f <= 0) return ps[0];
+  if (f >= ps.length - 1) return ps[ps.length - 1];
+  const k = Math.floor(f);
+  const a = f - k;
+  return [ps[k][0] * (1 - a) + ps[k + 1][0] * a, ps[k][1] * (1 - a) + ps[k + 1][1] * a];
+}
+
+function scene() {
+  const trailLen = Math.max(0, Number($('trail-length').value) || 0);
+  const showPlans = $('show-plans').checked && S.mode === 'live';
+  const step = S.mode === 'live' ? Number.MAX_SAFE_INTEGER : S.replayStep;
+  const drones = [];
+  for (let i = 0; i < agentCount(); i++) {
+    const view = S.agents[i];
+    const brief = S.briefs[i];
+    const tel = view && view.telemetry;
+    const at = S.tracks.at(i, step);
+    let pos = at ? at.pos : null;
+    let heading = at ? at.heading : null;
+    if (S.mode === 'live') {
+      if (brief && brief.position) pos = brief.position;
+      else if (!pos && tel) pos = tel.position;
+      if (tel && Math.hypot(tel.velocity[0], tel.velocity[1]) > 1e-6) heading = tel.velocity;
+    }
+    const d = {
+      i,
+      colour: droneColour(i),
+      status: (brief && brief.status) || (view && view.status) || 'active',
+      pos,
+      heading,
+      trail: trailLen > 0 ? S.tracks.trail(i, step, trailLen + 1) : [],
+      plan: null,
+      nominal: null,
+      ts: null,
+    };
+    if (showPlans && view && view.plan) {
+      d.plan = { positions: view.plan.track.positions, tube: view.plan.tube_radius };
+      if (tel && Number.isFinite(tel.switch_time_s)) d.ts = planAt(view.plan.track, tel.switch_time_s);
+    }
+    if (showPlans && tel && tel.nominal && tel.nominal.length) d.nominal = tel.nominal;
+    drones.push(d);
+  }
+  return { spec: S.spec, drones, highlight: S.highlight, pin: S.pin, hover: S.hover };
+}
+
+// ---------------------------------------------------------------------------------------------
+// Charts
+// ---------------------------------------------------------------------------------------------
+
+function drawCharts() {
+  if (!S.spec) return;
+  const xs = [];
+  const mean = [];
+  const p5 = [];
+  const rmse = [];
+  for (const h of S.hist) {
+    if (!h) continue;
+    xs.push(h.time_s);
+    mean.push(h.mean);
+    p5.push(h.p5);
+    rmse.push(h.rmse === undefined ? null : h.rmse);
+  }
+  const end = S.spec.duration_s || Math.max(S.latest.time_s, S.spec.sample_period_s * 10);
+  const x = [0, end];
+  const cursor = S.mode === 'replay' ? S.replayStep * S.spec.sample_period_s : null;
+  drawChart($('chart-clarity'), {
+    series: [
+      { xs, ys: mean, colour: '#4fa3ff', label: 'mean', width: 2 },
+      { xs, ys: p5, colour: '#9ad0ff', dash: [4, 3], label: '5th percentile' },
+    ],
+    lines: [{ y: S.spec.target.default, colour: '#f2f2f2', label: `target ${S.spec.target.default}` }],
+    x, y: [0, 1], cursor, units: 'clarity',
+  });
+  drawChart($('chart-rmse'), {
+    series: [{ xs, ys: rmse, colour: '#f28e2b', label: S.spec.source ? 'RMSE' : 'no truth', width: 2 }],
+    x, y: null, cursor, units: 'm/s',
+  });
+  const T = S.tracks;
+  const series = [];
+  const txs = Array.from(T.time.subarray(0, T.n));
+  for (let a = 0; a < T.agents; a++) {
+    const ys = new Array(T.n);
+    for (let r = 0; r < T.n; r++) ys[r] = T.battery[r * T.agents + a] * 100;
+    series.push({ xs: txs, ys, colour: droneColour(a), width: a === S.highlight ? 3 : 1.4 });
+  }
+  drawChart($('chart-battery'), { series, x, y: [0, 100], cursor, units: '%' });
+}
+
+// ---------------------------------------------------------------------------------------------
+// Fleet table
+// ---------------------------------------------------------------------------------------------
+
+function drawTable() {
+  const body = $('fleet-table').querySelector('tbody');
+  const n = agentCount();
+  $('fleet-empty').hidden = n > 0;
+  while (body.children.length > n) body.lastChild.remove();
+  while (body.children.length < n) {
+    const i = body.children.length;
+    const tr = document.createElement('tr');
+    tr.dataset.agent = String(i);
+    tr.innerHTML = `<td><span class="swatch" style="background:${droneColour(i)}"></span></td>`
+      + '<td class="c-agent"></td><td><span class="state c-state"></span></td><td class="c-ctrl"></td>'
+      + '<td><span class="battery"><span class="c-bar"></span></span><span class="c-batt"></span></td>'
+      + '<td class="c-speed"></td><td class="c-ch"></td><td class="c-last"></td>';
+    tr.addEventListener('click', () => {
+      S.highlight = S.highlight === i ? null : i;
+      markDirty('overlay', 'table', 'charts');
+    });
+    body.append(tr);
+  }
+  for (let i = 0; i < n; i++) {
+    const tr = body.children[i];
+    const v = S.agents[i];
+    const b = S.briefs[i];
+    const tel = v && v.telemetry;
+    const status = (b && b.status) || (v && v.status) || '–';
+    const battery = b && Number.isFinite(b.battery) ? b.battery : tel ? tel.battery : null;
+    const commits = b ? b.commits : v ? v.commits : 0;
+    const holds = b ? b.holds : v ? v.holds : 0;
+    const set = (cls, text) => {
+      const el = tr.querySelector(cls);
+      if (el.textContent !== text) el.textContent = text;
+    };
+    set('.c-agent', `#${i}`);
+    if (v && v.name && tr.title !== v.name) tr.title = v.name;
+    const st = tr.querySelector('.c-state');
+    st.className = `state c-state ${status}`;
+    set('.c-state', status);
+    set('.c-ctrl', tel ? tel.controller : '–');
+    set('.c-batt', battery === null ? '–' : `${Math.round(battery * 100)}%`);
+    tr.querySelector('.c-bar').style.width = `${battery === null ? 0 : Math.round(battery * 100)}%`;
+    set('.c-speed', tel ? `${Math.hypot(tel.velocity[0], tel.velocity[1]).toFixed(1)} m/s` : '–');
+    set('.c-ch', `${commits} / ${holds}`);
+    set('.c-last', tel && v.readings > 0 ? clock(tel.time_s) : '–');
+    tr.classList.toggle('selected', S.highlight === i);
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Header, timeline
+// ---------------------------------------------------------------------------------------------
+
+function drawHeader() {
+  const v = S.view;
+  const status = v ? v.status : '–';
+  const chip = $('mission-status');
+  chip.textContent = status;
+  chip.className = `chip ${status}`;
+  $('mission-clock').textContent = S.latest.step >= 0 ? `step ${S.latest.step} · ${clock(S.latest.time_s)}` : '–';
+  const badge = $('mode-badge');
+  badge.textContent = S.mode === 'live' ? 'LIVE' : 'REPLAY';
+  badge.className = `badge ${S.mode}`;
+  document.body.classList.toggle('replay', S.mode === 'replay');
+  const scrub = $('scrub');
+  scrub.max = String(Math.max(0, S.latest.step));
+  if (S.mode === 'live') scrub.value = scrub.max;
+  else if (document.activeElement !== scrub) scrub.value = String(S.replayStep);
+  const dt = S.spec ? S.spec.sample_period_s : 0;
+  $('time-label').textContent = S.mode === 'live'
+    ? `live · step ${S.latest.step} · t = ${clock(S.latest.time_s)}`
+    : `replay · step ${S.replayStep} · t = ${clock(S.replayStep * dt)}  (live: ${clock(S.latest.time_s)})`;
+  $('play').textContent = S.playing ? '❚❚' : '▶';
+  $('play').disabled = S.mode === 'live';
+  $('go-live').disabled = S.mode === 'live';
+  $('pause-resume').textContent = v && v.status === 'paused' ? 'Resume…' : 'Pause…';
+  $('pause-resume').disabled = !v || v.status === 'finished';
+}
+
+function enterReplay(step) {
+  const k = Math.max(0, Math.min(step, S.latest.step));
+  if (k >= S.latest.step) {
+    goLive();
+    return;
+  }
+  S.mode = 'replay';
+  S.replayStep = k;
+  S.replayTime = k * S.spec.sample_period_s;
+  markDirty('field', 'overlay', 'charts');
+  drawHeader();
+  pumpReplay();
+}
+
+function goLive() {
+  S.mode = 'live';
+  S.playing = false;
+  markDirty('field', 'overlay', 'charts');
+  drawHeader();
+  S.live.fetched = Math.min(S.live.fetched, S.latest.step - 1);
+  pumpLive();
+}
+
+// ---------------------------------------------------------------------------------------------
+// Mission selection, events, polling
+// ---------------------------------------------------------------------------------------------
+
+function onStepEvent(ev) {
+  S.stats.events++;
+  if (ev.step > S.latest.step) S.latest = { step: ev.step, time_s: ev.time_s };
+  const old = S.hist[ev.step];
+  S.hist[ev.step] = {
+    step: ev.step, time_s: ev.time_s, mean: ev.stats.mean, p5: ev.stats.p5, min: ev.stats.min,
+    fraction_at_target: ev.stats.fraction_at_target, rmse: old ? old.rmse : null,
+  };
+  for (const a of ev.agents) {
+    S.briefs[a.agent] = a;
+    if (a.position) S.tracks.put(ev.step, ev.time_s, a.agent, a.position, a.battery);
+  }
+  markDirty('charts', 'table');
+  if (S.mode === 'live') markDirty('overlay');
+  pumpLive();
+}
+
+function stopMission() {
+  if (S.stop) S.stop();
+  S.stop = null;
+}
+
+async function selectMission(id) {
+  stopMission();
+  Object.assign(S, {
+    id, view: null, spec: null, grid: null, latest: { step: -1, time_s: 0 }, hist: [], agents: [],
+    briefs: [], serverSteps: false, mode: 'live', playing: false, highlight: null, pin: null, hover: null, shown: null,
+  });
+  S.tracks.clear(0);
+  S.frames = new FrameStore(BUFFER_BUDGET);
+  S.live = { fetching: false, fetched: -1 };
+  S.replay = { fetching: false };
+  S.prefilled = false;
+  $('point-panel').textContent = 'Click the map to read clarity, the estimate ± σ and the truth at a place.';
+  const url = new URL(window.location.href);
+  if (id === null) url.searchParams.delete('mission');
+  else url.searchParams.set('mission', String(id));
+  window.history.replaceState(null, '', url);
+  for (const a of [$('dl-rrd'), $('dl-csv')]) a.setAttribute('aria-disabled', String(id === null));
+  if (id === null) {
+    markDirty('field', 'overlay', 'charts', 'table');
+    drawHeader();
+    return;
+  }
+  $('dl-rrd').href = `/api/missions/${id}/recording.rrd`;
+  $('dl-csv').href = `/api/missions/${id}/series.csv`;
+  $('mission-select').value = String(id);
+  try {
+    const view = await api.getJson(`/api/missions/${id}`);
+    if (S.id !== id) return;
+    applyView(view);
+    const d = view.spec.domain;
+    map.setDomain({ x0: d.x0_m || 0, y0: d.y0_m || 0, w: d.width_m, h: d.height_m });
+    for (const el of document.querySelectorAll('.sim-only')) el.hidden = !view.spec.source;
+    if (!view.spec.source && (S.layer === 'truth' || S.layer === 'error')) setLayer('clarity');
+    S.stop = api.subscribe(id, (name, data) => {
+      if (S.id !== id) return;
+      if (name === 'step') onStepEvent(data);
+      else if (name === 'lagged') {
+        S.stats.lagged += data.missed || 0;
+        S.timers.history = 0;
+      }
+    }, () => {});
+    S.timers = { agents: 0, history: 0, mission: performance.now(), list: S.timers.list, probe: 0 };
+    await Promise.all([pollHistory(), pollAgents()]);
+    pumpLive();
+  } catch (e) {
+    message(`mission ${id}: ${e.message}`, 'error');
+  }
+  markDirty('field', 'overlay', 'charts', 'table');
+}
+
+function applyView(view) {
+  S.view = view;
+  S.spec = view.spec;
+  if (view.step > S.latest.step) S.latest = { step: view.step, time_s: view.time_s };
+  const info = [];
+  const sp = view.spec;
+  info.push(`#${view.id} “${escapeHtml(sp.name)}”`);
+  info.push(`${km(sp.domain.width_m)} × ${km(sp.domain.height_m)} km`);
+  if (S.grid) info.push(`grid ${S.grid.nx} × ${S.grid.ny}`);
+  const clockText = sp.clock.mode === 'accelerated' ? `accelerated ×${sp.clock.factor}` : sp.clock.mode;
+  info.push(`clock ${clockText}`, `ΔT ${sp.sample_period_s} s`);
+  info.push(sp.source ? `simulated (${escapeHtml(sp.source.scenario)}, seed ${sp.source.seed})` : 'real agents');
+  if (view.error) info.push(`<span class="message error">stopped: ${escapeHtml(view.error)}</span>`);
+  const html = info.join(' · ');
+  if ($('mission-info').dataset.html !== html) {
+    $('mission-info').dataset.html = html;
+    $('mission-info').innerHTML = html;
+  }
+  drawHeader();
+}
+
+async function guarded(name, fn) {
+  if (S.inflight[name]) return;
+  S.inflight[name] = true;
+  try {
+    await fn();
+  } catch (e) {
+    S.stats.errors++;
+    message(`${name}: ${e.message}`, 'error');
+  } finally {
+    S.inflight[name] = false;
+  }
+}
+
+function pollAgents() {
+  return guarded('agents', async () => {
+    const id = S.id;
+    const agents = await api.getJson(`/api/missions/${id}/agents`);
+    if (id !== S.id) return;
+    S.agents = agents;
+    // Before the first events: the trails (one reading a step, the newest at the latest step).
+    if (!S.prefilled && S.latest.step >= 0) {
+      S.prefilled = true;
+      const dt = S.spec.sample_period_s;
+      agents.forEach((a, i) => {
+        const L = a.trail.length;
+        a.trail.forEach((p, j) => {
+          const k = S.latest.step - (L - 1 - j);
+          if (k >= 0 && !S.tracks.has(k, i)) S.tracks.put(k, k * dt, i, p, null);
+        });
+      });
+    }
+    markDirty('table', 'charts');
+    if (S.mode === 'live') markDirty('overlay');
+  });
+}
+
+function pollHistory() {
+  return guarded('history', async () => {
+    const id = S.id;
+    const hist = await api.getJson(`/api/missions/${id}/history`);
+    if (id !== S.id) return;
+    for (const h of hist) S.hist[h.step] = h;
+    const last = hist[hist.length - 1];
+    if (last && last.step > S.latest.step) S.latest = { step: last.step, time_s: last.time_s };
+    markDirty('charts');
+    pumpLive();
+  });
+}
+
+function pollMission() {
+  return guarded('mission', async () => {
+    const id = S.id;
+    const view = await api.getJson(`/api/missions/${id}`);
+    if (id !== S.id) return;
+    applyView(view);
+    pumpLive();
+  });
+}
+
+function pollList() {
+  return guarded('list', async () => {
+    const list = await api.getJson('/api/missions');
+    S.missionList = list;
+    const sel = $('mission-select');
+    const want = list.map((m) => `${m.id}:${m.spec.name}:${m.status}`).join('|');
+    if (sel.dataset.list !== want) {
+      sel.dataset.list = want;
+      sel.innerHTML = '<option value="">(none)</option>' + list
+        .map((m) => `<option value="${m.id}">#${m.id} ${escapeHtml(m.spec.name)} (${m.status})</option>`).join('');
+    }
+    sel.value = S.id === null ? '' : String(S.id);
+  });
+}
+
+// ---------------------------------------------------------------------------------------------
+// The loop
+// ---------------------------------------------------------------------------------------------
+
+let lastFrame = performance.now();
+let lastCharts = 0;
+let lastTable = 0;
+
+function loop(now) {
+  const dtWall = Math.min(0.5, (now - lastFrame) / 1000);
+  lastFrame = now;
+  const t = S.timers;
+  if (S.id !== null) {
+    if (now - t.agents > AGENTS_PERIOD_MS) { t.agents = now; pollAgents(); }
+    if (now - t.history > HISTORY_PERIOD_MS) { t.history = now; pollHistory(); }
+    if (now - t.mission > MISSION_PERIOD_MS) { t.mission = now; pollMission(); }
+    if (!S.serverSteps && now - t.probe > PROBE_PERIOD_MS) { t.probe = now; probeSteps(); }
+  }
+  if (now - t.list > LIST_PERIOD_MS) { t.list = now; pollList(); }
+  if (S.mode === 'replay' && S.playing && S.spec) {
+    S.replayTime += dtWall * Number($('speed').value);
+    const k = Math.floor(S.replayTime / S.spec.sample_period_s + 1e-9);
+    if (k >= S.latest.step) goLive();
+    else if (k !== S.replayStep) {
+      S.replayStep = k;
+      markDirty('field', 'overlay', 'charts', 'table');
+      pumpReplay();
+    }
+  }
+  const t0 = performance.now();
+  if (S.dirty.field) {
+    S.dirty.field = false;
+    drawField();
+  }
+  if (S.dirty.overlay && S.spec) {
+    S.dirty.overlay = false;
+    map.drawOverlay(scene());
+    S.stats.overlayDraws++;
+  }
+  S.stats.mapMs += performance.now() - t0;
+  if (S.dirty.charts && now - lastCharts > 250) {
+    S.dirty.charts = false;
+    lastCharts = now;
+    drawCharts();
+  }
+  if (S.dirty.table && now - lastTable > 250) {
+    S.dirty.table = false;
+    lastTable = now;
+    drawTable();
+    drawHeader();
+  }
+  requestAnimationFrame(loop);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Point query
+// ---------------------------------------------------------------------------------------------
+
+/** The nearest grid cell of a point. */
+function cellOf(p) {
+  const g = S.grid;
+  const i = Math.min(g.nx - 1, Math.max(0, Math.floor((p[0] - g.x0_m) / g.dx_m)));
+  const j = Math.min(g.ny - 1, Math.max(0, Math.floor((p[1] - g.y0_m) / g.dy_m)));
+  return j * g.nx + i;
+}
+
+function pointText(p, r) {
+  const lines = [`(${km(p[0])}, ${km(p[1])}) km   step ${r.step} · t = ${clock(r.time_s)}${r.source ? `   (${r.source})` : ''}`];
+  if (r.clarity !== null) lines.push(`clarity   ${r.clarity.toFixed(3)}`);
+  if (r.mean) {
+    const names = r.mean.length === 2 ? ['u', 'v'] : r.mean.map((_, c) => `c${c}`);
+    lines.push(`estimate  ${r.mean.map((m, c) => `${names[c]} = ${f2(m)}${r.std ? ` ± ${f2(r.std[c])}` : ''}`).join(',  ')} m/s`);
+  }
+  if (r.truth) {
+    const names = r.truth.length === 2 ? ['u', 'v'] : r.truth.map((_, c) => `c${c}`);
+    lines.push(`truth     ${r.truth.map((m, c) => `${names[c]} = ${f2(m)}`).join(',  ')} m/s`);
+  } else if (S.spec && S.spec.source) {
+    lines.push('truth     – (not known yet)');
+  }
+  return lines.join('\n');
+}
+
+/** The readout at `p` from the maps of the replayed step (whatever of them the page has). */
+function replayReadout(p) {
+  const k = S.replayStep;
+  const names = ['clarity', 'mean0', 'mean1', 'variance', 'truth0', 'truth1'];
+  const i = cellOf(p);
+  const val = (n) => {
+    const f = S.frames.atOrBefore(k, [n]);
+    return f && (S.serverSteps ? f.step === k : true) ? f.maps[n].values[i] : null;
+  };
+  const v = Object.fromEntries(names.map((n) => [n, val(n)]));
+  const comps = S.spec.model.components >= 2 ? [0, 1] : [0];
+  const mean = comps.map((c) => v[`mean${c}`]);
+  const sd = v.variance === null ? null : Math.sqrt(Math.max(0, v.variance));
+  return {
+    step: k, time_s: k * S.spec.sample_period_s, clarity: v.clarity,
+    mean: mean.every((m) => m !== null) ? mean : null, std: sd === null ? null : comps.map(() => sd),
+    truth: comps.every((c) => v[`truth${c}`] !== null) ? comps.map((c) => v[`truth${c}`]) : null,
+    source: 'from the maps of the nearest cell',
+  };
+}
+
+async function readPoint(p, target) {
+  if (S.mode === 'replay') {
+    if (S.serverSteps) {
+      const k = S.replayStep;
+      const want = ['clarity', 'variance', ...(S.spec.model.components >= 2 ? ['mean0', 'mean1'] : ['mean0'])];
+      if (hasTruth(k)) want.push(...(S.spec.model.components >= 2 ? ['truth0', 'truth1'] : ['truth0']));
+      const missing = want.filter((n) => !S.frames.exact(k, [n]));
+      if (missing.length) await fetchInto(k, missing, { live: false });
+    }
+    target(pointText(p, replayReadout(p)));
+    return;
+  }
+  const r = await api.getJson(`/api/missions/${S.id}/point?x=${p[0]}&y=${p[1]}`);
+  target(pointText(p, r));
+}
+
+let hoverWanted = null;
+
+async function hoverPump() {
+  if (S.inflight.point) return;
+  S.inflight.point = true;
+  try {
+    while (hoverWanted) {
+      const { p, px, py } = hoverWanted;
+      hoverWanted = null;
+      const box = $('hover-readout');
+      await readPoint(p, (text) => {
+        if (!S.hover) return;
+        box.textContent = text;
+        box.hidden = false;
+        const W = map.cssW;
+        box.style.left = `${Math.min(px + 14, W - box.offsetWidth - 4)}px`;
+        box.style.top = `${py + 14}px`;
+      });
+      await new Promise((r) => setTimeout(r, 120));
+    }
+  } catch (e) {
+    $('hover-readout').hidden = true;
+    S.stats.errors++;
+  } finally {
+    S.inflight.point = false;
+  }
+}
+
+function initPointQuery() {
+  const canvas = $('map-overlay');
+  const at = (ev) => {
+    const r = canvas.getBoundingClientRect();
+    const px = ev.clientX - r.left;
+    const py = ev.clientY - r.top;
+    return { p: map.world(px, py), px, py };
+  };
+  canvas.addEventListener('mousemove', (ev) => {
+    if (S.id === null || !S.grid) return;
+    const { p, px, py } = at(ev);
+    S.hover = p;
+    markDirty('overlay');
+    if (!p) {
+      $('hover-readout').hidden = true;
+      return;
+    }
+    hoverWanted = { p, px, py };
+    hoverPump();
+  });
+  canvas.addEventListener('mouseleave', () => {
+    S.hover = null;
+    hoverWanted = null;
+    $('hover-readout').hidden = true;
+    markDirty('overlay');
+  });
+  canvas.addEventListener('click', async (ev) => {
+    if (S.id === null || !S.grid) return;
+    const { p } = at(ev);
+    if (!p) return;
+    S.pin = p;
+    markDirty('overlay');
+    try {
+      await readPoint(p, (text) => {
+        $('point-panel').textContent = text;
+      });
+    } catch (e) {
+      $('point-panel').textContent = `point: ${e.message}`;
+    }
+  });
+}
+
+// ---------------------------------------------------------------------------------------------
+// Actions: fleet launch, pause / resume, stop, with confirmation
+// ---------------------------------------------------------------------------------------------
+
+/** Asks for confirmation: `items` (HTML strings) list what the action affects. */
+function confirmAction(title, intro, items, ok) {
+  return new Promise((resolve) => {
+    $('confirm-title').textContent = title;
+    $('confirm-body').innerHTML = `<p>${intro}</p><ul>${items.map((i) => `<li>${i}</li>`).join('')}</ul>`;
+    $('confirm-ok').textContent = ok;
+    $('confirm').hidden = false;
+    const done = (answer) => {
+      $('confirm').hidden = true;
+      $('confirm-ok').onclick = null;
+      $('confirm-cancel').onclick = null;
+      resolve(answer);
+    };
+    $('confirm-ok').onclick = () => done(true);
+    $('confirm-cancel').onclick = () => done(false);
+    $('confirm-ok').focus();
+  });
+}
+
+function needMission() {
+  if (S.id === null || !S.view) {
+    message('Choose or create a mission first.', 'error');
+    return false;
+  }
+  if (!api.token()) {
+    message('Enter the admin token (top right) first.', 'error');
+    $('token').focus();
+    return false;
+  }
+  return true;
+}
+
+function agentItems() {
+  const n = agentCount();
+  const items = [];
+  for (let i = 0; i < n; i++) {
+    const status = (S.briefs[i] && S.briefs[i].status) || (S.agents[i] && S.agents[i].status) || '?';
+    items.push(`<span class="swatch" style="background:${droneColour(i)}"></span> agent #${i} (${status})`);
+  }
+  return items;
+}
+
+function initActions() {
+  $('fleet-form').addEventListener('submit', async (ev) => {
+    ev.preventDefault();
+    if (!needMission()) return;
+    const count = Number($('fleet-count').value);
+    const robot = $('fleet-robot').value;
+    const controller = $('fleet-controller').value;
+    const first = agentCount();
+    const sp = S.spec;
+    const items = [];
+    for (let i = 0; i < Math.min(count, 64); i++) {
+      items.push(`<span class="swatch" style="background:${droneColour(first + i)}"></span> new agent #${first + i}: ${robot.replace('_', ' ')}, ${controller}`);
+    }
+    const ok = await confirmAction(
+      'Launch a fleet',
+      `Registers and starts ${count} agent process${count === 1 ? '' : 'es'} on mission #${S.id} “${escapeHtml(sp.name)}”, from the base at (${km(sp.safety.base[0])}, ${km(sp.safety.base[1])}) km:`,
+      items, `Launch ${count}`,
+    );
+    if (!ok) return;
+    try {
+      const r = await api.send('POST', `/api/missions/${S.id}/fleet`, { count, robot, controller, start: 'from_base' });
+      message(`Launched ${r.processes.length}: ${r.processes.map((p) => `#${p.agent} (pid ${p.pid})`).join(', ')}`, 'ok');
+      S.timers.agents = 0;
+    } catch (e) {
+      message(`Launch refused: ${e.field ? `${e.field}: ` : ''}${e.message}`, 'error');
+    }
+  });
+  $('pause-resume').addEventListener('click', async () => {
+    if (!needMission()) return;
+    const pausing = S.view.status !== 'paused';
+    const ok = await confirmAction(
+      pausing ? 'Pause the mission' : 'Resume the mission',
+      `${pausing ? 'Stops' : 'Restarts'} the clock of mission #${S.id} “${escapeHtml(S.spec.name)}” (step ${S.latest.step}, t = ${clock(S.latest.time_s)}) for every agent:`,
+      agentItems().length ? agentItems() : ['no agents yet'], pausing ? 'Pause' : 'Resume',
+    );
+    if (!ok) return;
+    try {
+      const view = await api.send('POST', `/api/missions/${S.id}/${pausing ? 'pause' : 'resume'}`);
+      applyView(view);
+      message(pausing ? 'Paused.' : 'Resumed.', 'ok');
+    } catch (e) {
+      message(`${pausing ? 'Pause' : 'Resume'} refused: ${e.message}`, 'error');
+    }
+  });
+  $('fleet-stop').addEventListener('click', async () => {
+    if (!needMission()) return;
+    let fleet;
+    try {
+      fleet = await api.getJson(`/api/missions/${S.id}/fleet`);
+    } catch (e) {
+      message(`fleet: ${e.message}`, 'error');
+      return;
+    }
+    const running = fleet.processes.filter((p) => p.state === 'running');
+    if (!running.length) {
+      message('No launched process is running.', '');
+      return;
+    }
+    const ok = await confirmAction(
+      'Stop the fleet',
+      `Stops (SIGTERM, then SIGKILL after 5 s) the ${running.length} running process${running.length === 1 ? '' : 'es'} the server launched for mission #${S.id}; the mission goes on without them:`,
+      running.map((p) => `<span class="swatch" style="background:${droneColour(p.agent)}"></span> agent #${p.agent}, pid ${p.pid}`),
+      `Stop ${running.length}`,
+    );
+    if (!ok) return;
+    try {
+      const r = await api.send('DELETE', `/api/missions/${S.id}/fleet`);
+      message(`Stopped: ${r.processes.map((p) => `#${p.agent}`).join(', ')}`, 'ok');
+    } catch (e) {
+      message(`Stop refused: ${e.message}`, 'error');
+    }
+  });
+}
+
+// ---------------------------------------------------------------------------------------------
+// Wiring
+// ---------------------------------------------------------------------------------------------
+
+function setLayer(name) {
+  S.layer = name;
+  for (const r of document.querySelectorAll('input[name="layer"]')) r.checked = r.value === name;
+  markDirty('field');
+  S.live.fetched = -1;
+  if (S.id !== null) {
+    pumpLive();
+    pumpReplay();
+  }
+}
+
+function initToken() {
+  const input = $('token');
+  input.value = api.token();
+  const show = () => {
+    $('token-state').textContent = api.token() ? '✓' : '';
+  };
+  const apply = () => {
+    api.setToken(input.value.trim());
+    show();
+  };
+  input.addEventListener('change', apply);
+  $('token-form').addEventListener('submit', (ev) => {
+    ev.preventDefault();
+    apply();
+  });
+  show();
+}
+
+async function start() {
+  initToken();
+  initSetup({
+    hasToken: () => !!api.token(),
+    onCreated: async (view) => {
+      message(`Created mission #${view.id} “${view.spec.name}”.`, 'ok');
+      await pollList();
+      selectMission(view.id);
+    },
+  });
+  initActions();
+  initPointQuery();
+  $('new-mission').addEventListener('click', openSetup);
+  $('mission-select').addEventListener('change', (ev) => {
+    const v = ev.target.value;
+    selectMission(v === '' ? null : Number(v));
+  });
+  for (const r of document.querySelectorAll('input[name="layer"]')) {
+    r.addEventListener('change', () => setLayer(r.value));
+  }
+  $('trail-length').addEventListener('input', () => markDirty('overlay'));
+  $('show-plans').addEventListener('change', () => markDirty('overlay'));
+  $('scrub').addEventListener('input', (ev) => {
+    if (S.id === null) return;
+    enterReplay(Number(ev.target.value));
+  });
+  $('play').addEventListener('click', () => {
+    if (S.mode !== 'replay') return;
+    S.playing = !S.playing;
+    S.replayTime = S.replayStep * S.spec.sample_period_s;
+    drawHeader();
+  });
+  $('go-live').addEventListener('click', goLive);
+  S.timers.list = performance.now();
+  await pollList();
+  const missions = S.missionList || [];
+  const asked = new URL(window.location.href).searchParams.get('mission');
+  let id = asked === null ? NaN : Number(asked);
+  if (!missions.some((m) => m.id === id)) id = missions.length ? missions[missions.length - 1].id : null;
+  await selectMission(id);
+  requestAnimationFrame(loop);
+}
+
+// A handle for tests and for the curious: the state and counters, read-only by convention.
+window.clarity = {
+  state: S,
+  debug() {
+    return {
+      mission: S.id, mode: S.mode, layer: S.layer, latestStep: S.latest.step, replayStep: S.replayStep,
+      shown: S.shown, serverSteps: S.serverSteps, frames: S.frames.steps.length, frameBytes: S.frames.bytes,
+      agents: agentCount(), status: S.view ? S.view.status : null, highlight: S.highlight, ...S.stats,
+    };
+  },
+  /** Page coordinates (CSS px) of the map point (x, y) m. */
+  screenOf(x, y) {
+    const r = $('map-overlay').getBoundingClientRect();
+    return { x: r.left + map.sx(x), y: r.top + map.sy(y) };
+  },
+};
+
+start();
