@@ -235,6 +235,9 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
     }
     let grid = scenario.grid()?;
     let target = mission.spec.target_map(&grid);
+    // The world first (drawing a synthetic truth takes a while), then where the mission is now.
+    let wind = scenario.wind(scenario.duration, seed)?;
+    let mission: MissionView = api.call("GET", &m, NO_BODY)?;
     let agents: Vec<AgentView> = api.call("GET", &format!("{m}/agents"), NO_BODY)?;
     let view = agents.get(i).ok_or_else(|| {
         RemoteError::Protocol(format!("mission {} has no agent {me}", mission.id))
@@ -290,7 +293,6 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
         },
     };
     let region = runner::safe_region(&scenario)?;
-    let wind = scenario.wind(scenario.duration, seed)?;
     let mut agent = runner::build_agent(&scenario, &grid, &options, i, start, t_join)?;
     let basis = CosineBasis::new(&grid, runner::resolved_modes(options.fleet.modes, &grid))
         .map_err(runner::RunError::from)?;
@@ -309,10 +311,7 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
     let mut summary = RemoteSummary::default();
     let (mut truth_u, mut truth_v) = (vec![0.0; grid.len()], vec![0.0; grid.len()]);
     let mut k = join;
-    loop {
-        let Some(state) = wait_for_step(&api, &m, k)? else {
-            break;
-        };
+    while let Some(state) = wait_for_step(&api, &m, k)? {
         if state.clarity.len() != grid.len() {
             return Err(RemoteError::Protocol(format!(
                 "step {k}: {} clarity values for a grid of {}",

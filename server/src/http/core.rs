@@ -573,7 +573,10 @@ impl MissionCore {
     }
 
     pub fn check_heartbeat(&self, agent: u32, telemetry: &Telemetry) -> ApiResult<()> {
-        self.agent(agent)?;
+        self.not_finished()?;
+        if self.agent(agent)?.status == AgentStatus::Finished {
+            return Err(ApiError::conflict(format!("agent {agent} has finished")));
+        }
         telemetry.validate().map_err(ApiError::from)
     }
 

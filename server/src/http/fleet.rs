@@ -51,6 +51,8 @@ pub struct Launch {
     pub token: String,
     pub controller: ControllerName,
     pub start: Option<[f64; 2]>,
+    /// Agents in the mission once the whole fleet is registered (controllers split work by it).
+    pub fleet_size: usize,
 }
 
 impl Launch {
@@ -67,6 +69,8 @@ impl Launch {
             self.token.clone(),
             "--controller".into(),
             self.controller.as_str().into(),
+            "--fleet-size".into(),
+            self.fleet_size.to_string(),
         ];
         if let Some([x, y]) = self.start {
             args.push("--start".into());

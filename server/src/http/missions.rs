@@ -137,6 +137,7 @@ pub async fn launch_fleet(
             bin.display()
         )));
     }
+    let fleet_size = m.core().agents.len() + req.count as usize;
     for i in 0..req.count as usize {
         let token = new_token();
         let Effect::Registered { agent, .. } = m
@@ -156,6 +157,7 @@ pub async fn launch_fleet(
             agent,
             token,
             controller: req.controller,
+            fleet_size,
             start: match &req.start {
                 FleetStart::FromBase => None,
                 FleetStart::Positions(p) => Some(p[i]),

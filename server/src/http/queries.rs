@@ -274,6 +274,17 @@ pub async fn error_map(
     layer_map(&app, id, Layer::Error, &q)
 }
 
+/// Which coordinate of a refused point is wrong (`x` unless only `y` is).
+fn point_field(p: [f64; 2], grid: &crate::grid::Grid) -> &'static str {
+    let ([x0, y0], [w, h]) = (grid.domain().origin(), grid.domain().size());
+    let inside = |v: f64, lo: f64, len: f64| v.is_finite() && v >= lo && v <= lo + len;
+    if inside(p[0], x0, w) && !inside(p[1], y0, h) {
+        "y"
+    } else {
+        "x"
+    }
+}
+
 /// A point of the domain.
 #[derive(Debug, Clone, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
@@ -298,7 +309,7 @@ pub async fn point(
         core.grid
             .domain()
             .check("position", p)
-            .map_err(|e| ApiError::invalid("x", e.to_string()))?;
+            .map_err(|e| ApiError::invalid(point_field(p, &core.grid), e.to_string()))?;
         core.latest_with_truth().map(|(_, t)| {
             let mut nearest = Vec::with_capacity(1);
             core.grid.nearest(p, 1, &mut nearest);
