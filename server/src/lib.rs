@@ -5,6 +5,10 @@
 //! - [`clarity`]: clarity, its closed-form dynamics, and the point model the controllers plan with
 //!   (MATH §1, §4).
 //! - [`grid`]: the domain rectangle and the grid the field is estimated on.
+//! - [`perceivability`]: the HJB of thesis (5.20) over (robot state, clarity): the (q*, T)
+//!   perceivability domain, the optimal control and trajectory (MATH §8).
+//! - [`dwell`]: the energy-aware dwell time (thesis 5.1.3.1) and the feasibility bounds of a
+//!   mission's targets: one drone's hold limit q∞ and the fleet's mean-clarity bound (MATH §4).
 //! - [`estimator`]: the spatiotemporal GP as a Kalman filter in the field basis (MATH §3).
 //! - [`plan`]: agents' committed plans (position tracks with tube radii) as the fleet shares them,
 //!   and the separation arbiter that accepts or refuses each newly committed one (MATH §7).
@@ -21,11 +25,13 @@
 
 pub mod api;
 pub mod clarity;
+pub mod dwell;
 pub mod error;
 pub mod estimator;
 pub mod grid;
 pub mod kernel;
 pub mod mission;
+pub mod perceivability;
 pub mod plan;
 
 #[cfg(feature = "http")]

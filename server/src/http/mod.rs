@@ -13,6 +13,7 @@
 //! through `utoipa_axum::routes!`.
 
 pub mod agents;
+pub mod analysis;
 pub mod archive;
 pub mod auth;
 pub mod core;
@@ -238,6 +239,8 @@ pub fn routes() -> (Router<Arc<App>>, utoipa::openapi::OpenApi) {
         .routes(routes!(queries::history))
         .routes(routes!(queries::series_csv))
         .routes(routes!(queries::events))
+        .routes(routes!(analysis::perceivability))
+        .routes(routes!(analysis::dwell))
         .split_for_parts()
 }
 
