@@ -292,12 +292,7 @@ impl SensingModel {
 
     /// ∇_r S(r, p) = dS/dρ · ∇_r ρ(r, p).
     pub fn sensing_gradient(&self, r: [f64; 2], p: [f64; 2]) -> [f64; 2] {
-        let (rho, g) = self.spatial.correlation_with_gradient(r, p);
-        let s2 = self.temporal.variance();
-        let m2 = self.noise_std * self.noise_std;
-        let denom = m2 + s2 * (1.0 - rho * rho);
-        let ds_drho = 2.0 * rho * (m2 + s2) / (self.sample_period * denom * denom);
-        [ds_drho * g[0], ds_drho * g[1]]
+        self.sensing_gradient_and_norm(r, p).0
     }
 
     /// S0 = 1/(ΔT σ_m²), the sensing rate of a robot dwelling at the point (ρ = 1).

@@ -39,20 +39,11 @@ impl Matern {
 
     /// The Matérn correlation at scaled distance z = d/ℓ (unit variance).
     fn correlation(self, z: f64) -> f64 {
-        match self {
-            Matern::Half => (-z).exp(),
-            Matern::ThreeHalves => {
-                let a = 3f64.sqrt() * z;
-                (1.0 + a) * (-a).exp()
-            }
-            Matern::FiveHalves => {
-                let a = 5f64.sqrt() * z;
-                (1.0 + a + a * a / 3.0) * (-a).exp()
-            }
-        }
+        self.correlation_and_derivative(z).0
     }
 
-    /// The correlation and its z-derivative with one exponential (the controllers' inner loop).
+    /// The correlation and its z-derivative d/dz, sharing one exponential (the controllers' inner
+    /// loop needs both).
     fn correlation_and_derivative(self, z: f64) -> (f64, f64) {
         match self {
             Matern::Half => {
@@ -72,22 +63,6 @@ impl Matern {
                     (1.0 + a + a * a / 3.0) * e,
                     -(5.0 / 3.0) * z * (1.0 + a) * e,
                 )
-            }
-        }
-    }
-
-    /// d/dz of [`Matern::correlation`].
-    fn correlation_derivative(self, z: f64) -> f64 {
-        match self {
-            Matern::Half => -(-z).exp(),
-            Matern::ThreeHalves => {
-                let s = 3f64.sqrt();
-                -3.0 * z * (-s * z).exp()
-            }
-            Matern::FiveHalves => {
-                let s = 5f64.sqrt();
-                let a = s * z;
-                -(5.0 / 3.0) * z * (1.0 + a) * (-a).exp()
             }
         }
     }
@@ -340,29 +315,15 @@ impl SpatialKernel {
 
     /// ρ at distance d ≥ 0.
     pub fn correlation_at(&self, d: f64) -> f64 {
-        let z = d / self.lengthscale;
-        match self.shape {
-            SpatialShape::Matern12 => Matern::Half.correlation(z),
-            SpatialShape::Matern32 => Matern::ThreeHalves.correlation(z),
-            SpatialShape::Matern52 => Matern::FiveHalves.correlation(z),
-            SpatialShape::SquaredExponential => (-0.5 * z * z).exp(),
-        }
+        self.correlation_and_derivative_at(d).0
     }
 
     /// dρ/dd at distance d ≥ 0 (the one-sided derivative at 0 for Matérn-1/2).
     pub fn correlation_derivative_at(&self, d: f64) -> f64 {
-        let z = d / self.lengthscale;
-        let dz = match self.shape {
-            SpatialShape::Matern12 => Matern::Half.correlation_derivative(z),
-            SpatialShape::Matern32 => Matern::ThreeHalves.correlation_derivative(z),
-            SpatialShape::Matern52 => Matern::FiveHalves.correlation_derivative(z),
-            SpatialShape::SquaredExponential => -z * (-0.5 * z * z).exp(),
-        };
-        dz / self.lengthscale
+        self.correlation_and_derivative_at(d).1
     }
 
-    /// (ρ, dρ/dd) at distance d ≥ 0, sharing one exponential; equal to
-    /// ([`Self::correlation_at`], [`Self::correlation_derivative_at`]).
+    /// (ρ, dρ/dd) at distance d ≥ 0, sharing one exponential.
     pub fn correlation_and_derivative_at(&self, d: f64) -> (f64, f64) {
         let z = d / self.lengthscale;
         let (c, dz) = match self.shape {
@@ -375,18 +336,6 @@ impl SpatialKernel {
             }
         };
         (c, dz / self.lengthscale)
-    }
-
-    /// (ρ(p, q), ∇_p ρ(p, q)) with one distance and one exponential; the gradient is zero at p = q
-    /// as in [`Self::correlation_gradient`].
-    pub fn correlation_with_gradient(&self, p: [f64; 2], q: [f64; 2]) -> (f64, [f64; 2]) {
-        let d = distance(p, q);
-        let (c, dd) = self.correlation_and_derivative_at(d);
-        if d == 0.0 {
-            return (c, [0.0, 0.0]);
-        }
-        let g = dd / d;
-        (c, [g * (p[0] - q[0]), g * (p[1] - q[1])])
     }
 
     /// ρ(p, q) for two points in metres.

@@ -13,12 +13,14 @@ use std::process::{Child, Command, Stdio};
 /// A `clarity-server` on 127.0.0.1 with an ephemeral port. Its log goes to this stderr when
 /// `CLARITY_TEST_LOG` is set.
 pub fn start_server() -> anyhow::Result<ServerProcess> {
+    start_server_with(&["--bind", "127.0.0.1:0"])
+}
+
+/// A `clarity-server` started with `args` (which must include `--bind`).
+pub fn start_server_with(args: &[&str]) -> anyhow::Result<ServerProcess> {
     let quiet = std::env::var_os("CLARITY_TEST_LOG").is_none();
-    ServerProcess::start(
-        &sibling_binary("clarity-server")?,
-        &["--bind".into(), "127.0.0.1:0".into()],
-        quiet,
-    )
+    let args: Vec<String> = args.iter().map(|a| a.to_string()).collect();
+    ServerProcess::start(&sibling_binary("clarity-server")?, &args, quiet)
 }
 
 /// The thesis mission shrunk to 4 × 3 km on a 250 m grid (16 × 12 cells) for `duration` s, with the

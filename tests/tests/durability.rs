@@ -9,8 +9,8 @@
 use clarity_server::api::{
     AgentCredentials, AgentStatus, AgentView, ClockSpec, MapView, MissionStatus, MissionView,
 };
-use clarity_sim::launch::{AdminClient, ServerProcess, sibling_binary};
-use clarity_tests::{small_scenario, spawn_agent};
+use clarity_sim::launch::{AdminClient, ServerProcess};
+use clarity_tests::{small_scenario, spawn_agent, start_server_with};
 use std::path::Path;
 use std::process::Child;
 use std::time::{Duration, Instant};
@@ -18,13 +18,8 @@ use std::time::{Duration, Instant};
 const ADMIN: &str = "durability-test-admin-token";
 
 fn start(db: &Path, bind: &str) -> anyhow::Result<ServerProcess> {
-    let quiet = std::env::var_os("CLARITY_TEST_LOG").is_none();
-    let args: Vec<String> = ["--bind", bind, "--db", &db.display().to_string()]
-        .into_iter()
-        .map(String::from)
-        .chain(["--admin-token".to_string(), ADMIN.to_string()])
-        .collect();
-    ServerProcess::start(&sibling_binary("clarity-server")?, &args, quiet)
+    let db = db.display().to_string();
+    start_server_with(&["--bind", bind, "--db", &db, "--admin-token", ADMIN])
 }
 
 /// A small deterministic generator (the test needs no cryptographic randomness).

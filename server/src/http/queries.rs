@@ -274,11 +274,11 @@ pub async fn error_map(
     layer_map(&app, id, Layer::Error, &q)
 }
 
-/// Which coordinate of a refused point is wrong (`x` unless only `y` is).
+/// Which coordinate of a refused point is wrong (`x` unless only `y` is): the domain's own check,
+/// with `y` moved to a coordinate inside.
 fn point_field(p: [f64; 2], grid: &crate::grid::Grid) -> &'static str {
-    let ([x0, y0], [w, h]) = (grid.domain().origin(), grid.domain().size());
-    let inside = |v: f64, lo: f64, len: f64| v.is_finite() && v >= lo && v <= lo + len;
-    if inside(p[0], x0, w) && !inside(p[1], y0, h) {
+    let domain = grid.domain();
+    if domain.check("x", [p[0], domain.origin()[1]]).is_ok() {
         "y"
     } else {
         "x"
