@@ -526,6 +526,8 @@ pub struct MissionView {
     pub agents: Vec<AgentSummary>,
     /// Why the mission stopped, if it stopped on an error.
     pub error: Option<String>,
+    /// Its targets against what its drones can hold, with warnings (MATH §4).
+    pub feasibility: crate::feasibility::FeasibilityReport,
 }
 
 // ---------------------------------------------------------------------------------------------

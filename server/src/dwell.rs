@@ -168,9 +168,14 @@ impl Dwell {
         self.limit
     }
 
-    /// q(T) after dwelling T ≥ 0 s (closed form).
+    /// q(T) after dwelling T ≥ 0 s (closed form); exactly q₀ at T = 0, where the closed form
+    /// rounds (the front's first point printed as −0.0000).
     pub fn clarity_at(&self, dwell_s: f64) -> f64 {
-        self.dynamics.solve(self.start, dwell_s.max(0.0))
+        if dwell_s > 0.0 {
+            self.dynamics.solve(self.start, dwell_s)
+        } else {
+            self.start
+        }
     }
 
     /// (q(T) − q₀)/E(T), per J.
@@ -256,11 +261,15 @@ impl Dwell {
 /// The clarity equation at a point under a constant sensing rate S (MATH §4, ν = 1/2), or an error
 /// naming the temporal kernel when it is smoother (no closed form).
 fn dwell_dynamics(model: &SensingModel, sensing: f64) -> Result<Riccati> {
-    model.riccati(sensing).ok_or(ModelError::OutOfRange {
+    model.riccati(sensing).ok_or_else(|| no_closed_form(model))
+}
+
+fn no_closed_form(model: &SensingModel) -> ModelError {
+    ModelError::OutOfRange {
         field: "temporal_kernel.kind",
         value: model.temporal().smoothness().nu(),
         range: "{1/2}: the closed form needs a Matern-1/2 temporal kernel",
-    })
+    }
 }
 
 /// q_ss(S): the clarity a point holds in the long run under a constant sensing rate S ≥ 0 (1/s),
@@ -321,17 +330,55 @@ pub fn fleet_bound(model: &SensingModel, grid: &Grid, agents: usize) -> Result<F
             value: 0.0,
         });
     }
-    let points = grid.points();
-    let gamma = total_sensing_rate(model, points);
-    let mean = agents as f64 * gamma / points.len() as f64;
+    let gamma = total_sensing_rate(model, grid.points());
+    fleet_bound_of_rate(model, gamma, grid.len(), agents)
+}
+
+/// [`fleet_bound`] from a known Γ = [`total_sensing_rate`] over `points` grid points: the O(M²)
+/// part done once for many fleet sizes.
+pub fn fleet_bound_of_rate(
+    model: &SensingModel,
+    per_agent_sensing_per_s: f64,
+    points: usize,
+    agents: usize,
+) -> Result<FleetBound> {
+    if agents == 0 {
+        return Err(ModelError::NotPositive {
+            field: "agents",
+            value: 0.0,
+        });
+    }
+    if points == 0 {
+        return Err(ModelError::Empty { what: "grid" });
+    }
+    let gamma = in_range(
+        "per_agent_sensing_per_s",
+        per_agent_sensing_per_s,
+        0.0,
+        f64::MAX,
+        "[0, inf)",
+    )?;
+    let mean = agents as f64 * gamma / points as f64;
     Ok(FleetBound {
         agents,
-        points: points.len(),
+        points,
         per_agent_sensing_per_s: gamma,
         mean_sensing_per_s: mean,
         mean_clarity_bound: held_clarity(model, mean)?,
         prior_clarity: model.prior_clarity(),
     })
+}
+
+/// The constant sensing rate S (1/s) under which a point holds clarity q̄ in the long run, the
+/// inverse of [`held_clarity`]: S(1 − q̄)² = D(q̄) (MATH §4, ν = 1/2), so S = D(q̄)/(1 − q̄)²;
+/// 0 at or below the prior (no sensing needed), infinite at q̄ = 1.
+pub fn sensing_to_hold(model: &SensingModel, target: f64) -> Result<f64> {
+    in_range("target_clarity", target, 0.0, 1.0, "[0, 1]")?;
+    let decay = model.decay(target).ok_or_else(|| no_closed_form(model))?;
+    if target >= 1.0 {
+        return Ok(f64::INFINITY);
+    }
+    Ok((decay / ((1.0 - target) * (1.0 - target))).max(0.0))
 }
 
 /// A target clarity checked against what the fleet can hold.
@@ -341,7 +388,7 @@ pub struct TargetFeasibility {
     /// q∞(S₀) of one dwelling drone.
     pub hold_limit: f64,
     /// Time (s) one drone dwelling at a point takes from the prior to the target; `None` when the
-    /// target is at or above the hold limit (unreachable by one drone: refuse, MATH §4).
+    /// target is at or above the hold limit (unreachable by one drone, MATH §4).
     pub dwell_time_from_prior_s: Option<f64>,
     pub fleet: FleetBound,
     /// The target as a mean over the grid is above what the fleet can hold: warn.
@@ -349,7 +396,8 @@ pub struct TargetFeasibility {
 }
 
 impl TargetFeasibility {
-    /// One drone can never reach the target at a point: the mission should refuse it.
+    /// One drone can never reach the target at a point: a mission warns about it
+    /// ([`crate::feasibility`]).
     pub fn unreachable(&self) -> bool {
         self.dwell_time_from_prior_s.is_none()
     }

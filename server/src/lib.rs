@@ -9,6 +9,10 @@
 //!   perceivability domain, the optimal control and trajectory (MATH §8).
 //! - [`dwell`]: the energy-aware dwell time (thesis 5.1.3.1) and the feasibility bounds of a
 //!   mission's targets: one drone's hold limit q∞ and the fleet's mean-clarity bound (MATH §4).
+//! - [`analysis`]: the perceivability and dwell requests and answers as the API speaks them, and
+//!   the functions between them (the HTTP handlers and the CLI call the same).
+//! - [`feasibility`]: a mission's feasibility report (MATH §4): each target against one drone's
+//!   hold limit, the fleet's mean-clarity bound for 1..=10 drones, and warnings.
 //! - [`estimator`]: the spatiotemporal GP as a Kalman filter in the field basis (MATH §3).
 //! - [`plan`]: agents' committed plans (position tracks with tube radii) as the fleet shares them,
 //!   and the separation arbiter that accepts or refuses each newly committed one (MATH §7).
@@ -23,11 +27,13 @@
 //! The information model builds without the HTTP stack (`default-features = false`), so agents link
 //! the same formulas the server runs.
 
+pub mod analysis;
 pub mod api;
 pub mod clarity;
 pub mod dwell;
 pub mod error;
 pub mod estimator;
+pub mod feasibility;
 pub mod grid;
 pub mod kernel;
 pub mod mission;

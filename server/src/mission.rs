@@ -15,6 +15,10 @@ use crate::estimator::{Estimator, Measurement};
 use crate::plan::{Conflict, Plan};
 use serde::{Deserialize, Serialize};
 
+/// Most agents one mission takes (the server refuses more; the feasibility report's fleet bound
+/// goes up to it).
+pub const MAX_AGENTS: usize = 256;
+
 /// One measurement as an agent reports it: who took it, its per-agent sequence number (for
 /// idempotency), when and where.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -29,6 +29,60 @@ fn a_valid_mission_is_created_with_step_zero_ready() {
 }
 
 #[test]
+fn a_mission_with_an_unreachable_target_is_created_with_a_warning_naming_it() {
+    let server = Server::start(&[]);
+    // The test spec: σ = 2, ℓ_t = 600 s, σ_m = 0.5, ΔT = 5 s, so one dwelling drone holds at most
+    // q∞ ≈ 0.887 (MATH §4); its region asks 0.9, the rest 0.7.
+    let created = server
+        .admin("POST", "/api/missions", Some(&spec(10.0)))
+        .ok();
+    let f = &created["feasibility"];
+    let limit = f["hold_limit"].as_f64().unwrap();
+    assert!((0.88..0.89).contains(&limit), "{f}");
+    let warnings = f["warnings"].as_array().unwrap();
+    assert_eq!(warnings.len(), 1, "{f}");
+    assert_eq!(warnings[0]["field"], "target.regions[0].target");
+    assert!(
+        warnings[0]["message"].as_str().unwrap().contains("0.900"),
+        "{f}"
+    );
+    let targets = f["targets"].as_array().unwrap();
+    assert_eq!(targets[0]["field"], "target.default");
+    assert_eq!(targets[0]["unreachable_by_one_drone"], false);
+    assert_eq!(targets[1]["unreachable_by_one_drone"], true);
+    assert_eq!(targets[1]["dwell_time_from_prior_s"], Value::Null);
+    assert_eq!(f["fleet"].as_array().unwrap().len(), 10);
+    // The same report on every read.
+    let id = created["id"].as_u64().unwrap();
+    let got = server.get(&format!("/api/missions/{id}")).ok();
+    assert_eq!(got["feasibility"], *f);
+
+    // A reachable target: no warning.
+    let mut ok = spec(10.0);
+    ok["target"]["regions"][0]["target"] = json!(0.8);
+    let v = server.admin("POST", "/api/missions", Some(&ok)).ok();
+    assert_eq!(v["feasibility"]["warnings"], json!([]), "{v}");
+
+    // The report's schema is in the OpenAPI document.
+    let doc = server.get("/api/openapi.json").ok();
+    let schemas = &doc["components"]["schemas"];
+    for name in [
+        "FeasibilityReport",
+        "TargetCheck",
+        "FleetRow",
+        "FeasibilityWarning",
+    ] {
+        assert!(schemas[name].is_object(), "{name} missing");
+    }
+    assert!(
+        schemas["MissionView"]["required"]
+            .as_array()
+            .unwrap()
+            .contains(&json!("feasibility"))
+    );
+}
+
+#[test]
 fn malformed_specs_are_refused_naming_the_field_and_change_nothing() {
     let server = Server::start(&[]);
     server.mission(&spec(10.0));

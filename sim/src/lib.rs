@@ -9,19 +9,22 @@
 //! - [`runner`]: the headless mission runner: estimator, fleet and world stepping as a lockstep
 //!   mission does, with its time series, final maps and observers.
 //! - [`compare`]: the controller comparison table.
-//! - [`plot`]: comparison plots of runs (SVG line charts: mean clarity, RMSE against mission time).
+//! - [`plot`]: comparison plots of runs (SVG line charts: mean clarity, RMSE against mission time)
+//!   and the dwell's clarity-energy Pareto front.
+//! - [`preflight`]: the human summaries of the perceivability, dwell and feasibility answers.
 //! - [`record`]: a Rerun `.rrd` recording of a run (maps, drones, plans and series on mission time).
 //! - [`remote`]: one simulated agent of a mission served over HTTP, stepping as the runner does.
 //! - [`launch`]: starting a server process, a simulated mission on it and its fleet (the demo and the
 //!   end-to-end tests).
 //!
-//! The binaries are thin glue over these: `clarity-sim` (fit-kernel, run, compare, demo) and
-//! `clarity-agent` (one agent process, [`remote`]).
+//! The binaries are thin glue over these: `clarity-sim` (fit-kernel, run, compare, demo,
+//! perceivability, dwell, feasibility) and `clarity-agent` (one agent process, [`remote`]).
 
 pub mod compare;
 pub mod drone;
 pub mod launch;
 pub mod plot;
+pub mod preflight;
 pub mod record;
 pub mod remote;
 pub mod runner;

@@ -1,14 +1,19 @@
 //! `clarity-sim`: the simulated world's command line. `--help` lists the subcommands.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use clarity_server::api::ClockSpec;
-use clarity_server::estimator::FieldModel;
+use clarity_server::analysis::{
+    self, DwellRequest, PerceivabilityRequest, RobotWire, solve_perceivability,
+};
+use clarity_server::api::{ClockSpec, ErrorBody, MissionSpec};
+use clarity_server::estimator::{DEFAULT_MEMORY_BUDGET, FieldModel};
+use clarity_server::feasibility;
 use clarity_sim::compare::markdown_table;
 use clarity_sim::launch::ServerProcess;
-use clarity_sim::plot::plot_comparison;
+use clarity_sim::plot::{plot_comparison, plot_pareto_front};
+use clarity_sim::preflight;
 use clarity_sim::record::Recorder;
 use clarity_sim::runner::{
     self, ControllerKind, FleetConfig, Frame, Observer, RunOptions, RunReport,
@@ -161,6 +166,56 @@ enum Command {
         #[arg(long)]
         until_finished: bool,
     },
+    /// Perceivability (thesis 5.1.2): solve the HJB of thesis (5.20) for a request (the JSON body of
+    /// `POST /api/analysis/perceivability`) and print the (q*, T) domain and the optimal closed loop
+    /// from its start. Without a request: the thesis case of Fig. 5.3.
+    Perceivability {
+        /// The request as JSON: a file, or `-` for stdin.
+        request: Option<PathBuf>,
+        /// Without a request: the robot of the Fig. 5.3 case.
+        #[arg(long, value_enum, default_value = "single-integrator")]
+        robot: ThesisRobot,
+        /// Without a request: grid nodes per metre in x₁ and x₂ (default 8, the boat 4).
+        #[arg(long)]
+        nodes_per_m: Option<f64>,
+        /// Without a request: the Dubins boat's heading nodes.
+        #[arg(long, default_value_t = 24)]
+        headings: usize,
+        /// Print the request instead of solving it (a template to edit).
+        #[arg(long)]
+        print_request: bool,
+        /// Print the API's exact JSON answer (or error body) instead of the summary.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The energy-aware dwell time (thesis 5.1.3.1) for a request (the JSON body of
+    /// `POST /api/analysis/dwell`): the dwell time that maximises clarity per energy and the
+    /// clarity-energy Pareto front. Without a request: the thesis's Fig. 5.1 case.
+    Dwell {
+        /// The request as JSON: a file, or `-` for stdin.
+        request: Option<PathBuf>,
+        /// Also draw the Pareto front (clarity against energy) as an SVG here.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Print the request instead of answering it (a template to edit).
+        #[arg(long)]
+        print_request: bool,
+        /// Print the API's exact JSON answer (or error body) instead of the summary.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The feasibility report a mission gets when it is created (MATH §4): each target against the
+    /// clarity one dwelling drone can hold, the fleet's mean-clarity bound and the warnings.
+    Feasibility {
+        /// A mission spec as JSON (the body of `POST /api/missions`): a file, or `-` for stdin.
+        spec: Option<PathBuf>,
+        /// Without a spec: the mission of this preset (thesis or demo).
+        #[arg(long, default_value = "thesis")]
+        scenario: String,
+        /// Print the report's exact JSON (the mission view's `feasibility`) instead of the summary.
+        #[arg(long)]
+        json: bool,
+    },
     /// Fit σ, ℓ_t, ℓ_s of every temporal × spatial kernel pair to a CF netCDF wind file by its
     /// empirical semi-variogram, and say which pair fits best.
     FitKernel {
@@ -182,6 +237,140 @@ enum Command {
         #[arg(long, num_args = 2, value_names = ["SPATIAL", "TIME"])]
         placement: Option<Vec<f64>>,
     },
+}
+
+/// The robots of the thesis's Fig. 5.3 case.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ThesisRobot {
+    /// |u_i| ≤ 2 m/s.
+    SingleIntegrator,
+    /// v = 2 m/s, |ω| ≤ 1 rad/s.
+    DubinsBoat,
+}
+
+/// JSON from a file, or from stdin for `-`.
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path, what: &str) -> anyhow::Result<T> {
+    let text = if path.as_os_str() == "-" {
+        std::io::read_to_string(std::io::stdin()).context("reading stdin")?
+    } else {
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?
+    };
+    serde_json::from_str(&text).with_context(|| format!("{} is not a valid {what}", path.display()))
+}
+
+fn print_json<T: serde::Serialize>(value: &T) -> anyhow::Result<()> {
+    println!("{}", serde_json::to_string_pretty(value)?);
+    Ok(())
+}
+
+/// A refusal as the API gives it: with `--json` its error body on stdout; always an error.
+fn refuse(json: bool, field: &str, message: String) -> anyhow::Result<()> {
+    if json {
+        print_json(&ErrorBody {
+            error: message.clone(),
+            field: Some(field.to_string()),
+        })?;
+    }
+    anyhow::bail!("{field}: {message}")
+}
+
+fn perceivability(
+    request: Option<PathBuf>,
+    robot: ThesisRobot,
+    nodes_per_m: Option<f64>,
+    headings: usize,
+    print_request: bool,
+    json: bool,
+) -> anyhow::Result<()> {
+    let req: PerceivabilityRequest = match &request {
+        Some(p) => read_json(p, "perceivability request")?,
+        None => match robot {
+            ThesisRobot::SingleIntegrator => PerceivabilityRequest::fig_5_3(
+                RobotWire::SingleIntegrator { u_max_m_s: 2.0 },
+                nodes_per_m.unwrap_or(8.0),
+                headings,
+            ),
+            ThesisRobot::DubinsBoat => PerceivabilityRequest::fig_5_3(
+                RobotWire::DubinsBoat {
+                    speed_m_s: 2.0,
+                    omega_max_rad_s: 1.0,
+                },
+                nodes_per_m.unwrap_or(4.0),
+                headings,
+            ),
+        },
+    };
+    if print_request {
+        return print_json(&req);
+    }
+    let answer = req
+        .validate()
+        .and_then(|problem| solve_perceivability(&problem, req.start_state()));
+    match answer {
+        Ok(view) if json => print_json(&view),
+        Ok(view) => {
+            print!("{}", preflight::perceivability_summary(&req, &view));
+            Ok(())
+        }
+        Err(e) => refuse(json, e.field(), e.to_string()),
+    }
+}
+
+fn dwell(
+    request: Option<PathBuf>,
+    plot: Option<PathBuf>,
+    print_request: bool,
+    json: bool,
+) -> anyhow::Result<()> {
+    let req: DwellRequest = match &request {
+        Some(p) => read_json(p, "dwell request")?,
+        None => DwellRequest::thesis(),
+    };
+    if print_request {
+        return print_json(&req);
+    }
+    let view = match analysis::dwell(&req) {
+        Ok(v) => v,
+        Err(e) => return refuse(json, analysis::model_field(&e), e.to_string()),
+    };
+    if let Some(path) = &plot {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
+        plot_pareto_front(path, &view, req.start_clarity)?;
+    }
+    if json {
+        print_json(&view)?;
+    } else {
+        print!("{}", preflight::dwell_summary(&req, &view));
+        if let Some(path) = &plot {
+            println!("plot: {}", path.display());
+        }
+    }
+    Ok(())
+}
+
+fn feasibility(spec: Option<PathBuf>, scenario: &str, json: bool) -> anyhow::Result<()> {
+    let spec: MissionSpec = match &spec {
+        Some(p) => read_json(p, "mission spec")?,
+        None => Scenario::preset(scenario)?.mission_spec(
+            1,
+            FleetConfig::default().separation,
+            ClockSpec::Lockstep { deadline_s: 30.0 },
+        ),
+    };
+    let report = spec
+        .validate()
+        .and_then(|_| spec.grid(DEFAULT_MEMORY_BUDGET))
+        .and_then(|grid| feasibility::report(&spec, &grid));
+    match report {
+        Ok(r) if json => print_json(&r),
+        Ok(r) => {
+            print!("{}", preflight::feasibility_summary(&spec.name, &r));
+            Ok(())
+        }
+        Err(e) => refuse(json, &e.field, e.message),
+    }
 }
 
 /// A progress bar over mission steps showing simulated time and the speed-up over real time.
@@ -348,6 +537,25 @@ fn demo(
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
+        Command::Perceivability {
+            request,
+            robot,
+            nodes_per_m,
+            headings,
+            print_request,
+            json,
+        } => perceivability(request, robot, nodes_per_m, headings, print_request, json),
+        Command::Dwell {
+            request,
+            plot,
+            print_request,
+            json,
+        } => dwell(request, plot, print_request, json),
+        Command::Feasibility {
+            spec,
+            scenario,
+            json,
+        } => feasibility(spec, &scenario, json),
         Command::Demo {
             scenario,
             bind,

@@ -3,9 +3,11 @@
 //!
 //! [`plot_series`] draws any set of named time series; [`plot_comparison`] draws the two figures
 //! that compare controllers on one scenario: mean clarity against the target, and the RMSE of the
-//! wind-vector estimate.
+//! wind-vector estimate; [`plot_pareto_front`] draws the clarity-energy front of a dwell answer
+//! (thesis Fig. 5.1).
 
 use crate::runner::RunReport;
+use clarity_server::analysis::DwellView;
 use plotters::prelude::*;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -60,6 +62,29 @@ pub fn plot_series(
     y_range: Option<(f64, f64)>,
     hline: Option<(f64, &str)>,
 ) -> Result<(), PlotError> {
+    let axes = Axes {
+        title,
+        x_label: "mission time (min)",
+        y_label,
+    };
+    plot_lines(path, &axes, runs, y_range, hline)
+}
+
+/// A chart's title and axis labels.
+struct Axes<'a> {
+    title: &'a str,
+    x_label: &'a str,
+    y_label: &'a str,
+}
+
+/// [`plot_series`] with any x axis.
+fn plot_lines(
+    path: &Path,
+    axes: &Axes<'_>,
+    runs: &[(String, Vec<(f64, f64)>)],
+    y_range: Option<(f64, f64)>,
+    hline: Option<(f64, &str)>,
+) -> Result<(), PlotError> {
     if runs.is_empty() {
         return Err(PlotError::NoRuns);
     }
@@ -84,7 +109,7 @@ pub fn plot_series(
         _ => y.padded(0.05),
     };
     let x_axis = x.padded(0.0);
-    draw(path, title, y_label, runs, x_axis, y_axis, hline).map_err(|message| PlotError::Draw {
+    draw(path, axes, runs, x_axis, y_axis, hline).map_err(|message| PlotError::Draw {
         path: path.to_path_buf(),
         message,
     })
@@ -92,8 +117,7 @@ pub fn plot_series(
 
 fn draw(
     path: &Path,
-    title: &str,
-    y_label: &str,
+    axes: &Axes<'_>,
     runs: &[(String, Vec<(f64, f64)>)],
     x_axis: Range<f64>,
     y_axis: Range<f64>,
@@ -104,7 +128,7 @@ fn draw(
     root.fill(&WHITE).map_err(|e| text(&e))?;
     let (x0, x1) = (x_axis.start, x_axis.end);
     let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
+        .caption(axes.title, ("sans-serif", 22))
         .margin(16)
         .x_label_area_size(44)
         .y_label_area_size(64)
@@ -112,9 +136,9 @@ fn draw(
         .map_err(|e| text(&e))?;
     chart
         .configure_mesh()
-        .x_desc("mission time (min)")
+        .x_desc(axes.x_label)
         .x_label_formatter(&|m| format!("{m:.0}"))
-        .y_desc(y_label)
+        .y_desc(axes.y_label)
         .light_line_style(RGBColor(235, 235, 235))
         .draw()
         .map_err(|e| text(&e))?;
@@ -271,4 +295,52 @@ pub fn plot_comparison(
         None,
     )?;
     Ok(vec![clarity, rmse])
+}
+
+/// Writes the clarity-energy Pareto front of a dwell answer as an SVG at `path` (thesis Fig. 5.1):
+/// clarity q(T) against the sortie's energy E(T) = p₀ + p₁T (kJ); the tangent from (0, q₀) whose
+/// slope is the best clarity gained per joule, touching the front at the optimal dwell T*; and
+/// the hold limit q∞ as the reference line.
+pub fn plot_pareto_front(
+    path: &Path,
+    view: &DwellView,
+    start_clarity: f64,
+) -> Result<(), PlotError> {
+    let kj = 1e-3;
+    let front: Vec<(f64, f64)> = view
+        .front
+        .iter()
+        .map(|p| (p.energy_j * kj, p.clarity))
+        .collect();
+    // Past T* a little, so the tangent visibly touches the front there.
+    let e_end = 1.25 * view.energy_at_optimum_j;
+    let tangent = vec![
+        (0.0, start_clarity),
+        (e_end * kj, start_clarity + view.gain_per_joule * e_end),
+    ];
+    let runs = vec![
+        ("Pareto front q(T) vs E(T)".to_string(), front),
+        (
+            format!(
+                "best clarity per energy: T* = {:.1} s, q = {:.3}, E = {:.1} kJ",
+                view.optimal_dwell_s,
+                view.clarity_at_optimum,
+                view.energy_at_optimum_j * kj
+            ),
+            tangent,
+        ),
+    ];
+    let limit = format!("hold limit q∞ = {:.3}", view.hold_limit);
+    let axes = Axes {
+        title: "dwell: clarity against energy",
+        x_label: "energy E = p₀ + p₁T (kJ)",
+        y_label: "clarity",
+    };
+    plot_lines(
+        path,
+        &axes,
+        &runs,
+        Some((0.0, 1.0)),
+        Some((view.hold_limit, &limit)),
+    )
 }

@@ -410,6 +410,43 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
          return true",
         center[0], center[1], radius_m
     ))?;
+
+    // A target above what one dwelling drone holds (q∞ = 0.969 for the thesis model): the
+    // mission is made, the form stays open with the warning next to the target, and "delete it
+    // and edit" removes it again.
+    dash.set(&[("f-target", "0.99".into())])?;
+    dash.click("#setup-submit")?;
+    let warned = dash.wait_for(
+        "the feasibility warning shows next to the target",
+        20,
+        "const e = document.querySelector('.field-warning[data-for=\"target.default\"]');
+         const box = document.getElementById('setup-feasibility');
+         return e && !box.hidden ? {text: e.textContent, box: box.textContent,
+           warned: document.getElementById('f-target').classList.contains('warned'),
+           open: !document.getElementById('setup').hidden} : null",
+    )?;
+    assert_eq!(warned["open"], true, "{warned}");
+    assert_eq!(warned["warned"], true, "{warned}");
+    let text = warned["text"].as_str().unwrap_or_default();
+    assert!(text.contains("0.990") && text.contains("0.969"), "{warned}");
+    assert!(
+        warned["box"].as_str().unwrap_or_default().contains("q∞"),
+        "{warned}"
+    );
+    let list: Vec<MissionView> = admin.get("/api/missions")?;
+    assert_eq!(list.len(), 1, "the mission with a warning was created");
+    dash.screenshot("1b-form-feasibility-warning")?;
+    dash.click("#setup-discard")?;
+    dash.wait_for(
+        "the warned mission is deleted and the form is editable again",
+        15,
+        "return document.getElementById('setup-feasibility').hidden
+           && !document.querySelector('.field-warning')
+           && !document.getElementById('setup-submit').hidden",
+    )?;
+    let list: Vec<MissionView> = admin.get("/api/missions")?;
+    assert!(list.is_empty(), "the warned mission was not deleted");
+    dash.set(&[("f-target", scenario.target.to_string())])?;
     dash.click("#setup-submit")?;
     let id = dash
         .wait_for(
@@ -420,7 +457,15 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
         )?
         .as_u64()
         .ok_or_else(|| anyhow::anyhow!("no mission id"))?;
+    // The mission panel shows its feasibility report (no warnings: 0.7 < q∞).
+    dash.wait_for(
+        "the mission panel shows the feasibility report",
+        10,
+        "const e = document.getElementById('feasibility');
+         return !e.hidden && e.textContent.includes('q∞') && !e.querySelector('.feasibility-warning')",
+    )?;
     let view: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    assert!(view.feasibility.warnings.is_empty(), "{view:?}");
     let spec = &view.spec;
     let expected = scenario.mission_spec(7, 50.0, ClockSpec::Accelerated { factor });
     let corners = |d: &clarity_server::grid::DomainSpec| [d.x0_m, d.y0_m, d.width_m, d.height_m];

@@ -13,6 +13,7 @@ import { MapView, drawColorbar, niceStep } from './map.js';
 import { drawChart } from './charts.js';
 import { FrameStore, Tracks } from './frames.js';
 import { initSetup, openSetup } from './setup.js';
+import * as feasibility from './feasibility.js';
 
 const $ = (id) => document.getElementById(id);
 
@@ -608,7 +609,20 @@ function applyView(view) {
     $('mission-info').dataset.html = html;
     $('mission-info').innerHTML = html;
   }
+  // The report is fixed at creation: drawn once per mission.
+  const report = JSON.stringify(view.feasibility);
+  if ($('feasibility').dataset.report !== report) {
+    $('feasibility').dataset.report = report;
+    feasibility.render($('feasibility'), view.feasibility);
+  }
+  updateFleetNote();
   drawHeader();
+}
+
+/** Under the fleet form: when the count chosen cannot hold the mean target (MATH §4). */
+function updateFleetNote() {
+  const count = agentCount() + Number($('fleet-count').value);
+  $('fleet-feasibility').textContent = S.view ? feasibility.fleetNote(S.view.feasibility, count) : '';
 }
 
 async function guarded(name, fn) {
@@ -1040,6 +1054,7 @@ async function start() {
   initActions();
   initPointQuery();
   $('new-mission').addEventListener('click', openSetup);
+  $('fleet-count').addEventListener('input', updateFleetNote);
   $('mission-select').addEventListener('change', (ev) => {
     const v = ev.target.value;
     selectMission(v === '' ? null : Number(v));

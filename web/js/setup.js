@@ -1,7 +1,10 @@
 // The mission setup form: builds a MissionSpec (server/docs/api.md, "The mission spec"), posts it
-// with the admin token and shows a refusal next to the field its `field` (a JSON path) names.
+// with the admin token and shows a refusal next to the field its `field` (a JSON path) names. A
+// mission created with feasibility warnings (targets beyond what its drones can hold) keeps the
+// form open with each warning next to its field, to open the mission anyway or delete it and edit.
 
 import { send } from './api.js';
+import { render as renderFeasibility } from './feasibility.js';
 
 const $ = (id) => document.getElementById(id);
 
@@ -154,9 +157,12 @@ export function readSpec() {
 
 export function clearErrors() {
   for (const el of document.querySelectorAll('#setup-form .field-error:not(.form-error)')) el.remove();
+  for (const el of document.querySelectorAll('#setup-form .field-warning')) el.remove();
   for (const el of document.querySelectorAll('#setup-form .invalid')) el.classList.remove('invalid');
+  for (const el of document.querySelectorAll('#setup-form .warned')) el.classList.remove('warned');
   $('setup-error').hidden = true;
   $('setup-error').textContent = '';
+  $('setup-feasibility').hidden = true;
 }
 
 /**
@@ -191,6 +197,36 @@ export function showError(field, message) {
   const anchor = last.closest('label') || last;
   anchor.after(note);
   last.focus();
+}
+
+/** Shows a feasibility warning next to the control(s) of `field` (inside a fieldset it names). */
+export function showWarning(field, message) {
+  const controls = controlsOf(field);
+  if (!controls.length) return false;
+  for (const c of controls) c.classList.add('warned');
+  const last = controls[controls.length - 1];
+  const note = document.createElement('div');
+  note.className = 'field-warning';
+  note.dataset.for = field;
+  note.textContent = message;
+  if (last.tagName === 'FIELDSET') last.append(note);
+  else (last.closest('label') || last).after(note);
+  return true;
+}
+
+/** The mission created with warnings, until the user opens it or deletes it. */
+let pending = null;
+
+function showFeasibility(view) {
+  pending = view;
+  const f = view.feasibility;
+  const placed = new Set(f.warnings.filter((w) => showWarning(w.field, w.message)).map((w) => w.field));
+  $('setup-feasibility-title').textContent = `Mission #${view.id} was created, with warnings: `
+    + 'some targets are beyond what its drones can hold. Open it anyway, or delete it and edit the form.';
+  renderFeasibility($('setup-feasibility-report'), f, placed);
+  $('setup-feasibility').hidden = false;
+  $('setup-submit').hidden = true;
+  $('setup-feasibility').scrollIntoView({ block: 'nearest' });
 }
 
 function updateVisibility() {
@@ -229,8 +265,28 @@ export function initSetup({ onCreated, hasToken }) {
     $(id).addEventListener('input', updateVisibility);
   }
   updateVisibility();
-  $('setup-cancel').addEventListener('click', () => {
+  const keep = () => {
+    const view = pending;
+    pending = null;
+    $('setup-submit').hidden = false;
     $('setup').hidden = true;
+    if (view) onCreated(view);
+  };
+  // Cancelling a created mission keeps it: it exists on the server either way.
+  $('setup-cancel').addEventListener('click', keep);
+  $('setup-keep').addEventListener('click', keep);
+  $('setup-discard').addEventListener('click', async () => {
+    const view = pending;
+    if (!view) return;
+    try {
+      await send('DELETE', `/api/missions/${view.id}`);
+      pending = null;
+      clearErrors();
+      $('setup-submit').hidden = false;
+      $('f-target').focus();
+    } catch (e) {
+      showError(null, `deleting mission #${view.id}: ${e.message}`);
+    }
   });
   $('setup-form').addEventListener('submit', async (ev) => {
     ev.preventDefault();
@@ -243,6 +299,10 @@ export function initSetup({ onCreated, hasToken }) {
     submit.disabled = true;
     try {
       const view = await send('POST', '/api/missions', readSpec());
+      if (view.feasibility && view.feasibility.warnings.length) {
+        showFeasibility(view);
+        return;
+      }
       $('setup').hidden = true;
       onCreated(view);
     } catch (e) {

@@ -40,6 +40,7 @@ use crate::api::{
     HistoryPoint, MeasurementAck, MeasurementBatch, MissionSpec, MissionStatus, MissionView, Phase,
     ProposalOutcome, StatsView, StepEvent, StepState, Telemetry, TruthUpload,
 };
+use crate::feasibility::FeasibilityReport;
 use crate::grid::Grid;
 use crate::mission::{Arbiter, ClarityStats, Reading};
 use crate::plan::Plan;
@@ -52,8 +53,7 @@ pub const TRAIL: usize = 200;
 /// Step snapshots (and truths) kept for `GET .../steps/{k}` and the error maps; older steps answer
 /// 410.
 pub const KEPT_STEPS: usize = 16;
-/// Most agents in one mission.
-pub const MAX_AGENTS: usize = 256;
+pub use crate::mission::MAX_AGENTS;
 /// Most seconds a reading may lie beyond the next step time.
 pub const MAX_FUTURE_S: f64 = 1.0;
 
@@ -266,6 +266,8 @@ pub struct MissionCore {
     pub grid: Grid,
     pub grid_info: GridInfo,
     pub target: Vec<f64>,
+    /// Derived from the spec when the mission is built (not journaled).
+    pub feasibility: FeasibilityReport,
     pub status: MissionStatus,
     pub error: Option<String>,
     pub agents: Vec<AgentRecord>,
@@ -325,9 +327,15 @@ fn same_reading(a: &Reading, b: &Reading) -> bool {
 }
 
 impl MissionCore {
-    /// A new mission waiting for its step-0 maps (phase `Assimilating`). `spec` is validated and
-    /// `grid` is `spec.grid(..)`.
-    pub fn new(id: u64, spec: MissionSpec, grid: Grid, now: Instant) -> ApiResult<Self> {
+    /// A new mission waiting for its step-0 maps (phase `Assimilating`). `spec` is validated,
+    /// `grid` is `spec.grid(..)` and `feasibility` is `feasibility::report(&spec, &grid)`.
+    pub fn new(
+        id: u64,
+        spec: MissionSpec,
+        grid: Grid,
+        feasibility: FeasibilityReport,
+        now: Instant,
+    ) -> ApiResult<Self> {
         let shape = grid
             .regular_shape()
             .ok_or_else(|| ApiError::internal("mission grids are regular"))?;
@@ -337,6 +345,7 @@ impl MissionCore {
         Ok(Self {
             id,
             target: spec.target_map(&grid),
+            feasibility,
             grid_info: GridInfo {
                 x0_m: x0,
                 y0_m: y0,
@@ -474,6 +483,7 @@ impl MissionCore {
                 })
                 .collect(),
             error: self.error.clone(),
+            feasibility: self.feasibility.clone(),
         }
     }
 

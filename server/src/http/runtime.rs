@@ -228,8 +228,10 @@ impl App {
         let est = Estimator::new(grid.clone(), spec.model, config, 0.0)
             .map_err(|e| ApiError::invalid("grid", e.to_string()))?;
         let maps = maps_of(&est, 0, 0.0, Vec::new(), 0.0).map_err(ApiError::internal)?;
+        // O(M²), beside the filter's O(M³) Cholesky: on the blocking pool with it.
+        let feasibility = crate::feasibility::report(&spec, &grid)?;
         let now = Instant::now();
-        let mut core = MissionCore::new(id, spec, grid, now)?;
+        let mut core = MissionCore::new(id, spec, grid, feasibility, now)?;
         core.apply(Change::StepReady(maps), now);
         // Step 0 is part of creation, not of the journal.
         core.journal.clear();

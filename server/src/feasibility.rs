@@ -1,0 +1,292 @@
+//! The feasibility report of a mission (issue 8, MATH §4): before launch, what its targets ask
+//! against what its drones can hold. `POST /api/missions` and `GET /api/missions/{id}` carry it
+//! in the mission's view; `clarity-sim feasibility` prints it for a spec file.
+//!
+//! For every target (the default and each region of the target map):
+//! - the highest clarity one drone dwelling at a point can hold, q∞ ([`crate::dwell::hold_limit`]), and
+//!   the dwell time from the prior to the target; a target at or above q∞ is a **warning**;
+//! - the fleet: for N = 1..=10 (and the least N that could hold the mean target), the upper bound
+//!   q_ss(NΓ/M) on the mean clarity over the grid ([`crate::dwell::fleet_bound`]) and what it allows of
+//!   the fraction of cells at their target.
+//!
+//! Targets beyond reach are warned about, not refused: a mission with an ambitious target still
+//! gathers information (the controllers steer by the shortfall, which stays positive), a user may
+//! want exactly that, and stored missions created before the check must still restore. The
+//! warning says what cannot happen and what it would take.
+//!
+//! The bounds are the point model's (MATH §4), for a Matérn-1/2 temporal kernel (the closed form).
+//! For smoother kernels the report holds a warning naming `model.temporal.kind` instead.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::api::{FieldError, MissionSpec};
+use crate::dwell::{fleet_bound_of_rate, held_clarity, sensing_to_hold, total_sensing_rate};
+use crate::grid::Grid;
+use crate::mission::MAX_AGENTS;
+
+/// Fleet sizes every report gives the bound for (the thesis flies 3 and 10).
+pub const FLEET_SIZES: std::ops::RangeInclusive<u64> = 1..=10;
+
+/// One target of the mission against what a dwelling drone can hold.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TargetCheck {
+    /// The spec's JSON path of the target: `target.default` or `target.regions[i].target`.
+    pub field: String,
+    pub target: f64,
+    /// Grid cells whose target it is (later regions override earlier ones; a region may have none).
+    pub cells: usize,
+    /// Seconds one drone dwelling at a point takes from the prior to the target (0 at or below
+    /// the prior); null when the target is at or above the hold limit.
+    pub dwell_time_from_prior_s: Option<f64>,
+    /// The target is at or above q∞: no single drone reaches it, however long it stays.
+    pub unreachable_by_one_drone: bool,
+    /// The fewest drones that reach it sensing the point all at once (ρ = 1 for each: a lower
+    /// bound, the separation keeps them apart); 0 at or below the prior, null at clarity 1.
+    pub drones_at_point_needed: Option<u64>,
+}
+
+/// The fleet bound for one fleet size.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetRow {
+    pub agents: u64,
+    /// NΓ/M (1/s): the fleet's sensing spread evenly over the grid.
+    pub mean_sensing_per_s: f64,
+    /// q_ss(NΓ/M): no fleet of this size holds a higher mean clarity over the grid.
+    pub mean_clarity_bound: f64,
+    /// The largest fraction of cells that can be at or above their target at once under that
+    /// mean (every cell stays at or above the prior).
+    pub fraction_at_target_bound: f64,
+    /// The bound is at or above the mean target.
+    pub mean_target_holdable: bool,
+}
+
+/// Something about the targets a user should know before launch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FeasibilityWarning {
+    /// The spec's JSON path it is about (`target.regions[0].target`, `target`,
+    /// `model.temporal.kind`).
+    pub field: String,
+    pub message: String,
+}
+
+/// What the mission's targets ask against what its drones can hold (MATH §4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FeasibilityReport {
+    /// 1/(1 + σ²): every point starts here and decays back to it.
+    pub prior_clarity: f64,
+    /// S₀ = 1/(ΔT σ_m²) (1/s): the sensing rate of a drone dwelling at a point.
+    pub dwell_sensing_per_s: f64,
+    /// q∞(S₀): the highest clarity one dwelling drone can hold; null without the closed form
+    /// (a temporal kernel smoother than Matérn-1/2), when nothing below is checked.
+    pub hold_limit: Option<f64>,
+    /// M: grid cells.
+    pub grid_points: usize,
+    /// The target map's mean over the grid.
+    pub mean_target: f64,
+    /// Γ (1/s): the largest total sensing rate one drone spreads over the grid.
+    pub per_agent_sensing_per_s: f64,
+    /// `target.default` first, then each region in order.
+    pub targets: Vec<TargetCheck>,
+    /// N = 1..=10, and the least N that could hold the mean target if that is more (up to the
+    /// 256 agents a mission takes).
+    pub fleet: Vec<FleetRow>,
+    /// The fewest drones whose bound reaches the mean target: fewer can never hold it (a
+    /// necessary count, not a sufficient one); 0 if the prior already does, null if no number
+    /// can (a mean target of 1).
+    pub min_agents: Option<u64>,
+    /// Targets beyond reach and anything else to fix; empty when every check passes.
+    pub warnings: Vec<FeasibilityWarning>,
+}
+
+impl FeasibilityReport {
+    /// The warning about `field`, if any.
+    pub fn warning(&self, field: &str) -> Option<&FeasibilityWarning> {
+        self.warnings.iter().find(|w| w.field == field)
+    }
+}
+
+/// The region whose target a cell centre takes: the last one containing it (the rule of
+/// [`MissionSpec::target_map`]).
+fn region_of(spec: &MissionSpec, p: [f64; 2]) -> Option<usize> {
+    spec.target.regions.iter().rposition(|r| {
+        p[0] >= r.x0_m
+            && p[0] <= r.x0_m + r.width_m
+            && p[1] >= r.y0_m
+            && p[1] <= r.y0_m + r.height_m
+    })
+}
+
+/// A count from a non-negative real, `None` if it does not fit.
+fn count(x: f64) -> Option<u64> {
+    (x.is_finite() && x < 1e15).then(|| x.max(0.0) as u64)
+}
+
+/// The least k ≥ 0 with `holds(k)`, for a `holds` monotone in k, from an estimate `k0` that is
+/// exact up to rounding: the closed form decides the boundary, not the division. A few steps
+/// settle it; the cap only guards against a `holds` that rounding makes flat.
+fn least(k0: u64, holds: impl Fn(u64) -> bool) -> u64 {
+    let mut k = k0;
+    for _ in 0..64 {
+        if holds(k) {
+            break;
+        }
+        k += 1;
+    }
+    for _ in 0..64 {
+        if k == 0 || !holds(k - 1) {
+            break;
+        }
+        k -= 1;
+    }
+    k
+}
+
+/// The report for a validated `spec` on its grid (`spec.grid(..)`). O(M²) in the M grid points
+/// (Γ), over rayon.
+pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, FieldError> {
+    let model = spec
+        .model
+        .sensing(spec.sample_period_s)
+        .map_err(|e| FieldError::model("model", &e))?;
+    let points = grid.points();
+    let m = points.len();
+    if m == 0 {
+        return Err(FieldError::new("grid", "has no points"));
+    }
+    let regions: Vec<Option<usize>> = points.iter().map(|p| region_of(spec, *p)).collect();
+    let target_of =
+        |r: Option<usize>| r.map_or(spec.target.default, |i| spec.target.regions[i].target);
+    let mean_target = regions.iter().map(|r| target_of(*r)).sum::<f64>() / m as f64;
+    let prior = model.prior_clarity();
+    let s0 = model.dwell_sensing();
+    let gamma = total_sensing_rate(&model, points);
+    let mut out = FeasibilityReport {
+        prior_clarity: prior,
+        dwell_sensing_per_s: s0,
+        hold_limit: None,
+        grid_points: m,
+        mean_target,
+        per_agent_sensing_per_s: gamma,
+        targets: Vec::new(),
+        fleet: Vec::new(),
+        min_agents: None,
+        warnings: Vec::new(),
+    };
+    let Some(limit) = model.dwell_limit() else {
+        out.warnings.push(FeasibilityWarning {
+            field: "model.temporal.kind".into(),
+            message: "targets not checked: the hold limit q∞ and the fleet bound have a closed \
+                      form for a Matérn-1/2 temporal kernel only (MATH §4)"
+                .into(),
+        });
+        return Ok(out);
+    };
+    out.hold_limit = Some(limit);
+    let invalid = |e: crate::error::ModelError| FieldError::model("target", &e);
+
+    // One check per target, default first.
+    let named = std::iter::once(("target.default".to_string(), spec.target.default, None)).chain(
+        spec.target
+            .regions
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (format!("target.regions[{i}].target"), r.target, Some(i))),
+    );
+    for (field, target, region) in named {
+        let cells = regions.iter().filter(|r| **r == region).count();
+        let dwell_time = model.time_to_target(prior, target).map_err(invalid)?;
+        let need = sensing_to_hold(&model, target).map_err(invalid)?;
+        // Reaching q̄ in finite time needs a held clarity above it: k S₀ > S(q̄).
+        let drones = if target <= prior {
+            Some(0)
+        } else {
+            count((need / s0).floor() + 1.0).map(|k0| {
+                least(k0, |k| {
+                    k > 0 && held_clarity(&model, k as f64 * s0).is_ok_and(|q| q > target)
+                })
+            })
+        };
+        let unreachable = target >= limit;
+        if let Some(i) = region.filter(|_| cells == 0) {
+            out.warnings.push(FeasibilityWarning {
+                field: format!("target.regions[{i}]"),
+                message: "covers no grid cell centre (or later regions override all of its \
+                          cells): it sets no target"
+                    .into(),
+            });
+        } else if unreachable && cells > 0 {
+            let more = match drones {
+                Some(k) => format!("; it takes at least {k} drones sensing the point at once"),
+                None => "; clarity 1 is never reached".into(),
+            };
+            out.warnings.push(FeasibilityWarning {
+                field: field.clone(),
+                message: format!(
+                    "target {target:.3} is at or above {limit:.3}, the highest clarity one drone \
+                     dwelling at a point can hold against the decay (q∞, MATH §4): no single \
+                     drone ever reaches it{more}"
+                ),
+            });
+        }
+        out.targets.push(TargetCheck {
+            field,
+            target,
+            cells,
+            dwell_time_from_prior_s: if unreachable { None } else { dwell_time },
+            unreachable_by_one_drone: unreachable,
+            drones_at_point_needed: drones,
+        });
+    }
+
+    // Mean clarity ≤ B and every cell ≥ the prior: the cells at target A satisfy
+    // Σ_A max(q̄_i − prior, 0) ≤ M (B − prior); the cheapest cells first give the largest A.
+    let mut excess: Vec<f64> = regions
+        .iter()
+        .map(|r| (target_of(*r) - prior).max(0.0))
+        .collect();
+    excess.sort_by(f64::total_cmp);
+    let prefix: Vec<f64> = excess
+        .iter()
+        .scan(0.0, |acc, e| {
+            *acc += e;
+            Some(*acc)
+        })
+        .collect();
+    let bound =
+        |n: u64| fleet_bound_of_rate(&model, gamma, m, n as usize).map(|b| b.mean_clarity_bound);
+    let holds = |n: u64| n > 0 && bound(n).is_ok_and(|b| b >= mean_target);
+    out.min_agents = if mean_target <= prior {
+        Some(0)
+    } else {
+        let need = sensing_to_hold(&model, mean_target).map_err(invalid)?;
+        count((need * m as f64 / gamma).ceil()).map(|n0| least(n0, holds))
+    };
+    let extra = out
+        .min_agents
+        .filter(|n| *n > *FLEET_SIZES.end() && *n <= MAX_AGENTS as u64);
+    for n in FLEET_SIZES.chain(extra) {
+        let b = bound(n).map_err(invalid)?;
+        let budget = m as f64 * (b - prior);
+        let at_target = prefix.partition_point(|s| *s <= budget);
+        out.fleet.push(FleetRow {
+            agents: n,
+            mean_sensing_per_s: n as f64 * gamma / m as f64,
+            mean_clarity_bound: b,
+            fraction_at_target_bound: at_target as f64 / m as f64,
+            mean_target_holdable: b >= mean_target,
+        });
+    }
+    if out.min_agents.is_none_or(|n| n > MAX_AGENTS as u64) {
+        let most = bound(MAX_AGENTS as u64).map_err(invalid)?;
+        out.warnings.push(FeasibilityWarning {
+            field: "target".into(),
+            message: format!(
+                "the mean target {mean_target:.3} is above what any fleet of up to {MAX_AGENTS} \
+                 drones can hold on average over the grid (at most {most:.3} with {MAX_AGENTS}; \
+                 the fleet bound of MATH §4)"
+            ),
+        });
+    }
+    Ok(out)
+}
