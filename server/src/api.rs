@@ -795,6 +795,28 @@ pub struct HistoryPoint {
     pub rmse: Option<f64>,
 }
 
+/// The fleet at a step (`GET .../trajectories`, for replay): where each agent was and the plans it
+/// held, from the mission's archive (f32 positions; plans thinned to every second point).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetAt {
+    pub step: u64,
+    pub time_s: f64,
+    /// By agent id.
+    pub agents: Vec<AgentAt>,
+}
+
+/// One agent in a [`FleetAt`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct AgentAt {
+    pub agent: u32,
+    /// Its reading position at the step (m); `None` before its first reading.
+    pub position: Option<[f64; 2]>,
+    /// The committed plan's reference positions.
+    pub committed: Vec<[f64; 2]>,
+    /// The nominal plan of its last heartbeat.
+    pub nominal: Vec<[f64; 2]>,
+}
+
 /// An agent in a [`StepEvent`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct AgentBrief {

@@ -21,6 +21,7 @@
 //! - [`api`]: the wire types of the HTTP API (plain serde data with OpenAPI schemas), so that an
 //!   agent speaks exactly the shapes the server does.
 //! - [`error`]: the one error type; every variant names the field that was wrong.
+//! - `recording` (feature `recording`, on with `http`): Rerun recordings of a mission's steps.
 //! - `http` (feature `http`, default on): the HTTP service (server/docs/api.md); the
 //!   `clarity-server` binary serves it.
 //!
@@ -42,5 +43,7 @@ pub mod plan;
 
 #[cfg(feature = "http")]
 pub mod http;
+#[cfg(feature = "recording")]
+pub mod recording;
 
 pub use error::{ModelError, Result};

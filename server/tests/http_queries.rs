@@ -160,6 +160,69 @@ fn a_simulated_mission_keeps_the_truth_its_agents_post() {
 }
 
 #[test]
+fn past_steps_answer_points_trajectories_and_a_rerun_recording() {
+    use rerun::external::re_log_encoding::DecoderApp;
+    use rerun::log::{Chunk, LogMsg};
+    let server = Server::start(&[]);
+    let mut s = spec(20.0);
+    s["source"] = json!({"scenario": "thesis", "seed": 7});
+    let id = server.mission(&s);
+    let a = server.agent(id);
+    let m = |p: &str| format!("/api/missions/{id}{p}");
+    step(&a, 0, &[(0, 5.0, [150.0, 150.0], [1.0, -1.0])]);
+    let (u, v): (Vec<f64>, Vec<f64>) = ((0..80).map(|i| i as f64 * 0.01).collect(), vec![0.5; 80]);
+    let put = a.send("PUT", "/truth", &json!({"step": 1, "components": [u, v]}));
+    assert_eq!(put.status.as_u16(), 204, "{put:?}");
+    let q1 = floats(&server.get(&m("/maps/clarity")).ok()["values"]);
+    step(&a, 1, &[(1, 10.0, [450.0, 350.0], [0.5, 0.5])]);
+
+    // The point at step 1 is that step's map value at the nearest node (150, 150), with its truth.
+    let p1 = server.get(&m("/point?x=160&y=140&step=1")).ok();
+    assert_eq!(p1["step"], 1);
+    assert_eq!(p1["clarity"].as_f64().unwrap(), q1[11], "{p1}");
+    assert_eq!(p1["truth"], json!([0.11, 0.5]));
+    let now = server.get(&m("/point?x=160&y=140")).ok();
+    assert_eq!(now["step"], 2);
+    server.get(&m("/point?x=160&y=140&step=9")).refused(404, Some("step"));
+
+    // Where the agent was at each step.
+    let t1 = server.get(&m("/trajectories?step=1")).ok();
+    assert_eq!(t1["step"], 1);
+    assert_eq!(t1["agents"][0]["position"], json!([150.0, 150.0]));
+    let t2 = server.get(&m("/trajectories")).ok();
+    assert_eq!(t2["agents"][0]["position"], json!([450.0, 350.0]));
+    server.get(&m("/trajectories?step=9")).refused(404, Some("step"));
+
+    // The recording holds every step's maps and the drone on the mission timeline.
+    let raw = server.get_raw(&m("/recording.rrd"));
+    assert_eq!(raw.status(), 200);
+    assert_eq!(raw.headers()["content-type"], "application/octet-stream");
+    let bytes = raw.bytes().unwrap();
+    assert_eq!(&bytes[..4], b"RRF2");
+    let mut rows = std::collections::BTreeMap::<String, usize>::new();
+    for msg in DecoderApp::decode_lazy(std::io::Cursor::new(bytes.to_vec())) {
+        if let LogMsg::ArrowMsg(store, arrow) = &msg.expect("decodable") {
+            if store.kind() == rerun::StoreKind::Recording {
+                let chunk = Chunk::from_arrow_msg(arrow).expect("a valid chunk");
+                *rows.entry(chunk.entity_path().to_string()).or_insert(0) += chunk.num_rows();
+            }
+        }
+    }
+    for (entity, at_least) in [
+        ("/maps/clarity", 3),
+        ("/maps/sigma", 3),
+        ("/maps/speed_error", 1),
+        ("/world/drones", 3),
+        ("/series/mean_clarity", 3),
+        ("/series/rmse", 1),
+    ] {
+        let n = rows.get(entity).copied().unwrap_or(0);
+        assert!(n >= at_least, "{entity}: {n} rows in {rows:?}");
+    }
+    server.get(&m("/recording.rrd?every=0")).refused(422, Some("every"));
+}
+
+#[test]
 fn the_event_stream_sends_a_step_event_per_step() {
     let server = Server::start(&[]);
     let id = server.mission(&spec(20.0));
@@ -242,6 +305,8 @@ fn openapi_lists_every_route_and_the_wire_types() {
         ("/api/missions/{id}/stats", "get"),
         ("/api/missions/{id}/history", "get"),
         ("/api/missions/{id}/events", "get"),
+        ("/api/missions/{id}/trajectories", "get"),
+        ("/api/missions/{id}/recording.rrd", "get"),
         ("/api/missions/{id}/fleet", "post"),
         ("/api/missions/{id}/fleet", "get"),
         ("/api/missions/{id}/fleet", "delete"),

@@ -9,7 +9,7 @@
 //! run's maps bit for bit.
 //!
 //! Faults: every request is retried with exponential backoff (100 ms doubling to 5 s) on transport
-//! errors and 5xx answers, for up to [`RemoteConfig::give_up`]; requests are idempotent (proposals and
+//! errors, 5xx and 429 answers, for up to [`RemoteConfig::give_up`]; requests are idempotent (proposals and
 //! measurements by (agent, step) and (agent, sequence)), so a repeat after a lost answer is safe. An
 //! agent the server marked lost rejoins; one whose process restarted joins again at the current step
 //! from the position of the plan the server still reserves for it.
@@ -145,7 +145,11 @@ impl Api {
                     .body(b.to_vec());
             }
             let last = match req.send() {
-                Ok(resp) if !resp.status().is_server_error() => {
+                // 5xx and 429 (the server's per-agent rate limit) are waited out like a lost answer.
+                Ok(resp)
+                    if !resp.status().is_server_error()
+                        && resp.status() != StatusCode::TOO_MANY_REQUESTS =>
+                {
                     let status = resp.status();
                     let body = resp
                         .bytes()
@@ -311,7 +315,49 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
     let mut summary = RemoteSummary::default();
     let (mut truth_u, mut truth_v) = (vec![0.0; grid.len()], vec![0.0; grid.len()]);
     let mut k = join;
-    while let Some(state) = wait_for_step(&api, &m, k)? {
+    loop {
+        let state = match wait_for_step(&api, &m, k)? {
+            Step::Ready(state) => state,
+            Step::Finished => break,
+            Step::Behind { latest } => {
+                // A timed clock ran more steps ahead than the server keeps (a slow or suspended
+                // process). The drone flew on along its committed plan meanwhile (gatekeeper's plan
+                // is safe for all time and the server still reserves it), so fly it to t_latest
+                // and take part from there; the readings of the missed steps were too late anyway.
+                log(&format!(
+                    "step {k} is gone: the mission is at step {latest}; flying on to it"
+                ));
+                if k == join {
+                    join = latest;
+                    agent = runner::build_agent(&scenario, &grid, &options, i, start, latest as f64 * dt)?;
+                } else {
+                    agent
+                        .vehicle_mut()
+                        .advance_to(latest as f64 * dt, wind.as_ref())
+                        .map_err(|e| RemoteError::Protocol(format!("drone {me}: {e}")))?;
+                }
+                k = latest;
+                continue;
+            }
+        };
+        if k != join && state.statuses.get(i) == Some(&AgentStatus::Lost) {
+            // Marked lost while it went on (it stalled past a deadline or the timed clock's
+            // silence): rejoin, and join again from where the drone is.
+            let r: Rejoined = api.call("POST", &format!("{m}/agents/{me}/rejoin"), NO_BODY)?;
+            join = r.first_step.max(k);
+            log(&format!("marked lost; rejoined, taking part from step {join}"));
+            let t_join = join as f64 * dt;
+            agent
+                .vehicle_mut()
+                .advance_to(t_join, wind.as_ref())
+                .map_err(|e| RemoteError::Protocol(format!("drone {me}: {e}")))?;
+            let here = agent.vehicle().position();
+            agent = runner::build_agent(&scenario, &grid, &options, i, here, t_join)?;
+            if join > k {
+                k = join;
+                continue;
+            }
+        }
         if state.clarity.len() != grid.len() {
             return Err(RemoteError::Protocol(format!(
                 "step {k}: {} clarity values for a grid of {}",
@@ -401,18 +447,32 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
     Ok(summary)
 }
 
-/// Step k's state, long-polling; `None` once the mission has finished before reaching it.
-fn wait_for_step(api: &Api, m: &str, k: u64) -> Result<Option<StepState>, RemoteError> {
+/// What waiting for a step found.
+enum Step {
+    Ready(StepState),
+    /// The mission finished before reaching the step.
+    Finished,
+    /// The step is older than the server keeps; the mission is at step `latest`.
+    Behind { latest: u64 },
+}
+
+/// Step k's state, long-polling.
+fn wait_for_step(api: &Api, m: &str, k: u64) -> Result<Step, RemoteError> {
     let path = format!("{m}/steps/{k}");
     loop {
         let answer = api.call_raw("GET", &path, NO_BODY)?;
         match answer.status {
-            StatusCode::OK => return parse(&path, &answer.body).map(Some),
+            StatusCode::OK => return parse(&path, &answer.body).map(Step::Ready),
             StatusCode::NO_CONTENT => continue,
             StatusCode::GONE => {
                 let mission: MissionView = api.call("GET", m, NO_BODY)?;
                 if mission.status == MissionStatus::Finished {
-                    return Ok(None);
+                    return Ok(Step::Finished);
+                }
+                if mission.step > k {
+                    return Ok(Step::Behind {
+                        latest: mission.step,
+                    });
                 }
                 return Err(refused("GET", &path, &answer));
             }
@@ -437,8 +497,12 @@ fn post_truth(
         components: vec![u.clone(), v.clone()],
     };
     let answer = api.call_raw("PUT", &format!("{m}/truth"), Some(&upload))?;
-    // A mission that finished at this step no longer takes truths (409): nothing is lost.
-    if answer.status.is_success() || answer.status == StatusCode::CONFLICT {
+    // A mission that finished at this step no longer takes truths (409), nor does a step the server
+    // no longer keeps (410, this process fell behind): nothing is lost, the maps do not use them.
+    if answer.status.is_success()
+        || answer.status == StatusCode::CONFLICT
+        || answer.status == StatusCode::GONE
+    {
         Ok(())
     } else {
         Err(refused("PUT", &format!("{m}/truth"), &answer))

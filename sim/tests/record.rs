@@ -220,7 +220,7 @@ fn non_finite_scalars_are_not_logged_and_map_stride_thins_images() {
     for k in 0..=8 {
         world.step(k);
         world.record.p5_clarity = f64::NAN;
-        recorder.record(&world.frame(k, 8)).unwrap();
+        recorder.observe(&world.frame(k, 8)).unwrap();
     }
     recorder.finish().unwrap();
     let (rows, _) = decode(&path);
@@ -243,7 +243,7 @@ fn an_irregular_grid_is_refused() {
     )
     .unwrap();
     let mut recorder = Recorder::create(&path, "clarity_sim_test").unwrap();
-    assert!(recorder.record(&world.frame(0, 1)).is_err());
+    assert!(recorder.observe(&world.frame(0, 1)).is_err());
 }
 
 /// The recorder's cost per frame on the thesis grid (40 × 40) with four drones; prints it.
@@ -259,7 +259,7 @@ fn recording_costs_a_few_milliseconds_per_frame_on_a_40_by_40_grid() {
         world.step(k);
         let frame = world.frame(k, frames);
         let start = Instant::now();
-        recorder.record(&frame).unwrap();
+        recorder.observe(&frame).unwrap();
         spent += start.elapsed();
     }
     let start = Instant::now();

@@ -185,6 +185,65 @@ fn a_killed_agent_is_lost_then_rejoins_and_the_mission_finishes() -> anyhow::Res
     Ok(())
 }
 
+/// An agent process suspended (SIGSTOP) under a timed clock for longer than the server keeps steps,
+/// and long enough to be marked lost, finds its step gone when it wakes: it flies on along its
+/// committed plan to the current step, rejoins and takes part to the end, instead of stopping.
+/// It is launched through the fleet API and lives 30 s, past the 10 s after which an idle tokio
+/// blocking thread exits: a child whose `PR_SET_PDEATHSIG` parent was such a thread died then.
+#[cfg(unix)]
+#[test]
+fn an_agent_left_behind_by_a_timed_clock_catches_up() -> anyhow::Result<()> {
+    let server = start_server()?;
+    let admin = server.admin()?;
+    // 240 steps of 5 s at 40x: 8 steps per wall second, 30 s in all.
+    let scenario = small_scenario(1_200.0, false)?;
+    let clock = ClockSpec::Accelerated { factor: 40.0 };
+    let mission = admin.create_mission(&scenario, 4, 50.0, clock)?;
+    let id = mission.id;
+    let fleet: FleetView = admin.post(
+        &format!("/api/missions/{id}/fleet"),
+        &serde_json::json!({"count": 1, "robot": "single_integrator", "controller": "direct",
+                            "start": "from_base"}),
+    )?;
+    let pid = fleet.processes[0]
+        .pid
+        .ok_or_else(|| anyhow::anyhow!("no pid"))?;
+    wait_until("the agent's first readings", Duration::from_secs(30), || {
+        Ok(agents(&admin, id)?[0].readings >= 5)
+    })?;
+    let signal = |sig: &str| {
+        std::process::Command::new("kill")
+            .args([sig, &pid.to_string()])
+            .status()
+    };
+    assert!(signal("-STOP")?.success());
+    let stopped: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    // More than the 16 kept steps go by, and the server's 10 s of silence mark the agent lost.
+    wait_until("the agent is marked lost", Duration::from_secs(30), || {
+        Ok(agents(&admin, id)?[0].status == AgentStatus::Lost)
+    })?;
+    let m: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    assert!(m.step >= stopped.step + 30, "{} → {}", stopped.step, m.step);
+    let readings_stopped = agents(&admin, id)?[0].readings;
+    assert!(signal("-CONT")?.success());
+    let done = admin.wait_finished(id, Duration::from_secs(60))?;
+    assert_eq!(done.step, 240, "{:?}", done.error);
+    wait_until("the agent exits", Duration::from_secs(30), || {
+        let f: FleetView = admin.get(&format!("/api/missions/{id}/fleet"))?;
+        Ok(f.processes[0].state == ProcessState::Exited)
+    })?;
+    let f: FleetView = admin.get(&format!("/api/missions/{id}/fleet"))?;
+    assert_eq!(f.processes[0].code, Some(0), "{:?}", f.processes[0]);
+    let end = agents(&admin, id)?;
+    assert!(
+        end[0].readings > readings_stopped + 20,
+        "{} readings when it was stopped, {} at the end",
+        readings_stopped,
+        end[0].readings
+    );
+    Ok(())
+}
+
 /// Two drones started on a head-on course (each one's lawnmower strip is on the other's side) cross
 /// without ever coming closer than the separation: gatekeeper and the server's arbiter hold them
 /// apart. Their readings, one per step, are where they were.

@@ -4,7 +4,8 @@
 // clarity statistics and the agents' positions (kept per step in `Tracks` for trails and replay);
 // the binary f32 maps of the active layer (and, while the server cannot answer `?step=k`, of
 // every layer, kept in the bounded `FrameStore` for replay); `GET .../agents` for plans, nominal
-// plans and telemetry; `GET .../history` for the RMSE and the steps that have a truth. Drawing
+// plans and telemetry, `GET .../trajectories?step=k` for the plans at a replayed step;
+// `GET .../history` for the RMSE and the steps that have a truth. Drawing
 // happens in one requestAnimationFrame loop, only for what changed.
 
 import * as api from './api.js';
@@ -54,7 +55,7 @@ const S = {
   dirty: { field: true, overlay: true, charts: true, table: true },
   stats: { events: 0, lagged: 0, mapsFetched: 0, fieldDraws: 0, overlayDraws: 0, drawnStep: -1, errors: 0, mapMs: 0 },
   live: { fetching: false, fetched: -1 },
-  replay: { fetching: false },
+  replay: { fetching: false, plans: new Map(), plansFetching: false },
   timers: { agents: 0, history: 0, mission: 0, list: 0, probe: 0 },
   inflight: { agents: false, history: false, mission: false, list: false, point: false },
 };
@@ -330,10 +331,31 @@ function planAt(track, t) {
   return [ps[k][0] * (1 - a) + ps[k + 1][0] * a, ps[k][1] * (1 - a) + ps[k + 1][1] * a];
 }
 
+/** The replayed step's plans, from the server's archive (`GET .../trajectories?step=k`). */
+async function pumpReplayPlans() {
+  const k = S.replayStep;
+  if (S.replay.plansFetching || S.replay.plans.has(k) || S.id === null) return;
+  S.replay.plansFetching = true;
+  try {
+    const fleet = await api.getJson(`/api/missions/${S.id}/trajectories?step=${k}`);
+    S.replay.plans.set(k, fleet);
+    // A bounded cache: the oldest fetched step goes first.
+    if (S.replay.plans.size > 64) S.replay.plans.delete(S.replay.plans.keys().next().value);
+    markDirty('overlay');
+  } catch (e) {
+    S.stats.errors++;
+    mapMessage(`plans: ${e.message}`);
+  } finally {
+    S.replay.plansFetching = false;
+  }
+}
+
 function scene() {
   const trailLen = Math.max(0, Number($('trail-length').value) || 0);
-  const showPlans = $('show-plans').checked && S.mode === 'live';
+  const showPlans = $('show-plans').checked;
   const step = S.mode === 'live' ? Number.MAX_SAFE_INTEGER : S.replayStep;
+  const past = S.mode === 'replay' && showPlans ? S.replay.plans.get(S.replayStep) : null;
+  if (S.mode === 'replay' && showPlans && !past) pumpReplayPlans();
   const drones = [];
   for (let i = 0; i < agentCount(); i++) {
     const view = S.agents[i];
@@ -358,11 +380,18 @@ function scene() {
       nominal: null,
       ts: null,
     };
-    if (showPlans && view && view.plan) {
-      d.plan = { positions: view.plan.track.positions, tube: view.plan.tube_radius };
-      if (tel && Number.isFinite(tel.switch_time_s)) d.ts = planAt(view.plan.track, tel.switch_time_s);
+    if (S.mode === 'live') {
+      if (showPlans && view && view.plan) {
+        d.plan = { positions: view.plan.track.positions, tube: view.plan.tube_radius };
+        if (tel && Number.isFinite(tel.switch_time_s)) d.ts = planAt(view.plan.track, tel.switch_time_s);
+      }
+      if (showPlans && tel && tel.nominal && tel.nominal.length) d.nominal = tel.nominal;
+    } else if (past && past.agents[i]) {
+      // The plans held at the replayed step; the tube radius is the mission's, T_S is not archived.
+      const a = past.agents[i];
+      if (a.committed.length) d.plan = { positions: a.committed, tube: view && view.plan ? view.plan.tube_radius : 0 };
+      if (a.nominal.length) d.nominal = a.nominal;
     }
-    if (showPlans && tel && tel.nominal && tel.nominal.length) d.nominal = tel.nominal;
     drones.push(d);
   }
   return { spec: S.spec, drones, highlight: S.highlight, pin: S.pin, hover: S.hover };
@@ -550,7 +579,7 @@ async function selectMission(id) {
   S.tracks.clear(0);
   S.frames = new FrameStore(BUFFER_BUDGET);
   S.live = { fetching: false, fetched: -1 };
-  S.replay = { fetching: false };
+  S.replay = { fetching: false, plans: new Map(), plansFetching: false };
   S.prefilled = false;
   $('point-panel').textContent = 'Click the map to read clarity, the estimate ± σ and the truth at a place.';
   const url = new URL(window.location.href);

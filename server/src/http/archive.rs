@@ -1,7 +1,8 @@
 //! The maps of every past step of a mission, for replay (`?step=k` on the map routes).
 //!
 //! The kept snapshots hold the last [`super::core::KEPT_STEPS`] steps exactly; the archive holds
-//! every step as f32, which is what a dashboard draws. The variance is not stored: it is
+//! every step as f32, which is what a dashboard draws, with where each agent was and the plans it
+//! had committed to (the replay's drones and the mission's Rerun recording). The variance is not stored: it is
 //! 1/clarity − 1. When an archive outgrows its byte budget it drops every other step (oldest
 //! first stays), so a long mission keeps an evenly thinned history instead of failing; a query for a
 //! dropped step answers the nearest earlier one, and says which.
@@ -16,12 +17,51 @@ pub struct ArchivedStep {
     pub mean: Vec<Box<[f32]>>,
     /// The truth, once posted (simulated missions).
     pub truth: Option<Vec<Box<[f32]>>>,
+    /// Every agent, by id.
+    pub agents: Vec<ArchivedAgent>,
+}
+
+/// An agent at an archived step.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ArchivedAgent {
+    /// Its last reported reading position (m), the drone's place at the step's time.
+    pub position: Option<[f32; 2]>,
+    /// Reference positions of its committed plan, every [`PLAN_STRIDE`]-th.
+    pub committed: Box<[[f32; 2]]>,
+    /// The nominal plan of its last heartbeat.
+    pub nominal: Box<[[f32; 2]]>,
+}
+
+/// Every how many of a plan's reference positions are archived: enough to draw it.
+pub const PLAN_STRIDE: usize = 2;
+
+impl ArchivedAgent {
+    /// An agent's archived form; plans keep every [`PLAN_STRIDE`]-th point and their last.
+    pub fn new(position: Option<[f64; 2]>, committed: &[[f64; 2]], nominal: &[[f64; 2]]) -> Self {
+        let thin = |p: &[[f64; 2]]| -> Box<[[f32; 2]]> {
+            let last = p.len().saturating_sub(1);
+            p.iter()
+                .enumerate()
+                .filter(|(i, _)| i % PLAN_STRIDE == 0 || *i == last)
+                .map(|(_, q)| [q[0] as f32, q[1] as f32])
+                .collect()
+        };
+        Self {
+            position: position.map(|p| [p[0] as f32, p[1] as f32]),
+            committed: thin(committed),
+            nominal: thin(nominal),
+        }
+    }
+
+    fn bytes(&self) -> usize {
+        8 * (1 + self.committed.len() + self.nominal.len())
+    }
 }
 
 impl ArchivedStep {
     fn bytes(&self) -> usize {
         let maps = 1 + self.mean.len() + self.truth.as_ref().map_or(0, Vec::len);
-        maps * self.clarity.len() * 4
+        maps * self.clarity.len() * 4 + self.agents.iter().map(ArchivedAgent::bytes).sum::<usize>()
     }
 
     /// The variance map, 1/q − 1.
@@ -56,13 +96,21 @@ impl Archive {
     }
 
     /// Archives a published step (steps arrive in order).
-    pub fn push(&mut self, step: u64, time_s: f64, clarity: &[f64], mean: &[Vec<f64>]) {
+    pub fn push(
+        &mut self,
+        step: u64,
+        time_s: f64,
+        clarity: &[f64],
+        mean: &[Vec<f64>],
+        agents: Vec<ArchivedAgent>,
+    ) {
         let entry = ArchivedStep {
             step,
             time_s,
             clarity: to_f32(clarity),
             mean: mean.iter().map(|m| to_f32(m)).collect(),
             truth: None,
+            agents,
         };
         self.bytes += entry.bytes();
         self.steps.push(entry);
@@ -101,6 +149,11 @@ impl Archive {
         self.bytes
     }
 
+    /// Every archived step, in order.
+    pub fn steps(&self) -> &[ArchivedStep] {
+        &self.steps
+    }
+
     /// Drops every other step but the newest until the archive fits its budget.
     fn thin(&mut self) {
         while self.bytes > self.budget && self.steps.len() > 2 {
@@ -131,6 +184,7 @@ mod tests {
                 k as f64 * 5.0,
                 &vec![0.5; cells],
                 &[vec![k as f64; cells], vec![0.0; cells]],
+                Vec::new(),
             );
             assert!(a.bytes() <= 20 * one, "step {k}: {} bytes", a.bytes());
         }

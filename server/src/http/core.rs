@@ -45,7 +45,7 @@ use crate::grid::Grid;
 use crate::mission::{Arbiter, ClarityStats, Reading};
 use crate::plan::Plan;
 
-use super::archive::{ARCHIVE_BUDGET, Archive};
+use super::archive::{ARCHIVE_BUDGET, Archive, ArchivedAgent};
 use super::error::{ApiError, ApiResult};
 
 /// Positions kept in an agent's trail.
@@ -1102,11 +1102,25 @@ impl MissionCore {
             truth_wanted,
             commits: commits.clone(),
         });
+        let archived = self
+            .agents
+            .iter()
+            .enumerate()
+            .map(|(i, a)| {
+                let plan = snapshot.plans.get(i).and_then(Option::as_ref);
+                let committed: Vec<[f64; 2]> = plan.map_or_else(Vec::new, |p| {
+                    p.track.positions().iter().map(|q| [q.x, q.y]).collect()
+                });
+                let nominal = a.telemetry.as_ref().map_or(&[][..], |t| &t.nominal[..]);
+                ArchivedAgent::new(a.trail.back().copied(), &committed, nominal)
+            })
+            .collect();
         self.archive.push(
             snapshot.step,
             snapshot.time_s,
             &snapshot.clarity,
             &snapshot.mean,
+            archived,
         );
         self.step = snapshot.step;
         self.phase = Phase::Proposing;

@@ -4,13 +4,17 @@
 //!
 //! No orphans: every child is stopped when its mission is deleted and when the server shuts down;
 //! `kill_on_drop` covers a supervisor that is dropped, and on Linux each child also asks the kernel
-//! for SIGTERM when the server dies (`PR_SET_PDEATHSIG`; the parent is the spawning thread, a
-//! runtime worker that lives as long as the server).
+//! for SIGTERM when the server dies (`PR_SET_PDEATHSIG`). The kernel sends that signal when the
+//! *thread* that forked the child exits, so children are forked by one spawner thread that lives as
+//! long as the server: a runtime thread will not do, since one that ran `block_in_place` (the
+//! journal flush) ends up in the blocking pool and exits after 10 idle seconds, taking its children
+//! with it.
 
 use std::net::SocketAddr;
 use std::path::Path;
 use std::process::Stdio;
-use std::sync::{Arc, Mutex};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 
 use tokio::process::{Child, Command};
@@ -160,7 +164,7 @@ impl Fleet {
                 Ok(())
             });
         }
-        let child = cmd.spawn()?;
+        let child = spawn_from_spawner(cmd)?;
         let pid = child.id();
         let exit = Arc::new(Mutex::new(Exit {
             state: ProcessState::Running,
@@ -209,6 +213,36 @@ impl Fleet {
         };
         futures_util::future::join_all(tasks).await;
     }
+}
+
+/// A command to fork and where to send the child.
+type SpawnJob = (Command, mpsc::SyncSender<std::io::Result<Child>>);
+
+/// Forks `cmd` on the spawner thread (see the module docs), which is started on first use inside
+/// the runtime and enters it for every spawn (tokio's child reaper needs the runtime).
+fn spawn_from_spawner(cmd: Command) -> std::io::Result<Child> {
+    static SPAWNER: OnceLock<Mutex<mpsc::Sender<SpawnJob>>> = OnceLock::new();
+    let tx = SPAWNER.get_or_init(|| {
+        let (tx, rx) = mpsc::channel::<SpawnJob>();
+        let runtime = tokio::runtime::Handle::current();
+        let spawner = std::thread::Builder::new()
+            .name("agent-spawner".into())
+            .spawn(move || {
+                let _inside = runtime.enter();
+                for (mut cmd, reply) in rx {
+                    let _ = reply.send(cmd.spawn());
+                }
+            });
+        if let Err(e) = spawner {
+            eprintln!("cannot start the agent spawner thread: {e}");
+        }
+        Mutex::new(tx)
+    });
+    let (reply_tx, reply_rx) = mpsc::sync_channel(1);
+    let gone = || std::io::Error::other("the agent spawner thread is gone");
+    lock(tx).send((cmd, reply_tx)).map_err(|_| gone())?;
+    // A fork and exec: milliseconds, so waiting on the runtime thread is fine.
+    reply_rx.recv().map_err(|_| gone())?
 }
 
 /// A handle to the server's stderr for a child's stdout (so the agents' output never fills a pipe

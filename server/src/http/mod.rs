@@ -238,6 +238,8 @@ pub fn routes() -> (Router<Arc<App>>, utoipa::openapi::OpenApi) {
         .routes(routes!(queries::stats))
         .routes(routes!(queries::history))
         .routes(routes!(queries::series_csv))
+        .routes(routes!(queries::recording))
+        .routes(routes!(queries::trajectories))
         .routes(routes!(queries::events))
         .routes(routes!(analysis::perceivability))
         .routes(routes!(analysis::dwell))

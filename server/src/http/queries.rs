@@ -18,9 +18,16 @@ use tokio_stream::wrappers::BroadcastStream;
 use tokio_stream::wrappers::errors::BroadcastStreamRecvError;
 use utoipa::IntoParams;
 
-use crate::api::{ErrorBody, GridInfo, HistoryPoint, MapView, PointView, StatsView, StepEvent};
+use crate::api::{
+    AgentAt, ErrorBody, FleetAt, GridInfo, HistoryPoint, MapView, PointView, StatsView, StepEvent,
+};
 use crate::mission::ClarityStats;
+use crate::recording::{
+    DroneTrace, RecordError, RecordFrame, Recorder, RecorderOptions, SeriesPoint, min_separation,
+    rmse_speed,
+};
 
+use super::archive::ArchivedStep;
 use super::error::{ApiError, ApiResult, PathParams, QueryParams};
 use super::runtime::App;
 
@@ -285,18 +292,23 @@ fn point_field(p: [f64; 2], grid: &crate::grid::Grid) -> &'static str {
     }
 }
 
-/// A point of the domain.
+/// A point of the domain, now or at a past step.
 #[derive(Debug, Clone, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct PointQuery {
     pub x: f64,
     pub y: f64,
+    /// A past step (replay): the values at the grid node nearest the point, from that step's
+    /// maps; default the latest, through the filter's kriging weights.
+    #[serde(default)]
+    pub step: Option<u64>,
 }
 
-/// The estimate anywhere in the domain (off the grid too), through the filter's kriging weights.
+/// The estimate anywhere in the domain: now off the grid too, through the filter's kriging weights;
+/// at a past step (`?step=k`) at the nearest grid node.
 #[utoipa::path(get, path = "/api/missions/{id}/point", tag = "queries",
     params(("id" = u64, Path, description = "mission id"), PointQuery),
-    responses((status = 200, body = PointView), (status = 422, body = ErrorBody)))]
+    responses((status = 200, body = PointView), (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
 pub async fn point(
     State(app): State<Arc<App>>,
     PathParams(id): PathParams<u64>,
@@ -310,12 +322,22 @@ pub async fn point(
             .domain()
             .check("position", p)
             .map_err(|e| ApiError::invalid(point_field(p, &core.grid), e.to_string()))?;
-        core.latest_with_truth().map(|(_, t)| {
-            let mut nearest = Vec::with_capacity(1);
-            core.grid.nearest(p, 1, &mut nearest);
-            let i = nearest.first().copied().unwrap_or(0);
-            t.iter().map(|c| c[i]).collect::<Vec<f64>>()
-        })
+        let mut nearest = Vec::with_capacity(1);
+        core.grid.nearest(p, 1, &mut nearest);
+        let i = nearest.first().copied().unwrap_or(0);
+        match q.step {
+            Some(k) if k > core.step => {
+                return Err(ApiError::not_found(format!(
+                    "step {k} is not ready (the latest is {})",
+                    core.step
+                ))
+                .with_field("step"));
+            }
+            Some(k) if k < core.step => return past_point(&core, k, i).map(Json),
+            _ => {}
+        }
+        core.latest_with_truth()
+            .map(|(_, t)| t.iter().map(|c| c[i]).collect::<Vec<f64>>())
     };
     let est = m.estimator.clone();
     let dt = m.core().spec.sample_period_s;
@@ -340,6 +362,38 @@ pub async fn point(
         mean: e.mean,
         truth,
     }))
+}
+
+/// Cell `i` at past step `k`: exact while the step is kept, else from the archive (f32, the nearest
+/// earlier archived step).
+fn past_point(core: &super::core::MissionCore, k: u64, i: usize) -> ApiResult<PointView> {
+    if let Some(s) = core.snapshot(k).ok().flatten() {
+        let std = s.variance[i].max(0.0).sqrt();
+        return Ok(PointView {
+            step: s.step,
+            time_s: s.time_s,
+            clarity: s.clarity[i],
+            std: vec![std; s.mean.len()],
+            mean: s.mean.iter().map(|m| m[i]).collect(),
+            truth: core.truth(k).map(|t| t.iter().map(|c| c[i]).collect()),
+        });
+    }
+    let a = core.archive.at(k).ok_or_else(|| {
+        ApiError::not_found(format!("step {k} is not archived")).with_field("step")
+    })?;
+    let clarity = a.clarity[i] as f64;
+    let std = (1.0 / clarity - 1.0).max(0.0).sqrt();
+    Ok(PointView {
+        step: a.step,
+        time_s: a.time_s,
+        clarity,
+        std: vec![std; a.mean.len()],
+        mean: a.mean.iter().map(|m| m[i] as f64).collect(),
+        truth: a
+            .truth
+            .as_ref()
+            .map(|t| t.iter().map(|c| c[i] as f64).collect()),
+    })
 }
 
 /// An optional rectangle [x0, x1] × [y0, y1] (m); missing sides extend to the domain's.
@@ -433,6 +487,184 @@ pub async fn series_csv(
         headers.insert(header::CONTENT_DISPOSITION, v);
     }
     Ok((headers, csv).into_response())
+}
+
+/// A step of the fleet's trajectories; default the latest.
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct StepQuery {
+    #[serde(default)]
+    pub step: Option<u64>,
+}
+
+/// Where every agent was at a step and the plans it held (the nearest earlier archived step if
+/// that one was thinned away; the answer says which).
+#[utoipa::path(get, path = "/api/missions/{id}/trajectories", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), StepQuery),
+    responses((status = 200, body = FleetAt), (status = 404, body = ErrorBody)))]
+pub async fn trajectories(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<StepQuery>,
+) -> ApiResult<Json<FleetAt>> {
+    let m = app.mission(id)?;
+    let core = m.core();
+    let k = q.step.unwrap_or(core.step);
+    if k > core.step {
+        return Err(ApiError::not_found(format!(
+            "step {k} is not ready (the latest is {})",
+            core.step
+        ))
+        .with_field("step"));
+    }
+    let a = core.archive.at(k).ok_or_else(|| {
+        ApiError::not_found(format!("step {k} is not archived")).with_field("step")
+    })?;
+    let points = |v: &[[f32; 2]]| v.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
+    Ok(Json(FleetAt {
+        step: a.step,
+        time_s: a.time_s,
+        agents: a
+            .agents
+            .iter()
+            .enumerate()
+            .map(|(i, g)| AgentAt {
+                agent: i as u32,
+                position: g.position.map(|p| [p[0] as f64, p[1] as f64]),
+                committed: points(&g.committed),
+                nominal: points(&g.nominal),
+            })
+            .collect(),
+    }))
+}
+
+/// Query of a recording.
+#[derive(Debug, Clone, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct RecordingQuery {
+    /// Log the map images every `every` steps (default 1: all); drones and series every step.
+    #[serde(default)]
+    pub every: Option<usize>,
+}
+
+/// The mission as a Rerun recording (`.rrd`; open with `rerun FILE.rrd`) of every archived step:
+/// the clarity, speed, error and σ maps, the drones with their trails and plans, and the series, on
+/// the `mission_time` timeline (the layout of clarity_server::recording, as `clarity-sim run
+/// --record` writes it).
+#[utoipa::path(get, path = "/api/missions/{id}/recording.rrd", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), RecordingQuery),
+    responses(
+        (status = 200, description = "a Rerun recording", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 404, body = ErrorBody),
+        (status = 503, description = "the mission has no step yet", body = ErrorBody),
+    ))]
+pub async fn recording(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<RecordingQuery>,
+) -> ApiResult<Response> {
+    let every = match q.every {
+        Some(0) => return Err(ApiError::invalid("every", "every must be at least 1")),
+        e => e.unwrap_or(1),
+    };
+    let m = app.mission(id)?;
+    // A copy of the archive (f32 maps, 46 MB for a 2 h demo mission) so that the encoding runs
+    // without the mission's lock.
+    let (grid, zones, steps, history) = {
+        let core = m.core();
+        (
+            core.grid.clone(),
+            core.spec.safety.no_fly.clone(),
+            core.archive.steps().to_vec(),
+            core.history.clone(),
+        )
+    };
+    if steps.is_empty() {
+        return Err(ApiError::unavailable("the mission has no step yet"));
+    }
+    let bytes = tokio::task::spawn_blocking(move || {
+        encode_recording(&grid, &zones, &steps, &history, every)
+    })
+    .await
+    .map_err(|e| ApiError::internal(e.to_string()))?
+    .map_err(|e| ApiError::internal(format!("recording mission {id}: {e}")))?;
+    let mut headers = HeaderMap::new();
+    headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/octet-stream"),
+    );
+    if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"mission-{id}.rrd\"")) {
+        headers.insert(header::CONTENT_DISPOSITION, v);
+    }
+    Ok((headers, bytes).into_response())
+}
+
+/// The `.rrd` bytes of archived steps.
+fn encode_recording(
+    grid: &crate::grid::Grid,
+    zones: &[crate::api::NoFlyZone],
+    steps: &[ArchivedStep],
+    history: &[HistoryPoint],
+    every: usize,
+) -> Result<Vec<u8>, RecordError> {
+    let options = RecorderOptions {
+        every,
+        ..RecorderOptions::default()
+    };
+    let (mut recorder, storage) = Recorder::in_memory("clarity-server", options)?;
+    let f64s = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
+    let points = |v: &[[f32; 2]]| v.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
+    for s in steps {
+        let clarity = f64s(&s.clarity);
+        let variance = s.variance();
+        let mean: Vec<Vec<f64>> = s.mean.iter().map(|m| f64s(m)).collect();
+        let truth: Option<Vec<Vec<f64>>> =
+            s.truth.as_ref().map(|t| t.iter().map(|c| f64s(c)).collect());
+        let mean_refs: Vec<&[f64]> = mean.iter().map(Vec::as_slice).collect();
+        let truth_refs: Option<Vec<&[f64]>> = truth
+            .as_ref()
+            .map(|t| t.iter().map(Vec::as_slice).collect());
+        let drones: Vec<DroneTrace> = s
+            .agents
+            .iter()
+            .map(|a| DroneTrace {
+                position: a.position.map(|p| [p[0] as f64, p[1] as f64]),
+                committed: points(&a.committed),
+                nominal: points(&a.nominal),
+            })
+            .collect();
+        let h = history
+            .binary_search_by_key(&s.step, |h| h.step)
+            .ok()
+            .map(|i| &history[i]);
+        let series = SeriesPoint {
+            mean_clarity: h.map_or(f64::NAN, |h| h.mean),
+            p5_clarity: h.map_or(f64::NAN, |h| h.p5),
+            min_clarity: h.map_or(f64::NAN, |h| h.min),
+            rmse: h.and_then(|h| h.rmse).unwrap_or(f64::NAN),
+            rmse_speed: truth_refs
+                .as_deref()
+                .map_or(f64::NAN, |t| rmse_speed(&mean_refs, t)),
+            min_separation: min_separation(&drones),
+        };
+        recorder.record(&RecordFrame {
+            time_s: s.time_s,
+            grid,
+            clarity: &clarity,
+            variance: &variance,
+            mean: &mean_refs,
+            truth: truth_refs.as_deref(),
+            drones: &drones,
+            zones,
+            series,
+        })?;
+    }
+    recorder.finish()?;
+    storage
+        .drain_as_bytes()
+        .map_err(|e| RecordError::Encode(e.to_string()))
 }
 
 /// Server-sent events: `step` (a `StepEvent`) after every step; `lagged` (`{"missed": n}`) when
