@@ -290,9 +290,9 @@ impl Recorder {
                 self.values.clear();
                 match (k, frame.truth) {
                     (0, _) => self.values.extend_from_slice(frame.clarity),
-                    (1, _) => self
-                        .values
-                        .extend((0..frame.clarity.len()).map(|c| norm_at(comps, c, |i, c| mean[i][c]))),
+                    (1, _) => self.values.extend(
+                        (0..frame.clarity.len()).map(|c| norm_at(comps, c, |i, c| mean[i][c])),
+                    ),
                     (2, Some(truth)) => self.values.extend(
                         (0..frame.clarity.len())
                             .map(|c| norm_at(comps, c, |i, c| mean[i][c] - truth[i][c])),
@@ -445,7 +445,9 @@ impl Recorder {
         // The speed scale from the truth when known, else from the estimate.
         let field = frame.truth.unwrap_or(frame.mean);
         let speed = self.options.speed_max.unwrap_or_else(|| {
-            finite_max(&mut (0..frame.clarity.len()).map(|c| norm_at(field.len(), c, |i, c| field[i][c])))
+            finite_max(
+                &mut (0..frame.clarity.len()).map(|c| norm_at(field.len(), c, |i, c| field[i][c])),
+            )
         });
         let error = self.options.error_max.unwrap_or(speed);
         let sigma = self

@@ -183,7 +183,9 @@ fn past_steps_answer_points_trajectories_and_a_rerun_recording() {
     assert_eq!(p1["truth"], json!([0.11, 0.5]));
     let now = server.get(&m("/point?x=160&y=140")).ok();
     assert_eq!(now["step"], 2);
-    server.get(&m("/point?x=160&y=140&step=9")).refused(404, Some("step"));
+    server
+        .get(&m("/point?x=160&y=140&step=9"))
+        .refused(404, Some("step"));
 
     // Where the agent was at each step.
     let t1 = server.get(&m("/trajectories?step=1")).ok();
@@ -191,7 +193,9 @@ fn past_steps_answer_points_trajectories_and_a_rerun_recording() {
     assert_eq!(t1["agents"][0]["position"], json!([150.0, 150.0]));
     let t2 = server.get(&m("/trajectories")).ok();
     assert_eq!(t2["agents"][0]["position"], json!([450.0, 350.0]));
-    server.get(&m("/trajectories?step=9")).refused(404, Some("step"));
+    server
+        .get(&m("/trajectories?step=9"))
+        .refused(404, Some("step"));
 
     // The recording holds every step's maps and the drone on the mission timeline.
     let raw = server.get_raw(&m("/recording.rrd"));
@@ -201,11 +205,11 @@ fn past_steps_answer_points_trajectories_and_a_rerun_recording() {
     assert_eq!(&bytes[..4], b"RRF2");
     let mut rows = std::collections::BTreeMap::<String, usize>::new();
     for msg in DecoderApp::decode_lazy(std::io::Cursor::new(bytes.to_vec())) {
-        if let LogMsg::ArrowMsg(store, arrow) = &msg.expect("decodable") {
-            if store.kind() == rerun::StoreKind::Recording {
-                let chunk = Chunk::from_arrow_msg(arrow).expect("a valid chunk");
-                *rows.entry(chunk.entity_path().to_string()).or_insert(0) += chunk.num_rows();
-            }
+        if let LogMsg::ArrowMsg(store, arrow) = &msg.expect("decodable")
+            && store.kind() == rerun::StoreKind::Recording
+        {
+            let chunk = Chunk::from_arrow_msg(arrow).expect("a valid chunk");
+            *rows.entry(chunk.entity_path().to_string()).or_insert(0) += chunk.num_rows();
         }
     }
     for (entity, at_least) in [
@@ -219,7 +223,9 @@ fn past_steps_answer_points_trajectories_and_a_rerun_recording() {
         let n = rows.get(entity).copied().unwrap_or(0);
         assert!(n >= at_least, "{entity}: {n} rows in {rows:?}");
     }
-    server.get(&m("/recording.rrd?every=0")).refused(422, Some("every"));
+    server
+        .get(&m("/recording.rrd?every=0"))
+        .refused(422, Some("every"));
 }
 
 #[test]

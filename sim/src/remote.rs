@@ -329,7 +329,14 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
                 ));
                 if k == join {
                     join = latest;
-                    agent = runner::build_agent(&scenario, &grid, &options, i, start, latest as f64 * dt)?;
+                    agent = runner::build_agent(
+                        &scenario,
+                        &grid,
+                        &options,
+                        i,
+                        start,
+                        latest as f64 * dt,
+                    )?;
                 } else {
                     agent
                         .vehicle_mut()
@@ -345,7 +352,9 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
             // silence): rejoin, and join again from where the drone is.
             let r: Rejoined = api.call("POST", &format!("{m}/agents/{me}/rejoin"), NO_BODY)?;
             join = r.first_step.max(k);
-            log(&format!("marked lost; rejoined, taking part from step {join}"));
+            log(&format!(
+                "marked lost; rejoined, taking part from step {join}"
+            ));
             let t_join = join as f64 * dt;
             agent
                 .vehicle_mut()
@@ -453,7 +462,9 @@ enum Step {
     /// The mission finished before reaching the step.
     Finished,
     /// The step is older than the server keeps; the mission is at step `latest`.
-    Behind { latest: u64 },
+    Behind {
+        latest: u64,
+    },
 }
 
 /// Step k's state, long-polling.

@@ -208,9 +208,11 @@ fn an_agent_left_behind_by_a_timed_clock_catches_up() -> anyhow::Result<()> {
     let pid = fleet.processes[0]
         .pid
         .ok_or_else(|| anyhow::anyhow!("no pid"))?;
-    wait_until("the agent's first readings", Duration::from_secs(30), || {
-        Ok(agents(&admin, id)?[0].readings >= 5)
-    })?;
+    wait_until(
+        "the agent's first readings",
+        Duration::from_secs(30),
+        || Ok(agents(&admin, id)?[0].readings >= 5),
+    )?;
     let signal = |sig: &str| {
         std::process::Command::new("kill")
             .args([sig, &pid.to_string()])

@@ -620,8 +620,10 @@ fn encode_recording(
         let clarity = f64s(&s.clarity);
         let variance = s.variance();
         let mean: Vec<Vec<f64>> = s.mean.iter().map(|m| f64s(m)).collect();
-        let truth: Option<Vec<Vec<f64>>> =
-            s.truth.as_ref().map(|t| t.iter().map(|c| f64s(c)).collect());
+        let truth: Option<Vec<Vec<f64>>> = s
+            .truth
+            .as_ref()
+            .map(|t| t.iter().map(|c| f64s(c)).collect());
         let mean_refs: Vec<&[f64]> = mean.iter().map(Vec::as_slice).collect();
         let truth_refs: Option<Vec<&[f64]>> = truth
             .as_ref()
