@@ -186,10 +186,74 @@ pub struct TargetSpec {
 
 /// A no-fly zone.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", try_from = "NoFlyZoneFields")]
 pub enum NoFlyZone {
     Circle { center: [f64; 2], radius_m: f64 },
     Polygon { vertices: Vec<[f64; 2]> },
+}
+
+// An internally tagged enum is read by buffering its content, which loses the JSON path of an
+// error inside it; the tagged enums of a request are read as one flat struct of every variant's
+// fields instead (errors at their paths), then checked against the variant their tag names.
+
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum NoFlyKind {
+    Circle,
+    Polygon,
+}
+
+/// How a [`NoFlyZone`] is read.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NoFlyZoneFields {
+    kind: NoFlyKind,
+    #[serde(default)]
+    center: Option<[f64; 2]>,
+    #[serde(default)]
+    radius_m: Option<f64>,
+    #[serde(default)]
+    vertices: Option<Vec<[f64; 2]>>,
+}
+
+/// A variant's field (messages as serde's, so the error names the field's path).
+fn required<T>(name: &str, v: Option<T>) -> Result<T, String> {
+    v.ok_or_else(|| format!("missing field `{name}`"))
+}
+
+/// Refuses the first field of another variant that is present.
+fn foreign(kind: &str, present: &[(&str, bool)]) -> Result<(), String> {
+    match present.iter().find(|(_, p)| *p) {
+        Some((name, _)) => Err(format!("unknown field `{name}` for kind `{kind}`")),
+        None => Ok(()),
+    }
+}
+
+impl TryFrom<NoFlyZoneFields> for NoFlyZone {
+    type Error = String;
+    fn try_from(f: NoFlyZoneFields) -> Result<Self, String> {
+        match f.kind {
+            NoFlyKind::Circle => {
+                foreign("circle", &[("vertices", f.vertices.is_some())])?;
+                Ok(NoFlyZone::Circle {
+                    center: required("center", f.center)?,
+                    radius_m: required("radius_m", f.radius_m)?,
+                })
+            }
+            NoFlyKind::Polygon => {
+                foreign(
+                    "polygon",
+                    &[
+                        ("center", f.center.is_some()),
+                        ("radius_m", f.radius_m.is_some()),
+                    ],
+                )?;
+                Ok(NoFlyZone::Polygon {
+                    vertices: required("vertices", f.vertices)?,
+                })
+            }
+        }
+    }
 }
 
 impl NoFlyZone {
@@ -252,7 +316,7 @@ pub struct SimulationSource {
 
 /// How the mission's clock advances.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(tag = "mode", rename_all = "snake_case")]
+#[serde(tag = "mode", rename_all = "snake_case", try_from = "ClockFields")]
 pub enum ClockSpec {
     /// Step k+1 is computed when every live agent has reported it, or `deadline_s` (wall time)
     /// after the phase began, when the silent agents are marked lost.
@@ -261,6 +325,50 @@ pub enum ClockSpec {
     Realtime,
     /// Step k at wall time t_k / factor after the start.
     Accelerated { factor: f64 },
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum ClockMode {
+    Lockstep,
+    Realtime,
+    Accelerated,
+}
+
+/// How a [`ClockSpec`] is read (see [`NoFlyZoneFields`]).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ClockFields {
+    mode: ClockMode,
+    #[serde(default)]
+    deadline_s: Option<f64>,
+    #[serde(default)]
+    factor: Option<f64>,
+}
+
+impl TryFrom<ClockFields> for ClockSpec {
+    type Error = String;
+    fn try_from(f: ClockFields) -> Result<Self, String> {
+        let (deadline, factor) = (f.deadline_s.is_some(), f.factor.is_some());
+        match f.mode {
+            ClockMode::Lockstep => {
+                foreign("lockstep", &[("factor", factor)])?;
+                Ok(ClockSpec::Lockstep {
+                    deadline_s: required("deadline_s", f.deadline_s)?,
+                })
+            }
+            ClockMode::Realtime => {
+                foreign("realtime", &[("deadline_s", deadline), ("factor", factor)])?;
+                Ok(ClockSpec::Realtime)
+            }
+            ClockMode::Accelerated => {
+                foreign("accelerated", &[("deadline_s", deadline)])?;
+                Ok(ClockSpec::Accelerated {
+                    factor: required("factor", f.factor)?,
+                })
+            }
+        }
+    }
 }
 
 impl ClockSpec {
@@ -459,13 +567,23 @@ impl MissionSpec {
         let n = points * states as f64;
         let bytes = n * n * 8.0;
         if bytes > budget as f64 {
-            let e = ModelError::OverMemoryBudget {
-                points: points.min(u64::MAX as f64) as usize,
-                states,
-                bytes_needed: bytes.min(u64::MAX as f64) as u64,
-                budget,
+            // Exact in u128 while 8 n² fits it; past that (n ≥ 2^62) to three digits.
+            let message = if n < 2f64.powi(62) {
+                let n = n as u128;
+                ModelError::OverMemoryBudget {
+                    points: points as u128,
+                    states,
+                    bytes_needed: 8 * n * n,
+                    budget,
+                }
+                .to_string()
+            } else {
+                format!(
+                    "a grid of {points:.2e} points with {states} temporal states each needs \
+                     {bytes:.2e} bytes of covariance, over the memory budget of {budget} bytes"
+                )
             };
-            return Err(FieldError::new("grid", e.to_string()));
+            return Err(FieldError::new("grid", message));
         }
         Grid::regular(domain, self.grid.dx_m, self.grid.dy_m)
             .map_err(|e| FieldError::model("grid", &e))

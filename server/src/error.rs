@@ -38,9 +38,10 @@ pub enum ModelError {
          over the memory budget of {budget} bytes"
     )]
     OverMemoryBudget {
-        points: usize,
+        points: u128,
         states: usize,
-        bytes_needed: u64,
+        // u128: a grid refused for its size may need more than u64::MAX bytes.
+        bytes_needed: u128,
         budget: u64,
     },
     #[error("{what} is not positive definite")]

@@ -27,6 +27,7 @@ use crate::kernel::{SpatialKernel, StateSpace, TemporalKernel};
 
 /// The field model of a mission: kernels, measurement noise and the number of field components.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct FieldModel {
     pub temporal: TemporalKernel,
     pub spatial: SpatialKernel,
@@ -199,14 +200,14 @@ impl Estimator {
         }
         let big_n = grid.len();
         let nk = model.temporal.order();
-        let n = big_n as u64 * nk as u64;
+        let n = big_n as u128 * nk as u128;
         let mut bytes = n * n * 8;
         if config.kriging == Kriging::Exact {
-            bytes += big_n as u64 * big_n as u64 * 8;
+            bytes += big_n as u128 * big_n as u128 * 8;
         }
-        if bytes > config.memory_budget {
+        if bytes > config.memory_budget as u128 {
             return Err(ModelError::OverMemoryBudget {
-                points: big_n,
+                points: big_n as u128,
                 states: nk,
                 bytes_needed: bytes,
                 budget: config.memory_budget,

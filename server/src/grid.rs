@@ -17,6 +17,7 @@ pub struct Domain {
 
 /// The wire form of [`Domain`].
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DomainSpec {
     #[serde(default)]
     pub x0_m: f64,

@@ -79,6 +79,7 @@ pub struct TemporalKernel {
 
 /// The wire form of [`TemporalKernel`], validated on the way in.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TemporalKernelSpec {
     pub kind: Matern,
     /// Standard deviation σ of the field, in field units (m/s for wind).
@@ -274,6 +275,7 @@ pub struct SpatialKernel {
 
 /// The wire form of [`SpatialKernel`], validated on the way in.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SpatialKernelSpec {
     pub kind: SpatialShape,
     /// Spatial lengthscale ℓ_s in metres.

@@ -10,6 +10,7 @@ use std::time::Duration;
 
 use clap::Parser;
 use clarity_server::http::auth::new_token;
+use clarity_server::http::runtime::AGENT_RATE;
 use clarity_server::http::store::Store;
 use clarity_server::http::{App, ServerConfig, router};
 
@@ -42,6 +43,28 @@ struct Args {
     /// a fresh temporary file (missions then last as long as the server).
     #[arg(long)]
     db: Option<PathBuf>,
+    /// Each agent's rate limit: requests per second its token may make (writes under
+    /// /api/missions/{id}/; beyond it 429); 0 for none.
+    #[arg(long, default_value_t = AGENT_RATE.0, value_name = "REQ_PER_S")]
+    agent_rate: f64,
+    /// The burst of requests an agent may make at once before its rate applies.
+    #[arg(long, default_value_t = AGENT_RATE.1, value_name = "REQUESTS")]
+    agent_burst: f64,
+}
+
+/// The temporary database of a server started without `--db`, removed with its WAL and
+/// shared-memory files when the server exits (not after SIGKILL: nothing runs then).
+struct TempDb(PathBuf);
+
+impl Drop for TempDb {
+    fn drop(&mut self) {
+        for suffix in ["", "-wal", "-shm", "-journal"] {
+            let mut path = self.0.clone().into_os_string();
+            path.push(suffix);
+            // Absent files (no WAL yet) are fine.
+            let _ = std::fs::remove_file(path);
+        }
+    }
 }
 
 /// A line on stderr; a closed stderr is not a reason to stop.
@@ -74,6 +97,16 @@ async fn terminated() {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    anyhow::ensure!(
+        args.agent_rate.is_finite() && args.agent_rate >= 0.0,
+        "--agent-rate must be a number >= 0, got {}",
+        args.agent_rate
+    );
+    anyhow::ensure!(
+        args.agent_burst.is_finite() && args.agent_burst >= 1.0,
+        "--agent-burst must be a number >= 1, got {}",
+        args.agent_burst
+    );
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
     let local = listener.local_addr()?;
     let (admin_token, generated) = match args.admin_token.filter(|t| !t.trim().is_empty()) {
@@ -113,6 +146,9 @@ async fn main() -> anyhow::Result<()> {
     config.open_reads = args.open_reads;
     config.total_budget = args.memory_budget;
     config.mission_budget = config.mission_budget.min(args.memory_budget);
+    config.agent_rate = args.agent_rate;
+    config.agent_burst = args.agent_burst;
+    let temporary = args.db.is_none();
     let db = match args.db {
         Some(p) => p,
         None => std::env::temp_dir().join(format!(
@@ -123,6 +159,8 @@ async fn main() -> anyhow::Result<()> {
                 .map_or(0, |d| d.as_nanos())
         )),
     };
+    // Declared before the store and the app: dropped after them, on every way out of main.
+    let _temporary = temporary.then(|| TempDb(db.clone()));
     let (store, stored) = Store::open(&db)?;
     note(&format!("database: {}", db.display()));
     let app = App::new(config, store);

@@ -62,6 +62,7 @@ pub struct Disc {
 
 /// The wire form of [`Disc`] (validated as part of a [`PositionTrack`]).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DiscSpec {
     /// Centre (m).
     pub center: [f64; 2],
@@ -110,6 +111,7 @@ pub struct PositionTrack {
 
 /// The wire form of [`PositionTrack`], validated on the way in.
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PositionTrackSpec {
     /// Time of the first sample (s).
     pub t0: f64,
@@ -416,6 +418,7 @@ pub struct Plan {
 
 /// The wire form of [`Plan`], validated on the way in.
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PlanSpec {
     /// Reference positions (validated as a [`PositionTrack`]).
     pub track: PositionTrack,

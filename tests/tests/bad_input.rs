@@ -688,7 +688,6 @@ fn name_of_enum_parent(path: &[Seg]) -> String {
 fn shape_mutations(
     base: &Value,
     optional: &[&str],
-    known_open: &[(&str, &'static str)],
     mut case: impl FnMut(String) -> Case,
 ) -> Vec<Case> {
     let mut out = Vec::new();
@@ -703,14 +702,12 @@ fn shape_mutations(
         } else {
             format!("{name}.bogus_field")
         };
-        let mut c = case(format!("unknown field {bogus}"))
-            .json(&v)
-            .expect(&[422])
-            .field(&bogus);
-        if let Some((_, why)) = known_open.iter().find(|(p, _)| *p == name) {
-            c = c.known(why);
-        }
-        out.push(c);
+        out.push(
+            case(format!("unknown field {bogus}"))
+                .json(&v)
+                .expect(&[422])
+                .field(&bogus),
+        );
         let keys: Vec<String> = match at(&mut base.clone(), &path) {
             Value::Object(m) => m.keys().cloned().collect(),
             _ => Vec::new(),
@@ -1034,8 +1031,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         .message("bytes"),
     );
     cases.push(
-        // KNOWN: the bytes needed (8.0e13 cells → 5.1e28 bytes) saturate at u64::MAX in the message
-        // (`bytes_needed: bytes.min(u64::MAX as f64) as u64` in MissionSpec::grid).
+        // 8.0e13 cells: 5.1e28 bytes, past u64::MAX (a saturated count once hid it).
         Case::new(
             "spec: the 0.001 m grid names its real byte count",
             Method::POST,
@@ -1046,7 +1042,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         .expect(&[422])
         .field("grid")
         .message_not("18446744073709551615")
-        .known("the bytes needed saturate at 18446744073709551615 (u64::MAX) in the message"),
+        .message(&format!("{} bytes", 80_010_000_000_000u128.pow(2) * 8)),
     );
     big["grid"] = json!({"dx_m": 25.0, "dy_m": 25.0});
     big["domain"] = json!({"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0});
@@ -1075,30 +1071,6 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
             "source.placement",
             "domain.x0_m",
             "domain.y0_m",
-        ],
-        &[
-            // KNOWN: DomainSpec, FieldModel, the kernel specs, ClockSpec and NoFlyZone lack
-            // `#[serde(deny_unknown_fields)]`: an unknown key there is ignored and the mission is
-            // created (201), though api.md says "unknown fields refused".
-            ("domain", "DomainSpec accepts unknown fields (201)"),
-            ("model", "FieldModel accepts unknown fields (201)"),
-            (
-                "model.temporal",
-                "TemporalKernelSpec accepts unknown fields (201)",
-            ),
-            (
-                "model.spatial",
-                "SpatialKernelSpec accepts unknown fields (201)",
-            ),
-            (
-                "safety.no_fly[0]",
-                "NoFlyZone (circle) accepts unknown fields (201)",
-            ),
-            (
-                "safety.no_fly[1]",
-                "NoFlyZone (polygon) accepts unknown fields (201)",
-            ),
-            ("clock", "ClockSpec accepts unknown fields (201)"),
         ],
         |what| {
             Case::new(
@@ -1283,7 +1255,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
             .expect(&[422])
             .field("readings"),
     );
-    cases.extend(shape_mutations(&batch, &["step"], &[], |what| {
+    cases.extend(shape_mutations(&batch, &["step"], |what| {
         Case::new(format!("measurements: {what}"), Method::POST, &mpath, &tok0)
     }));
     cases.extend(not_json(&batch, |what| {
@@ -1460,19 +1432,9 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
                 .expect(&[409]),
         );
     }
-    cases.extend(shape_mutations(
-        &proposal,
-        &["plan"],
-        &[
-            // KNOWN: PlanSpec, PositionTrackSpec and DiscSpec lack `deny_unknown_fields`: the
-            // unknown key is ignored (here the step is not open, so the answer is a 409 instead
-            // of the 422 naming the key; for the open step the plan would be taken).
-            ("plan", "PlanSpec accepts unknown fields"),
-            ("plan.track", "PositionTrackSpec accepts unknown fields"),
-            ("plan.track.rest", "DiscSpec accepts unknown fields"),
-        ],
-        |what| Case::new(format!("proposal: {what}"), Method::POST, &ppath, &tok0),
-    ));
+    cases.extend(shape_mutations(&proposal, &["plan"], |what| {
+        Case::new(format!("proposal: {what}"), Method::POST, &ppath, &tok0)
+    }));
     cases.extend(not_json(&proposal, |what| {
         Case::new(format!("proposal: {what}"), Method::POST, &ppath, &tok0)
     }));
@@ -1573,7 +1535,6 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
     cases.extend(shape_mutations(
         &tel,
         &["nominal", "switch_time_s"],
-        &[],
         |what| Case::new(format!("heartbeat: {what}"), Method::POST, &hpath, &tok0),
     ));
     cases.extend(not_json(&tel, |what| {
@@ -1634,10 +1595,6 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         );
     }
     cases.push(
-        // KNOWN: check_heartbeat does not check that the mission or the agent has finished: a
-        // finished agent's heartbeat is taken (204) and its telemetry replaced, though api.md
-        // lists "a lost or finished agent, a finished mission" under 409 (and remote.rs expects a
-        // 409 there).
         Case::new(
             "heartbeat: into the finished mission C",
             Method::POST,
@@ -1645,10 +1602,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
             &Auth::Bearer(w.c_tok.clone()),
         )
         .json(&tel)
-        .expect(&[409])
-        .known(
-            "a heartbeat into a finished mission is taken (204) and changes the agent's telemetry",
-        ),
+        .expect(&[409]),
     );
     batches.push(("heartbeats", cases));
 
@@ -2247,8 +2201,6 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         (Method::GET, format!("{m}/truth")),
     ] {
         cases.push(
-            // KNOWN: a route that exists without this method answers axum's bare 405 with an
-            // empty body, not the `{error, field}` JSON of every other refusal.
             Case::new(
                 format!("{method} {path}: no such method"),
                 method,
@@ -2256,66 +2208,11 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
                 &none,
             )
             .expect(&[405])
-            .known("405 Method Not Allowed has an empty body, not {error, field}"),
+            .message("not a method of this route"),
         );
     }
     batches.push(("queries and routes", cases));
-    for (_, cases) in &mut batches {
-        for c in cases.iter_mut().filter(|c| c.known.is_none()) {
-            c.known = known_bug(&c.what);
-        }
-    }
     batches
-}
-
-/// The server bugs this corpus found that are not marked where their cases are built.
-fn known_bug(what: &str) -> Option<&'static str> {
-    let type_mutation = [" as a string", " = true", " = {}", " = null"]
-        .iter()
-        .any(|s| what.ends_with(s));
-    let tagged = what.starts_with("spec: clock.") || what.starts_with("spec: safety.no_fly[");
-    let tag = what.contains(".kind ") || what.contains(".mode ");
-    if tagged && !tag && (type_mutation || what == "spec: safety.no_fly[0].center = [2000.0]") {
-        // KNOWN: inside the internally tagged enums (`clock`, `safety.no_fly[i]`) serde buffers
-        // the value before it picks the variant, and serde_path_to_error loses the path there: a
-        // wrong type is named by the enum (`clock`, `safety.no_fly[0]`), not by its field.
-        return Some(
-            "a wrong type inside a tagged enum is named by the enum's path, not the field's",
-        );
-    }
-    if [
-        "spec: model.temporal.kind = 7 (a number for a string)",
-        "spec: model.temporal.kind = null",
-        "spec: model.spatial.kind = 7 (a number for a string)",
-        "spec: model.spatial.kind = null",
-        "spec: safety.base = [500.0,300.0,1.0]",
-        "measurements: readings[0].position = [1000.0,1000.0,5.0]",
-        "heartbeat: velocity = [1.0,2.0,3.0]",
-        "fleet: robot = 1",
-        "fleet: controller = null",
-    ]
-    .contains(&what)
-    {
-        // KNOWN: valid JSON of the wrong shape answered 400 "request body is not valid JSON"
-        // instead of 422, where serde_json classifies the error as syntax: a non-string for a
-        // unit enum ("expected value") and a fixed-size array with an extra element ("trailing
-        // characters"). `parse_json` maps `Category::Syntax` to 400.
-        return Some(
-            "a wrong-typed enum or an over-long [f64; 2] is a 400 'not valid JSON', not a 422",
-        );
-    }
-    if what == "spec: domain = [0,0,4000,3000]" || what == "register: a JSON array" {
-        // KNOWN: serde's derived structs also accept a JSON array of their fields in order, so
-        // `[]` registers an agent (201) and `[0, 0, 4000, 3000]` is a domain; the OpenAPI schema
-        // says object.
-        return Some("a JSON array is taken for a struct (serde's sequence form): 201");
-    }
-    if what == "proposal: plan.track.positions = []" {
-        // KNOWN: the model error "track.positions is empty" is not recognised by `field_of` as
-        // naming a field, so the field is `plan.track`, not `plan.track.positions`.
-        return Some("an empty plan track is named `plan.track`, not `plan.track.positions`");
-    }
-    None
 }
 
 fn short(v: &Value) -> String {

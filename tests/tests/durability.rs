@@ -61,11 +61,23 @@ fn launch(
     Ok(m.id)
 }
 
+/// A folder of the test's own, removed when the test ends, passed or failed (the server is killed,
+/// so it cannot remove its database itself).
+struct TempDir(std::path::PathBuf);
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 fn kill_and_restart(kills: usize) -> anyhow::Result<()> {
-    let dir = std::env::temp_dir().join(format!("clarity-durability-{}", std::process::id()));
-    std::fs::create_dir_all(&dir)?;
-    let db = dir.join("missions.sqlite");
-    let _ = std::fs::remove_file(&db);
+    let dir = TempDir(
+        std::env::temp_dir().join(format!("clarity-durability-{}-{kills}", std::process::id())),
+    );
+    let _ = std::fs::remove_dir_all(&dir.0);
+    std::fs::create_dir_all(&dir.0)?;
+    let db = dir.0.join("missions.sqlite");
     let mut server = start(&db, "127.0.0.1:0")?;
     let bind = server.url.trim_start_matches("http://").to_string();
     let mut admin = AdminClient::new(&server.url, ADMIN)?;
@@ -129,7 +141,6 @@ fn kill_and_restart(kills: usize) -> anyhow::Result<()> {
         assert!(status.success(), "an agent process failed: {status}");
     }
     server.stop(Duration::from_secs(10))?;
-    let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }
 

@@ -13,6 +13,7 @@ use axum::http::request::Parts;
 use axum::response::{IntoResponse, Response};
 use serde::de::DeserializeOwned;
 
+use super::strict::Strict;
 use crate::api::{ErrorBody, FieldError};
 
 /// An error answer: status, message and the offending field.
@@ -117,6 +118,8 @@ pub fn field_of(path: &str, message: &str) -> Option<String> {
             let first = first.trim_end_matches(':');
             let named = rest.starts_with("must ")
                 || rest.starts_with("lies ")
+                || rest.starts_with("= (")
+                || rest.starts_with("is empty")
                 || message.split_once(':').is_some_and(|(f, _)| f == first);
             let ident = !first.is_empty()
                 && first
@@ -135,19 +138,27 @@ pub fn field_of(path: &str, message: &str) -> Option<String> {
     }
 }
 
-/// Parses a JSON body into `T`: 400 if it is not JSON, 422 naming the field if it is not a `T`.
+/// Parses a JSON body into `T`: 400 if it is not JSON, 422 naming the field if it is not a `T`
+/// (read through [`Strict`]: an array is no object).
 pub fn parse_json<T: DeserializeOwned>(body: &[u8]) -> ApiResult<T> {
     let mut de = serde_json::Deserializer::from_slice(body);
-    let value = serde_path_to_error::deserialize::<_, T>(&mut de).map_err(|e| {
+    let value = serde_path_to_error::deserialize::<_, T>(Strict(&mut de)).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
         let message = inner.to_string();
+        let invalid = |text: String| {
+            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, text)
+                .with_field_opt(field_of(&path, &message))
+        };
         match inner.classify() {
-            serde_json::error::Category::Data => ApiError::new(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                format!("invalid request body: {message}"),
-            )
-            .with_field_opt(field_of(&path, &message)),
+            serde_json::error::Category::Data => {
+                invalid(format!("invalid request body: {message}"))
+            }
+            // serde_json reports some values of the wrong type as syntax ("expected value" for a
+            // number where an enum's name belongs): the body is JSON, so it is a 422.
+            _ if serde_json::from_slice::<serde_json::Value>(body).is_ok() => invalid(format!(
+                "invalid request body: not a value this field can take ({message})"
+            )),
             _ => ApiError::bad_request(format!("request body is not valid JSON: {message}"))
                 .with_field_opt(field_of(&path, "")),
         }
@@ -213,6 +224,7 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequestParts<S> for QueryParams<T>
 mod tests {
     use super::*;
     use crate::api::MissionSpec;
+    use serde_json::json;
 
     #[test]
     fn fields_are_json_paths_extended_by_the_named_leaf() {
@@ -248,6 +260,14 @@ mod tests {
             field_of("plan.track", "track.dt must be > 0, got 0").as_deref(),
             Some("plan.track.dt")
         );
+        assert_eq!(
+            field_of(
+                "plan.track",
+                "track.positions is empty at line 1 column 100"
+            )
+            .as_deref(),
+            Some("plan.track.positions")
+        );
         assert_eq!(field_of(".", "trailing characters"), None);
     }
 
@@ -259,6 +279,49 @@ mod tests {
         assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY);
         assert_eq!(e.field.as_deref(), Some("model.temporal.lengthscale_s"));
         let e = parse_json::<MissionSpec>(b"{\"name\": ").unwrap_err();
+        assert_eq!(e.status, StatusCode::BAD_REQUEST);
+    }
+
+    #[test]
+    fn json_of_the_wrong_shape_is_a_422_naming_the_field() {
+        let spec: serde_json::Value =
+            serde_json::from_str(&crate::api::tests_support::example_json()).unwrap();
+        // The spec with the key at `path` (a JSON pointer) set to `v`.
+        let with = |path: &str, v: serde_json::Value| {
+            let mut s = spec.clone();
+            let (parent, key) = path.rsplit_once('/').unwrap();
+            s.pointer_mut(parent).unwrap()[key] = v;
+            parse_json::<MissionSpec>(s.to_string().as_bytes()).unwrap_err()
+        };
+        for (path, value, field) in [
+            // serde_json calls these syntax errors.
+            ("/model/temporal/kind", json!(7), "model.temporal.kind"),
+            ("/safety/base", json!([1.0, 2.0, 3.0]), "safety.base"),
+            // An array for a struct.
+            ("/domain", json!([0, 0, 1000, 800]), "domain"),
+            // Inside the tagged enums.
+            ("/clock/deadline_s", json!("5"), "clock.deadline_s"),
+            ("/clock/bogus", json!(1), "clock.bogus"),
+            (
+                "/safety/no_fly/0/center",
+                json!([1.0]),
+                "safety.no_fly[0].center",
+            ),
+            (
+                "/safety/no_fly/0/vertices",
+                json!([]),
+                "safety.no_fly[0].vertices",
+            ),
+            ("/model/spatial/bogus", json!(1), "model.spatial.bogus"),
+        ] {
+            let e = with(path, value);
+            assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY, "{path}: {e:?}");
+            assert_eq!(e.field.as_deref(), Some(field), "{path}: {e:?}");
+        }
+        let e = with("/clock", json!({"mode": "accelerated"}));
+        assert_eq!(e.field.as_deref(), Some("clock.factor"), "{e:?}");
+        // Still 400: not JSON.
+        let e = parse_json::<MissionSpec>(b"{\"name\": NaN}").unwrap_err();
         assert_eq!(e.status, StatusCode::BAD_REQUEST);
     }
 }

@@ -7,6 +7,7 @@
 //! - [`missions`], [`agents`], [`queries`]: the handlers; [`auth`]: tokens; [`error`]: the one
 //!   error type and the extractors that validate requests; [`fleet`]: launched agent processes.
 //! - [`store`]: the SQLite journal every mission is written to and restored from.
+//! - [`limit`]: the per-agent rate limit; [`strict`]: request bodies read as their schemas say.
 //!
 //! Invariants: handlers never block a worker on the filter (it runs on the blocking pool); a
 //! refused request changes nothing; every route is declared once, with its OpenAPI description,
@@ -19,10 +20,12 @@ pub mod auth;
 pub mod core;
 pub mod error;
 pub mod fleet;
+pub mod limit;
 pub mod missions;
 pub mod queries;
 pub mod runtime;
 pub mod store;
+pub mod strict;
 
 use std::fmt::Write as _;
 use std::sync::Arc;
@@ -30,7 +33,7 @@ use std::sync::Arc;
 use axum::Json;
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, State};
-use axum::http::header;
+use axum::http::{Method, StatusCode, header};
 use axum::response::IntoResponse;
 use axum::routing::get;
 use serde::Serialize;
@@ -53,6 +56,8 @@ pub const BODY_LIMIT: usize = 16 << 20;
         description = "Multi-robot information-gathering missions: the mission server's API (server/docs/api.md)."
     ),
     modifiers(&BearerAuth),
+    // Used by query parameters only, which utoipa does not collect schemas from.
+    components(schemas(queries::MapFormat)),
     tags(
         (name = "missions", description = "Mission setup (admin token)"),
         (name = "agents", description = "Agent registration and status"),
@@ -208,6 +213,14 @@ async fn api_not_found() -> ApiError {
     ApiError::not_found("no such API route")
 }
 
+/// A route that exists, asked with another method (axum adds the `Allow` header).
+async fn method_not_allowed(method: Method) -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        format!("{method} is not a method of this route (see the Allow header)"),
+    )
+}
+
 /// The routes and their OpenAPI document (the source of truth for the wire types).
 pub fn routes() -> (Router<Arc<App>>, utoipa::openapi::OpenApi) {
     OpenApiRouter::with_openapi(ApiDoc::openapi())
@@ -255,6 +268,10 @@ pub fn openapi() -> utoipa::openapi::OpenApi {
 pub fn router(app: Arc<App>) -> Router {
     let (api, doc) = routes();
     let doc = Arc::new(doc);
+    let limit = Arc::new(limit::RateLimit::new(
+        app.config.agent_rate,
+        app.config.agent_burst,
+    ));
     let web = tower_http::services::ServeDir::new(&app.config.web_dir);
     api.route(
         "/api/openapi.json",
@@ -265,11 +282,56 @@ pub fn router(app: Arc<App>) -> Router {
     )
     .route("/api", axum::routing::any(api_not_found))
     .route("/api/{*rest}", axum::routing::any(api_not_found))
+    // After every route: it applies to the routes already added.
+    .method_not_allowed_fallback(method_not_allowed)
     .fallback_service(web)
     .layer(DefaultBodyLimit::max(BODY_LIMIT))
+    .layer(axum::middleware::from_fn_with_state(
+        (app.clone(), limit),
+        limit::agent_rate,
+    ))
     .layer(axum::middleware::from_fn_with_state(
         app.clone(),
         auth::read_guard,
     ))
     .with_state(app)
+}
+
+#[cfg(test)]
+mod tests {
+    use serde_json::Value;
+
+    /// Every `$ref` of `v`.
+    fn refs<'a>(v: &'a Value, out: &mut Vec<&'a str>) {
+        match v {
+            Value::Object(m) => {
+                for (k, x) in m {
+                    match (k.as_str(), x) {
+                        ("$ref", Value::String(r)) => out.push(r),
+                        _ => refs(x, out),
+                    }
+                }
+            }
+            Value::Array(a) => a.iter().for_each(|x| refs(x, out)),
+            _ => {}
+        }
+    }
+
+    #[test]
+    fn every_schema_reference_of_the_openapi_document_resolves() {
+        let doc = serde_json::to_value(super::openapi()).unwrap();
+        let mut found = Vec::new();
+        refs(&doc, &mut found);
+        assert!(found.len() > 50, "only {} references", found.len());
+        let dangling: Vec<_> = found
+            .into_iter()
+            .filter(|r| {
+                let path = r.strip_prefix("#/").unwrap_or(r);
+                path.split('/')
+                    .try_fold(&doc, |v, key| v.get(key))
+                    .is_none()
+            })
+            .collect();
+        assert!(dangling.is_empty(), "dangling references: {dangling:?}");
+    }
 }

@@ -40,7 +40,15 @@ pub struct ServerConfig {
     pub total_budget: u64,
     /// The dashboard's static files.
     pub web_dir: PathBuf,
+    /// Each agent's rate limit: requests per second (0: none) and the burst it may spend at once.
+    pub agent_rate: f64,
+    pub agent_burst: f64,
 }
+
+/// The default rate limit of one agent (requests/s, burst): over 5 times the most the fleet tests
+/// ask of it (about 900 writes/s from a lone agent stepping flat out, 2 shared cores), so that no
+/// mission is ever slowed by it, while a runaway client still is (server/docs/api.md).
+pub const AGENT_RATE: (f64, f64) = (5000.0, 10000.0);
 
 impl ServerConfig {
     /// Defaults for `admin_token` and `public_addr`.
@@ -53,6 +61,8 @@ impl ServerConfig {
             mission_budget: DEFAULT_MEMORY_BUDGET,
             total_budget: 4 * DEFAULT_MEMORY_BUDGET,
             web_dir: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../web")),
+            agent_rate: AGENT_RATE.0,
+            agent_burst: AGENT_RATE.1,
         }
     }
 }
