@@ -26,6 +26,10 @@ use crate::api::{ControllerName, FleetProcess, ProcessState};
 /// Time between SIGTERM and SIGKILL.
 pub const GRACE: Duration = Duration::from_secs(5);
 
+/// The niceness of launched agent processes (Linux): below the server's priority.
+#[cfg(target_os = "linux")]
+const AGENT_NICENESS: libc::c_int = 5;
+
 #[derive(Debug, Clone, Copy)]
 struct Exit {
     state: ProcessState,
@@ -152,11 +156,15 @@ impl Fleet {
             .kill_on_drop(true);
         #[cfg(target_os = "linux")]
         // SAFETY: the closure runs in the forked child before exec and only calls the
-        // async-signal-safe prctl(2) and getppid(2).
+        // async-signal-safe prctl(2), setpriority(2) and getppid(2).
         unsafe {
             let parent = std::process::id() as libc::pid_t;
             cmd.pre_exec(move || {
                 libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                // Launched agents share the server's machine (the simulated fleet): a lower
+                // priority keeps the server's answers prompt while a lockstep fleet computes flat
+                // out (sim/docs/agents.md, "Benchmarks"). Failing to lower it changes nothing else.
+                libc::setpriority(libc::PRIO_PROCESS, 0, AGENT_NICENESS);
                 if libc::getppid() != parent {
                     // The server died between fork and prctl.
                     libc::_exit(1);
