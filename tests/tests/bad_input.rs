@@ -8,10 +8,6 @@
 //! registered agents (readings, arbitrated proposals, a truth; steps 0..4 no longer kept); B, not
 //! simulated, with one agent; C, finished after its one step; and E, deleted (its agent's token is
 //! the "expired" one).
-//!
-//! Cases marked `known` are server bugs found by this corpus (see their `// KNOWN:` comments).
-//! They run last, are printed, and do not fail the test unless `CLARITY_STRICT_KNOWN=1`; a known
-//! case that starts passing is printed too, so that its mark can be removed.
 
 use clarity_server::api::{AgentCredentials, MapView, MissionView};
 use clarity_tests::start_server;
@@ -182,8 +178,6 @@ struct Case {
     message: Option<String>,
     /// A substring it must not contain.
     message_not: Option<String>,
-    /// A known server bug: why this case fails today.
-    known: Option<&'static str>,
 }
 
 impl Case {
@@ -198,7 +192,6 @@ impl Case {
             field: FieldCheck::Any,
             message: None,
             message_not: None,
-            known: None,
         }
     }
     fn json(mut self, v: &Value) -> Self {
@@ -227,10 +220,6 @@ impl Case {
     }
     fn message_not(mut self, m: &str) -> Self {
         self.message_not = Some(m.to_string());
-        self
-    }
-    fn known(mut self, why: &'static str) -> Self {
-        self.known = Some(why);
         self
     }
 }
@@ -2183,13 +2172,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         ("point y=-1", "x=100&y=-1"),
         ("point y=3000.5", "x=100&y=3000.5"),
     ] {
-        cases.push(
-            // KNOWN: the point query reports any position error as field "x" (queries.rs maps
-            // the domain check to `ApiError::invalid("x", ...)`), also when only y is wrong.
-            get(what, format!("{m}/point?{query}"), &[422])
-                .field("y")
-                .known("a bad y in the point query is reported as field \"x\""),
-        );
+        cases.push(get(what, format!("{m}/point?{query}"), &[422]).field("y"));
     }
     for (method, path) in [
         (Method::PATCH, "/api/missions".to_string()),
@@ -2240,19 +2223,9 @@ fn malformed_requests_are_refused_and_change_nothing() -> anyhow::Result<()> {
     let w = setup(&api)?;
     let missions = [w.a, w.b, w.c];
     let batches = corpus(&w, &api.admin);
-    let strict_known = std::env::var_os("CLARITY_STRICT_KNOWN").is_some();
-
-    let (mut known, mut strict): (Vec<Case>, Vec<(&str, Vec<Case>)>) = (Vec::new(), Vec::new());
-    for (name, cases) in batches {
-        let (k, s): (Vec<Case>, Vec<Case>) = cases.into_iter().partition(|c| c.known.is_some());
-        known.extend(k);
-        strict.push((name, s));
-    }
-    let total: usize = strict.iter().map(|(_, c)| c.len()).sum::<usize>() + known.len();
-    println!(
-        "bad-input corpus: {total} malformed requests ({} marked KNOWN)",
-        known.len()
-    );
+    let strict = batches;
+    let total: usize = strict.iter().map(|(_, c)| c.len()).sum();
+    println!("bad-input corpus: {total} malformed requests");
 
     let before = api.state(&missions, w.a)?;
     let mut baseline = before.clone();
@@ -2293,49 +2266,6 @@ fn malformed_requests_are_refused_and_change_nothing() -> anyhow::Result<()> {
         started.elapsed().as_secs_f64()
     );
 
-    // The known bugs, last: reported, not failed (unless CLARITY_STRICT_KNOWN).
-    let mut known_failures = Vec::new();
-    for case in &known {
-        let why = match api.send(case) {
-            Ok((status, body)) => {
-                if (200..300).contains(&status) && case.path == "/api/missions" {
-                    // A mission created by a refused-to-be-refused spec: remove it again.
-                    let v: Value = serde_json::from_slice(&body).unwrap_or_default();
-                    if let Some(id) = v["id"].as_u64() {
-                        let _ = api
-                            .http
-                            .delete(format!("{}/api/missions/{id}", api.url))
-                            .bearer_auth(&api.admin)
-                            .send();
-                    }
-                }
-                verdict(case, status, &body).err()
-            }
-            Err(e) => Some(e),
-        };
-        match why {
-            Some(why) => known_failures.push(format!(
-                "KNOWN [{}] {} {}: {}: {why}",
-                case.known.unwrap_or_default(),
-                case.method,
-                case.path,
-                case.what
-            )),
-            None => println!(
-                "  KNOWN case now passes, remove its mark: {} {}: {}",
-                case.method, case.path, case.what
-            ),
-        }
-    }
-    api.healthy()?;
-    for d in compare(&baseline, &api.state(&missions, w.a)?) {
-        known_failures.push(format!(
-            "KNOWN: after the known cases the state changed: {d}"
-        ));
-    }
-    for k in &known_failures {
-        println!("  {k}");
-    }
     // Over the whole strict corpus, too.
     for d in compare(&before, &baseline) {
         failures.push(format!("over the corpus the state changed: {d}"));
@@ -2345,11 +2275,6 @@ fn malformed_requests_are_refused_and_change_nothing() -> anyhow::Result<()> {
         "{} of {total} malformed requests were not refused cleanly:\n{}",
         failures.len(),
         failures.join("\n")
-    );
-    assert!(
-        !strict_known || known_failures.is_empty(),
-        "CLARITY_STRICT_KNOWN: {} known failures",
-        known_failures.len()
     );
     assert!(total >= 200, "only {total} cases");
     Ok(())
