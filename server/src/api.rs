@@ -53,7 +53,7 @@ impl FieldError {
     /// field (`temporal_kernel.lengthscale_s`); its last segment is appended to `path` unless `path`
     /// already ends with it.
     pub fn model(path: &str, e: &ModelError) -> Self {
-        let field = model_error_field(e);
+        let field = e.field();
         let leaf = field.rsplit('.').next().unwrap_or(field);
         let full = if path.is_empty() {
             leaf.to_string()
@@ -63,19 +63,6 @@ impl FieldError {
             format!("{path}.{leaf}")
         };
         Self::new(full, e.to_string())
-    }
-}
-
-fn model_error_field(e: &ModelError) -> &'static str {
-    match e {
-        ModelError::NotFinite { field, .. }
-        | ModelError::NotPositive { field, .. }
-        | ModelError::OutOfRange { field, .. }
-        | ModelError::OutsideDomain { field, .. }
-        | ModelError::WrongLength { field, .. } => field,
-        ModelError::Empty { what } | ModelError::NotPositiveDefinite { what } => what,
-        ModelError::InThePast { .. } => "time",
-        ModelError::OverMemoryBudget { .. } => "grid",
     }
 }
 

@@ -48,6 +48,22 @@ pub enum ModelError {
     NotPositiveDefinite { what: &'static str },
 }
 
+impl ModelError {
+    /// The field (or thing) the error is about, as the model names it.
+    pub fn field(&self) -> &'static str {
+        match self {
+            ModelError::NotFinite { field, .. }
+            | ModelError::NotPositive { field, .. }
+            | ModelError::OutOfRange { field, .. }
+            | ModelError::OutsideDomain { field, .. }
+            | ModelError::WrongLength { field, .. } => field,
+            ModelError::Empty { what } | ModelError::NotPositiveDefinite { what } => what,
+            ModelError::InThePast { .. } => "time",
+            ModelError::OverMemoryBudget { .. } => "grid",
+        }
+    }
+}
+
 pub type Result<T, E = ModelError> = std::result::Result<T, E>;
 
 /// `value` if it is finite, else [`ModelError::NotFinite`] naming `field`.

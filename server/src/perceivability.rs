@@ -129,16 +129,7 @@ impl PerceivabilityError {
     /// The field the error is about, as named in the problem (and in the HTTP request).
     pub fn field(&self) -> &'static str {
         match self {
-            PerceivabilityError::Model(e) => match e {
-                ModelError::NotFinite { field, .. }
-                | ModelError::NotPositive { field, .. }
-                | ModelError::OutOfRange { field, .. }
-                | ModelError::OutsideDomain { field, .. }
-                | ModelError::WrongLength { field, .. } => field,
-                ModelError::Empty { what } | ModelError::NotPositiveDefinite { what } => what,
-                ModelError::InThePast { .. } => "time",
-                ModelError::OverMemoryBudget { .. } => "grid",
-            },
+            PerceivabilityError::Model(e) => e.field(),
             PerceivabilityError::EmptyRegion { field, .. }
             | PerceivabilityError::TooFewNodes { field, .. }
             | PerceivabilityError::NotForThisRobot { field, .. }

@@ -297,7 +297,18 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
         },
     };
     let region = runner::safe_region(&scenario)?;
-    let mut agent = runner::build_agent(&scenario, &grid, &options, i, start, t_join)?;
+    // This agent, built (again) at step `step` from `at`.
+    let build = |at: Vector2<f64>, step: u64| {
+        runner::build_agent(&scenario, &grid, &options, i, at, step as f64 * dt)
+    };
+    // The drone flown on along its committed plan to step `step`.
+    let fly_on = |agent: &mut FleetAgent, step: u64| {
+        agent
+            .vehicle_mut()
+            .advance_to(step as f64 * dt, wind.as_ref())
+            .map_err(|e| RemoteError::Protocol(format!("drone {me}: {e}")))
+    };
+    let mut agent = build(start, join)?;
     let basis = CosineBasis::new(&grid, runner::resolved_modes(options.fleet.modes, &grid))
         .map_err(runner::RunError::from)?;
     let use_history = config.controller == ControllerKind::Ergodic;
@@ -329,19 +340,9 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
                 ));
                 if k == join {
                     join = latest;
-                    agent = runner::build_agent(
-                        &scenario,
-                        &grid,
-                        &options,
-                        i,
-                        start,
-                        latest as f64 * dt,
-                    )?;
+                    agent = build(start, join)?;
                 } else {
-                    agent
-                        .vehicle_mut()
-                        .advance_to(latest as f64 * dt, wind.as_ref())
-                        .map_err(|e| RemoteError::Protocol(format!("drone {me}: {e}")))?;
+                    fly_on(&mut agent, latest)?;
                 }
                 k = latest;
                 continue;
@@ -355,13 +356,8 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
             log(&format!(
                 "marked lost; rejoined, taking part from step {join}"
             ));
-            let t_join = join as f64 * dt;
-            agent
-                .vehicle_mut()
-                .advance_to(t_join, wind.as_ref())
-                .map_err(|e| RemoteError::Protocol(format!("drone {me}: {e}")))?;
-            let here = agent.vehicle().position();
-            agent = runner::build_agent(&scenario, &grid, &options, i, here, t_join)?;
+            fly_on(&mut agent, join)?;
+            agent = build(agent.vehicle().position(), join)?;
             if join > k {
                 k = join;
                 continue;
@@ -434,7 +430,7 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
         if joining && !accepted && answer.status == StatusCode::CONFLICT {
             // Too late to join at step k: join at the next one, from the same place.
             join = k + 1;
-            agent = runner::build_agent(&scenario, &grid, &options, i, start, join as f64 * dt)?;
+            agent = build(start, join)?;
             k += 1;
             continue;
         }

@@ -53,6 +53,16 @@ impl ArchivedAgent {
         }
     }
 
+    /// The agent in f64, as the trajectories route and the recording give it.
+    pub fn trace(&self) -> crate::recording::DroneTrace {
+        let widen = |v: &[[f32; 2]]| v.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
+        crate::recording::DroneTrace {
+            position: self.position.map(|p| [p[0] as f64, p[1] as f64]),
+            committed: widen(&self.committed),
+            nominal: widen(&self.nominal),
+        }
+    }
+
     fn bytes(&self) -> usize {
         8 * (1 + self.committed.len() + self.nominal.len())
     }
@@ -76,6 +86,11 @@ pub const ARCHIVE_BUDGET: usize = 256 << 20;
 
 fn to_f32(v: &[f64]) -> Box<[f32]> {
     v.iter().map(|x| *x as f32).collect()
+}
+
+/// Archived f32 values back as f64.
+pub fn widen(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|x| *x as f64).collect()
 }
 
 /// Every step's maps, in step order.

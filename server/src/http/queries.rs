@@ -27,7 +27,7 @@ use crate::recording::{
     rmse_speed,
 };
 
-use super::archive::ArchivedStep;
+use super::archive::{ArchivedAgent, ArchivedStep, widen};
 use super::error::{ApiError, ApiResult, PathParams, QueryParams};
 use super::runtime::App;
 
@@ -184,16 +184,15 @@ fn layer_map(app: &App, id: u64, layer: Layer, q: &MapQuery) -> ApiResult<Respon
     let a = core.archive.at(k).ok_or_else(|| {
         ApiError::not_found(format!("step {k} is not archived")).with_field("step")
     })?;
-    let f64s = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
     let truth = || {
-        a.truth.as_ref().map(|t| f64s(&t[c])).ok_or_else(|| {
+        a.truth.as_ref().map(|t| widen(&t[c])).ok_or_else(|| {
             ApiError::not_found(format!("no truth was posted for step {}", a.step))
                 .with_field("step")
         })
     };
     let values = match layer {
-        Layer::Clarity => f64s(&a.clarity),
-        Layer::Mean => f64s(&a.mean[c]),
+        Layer::Clarity => widen(&a.clarity),
+        Layer::Mean => widen(&a.mean[c]),
         Layer::Variance => a.variance(),
         Layer::Truth => truth()?,
         Layer::Error => {
@@ -521,7 +520,6 @@ pub async fn trajectories(
     let a = core.archive.at(k).ok_or_else(|| {
         ApiError::not_found(format!("step {k} is not archived")).with_field("step")
     })?;
-    let points = |v: &[[f32; 2]]| v.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
     Ok(Json(FleetAt {
         step: a.step,
         time_s: a.time_s,
@@ -529,11 +527,14 @@ pub async fn trajectories(
             .agents
             .iter()
             .enumerate()
-            .map(|(i, g)| AgentAt {
-                agent: i as u32,
-                position: g.position.map(|p| [p[0] as f64, p[1] as f64]),
-                committed: points(&g.committed),
-                nominal: points(&g.nominal),
+            .map(|(i, g)| {
+                let t = g.trace();
+                AgentAt {
+                    agent: i as u32,
+                    position: t.position,
+                    committed: t.committed,
+                    nominal: t.nominal,
+                }
             })
             .collect(),
     }))
@@ -614,29 +615,19 @@ fn encode_recording(
         ..RecorderOptions::default()
     };
     let (mut recorder, storage) = Recorder::in_memory("clarity-server", options)?;
-    let f64s = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
-    let points = |v: &[[f32; 2]]| v.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
     for s in steps {
-        let clarity = f64s(&s.clarity);
+        let clarity = widen(&s.clarity);
         let variance = s.variance();
-        let mean: Vec<Vec<f64>> = s.mean.iter().map(|m| f64s(m)).collect();
+        let mean: Vec<Vec<f64>> = s.mean.iter().map(|m| widen(m)).collect();
         let truth: Option<Vec<Vec<f64>>> = s
             .truth
             .as_ref()
-            .map(|t| t.iter().map(|c| f64s(c)).collect());
+            .map(|t| t.iter().map(|c| widen(c)).collect());
         let mean_refs: Vec<&[f64]> = mean.iter().map(Vec::as_slice).collect();
         let truth_refs: Option<Vec<&[f64]>> = truth
             .as_ref()
             .map(|t| t.iter().map(Vec::as_slice).collect());
-        let drones: Vec<DroneTrace> = s
-            .agents
-            .iter()
-            .map(|a| DroneTrace {
-                position: a.position.map(|p| [p[0] as f64, p[1] as f64]),
-                committed: points(&a.committed),
-                nominal: points(&a.nominal),
-            })
-            .collect();
+        let drones: Vec<DroneTrace> = s.agents.iter().map(ArchivedAgent::trace).collect();
         let h = history
             .binary_search_by_key(&s.step, |h| h.step)
             .ok()
