@@ -11,20 +11,8 @@ use clarity_server::grid::{Domain, Grid};
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use proptest::prelude::*;
 
-/// RK4 on q̇ = f(q) with step ≤ `h`: the oracle for every closed form here.
-fn rk4(f: impl Fn(f64) -> f64, q0: f64, t: f64, h: f64) -> f64 {
-    let n = ((t / h).ceil() as usize).max(1);
-    let h = t / n as f64;
-    let mut q = q0;
-    for _ in 0..n {
-        let k1 = f(q);
-        let k2 = f(q + h / 2.0 * k1);
-        let k3 = f(q + h / 2.0 * k2);
-        let k4 = f(q + h * k3);
-        q += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4);
-    }
-    q
-}
+mod common;
+use common::rk4;
 
 fn thesis_ode(q: f64) -> f64 {
     // MATH §1 with C = 1, R = 20, Q = 0.001.
@@ -188,21 +176,9 @@ fn invalid_dwell_inputs_are_refused_naming_the_field() {
     );
 }
 
-/// The thesis wind mission's field model (MATH §9): σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km,
-/// σ_m = 0.5 m/s, ΔT = 5 s, Matérn-1/2 × Matérn-1/2.
-fn wind_model() -> SensingModel {
-    SensingModel::new(
-        TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
-        0.5,
-        5.0,
-    )
-    .unwrap()
-}
-
 #[test]
 fn hold_limit_is_the_stationary_kalman_variance() {
-    let m = wind_model();
+    let m = common::thesis_sensing();
     // Independent: the stationary variance of ṗ = 2λ(σ² − P) − S₀P² is the positive root of
     // S₀P² + 2λP − 2λσ² = 0.
     let (lambda, s2, s0) = (1.0 / (183.0 * 60.0), 2.11f64 * 2.11, 1.0 / (5.0 * 0.25));
@@ -219,7 +195,7 @@ fn hold_limit_is_the_stationary_kalman_variance() {
 
 #[test]
 fn targets_at_or_above_the_hold_limit_are_unreachable() {
-    let m = wind_model();
+    let m = common::thesis_sensing();
     let grid = Grid::regular(Domain::from_size(12_700.0, 6_300.0).unwrap(), 320.0, 160.0).unwrap();
     let limit = hold_limit(&m).unwrap();
     let above = check_target(&m, &grid, 10, (limit + 1.0) / 2.0).unwrap();

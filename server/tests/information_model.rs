@@ -7,19 +7,8 @@ use clarity_server::clarity::{
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use nalgebra::DMatrix;
 
-/// Classical RK4 of y' = f(y) from y0 over [0, t] in `steps` steps.
-fn rk4(f: impl Fn(f64) -> f64, y0: f64, t: f64, steps: usize) -> f64 {
-    let h = t / steps as f64;
-    let mut y = y0;
-    for _ in 0..steps {
-        let k1 = f(y);
-        let k2 = f(y + 0.5 * h * k1);
-        let k3 = f(y + 0.5 * h * k2);
-        let k4 = f(y + h * k3);
-        y += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4);
-    }
-    y
-}
+mod common;
+use common::rk4_steps as rk4;
 
 #[test]
 fn point_clarity_closed_form_matches_rk4() {
@@ -157,16 +146,6 @@ fn kernel_constructors_name_the_bad_field() {
     assert!(SpatialKernel::new(SpatialShape::SquaredExponential, f64::INFINITY).is_err());
 }
 
-fn thesis_sensing() -> SensingModel {
-    SensingModel::new(
-        TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
-        0.5,
-        5.0,
-    )
-    .unwrap()
-}
-
 #[test]
 fn sensing_gradient_matches_finite_differences_for_every_shape() {
     for shape in [
@@ -175,7 +154,7 @@ fn sensing_gradient_matches_finite_differences_for_every_shape() {
         SpatialShape::Matern52,
         SpatialShape::SquaredExponential,
     ] {
-        let base = thesis_sensing();
+        let base = common::thesis_sensing();
         let m = SensingModel::new(
             *base.temporal(),
             SpatialKernel::new(shape, 1610.0).unwrap(),
@@ -211,7 +190,7 @@ fn sensing_gradient_matches_finite_differences_for_every_shape() {
 
 #[test]
 fn decay_has_the_prior_as_fixed_point_and_the_general_form_reduces_to_nu_half() {
-    let m = thesis_sensing();
+    let m = common::thesis_sensing();
     let prior = m.prior_clarity();
     assert!(m.decay(prior).unwrap().abs() < 1e-18);
     for &q in &[0.2, 0.5, 0.9] {
@@ -225,7 +204,7 @@ fn decay_has_the_prior_as_fixed_point_and_the_general_form_reduces_to_nu_half() 
 
 #[test]
 fn time_to_target_is_consistent_with_the_dwell_curve_and_unreachable_targets_are_none() {
-    let m = thesis_sensing();
+    let m = common::thesis_sensing();
     let limit = m.dwell_limit().unwrap();
     assert!(limit > 0.7 && limit < 1.0, "dwell limit {limit}");
     let q0 = m.prior_clarity();

@@ -9,21 +9,17 @@ use clarity_server::perceivability::{
 };
 use proptest::prelude::*;
 
+mod common;
+
 /// q(t) of q̇ = C²(1 − q)²/R − Q q² by RK4 with a fine step: the oracle, independent of the solver
 /// and of the closed forms in `clarity`.
 fn clarity_ode(c: f64, r: f64, q_noise: f64, q0: f64, t: f64) -> f64 {
-    let f = |q: f64| c * c * (1.0 - q) * (1.0 - q) / r - q_noise * q * q;
-    let n = ((t / 1e-3).ceil() as usize).max(1);
-    let h = t / n as f64;
-    let mut q = q0;
-    for _ in 0..n {
-        let k1 = f(q);
-        let k2 = f(q + h / 2.0 * k1);
-        let k3 = f(q + h / 2.0 * k2);
-        let k4 = f(q + h * k3);
-        q += h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4);
-    }
-    q
+    common::rk4(
+        |q| c * c * (1.0 - q) * (1.0 - q) / r - q_noise * q * q,
+        q0,
+        t,
+        1e-3,
+    )
 }
 
 fn options(scheme: Scheme) -> SolverOptions {
