@@ -9,6 +9,8 @@
 //! - [`runner`]: the headless mission runner: estimator, fleet and world stepping as a lockstep
 //!   mission does, with its time series, final maps and observers.
 //! - [`compare`]: the controller comparison table.
+//! - [`estimate`]: the offline estimate: a mission spec and a readings CSV through the server's
+//!   estimator, and the posterior on the grid as JSON, to score the filter against other GP code.
 //! - [`plot`]: comparison plots of runs (SVG line charts: mean clarity, RMSE against mission time)
 //!   and the dwell's clarity-energy Pareto front.
 //! - [`preflight`]: the human summaries of the perceivability, dwell and feasibility answers.
@@ -18,10 +20,11 @@
 //!   end-to-end tests).
 //!
 //! The binaries are thin glue over these: `clarity-sim` (fit-kernel, run, compare, demo,
-//! perceivability, dwell, feasibility) and `clarity-agent` (one agent process, [`remote`]).
+//! perceivability, dwell, feasibility, estimate) and `clarity-agent` (one agent process, [`remote`]).
 
 pub mod compare;
 pub mod drone;
+pub mod estimate;
 pub mod launch;
 pub mod plot;
 pub mod preflight;

@@ -8,9 +8,10 @@ use clarity_server::analysis::{
     self, DwellRequest, PerceivabilityRequest, RobotWire, solve_perceivability,
 };
 use clarity_server::api::{ClockSpec, ErrorBody, MissionSpec};
-use clarity_server::estimator::{DEFAULT_MEMORY_BUDGET, FieldModel};
+use clarity_server::estimator::{Assimilation, DEFAULT_MEMORY_BUDGET, FieldModel};
 use clarity_server::feasibility;
 use clarity_sim::compare::markdown_table;
+use clarity_sim::estimate::{self, EstimateError};
 use clarity_sim::launch::ServerProcess;
 use clarity_sim::plot::{plot_comparison, plot_pareto_front};
 use clarity_sim::preflight;
@@ -216,6 +217,25 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Offline estimate: run the server's filter over a CSV of readings for a mission spec and write
+    /// the posterior (mean, variance, clarity per grid node, x fastest) at the last reading's time
+    /// as JSON, to score the filter against other GP code (sim/docs/runner.md, "Offline estimate").
+    Estimate {
+        /// A mission spec as JSON (the body of `POST /api/missions`).
+        #[arg(long)]
+        spec: PathBuf,
+        /// Readings as CSV: header `t,x,y,value` (one component) or `t,x,y,value0,value1,…`;
+        /// mission time (s) from 0, metres in the spec's frame, rows in non-decreasing time.
+        #[arg(long)]
+        readings: PathBuf,
+        /// Where to write the posterior JSON.
+        #[arg(long)]
+        out: PathBuf,
+        /// How off-grid readings are assimilated; default: the spec's `assimilation`
+        /// (`conservative` when the spec does not say).
+        #[arg(long, value_name = "exact|conservative|white")]
+        method: Option<Assimilation>,
+    },
     /// Fit σ, ℓ_t, ℓ_s of every temporal × spatial kernel pair to a CF netCDF wind file by its
     /// empirical semi-variogram, and say which pair fits best.
     FitKernel {
@@ -371,6 +391,39 @@ fn feasibility(spec: Option<PathBuf>, scenario: &str, json: bool) -> anyhow::Res
         }
         Err(e) => refuse(json, &e.field, e.message),
     }
+}
+
+/// `estimate`: the spec and the readings in, the posterior out. Errors name the file, and for the
+/// readings the line and column.
+fn estimate(
+    spec_path: &Path,
+    readings: &Path,
+    out: &Path,
+    method: Option<Assimilation>,
+) -> anyhow::Result<()> {
+    let spec: MissionSpec = read_json(spec_path, "mission spec")?;
+    let method = method.unwrap_or(spec.assimilation);
+    let csv = std::fs::read_to_string(readings)
+        .with_context(|| format!("reading {}", readings.display()))?;
+    let posterior = estimate::estimate(&spec, &csv, method).map_err(|e| match e {
+        EstimateError::Csv(e) => anyhow::anyhow!("{}: {e}", readings.display()),
+        e => anyhow::anyhow!("{}: {e}", spec_path.display()),
+    })?;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let json = serde_json::to_string(&posterior)?;
+    std::fs::write(out, json + "\n").with_context(|| format!("writing {}", out.display()))?;
+    let g = &posterior.grid;
+    println!(
+        "wrote {}: the {} posterior at t = {} s on {} x {} nodes",
+        out.display(),
+        method.name(),
+        posterior.time_s,
+        g.nx,
+        g.ny
+    );
+    Ok(())
 }
 
 /// A progress bar over mission steps showing simulated time and the speed-up over real time.
@@ -537,6 +590,19 @@ fn demo(
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
+        Command::Estimate {
+            spec,
+            readings,
+            out,
+            method,
+        } => {
+            // A user's mistake is one plain line, never `{:?}` with a backtrace.
+            if let Err(e) = estimate(&spec, &readings, &out, method) {
+                eprintln!("error: {e:#}");
+                std::process::exit(1);
+            }
+            Ok(())
+        }
         Command::Perceivability {
             request,
             robot,
