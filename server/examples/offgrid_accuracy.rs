@@ -1,6 +1,8 @@
-//! How much the white-residual approximation costs off the grid (MATH §3): drones flying straight
-//! lines across the thesis grid measure a field drawn from the model itself; the filter's posterior
-//! is compared with the exact dense batch GP over all measurements at every grid point.
+//! How each assimilation compares with the exact GP off the grid (server/docs/estimator.md, the
+//! pessimism table): drones flying straight lines across the thesis grid, or one drone hovering
+//! between four grid points, measure a field drawn from the model itself; the filter's variance is
+//! compared with the exact dense batch GP over all measurements at every grid point and at random
+//! off-grid points.
 //!
 //! `cargo run --release -p clarity-server --example offgrid_accuracy`
 
@@ -10,7 +12,9 @@ mod batch_gp;
 use std::time::Instant;
 
 use batch_gp::{Kernel, Space, Time};
-use clarity_server::estimator::{Estimator, EstimatorConfig, FieldModel, Kriging, Measurement};
+use clarity_server::estimator::{
+    Assimilation, Estimator, EstimatorConfig, FieldModel, Measurement,
+};
 use clarity_server::grid::{Domain, Grid};
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use rand::rngs::StdRng;
@@ -51,29 +55,50 @@ fn main() {
         ell_t,
         ell_s,
     };
+    let methods: Vec<Assimilation> = match std::env::args().nth(1) {
+        Some(name) => vec![name.parse().expect("exact, conservative or white")],
+        None => vec![Assimilation::White, Assimilation::Conservative],
+    };
     println!(
-        "| drones | minutes | measurements | kriging | variance: max rel. diff | mean rel. diff | filter too confident at | mean: max |Δ|/σ | rel. L2 diff | step time |"
+        "| flight | drones | minutes | readings | assimilation | grid: mean excess | max excess | worst | points over-confident | off-grid points: mean excess | worst | step |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
-    for &(drones, minutes) in &[(10usize, 20usize), (3, 60)] {
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    // Between grid points (20, 10), (21, 10), (20, 11), (21, 11).
+    let hover = [317.5 * 20.9, 157.5 * 10.4];
+    for &(flight, drones, minutes) in &[
+        ("lines", 10usize, 20usize),
+        ("lines", 3, 60),
+        ("hover", 1, 30),
+    ] {
         let steps = minutes * 60 / 5;
         let mut rng = StdRng::seed_from_u64(7);
         let points: Vec<(f64, [f64; 2])> = (1..=steps)
             .flat_map(|s| {
-                (0..drones).map(move |k| (5.0 * s as f64, drone(k, drones, 5.0 * s as f64)))
+                (0..drones).map(move |k| {
+                    let t = 5.0 * s as f64;
+                    (
+                        t,
+                        if flight == "hover" {
+                            hover
+                        } else {
+                            drone(k, drones, t)
+                        },
+                    )
+                })
             })
             .collect();
         let mut normal = || rng.sample::<f64, _>(StandardNormal);
         let obs = batch_gp::sample_observations(&oracle, noise, &points, 2, &mut normal);
         let t_end = 5.0 * steps as f64;
+        let mut rng = StdRng::seed_from_u64(11);
+        let off_grid: Vec<[f64; 2]> = (0..400)
+            .map(|_| [rng.random_range(0.0..W), rng.random_range(0.0..H)])
+            .collect();
         let post = batch_gp::posterior(&oracle, noise, &obs, t_end, grid.points());
-        for kriging in [
-            Kriging::Local { neighbours: 4 },
-            Kriging::Local { neighbours: 16 },
-            Kriging::Exact,
-        ] {
+        let post_off = batch_gp::posterior(&oracle, noise, &obs, t_end, &off_grid);
+        for &assimilation in &methods {
             let config = EstimatorConfig {
-                kriging,
+                assimilation,
                 ..Default::default()
             };
             let mut est = Estimator::new(grid.clone(), model, config, 0.0).unwrap();
@@ -89,32 +114,30 @@ fn main() {
                 est.assimilate(5.0 * (s + 1) as f64, &batch).unwrap();
             }
             let step_ms = started.elapsed().as_secs_f64() * 1e3 / steps as f64;
-            let var = est.variance_map();
-            let rel: Vec<f64> = var
+            let rel: Vec<f64> = est
+                .variance_map()
                 .iter()
                 .zip(&post.variance)
                 .map(|(f, b)| (f - b) / b)
                 .collect();
-            let max_rel = rel.iter().fold(0.0f64, |a, r| a.max(r.abs()));
-            let mean_rel = rel.iter().map(|r| r.abs()).sum::<f64>() / rel.len() as f64;
-            let too_confident = rel.iter().filter(|r| **r < 0.0).count() as f64 / rel.len() as f64;
-            let (mut max_z, mut num, mut den) = (0.0f64, 0.0, 0.0);
-            for c in 0..2 {
-                let mean = est.mean_map(c).unwrap();
-                for ((f, b), v) in mean.iter().zip(&post.mean).zip(&post.variance) {
-                    let d = f - b[c];
-                    max_z = max_z.max(d.abs() / v.sqrt());
-                    num += d * d;
-                    den += b[c] * b[c];
-                }
-            }
+            let rel_off: Vec<f64> = off_grid
+                .iter()
+                .zip(&post_off.variance)
+                .map(|(p, b)| (est.estimate_at(*p).unwrap().variance - b) / b)
+                .collect();
+            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+            let worst = |v: &[f64]| v.iter().fold(f64::INFINITY, |a, r| a.min(*r));
+            let over = rel.iter().chain(&rel_off).filter(|r| **r < -1e-9).count();
             println!(
-                "| {drones} | {minutes} | {} | {kriging:?} | {:.1}% | {:.1}% | {:.0}% of points | {max_z:.2} | {:.1}% | {step_ms:.2} ms |",
+                "| {flight} | {drones} | {minutes} | {} | {} | {:+.1}% | {:+.1}% | {:+.1}% | {over} of {} | {:+.1}% | {:+.1}% | {step_ms:.2} ms |",
                 obs.len(),
-                100.0 * max_rel,
-                100.0 * mean_rel,
-                100.0 * too_confident,
-                100.0 * (num / den).sqrt(),
+                assimilation.name(),
+                100.0 * mean(&rel),
+                100.0 * rel.iter().fold(f64::NEG_INFINITY, |a, r| a.max(*r)),
+                100.0 * worst(&rel),
+                rel.len() + rel_off.len(),
+                100.0 * mean(&rel_off),
+                100.0 * worst(&rel_off),
             );
         }
     }

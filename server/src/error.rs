@@ -46,6 +46,16 @@ pub enum ModelError {
     },
     #[error("{what} is not positive definite")]
     NotPositiveDefinite { what: &'static str },
+    #[error(
+        "the exact assimilation keeps every measured position in the state: the memory budget of \
+         {budget} bytes holds {capacity} measured positions besides the grid, and this batch needs \
+         {needed}"
+    )]
+    ExactStateFull {
+        capacity: usize,
+        needed: usize,
+        budget: u64,
+    },
 }
 
 impl ModelError {
@@ -60,6 +70,7 @@ impl ModelError {
             ModelError::Empty { what } | ModelError::NotPositiveDefinite { what } => what,
             ModelError::InThePast { .. } => "time",
             ModelError::OverMemoryBudget { .. } => "grid",
+            ModelError::ExactStateFull { .. } => "assimilation",
         }
     }
 }

@@ -80,9 +80,69 @@ pub enum Kriging {
     Local { neighbours: usize },
 }
 
+/// How readings off the grid are assimilated (server/docs/estimator.md, "Honest clarity"). The
+/// kriging residual of an off-grid reading is correlated in time with the residuals of every
+/// reading near it, so the choice decides whether the reported variance can be trusted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Assimilation {
+    /// Every measured position joins the state, so the filter equals the exact batch GP. Memory
+    /// and step cost grow with the number of distinct positions measured: for bounded missions.
+    Exact,
+    /// Reported variance is never below the exact posterior's, at any grid point or point query.
+    #[default]
+    Conservative,
+    /// Kriging residuals treated as white in time: over-confident off the grid (the reported
+    /// variance is below the exact one wherever readings were off the grid). Kept for comparison.
+    White,
+}
+
+impl Assimilation {
+    pub const ALL: [Assimilation; 3] = [
+        Assimilation::Exact,
+        Assimilation::Conservative,
+        Assimilation::White,
+    ];
+
+    /// The wire name: `exact`, `conservative` or `white`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Assimilation::Exact => "exact",
+            Assimilation::Conservative => "conservative",
+            Assimilation::White => "white",
+        }
+    }
+}
+
+impl std::str::FromStr for Assimilation {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        Assimilation::ALL
+            .into_iter()
+            .find(|a| a.name() == s)
+            .ok_or_else(|| format!("unknown assimilation '{s}' (exact, conservative or white)"))
+    }
+}
+
+impl Kriging {
+    /// The kriging to use with a spatial kernel: local with 16 neighbours for Matérn-1/2, whose
+    /// correlations are screened by the nearest grid points so that the local residual is
+    /// uncorrelated with the far grid to about 1e-5, and exact for the smooth kernels, whose
+    /// local residual leaks enough correlation to the far grid to make the filter over-confident
+    /// by up to 0.1 % (server/docs/estimator.md).
+    pub fn for_spatial(spatial: &SpatialKernel) -> Kriging {
+        if spatial.shape().is_smooth() {
+            Kriging::Exact
+        } else {
+            Kriging::Local { neighbours: 16 }
+        }
+    }
+}
+
 /// Everything besides the field model that decides how the filter runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EstimatorConfig {
+    pub assimilation: Assimilation,
     pub kriging: Kriging,
     /// Largest number of bytes the filter's dense matrices may take.
     pub memory_budget: u64,
@@ -96,6 +156,7 @@ pub const DEFAULT_MEMORY_BUDGET: u64 = 2 << 30;
 impl Default for EstimatorConfig {
     fn default() -> Self {
         EstimatorConfig {
+            assimilation: Assimilation::default(),
             kriging: Kriging::Local { neighbours: 16 },
             memory_budget: DEFAULT_MEMORY_BUDGET,
             parallelism: Par::Seq,
@@ -137,6 +198,25 @@ const JITTER_PER_POINT: f64 = 1e-10;
 /// Columns of pending rank-m updates collected before they are added to Ẽ in one pass.
 const PENDING_RANK: usize = 40;
 
+/// Conservative assimilation: the variance of each reading's innovation η (its kriging residual
+/// less what the residual of the nearest earlier reading predicts) is multiplied by this, to cover
+/// the correlations in time that the clone does not capture (server/docs/estimator.md).
+pub const INNOVATION_INFLATION: f64 = 2.0;
+
+/// A step whose posterior variance would fall below −this·σ² anywhere is refused: rounding in a
+/// positive semi-definite update stays many orders of magnitude below it.
+const NEGATIVE_VARIANCE_TOLERANCE: f64 = 1e-9;
+
+/// A clone whose residual correlation is below this (a reading on or next to a grid point)
+/// carries nothing to condition on.
+const CLONE_MIN_CORRELATION: f64 = 1e-12;
+
+/// Conservative assimilation: how many of the nearest clones a reading's residual is conditioned on.
+const CONDITIONING_SET: usize = 4;
+
+/// Conservative assimilation: most residual clones kept (the readings of the latest batches).
+const MAX_CLONES: usize = 32;
+
 /// Sparse kriging rows with at most this many entries use column gathers instead of a dense product.
 const SPARSE_ROW_LIMIT: usize = 256;
 
@@ -167,7 +247,69 @@ pub struct Estimator {
     chol_r: Option<faer::linalg::solvers::Llt<f64>>,
     /// R between grid points.
     grid_corr: GridCorrelation,
+    /// Kriging residuals of recent readings, kept as state (conservative assimilation only).
+    clones: ClonePool,
+    /// Exact assimilation only: every node of the state (the grid points, then each measured
+    /// position), the lower Cholesky factor of their correlation matrix R_X, and where each
+    /// measured position sits.
+    exact: Option<ExactNodes>,
     scratch: Scratch,
+}
+
+/// The kriging residual z = f(t_j, r_j) − w_jᵀ f_G(t_j) of an earlier reading, a fixed random
+/// variable kept in the state so that a later reading near it can be conditioned on it.
+#[derive(Debug, Clone)]
+struct ResidualClone {
+    position: [f64; 2],
+    weights: Weights,
+    time: f64,
+    /// Prior residual correlation c(r_j, r_j) (the residual variance over σ²).
+    self_corr: f64,
+}
+
+/// The node set X = G ∪ {measured positions} of the exact assimilation.
+struct ExactNodes {
+    positions: Vec<[f64; 2]>,
+    chol: DMatrix<f64>,
+    index: std::collections::HashMap<[u64; 2], usize>,
+    jitter: f64,
+    /// Rows and columns Ẽ has room for.
+    capacity: usize,
+}
+
+impl ExactNodes {
+    fn key(r: [f64; 2]) -> [u64; 2] {
+        [r[0].to_bits(), r[1].to_bits()]
+    }
+
+    /// w = R_X⁻¹ ρ(X, r) and l = L⁻¹ ρ(X, r).
+    fn weights(&self, spatial: &SpatialKernel, r: [f64; 2]) -> (DVector<f64>, DVector<f64>) {
+        let rho = DVector::from_iterator(
+            self.positions.len(),
+            self.positions.iter().map(|p| spatial.correlation(*p, r)),
+        );
+        let l = self
+            .chol
+            .solve_lower_triangular(&rho)
+            .expect("the factor's diagonal is positive");
+        let w = self
+            .chol
+            .tr_solve_lower_triangular(&l)
+            .expect("the factor's diagonal is positive");
+        (w, l)
+    }
+}
+
+/// The clones and their joint posterior with the grid state.
+#[derive(Default)]
+struct ClonePool {
+    members: Vec<ResidualClone>,
+    /// P̃_gz, n × K column-major: Cov(g, z) = (I⊗A) P̃_gz, so prediction leaves it alone.
+    cross: Vec<f64>,
+    /// Cov(z), K × K.
+    cov: DMatrix<f64>,
+    /// Posterior mean of each clone, K × components.
+    mean: DMatrix<f64>,
 }
 
 /// Buffers reused across updates so that a step allocates (almost) nothing.
@@ -202,7 +344,7 @@ impl Estimator {
         let nk = model.temporal.order();
         let n = big_n as u128 * nk as u128;
         let mut bytes = n * n * 8;
-        if config.kriging == Kriging::Exact {
+        if config.kriging == Kriging::Exact || config.assimilation == Assimilation::Exact {
             bytes += big_n as u128 * big_n as u128 * 8;
         }
         if bytes > config.memory_budget as u128 {
@@ -219,6 +361,30 @@ impl Estimator {
             Kriging::Local { .. } => None,
         };
         let ss = model.temporal.state_space();
+        let exact = match config.assimilation {
+            Assimilation::Exact => {
+                let jitter = if model.spatial.shape().is_smooth() {
+                    JITTER_PER_POINT * big_n as f64
+                } else {
+                    0.0
+                };
+                let pts = grid.points();
+                let r = DMatrix::from_fn(big_n, big_n, |i, j| {
+                    model.spatial.correlation(pts[i], pts[j]) + if i == j { jitter } else { 0.0 }
+                });
+                let chol = r.cholesky().ok_or(ModelError::NotPositiveDefinite {
+                    what: "spatial correlation matrix",
+                })?;
+                Some(ExactNodes {
+                    positions: pts.to_vec(),
+                    chol: chol.unpack(),
+                    index: std::collections::HashMap::new(),
+                    jitter,
+                    capacity: 0,
+                })
+            }
+            _ => None,
+        };
         Ok(Estimator {
             state_scale: (0..nk).map(|c| ss.p_inf[(c, c)].sqrt()).collect(),
             ss,
@@ -232,6 +398,8 @@ impl Estimator {
             mean: Mat::zeros(n, model.components),
             chol_r,
             grid_corr: GridCorrelation::new(&grid, &model.spatial),
+            clones: ClonePool::default(),
+            exact,
             scratch: Scratch::default(),
             grid,
             model,
@@ -260,7 +428,9 @@ impl Estimator {
     pub fn dense_bytes(&self) -> usize {
         let n = self.e_tilde.nrows();
         let r = self.chol_r.as_ref().map_or(0, |c| c.L().nrows().pow(2));
-        (n * n + r + self.pending.capacity()) * 8
+        let x = self.exact.as_ref().map_or(0, |e| e.chol.len());
+        let k = self.clones.cross.len() + self.clones.cov.len();
+        (n * n + r + x + k + self.pending.capacity()) * 8
     }
 
     /// Advances the filter to time `t` ≥ its time (MATH §3 predict, in O(N n_k) for the mean and
@@ -273,9 +443,16 @@ impl Estimator {
                 filter_time: self.time,
             });
         }
+        self.advance(t);
+        self.fold_if_ill_conditioned();
+        Ok(())
+    }
+
+    /// The prediction itself: A ← Φ A and the mean, to a time `t` ≥ the filter time.
+    fn advance(&mut self, t: f64) {
         let dt = t - self.time;
         if dt == 0.0 {
-            return Ok(());
+            return;
         }
         let phi = self.ss.transition(dt);
         let phi_inv = self.ss.transition(-dt);
@@ -283,6 +460,9 @@ impl Estimator {
         self.a_inv = &self.a_inv * &phi_inv;
         apply_blockwise(&phi, self.mean.as_mut(), self.nk);
         self.time = t;
+    }
+
+    fn fold_if_ill_conditioned(&mut self) {
         // Fold when A is ill-conditioned (ν > 1/2) or has shrunk so far that Ẽ = E/A² grows large,
         // measured with the state in units of its stationary deviation: the raw components of a
         // ν ≥ 3/2 state (f, f', …) differ in scale by powers of λ.
@@ -297,7 +477,6 @@ impl Estimator {
         if norm * inv > FOLD_CONDITION || inv > FOLD_CONDITION {
             self.fold();
         }
-        Ok(())
     }
 
     /// Ẽ ← (I⊗A) Ẽ (I⊗A)ᵀ, A ← I, in place: each n_k × n_k block B_IJ becomes A B_IJ Aᵀ.
@@ -339,6 +518,11 @@ impl Estimator {
                 }
             }
         }
+        let k = self.clones.members.len();
+        if k > 0 {
+            let cross = MatMut::from_column_major_slice_mut(&mut self.clones.cross, n, k);
+            apply_blockwise(&self.a, cross, nk);
+        }
         self.a = DMatrix::identity(nk, nk);
         self.a_inv = DMatrix::identity(nk, nk);
     }
@@ -369,32 +553,61 @@ impl Estimator {
                 finite("measurement.values", *v)?;
             }
         }
-        self.predict_to(t)?;
         if batch.is_empty() {
-            return Ok(());
+            return self.predict_to(t);
         }
-        self.update(batch)
+        // Exact: new positions join the state before the prediction (adding a node commutes with
+        // it); a batch the budget cannot hold is refused here.
+        let node_of = match self.exact {
+            Some(_) => Some(self.add_nodes(batch)?),
+            None => None,
+        };
+        let (time, a, a_inv, mean) = (
+            self.time,
+            self.a.clone(),
+            self.a_inv.clone(),
+            self.mean.clone(),
+        );
+        self.advance(t);
+        if let Err(e) = self.update(batch, node_of.as_deref()) {
+            // Undo the prediction too: a refused batch leaves the filter as it was.
+            (self.time, self.a, self.a_inv, self.mean) = (time, a, a_inv, mean);
+            return Err(e);
+        }
+        self.fold_if_ill_conditioned();
+        Ok(())
     }
 
-    fn update(&mut self, batch: &[Measurement]) -> Result<()> {
+    /// One batch update at the filter time. `node_of`: exact assimilation, every reading on the
+    /// node of that index. On error nothing of the covariance, mean or clones has changed.
+    fn update(&mut self, batch: &[Measurement], node_of: Option<&[usize]>) -> Result<()> {
         let m = batch.len();
         let nk = self.nk;
         let big_n = self.grid.len();
-        let n = big_n * nk;
+        let n = self.e_tilde.nrows();
+        let nodes = n / nk;
         let s2 = self.model.temporal.variance();
         let par = self.config.parallelism;
 
         let mut scratch = std::mem::take(&mut self.scratch);
         scratch.weights.resize_with(m, Weights::default);
-        self.kriging_weights(
-            batch.iter().map(|b| b.position),
-            &mut scratch.weights[..m],
-            &mut scratch.neighbours,
-        );
+        match node_of {
+            Some(index) => {
+                for (w, &i) in scratch.weights[..m].iter_mut().zip(index) {
+                    w.entries.clear();
+                    w.entries.push((i, 1.0));
+                }
+            }
+            None => self.kriging_weights(
+                batch.iter().map(|b| b.position),
+                &mut scratch.weights[..m],
+                &mut scratch.neighbours,
+            ),
+        }
         let weights = &scratch.weights[..m];
         let pts = self.grid.points();
         scratch.rho.clear();
-        if self.chol_r.is_some() {
+        if self.chol_r.is_some() && node_of.is_none() {
             for meas in batch {
                 let r = meas.position;
                 scratch
@@ -406,6 +619,42 @@ impl Estimator {
 
         // h̃ = H A: the field read-out of the accumulated transform (H = e₀ᵀ for every Matérn).
         let h_tilde: Vec<f64> = (0..nk).map(|c| self.a[(0, c)]).collect();
+
+        // Conservative: each reading's residual is written e_b = a_b z_j + η_b, with z_j the
+        // residual of the nearest earlier reading kept as state (server/docs/estimator.md).
+        let conservative = self.config.assimilation == Assimilation::Conservative;
+        let cond: Vec<Vec<(usize, f64)>> = batch
+            .iter()
+            .zip(weights)
+            .map(|(meas, w)| {
+                if conservative {
+                    self.condition_on_clones(meas.position, w)
+                } else {
+                    Vec::new()
+                }
+            })
+            .collect();
+        let v_eta = conservative.then(|| self.innovation_covariance(batch, weights, &cond));
+        let kc = self.clones.members.len();
+        // U_z = Cov(z, y), K × m.
+        let uz = DMatrix::<f64>::from_fn(kc, m, |k, b| {
+            let col = &self.clones.cross[k * n..(k + 1) * n];
+            let mut v: f64 = weights[b]
+                .entries
+                .iter()
+                .map(|&(i, wi)| {
+                    wi * h_tilde
+                        .iter()
+                        .enumerate()
+                        .map(|(c, hc)| hc * col[i * nk + c])
+                        .sum::<f64>()
+                })
+                .sum();
+            for &(j, a) in &cond[b] {
+                v += a * self.clones.cov[(k, j)];
+            }
+            v
+        });
 
         // M = Ẽ Z with Z = W ⊗ h̃ᵀ (n × m), into scratch.u.
         scratch.u.clear();
@@ -460,6 +709,16 @@ impl Estimator {
             matmul(out, Accum::Add, q, qtz.as_ref(), 1.0, par);
         }
 
+        // The clones' share of U: P_gz a_b = (I⊗A) P̃_gz a_b, subtracted from M before the transform.
+        for (b, c) in cond.iter().enumerate() {
+            for &(j, a) in c {
+                let src = &self.clones.cross[j * n..(j + 1) * n];
+                for (o, x) in scratch.u[b * n..(b + 1) * n].iter_mut().zip(src) {
+                    *o -= a * x;
+                }
+            }
+        }
+
         // U = P Hᵀ = (R Wᵀ) ⊗ (P∞ Hᵀ) − (I⊗A) M. Exact kriging has R w_r = ρ(G, r); local
         // weights need the product with R itself, which on a regular grid is a table look-up.
         {
@@ -475,9 +734,15 @@ impl Estimator {
                 let col = col.as_slice_mut();
                 let w = &weights[j];
                 let prior = &mut scratch.rho_col;
-                prior.resize(big_n, 0.0);
-                match rho_gr {
-                    Some(rho_gr) if self.is_exact(w) => {
+                prior.resize(nodes, 0.0);
+                match (&self.exact, rho_gr) {
+                    (Some(ex), _) => {
+                        let r = ex.positions[w.entries[0].0];
+                        for (p, x) in prior.iter_mut().zip(&ex.positions) {
+                            *p = self.model.spatial.correlation(*x, r);
+                        }
+                    }
+                    (None, Some(rho_gr)) if self.is_exact(w) => {
                         prior.copy_from_slice(&rho_gr[j * big_n..(j + 1) * big_n])
                     }
                     _ => self.grid_corr.times_weights(pts, w, prior),
@@ -495,28 +760,37 @@ impl Estimator {
         let mut s = DMatrix::<f64>::zeros(m, m);
         for k in 0..m {
             for j in 0..m {
-                let hu: f64 = weights[k]
+                let mut hu: f64 = weights[k]
                     .entries
                     .iter()
                     .map(|&(i, w)| w * u[(i * nk, j)])
                     .sum();
+                for &(jc, a) in &cond[k] {
+                    hu += a * uz[(jc, j)];
+                }
                 s[(k, j)] = hu;
             }
         }
         let noise = self.model.noise_std * self.model.noise_std;
         for k in 0..m {
             for j in 0..=k {
-                let mut v = s2
-                    * self.residual_correlation(
-                        (batch[k].position, &weights[k]),
-                        (batch[j].position, &weights[j]),
-                        rho_gr.map(|r| {
-                            (
-                                &r[k * big_n..(k + 1) * big_n],
-                                &r[j * big_n..(j + 1) * big_n],
-                            )
-                        }),
-                    );
+                let mut v = match &v_eta {
+                    // Exact: every reading is on a node, so nothing is left to a residual.
+                    _ if node_of.is_some() => 0.0,
+                    Some(v_eta) => v_eta[(k, j)],
+                    None => {
+                        s2 * self.residual_correlation(
+                            (batch[k].position, &weights[k]),
+                            (batch[j].position, &weights[j]),
+                            rho_gr.map(|r| {
+                                (
+                                    &r[k * big_n..(k + 1) * big_n],
+                                    &r[j * big_n..(j + 1) * big_n],
+                                )
+                            }),
+                        )
+                    }
+                };
                 if k == j {
                     // A residual variance is ≥ 0; rounding must not make it negative.
                     v = v.max(0.0);
@@ -535,19 +809,20 @@ impl Estimator {
         let mut innov = DMatrix::<f64>::zeros(m, nc);
         for (k, meas) in batch.iter().enumerate() {
             for c in 0..nc {
-                let pred: f64 = weights[k]
+                let mut pred: f64 = weights[k]
                     .entries
                     .iter()
                     .map(|&(i, w)| w * self.mean[(i * nk, c)])
                     .sum();
+                for &(jc, a) in &cond[k] {
+                    pred += a * self.clones.mean[(jc, c)];
+                }
                 innov[(k, c)] = meas.values[c] - pred;
             }
         }
         let x = chol.solve(&innov);
-        let x = MatRef::from_column_major_slice(x.as_slice(), m, nc);
-        matmul(self.mean.as_mut(), Accum::Add, u, x, 1.0, par);
 
-        // Ẽ += G Gᵀ with G = (I⊗A⁻¹) U L⁻ᵀ, S = L Lᵀ: a symmetric rank-m update.
+        // G = (I⊗A⁻¹) U L⁻ᵀ, S = L Lᵀ: the update is Ẽ += G Gᵀ, a symmetric rank-m term.
         scratch.z.clear();
         scratch.z.extend_from_slice(&scratch.u);
         let mut g = MatMut::from_column_major_slice_mut(&mut scratch.z, n, m);
@@ -566,6 +841,36 @@ impl Estimator {
             let mut col = g.rb_mut().col_mut(j);
             col *= faer::Scale(d);
         }
+
+        // A covariance that would stop being positive semi-definite is refused before anything
+        // changes: the filter keeps its last good state and never reports a variance below zero.
+        let tolerance = NEGATIVE_VARIANCE_TOLERANCE * s2;
+        for i in 0..big_n {
+            let added: f64 = scratch
+                .z
+                .chunks_exact(n)
+                .map(|col| {
+                    let d: f64 = (0..nk).map(|c| h_tilde[c] * col[i * nk + c]).sum();
+                    d * d
+                })
+                .sum();
+            let variance = s2 - self.grid_explained(i) - added;
+            if !(variance >= -tolerance) {
+                self.scratch = scratch;
+                return Err(ModelError::NotPositiveDefinite {
+                    what: "posterior covariance",
+                });
+            }
+        }
+
+        // Mean: μ += U S⁻¹ (y − H_y μ).
+        let xm = MatRef::from_column_major_slice(x.as_slice(), m, nc);
+        let u = MatRef::from_column_major_slice(&scratch.u, n, m);
+        matmul(self.mean.as_mut(), Accum::Add, u, xm, 1.0, par);
+        if conservative {
+            let v_eta = v_eta.as_ref().expect("computed when conservative");
+            self.roll_clones(batch, weights, &cond, &uz, v_eta, &chol, &x, &scratch.z);
+        }
         self.pending.extend_from_slice(&scratch.z);
         self.pending_cols += m;
         if self.pending_cols >= PENDING_RANK {
@@ -574,6 +879,342 @@ impl Estimator {
 
         self.scratch = scratch;
         Ok(())
+    }
+
+    /// Exact assimilation: the node index of each reading's position, adding the positions not
+    /// yet in the state (one node per distinct position). Refused, changing nothing, when the
+    /// state would outgrow the memory budget.
+    fn add_nodes(&mut self, batch: &[Measurement]) -> Result<Vec<usize>> {
+        let ex = self.exact.as_ref().expect("exact assimilation");
+        let mut fresh: Vec<[f64; 2]> = Vec::new();
+        for meas in batch {
+            let r = meas.position;
+            let known = self.grid.index_of(r).is_some()
+                || ex.index.contains_key(&ExactNodes::key(r))
+                || fresh.contains(&r);
+            if !known {
+                fresh.push(r);
+            }
+        }
+        if !fresh.is_empty() {
+            let big_n = self.grid.len();
+            let needed = ex.positions.len() + fresh.len() - big_n;
+            let capacity = exact_capacity(big_n, self.nk, self.config.memory_budget);
+            if needed > capacity {
+                return Err(ModelError::ExactStateFull {
+                    capacity,
+                    needed,
+                    budget: self.config.memory_budget,
+                });
+            }
+            self.flush();
+            for r in fresh {
+                self.add_node(r);
+            }
+        }
+        let ex = self.exact.as_ref().expect("exact assimilation");
+        Ok(batch
+            .iter()
+            .map(|meas| {
+                self.grid
+                    .index_of(meas.position)
+                    .or_else(|| ex.index.get(&ExactNodes::key(meas.position)).copied())
+                    .expect("every position is a node now")
+            })
+            .collect())
+    }
+
+    /// Adds the field at `r` to the state (MATH §3, exact): f(r) = wᵀ f_X + e_X(r) with
+    /// w = R_X⁻¹ ρ(X, r) and e_X(r) independent of the state and of every reading so far, so the
+    /// explained covariance of the new node is (wᵀ ⊗ I) Ẽ and its mean (wᵀ ⊗ I) μ. No pending
+    /// columns may be outstanding.
+    fn add_node(&mut self, r: [f64; 2]) {
+        let nk = self.nk;
+        let spatial = self.model.spatial;
+        let ex = self.exact.as_mut().expect("exact assimilation");
+        let (w, l) = ex.weights(&spatial, r);
+        let k = ex.positions.len();
+        // The new row of the factor: [lᵀ, d], d² = 1 + jitter − ‖l‖² (the residual correlation).
+        let d = (1.0 + ex.jitter - l.norm_squared())
+            .max(f64::EPSILON)
+            .sqrt();
+        let mut chol =
+            std::mem::replace(&mut ex.chol, DMatrix::zeros(0, 0)).resize(k + 1, k + 1, 0.0);
+        for (c, v) in l.iter().enumerate() {
+            chol[(k, c)] = *v;
+        }
+        chol[(k, k)] = d;
+        ex.chol = chol;
+        ex.positions.push(r);
+        ex.index.insert(ExactNodes::key(r), k);
+
+        let n = self.e_tilde.nrows();
+        let nn = n + nk;
+        // The new columns (w ⊗ I)ᵀ-weighted sums of old columns; Ẽ is symmetric, so these are
+        // also the new rows.
+        let mut cols = vec![0.0; nk * n];
+        for (rr, out) in cols.chunks_exact_mut(n).enumerate() {
+            for (i, &wi) in w.iter().enumerate() {
+                if wi != 0.0 {
+                    for (o, e) in out.iter_mut().zip(self.e_tilde.col_as_slice(i * nk + rr)) {
+                        *o += wi * e;
+                    }
+                }
+            }
+        }
+        let corner: Vec<f64> = (0..nk * nk)
+            .map(|rc| {
+                let (rr, cc) = (rc % nk, rc / nk);
+                w.iter()
+                    .enumerate()
+                    .map(|(i, wi)| wi * cols[cc * n + i * nk + rr])
+                    .sum()
+            })
+            .collect();
+        // Grow in steps of 64 nodes, so adding a node rarely moves the matrix.
+        let ex = self.exact.as_mut().expect("exact assimilation");
+        if ex.capacity < nn {
+            ex.capacity = nn + 64 * nk;
+            self.e_tilde.reserve(ex.capacity, ex.capacity);
+        }
+        self.e_tilde
+            .resize_with(nn, nn, |i, j| match (i < n, j < n) {
+                (false, true) => cols[(i - n) * n + j],
+                (true, false) => cols[(j - n) * n + i],
+                (false, false) => corner[(j - n) * nk + (i - n)],
+                (true, true) => unreachable!("old entries are kept"),
+            });
+        let nc = self.model.components;
+        let mean: Vec<f64> = (0..nc * nk)
+            .map(|x| {
+                let (rr, c) = (x % nk, x / nk);
+                w.iter()
+                    .enumerate()
+                    .map(|(i, wi)| wi * self.mean[(i * nk + rr, c)])
+                    .sum()
+            })
+            .collect();
+        self.mean.resize_with(nn, nc, |i, c| mean[c * nk + (i - n)]);
+    }
+
+    /// The clones a reading at `r` is conditioned on, with the regression coefficients
+    /// a = C_JJ⁻¹ c_J (C_JJ the clones' prior residual correlations, c_J theirs with e_r): the
+    /// [`CONDITIONING_SET`] nearest clones whose residual is not zero (a Vecchia approximation of
+    /// the residual process, server/docs/estimator.md).
+    fn condition_on_clones(&self, r: [f64; 2], w: &Weights) -> Vec<(usize, f64)> {
+        let mut near: Vec<(f64, usize)> = self
+            .clones
+            .members
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c.self_corr > CLONE_MIN_CORRELATION)
+            .map(|(j, c)| (crate::kernel::distance(c.position, r), j))
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0));
+        near.truncate(CONDITIONING_SET);
+        if near.is_empty() {
+            return Vec::new();
+        }
+        let members = &self.clones.members;
+        let k = near.len();
+        let corr = |i: usize, j: usize| {
+            let (a, b) = (&members[near[i].1], &members[near[j].1]);
+            self.time_correlation(a.time - b.time)
+                * self.residual_correlation(
+                    (a.position, &a.weights),
+                    (b.position, &b.weights),
+                    None,
+                )
+        };
+        let c_jj = DMatrix::from_fn(k, k, |i, j| {
+            corr(i, j) + if i == j { 1e-12 * corr(i, i) } else { 0.0 }
+        });
+        let c_j = DVector::from_fn(k, |i, _| {
+            let c = &members[near[i].1];
+            self.time_correlation(self.time - c.time)
+                * self.residual_correlation((r, w), (c.position, &c.weights), None)
+        });
+        let Some(chol) = c_jj.cholesky() else {
+            return Vec::new();
+        };
+        let a = chol.solve(&c_j);
+        near.iter()
+            .zip(a.iter())
+            .filter(|(_, a)| a.is_finite() && **a != 0.0)
+            .map(|(&(_, j), &a)| (j, a))
+            .collect()
+    }
+
+    /// k_T(τ)/σ²: the temporal correlation.
+    fn time_correlation(&self, tau: f64) -> f64 {
+        let t = &self.model.temporal;
+        t.covariance(tau) / t.variance()
+    }
+
+    /// Prior covariance of the innovations η_b = e_b − a_b z_j(b) of one batch (m × m), with each
+    /// variance multiplied by [`INNOVATION_INFLATION`].
+    fn innovation_covariance(
+        &self,
+        batch: &[Measurement],
+        weights: &[Weights],
+        cond: &[Vec<(usize, f64)>],
+    ) -> DMatrix<f64> {
+        let m = batch.len();
+        let s2 = self.model.temporal.variance();
+        let members = &self.clones.members;
+        let reading = |b: usize| (batch[b].position, &weights[b]);
+        let clone = |j: usize| (members[j].position, &members[j].weights);
+        let corr = |p: ([f64; 2], &Weights), q: ([f64; 2], &Weights)| {
+            self.residual_correlation(p, q, None)
+        };
+        let mut v = DMatrix::from_fn(m, m, |b, bp| {
+            if bp > b {
+                return 0.0;
+            }
+            let mut v = corr(reading(b), reading(bp));
+            for &(j, a) in &cond[bp] {
+                v -= a
+                    * self.time_correlation(self.time - members[j].time)
+                    * corr(reading(b), clone(j));
+            }
+            for &(j, a) in &cond[b] {
+                v -= a
+                    * self.time_correlation(self.time - members[j].time)
+                    * corr(reading(bp), clone(j));
+            }
+            for &(j, a) in &cond[b] {
+                for &(jp, ap) in &cond[bp] {
+                    v += a
+                        * ap
+                        * self.time_correlation(members[j].time - members[jp].time)
+                        * corr(clone(j), clone(jp));
+                }
+            }
+            s2 * v
+        });
+        for b in 0..m {
+            for bp in 0..b {
+                v[(bp, b)] = v[(b, bp)];
+            }
+            v[(b, b)] = INNOVATION_INFLATION * v[(b, b)].max(0.0);
+        }
+        v
+    }
+
+    /// After a conservative update: the posterior of the new clone set, the batch's readings
+    /// z'_b = Σ_j a_bj z_j + η_b followed by the older clones, newest first, at most
+    /// [`MAX_CLONES`]. With Q = Cov([z; η], y) and the new clones L_newᵀ [z; η]:
+    /// P̃_g,new = P̃_gz L_z − G Y and Cov(z_new) = L_newᵀ blockdiag(P_zz, V_η) L_new − Yᵀ Y, where
+    /// Y = L⁻¹ Qᵀ L_new and G = (I⊗A⁻¹) U L⁻ᵀ is the update's factor.
+    #[allow(clippy::too_many_arguments)]
+    fn roll_clones(
+        &mut self,
+        batch: &[Measurement],
+        weights: &[Weights],
+        cond: &[Vec<(usize, f64)>],
+        uz: &DMatrix<f64>,
+        v_eta: &DMatrix<f64>,
+        chol: &nalgebra::Cholesky<f64, nalgebra::Dyn>,
+        x: &DMatrix<f64>,
+        g: &[f64],
+    ) {
+        let m = batch.len();
+        let k = self.clones.members.len();
+        let n = self.e_tilde.nrows();
+        let nc = self.model.components;
+        // Columns of L_new over [z (k); η (m)].
+        let mut columns: Vec<(Vec<(usize, f64)>, ResidualClone)> = Vec::new();
+        for b in 0..m {
+            let self_corr = self.residual_correlation(
+                (batch[b].position, &weights[b]),
+                (batch[b].position, &weights[b]),
+                None,
+            );
+            if self_corr <= CLONE_MIN_CORRELATION || columns.len() == MAX_CLONES {
+                continue;
+            }
+            let mut col = vec![(k + b, 1.0)];
+            col.extend_from_slice(&cond[b]);
+            columns.push((
+                col,
+                ResidualClone {
+                    position: batch[b].position,
+                    weights: weights[b].clone(),
+                    time: self.time,
+                    self_corr,
+                },
+            ));
+        }
+        // The older clones, newest first: the members are kept in that order.
+        for j in 0..k {
+            if columns.len() == MAX_CLONES {
+                break;
+            }
+            columns.push((vec![(j, 1.0)], self.clones.members[j].clone()));
+        }
+        let kn = columns.len();
+        // Qᵀ L_new (m × kn), with Q = [U_z; V_η].
+        let ql = DMatrix::from_fn(m, kn, |b, c| {
+            columns[c]
+                .0
+                .iter()
+                .map(|&(r, coef)| coef * if r < k { uz[(r, b)] } else { v_eta[(r - k, b)] })
+                .sum()
+        });
+        let mut y = ql.clone();
+        chol.l().solve_lower_triangular_mut(&mut y);
+        // Prior part L_newᵀ blockdiag(P_zz, V_η) L_new.
+        let prior = |r: usize, rp: usize| -> f64 {
+            match (r < k, rp < k) {
+                (true, true) => self.clones.cov[(r, rp)],
+                (false, false) => v_eta[(r - k, rp - k)],
+                _ => 0.0,
+            }
+        };
+        let cov = DMatrix::from_fn(kn, kn, |c, cp| {
+            let p: f64 = columns[c]
+                .0
+                .iter()
+                .flat_map(|&(r, a)| columns[cp].0.iter().map(move |&(rp, ap)| (r, a, rp, ap)))
+                .map(|(r, a, rp, ap)| a * ap * prior(r, rp))
+                .sum();
+            p - y.column(c).dot(&y.column(cp))
+        });
+        let cov = (&cov + cov.transpose()) * 0.5;
+        // S⁻¹ (y − ŷ) is `x`; the mean gains (Qᵀ L_new)ᵀ x.
+        let gain = ql.transpose() * x;
+        let mean = DMatrix::from_fn(kn, nc, |c, comp| {
+            let prior: f64 = columns[c]
+                .0
+                .iter()
+                .filter(|(r, _)| *r < k)
+                .map(|&(r, a)| a * self.clones.mean[(r, comp)])
+                .sum();
+            prior + gain[(c, comp)]
+        });
+        let mut cross = vec![0.0; n * kn];
+        for (c, (col, _)) in columns.iter().enumerate() {
+            let out = &mut cross[c * n..(c + 1) * n];
+            for &(r, a) in col {
+                if r < k {
+                    for (o, v) in out.iter_mut().zip(&self.clones.cross[r * n..(r + 1) * n]) {
+                        *o += a * v;
+                    }
+                }
+            }
+            for (b, gcol) in g.chunks_exact(n).enumerate() {
+                let f = y[(b, c)];
+                for (o, v) in out.iter_mut().zip(gcol) {
+                    *o -= f * v;
+                }
+            }
+        }
+        self.clones = ClonePool {
+            members: columns.into_iter().map(|(_, c)| c).collect(),
+            cross,
+            cov,
+            mean,
+        };
     }
 
     /// Ẽ += Q Qᵀ for the pending updates: one pass over the N² matrix.
@@ -618,6 +1259,24 @@ impl Estimator {
         neighbours: &mut Vec<usize>,
     ) {
         let spatial = &self.model.spatial;
+        if let Some(ex) = &self.exact {
+            // Exact: kriging from every node of the state.
+            for (r, w) in positions.zip(out.iter_mut()) {
+                w.entries.clear();
+                match self
+                    .grid
+                    .index_of(r)
+                    .or_else(|| ex.index.get(&ExactNodes::key(r)).copied())
+                {
+                    Some(i) => w.entries.push((i, 1.0)),
+                    None => {
+                        let (wv, _) = ex.weights(spatial, r);
+                        w.entries.extend(wv.iter().copied().enumerate());
+                    }
+                }
+            }
+            return;
+        }
         let pts = self.grid.points();
         let mut off_grid = Vec::new();
         for ((j, r), w) in positions.clone().enumerate().zip(out.iter_mut()) {
@@ -719,10 +1378,15 @@ impl Estimator {
         self.chol_r.is_some() && w.entries.len() > 1
     }
 
-    /// Field variance at grid point i: σ² − h̃ Ẽ_ii h̃ᵀ.
+    /// Field variance at grid point i: σ² − h̃ Ẽ_ii h̃ᵀ. Updates that would make it negative
+    /// are refused, so the clamp only removes rounding below zero.
     fn grid_variance(&self, i: usize) -> f64 {
+        (self.model.temporal.variance() - self.grid_explained(i)).max(0.0)
+    }
+
+    /// h̃ Ẽ_ii h̃ᵀ with the pending columns: the variance the data explain at grid point i.
+    fn grid_explained(&self, i: usize) -> f64 {
         let nk = self.nk;
-        let s2 = self.model.temporal.variance();
         let mut explained = 0.0;
         for c in 0..nk {
             for d in 0..nk {
@@ -730,8 +1394,7 @@ impl Estimator {
                     self.a[(0, c)] * self.e_tilde[(i * nk + c, i * nk + d)] * self.a[(0, d)];
             }
         }
-        explained += self.pending_quadratic((0..nk).map(|c| (i * nk + c, self.a[(0, c)])));
-        (s2 - explained).max(0.0)
+        explained + self.pending_quadratic((0..nk).map(|c| (i * nk + c, self.a[(0, c)])))
     }
 
     /// Posterior field variance at every grid point, into `out` (length N).
@@ -790,7 +1453,7 @@ impl Estimator {
         self.kriging_weights(std::iter::once(r), &mut w, &mut Vec::new());
         let [w] = w;
         let nk = self.nk;
-        let mean = (0..self.model.components)
+        let mean: Vec<f64> = (0..self.model.components)
             .map(|c| {
                 w.entries
                     .iter()
@@ -815,7 +1478,47 @@ impl Estimator {
                 .iter()
                 .flat_map(|&(i, wi)| (0..nk).map(move |c| (i * nk + c, wi * self.a[(0, c)]))),
         );
-        let variance = (self.model.temporal.variance() - explained).max(0.0);
+        let mut variance = self.model.temporal.variance() - explained;
+        let mut mean: Vec<f64> = mean;
+        let cond = if self.config.assimilation == Assimilation::Conservative {
+            self.condition_on_clones(r, &w)
+        } else {
+            Vec::new()
+        };
+        if !cond.is_empty() {
+            // Conservative: the point's residual is conditioned on the clones as a reading's is,
+            // e(r) = aᵀz + η_r, so Var f(r) = Var(wᵀ f_G + aᵀ z) + κ Var η_r under the same model.
+            let s2 = self.model.temporal.variance();
+            let n = self.e_tilde.nrows();
+            let members = &self.clones.members;
+            let c_rr = self.residual_correlation((r, &w), (r, &w), None);
+            let mut eta = c_rr;
+            for &(j, a) in &cond {
+                let c = &members[j];
+                eta -= a
+                    * self.time_correlation(self.time - c.time)
+                    * self.residual_correlation((r, &w), (c.position, &c.weights), None);
+                let col = &self.clones.cross[j * n..(j + 1) * n];
+                let grid_z: f64 = w
+                    .entries
+                    .iter()
+                    .map(|&(i, wi)| {
+                        wi * (0..nk)
+                            .map(|c| self.a[(0, c)] * col[i * nk + c])
+                            .sum::<f64>()
+                    })
+                    .sum();
+                variance += 2.0 * a * grid_z;
+                for &(jp, ap) in &cond {
+                    variance += a * ap * self.clones.cov[(j, jp)];
+                }
+                for (comp, m) in mean.iter_mut().enumerate() {
+                    *m += a * self.clones.mean[(j, comp)];
+                }
+            }
+            variance += s2 * (INNOVATION_INFLATION * eta.max(0.0) - c_rr);
+        }
+        let variance = variance.max(0.0);
         Ok(PointEstimate {
             mean,
             variance,
@@ -828,7 +1531,10 @@ impl Estimator {
     /// so the result is exactly symmetric, as the representation is.
     pub fn covariance(&self) -> Mat<f64> {
         let nk = self.nk;
-        let pts = self.grid.points();
+        let pts = match &self.exact {
+            Some(ex) => &ex.positions[..],
+            None => self.grid.points(),
+        };
         let mut e = self.e_tilde.clone();
         if self.pending_cols > 0 {
             let q = MatRef::from_column_major_slice(&self.pending, e.nrows(), self.pending_cols);
@@ -1006,6 +1712,14 @@ fn apply_blockwise(b: &DMatrix<f64>, mut m: MatMut<'_, f64>, nk: usize) {
             }
         }
     }
+}
+
+/// How many measured positions the exact assimilation holds besides the N grid points within
+/// `budget` bytes: the state covariance ((N + K) n_k)² and the factor of R_X, (N + K)², in f64.
+fn exact_capacity(big_n: usize, nk: usize, budget: u64) -> usize {
+    let per = 8.0 * (nk * nk + 1) as f64;
+    let total = ((budget as f64 / per).sqrt().floor() as usize).saturating_sub(1);
+    total.saturating_sub(big_n)
 }
 
 /// Cholesky factor of the grid's correlation matrix R (with jitter for smooth kernels).

@@ -127,12 +127,25 @@ impl StateSpace {
         (&self.f * dt).exp()
     }
 
-    /// Qd(Δt) = P∞ − Φ P∞ Φᵀ: the exact process noise over Δt of a stationary model (MATH §2).
+    /// Qd(Δt) = ∫₀^Δt Φ(s) L Qc Lᵀ Φ(s)ᵀ ds, the exact process noise over Δt (equal to
+    /// P∞ − Φ P∞ Φᵀ for a stationary model, MATH §2). Computed with Van Loan's block exponential
+    /// exp([[−F, L Qc Lᵀ], [0, Fᵀ]] Δt) = [[·, M₁₂], [0, M₂₂]], Qd = M₂₂ᵀ M₁₂: the difference form
+    /// cancels to a few digits in the small entries of a smooth kernel over a short step (37 % of
+    /// one for ν = 5/2, Δt = 5 s, ℓ = 3 h); this form never subtracts.
     pub fn process_noise(&self, dt: f64) -> DMatrix<f64> {
-        let phi = self.transition(dt);
-        let q = &self.p_inf - &phi * &self.p_inf * phi.transpose();
+        let k = self.order();
+        let q = &self.l * self.l.transpose() * self.qc;
+        let mut c = DMatrix::zeros(2 * k, 2 * k);
+        c.view_mut((0, 0), (k, k)).copy_from(&(-&self.f * dt));
+        c.view_mut((0, k), (k, k)).copy_from(&(q * dt));
+        c.view_mut((k, k), (k, k))
+            .copy_from(&(self.f.transpose() * dt));
+        let e = c.exp();
+        let m12 = e.view((0, k), (k, k));
+        let m22 = e.view((k, k), (k, k));
+        let qd = m22.transpose() * m12;
         // Symmetrise: the product above is symmetric only up to rounding.
-        (&q + q.transpose()) * 0.5
+        (&qd + qd.transpose()) * 0.5
     }
 
     /// Π̇ = H (F Σ + Σ Fᵀ + L Qc Lᵀ) Hᵀ: the rate of change of the field variance of a point whose

@@ -4,7 +4,7 @@
 use clarity_server::clarity::{
     PointClarity, Riccati, SensingModel, clarity, clarity_of_covariance,
 };
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, StateSpace, TemporalKernel};
 use nalgebra::DMatrix;
 
 mod common;
@@ -132,6 +132,73 @@ fn state_space_covariance_equals_the_kernel_for_every_nu() {
                 "{nu:?}: Qd not positive definite"
             );
         }
+    }
+}
+
+/// Qd = ∫₀^Δt Φ(s) L Qc Lᵀ Φ(s)ᵀ ds by 64-point Gauss-Legendre quadrature per panel: a sum of
+/// positive-definite terms, so no entry is lost to cancellation.
+fn process_noise_by_quadrature(ss: &StateSpace, dt: f64) -> DMatrix<f64> {
+    // Nodes and weights of 8-point Gauss-Legendre on [-1, 1].
+    let nodes = [
+        -0.960_289_856_497_536_3,
+        -0.796_666_477_413_626_7,
+        -0.525_532_409_916_329,
+        -0.183_434_642_495_649_8,
+        0.183_434_642_495_649_8,
+        0.525_532_409_916_329,
+        0.796_666_477_413_626_7,
+        0.960_289_856_497_536_3,
+    ];
+    let weights = [
+        0.101_228_536_290_376_26,
+        0.222_381_034_453_374_47,
+        0.313_706_645_877_887_3,
+        0.362_683_783_378_362,
+        0.362_683_783_378_362,
+        0.313_706_645_877_887_3,
+        0.222_381_034_453_374_47,
+        0.101_228_536_290_376_26,
+    ];
+    let q = &ss.l * ss.l.transpose() * ss.qc;
+    let k = ss.order();
+    let panels = 8;
+    let h = dt / panels as f64;
+    let mut sum = DMatrix::zeros(k, k);
+    for p in 0..panels {
+        let mid = (p as f64 + 0.5) * h;
+        for (x, w) in nodes.iter().zip(weights) {
+            let phi = ss.transition(mid + 0.5 * h * x);
+            sum += &phi * &q * phi.transpose() * (0.5 * h * w);
+        }
+    }
+    sum
+}
+
+#[test]
+fn process_noise_keeps_every_digit_of_small_entries() {
+    // The case the difference form P∞ − Φ P∞ Φᵀ loses: ν = 5/2, ℓ = 3 h, Δt = 5 s.
+    for (nu, ell, dt) in [
+        (Matern::FiveHalves, 3.0 * 3600.0, 5.0),
+        (Matern::ThreeHalves, 3.0 * 3600.0, 5.0),
+        (Matern::FiveHalves, 60.0, 5.0),
+        (Matern::Half, 183.0 * 60.0, 5.0),
+    ] {
+        let ss = TemporalKernel::new(nu, 2.11, ell).unwrap().state_space();
+        let qd = ss.process_noise(dt);
+        let reference = process_noise_by_quadrature(&ss, dt);
+        for i in 0..ss.order() {
+            for j in 0..ss.order() {
+                let (a, b) = (qd[(i, j)], reference[(i, j)]);
+                assert!(
+                    (a - b).abs() <= 1e-9 * b.abs() + 1e-300,
+                    "{nu:?} ℓ={ell} Δt={dt}: Qd[{i},{j}] = {a:e}, quadrature {b:e}"
+                );
+            }
+        }
+        // Stationarity: Φ P∞ Φᵀ + Qd = P∞ where P∞'s entries are not themselves tiny.
+        let phi = ss.transition(dt);
+        let back = &phi * &ss.p_inf * phi.transpose() + &qd;
+        assert!((back - &ss.p_inf).amax() < 1e-12 * ss.p_inf.amax());
     }
 }
 

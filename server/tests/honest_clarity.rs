@@ -1,0 +1,452 @@
+//! Honest clarity (server/docs/estimator.md): off the grid, the exact assimilation equals an
+//! independent dense batch GP, the conservative default never reports less variance than it, and
+//! the white update is over-confident, as its name warns.
+
+#![allow(clippy::needless_range_loop)] // parallel arrays indexed by point read clearest by index
+
+mod common;
+
+use clarity_server::ModelError;
+use clarity_server::estimator::{
+    Assimilation, Estimator, EstimatorConfig, FieldModel, Kriging, Measurement,
+};
+use clarity_server::grid::{Domain, Grid};
+use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use common::batch_gp::{self, Kernel, Obs, Space, Time};
+use proptest::prelude::*;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+const W: f64 = 1200.0;
+const H: f64 = 900.0;
+
+fn grid() -> Grid {
+    Grid::regular(Domain::from_size(W, H).unwrap(), 200.0, 180.0).unwrap() // 6 × 5
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Model {
+    nu: Matern,
+    shape: SpatialShape,
+    sigma: f64,
+    ell_t: f64,
+    ell_s: f64,
+    noise: f64,
+}
+
+impl Model {
+    fn field(&self) -> FieldModel {
+        FieldModel::new(
+            TemporalKernel::new(self.nu, self.sigma, self.ell_t).unwrap(),
+            SpatialKernel::new(self.shape, self.ell_s).unwrap(),
+            self.noise,
+            2,
+        )
+        .unwrap()
+    }
+
+    fn oracle(&self) -> Kernel {
+        Kernel {
+            time: match self.nu {
+                Matern::Half => Time::M12,
+                Matern::ThreeHalves => Time::M32,
+                Matern::FiveHalves => Time::M52,
+            },
+            space: match self.shape {
+                SpatialShape::Matern12 => Space::M12,
+                SpatialShape::Matern32 => Space::M32,
+                SpatialShape::Matern52 => Space::M52,
+                SpatialShape::SquaredExponential => Space::Se,
+            },
+            sigma: self.sigma,
+            ell_t: self.ell_t,
+            ell_s: self.ell_s,
+        }
+    }
+}
+
+/// The thesis kernel's shape on the small grid: a residual variance above the noise.
+fn rough() -> Model {
+    Model {
+        nu: Matern::Half,
+        shape: SpatialShape::Matern12,
+        sigma: 2.11,
+        ell_t: 3.0 * 3600.0,
+        ell_s: 600.0,
+        noise: 0.5,
+    }
+}
+
+/// How the drones move: each returns the positions of `drones` drones at step `k`.
+#[derive(Debug, Clone, Copy)]
+enum Flight {
+    /// Straight lines reflected at the edges, headings from the seed.
+    Lines,
+    /// Random waypoints: crossings and revisits.
+    Waypoints,
+    /// Every drone holds still off the grid.
+    Hover,
+    /// Back and forth over the same short segment: revisits of the same few positions.
+    Revisit,
+}
+
+fn trajectories(flight: Flight, drones: usize, steps: usize, seed: u64) -> Vec<Vec<[f64; 2]>> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let fold = |x: f64, len: f64| {
+        let m = x.rem_euclid(2.0 * len);
+        if m > len { 2.0 * len - m } else { m }
+    };
+    let mut state: Vec<([f64; 2], [f64; 2])> = (0..drones)
+        .map(|_| {
+            let p = [rng.random_range(0.0..W), rng.random_range(0.0..H)];
+            let h: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            (p, [h.cos(), h.sin()])
+        })
+        .collect();
+    let speed = 75.0; // 15 m/s over 5 s
+    (0..steps)
+        .map(|k| {
+            state
+                .iter_mut()
+                .map(|(p, v)| match flight {
+                    Flight::Lines => [
+                        fold(p[0] + speed * k as f64 * v[0], W),
+                        fold(p[1] + speed * k as f64 * v[1], H),
+                    ],
+                    Flight::Hover => *p,
+                    Flight::Revisit => {
+                        let s = [0.0, 40.0, 80.0, 40.0][k % 4];
+                        [fold(p[0] + s * v[0], W), fold(p[1] + s * v[1], H)]
+                    }
+                    Flight::Waypoints => {
+                        // v holds the waypoint.
+                        let d = [v[0] - p[0], v[1] - p[1]];
+                        let dist = (d[0] * d[0] + d[1] * d[1]).sqrt();
+                        if dist <= speed || k == 0 {
+                            *v = [rng.random_range(0.0..W), rng.random_range(0.0..H)];
+                            if k > 0 {
+                                *p = [p[0] + d[0], p[1] + d[1]];
+                            }
+                        } else {
+                            *p = [p[0] + d[0] * speed / dist, p[1] + d[1] * speed / dist];
+                        }
+                        *p
+                    }
+                })
+                .collect()
+        })
+        .collect()
+}
+
+struct Run {
+    est: Estimator,
+    obs: Vec<Obs>,
+    time: f64,
+}
+
+/// Flies the trajectories, assimilating one batch per 5-s step with values drawn at random
+/// (the comparison is of two posteriors given the same readings, whatever their values).
+fn fly(model: &Model, assimilation: Assimilation, flights: &[Vec<[f64; 2]>], seed: u64) -> Run {
+    let config = EstimatorConfig {
+        assimilation,
+        kriging: Kriging::for_spatial(&model.field().spatial),
+        ..EstimatorConfig::default()
+    };
+    let mut est = Estimator::new(grid(), model.field(), config, 0.0).unwrap();
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut obs = Vec::new();
+    let mut time = 0.0;
+    for positions in flights {
+        time += 5.0;
+        let batch: Vec<Measurement> = positions
+            .iter()
+            .map(|&position| Measurement {
+                position,
+                values: vec![rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0)],
+            })
+            .collect();
+        for b in &batch {
+            obs.push(Obs {
+                t: time,
+                p: b.position,
+                y: b.values.clone(),
+            });
+        }
+        est.assimilate(time, &batch).unwrap();
+    }
+    Run { est, obs, time }
+}
+
+/// Off-grid query points, fixed by the seed.
+fn query_points(seed: u64, count: usize) -> Vec<[f64; 2]> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    (0..count)
+        .map(|_| [rng.random_range(0.0..W), rng.random_range(0.0..H)])
+        .collect()
+}
+
+/// Largest relative differences (mean over the largest |mean|, variance pointwise) between the
+/// filter and the batch GP at the grid points and at `queries`.
+fn compare_with_batch(model: &Model, run: &Run, queries: &[[f64; 2]]) -> (f64, f64) {
+    let g = grid();
+    let mut points = g.points().to_vec();
+    points.extend_from_slice(queries);
+    let post = batch_gp::posterior(&model.oracle(), model.noise, &run.obs, run.time, &points);
+    let scale = post
+        .mean
+        .iter()
+        .flatten()
+        .fold(0.0f64, |a, b| a.max(b.abs()));
+    let (mut dm, mut dv) = (0.0f64, 0.0f64);
+    for (k, p) in points.iter().enumerate() {
+        let e = run.est.estimate_at(*p).unwrap();
+        for c in 0..2 {
+            dm = dm.max((e.mean[c] - post.mean[k][c]).abs() / scale);
+        }
+        dv = dv.max((e.variance - post.variance[k]).abs() / post.variance[k]);
+    }
+    (dm, dv)
+}
+
+#[test]
+fn exact_assimilation_equals_the_batch_gp_off_the_grid() {
+    let queries = query_points(3, 20);
+    for nu in [Matern::Half, Matern::ThreeHalves] {
+        for flight in [
+            Flight::Lines,
+            Flight::Waypoints,
+            Flight::Hover,
+            Flight::Revisit,
+        ] {
+            let model = Model {
+                nu,
+                ell_t: 600.0,
+                ..rough()
+            };
+            let flights = trajectories(flight, 3, 30, 5);
+            let run = fly(&model, Assimilation::Exact, &flights, 9);
+            let (dm, dv) = compare_with_batch(&model, &run, &queries);
+            assert!(
+                dm < 1e-9 && dv < 1e-9,
+                "{nu:?} {flight:?}: mean differs by {dm:e}, variance by {dv:e} (relative)"
+            );
+        }
+    }
+}
+
+#[test]
+fn exact_assimilation_gives_repeated_positions_one_node_and_refuses_past_its_budget() {
+    let model = rough();
+    let budget = 64 * 1024; // 30 grid points + a few dozen positions at 8 bytes each
+    let config = EstimatorConfig {
+        assimilation: Assimilation::Exact,
+        memory_budget: budget,
+        ..EstimatorConfig::default()
+    };
+    let mut est = Estimator::new(grid(), model.field(), config, 0.0).unwrap();
+    let hover = Measurement {
+        position: [333.0, 444.0],
+        values: vec![1.0, -1.0],
+    };
+    for k in 1..=50 {
+        est.assimilate(5.0 * k as f64, std::slice::from_ref(&hover))
+            .unwrap();
+    }
+    let after_hover = est.dense_bytes();
+    let mut t = 250.0;
+    let mut rng = StdRng::seed_from_u64(1);
+    let err = loop {
+        t += 5.0;
+        let m = Measurement {
+            position: [rng.random_range(0.0..W), rng.random_range(0.0..H)],
+            values: vec![0.5, 0.5],
+        };
+        let before = (est.variance_map(), est.mean_map(0).unwrap(), est.time());
+        match est.assimilate(t, &[m]) {
+            Ok(()) => assert!(t < 1e5, "the budget never filled"),
+            Err(e) => {
+                // A refused batch changes nothing (the prediction to its time aside, which the
+                // filter does before it looks at the readings' positions: the time is the same).
+                assert_eq!(est.variance_map(), before.0);
+                assert_eq!(est.mean_map(0).unwrap(), before.1);
+                break e;
+            }
+        }
+    };
+    assert!(after_hover > 0);
+    match err {
+        ModelError::ExactStateFull {
+            capacity, needed, ..
+        } => {
+            assert!(needed > capacity && capacity > 10, "{err}");
+            assert!(err.to_string().contains("measured positions"), "{err}");
+        }
+        e => panic!("expected ExactStateFull, got {e}"),
+    }
+}
+
+/// Checks that `assimilation`'s variance is at least the exact posterior's, to 1e-9 relative
+/// (1e-6 for smooth spatial kernels), at every grid point and at `queries`.
+fn assert_not_over_confident(
+    model: &Model,
+    assimilation: Assimilation,
+    flights: &[Vec<[f64; 2]>],
+    queries: &[[f64; 2]],
+) -> Result<(), String> {
+    let run = fly(model, assimilation, flights, 2);
+    let g = grid();
+    let mut points = g.points().to_vec();
+    points.extend_from_slice(queries);
+    let post = batch_gp::posterior(&model.oracle(), model.noise, &run.obs, run.time, &points);
+    // Smooth spatial kernels carry the estimator's 1e-10·N jitter on R, which a near-singular R
+    // amplifies: even the exact assimilation differs from the oracle by ~2e-8 there.
+    // Absolutely, that is ~1e-8 σ² where the posterior variance is itself tiny.
+    let (relative, absolute) = if model.shape.is_smooth() {
+        (1e-6, 1e-8 * model.sigma * model.sigma)
+    } else {
+        (1e-9, 0.0)
+    };
+    for (k, p) in points.iter().enumerate() {
+        let v = run.est.estimate_at(*p).unwrap().variance;
+        let exact = post.variance[k];
+        if v < exact * (1.0 - relative) - absolute {
+            return Err(format!(
+                "{assimilation:?} at {p:?}: variance {v} below the exact {exact} ({:+.2}%)",
+                100.0 * (v / exact - 1.0)
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn any_flight() -> impl Strategy<Value = Flight> {
+    prop_oneof![
+        Just(Flight::Lines),
+        Just(Flight::Waypoints),
+        Just(Flight::Hover),
+        Just(Flight::Revisit),
+    ]
+}
+
+fn any_model() -> impl Strategy<Value = Model> {
+    (
+        prop_oneof![Just(Matern::Half), Just(Matern::ThreeHalves)],
+        prop_oneof![
+            Just(SpatialShape::Matern12),
+            Just(SpatialShape::Matern32),
+            Just(SpatialShape::SquaredExponential)
+        ],
+        prop_oneof![Just(300.0), Just(3600.0), Just(3.0 * 3600.0)],
+        prop_oneof![Just(300.0), Just(600.0), Just(1500.0)],
+        prop_oneof![Just(0.2), Just(0.5)],
+    )
+        .prop_map(|(nu, shape, ell_t, ell_s, noise)| Model {
+            nu,
+            shape,
+            sigma: 2.11,
+            ell_t,
+            ell_s,
+            noise,
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 128, ..ProptestConfig::default() })]
+
+    #[test]
+    fn conservative_variance_is_never_below_the_exact_posterior(
+        model in any_model(),
+        flight in any_flight(),
+        drones in 1usize..4,
+        steps in 5usize..40,
+        seed in 0u64..1000,
+    ) {
+        let flights = trajectories(flight, drones, steps, seed);
+        let queries = query_points(seed + 1, 12);
+        if let Err(e) = assert_not_over_confident(&model, Assimilation::Conservative, &flights, &queries) {
+            return Err(TestCaseError::fail(format!("{model:?} {flight:?} {drones} drones {steps} steps: {e}")));
+        }
+    }
+}
+
+#[test]
+fn a_drone_hovering_off_the_grid_for_30_minutes_never_gets_more_clarity_than_exact() {
+    // Between four grid points; the thesis temporal lengthscale.
+    let model = Model {
+        ell_t: 183.0 * 60.0,
+        ..rough()
+    };
+    let hover = [[300.0 + 37.0, 270.0 + 41.0]];
+    let g = grid();
+    let mut found = Vec::new();
+    g.nearest(hover[0], 1, &mut found);
+    let nearest = found[0];
+    let mut conservative =
+        Estimator::new(g.clone(), model.field(), EstimatorConfig::default(), 0.0).unwrap();
+    let mut white = Estimator::new(
+        g.clone(),
+        model.field(),
+        EstimatorConfig {
+            assimilation: Assimilation::White,
+            ..EstimatorConfig::default()
+        },
+        0.0,
+    )
+    .unwrap();
+    let mut obs = Vec::new();
+    let mut white_was_over_confident = false;
+    for k in 1..=360 {
+        let t = 5.0 * k as f64;
+        let m = Measurement {
+            position: hover[0],
+            values: vec![0.3, -0.2],
+        };
+        obs.push(Obs {
+            t,
+            p: m.position,
+            y: m.values.clone(),
+        });
+        conservative
+            .assimilate(t, std::slice::from_ref(&m))
+            .unwrap();
+        white.assimilate(t, std::slice::from_ref(&m)).unwrap();
+        if k % 30 == 0 {
+            let node = g.points()[nearest];
+            let exact =
+                batch_gp::posterior(&model.oracle(), model.noise, &obs, t, &[node, hover[0]]);
+            let q = conservative.clarity_map()[nearest];
+            let q_exact = 1.0 / (1.0 + exact.variance[0]);
+            assert!(
+                q <= q_exact * (1.0 + 1e-9),
+                "minute {}: clarity {q} at the nearest node above the exact {q_exact}",
+                k / 12
+            );
+            let at = conservative.estimate_at(hover[0]).unwrap();
+            assert!(at.variance >= exact.variance[1] * (1.0 - 1e-9));
+            white_was_over_confident |= white.clarity_map()[nearest] > q_exact * (1.0 + 1e-3);
+        }
+    }
+    assert!(
+        white_was_over_confident,
+        "the white update was expected to claim more clarity than the exact posterior here"
+    );
+}
+
+#[test]
+fn on_the_grid_every_assimilation_is_the_batch_gp() {
+    let model = rough();
+    let g = grid();
+    let mut rng = StdRng::seed_from_u64(4);
+    let flights: Vec<Vec<[f64; 2]>> = (0..20)
+        .map(|_| {
+            (0..3)
+                .map(|_| g.points()[rng.random_range(0..g.len())])
+                .collect()
+        })
+        .collect();
+    for assimilation in Assimilation::ALL {
+        let run = fly(&model, assimilation, &flights, 6);
+        let (dm, dv) = compare_with_batch(&model, &run, &[]);
+        assert!(dm < 1e-9 && dv < 1e-9, "{assimilation:?}: {dm:e} {dv:e}");
+    }
+}
