@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::error::ModelError;
-use crate::estimator::FieldModel;
+use crate::estimator::{Assimilation, FieldModel};
 use crate::grid::{Domain, DomainSpec, Grid};
 use crate::plan::Plan;
 
@@ -389,6 +389,14 @@ pub struct MissionSpec {
     /// Mission length (s), a whole number of steps; none: until deleted.
     #[serde(default)]
     pub duration_s: Option<f64>,
+    /// How readings off the grid are assimilated (default `conservative`): `exact` (every measured
+    /// position joins the filter, the exact batch GP; its memory grows with the positions measured,
+    /// so the mission's memory budget may refuse steps later in the mission), `conservative` (never
+    /// less variance than the exact posterior) or `white` (kriging residuals taken as white in time:
+    /// over-confident off the grid, kept for comparison).
+    #[serde(default)]
+    #[schema(default = "conservative")]
+    pub assimilation: Assimilation,
 }
 
 impl MissionSpec {
@@ -633,6 +641,20 @@ pub struct MissionView {
     pub error: Option<String>,
     /// Its targets against what its drones can hold, with warnings (MATH §4).
     pub feasibility: crate::feasibility::FeasibilityReport,
+    /// Steps whose update the filter refused (covariance no longer positive definite, `exact` over
+    /// the memory budget): each closed on the last good state and the mission went on.
+    pub steps_refused: u64,
+    /// The latest such refusal.
+    pub last_refusal: Option<StepRefusal>,
+}
+
+/// A step whose update the filter refused: its readings from the refused time on were not
+/// assimilated, and the filter kept its last good state (predicted to the step time when it could).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct StepRefusal {
+    pub step: u64,
+    /// The filter's error.
+    pub message: String,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1149,6 +1171,20 @@ pub mod wire {
         squared_exponential,
     }
 
+    /// How readings off the grid are assimilated. `exact`: every measured position joins the
+    /// filter state, so it equals the exact batch GP; its memory grows with the positions measured
+    /// and the mission's memory budget may refuse later steps. `conservative` (the default): the
+    /// reported variance is never below the exact posterior's. `white`: kriging residuals treated
+    /// as white in time, which is over-confident off the grid (reported variance below the exact
+    /// one wherever readings were off the grid); kept for comparison.
+    #[derive(ToSchema)]
+    #[allow(non_camel_case_types)]
+    pub enum AssimilationWire {
+        exact,
+        conservative,
+        white,
+    }
+
     /// A committed plan: reference positions and the tube radius R around them.
     #[derive(ToSchema)]
     pub struct PlanWire {
@@ -1194,6 +1230,11 @@ schema_by_mirror!(
     crate::kernel::SpatialShape,
     "SpatialShape",
     wire::SpatialShapeWire
+);
+schema_by_mirror!(
+    crate::estimator::Assimilation,
+    "Assimilation",
+    wire::AssimilationWire
 );
 schema_by_mirror!(Plan, "Plan", wire::PlanWire);
 schema_by_mirror!(
@@ -1252,6 +1293,7 @@ pub(crate) mod tests_support {
             source: None,
             clock: ClockSpec::Lockstep { deadline_s: 5.0 },
             duration_s: Some(100.0),
+            assimilation: Assimilation::default(),
         }
     }
 
@@ -1355,6 +1397,28 @@ mod tests {
         let back: MissionSpec = serde_json::from_value(json.clone()).unwrap();
         assert_eq!(serde_json::to_value(&back).unwrap(), json);
         assert_eq!(spec.steps(), Some(20));
+    }
+
+    #[test]
+    fn the_assimilation_defaults_to_conservative_and_its_schema_lists_the_three_names() {
+        let mut json = serde_json::to_value(example_spec()).unwrap();
+        json.as_object_mut().unwrap().remove("assimilation");
+        let spec: MissionSpec = serde_json::from_value(json.clone()).unwrap();
+        assert_eq!(spec.assimilation, Assimilation::Conservative);
+        for a in Assimilation::ALL {
+            json["assimilation"] = a.name().into();
+            let spec: MissionSpec = serde_json::from_value(json.clone()).unwrap();
+            assert_eq!(spec.assimilation, a);
+            assert_eq!(serde_json::to_value(a).unwrap(), a.name());
+        }
+        json["assimilation"] = "bogus".into();
+        let e = serde_json::from_value::<MissionSpec>(json).unwrap_err();
+        assert!(e.to_string().contains("unknown variant"), "{e}");
+        let schema = serde_json::to_value(Assimilation::schema()).unwrap();
+        let names: Vec<&str> = Assimilation::ALL.iter().map(|a| a.name()).collect();
+        assert_eq!(schema["enum"], serde_json::json!(names), "{schema}");
+        let text = schema["description"].as_str().unwrap_or_default();
+        assert!(text.contains("over-confident off the grid"), "{schema}");
     }
 
     #[test]

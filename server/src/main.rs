@@ -107,6 +107,14 @@ async fn main() -> anyhow::Result<()> {
         "--agent-burst must be a number >= 1, got {}",
         args.agent_burst
     );
+    // The log (refused filter steps, failures) on stderr, beside the notes; stdout keeps the two
+    // start lines launchers read.
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_max_level(tracing::Level::INFO)
+        .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
     let local = listener.local_addr()?;
     let (admin_token, generated) = match args.admin_token.filter(|t| !t.trim().is_empty()) {

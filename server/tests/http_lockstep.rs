@@ -8,7 +8,7 @@ mod http_support;
 
 use std::time::{Duration, Instant};
 
-use clarity_server::estimator::{Estimator, EstimatorConfig, FieldModel};
+use clarity_server::estimator::{Assimilation, Estimator, EstimatorConfig, FieldModel};
 use clarity_server::grid::{Domain, Grid};
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use clarity_server::mission::{Reading, assimilate_batch};
@@ -383,4 +383,143 @@ fn an_accelerated_mission_steps_on_its_own_and_decides_proposals_on_arrival() {
     a.measure(None, &[(0, t, [300.0, 300.0], [1.0, 1.0])]).ok();
     let later = a.step(k + 2);
     assert_eq!(later["visits"], json!([[300.0, 300.0]]));
+}
+
+/// An `exact` mission adds every position it measures to its filter, so with a memory budget
+/// that fits the grid (80 points) and some 20 measured positions besides, the filter refuses a
+/// step's update once the positions outgrow it. The refused step still closes, on the last good
+/// state (predicted to the step time, nothing assimilated: no cell's clarity rises), the refusal is
+/// counted in the view and in /metrics, and the mission goes on: the server's maps equal at every
+/// step, bit for bit, an in-process exact filter with the same budget that skips the refused
+/// updates, and a later reading at an already measured position is assimilated again.
+#[test]
+fn an_exact_mission_over_its_memory_budget_refuses_steps_and_goes_on_from_its_last_good_state() {
+    // 101² entries of (1 + n_k²) doubles: the grid's and 20 positions' Ẽ and kriging factor.
+    let budget: u64 = 101 * 101 * 16;
+    let db = std::env::temp_dir().join(format!(
+        "clarity-exact-refusal-{}.sqlite",
+        std::process::id()
+    ));
+    let args = [
+        "--memory-budget".to_string(),
+        budget.to_string(),
+        "--db".to_string(),
+        db.display().to_string(),
+    ];
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let server = Server::start(&args);
+    let mut exact = spec(20.0);
+    exact["assimilation"] = json!("exact");
+    let id = server.mission(&exact);
+    let view = server.get(&format!("/api/missions/{id}")).ok();
+    assert_eq!(view["spec"]["assimilation"], "exact");
+    assert_eq!(view["steps_refused"], 0);
+    let a = server.agent(id);
+
+    let mut reference = {
+        let est = reference_estimator();
+        let config = EstimatorConfig {
+            assimilation: Assimilation::Exact,
+            memory_budget: budget,
+            ..EstimatorConfig::default()
+        };
+        Estimator::new(est.grid().clone(), *est.model(), config, 0.0).unwrap()
+    };
+    // Off-grid positions, a new one each step (cell centres are at 50 + 100 i).
+    let position = |k: u64| {
+        [
+            13.0 + ((k * 137) % 970) as f64,
+            7.0 + ((k * 59) % 780) as f64,
+        ]
+    };
+    let mut previous = floats(&a.step(0)["clarity"]);
+    let mut refused_at: Option<u64> = None;
+    let mut refusals = 0u64;
+    let mut accepted_again = false;
+    let mut k = 0u64;
+    let last = loop {
+        assert!(
+            k < 150,
+            "the exact filter never outgrew a budget of {budget} bytes"
+        );
+        a.propose(k, Value::Null).ok();
+        let t = (k + 1) as f64 * DT;
+        // Two steps after the first refusal: the first position again, which the filter holds.
+        let p = match refused_at {
+            Some(r) if k == r + 1 => position(0),
+            _ => position(k),
+        };
+        let values = [(k as f64 * 0.3).sin(), (k as f64 * 0.2).cos()];
+        a.measure(Some(k + 1), &[(k, t, p, values)]).ok();
+        let state = a.step(k + 1);
+        let clarity = floats(&state["clarity"]);
+
+        let mut batch = vec![as_reading(0, (k, t, p, values))];
+        let refused = assimilate_batch(&mut reference, &mut batch).is_err();
+        reference.predict_to(t).unwrap();
+        let expected = reference.clarity_map();
+        assert!(
+            clarity
+                .iter()
+                .zip(&expected)
+                .all(|(x, y)| x.to_bits() == y.to_bits()),
+            "step {}: the server's clarity differs from the reference's",
+            k + 1
+        );
+        let view = server.get(&format!("/api/missions/{id}")).ok();
+        assert_eq!(view["status"], "running", "{view}");
+        assert_eq!(view["error"], Value::Null, "{view}");
+        if refused {
+            refusals += 1;
+            refused_at.get_or_insert(k + 1);
+            // Nothing assimilated: every cell only decayed towards the prior, none reads 1.
+            assert!(
+                clarity
+                    .iter()
+                    .zip(&previous)
+                    .all(|(now, before)| now <= before && *now < 1.0),
+                "step {}: a refused step raised clarity",
+                k + 1
+            );
+            assert_eq!(view["last_refusal"]["step"], k + 1, "{view}");
+            let message = view["last_refusal"]["message"].as_str().unwrap_or_default();
+            assert!(message.contains("budget"), "{view}");
+        }
+        assert_eq!(view["steps_refused"], refusals, "{view}");
+        if refused_at.is_some_and(|r| k == r + 1) {
+            accepted_again = !refused;
+        }
+        previous = clarity;
+        k += 1;
+        if refused_at.is_some_and(|r| k >= r + 3) {
+            break view;
+        }
+    };
+    let r = refused_at.unwrap();
+    assert!(
+        accepted_again,
+        "a reading at a position already measured was refused: {last}"
+    );
+    let replay = server.get(&format!("/api/missions/{id}/maps/clarity?step={}", r + 2));
+    assert_eq!(replay.ok()["step"], r + 2);
+    let metrics = server.get_raw("/metrics").text().unwrap();
+    let needle = format!("clarity_steps_refused_total{{mission=\"{id}\"}} {refusals}");
+    assert!(metrics.contains(&needle), "{needle} not in\n{metrics}");
+
+    // A restart replays the refusals: the same count, the same maps bit for bit.
+    let before = server.get(&format!("/api/missions/{id}/maps/clarity")).ok();
+    drop(server);
+    let server = Server::start(&args);
+    let view = server.get(&format!("/api/missions/{id}")).ok();
+    assert_eq!(view["steps_refused"], refusals, "{view}");
+    assert_eq!(view["last_refusal"], last["last_refusal"], "{view}");
+    let after = server.get(&format!("/api/missions/{id}/maps/clarity")).ok();
+    assert_eq!(after["step"], before["step"]);
+    let bits =
+        |v: &Value| -> Vec<u64> { floats(&v["values"]).iter().map(|x| x.to_bits()).collect() };
+    assert_eq!(bits(&after), bits(&before));
+    drop(server);
+    for suffix in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{suffix}", db.display()));
+    }
 }

@@ -22,6 +22,10 @@ fn a_valid_mission_is_created_with_step_zero_ready() {
     assert_eq!(v["step"], 0);
     assert_eq!(v["phase"], "proposing");
     assert_eq!(v["spec"]["model"]["temporal"]["lengthscale_s"], 600.0);
+    // No `assimilation` in the request: the default, reported with no refused step yet.
+    assert_eq!(v["spec"]["assimilation"], "conservative");
+    assert_eq!(v["steps_refused"], 0);
+    assert_eq!(v["last_refusal"], Value::Null);
     let id = v["id"].as_u64().unwrap();
     let got = server.get(&format!("/api/missions/{id}")).ok();
     assert_eq!(got["id"], id);
@@ -164,6 +168,16 @@ fn malformed_specs_are_refused_naming_the_field_and_change_nothing() {
             "name",
         ),
         (Box::new(|s| s["unexpected"] = json!(1)), 422, "unexpected"),
+        (
+            Box::new(|s| s["assimilation"] = json!("kalman")),
+            422,
+            "assimilation",
+        ),
+        (
+            Box::new(|s| s["assimilation"] = json!(1)),
+            422,
+            "assimilation",
+        ),
     ];
     for (mutate, status, field) in cases {
         let mut s = spec(10.0);

@@ -342,6 +342,23 @@ fn openapi_lists_every_route_and_the_wire_types() {
     }
     let spec_props = schemas["MissionSpec"]["properties"].as_object().unwrap();
     assert!(spec_props.contains_key("sample_period_s"));
+    // The assimilation: its three names, and the warning about `white`.
+    assert!(spec_props.contains_key("assimilation"));
+    let assimilation = &schemas["Assimilation"];
+    assert_eq!(
+        assimilation["enum"],
+        json!(["exact", "conservative", "white"]),
+        "{assimilation}"
+    );
+    assert!(
+        assimilation["description"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("over-confident off the grid"),
+        "{assimilation}"
+    );
+    let view_props = schemas["MissionView"]["properties"].as_object().unwrap();
+    assert!(view_props.contains_key("steps_refused") && view_props.contains_key("last_refusal"));
 }
 
 #[test]
@@ -355,6 +372,7 @@ fn health_and_metrics() {
     let text = server.get_raw("/metrics").text().unwrap();
     for needle in [
         format!("clarity_steps_total{{mission=\"{id}\"}} 1"),
+        format!("clarity_steps_refused_total{{mission=\"{id}\"}} 0"),
         format!("clarity_measurements_total{{mission=\"{id}\"}} 1"),
         format!("clarity_agents{{mission=\"{id}\",state=\"active\"}} 1"),
         format!("clarity_assimilation_seconds_count{{mission=\"{id}\"}} 1"),

@@ -61,6 +61,11 @@ struct MissionArgs {
     /// the thesis's results; see sim/docs/runner.md).
     #[arg(long)]
     readings_on_grid: bool,
+    /// How the filter assimilates readings off the grid: exact (the exact GP; its memory grows
+    /// with the positions measured), conservative (never below the exact variance) or white (the
+    /// old update, over-confident off the grid). Overrides the scenario's.
+    #[arg(long, default_value = "conservative", value_name = "NAME")]
+    assimilation: clarity_server::estimator::Assimilation,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -68,6 +73,12 @@ struct MissionArgs {
 
 impl MissionArgs {
     fn scenario(&self) -> anyhow::Result<Scenario> {
+        let mut scenario = self.scenario_as_given()?;
+        scenario.assimilation = self.assimilation;
+        Ok(scenario)
+    }
+
+    fn scenario_as_given(&self) -> anyhow::Result<Scenario> {
         let Some(path) = &self.data else {
             return Ok(Scenario::preset(&self.scenario)?);
         };
@@ -133,6 +144,9 @@ enum Command {
         /// Move each reading to the nearest grid node, as `run --readings-on-grid`.
         #[arg(long)]
         readings_on_grid: bool,
+        /// The filter's assimilation for every run, as `run --assimilation`.
+        #[arg(long, default_value = "conservative", value_name = "NAME")]
+        assimilation: clarity_server::estimator::Assimilation,
         /// Where the table (comparison.md), plots and each run's report go.
         #[arg(long, default_value = "compare-out")]
         out: PathBuf,
@@ -166,6 +180,9 @@ enum Command {
         /// Stop when the mission finishes and print its wall time (a benchmark of the whole system).
         #[arg(long)]
         until_finished: bool,
+        /// The mission's assimilation (its spec's `assimilation`), as `run --assimilation`.
+        #[arg(long, default_value = "conservative", value_name = "NAME")]
+        assimilation: clarity_server::estimator::Assimilation,
     },
     /// Perceivability (thesis 5.1.2): solve the HJB of thesis (5.20) for a request (the JSON body of
     /// `POST /api/analysis/perceivability`) and print the (q*, T) domain and the optimal closed loop
@@ -485,11 +502,17 @@ fn run_one(
 fn print_summary(r: &RunReport) {
     let m = &r.summary;
     println!(
-        "{} x{} on {}: time-averaged mean clarity {:.3}, final {:.3}; time-averaged RMSE {:.3} m/s, final {:.3}; \
-         {} commits, {} holds, {} refused; closest approach {:.1} m; wall {:.2} s (filter {:.2}, agents {:.2}, world {:.2})",
+        "{} x{} on {}, {} assimilation{}: time-averaged mean clarity {:.3}, final {:.3}; time-averaged RMSE {:.3} m/s, final {:.3}; \
+         {} commits, {} holds, {} refused; {} steps refused by the filter; closest approach {:.1} m; wall {:.2} s (filter {:.2}, agents {:.2}, world {:.2})",
         r.options.controller.name(),
         r.options.agents,
         r.scenario.name,
+        r.scenario.assimilation.name(),
+        if r.scenario.assimilation == clarity_server::estimator::Assimilation::White {
+            " (over-confident off the grid)"
+        } else {
+            ""
+        },
         m.time_avg_mean_clarity,
         m.final_mean_clarity,
         m.time_avg_rmse,
@@ -497,6 +520,7 @@ fn print_summary(r: &RunReport) {
         m.commits,
         m.holds,
         m.refused,
+        m.steps_refused,
         m.min_separation,
         m.wall_s,
         m.filter_s,
@@ -516,6 +540,7 @@ fn demo(
     seed: u64,
     server_bin: Option<PathBuf>,
     until_finished: bool,
+    assimilation: clarity_server::estimator::Assimilation,
 ) -> anyhow::Result<()> {
     if !(speedup.is_finite() && speedup > 0.0) {
         anyhow::bail!("--speedup must be a positive number");
@@ -526,7 +551,8 @@ fn demo(
     };
     clarity_sim::launch::sibling_binary("clarity-agent")?;
     eprintln!("preparing the {scenario} scenario ...");
-    let scenario = Scenario::preset(scenario)?;
+    let mut scenario = Scenario::preset(scenario)?;
+    scenario.assimilation = assimilation;
     let (stop_tx, stop_rx) = std::sync::mpsc::channel::<()>();
     ctrlc::set_handler(move || {
         let _ = stop_tx.send(());
@@ -548,10 +574,11 @@ fn demo(
     let launched = std::time::Instant::now();
     println!();
     println!(
-        "Clarity demo: {} drones ({}) over the {} scenario",
+        "Clarity demo: {} drones ({}) over the {} scenario, {} assimilation",
         agents,
         controller.name(),
-        scenario.name
+        scenario.name,
+        scenario.assimilation.name()
     );
     println!("  dashboard:   {}/?mission={}", server.url, mission.id);
     println!("  admin token: {}", server.admin_token);
@@ -632,6 +659,7 @@ fn main() -> anyhow::Result<()> {
             seed,
             server_bin,
             until_finished,
+            assimilation,
         } => demo(
             &scenario,
             &bind,
@@ -642,6 +670,7 @@ fn main() -> anyhow::Result<()> {
             seed,
             server_bin,
             until_finished,
+            assimilation,
         ),
         Command::Run {
             mission,
@@ -700,13 +729,15 @@ fn main() -> anyhow::Result<()> {
             duration,
             seed,
             readings_on_grid,
+            assimilation,
             out,
             quiet,
         } => {
             std::fs::create_dir_all(&out)?;
             let mut markdown = String::new();
             for name in &scenarios {
-                let scenario = Scenario::preset(name)?;
+                let mut scenario = Scenario::preset(name)?;
+                scenario.assimilation = assimilation;
                 let mut reports = Vec::new();
                 for &n in &agents {
                     for &c in &controllers {
@@ -729,8 +760,9 @@ fn main() -> anyhow::Result<()> {
                 let refs: Vec<&RunReport> = reports.iter().collect();
                 let table = markdown_table(&refs);
                 let section = format!(
-                    "## {name} (kernel: {})\n\n{table}\n",
-                    scenario.kernel_source
+                    "## {name} (kernel: {}; {} assimilation)\n\n{table}\n",
+                    scenario.kernel_source,
+                    scenario.assimilation.name()
                 );
                 println!("{section}");
                 markdown.push_str(&section);

@@ -324,6 +324,8 @@ pub struct Summary {
     pub commits: u64,
     pub holds: u64,
     pub refused: u64,
+    /// Steps whose update the filter refused (the run went on from its last good state).
+    pub steps_refused: u64,
     pub min_separation: f64,
     /// Total wall time (s) and its parts.
     pub wall_s: f64,
@@ -629,7 +631,10 @@ pub fn run(
     let mut estimator = Estimator::new(
         grid.clone(),
         scenario.model,
-        EstimatorConfig::default(),
+        EstimatorConfig {
+            assimilation: scenario.assimilation,
+            ..EstimatorConfig::default()
+        },
         0.0,
     )?;
 
@@ -660,6 +665,7 @@ pub fn run(
     let (mut filter_total, mut agents_total, mut world_total) = (0.0, 0.0, 0.0);
 
     let mut step_counts = (0u32, 0u32, 0u32);
+    let mut steps_refused = 0u64;
     let mut timings = (0.0, 0.0, 0.0, 0.0);
     for k in 0..=steps {
         let t = k as f64 * dt;
@@ -820,8 +826,16 @@ pub fn run(
         let world_ms = world_start.elapsed().as_secs_f64() * 1e3;
 
         let filter_start = Instant::now();
-        estimator.predict_to(t_next)?;
-        assimilate_batch(&mut estimator, &mut batch)?;
+        // An update the filter refuses (the exact assimilation over the memory budget, a covariance
+        // no longer positive definite) changes nothing in it: the step goes on from the last good
+        // state, as the server's does (`clarity_server::http::runtime::run_step`).
+        if estimator
+            .predict_to(t_next)
+            .and_then(|()| assimilate_batch(&mut estimator, &mut batch))
+            .is_err()
+        {
+            steps_refused += 1;
+        }
         let filter_ms = filter_start.elapsed().as_secs_f64() * 1e3;
         timings = (
             filter_ms,
@@ -831,12 +845,13 @@ pub fn run(
         );
     }
 
-    let summary = summarise(
+    let mut summary = summarise(
         &series,
         totals,
         started.elapsed(),
         (filter_total, agents_total, world_total),
     );
+    summary.steps_refused = steps_refused;
     let shape = grid
         .regular_shape()
         .ok_or_else(|| RunError::Setup("grid is not regular".into()))?;
@@ -936,6 +951,7 @@ fn summarise(
         commits: totals.0,
         holds: totals.1,
         refused: totals.2,
+        steps_refused: 0,
         min_separation: series
             .iter()
             .map(|r| r.min_separation)

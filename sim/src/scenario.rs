@@ -15,7 +15,7 @@ use clarity_server::ModelError;
 use clarity_server::api::{
     ClockSpec, GridSpacing, MissionSpec, Placement, SafetySpec, SimulationSource, TargetSpec,
 };
-use clarity_server::estimator::FieldModel;
+use clarity_server::estimator::{Assimilation, FieldModel};
 use clarity_server::grid::{Domain, Grid};
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use serde::Serialize;
@@ -96,6 +96,8 @@ pub struct Scenario {
     pub truth: Truth,
     /// How the kernel was obtained, for reports ("thesis", or the variogram fit and its residual).
     pub kernel_source: String,
+    /// How the filter assimilates readings off the grid (the mission spec's `assimilation`).
+    pub assimilation: Assimilation,
 }
 
 /// The thesis mission's field model (σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5 m/s).
@@ -134,6 +136,7 @@ impl Scenario {
                 dt: 60.0,
             },
             kernel_source: "thesis Ch. 5.2.5".into(),
+            assimilation: Assimilation::default(),
         }
     }
 
@@ -303,6 +306,7 @@ impl Scenario {
             source: Some(source),
             clock,
             duration_s: Some(self.duration),
+            assimilation: self.assimilation,
         }
     }
 
@@ -343,6 +347,7 @@ impl Scenario {
         s.target = spec.target.default;
         s.zones = spec.safety.no_fly.clone();
         s.kernel_source = "the mission's".into();
+        s.assimilation = spec.assimilation;
         Ok((s, source.seed))
     }
 }

@@ -71,10 +71,17 @@ fn run_writes_series_maps_and_a_recording_and_compare_writes_table_and_plots() {
         "--record",
         rrd.to_str().unwrap(),
     ]);
-    assert!(text.contains("direct x2 on demo"), "{text}");
+    assert!(
+        text.contains("direct x2 on demo, conservative assimilation"),
+        "{text}"
+    );
     for f in ["series.csv", "report.json", "maps.json"] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["scenario"]["assimilation"], "conservative");
+    assert_eq!(report["summary"]["steps_refused"], 0);
     assert!(std::fs::read(&rrd).unwrap().starts_with(b"RRF2"));
 
     let cmp = dir.join("compare");
@@ -93,12 +100,54 @@ fn run_writes_series_maps_and_a_recording_and_compare_writes_table_and_plots() {
         cmp.to_str().unwrap(),
     ]);
     assert!(
-        text.contains("| direct | 2 |") && text.contains("| random | 2 |"),
+        text.contains("| direct | 2 |")
+            && text.contains("| random | 2 |")
+            && text.contains("conservative assimilation"),
         "{text}"
     );
     for f in ["comparison.md", "thesis_clarity.svg", "thesis_rmse.svg"] {
         assert!(cmp.join(f).is_file(), "{f} missing");
     }
     assert!(sim(&["run", "--help"]).contains("--controller"));
+    // --assimilation overrides the scenario's; white says it is over-confident; a wrong name is
+    // refused.
+    let white = dir.join("white");
+    let text = sim(&[
+        "run",
+        "--scenario",
+        "thesis",
+        "--agents",
+        "1",
+        "--duration",
+        "10",
+        "--quiet",
+        "--assimilation",
+        "white",
+        "--out",
+        white.to_str().unwrap(),
+    ]);
+    assert!(
+        text.contains("white assimilation (over-confident off the grid)"),
+        "{text}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(white.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["scenario"]["assimilation"], "white");
+    for command in ["run", "compare", "demo"] {
+        assert!(
+            sim(&[command, "--help"]).contains("--assimilation"),
+            "{command}"
+        );
+    }
+    let bad = Command::new(env!("CARGO_BIN_EXE_clarity-sim"))
+        .args(["run", "--assimilation", "kalman"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("unknown assimilation"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -223,6 +223,7 @@ fn report(controller: ControllerKind, agents: usize, rate: f64) -> RunReport {
             commits: 0,
             holds: 0,
             refused: 0,
+            steps_refused: 0,
             min_separation: nan,
             wall_s: 0.0,
             filter_s: 0.0,

@@ -2,6 +2,8 @@
 //! gathers information (clarity up, error down) on a small version of the thesis scenario.
 
 use clarity_agents::safe_set::SafeSet;
+use clarity_server::api::ClockSpec;
+use clarity_server::estimator::Assimilation;
 use clarity_server::grid::Domain;
 use clarity_sim::runner::{ControllerKind, Frame, RunOptions, RunReport, run, safe_region};
 use clarity_sim::scenario::{Scenario, Zone};
@@ -155,4 +157,39 @@ fn bad_options_are_refused() {
     assert!(run(&s, &o, &mut |_: &Frame<'_>| Ok(())).is_err());
     assert!(Scenario::preset("nope").is_err());
     assert!("nope".parse::<ControllerKind>().is_err());
+}
+
+/// The scenario's assimilation goes into the mission spec and back, and the runner's filter uses
+/// it: the white update, over-confident off the grid, reports more clarity than the conservative
+/// one from the same readings (the drones measure off the grid).
+#[test]
+fn the_runner_assimilates_as_its_scenario_says() {
+    for a in Assimilation::ALL {
+        let mut s = Scenario::thesis();
+        s.assimilation = a;
+        let spec = s.mission_spec(3, 50.0, ClockSpec::Lockstep { deadline_s: 30.0 });
+        assert_eq!(spec.assimilation, a);
+        let (back, seed) = Scenario::from_mission_spec(&spec).unwrap();
+        assert_eq!((back.assimilation, seed), (a, 3));
+    }
+    let short = RunOptions {
+        duration: 60.0,
+        ..options(ControllerKind::Direct, 2, 1)
+    };
+    let report = |a: Assimilation| {
+        let mut s = small();
+        s.assimilation = a;
+        let r = run(&s, &short, &mut |_: &Frame<'_>| Ok::<(), String>(())).unwrap();
+        assert_eq!(r.scenario.assimilation, a);
+        assert_eq!(r.summary.steps_refused, 0);
+        r.summary.final_mean_clarity
+    };
+    let (white, conservative) = (
+        report(Assimilation::White),
+        report(Assimilation::Conservative),
+    );
+    assert!(
+        white > conservative,
+        "white {white} vs conservative {conservative}"
+    );
 }

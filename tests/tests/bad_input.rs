@@ -447,7 +447,8 @@ fn spec() -> Value {
             "centre_fraction": [0.55, 0.5]
         }},
         "clock": {"mode": "lockstep", "deadline_s": 30.0},
-        "duration_s": 7200.0
+        "duration_s": 7200.0,
+        "assimilation": "conservative"
     })
 }
 
@@ -974,6 +975,9 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         ("geo.lon_deg", json!(-180.5), "geo.lon_deg"),
         ("domain", json!([0, 0, 4000, 3000]), "domain"),
         ("model", json!("matern12"), "model"),
+        ("assimilation", json!("kalman"), "assimilation"),
+        ("assimilation", json!("Exact"), "assimilation"),
+        ("assimilation", json!(["exact"]), "assimilation"),
     ];
     for (path, value, field) in value_cases {
         let v = with(&base, &p(path), value.clone());
@@ -1060,6 +1064,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
             "source.placement",
             "domain.x0_m",
             "domain.y0_m",
+            "assimilation",
         ],
         |what| {
             Case::new(

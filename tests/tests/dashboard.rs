@@ -13,6 +13,7 @@ use clarity_server::api::{
     AgentCredentials, ClockSpec, FleetView, GridInfo, MapView, MissionStatus, MissionView,
     ProcessState,
 };
+use clarity_server::estimator::Assimilation;
 use clarity_tests::{small_scenario, start_server};
 use headless_chrome::browser::tab::point::Point;
 use headless_chrome::protocol::cdp::types::Event;
@@ -375,6 +376,8 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
         ("f-seed", "7".into()),
         ("f-clock", "accelerated".into()),
         ("f-factor", factor.to_string()),
+        // The old update, so the mission panel must mark it over-confident.
+        ("f-assimilation", "white".into()),
     ];
     dash.set(&fields)?;
     // The demo's no-fly zone (centre 8.5, 3.8 km) is left in: it lies outside this 4 × 3 km
@@ -464,8 +467,23 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
         "const e = document.getElementById('feasibility');
          return !e.hidden && e.textContent.includes('q∞') && !e.querySelector('.feasibility-warning')",
     )?;
+    // The mission panel names the assimilation the form sent, and marks `white`.
+    let shown = dash.wait_for(
+        "the mission panel shows the assimilation",
+        10,
+        "const e = document.getElementById('mission-assimilation');
+         return e && document.getElementById('mission-info').contains(e)
+           ? {text: e.textContent, warned: e.classList.contains('assimilation-warning')} : null",
+    )?;
+    assert_eq!(
+        shown["text"], "assimilation: white (over-confident off the grid)",
+        "{shown}"
+    );
+    assert_eq!(shown["warned"], true, "{shown}");
     let view: MissionView = admin.get(&format!("/api/missions/{id}"))?;
     assert!(view.feasibility.warnings.is_empty(), "{view:?}");
+    assert_eq!(view.spec.assimilation, Assimilation::White);
+    assert_eq!(view.steps_refused, 0);
     let spec = &view.spec;
     let expected = scenario.mission_spec(7, 50.0, ClockSpec::Accelerated { factor });
     let corners = |d: &clarity_server::grid::DomainSpec| [d.x0_m, d.y0_m, d.width_m, d.height_m];

@@ -620,6 +620,23 @@ async function selectMission(id) {
   markDirty('field', 'overlay', 'charts', 'table');
 }
 
+/**
+ * The mission panel's assimilation line (server/docs/api.md, "The mission spec"): `white` is the old
+ * update, over-confident off the grid, and says so. A view without the field (an older server) is
+ * the server's default.
+ */
+function assimilationText(a) {
+  const name = a || 'conservative';
+  const help = {
+    exact: 'every measured position joins the filter: the exact GP posterior; its memory grows with the positions measured',
+    conservative: 'never reports less variance than the exact GP posterior',
+    white: 'kriging residuals taken as white in time: the reported clarity is over-confident off the grid',
+  }[name] || '';
+  const warn = name === 'white' ? ' class="assimilation-warning"' : '';
+  const note = name === 'white' ? ' (over-confident off the grid)' : '';
+  return `<span id="mission-assimilation"${warn} title="${escapeHtml(help)}">assimilation: ${escapeHtml(name)}${note}</span>`;
+}
+
 function applyView(view) {
   S.view = view;
   S.spec = view.spec;
@@ -632,6 +649,14 @@ function applyView(view) {
   const clockText = sp.clock.mode === 'accelerated' ? `accelerated ×${sp.clock.factor}` : sp.clock.mode;
   info.push(`clock ${clockText}`, `ΔT ${sp.sample_period_s} s`);
   info.push(sp.source ? `simulated (${escapeHtml(sp.source.scenario)}, seed ${sp.source.seed})` : 'real agents');
+  info.push(assimilationText(sp.assimilation));
+  if (view.steps_refused > 0) {
+    const last = view.last_refusal;
+    const title = last ? escapeHtml(`step ${last.step}: ${last.message}`) : '';
+    info.push(`<span id="mission-refused" class="assimilation-warning" title="${title}">`
+      + `${view.steps_refused} step${view.steps_refused === 1 ? '' : 's'} refused by the filter`
+      + `${last ? ` (last: step ${last.step})` : ''}</span>`);
+  }
   if (view.error) info.push(`<span class="message error">stopped: ${escapeHtml(view.error)}</span>`);
   const html = info.join(' · ');
   if ($('mission-info').dataset.html !== html) {

@@ -151,6 +151,7 @@ export function readSpec() {
     source,
     clock,
     duration_s: num('f-duration'),
+    assimilation: $('f-assimilation').value,
   };
   return spec;
 }

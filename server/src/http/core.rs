@@ -38,7 +38,7 @@ use std::time::{Duration, Instant};
 use crate::api::{
     AgentBrief, AgentStatus, AgentSummary, AgentView, ClockSpec, CommitBrief, GridInfo,
     HistoryPoint, MeasurementAck, MeasurementBatch, MissionSpec, MissionStatus, MissionView, Phase,
-    ProposalOutcome, StatsView, StepEvent, StepState, Telemetry, TruthUpload,
+    ProposalOutcome, StatsView, StepEvent, StepRefusal, StepState, Telemetry, TruthUpload,
 };
 use crate::feasibility::FeasibilityReport;
 use crate::grid::Grid;
@@ -89,6 +89,8 @@ pub struct StepMaps {
     pub visits: Vec<[f64; 2]>,
     /// Wall time of the filter work (s).
     pub seconds: f64,
+    /// The filter refused the step's update (its error): the maps are the last good state's.
+    pub refused: Option<String>,
 }
 
 /// Everything known about a ready step; immutable once published.
@@ -242,6 +244,9 @@ pub struct MissionMetrics {
     pub buckets: [u64; BUCKETS.len()],
     pub seconds_sum: f64,
     pub seconds_count: u64,
+    /// Steps whose update the filter refused, and the latest refusal.
+    pub steps_refused: u64,
+    pub last_refusal: Option<StepRefusal>,
 }
 
 /// Upper bounds (s) of the assimilation histogram's buckets.
@@ -484,6 +489,8 @@ impl MissionCore {
                 .collect(),
             error: self.error.clone(),
             feasibility: self.feasibility.clone(),
+            steps_refused: self.metrics.steps_refused,
+            last_refusal: self.metrics.last_refusal.clone(),
         }
     }
 
@@ -1089,6 +1096,13 @@ impl MissionCore {
             self.metrics.observe(maps.seconds);
         }
         self.metrics.assimilated += maps.visits.len() as u64;
+        if let Some(message) = maps.refused {
+            self.metrics.steps_refused += 1;
+            self.metrics.last_refusal = Some(StepRefusal {
+                step: maps.step,
+                message,
+            });
+        }
         let snapshot = Arc::new(StepSnapshot {
             step: maps.step,
             time_s: maps.time_s,

@@ -126,10 +126,24 @@ fn metrics_text(app: &App) -> String {
     family(
         "clarity_steps_total",
         "counter",
-        "Steps assimilated.",
+        "Steps closed (refused ones included).",
         &mut |o| {
             for (id, m, _, _) in &missions {
                 let _ = writeln!(o, "clarity_steps_total{{mission=\"{id}\"}} {}", m.steps);
+            }
+        },
+    );
+    family(
+        "clarity_steps_refused_total",
+        "counter",
+        "Steps whose update the filter refused (closed on the last good state).",
+        &mut |o| {
+            for (id, m, _, _) in &missions {
+                let _ = writeln!(
+                    o,
+                    "clarity_steps_refused_total{{mission=\"{id}\"}} {}",
+                    m.steps_refused
+                );
             }
         },
     );

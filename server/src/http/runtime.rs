@@ -132,6 +132,9 @@ impl App {
                 let now = Instant::now();
                 let mut core = handle.core();
                 let mut running: Option<StepMaps> = None;
+                // A step the filter could not run at all: the driver finished the mission on it,
+                // and the journal says so with the `finish` that follows.
+                let mut failed: Option<String> = None;
                 for change in m.journal {
                     if let Change::Assimilated { step } = change {
                         if let Some(maps) = running.take().filter(|s| s.step == step) {
@@ -140,10 +143,15 @@ impl App {
                         continue;
                     }
                     if let Effect::Job(job) = core.apply(change, now) {
-                        running = Some(
-                            run_step(&handle.estimator, job)
-                                .map_err(|e| format!("mission {id}: {e}"))?,
-                        );
+                        // A refused update replays as refused (same readings, same filter).
+                        let step = job.step;
+                        match run_step(&handle.estimator, job) {
+                            Ok(maps) => {
+                                log_refusal(id, &maps);
+                                running = Some(maps);
+                            }
+                            Err(e) => failed = Some(step_failure(id, step, &e)),
+                        }
                     }
                 }
                 // What was replayed is stored already.
@@ -152,6 +160,12 @@ impl App {
                 // goes to the store with the driver's first flush).
                 if let Some(maps) = running {
                     core.apply(Change::StepReady(maps), now);
+                }
+                // A failed step whose `finish` the server did not live to store.
+                if let Some(error) = failed
+                    && core.status != crate::api::MissionStatus::Finished
+                {
+                    core.apply(Change::Finish { error: Some(error) }, now);
                 }
                 core.restarted(now);
             }
@@ -232,6 +246,7 @@ impl App {
         let grid = spec.grid(self.config.mission_budget)?;
         let n = (grid.len() * spec.model.temporal.order()) as u64;
         let config = EstimatorConfig {
+            assimilation: spec.assimilation,
             memory_budget: self.config.mission_budget,
             ..EstimatorConfig::default()
         };
@@ -406,7 +421,9 @@ impl MissionHandle {
     }
 }
 
-/// The filter's maps after a step.
+/// The filter's maps after a step. Maps that no valid filter state gives (a variance that is not
+/// finite and positive, a mean that is not finite) are an error, never published: a covariance that
+/// stopped being positive definite must not show as clarity 1.
 fn maps_of(
     est: &Estimator,
     step: u64,
@@ -424,6 +441,15 @@ fn maps_of(
     let mean = (0..est.model().components)
         .map(|c| est.mean_map(c).map_err(|e| e.to_string()))
         .collect::<Result<Vec<_>, _>>()?;
+    if let Some(i) = variance.iter().position(|v| !v.is_finite() || *v <= 0.0) {
+        return Err(format!(
+            "the filter's variance at grid point {i} is {}: its covariance is not positive definite",
+            variance[i]
+        ));
+    }
+    if let Some(c) = mean.iter().position(|m| m.iter().any(|v| !v.is_finite())) {
+        return Err(format!("the filter's mean of component {c} is not finite"));
+    }
     Ok(StepMaps {
         step,
         time_s,
@@ -432,7 +458,26 @@ fn maps_of(
         mean,
         visits,
         seconds,
+        refused: None,
     })
+}
+
+/// Logs a step whose update the filter refused.
+fn log_refusal(mission: u64, maps: &StepMaps) {
+    if let Some(error) = &maps.refused {
+        tracing::warn!(
+            mission,
+            step = maps.step,
+            %error,
+            "the filter refused the step's update; the mission goes on from its last good state"
+        );
+    }
+}
+
+/// The error a mission finishes with when the filter could not run a step at all, logged.
+fn step_failure(mission: u64, step: u64, error: &str) -> String {
+    tracing::error!(mission, step, %error, "the filter step failed; the mission stops");
+    format!("the filter failed at step {step}: {error}")
 }
 
 /// One step of the filter, on the blocking pool: the step's readings in canonical order, one
@@ -440,17 +485,35 @@ fn maps_of(
 /// time. When every reading is at the step time (as the headless runner's are) this is exactly the
 /// runner's `predict_to(t) ; assimilate_batch`, bit for bit: `assimilate` predicts to its time
 /// first, and a prediction by zero is the identity.
+///
+/// An update the filter refuses (a covariance no longer positive definite, the exact
+/// assimilation's state over the memory budget) changes nothing in it: the step's readings from the refused time on are dropped,
+/// the filter is still predicted to the step time, and the maps come back with `refused` set, so
+/// the step closes on the last good state and the mission goes on. `Err` only when no valid maps
+/// can be given at all (see [`maps_of`]).
 pub fn run_step(estimator: &Mutex<Estimator>, job: StepJob) -> Result<StepMaps, String> {
     let started = Instant::now();
     let mut est = estimator
         .lock()
         .map_err(|_| "the estimator was poisoned by an earlier failure".to_string())?;
     let mut batch = job.batch;
-    assimilate_batch(&mut est, &mut batch).map_err(|e| e.to_string())?;
-    est.predict_to(job.time_s).map_err(|e| e.to_string())?;
+    let mut refused = assimilate_batch(&mut est, &mut batch)
+        .err()
+        .map(|e| format!("assimilating the step's readings: {e}"));
+    if let Err(e) = est.predict_to(job.time_s) {
+        let e = format!("predicting to the step time: {e}");
+        refused = Some(match refused {
+            Some(r) => format!("{r}; {e}"),
+            None => e,
+        });
+    }
     let seconds = started.elapsed().as_secs_f64();
+    // Where the agents measured, assimilated or not (the ergodic history of every agent records
+    // them, as the headless runner's does).
     let visits = batch.iter().map(|r| r.position).collect();
-    maps_of(&est, job.step, job.time_s, visits, seconds)
+    let mut maps = maps_of(&est, job.step, job.time_s, visits, seconds)?;
+    maps.refused = refused;
+    Ok(maps)
 }
 
 /// The mission's driver: advances the clock whenever the core says it can.
@@ -485,14 +548,18 @@ async fn drive(handle: Arc<MissionHandle>) {
             }
             Poll::Run(job) => {
                 let est = handle.estimator.clone();
+                let step = job.step;
                 let result = tokio::task::spawn_blocking(move || run_step(&est, job)).await;
                 let change = match result {
-                    Ok(Ok(maps)) => Change::StepReady(maps),
+                    Ok(Ok(maps)) => {
+                        log_refusal(handle.id, &maps);
+                        Change::StepReady(maps)
+                    }
                     Ok(Err(e)) => Change::Finish {
-                        error: Some(format!("the filter refused a step: {e}")),
+                        error: Some(step_failure(handle.id, step, &e)),
                     },
                     Err(e) => Change::Finish {
-                        error: Some(format!("the filter step failed: {e}")),
+                        error: Some(step_failure(handle.id, step, &e.to_string())),
                     },
                 };
                 let effect = handle.change(change);
@@ -508,5 +575,92 @@ async fn durable(written: oneshot::Receiver<Result<(), String>>) -> ApiResult<()
         Ok(Ok(())) => Ok(()),
         Ok(Err(e)) => Err(ApiError::unavailable(format!("the store failed: {e}"))),
         Err(_) => Err(ApiError::unavailable("the store stopped")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::api::tests_support::example_spec;
+    use crate::mission::Reading;
+
+    fn reading(sequence: u64, time: f64, position: [f64; 2]) -> Reading {
+        Reading {
+            agent: 0,
+            sequence,
+            time,
+            position,
+            values: vec![1.0, -0.5],
+        }
+    }
+
+    fn bits(v: &[f64]) -> Vec<u64> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// The estimator refuses a reading older than its time without changing anything (the check
+    /// the core makes first, so here it stands for any refused update): the step closes on the last
+    /// good state, predicted to the step time, exactly as a step without readings; it is counted in
+    /// the mission's view; the next step assimilates again.
+    #[test]
+    fn a_refused_update_closes_the_step_on_the_last_good_state_and_the_mission_goes_on() {
+        let spec = example_spec();
+        let grid = spec.grid(1 << 30).unwrap();
+        let filter = || {
+            let config = EstimatorConfig {
+                assimilation: spec.assimilation,
+                ..EstimatorConfig::default()
+            };
+            Mutex::new(Estimator::new(grid.clone(), spec.model, config, 0.0).unwrap())
+        };
+        let (est, twin) = (filter(), filter());
+        let job = |step: u64, batch: Vec<Reading>| StepJob {
+            step,
+            time_s: step as f64 * spec.sample_period_s,
+            batch,
+        };
+        let first = vec![reading(0, 5.0, [130.0, 170.0])];
+        let one = run_step(&est, job(1, first.clone())).unwrap();
+        assert_eq!(one.refused, None);
+        run_step(&twin, job(1, first)).unwrap();
+
+        let refused = run_step(&est, job(2, vec![reading(1, 2.0, [420.0, 330.0])])).unwrap();
+        let message = refused.refused.clone().expect("the update was refused");
+        assert!(message.contains("before the filter time"), "{message}");
+        let empty = run_step(&twin, job(2, Vec::new())).unwrap();
+        assert_eq!(bits(&refused.clarity), bits(&empty.clarity));
+        assert_eq!(bits(&refused.variance), bits(&empty.variance));
+        for c in 0..2 {
+            assert_eq!(bits(&refused.mean[c]), bits(&empty.mean[c]));
+        }
+        // Nothing was assimilated: clarity only decayed, and never reads 1.
+        assert!(
+            refused
+                .clarity
+                .iter()
+                .zip(&one.clarity)
+                .all(|(now, before)| now <= before && *now < 1.0)
+        );
+        assert_eq!(refused.visits, vec![[420.0, 330.0]]);
+
+        let three = run_step(&est, job(3, vec![reading(2, 15.0, [420.0, 330.0])])).unwrap();
+        assert_eq!(three.refused, None);
+        let mut near = Vec::new();
+        grid.nearest([420.0, 330.0], 1, &mut near);
+        assert!(three.clarity[near[0]] > refused.clarity[near[0]]);
+
+        // The core counts the refusal and the view reports it.
+        let feasibility = crate::feasibility::report(&spec, &grid).unwrap();
+        let now = Instant::now();
+        let mut core = MissionCore::new(1, spec.clone(), grid.clone(), feasibility, now).unwrap();
+        for maps in [one, refused, three] {
+            core.apply(Change::StepReady(maps), now);
+        }
+        let view = core.view();
+        assert_eq!(view.steps_refused, 1);
+        let last = view.last_refusal.expect("the last refusal");
+        assert_eq!((last.step, last.message), (2, message));
+        assert_eq!(view.step, 3);
+        assert_eq!(view.error, None);
     }
 }

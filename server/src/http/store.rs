@@ -23,6 +23,7 @@ use tokio::sync::oneshot;
 
 use super::core::Change;
 use crate::api::MissionSpec;
+use crate::estimator::Assimilation;
 
 /// A mission as stored: its spec and journal, for replay at start.
 #[derive(Debug)]
@@ -178,6 +179,20 @@ pub fn journaled(change: &Change) -> bool {
     )
 }
 
+/// A stored spec. A spec stored before missions chose their assimilation has no `assimilation`:
+/// it ran the white update (the only one then), so it is restored as `white`, and its replay gives
+/// the maps it gave before, bit for bit. (A new request without the field gets `conservative`.)
+/// Specs stored since always carry the field.
+pub fn stored_spec(text: &str) -> Result<MissionSpec, serde_json::Error> {
+    let mut value: serde_json::Value = serde_json::from_str(text)?;
+    if let Some(fields) = value.as_object_mut() {
+        fields
+            .entry("assimilation")
+            .or_insert_with(|| Assimilation::White.name().into());
+    }
+    serde_json::from_value(value)
+}
+
 fn load(conn: &Connection, path: &Path) -> Result<Vec<StoredMission>, StoreError> {
     let err = sqlite(path);
     let mut missions = Vec::new();
@@ -201,8 +216,7 @@ fn load(conn: &Connection, path: &Path) -> Result<Vec<StoredMission>, StoreError
             id,
             reason,
         };
-        let spec: MissionSpec =
-            serde_json::from_str(&spec).map_err(|e| corrupt(format!("spec: {e}")))?;
+        let spec = stored_spec(&spec).map_err(|e| corrupt(format!("spec: {e}")))?;
         let rows = entries
             .query_map(params![id as i64], |r| r.get::<_, String>(0))
             .map_err(&err)?;
@@ -326,4 +340,71 @@ fn side_tables(tx: &rusqlite::Transaction<'_>, m: i64, change: &Change) -> Resul
         _ => {}
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::api::tests_support::example_spec;
+
+    #[test]
+    fn a_spec_stored_before_the_assimilation_existed_is_restored_as_white() {
+        let mut old = serde_json::to_value(example_spec()).unwrap();
+        old.as_object_mut().unwrap().remove("assimilation");
+        let text = old.to_string();
+        assert_eq!(
+            stored_spec(&text).unwrap().assimilation,
+            Assimilation::White
+        );
+        // The same JSON as a new request is the default.
+        let fresh: MissionSpec = serde_json::from_str(&text).unwrap();
+        assert_eq!(fresh.assimilation, Assimilation::Conservative);
+        // A stored spec that names it keeps it.
+        for a in Assimilation::ALL {
+            let mut spec = example_spec();
+            spec.assimilation = a;
+            let text = serde_json::to_string(&spec).unwrap();
+            assert_eq!(stored_spec(&text).unwrap().assimilation, a);
+        }
+    }
+
+    #[test]
+    fn missions_are_stored_with_their_assimilation_and_restored_with_it() {
+        let dir = std::env::temp_dir().join(format!(
+            "clarity-store-test-{}-{}",
+            std::process::id(),
+            line!()
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("db.sqlite");
+        let _ = std::fs::remove_file(&path);
+        {
+            let (store, missions) = Store::open(&path).unwrap();
+            assert!(missions.is_empty());
+            let mut spec = example_spec();
+            spec.assimilation = Assimilation::Exact;
+            store.create(1, &spec).blocking_recv().unwrap().unwrap();
+            // A mission stored by an older server: its spec has no `assimilation`.
+            let mut old = serde_json::to_value(example_spec()).unwrap();
+            old.as_object_mut().unwrap().remove("assimilation");
+            store
+                .send(Job::Create {
+                    id: 2,
+                    spec: old.to_string(),
+                })
+                .blocking_recv()
+                .unwrap()
+                .unwrap();
+        }
+        let (_store, missions) = Store::open(&path).unwrap();
+        let got: Vec<(u64, Assimilation)> = missions
+            .iter()
+            .map(|m| (m.id, m.spec.assimilation))
+            .collect();
+        assert_eq!(
+            got,
+            vec![(1, Assimilation::Exact), (2, Assimilation::White)]
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
