@@ -150,6 +150,18 @@ pub struct EstimatorConfig {
     pub parallelism: Par,
 }
 
+impl EstimatorConfig {
+    /// The default configuration for a field model and an assimilation, with the kriging its
+    /// spatial kernel needs ([`Kriging::for_spatial`]).
+    pub fn for_model(model: &FieldModel, assimilation: Assimilation) -> Self {
+        EstimatorConfig {
+            assimilation,
+            kriging: Kriging::for_spatial(&model.spatial),
+            ..EstimatorConfig::default()
+        }
+    }
+}
+
 /// 2 GiB: the default memory budget of one mission's filter.
 pub const DEFAULT_MEMORY_BUDGET: u64 = 2 << 30;
 
@@ -855,7 +867,7 @@ impl Estimator {
                 })
                 .sum();
             let variance = s2 - self.grid_explained(i) - added;
-            if !(variance >= -tolerance) {
+            if variance.is_nan() || variance < -tolerance {
                 self.scratch = scratch;
                 return Err(ModelError::NotPositiveDefinite {
                     what: "posterior covariance",
@@ -1493,6 +1505,8 @@ impl Estimator {
             let members = &self.clones.members;
             let c_rr = self.residual_correlation((r, &w), (r, &w), None);
             let mut eta = c_rr;
+            let unconditioned = variance;
+            let (mut cross, mut clone_part) = (0.0, 0.0);
             for &(j, a) in &cond {
                 let c = &members[j];
                 eta -= a
@@ -1508,15 +1522,21 @@ impl Estimator {
                             .sum::<f64>()
                     })
                     .sum();
-                variance += 2.0 * a * grid_z;
+                cross += a * grid_z;
                 for &(jp, ap) in &cond {
-                    variance += a * ap * self.clones.cov[(j, jp)];
+                    clone_part += a * ap * self.clones.cov[(j, jp)];
                 }
                 for (comp, m) in mean.iter_mut().enumerate() {
                     *m += a * self.clones.mean[(j, comp)];
                 }
             }
-            variance += s2 * (INNOVATION_INFLATION * eta.max(0.0) - c_rr);
+            // Reported: the larger of this and the unconditioned wᵀP_Gw + σ²c(r). Each alone
+            // fell below the exact GP at a few off-grid points (server/docs/estimator.md).
+            let conditioned = unconditioned
+                + 2.0 * cross
+                + clone_part
+                + s2 * (INNOVATION_INFLATION * eta.max(0.0) - c_rr);
+            variance = unconditioned.max(conditioned);
         }
         let variance = variance.max(0.0);
         Ok(PointEstimate {

@@ -8,7 +8,7 @@ mod common;
 
 use clarity_server::ModelError;
 use clarity_server::estimator::{
-    Assimilation, Estimator, EstimatorConfig, FieldModel, Kriging, Measurement,
+    Assimilation, Estimator, EstimatorConfig, FieldModel, Measurement,
 };
 use clarity_server::grid::{Domain, Grid};
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
@@ -147,11 +147,7 @@ struct Run {
 /// Flies the trajectories, assimilating one batch per 5-s step with values drawn at random
 /// (the comparison is of two posteriors given the same readings, whatever their values).
 fn fly(model: &Model, assimilation: Assimilation, flights: &[Vec<[f64; 2]>], seed: u64) -> Run {
-    let config = EstimatorConfig {
-        assimilation,
-        kriging: Kriging::for_spatial(&model.field().spatial),
-        ..EstimatorConfig::default()
-    };
+    let config = EstimatorConfig::for_model(&model.field(), assimilation);
     let mut est = Estimator::new(grid(), model.field(), config, 0.0).unwrap();
     let mut rng = StdRng::seed_from_u64(seed);
     let mut obs = Vec::new();

@@ -316,10 +316,7 @@ pub fn estimate(
     spec.validate()?;
     let grid = spec.grid(DEFAULT_MEMORY_BUDGET)?;
     let rows = parse_readings(csv, spec.model.components)?;
-    let config = EstimatorConfig {
-        assimilation: method,
-        ..EstimatorConfig::default()
-    };
+    let config = EstimatorConfig::for_model(&spec.model, method);
     let mut est = Estimator::new(grid, spec.model, config, 0.0).map_err(EstimateError::Filter)?;
     assimilate_rows(&mut est, &rows)?;
     posterior_of(&est, method)

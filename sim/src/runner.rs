@@ -631,10 +631,7 @@ pub fn run(
     let mut estimator = Estimator::new(
         grid.clone(),
         scenario.model,
-        EstimatorConfig {
-            assimilation: scenario.assimilation,
-            ..EstimatorConfig::default()
-        },
+        EstimatorConfig::for_model(&scenario.model, scenario.assimilation),
         0.0,
     )?;
 

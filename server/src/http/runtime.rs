@@ -246,9 +246,8 @@ impl App {
         let grid = spec.grid(self.config.mission_budget)?;
         let n = (grid.len() * spec.model.temporal.order()) as u64;
         let config = EstimatorConfig {
-            assimilation: spec.assimilation,
             memory_budget: self.config.mission_budget,
-            ..EstimatorConfig::default()
+            ..EstimatorConfig::for_model(&spec.model, spec.assimilation)
         };
         let est = Estimator::new(grid.clone(), spec.model, config, 0.0)
             .map_err(|e| ApiError::invalid("grid", e.to_string()))?;
@@ -607,10 +606,7 @@ mod tests {
         let spec = example_spec();
         let grid = spec.grid(1 << 30).unwrap();
         let filter = || {
-            let config = EstimatorConfig {
-                assimilation: spec.assimilation,
-                ..EstimatorConfig::default()
-            };
+            let config = EstimatorConfig::for_model(&spec.model, spec.assimilation);
             Mutex::new(Estimator::new(grid.clone(), spec.model, config, 0.0).unwrap())
         };
         let (est, twin) = (filter(), filter());
