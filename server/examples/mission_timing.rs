@@ -1,11 +1,13 @@
 //! Wall time and peak memory of assimilating a whole thesis mission: 2 h, 10 drones measuring two
 //! wind components off the grid every 5 s (1440 steps), on the 1600-point thesis grid.
 //!
-//! `cargo run --release -p clarity-server --example mission_timing [-- exact|local16|local4] [nu12|nu32]`
+//! `cargo run --release -p clarity-server --example mission_timing [-- exact|local16|local4] [nu12|nu32] [conservative|white]`
 
 use std::time::Instant;
 
-use clarity_server::estimator::{Estimator, EstimatorConfig, FieldModel, Kriging, Measurement};
+use clarity_server::estimator::{
+    Assimilation, Estimator, EstimatorConfig, FieldModel, Kriging, Measurement,
+};
 use clarity_server::grid::{Domain, Grid};
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
@@ -28,6 +30,10 @@ fn main() {
         Some("nu32") => Matern::ThreeHalves,
         _ => Matern::Half,
     };
+    let assimilation: Assimilation = args
+        .get(2)
+        .map_or(Ok(Assimilation::Conservative), |a| a.parse())
+        .expect("conservative or white");
     let grid = Grid::regular(Domain::from_size(12_700.0, 6_300.0).unwrap(), 320.0, 160.0).unwrap();
     let model = FieldModel::new(
         TemporalKernel::new(nu, 2.11, 183.0 * 60.0).unwrap(),
@@ -42,6 +48,7 @@ fn main() {
         model,
         EstimatorConfig {
             kriging,
+            assimilation,
             ..Default::default()
         },
         0.0,
@@ -71,8 +78,9 @@ fn main() {
     let mean_clarity = clarity.iter().sum::<f64>() / clarity.len() as f64;
     let peak = peak_rss().unwrap_or(0);
     println!(
-        "{nu:?} {kriging:?}: 1440 steps in {wall:.2} s ({:.2} ms/step); final mean clarity {mean_clarity:.3}; \
+        "{nu:?} {kriging:?} {}: 1440 steps in {wall:.2} s ({:.2} ms/step); final mean clarity {mean_clarity:.3}; \
          filter matrices {:.1} MB; peak RSS {:.1} MB (before the filter: {:.1} MB)",
+        assimilation.name(),
         1e3 * wall / 1440.0,
         est.dense_bytes() as f64 / 1e6,
         peak as f64 / 1e6,

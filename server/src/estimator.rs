@@ -211,9 +211,18 @@ const JITTER_PER_POINT: f64 = 1e-10;
 const PENDING_RANK: usize = 40;
 
 /// Conservative assimilation: the variance of each reading's innovation η (its kriging residual
-/// less what the residual of the nearest earlier reading predicts) is multiplied by this, to cover
-/// the correlations in time that the clone does not capture (server/docs/estimator.md).
-pub const INNOVATION_INFLATION: f64 = 2.0;
+/// less what the residuals of the nearest earlier readings predict) is multiplied by this, to
+/// cover the correlations in time that the clones do not capture (server/docs/estimator.md). A
+/// smooth spatial kernel leaves more of them (a residual along a path is predictable from farther
+/// back), so it gets the larger factor: with 2 the property test found a squared-exponential case
+/// 0.24 % over-confident.
+pub fn innovation_inflation(spatial: &SpatialKernel) -> f64 {
+    if spatial.shape().is_smooth() {
+        3.0
+    } else {
+        2.0
+    }
+}
 
 /// A step whose posterior variance would fall below −this·σ² anywhere is refused: rounding in a
 /// positive semi-definite update stays many orders of magnitude below it.
@@ -248,6 +257,10 @@ pub struct Estimator {
     /// so this divides its main cost by about PENDING_RANK / m.
     pending: Vec<f64>,
     pending_cols: usize,
+    /// The n_k × n_k diagonal blocks of Ẽ + Q Qᵀ, node by node (column-major within a block):
+    /// kept up to date so that the clarity map and the positivity check read N blocks instead of
+    /// the pending columns.
+    diagonal: Vec<f64>,
     /// A and A⁻¹ (n_k × n_k).
     a: DMatrix<f64>,
     /// √diag(P∞): the natural scale of each temporal state component.
@@ -312,6 +325,16 @@ impl ExactNodes {
     }
 }
 
+/// What a conservative update computed about its batch's residuals, for rolling the clones.
+struct BatchCorrelations<'a> {
+    /// Each reading's clones and regression coefficients.
+    cond: &'a [Vec<(usize, f64)>],
+    /// Each reading's time-weighted residual correlation with every clone.
+    rc: &'a [Vec<f64>],
+    /// The readings' residual correlations with each other.
+    cbb: &'a DMatrix<f64>,
+}
+
 /// The clones and their joint posterior with the grid state.
 #[derive(Default)]
 struct ClonePool {
@@ -320,6 +343,9 @@ struct ClonePool {
     cross: Vec<f64>,
     /// Cov(z), K × K.
     cov: DMatrix<f64>,
+    /// The clones' prior correlations k_T(t_j − t_j')/σ² · c(r_j, r_j'), K × K (fixed once a
+    /// clone exists, so computed once).
+    corr: DMatrix<f64>,
     /// Posterior mean of each clone, K × components.
     mean: DMatrix<f64>,
 }
@@ -405,6 +431,7 @@ impl Estimator {
             e_tilde: Mat::zeros(n, n),
             pending: Vec::with_capacity(n * PENDING_RANK),
             pending_cols: 0,
+            diagonal: vec![0.0; n * nk],
             a: DMatrix::identity(nk, nk),
             a_inv: DMatrix::identity(nk, nk),
             mean: Mat::zeros(n, model.components),
@@ -535,6 +562,12 @@ impl Estimator {
             let cross = MatMut::from_column_major_slice_mut(&mut self.clones.cross, n, k);
             apply_blockwise(&self.a, cross, nk);
         }
+        let a = &self.a;
+        for block in self.diagonal.chunks_exact_mut(nk * nk) {
+            let b = DMatrix::from_column_slice(nk, nk, block);
+            let t = a * b * a.transpose();
+            block.copy_from_slice(t.as_slice());
+        }
         self.a = DMatrix::identity(nk, nk);
         self.a_inv = DMatrix::identity(nk, nk);
     }
@@ -635,18 +668,27 @@ impl Estimator {
         // Conservative: each reading's residual is written e_b = a_b z_j + η_b, with z_j the
         // residual of the nearest earlier reading kept as state (server/docs/estimator.md).
         let conservative = self.config.assimilation == Assimilation::Conservative;
-        let cond: Vec<Vec<(usize, f64)>> = batch
-            .iter()
-            .zip(weights)
-            .map(|(meas, w)| {
-                if conservative {
-                    self.condition_on_clones(meas.position, w)
-                } else {
-                    Vec::new()
-                }
-            })
-            .collect();
-        let v_eta = conservative.then(|| self.innovation_covariance(batch, weights, &cond));
+        let rc: Vec<Vec<f64>> = if conservative {
+            batch
+                .iter()
+                .zip(weights)
+                .map(|(meas, w)| self.clone_correlations(meas.position, w))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let cond: Vec<Vec<(usize, f64)>> = if conservative {
+            batch
+                .iter()
+                .zip(&rc)
+                .map(|(meas, c)| self.condition_on_clones(meas.position, c))
+                .collect()
+        } else {
+            vec![Vec::new(); m]
+        };
+        let innovations =
+            conservative.then(|| self.innovation_covariance(batch, weights, &cond, &rc));
+        let v_eta = innovations.as_ref().map(|(v, _)| v);
         let kc = self.clones.members.len();
         // U_z = Cov(z, y), K × m.
         let uz = DMatrix::<f64>::from_fn(kc, m, |k, b| {
@@ -786,7 +828,7 @@ impl Estimator {
         let noise = self.model.noise_std * self.model.noise_std;
         for k in 0..m {
             for j in 0..=k {
-                let mut v = match &v_eta {
+                let mut v = match v_eta {
                     // Exact: every reading is on a node, so nothing is left to a residual.
                     _ if node_of.is_some() => 0.0,
                     Some(v_eta) => v_eta[(k, j)],
@@ -875,13 +917,28 @@ impl Estimator {
             }
         }
 
+        for (i, block) in self.diagonal.chunks_exact_mut(nk * nk).enumerate() {
+            for col in scratch.z.chunks_exact(n) {
+                let g = &col[i * nk..(i + 1) * nk];
+                for d in 0..nk {
+                    for c in 0..nk {
+                        block[d * nk + c] += g[c] * g[d];
+                    }
+                }
+            }
+        }
+
         // Mean: μ += U S⁻¹ (y − H_y μ).
         let xm = MatRef::from_column_major_slice(x.as_slice(), m, nc);
         let u = MatRef::from_column_major_slice(&scratch.u, n, m);
         matmul(self.mean.as_mut(), Accum::Add, u, xm, 1.0, par);
-        if conservative {
-            let v_eta = v_eta.as_ref().expect("computed when conservative");
-            self.roll_clones(batch, weights, &cond, &uz, v_eta, &chol, &x, &scratch.z);
+        if let Some((v_eta, cbb)) = &innovations {
+            let context = BatchCorrelations {
+                cond: &cond,
+                rc: &rc,
+                cbb,
+            };
+            self.roll_clones(batch, weights, &context, &uz, v_eta, &chol, &x, &scratch.z);
         }
         self.pending.extend_from_slice(&scratch.z);
         self.pending_cols += m;
@@ -996,6 +1053,8 @@ impl Estimator {
                 (false, false) => corner[(j - n) * nk + (i - n)],
                 (true, true) => unreachable!("old entries are kept"),
             });
+        // corner is column-major (index (cc) * nk + rr), the layout of the diagonal blocks.
+        self.diagonal.extend_from_slice(&corner);
         let nc = self.model.components;
         let mean: Vec<f64> = (0..nc * nk)
             .map(|x| {
@@ -1013,7 +1072,7 @@ impl Estimator {
     /// a = C_JJ⁻¹ c_J (C_JJ the clones' prior residual correlations, c_J theirs with e_r): the
     /// [`CONDITIONING_SET`] nearest clones whose residual is not zero (a Vecchia approximation of
     /// the residual process, server/docs/estimator.md).
-    fn condition_on_clones(&self, r: [f64; 2], w: &Weights) -> Vec<(usize, f64)> {
+    fn condition_on_clones(&self, r: [f64; 2], c_r: &[f64]) -> Vec<(usize, f64)> {
         let mut near: Vec<(f64, usize)> = self
             .clones
             .members
@@ -1027,25 +1086,13 @@ impl Estimator {
         if near.is_empty() {
             return Vec::new();
         }
-        let members = &self.clones.members;
         let k = near.len();
-        let corr = |i: usize, j: usize| {
-            let (a, b) = (&members[near[i].1], &members[near[j].1]);
-            self.time_correlation(a.time - b.time)
-                * self.residual_correlation(
-                    (a.position, &a.weights),
-                    (b.position, &b.weights),
-                    None,
-                )
-        };
+        let corr = &self.clones.corr;
         let c_jj = DMatrix::from_fn(k, k, |i, j| {
-            corr(i, j) + if i == j { 1e-12 * corr(i, i) } else { 0.0 }
+            let c = corr[(near[i].1, near[j].1)];
+            if i == j { c * (1.0 + 1e-12) } else { c }
         });
-        let c_j = DVector::from_fn(k, |i, _| {
-            let c = &members[near[i].1];
-            self.time_correlation(self.time - c.time)
-                * self.residual_correlation((r, w), (c.position, &c.weights), None)
-        });
+        let c_j = DVector::from_fn(k, |i, _| c_r[near[i].1]);
         let Some(chol) = c_jj.cholesky() else {
             return Vec::new();
         };
@@ -1057,60 +1104,69 @@ impl Estimator {
             .collect()
     }
 
+    /// k_T(t − t_j)/σ² · c(r, r_j) for every clone j: the prior correlation of the residual at
+    /// `r` now with each clone.
+    fn clone_correlations(&self, r: [f64; 2], w: &Weights) -> Vec<f64> {
+        self.clones
+            .members
+            .iter()
+            .map(|c| {
+                self.time_correlation(self.time - c.time)
+                    * self.residual_correlation((r, w), (c.position, &c.weights), None)
+            })
+            .collect()
+    }
+
     /// k_T(τ)/σ²: the temporal correlation.
     fn time_correlation(&self, tau: f64) -> f64 {
         let t = &self.model.temporal;
         t.covariance(tau) / t.variance()
     }
 
-    /// Prior covariance of the innovations η_b = e_b − a_b z_j(b) of one batch (m × m), with each
-    /// variance multiplied by [`INNOVATION_INFLATION`].
+    /// Prior covariance of the innovations η_b = e_b − Σ_j a_bj z_j of one batch (m × m), with
+    /// each variance multiplied by [`innovation_inflation`], and the readings' residual
+    /// correlations c(r_b, r_b') (m × m) that it starts from.
     fn innovation_covariance(
         &self,
         batch: &[Measurement],
         weights: &[Weights],
         cond: &[Vec<(usize, f64)>],
-    ) -> DMatrix<f64> {
+        rc: &[Vec<f64>],
+    ) -> (DMatrix<f64>, DMatrix<f64>) {
         let m = batch.len();
         let s2 = self.model.temporal.variance();
-        let members = &self.clones.members;
-        let reading = |b: usize| (batch[b].position, &weights[b]);
-        let clone = |j: usize| (members[j].position, &members[j].weights);
-        let corr = |p: ([f64; 2], &Weights), q: ([f64; 2], &Weights)| {
-            self.residual_correlation(p, q, None)
-        };
-        let mut v = DMatrix::from_fn(m, m, |b, bp| {
-            if bp > b {
-                return 0.0;
+        let corr = &self.clones.corr;
+        let mut cbb = DMatrix::zeros(m, m);
+        for b in 0..m {
+            for bp in 0..=b {
+                let c = self.residual_correlation(
+                    (batch[b].position, &weights[b]),
+                    (batch[bp].position, &weights[bp]),
+                    None,
+                );
+                cbb[(b, bp)] = c;
+                cbb[(bp, b)] = c;
             }
-            let mut v = corr(reading(b), reading(bp));
+        }
+        let mut v = DMatrix::from_fn(m, m, |b, bp| {
+            let mut v = cbb[(b, bp)];
             for &(j, a) in &cond[bp] {
-                v -= a
-                    * self.time_correlation(self.time - members[j].time)
-                    * corr(reading(b), clone(j));
+                v -= a * rc[b][j];
             }
             for &(j, a) in &cond[b] {
-                v -= a
-                    * self.time_correlation(self.time - members[j].time)
-                    * corr(reading(bp), clone(j));
+                v -= a * rc[bp][j];
             }
             for &(j, a) in &cond[b] {
                 for &(jp, ap) in &cond[bp] {
-                    v += a
-                        * ap
-                        * self.time_correlation(members[j].time - members[jp].time)
-                        * corr(clone(j), clone(jp));
+                    v += a * ap * corr[(j, jp)];
                 }
             }
             s2 * v
         });
         for b in 0..m {
-            for bp in 0..b {
-                v[(bp, b)] = v[(b, bp)];
-            }
-            v[(b, b)] = INNOVATION_INFLATION * v[(b, b)].max(0.0);
+            v[(b, b)] = innovation_inflation(&self.model.spatial) * v[(b, b)].max(0.0);
         }
-        v
+        (v, cbb)
     }
 
     /// After a conservative update: the posterior of the new clone set, the batch's readings
@@ -1123,7 +1179,7 @@ impl Estimator {
         &mut self,
         batch: &[Measurement],
         weights: &[Weights],
-        cond: &[Vec<(usize, f64)>],
+        context: &BatchCorrelations<'_>,
         uz: &DMatrix<f64>,
         v_eta: &DMatrix<f64>,
         chol: &nalgebra::Cholesky<f64, nalgebra::Dyn>,
@@ -1134,14 +1190,13 @@ impl Estimator {
         let k = self.clones.members.len();
         let n = self.e_tilde.nrows();
         let nc = self.model.components;
-        // Columns of L_new over [z (k); η (m)].
+        let cond = context.cond;
+        // Columns of L_new over [z (k); η (m)], with where each new clone comes from: the
+        // reading b, or the old clone j.
         let mut columns: Vec<(Vec<(usize, f64)>, ResidualClone)> = Vec::new();
+        let mut origin: Vec<std::result::Result<usize, usize>> = Vec::new();
         for b in 0..m {
-            let self_corr = self.residual_correlation(
-                (batch[b].position, &weights[b]),
-                (batch[b].position, &weights[b]),
-                None,
-            );
+            let self_corr = context.cbb[(b, b)];
             if self_corr <= CLONE_MIN_CORRELATION || columns.len() == MAX_CLONES {
                 continue;
             }
@@ -1156,6 +1211,7 @@ impl Estimator {
                     self_corr,
                 },
             ));
+            origin.push(Ok(b));
         }
         // The older clones, newest first: the members are kept in that order.
         for j in 0..k {
@@ -1163,8 +1219,16 @@ impl Estimator {
                 break;
             }
             columns.push((vec![(j, 1.0)], self.clones.members[j].clone()));
+            origin.push(Err(j));
         }
+        // The new clones' prior correlations: readings with readings (same time), readings with
+        // old clones (computed this step), old with old (kept).
         let kn = columns.len();
+        let corr = DMatrix::from_fn(kn, kn, |c, cp| match (origin[c], origin[cp]) {
+            (Ok(b), Ok(bp)) => context.cbb[(b, bp)],
+            (Ok(b), Err(j)) | (Err(j), Ok(b)) => context.rc[b][j],
+            (Err(j), Err(jp)) => self.clones.corr[(j, jp)],
+        });
         // Qᵀ L_new (m × kn), with Q = [U_z; V_η].
         let ql = DMatrix::from_fn(m, kn, |b, c| {
             columns[c]
@@ -1214,17 +1278,22 @@ impl Estimator {
                     }
                 }
             }
-            for (b, gcol) in g.chunks_exact(n).enumerate() {
-                let f = y[(b, c)];
-                for (o, v) in out.iter_mut().zip(gcol) {
-                    *o -= f * v;
-                }
-            }
         }
+        // − G Y, one product.
+        let y_faer = Mat::<f64>::from_fn(m, kn, |b, c| y[(b, c)]);
+        matmul(
+            MatMut::from_column_major_slice_mut(&mut cross, n, kn),
+            Accum::Add,
+            MatRef::from_column_major_slice(g, n, m),
+            y_faer.as_ref(),
+            -1.0,
+            self.config.parallelism,
+        );
         self.clones = ClonePool {
             members: columns.into_iter().map(|(_, c)| c).collect(),
             cross,
             cov,
+            corr,
             mean,
         };
     }
@@ -1399,14 +1468,14 @@ impl Estimator {
     /// h̃ Ẽ_ii h̃ᵀ with the pending columns: the variance the data explain at grid point i.
     fn grid_explained(&self, i: usize) -> f64 {
         let nk = self.nk;
+        let block = &self.diagonal[i * nk * nk..(i + 1) * nk * nk];
         let mut explained = 0.0;
         for c in 0..nk {
             for d in 0..nk {
-                explained +=
-                    self.a[(0, c)] * self.e_tilde[(i * nk + c, i * nk + d)] * self.a[(0, d)];
+                explained += self.a[(0, c)] * block[d * nk + c] * self.a[(0, d)];
             }
         }
-        explained + self.pending_quadratic((0..nk).map(|c| (i * nk + c, self.a[(0, c)])))
+        explained
     }
 
     /// Posterior field variance at every grid point, into `out` (length N).
@@ -1492,26 +1561,27 @@ impl Estimator {
         );
         let mut variance = self.model.temporal.variance() - explained;
         let mut mean: Vec<f64> = mean;
-        let cond = if self.config.assimilation == Assimilation::Conservative {
-            self.condition_on_clones(r, &w)
+        let c_r = if self.config.assimilation == Assimilation::Conservative {
+            self.clone_correlations(r, &w)
         } else {
             Vec::new()
+        };
+        let cond = if c_r.is_empty() {
+            Vec::new()
+        } else {
+            self.condition_on_clones(r, &c_r)
         };
         if !cond.is_empty() {
             // Conservative: the point's residual is conditioned on the clones as a reading's is,
             // e(r) = aᵀz + η_r, so Var f(r) = Var(wᵀ f_G + aᵀ z) + κ Var η_r under the same model.
             let s2 = self.model.temporal.variance();
             let n = self.e_tilde.nrows();
-            let members = &self.clones.members;
             let c_rr = self.residual_correlation((r, &w), (r, &w), None);
             let mut eta = c_rr;
             let unconditioned = variance;
             let (mut cross, mut clone_part) = (0.0, 0.0);
             for &(j, a) in &cond {
-                let c = &members[j];
-                eta -= a
-                    * self.time_correlation(self.time - c.time)
-                    * self.residual_correlation((r, &w), (c.position, &c.weights), None);
+                eta -= a * c_r[j];
                 let col = &self.clones.cross[j * n..(j + 1) * n];
                 let grid_z: f64 = w
                     .entries
@@ -1535,7 +1605,7 @@ impl Estimator {
             let conditioned = unconditioned
                 + 2.0 * cross
                 + clone_part
-                + s2 * (INNOVATION_INFLATION * eta.max(0.0) - c_rr);
+                + s2 * (innovation_inflation(&self.model.spatial) * eta.max(0.0) - c_rr);
             variance = unconditioned.max(conditioned);
         }
         let variance = variance.max(0.0);

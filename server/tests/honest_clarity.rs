@@ -282,7 +282,8 @@ fn exact_assimilation_gives_repeated_positions_one_node_and_refuses_past_its_bud
 }
 
 /// Checks that `assimilation`'s variance is at least the exact posterior's, to 1e-9 relative
-/// (1e-6 for smooth spatial kernels), at every grid point and at `queries`.
+/// (1e-5 for smooth spatial kernels, the exact assimilation's own numerical floor there), at every
+/// grid point and at `queries`.
 fn assert_not_over_confident(
     model: &Model,
     assimilation: Assimilation,
@@ -295,10 +296,10 @@ fn assert_not_over_confident(
     points.extend_from_slice(queries);
     let post = batch_gp::posterior(&model.oracle(), model.noise, &run.obs, run.time, &points);
     // Smooth spatial kernels carry the estimator's 1e-10·N jitter on R, which a near-singular R
-    // amplifies: even the exact assimilation differs from the oracle by ~2e-8 there.
-    // Absolutely, that is ~1e-8 σ² where the posterior variance is itself tiny.
+    // amplifies: the exact assimilation itself differs from the oracle by up to 1.2e-6 relative
+    // there (squared exponential, ℓ_s = 3 grid spacings), ~1e-8 σ² where the variance is tiny.
     let (relative, absolute) = if model.shape.is_smooth() {
-        (1e-6, 1e-8 * model.sigma * model.sigma)
+        (1e-5, 1e-8 * model.sigma * model.sigma)
     } else {
         (1e-9, 0.0)
     };
