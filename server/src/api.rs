@@ -872,6 +872,45 @@ pub struct GridInfo {
     pub dy_m: f64,
 }
 
+impl GridInfo {
+    /// The shape of a regular grid; `None` for a point set.
+    pub fn of(grid: &crate::grid::Grid) -> Option<Self> {
+        let shape = grid.regular_shape()?;
+        let [x0_m, y0_m] = grid.domain().origin();
+        Some(GridInfo {
+            x0_m,
+            y0_m,
+            nx: shape.nx,
+            ny: shape.ny,
+            dx_m: shape.dx,
+            dy_m: shape.dy,
+        })
+    }
+
+    /// The number of nodes, nx·ny.
+    pub fn len(&self) -> usize {
+        self.nx * self.ny
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The index of node (i, j): j·nx + i.
+    pub fn index(&self, i: usize, j: usize) -> usize {
+        j * self.nx + i
+    }
+
+    /// The position of node k, the centre of its cell.
+    pub fn node(&self, k: usize) -> [f64; 2] {
+        let (i, j) = (k % self.nx, k / self.nx);
+        [
+            self.x0_m + (i as f64 + 0.5) * self.dx_m,
+            self.y0_m + (j as f64 + 0.5) * self.dy_m,
+        ]
+    }
+}
+
 /// A map on the grid at a step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct MapView {

@@ -693,17 +693,7 @@ impl Estimator {
         // U_z = Cov(z, y), K × m.
         let uz = DMatrix::<f64>::from_fn(kc, m, |k, b| {
             let col = &self.clones.cross[k * n..(k + 1) * n];
-            let mut v: f64 = weights[b]
-                .entries
-                .iter()
-                .map(|&(i, wi)| {
-                    wi * h_tilde
-                        .iter()
-                        .enumerate()
-                        .map(|(c, hc)| hc * col[i * nk + c])
-                        .sum::<f64>()
-                })
-                .sum();
+            let mut v = field_at(&weights[b], &h_tilde, col, nk);
             for &(j, a) in &cond[b] {
                 v += a * self.clones.cov[(k, j)];
             }
@@ -746,18 +736,8 @@ impl Estimator {
             let r = self.pending_cols;
             let q = MatRef::from_column_major_slice(&self.pending, n, r);
             let qtz = Mat::<f64>::from_fn(r, m, |c, j| {
-                let col = q.col(c);
-                weights[j]
-                    .entries
-                    .iter()
-                    .map(|&(i, wi)| {
-                        wi * h_tilde
-                            .iter()
-                            .enumerate()
-                            .map(|(d, hd)| hd * col[i * nk + d])
-                            .sum::<f64>()
-                    })
-                    .sum()
+                let col = q.col(c).try_as_col_major().expect("contiguous");
+                field_at(&weights[j], &h_tilde, col.as_slice(), nk)
             });
             let out = MatMut::from_column_major_slice_mut(&mut scratch.u, n, m);
             matmul(out, Accum::Add, q, qtz.as_ref(), 1.0, par);
@@ -1580,18 +1560,11 @@ impl Estimator {
             let mut eta = c_rr;
             let unconditioned = variance;
             let (mut cross, mut clone_part) = (0.0, 0.0);
+            let h_tilde: Vec<f64> = (0..nk).map(|c| self.a[(0, c)]).collect();
             for &(j, a) in &cond {
                 eta -= a * c_r[j];
                 let col = &self.clones.cross[j * n..(j + 1) * n];
-                let grid_z: f64 = w
-                    .entries
-                    .iter()
-                    .map(|&(i, wi)| {
-                        wi * (0..nk)
-                            .map(|c| self.a[(0, c)] * col[i * nk + c])
-                            .sum::<f64>()
-                    })
-                    .sum();
+                let grid_z = field_at(&w, &h_tilde, col, nk);
                 cross += a * grid_z;
                 for &(jp, ap) in &cond {
                     clone_part += a * ap * self.clones.cov[(j, jp)];
@@ -1780,6 +1753,20 @@ impl GridCorrelation {
             }
         }
     }
+}
+
+/// Σ_i w_i h̃ · col[i-th block]: the field part of a state-sized column read at kriging weights.
+fn field_at(w: &Weights, h_tilde: &[f64], col: &[f64], nk: usize) -> f64 {
+    w.entries
+        .iter()
+        .map(|&(i, wi)| {
+            wi * h_tilde
+                .iter()
+                .zip(&col[i * nk..(i + 1) * nk])
+                .map(|(h, c)| h * c)
+                .sum::<f64>()
+        })
+        .sum()
 }
 
 /// M ← (I ⊗ B) M for a matrix M with rows in blocks of nk.

@@ -12,7 +12,7 @@
 use std::fmt;
 
 use clarity_server::ModelError;
-use clarity_server::api::{FieldError, MissionSpec};
+use clarity_server::api::{FieldError, GridInfo, MissionSpec};
 use clarity_server::estimator::{
     Assimilation, DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig, Measurement,
 };
@@ -23,57 +23,20 @@ use thiserror::Error;
 /// The filtering posterior at the time of the last reading, on the mission's regular grid.
 ///
 /// Every per-node array is in the API's grid order: node k = j·nx + i (x fastest) sits at the cell
-/// centre (x0_m + (i + ½)·dx_m, y0_m + (j + ½)·dy_m) ([`GridShape::node`]).
+/// centre (x0_m + (i + ½)·dx_m, y0_m + (j + ½)·dy_m) ([`GridInfo::node`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Posterior {
     /// Mission time of the posterior (s): the last reading's.
     pub time_s: f64,
     /// How off-grid readings were assimilated (`exact`, `conservative` or `white`).
     pub method: Assimilation,
-    pub grid: GridShape,
+    pub grid: GridInfo,
     /// Posterior mean: one array of nx·ny values per field component.
     pub mean: Vec<Vec<f64>>,
     /// Posterior variance at each node, shared by all components.
     pub variance: Vec<f64>,
     /// Clarity 1/(1 + variance) at each node.
     pub clarity: Vec<f64>,
-}
-
-/// The regular grid of a [`Posterior`]. `x0_m`, `y0_m` are the domain's origin (its lower-left
-/// corner), not the first node: the nodes are the centres of nx × ny cells of dx_m × dy_m metres.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct GridShape {
-    pub x0_m: f64,
-    pub y0_m: f64,
-    pub nx: usize,
-    pub ny: usize,
-    pub dx_m: f64,
-    pub dy_m: f64,
-}
-
-impl GridShape {
-    /// The number of nodes, nx·ny.
-    pub fn len(&self) -> usize {
-        self.nx * self.ny
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// The index of node (i, j): j·nx + i.
-    pub fn index(&self, i: usize, j: usize) -> usize {
-        j * self.nx + i
-    }
-
-    /// The position of node k, the centre of its cell.
-    pub fn node(&self, k: usize) -> [f64; 2] {
-        let (i, j) = (k % self.nx, k / self.nx);
-        [
-            self.x0_m + (i as f64 + 0.5) * self.dx_m,
-            self.y0_m + (j as f64 + 0.5) * self.dy_m,
-        ]
-    }
 }
 
 /// One row of the readings CSV.
@@ -384,8 +347,7 @@ fn off_axis(domain: &Domain, p: [f64; 2]) -> usize {
 /// The posterior of `est` now, as written by `clarity-sim estimate`.
 pub fn posterior_of(est: &Estimator, method: Assimilation) -> Result<Posterior, EstimateError> {
     let grid = est.grid();
-    let shape = grid.regular_shape().ok_or(EstimateError::IrregularGrid)?;
-    let [x0, y0] = grid.domain().origin();
+    let grid_info = GridInfo::of(grid).ok_or(EstimateError::IrregularGrid)?;
     let mean = (0..est.model().components)
         .map(|c| est.mean_map(c))
         .collect::<Result<Vec<_>, _>>()
@@ -393,14 +355,7 @@ pub fn posterior_of(est: &Estimator, method: Assimilation) -> Result<Posterior, 
     Ok(Posterior {
         time_s: est.time(),
         method,
-        grid: GridShape {
-            x0_m: x0,
-            y0_m: y0,
-            nx: shape.nx,
-            ny: shape.ny,
-            dx_m: shape.dx,
-            dy_m: shape.dy,
-        },
+        grid: grid_info,
         mean,
         variance: est.variance_map(),
         clarity: est.clarity_map(),

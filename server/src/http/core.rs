@@ -341,24 +341,15 @@ impl MissionCore {
         feasibility: FeasibilityReport,
         now: Instant,
     ) -> ApiResult<Self> {
-        let shape = grid
-            .regular_shape()
-            .ok_or_else(|| ApiError::internal("mission grids are regular"))?;
-        let [x0, y0] = grid.domain().origin();
+        let grid_info =
+            GridInfo::of(&grid).ok_or_else(|| ApiError::internal("mission grids are regular"))?;
         let arbiter = Arbiter::new(0, spec.safety.separation_m)
             .map_err(|e| ApiError::invalid("safety.separation_m", e.to_string()))?;
         Ok(Self {
             id,
             target: spec.target_map(&grid),
             feasibility,
-            grid_info: GridInfo {
-                x0_m: x0,
-                y0_m: y0,
-                nx: shape.nx,
-                ny: shape.ny,
-                dx_m: shape.dx,
-                dy_m: shape.dy,
-            },
+            grid_info,
             grid,
             spec,
             status: MissionStatus::Running,
