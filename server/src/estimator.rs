@@ -1387,6 +1387,8 @@ impl Estimator {
             out[j]
                 .entries
                 .extend(neighbours.iter().zip(w.iter()).map(|(&i, &wi)| (i, wi)));
+            // By grid index, so that two rows on the same neighbours compare equal.
+            out[j].entries.sort_unstable_by_key(|&(i, _)| i);
         }
     }
 
@@ -1418,6 +1420,9 @@ impl Estimator {
             a
         } else if self.is_exact(wk) {
             b
+        } else if same_support(wk, wj) {
+            // Local kriging on the same neighbours L: R_L w_j = ρ(L, r_j), so w_kᵀ R w_j = a.
+            a
         } else {
             wk.entries
                 .iter()
@@ -1753,6 +1758,11 @@ impl GridCorrelation {
             }
         }
     }
+}
+
+/// Whether two kriging rows use the same grid points (entries sorted by index).
+fn same_support(a: &Weights, b: &Weights) -> bool {
+    a.entries.len() == b.entries.len() && a.entries.iter().zip(&b.entries).all(|(x, y)| x.0 == y.0)
 }
 
 /// Σ_i w_i h̃ · col[i-th block]: the field part of a state-sized column read at kriging weights.
