@@ -108,11 +108,7 @@ fn run_on(
     est.predict_to(t).unwrap();
     let post = batch_gp::posterior(&oracle, noise, &obs, t, grid.points());
     let var = est.variance_map();
-    let scale = post
-        .mean
-        .iter()
-        .flatten()
-        .fold(0.0f64, |a, b| a.max(b.abs()));
+    let scale = post.mean_scale();
     let (mut dm, mut dv) = (0.0f64, 0.0f64);
     for c in 0..2 {
         let mean = est.mean_map(c).unwrap();

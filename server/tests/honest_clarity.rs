@@ -188,11 +188,7 @@ fn compare_with_batch(model: &Model, run: &Run, queries: &[[f64; 2]]) -> (f64, f
     let mut points = g.points().to_vec();
     points.extend_from_slice(queries);
     let post = batch_gp::posterior(&model.oracle(), model.noise, &run.obs, run.time, &points);
-    let scale = post
-        .mean
-        .iter()
-        .flatten()
-        .fold(0.0f64, |a, b| a.max(b.abs()));
+    let scale = post.mean_scale();
     let (mut dm, mut dv) = (0.0f64, 0.0f64);
     for (k, p) in points.iter().enumerate() {
         let e = run.est.estimate_at(*p).unwrap();

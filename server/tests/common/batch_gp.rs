@@ -64,6 +64,17 @@ pub struct Posterior {
     pub variance: Vec<f64>,
 }
 
+impl Posterior {
+    /// The largest |mean| of any component at any point: the scale mean differences are
+    /// measured against (a pointwise relative difference is meaningless where the mean is ~0).
+    pub fn mean_scale(&self) -> f64 {
+        self.mean
+            .iter()
+            .flatten()
+            .fold(0.0f64, |a, b| a.max(b.abs()))
+    }
+}
+
 /// The dense GP posterior: K = k(X, X) + σ_m² I = L Lᵀ, mean = k_*ᵀ K⁻¹ y,
 /// variance = k(q, q) − ‖L⁻¹ k_*‖². faer does the dense algebra so that thousands of observations
 /// stay cheap; the kernel and the formulas are this file's own.
