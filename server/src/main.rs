@@ -172,10 +172,22 @@ async fn main() -> anyhow::Result<()> {
     let (store, stored) = Store::open(&db)?;
     note(&format!("database: {}", db.display()));
     let app = App::new(config, store);
-    let restored =
-        tokio::task::block_in_place(|| app.restore(stored)).map_err(anyhow::Error::msg)?;
-    if restored > 0 {
-        note(&format!("restored {restored} mission(s) from the database"));
+    let report = tokio::task::block_in_place(|| app.restore(stored));
+    if report.restored > 0 {
+        note(&format!(
+            "restored {} mission(s) from the database",
+            report.restored
+        ));
+    }
+    for (id, reason) in &report.skipped {
+        note(&format!(
+            "warning: mission {id} not restored (it stays in the database): {reason}"
+        ));
+    }
+    for (id, seq, reason) in &report.quarantined {
+        note(&format!(
+            "warning: mission {id}: journal entry {seq} quarantined: {reason}"
+        ));
     }
     let service = router(app.clone()).into_make_service_with_connect_info::<SocketAddr>();
     let mut shutdown = app.shutdown.subscribe();

@@ -35,8 +35,17 @@ pub struct Reading {
     pub values: Vec<f64>,
 }
 
+/// Most readings in one update of the filter. An update of m readings builds an m × m innovation
+/// matrix and its Cholesky factor (O(m²) memory, O(m³) time); readings at one time beyond this go
+/// in consecutive updates of at most this many at that same time. For independent noise (a
+/// diagonal R) sequential updates are the batch update exactly (MATH §3: the posterior after
+/// conditioning on y₁ then y₂ is the posterior given both), so under the exact and white
+/// assimilations the block size changes rounding only (the conservative one treats the blocks as
+/// it treats readings at distinct times of a step); batches of at most this many are assimilated bit for bit as before.
+pub const ASSIMILATION_BLOCK: usize = 64;
+
 /// Sorts `batch` into the canonical order and assimilates it: the filter is predicted to each distinct
-/// time in turn and that time's readings go in one update. On error the readings before the failing
+/// time in turn and that time's readings go in updates of at most [`ASSIMILATION_BLOCK`]. On error the readings before the failing
 /// time have been assimilated; callers validate readings first (the estimator refuses bad ones
 /// without changing state, so a batch of valid readings never fails half way).
 pub fn assimilate_batch(estimator: &mut Estimator, batch: &mut [Reading]) -> Result<()> {
@@ -54,12 +63,14 @@ pub fn assimilate_batch(estimator: &mut Estimator, batch: &mut [Reading]) -> Res
     });
     let mut scratch: Vec<Measurement> = Vec::new();
     for group in batch.chunk_by(|a, b| a.time == b.time) {
-        scratch.clear();
-        scratch.extend(group.iter().map(|r| Measurement {
-            position: r.position,
-            values: r.values.clone(),
-        }));
-        estimator.assimilate(group[0].time, &scratch)?;
+        for block in group.chunks(ASSIMILATION_BLOCK) {
+            scratch.clear();
+            scratch.extend(block.iter().map(|r| Measurement {
+                position: r.position,
+                values: r.values.clone(),
+            }));
+            estimator.assimilate(block[0].time, &scratch)?;
+        }
     }
     Ok(())
 }

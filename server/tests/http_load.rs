@@ -22,14 +22,15 @@ fn loopback_ingest_query_and_step_figures() {
     let id = server.mission(&spec(30.0));
     let agents: Vec<_> = (0..10).map(|_| server.agent(id)).collect();
 
-    // Ingest: 10 agents, 50 batches of 100 readings each, inside step 1's window (never assimilated).
+    // Ingest: 10 agents, 10 batches of 100 readings each, inside step 1's window (never assimilated):
+    // each agent's and the mission's limit of pending readings (1,000 and 10,000), exactly.
     let started = Instant::now();
     let threads: Vec<_> = agents
         .iter()
         .cloned()
         .map(|a| {
             std::thread::spawn(move || {
-                for b in 0..50u64 {
+                for b in 0..10u64 {
                     let readings: Vec<(u64, f64, [f64; 2], [f64; 2])> = (0..100u64)
                         .map(|i| {
                             let s = b * 100 + i;
@@ -51,11 +52,11 @@ fn loopback_ingest_query_and_step_figures() {
         t.join().unwrap();
     }
     let ingest = started.elapsed();
-    let readings = 10.0 * 50.0 * 100.0;
+    let readings = 10.0 * 10.0 * 100.0;
     println!(
-        "ingest: {readings} readings in 500 batches of 100 over 10 clients: {:.0} readings/s, {:.0} requests/s",
+        "ingest: {readings} readings in 100 batches of 100 over 10 clients: {:.0} readings/s, {:.0} requests/s",
         readings / ingest.as_secs_f64(),
-        500.0 / ingest.as_secs_f64()
+        100.0 / ingest.as_secs_f64()
     );
 
     // Query latency: 20 readers, 200 clarity maps each (JSON, 80 cells).

@@ -57,6 +57,31 @@ pub use crate::mission::MAX_AGENTS;
 /// Most seconds a reading may lie beyond the next step time.
 pub const MAX_FUTURE_S: f64 = 1.0;
 
+/// Most readings one agent may have waiting for assimilation: accepted and not yet taken by a
+/// closed step (they span the step being measured and at most the first second of the next, so
+/// this bounds one agent's readings per step). A batch larger than this alone is refused with 413,
+/// one that would pass it with 429 until the step closes (server/docs/api.md "Limits").
+pub const MAX_PENDING_PER_AGENT: usize = 1_000;
+/// The work one step's update may take, as readings × (filter state dimension)²: a dense update
+/// costs about 4 n² flops per reading whatever the block size ([`crate::mission::ASSIMILATION_BLOCK`]),
+/// so this bounds a step to a few seconds of one core at the largest grids the budget allows.
+pub const STEP_WORK: f64 = 2.5e10;
+/// Most readings one mission may have waiting for assimilation, whatever its grid.
+pub const MAX_PENDING_PER_MISSION: usize = 10_000;
+
+/// The most readings a mission whose filter has `state` dimensions may have waiting for
+/// assimilation: [`STEP_WORK`] / state², between [`MAX_PENDING_PER_AGENT`] and
+/// [`MAX_PENDING_PER_MISSION`].
+pub fn pending_limit(state: usize) -> usize {
+    let n = state.max(1) as f64;
+    let by_work = (STEP_WORK / (n * n)).floor();
+    if by_work >= MAX_PENDING_PER_MISSION as f64 {
+        MAX_PENDING_PER_MISSION
+    } else {
+        (by_work as usize).max(MAX_PENDING_PER_AGENT)
+    }
+}
+
 /// One agent of the mission.
 #[derive(Debug, Clone)]
 pub struct AgentRecord {
@@ -293,6 +318,10 @@ pub struct MissionCore {
     known: HashMap<(u32, u64), Reading>,
     /// Accepted, not yet assimilated.
     pending: Vec<Reading>,
+    /// How many of `pending` each agent sent (by agent index).
+    pending_per_agent: Vec<usize>,
+    /// The most readings the mission may have pending ([`pending_limit`] of its state dimension).
+    pub pending_limit: usize,
     snapshots: VecDeque<Arc<StepSnapshot>>,
     truths: BTreeMap<u64, TruthMaps>,
     /// Every step's maps as f32, for replay.
@@ -345,6 +374,7 @@ impl MissionCore {
             GridInfo::of(&grid).ok_or_else(|| ApiError::internal("mission grids are regular"))?;
         let arbiter = Arbiter::new(0, spec.safety.separation_m)
             .map_err(|e| ApiError::invalid("safety.separation_m", e.to_string()))?;
+        let limit = pending_limit(grid.len() * spec.model.temporal.order());
         Ok(Self {
             id,
             target: spec.target_map(&grid),
@@ -365,6 +395,8 @@ impl MissionCore {
             closed_time: 0.0,
             known: HashMap::new(),
             pending: Vec::new(),
+            pending_per_agent: Vec::new(),
+            pending_limit: limit,
             snapshots: VecDeque::new(),
             truths: BTreeMap::new(),
             archive: Archive::new(ARCHIVE_BUDGET),
@@ -691,7 +723,75 @@ impl MissionCore {
             in_batch.insert(r.sequence, fresh.len());
             fresh.push(reading);
         }
+        self.check_pending(agent, fresh.len())?;
         Ok((fresh, duplicates))
+    }
+
+    /// Whether `agent` may add `fresh` readings to the pending ones: 413 when no step could ever
+    /// hold them, 429 (until the step closes) when the agent's or the mission's pending readings
+    /// would pass their limit. Named by `field: "readings"`.
+    pub fn check_pending(&self, agent: u32, fresh: usize) -> ApiResult<()> {
+        use axum::http::StatusCode;
+        let limit = MAX_PENDING_PER_AGENT.min(self.pending_limit);
+        if fresh > limit {
+            return Err(ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                format!(
+                    "{fresh} new readings exceed the limit of {limit} readings per agent per step"
+                ),
+            )
+            .with_field("readings"));
+        }
+        let mine = self
+            .pending_per_agent
+            .get(agent as usize)
+            .copied()
+            .unwrap_or(0);
+        if mine + fresh > limit {
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                format!(
+                    "agent {agent} has {mine} readings waiting for the step to close; {fresh} more \
+                     would pass the limit of {limit} readings per agent per step (retry after the step closes)"
+                ),
+            )
+            .with_field("readings"));
+        }
+        let all = self.pending.len();
+        if all + fresh > self.pending_limit {
+            return Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                format!(
+                    "mission {} has {all} readings waiting for the step to close; {fresh} more \
+                     would pass its limit of {} readings per step (retry after the step closes)",
+                    self.id, self.pending_limit
+                ),
+            )
+            .with_field("readings"));
+        }
+        Ok(())
+    }
+
+    /// Whether a journaled change can be replayed: the limits a live request is checked against
+    /// (an older server may have journaled readings past them, whose update could not be run).
+    pub fn check_replay(&self, change: &Change) -> Result<(), String> {
+        match change {
+            Change::Readings {
+                agent, readings, ..
+            } => {
+                if *agent as usize >= self.agents.len() {
+                    return Err(format!("readings of agent {agent}, who is not registered"));
+                }
+                if readings.iter().any(|r| r.agent != *agent) {
+                    return Err(format!(
+                        "readings of another agent in agent {agent}'s batch"
+                    ));
+                }
+                self.check_pending(*agent, readings.len())
+                    .map_err(|e| e.message)
+            }
+            _ => Ok(()),
+        }
     }
 
     pub fn check_propose(
@@ -882,6 +982,10 @@ impl MissionCore {
                     }
                 }
                 self.metrics.measurements += readings.len() as u64;
+                if self.pending_per_agent.len() <= agent as usize {
+                    self.pending_per_agent.resize(agent as usize + 1, 0);
+                }
+                self.pending_per_agent[agent as usize] += readings.len();
                 for r in readings {
                     self.known.insert((r.agent, r.sequence), r.clone());
                     self.pending.push(r);
@@ -967,6 +1071,12 @@ impl MissionCore {
                     .into_iter()
                     .partition(|r| r.time <= time_s);
                 self.pending = rest;
+                self.pending_per_agent.iter_mut().for_each(|n| *n = 0);
+                for r in &self.pending {
+                    if let Some(n) = self.pending_per_agent.get_mut(r.agent as usize) {
+                        *n += 1;
+                    }
+                }
                 self.closed_time = time_s;
                 self.phase = Phase::Assimilating;
                 self.reported.clear();

@@ -70,6 +70,24 @@ impl ServerConfig {
 /// Most missions at once.
 pub const MAX_MISSIONS: usize = 64;
 
+/// What a restore did.
+#[derive(Debug, Default)]
+pub struct RestoreReport {
+    pub restored: usize,
+    /// Missions not restored, with the reason (they stay in the database).
+    pub skipped: Vec<(u64, String)>,
+    /// Journal entries moved to the quarantine: (mission, seq, reason).
+    pub quarantined: Vec<(u64, i64, String)>,
+}
+
+/// Waits for a store reply from blocking code.
+fn blocking(written: oneshot::Receiver<Result<(), String>>) -> Result<(), String> {
+    match written.blocking_recv() {
+        Ok(r) => r,
+        Err(_) => Err("the store stopped".to_string()),
+    }
+}
+
 /// The whole service's state.
 pub struct App {
     pub config: ServerConfig,
@@ -120,14 +138,27 @@ impl App {
     /// every journaled change applied in order, and the filter run on every step the journal closed
     /// (its maps published where the journal says they were). The same readings in the same order
     /// give the same numbers, so the maps equal those before the restart. Blocking (the filter
-    /// runs): call before serving. Returns how many missions were restored.
-    pub fn restore(self: &Arc<Self>, stored: Vec<StoredMission>) -> Result<usize, String> {
-        let count = stored.len();
+    /// runs): call before serving.
+    ///
+    /// Nothing stored stops the restore: a mission that cannot be rebuilt (its spec does not read,
+    /// it no longer fits the memory budgets) is skipped and reported, and stays in the file; a
+    /// journal entry that cannot be applied (it does not read, or it breaks a limit a live request
+    /// is held to, as readings an older server accepted past the per-step limits) is quarantined:
+    /// moved to the `quarantine` table with its reason, logged, and the replay goes on without it.
+    pub fn restore(self: &Arc<Self>, stored: Vec<StoredMission>) -> RestoreReport {
+        let mut report = RestoreReport::default();
         for m in stored {
             let id = m.id;
-            let handle = self
-                .build(id, m.spec)
-                .map_err(|e| format!("mission {id}: {}", e.message))?;
+            self.next_id.fetch_max(id + 1, Ordering::Relaxed);
+            let built = m.spec.and_then(|spec| self.reserve_restored(id, spec));
+            let handle = match built {
+                Ok(h) => h,
+                Err(reason) => {
+                    tracing::error!(mission = id, %reason, "mission not restored; it stays in the database");
+                    report.skipped.push((id, reason));
+                    continue;
+                }
+            };
             {
                 let now = Instant::now();
                 let mut core = handle.core();
@@ -135,7 +166,23 @@ impl App {
                 // A step the filter could not run at all: the driver finished the mission on it,
                 // and the journal says so with the `finish` that follows.
                 let mut failed: Option<String> = None;
-                for change in m.journal {
+                for entry in m.journal {
+                    let checked = entry.change.and_then(|c| core.check_replay(&c).map(|()| c));
+                    let change = match checked {
+                        Ok(c) => c,
+                        Err(reason) => {
+                            tracing::warn!(mission = id, seq = entry.seq, %reason,
+                                "journal entry quarantined; the replay goes on without it");
+                            if let Err(e) =
+                                blocking(self.store.quarantine(id, entry.seq, reason.clone()))
+                            {
+                                tracing::error!(mission = id, seq = entry.seq, error = %e,
+                                    "the quarantine was not stored; the next restore meets the entry again");
+                            }
+                            report.quarantined.push((id, entry.seq, reason));
+                            continue;
+                        }
+                    };
                     if let Change::Assimilated { step } = change {
                         if let Some(maps) = running.take().filter(|s| s.step == step) {
                             core.apply(Change::StepReady(maps), now);
@@ -145,7 +192,11 @@ impl App {
                     if let Effect::Job(job) = core.apply(change, now) {
                         // A refused update replays as refused (same readings, same filter).
                         let step = job.step;
-                        match run_step(&handle.estimator, job) {
+                        let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                            run_step(&handle.estimator, job)
+                        }))
+                        .unwrap_or_else(|_| Err("the filter step panicked".to_string()));
+                        match ran {
                             Ok(maps) => {
                                 log_refusal(id, &maps);
                                 running = Some(maps);
@@ -169,14 +220,32 @@ impl App {
                 }
                 core.restarted(now);
             }
-            self.next_id.fetch_max(id + 1, Ordering::Relaxed);
-            self.missions
-                .write()
-                .unwrap_or_else(|e| e.into_inner())
-                .insert(id, handle.clone());
+            report.restored += 1;
             tokio::spawn(drive(handle));
         }
-        Ok(count)
+        report
+    }
+
+    /// A stored mission rebuilt and registered, if it still fits the server's limits.
+    fn reserve_restored(&self, id: u64, spec: MissionSpec) -> Result<Arc<MissionHandle>, String> {
+        let handle = self.build(id, spec).map_err(|e| e.message)?;
+        let mut missions = self.missions.write().unwrap_or_else(|e| e.into_inner());
+        if missions.len() >= MAX_MISSIONS {
+            return Err(format!(
+                "the server already runs the maximum of {MAX_MISSIONS} missions"
+            ));
+        }
+        let used: u64 = missions.values().map(|m| m.dense_bytes).sum();
+        if used + handle.dense_bytes > self.config.total_budget {
+            return Err(format!(
+                "its filter needs {} bytes; the server has {} of its {} bytes (--memory-budget) left",
+                handle.dense_bytes,
+                self.config.total_budget.saturating_sub(used),
+                self.config.total_budget
+            ));
+        }
+        missions.insert(id, handle.clone());
+        Ok(handle)
     }
 
     pub fn mission(&self, id: u64) -> ApiResult<Arc<MissionHandle>> {

@@ -29,15 +29,37 @@ use crate::estimator::Assimilation;
 #[derive(Debug)]
 pub struct StoredMission {
     pub id: u64,
-    pub spec: MissionSpec,
-    pub journal: Vec<Change>,
+    /// The spec, or why it could not be read (the mission is then skipped and reported).
+    pub spec: Result<MissionSpec, String>,
+    pub journal: Vec<Entry>,
+}
+
+/// One journal entry as stored: its sequence number and its change, or why it could not be read
+/// (a restore quarantines it).
+#[derive(Debug)]
+pub struct Entry {
+    pub seq: i64,
+    pub change: Result<Change, String>,
 }
 
 /// What the writer thread is asked to do.
 enum Job {
-    Create { id: u64, spec: String },
-    Append { mission: u64, entries: Vec<Change> },
-    Delete { mission: u64 },
+    Create {
+        id: u64,
+        spec: String,
+    },
+    Append {
+        mission: u64,
+        entries: Vec<Change>,
+    },
+    Delete {
+        mission: u64,
+    },
+    Quarantine {
+        mission: u64,
+        seq: i64,
+        reason: String,
+    },
 }
 
 type Reply = oneshot::Sender<Result<(), String>>;
@@ -87,6 +109,13 @@ const SCHEMA: &str = "
         y REAL NOT NULL,
         vals TEXT NOT NULL,
         PRIMARY KEY (mission, agent, sequence)
+    ) WITHOUT ROWID;
+    CREATE TABLE IF NOT EXISTS quarantine (
+        mission INTEGER NOT NULL,
+        seq INTEGER NOT NULL,
+        change TEXT NOT NULL,
+        reason TEXT NOT NULL,
+        PRIMARY KEY (mission, seq)
     ) WITHOUT ROWID;
     CREATE TABLE IF NOT EXISTS agents (
         mission INTEGER NOT NULL,
@@ -159,6 +188,22 @@ impl Store {
         self.send(Job::Append { mission, entries })
     }
 
+    /// Moves journal entry `seq` of `mission`, which a restore could not apply, to the
+    /// `quarantine` table with the reason: later restores do not meet it again, and it is kept for
+    /// whoever inspects the file.
+    pub fn quarantine(
+        &self,
+        mission: u64,
+        seq: i64,
+        reason: String,
+    ) -> oneshot::Receiver<Result<(), String>> {
+        self.send(Job::Quarantine {
+            mission,
+            seq,
+            reason,
+        })
+    }
+
     /// Forgets a deleted mission.
     pub fn delete(&self, mission: u64) -> oneshot::Receiver<Result<(), String>> {
         self.send(Job::Delete { mission })
@@ -207,24 +252,24 @@ fn load(conn: &Connection, path: &Path) -> Result<Vec<StoredMission>, StoreError
         specs.push(row.map_err(&err)?);
     }
     let mut entries = conn
-        .prepare("SELECT change FROM journal WHERE mission = ?1 ORDER BY seq")
+        .prepare("SELECT seq, change FROM journal WHERE mission = ?1 ORDER BY seq")
         .map_err(&err)?;
     for (id, spec) in specs {
         let id = id as u64;
-        let corrupt = |reason: String| StoreError::Corrupt {
-            path: path.display().to_string(),
-            id,
-            reason,
-        };
-        let spec = stored_spec(&spec).map_err(|e| corrupt(format!("spec: {e}")))?;
+        let spec = stored_spec(&spec).map_err(|e| format!("its stored spec does not read: {e}"));
         let rows = entries
-            .query_map(params![id as i64], |r| r.get::<_, String>(0))
+            .query_map(params![id as i64], |r| {
+                Ok((r.get::<_, i64>(0)?, r.get::<_, String>(1)?))
+            })
             .map_err(&err)?;
         let mut journal = Vec::new();
         for row in rows {
-            let text = row.map_err(&err)?;
-            journal
-                .push(serde_json::from_str(&text).map_err(|e| corrupt(format!("journal: {e}")))?);
+            let (seq, text) = row.map_err(&err)?;
+            journal.push(Entry {
+                seq,
+                change: serde_json::from_str(&text)
+                    .map_err(|e| format!("journal entry {seq} does not read: {e}")),
+            });
         }
         missions.push(StoredMission { id, spec, journal });
     }
@@ -284,9 +329,27 @@ fn commit(conn: &mut Connection, jobs: &[(Job, Option<Reply>)]) -> Result<(), St
                 )
                 .map_err(|e| e.to_string())?;
             }
+            Job::Quarantine {
+                mission,
+                seq,
+                reason,
+            } => {
+                let m = *mission as i64;
+                tx.execute(
+                    "INSERT OR REPLACE INTO quarantine (mission, seq, change, reason)
+                     SELECT mission, seq, change, ?3 FROM journal WHERE mission = ?1 AND seq = ?2",
+                    params![m, seq, reason],
+                )
+                .map_err(|e| e.to_string())?;
+                tx.execute(
+                    "DELETE FROM journal WHERE mission = ?1 AND seq = ?2",
+                    params![m, seq],
+                )
+                .map_err(|e| e.to_string())?;
+            }
             Job::Delete { mission } => {
                 let m = *mission as i64;
-                for table in ["journal", "measurements", "agents"] {
+                for table in ["journal", "measurements", "agents", "quarantine"] {
                     tx.execute(
                         &format!("DELETE FROM {table} WHERE mission = ?1"),
                         params![m],
@@ -399,7 +462,7 @@ mod tests {
         let (_store, missions) = Store::open(&path).unwrap();
         let got: Vec<(u64, Assimilation)> = missions
             .iter()
-            .map(|m| (m.id, m.spec.assimilation))
+            .map(|m| (m.id, m.spec.as_ref().unwrap().assimilation))
             .collect();
         assert_eq!(
             got,
