@@ -111,6 +111,8 @@ pub struct MissionHandle {
     /// Step events for SSE subscribers (a slow subscriber lags; it never slows the mission).
     pub events: broadcast::Sender<Arc<StepEvent>>,
     deleted: watch::Sender<bool>,
+    /// Deleted by a request (not only stopped by a shutdown): its journal has nowhere to go.
+    removed: std::sync::atomic::AtomicBool,
     pub fleet: Fleet,
     pub dense_bytes: u64,
     store: Arc<Store>,
@@ -336,6 +338,7 @@ impl App {
             wake: Notify::new(),
             events: broadcast::channel(64).0,
             deleted: watch::channel(false).0,
+            removed: std::sync::atomic::AtomicBool::new(false),
             fleet: Fleet::default(),
             dense_bytes: n * n * 8,
             store: self.store.clone(),
@@ -350,6 +353,11 @@ impl App {
             .unwrap_or_else(|e| e.into_inner())
             .remove(&id)
             .ok_or_else(|| ApiError::not_found(format!("no mission {id}")))?;
+        {
+            // Under the core's lock: a flush in progress finishes first, none starts after.
+            let _core = handle.core();
+            handle.removed.store(true, Ordering::Release);
+        }
         handle.deleted.send_replace(true);
         handle.notify();
         handle.fleet.stop_all().await;
@@ -416,30 +424,59 @@ impl MissionHandle {
 
     /// Writes the core's new journal entries to the store and waits until they are committed,
     /// still holding the core's lock: no one sees a state the store does not hold, so a restart
-    /// never goes back on an answer. A store that fails stops the mission (503 to the request).
+    /// never goes back on an answer. A store that fails this mission's entries stops this mission
+    /// alone (503 to the request; other missions' entries committed with them are not touched),
+    /// and the stop is journaled too, so memory and file agree: the mission is finished in both.
+    /// A deleted mission's entries have nowhere to go and are dropped.
     fn flush(&self, core: &mut MissionCore) -> ApiResult<()> {
         if core.journal.is_empty() {
             return Ok(());
         }
+        if self.removed.load(Ordering::Acquire) {
+            tracing::info!(
+                mission = self.id,
+                entries = core.journal.len(),
+                "the mission was deleted: its last journal entries are dropped"
+            );
+            core.journal.clear();
+            return Err(ApiError::not_found(format!(
+                "mission {} was deleted",
+                self.id
+            )));
+        }
         let entries = std::mem::take(&mut core.journal);
-        let written = self.store.append(self.id, entries);
-        let result = match tokio::runtime::Handle::try_current() {
-            Ok(_) => tokio::task::block_in_place(|| written.blocking_recv()),
-            Err(_) => written.blocking_recv(),
+        let failure = match self.written(entries) {
+            Ok(()) => return Ok(()),
+            Err(e) => e,
         };
-        let failure = match result {
-            Ok(Ok(())) => return Ok(()),
-            Ok(Err(e)) => format!("the store failed: {e}"),
-            Err(_) => "the store stopped".to_string(),
-        };
+        tracing::error!(mission = self.id, error = %failure, "the store failed; the mission stops");
+        core.journal.clear();
         core.apply(
             Change::Finish {
                 error: Some(failure.clone()),
             },
             Instant::now(),
         );
-        core.journal.clear();
+        let finish = std::mem::take(&mut core.journal);
+        if let Err(e) = self.written(finish) {
+            tracing::error!(mission = self.id, error = %e,
+                "the mission's stop was not stored either: a restart restores it as it was before the failed entries");
+        }
         Err(ApiError::unavailable(failure))
+    }
+
+    /// Appends `entries` and waits until the store has committed them (blocking).
+    fn written(&self, entries: Vec<Change>) -> Result<(), String> {
+        let written = self.store.append(self.id, entries);
+        let result = match tokio::runtime::Handle::try_current() {
+            Ok(_) => tokio::task::block_in_place(|| written.blocking_recv()),
+            Err(_) => written.blocking_recv(),
+        };
+        match result {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(format!("the store failed: {e}")),
+            Err(_) => Err("the store stopped".to_string()),
+        }
     }
 
     /// Wakes the driver and every waiter.

@@ -283,89 +283,119 @@ fn write_loop(mut conn: Connection, rx: mpsc::Receiver<(Job, Option<Reply>)>, pa
         while let Ok(more) = rx.try_recv() {
             jobs.push(more);
         }
-        let result =
-            commit(&mut conn, &jobs).map_err(|e| format!("database {}: {e}", path.display()));
-        for (_, reply) in jobs {
+        let results = commit(&mut conn, &jobs);
+        for ((_, reply), result) in jobs.into_iter().zip(results) {
             if let Some(reply) = reply {
-                let _ = reply.send(result.clone());
+                let _ = reply.send(result.map_err(|e| format!("database {}: {e}", path.display())));
             }
         }
     }
 }
 
-fn commit(conn: &mut Connection, jobs: &[(Job, Option<Reply>)]) -> Result<(), String> {
-    let tx = conn.transaction().map_err(|e| e.to_string())?;
+/// Commits `jobs` in one transaction, each in a savepoint of its own: a job that fails (an append
+/// to a mission deleted meanwhile) is rolled back alone and only its sender hears of it; the
+/// others are committed as if it had never been queued. One result per job, in order; all fail
+/// only when the transaction itself does (the disk).
+fn commit(conn: &mut Connection, jobs: &[(Job, Option<Reply>)]) -> Vec<Result<(), String>> {
+    let all = |e: String| jobs.iter().map(|_| Err(e.clone())).collect();
+    let mut tx = match conn.transaction() {
+        Ok(tx) => tx,
+        Err(e) => return all(e.to_string()),
+    };
+    let mut results = Vec::with_capacity(jobs.len());
     for (job, _) in jobs {
-        match job {
-            Job::Create { id, spec } => {
+        let result = match tx.savepoint() {
+            Ok(sp) => match run_job(&sp, job) {
+                Ok(()) => sp.commit().map_err(|e| e.to_string()),
+                // Dropping the savepoint rolls the job back.
+                Err(e) => Err(e),
+            },
+            Err(e) => Err(e.to_string()),
+        };
+        results.push(result);
+    }
+    match tx.commit() {
+        Ok(()) => results,
+        Err(e) => all(e.to_string()),
+    }
+}
+
+/// One job's statements.
+fn run_job(tx: &Connection, job: &Job) -> Result<(), String> {
+    match job {
+        Job::Create { id, spec } => {
+            tx.execute(
+                "INSERT INTO missions (id, spec, next_seq) VALUES (?1, ?2, 0)",
+                params![*id as i64, spec],
+            )
+            .map_err(|e| e.to_string())?;
+        }
+        Job::Append { mission, entries } => {
+            let m = *mission as i64;
+            let mut seq: i64 = tx
+                .query_row(
+                    "SELECT next_seq FROM missions WHERE id = ?1",
+                    params![m],
+                    |r| r.get(0),
+                )
+                .map_err(|e| match e {
+                    rusqlite::Error::QueryReturnedNoRows => {
+                        format!("mission {mission} is not in the database (deleted)")
+                    }
+                    e => format!("mission {mission}: {e}"),
+                })?;
+            for change in entries {
+                let text = serde_json::to_string(change).map_err(|e| e.to_string())?;
                 tx.execute(
-                    "INSERT INTO missions (id, spec, next_seq) VALUES (?1, ?2, 0)",
-                    params![*id as i64, spec],
+                    "INSERT INTO journal (mission, seq, change) VALUES (?1, ?2, ?3)",
+                    params![m, seq, text],
+                )
+                .map_err(|e| e.to_string())?;
+                seq += 1;
+                side_tables(tx, m, change)?;
+            }
+            tx.execute(
+                "UPDATE missions SET next_seq = ?2 WHERE id = ?1",
+                params![m, seq],
+            )
+            .map_err(|e| e.to_string())?;
+        }
+        Job::Quarantine {
+            mission,
+            seq,
+            reason,
+        } => {
+            let m = *mission as i64;
+            tx.execute(
+                "INSERT OR REPLACE INTO quarantine (mission, seq, change, reason)
+                 SELECT mission, seq, change, ?3 FROM journal WHERE mission = ?1 AND seq = ?2",
+                params![m, seq, reason],
+            )
+            .map_err(|e| e.to_string())?;
+            tx.execute(
+                "DELETE FROM journal WHERE mission = ?1 AND seq = ?2",
+                params![m, seq],
+            )
+            .map_err(|e| e.to_string())?;
+        }
+        Job::Delete { mission } => {
+            let m = *mission as i64;
+            for table in ["journal", "measurements", "agents", "quarantine"] {
+                tx.execute(
+                    &format!("DELETE FROM {table} WHERE mission = ?1"),
+                    params![m],
                 )
                 .map_err(|e| e.to_string())?;
             }
-            Job::Append { mission, entries } => {
-                let m = *mission as i64;
-                let mut seq: i64 = tx
-                    .query_row(
-                        "SELECT next_seq FROM missions WHERE id = ?1",
-                        params![m],
-                        |r| r.get(0),
-                    )
-                    .map_err(|e| format!("mission {mission}: {e}"))?;
-                for change in entries {
-                    let text = serde_json::to_string(change).map_err(|e| e.to_string())?;
-                    tx.execute(
-                        "INSERT INTO journal (mission, seq, change) VALUES (?1, ?2, ?3)",
-                        params![m, seq, text],
-                    )
-                    .map_err(|e| e.to_string())?;
-                    seq += 1;
-                    side_tables(&tx, m, change)?;
-                }
-                tx.execute(
-                    "UPDATE missions SET next_seq = ?2 WHERE id = ?1",
-                    params![m, seq],
-                )
+            tx.execute("DELETE FROM missions WHERE id = ?1", params![m])
                 .map_err(|e| e.to_string())?;
-            }
-            Job::Quarantine {
-                mission,
-                seq,
-                reason,
-            } => {
-                let m = *mission as i64;
-                tx.execute(
-                    "INSERT OR REPLACE INTO quarantine (mission, seq, change, reason)
-                     SELECT mission, seq, change, ?3 FROM journal WHERE mission = ?1 AND seq = ?2",
-                    params![m, seq, reason],
-                )
-                .map_err(|e| e.to_string())?;
-                tx.execute(
-                    "DELETE FROM journal WHERE mission = ?1 AND seq = ?2",
-                    params![m, seq],
-                )
-                .map_err(|e| e.to_string())?;
-            }
-            Job::Delete { mission } => {
-                let m = *mission as i64;
-                for table in ["journal", "measurements", "agents", "quarantine"] {
-                    tx.execute(
-                        &format!("DELETE FROM {table} WHERE mission = ?1"),
-                        params![m],
-                    )
-                    .map_err(|e| e.to_string())?;
-                }
-                tx.execute("DELETE FROM missions WHERE id = ?1", params![m])
-                    .map_err(|e| e.to_string())?;
-            }
         }
     }
-    tx.commit().map_err(|e| e.to_string())
+    Ok(())
 }
 
 /// The readable copies of readings and agents.
-fn side_tables(tx: &rusqlite::Transaction<'_>, m: i64, change: &Change) -> Result<(), String> {
+fn side_tables(tx: &Connection, m: i64, change: &Change) -> Result<(), String> {
     match change {
         Change::Readings { readings, .. } => {
             for r in readings {
@@ -429,6 +459,57 @@ mod tests {
             let text = serde_json::to_string(&spec).unwrap();
             assert_eq!(stored_spec(&text).unwrap().assimilation, a);
         }
+    }
+
+    /// Issue 16, item 3: in one group commit, an append to a mission deleted just before fails
+    /// alone; the other missions' jobs around it are committed.
+    #[test]
+    fn one_missions_failure_in_a_group_commit_touches_no_other_mission() {
+        let dir = std::env::temp_dir().join(format!(
+            "clarity-store-test-{}-{}",
+            std::process::id(),
+            line!()
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("db.sqlite");
+        let _ = std::fs::remove_file(&path);
+        let mut conn = Connection::open(&path).unwrap();
+        conn.execute_batch(SCHEMA).unwrap();
+        let spec = serde_json::to_string(&example_spec()).unwrap();
+        let append = |mission| Job::Append {
+            mission,
+            entries: vec![Change::Pause, Change::Resume],
+        };
+        let jobs: Vec<(Job, Option<Reply>)> = vec![
+            Job::Create {
+                id: 1,
+                spec: spec.clone(),
+            },
+            Job::Create { id: 2, spec },
+            append(1),
+            Job::Delete { mission: 2 },
+            append(2),
+            append(1),
+        ]
+        .into_iter()
+        .map(|j| (j, None))
+        .collect();
+        let results = commit(&mut conn, &jobs);
+        assert!(results[..4].iter().all(Result::is_ok), "{results:?}");
+        assert!(
+            results[4]
+                .as_ref()
+                .is_err_and(|e| e.contains("mission 2 is not in the database")),
+            "{results:?}"
+        );
+        assert!(results[5].is_ok(), "{results:?}");
+        drop(conn);
+        let (_store, missions) = Store::open(&path).unwrap();
+        assert_eq!(missions.len(), 1);
+        assert_eq!(missions[0].id, 1);
+        let seqs: Vec<i64> = missions[0].journal.iter().map(|e| e.seq).collect();
+        assert_eq!(seqs, vec![0, 1, 2, 3]);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
