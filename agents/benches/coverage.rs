@@ -10,13 +10,17 @@
 //! controller as its nominal policy, on a new map.
 
 use clarity_agents::backup::HoverSingle;
-use clarity_agents::coverage::direct::{DirectConfig, DirectController};
+use clarity_agents::coverage::direct::{Deficit, DirectConfig, DirectController};
 use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitHistory};
 use clarity_agents::coverage::policy::CoveragePolicy;
-use clarity_agents::coverage::{ClarityView, CoverageController, CoverageMaps, FleetView};
+use clarity_agents::coverage::{
+    ClarityView, CoverageController, CoverageMaps, FleetView, SafeCommand,
+};
 use clarity_agents::gatekeeper::{Gatekeeper, GatekeeperConfig, RobustMargins};
 use clarity_agents::model::SingleIntegrator;
-use clarity_agents::safe_set::{Boundary, Geofence, SafeRegion};
+use clarity_agents::safe_set::{
+    Boundary, CircularZone, Geofence, NoFlyZone, PolygonZone, SafeRegion,
+};
 use clarity_server::clarity::SensingModel;
 use clarity_server::grid::{Domain, Grid};
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
@@ -82,6 +86,7 @@ fn direct(grid: &Grid, modes: usize) -> DirectController {
             modes,
             sobolev_length: None,
             boundary_time: 5.0,
+            deficit: Deficit::OneSided,
         },
     )
     .expect("direct controller")
@@ -239,6 +244,35 @@ fn bench(c: &mut Criterion) {
     });
 }
 
+/// One safe command next to a wall and a circular and a polygonal zone (the demo's region): the
+/// closed-form QP of `coverage::guard`.
+fn bench_safe_command(c: &mut Criterion) {
+    let region = SafeRegion::new(Boundary::Rectangle(
+        Geofence::new(Vector2::zeros(), Vector2::new(12_700.0, 6_300.0)).expect("geofence"),
+    ))
+    .with_zone(NoFlyZone::Circle(
+        CircularZone::new(Vector2::new(6_000.0, 3_000.0), 500.0).expect("circle"),
+    ))
+    .with_zone(NoFlyZone::Polygon(
+        PolygonZone::new(vec![
+            Vector2::new(5_000.0, 2_000.0),
+            Vector2::new(5_400.0, 2_000.0),
+            Vector2::new(5_400.0, 2_400.0),
+        ])
+        .expect("polygon"),
+    ));
+    let mut guard = SafeCommand::new(region, 13.3, 5.0).expect("guard");
+    // Between the circle and the polygon, 20 m from each, asked to fly between them.
+    let p = Vector2::new(5_420.0, 2_480.0);
+    c.bench_function("safe_command/two_zones", |b| {
+        b.iter(|| black_box(guard.apply(0.0, black_box(p), Vector2::new(10.0, 11.0), 15.0)))
+    });
+    let p = Vector2::new(20.0, 3_000.0);
+    c.bench_function("safe_command/wall", |b| {
+        b.iter(|| black_box(guard.apply(0.0, black_box(p), Vector2::new(-10.0, 11.0), 15.0)))
+    });
+}
+
 /// Median time per agent step on a new map, measured directly, for the summary line.
 fn per_agent_summary() {
     let sc = Scenario::new();
@@ -277,7 +311,7 @@ criterion_group! {
     config = Criterion::default()
         .warm_up_time(Duration::from_millis(500))
         .measurement_time(Duration::from_secs(2));
-    targets = bench
+    targets = bench, bench_safe_command
 }
 
 fn main() {

@@ -8,7 +8,7 @@
 
 use clarity_agents::agent::{Agent, AgentError, SensorReading, Vehicle};
 use clarity_agents::backup::HoverSingle;
-use clarity_agents::coverage::direct::{DirectConfig, DirectController};
+use clarity_agents::coverage::direct::{Deficit, DirectConfig, DirectController};
 use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitHistory};
 use clarity_agents::coverage::{ClarityView, CoverageController, CoverageMaps, FleetView};
 use clarity_agents::gatekeeper::{
@@ -230,6 +230,7 @@ fn direct(grid: &Grid) -> DirectController {
             modes: 8,
             sobolev_length: None,
             boundary_time: 5.0,
+            deficit: Deficit::OneSided,
         },
     )
     .unwrap()

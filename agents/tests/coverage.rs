@@ -5,7 +5,7 @@
 use clarity_agents::coverage::baselines::{
     GreedyController, LawnmowerConfig, LawnmowerController, RandomWaypoints,
 };
-use clarity_agents::coverage::direct::{DirectConfig, DirectController};
+use clarity_agents::coverage::direct::{Deficit, DirectConfig, DirectController};
 use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitHistory};
 use clarity_agents::coverage::{
     ClarityView, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView,
@@ -40,6 +40,7 @@ fn direct_config(modes: usize) -> DirectConfig {
         modes,
         sobolev_length: None,
         boundary_time: 5.0,
+        deficit: Deficit::OneSided,
     }
 }
 
@@ -109,13 +110,19 @@ fn sobolev_weights_follow_the_declared_length_unit() {
     let grid = thesis_grid();
     let b = CosineBasis::new(&grid, 5).unwrap();
     assert_eq!(b.weights()[0], 1.0);
-    // Default: MATH §5 literally, k in rad/m (ℓ = 1 m): nearly flat on a 12.7 km domain.
+    // Default ℓ = L/π with L = 12.7 km, the longer side: ℓ k is the mode index along x, and
+    // 12.7/6.3 times it along y. Mode (1, 0): Λ = 2^(-3/2); mode (4, 4), index 24: (1 + 16 + 16 r²)^(-3/2).
+    let r: f64 = 12_700.0 / 6_300.0;
+    assert!((b.weights()[1] - 2f64.powf(-1.5)).abs() < 1e-12);
+    let want = (1.0 + 16.0 + 16.0 * r * r).powf(-1.5);
+    assert!((b.weights()[24] - want).abs() < 1e-12 * want);
+    // Coarse modes count most: the weights fall with the mode index along each axis.
+    assert!(b.weights().windows(2).take(4).all(|w| w[1] < w[0]));
+    // ℓ = 1 m is MATH §5 as printed, k in rad/m: nearly flat on a 12.7 km domain.
+    let literal = b.clone().with_sobolev_length(1.0).unwrap();
     let (kx, ky) = (PI * 4.0 / 12_700.0, PI * 4.0 / 6_300.0);
-    let want = (1.0 + kx * kx + ky * ky).powf(-1.5);
-    assert!((b.weights()[24] - want).abs() < 1e-15 && want > 0.999);
-    // ℓ = 12.7 km (Mathew & Mezić's unit domain): mode (1, 0) has ℓ k = π, Λ = (1 + π²)^(-3/2).
-    let unit = b.clone().with_sobolev_length(12_700.0).unwrap();
-    assert!((unit.weights()[1] - (1.0 + PI * PI).powf(-1.5)).abs() < 1e-12);
+    let flat = (1.0 + kx * kx + ky * ky).powf(-1.5);
+    assert!((literal.weights()[24] - flat).abs() < 1e-15 && flat > 0.999);
     assert!(matches!(
         b.with_sobolev_length(0.0),
         Err(CoverageError::Parameter {
@@ -238,15 +245,25 @@ fn direct_dct_terms_match_finite_differences_of_the_sensing_projection() {
 
 #[test]
 fn direct_lead_is_the_weighted_sum_of_dct_terms_and_the_gradient_of_the_sensing_gain() {
+    for deficit in [Deficit::Signed, Deficit::OneSided] {
+        direct_lead_matches_its_definition(deficit);
+    }
+}
+
+fn direct_lead_matches_its_definition(deficit: Deficit) {
     let grid = Grid::regular(Domain::from_size(4_000.0, 3_000.0).unwrap(), 400.0, 300.0).unwrap();
     let s = thesis_sensing();
     let (q, t) = structured_maps(&grid, 12);
     let m = maps(&grid, &q, &t);
     let k = 6;
-    let mut ctl = DirectController::new(s, &grid, direct_config(k)).unwrap();
+    let mut config = direct_config(k);
+    config.deficit = deficit;
+    let mut ctl = DirectController::new(s, &grid, config).unwrap();
     let r = Vector2::new(2_711.1, 1_503.3);
     let lead = ctl.lead(r, &m);
-    // L = Σ_l Λ_l (q̄_l − q_l) B̂_l with q_l, q̄_l from naive projections (MATH §5 as written).
+    // L = Σ_l Λ_l d_l B̂_l with d_l from naive projections: d = q̄ − q (MATH §5 as written) or its
+    // positive part.
+    let positive: Vec<f64> = t.iter().zip(&q).map(|(a, b)| (a - b).max(0.0)).collect();
     let da = 400.0 * 300.0;
     let coef = |f: &[f64], l: usize| -> f64 {
         grid.points()
@@ -259,7 +276,11 @@ fn direct_lead_is_the_weighted_sum_of_dct_terms_and_the_gradient_of_the_sensing_
     ctl.dct_terms(r, &m, &mut terms);
     let mut want = Vector2::zeros();
     for (l, b) in terms.iter().enumerate() {
-        let w = ctl.basis().weights()[l] * (coef(&t, l) - coef(&q, l));
+        let d = match deficit {
+            Deficit::Signed => coef(&t, l) - coef(&q, l),
+            Deficit::OneSided => coef(&positive, l),
+        };
+        let w = ctl.basis().weights()[l] * d;
         want += Vector2::new(b[0], b[1]) * w;
     }
     assert!(
@@ -489,10 +510,12 @@ fn log_log_slope(samples: &[(f64, f64)], t_min: f64) -> f64 {
 
 #[test]
 fn ergodic_metric_decays_like_one_over_t_for_a_fixed_tsd() {
-    // MATH §6 expects "roughly 1/t"; Mathew & Mezić's law gives at least that. Measured here: the
-    // ergodic controller falls faster (slope −1.73, towards the 1/t² of a bounded Σ Λ (t(c − φ))²),
-    // the random-waypoint reference at −0.53. The check is the 1/t envelope: slope in [−2.5, −0.5]
-    // (decays at least about as fast as 1/t, not yet saturated) and clearly faster than the reference.
+    // MATH §6 expects "roughly 1/t"; Mathew & Mezić's law gives at least that. Measured here with the
+    // default weights (ℓ = L/π): the ergodic controller falls faster (slope −1.82, towards the 1/t² of
+    // a bounded Σ Λ (t(c − φ))²), the random-waypoint reference at −0.22, because the coarse modes
+    // that now dominate the metric are the ones random flights fill slowly (with ℓ = 1 m: −1.73 and
+    // −0.53). The check is the 1/t envelope: slope in [−2.5, −0.5] (decays at least about as fast as
+    // 1/t, not yet saturated) and clearly faster than the reference.
     let ergodic = ergodic_run(40_000, 1.0, true);
     let random = ergodic_run(40_000, 1.0, false);
     let (se, sr) = (
@@ -501,7 +524,7 @@ fn ergodic_metric_decays_like_one_over_t_for_a_fixed_tsd() {
     );
     eprintln!("ergodic metric log-log slope: ergodic controller {se:.3}, random waypoints {sr:.3}");
     assert!((-2.5..=-0.5).contains(&se), "ergodic slope {se}");
-    assert!((-1.5..=-0.3).contains(&sr), "reference slope {sr}");
+    assert!((-1.5..=-0.1).contains(&sr), "reference slope {sr}");
     assert!(se < sr - 0.2, "ergodic {se} vs random {sr}");
     let (e_end, r_end) = (ergodic.last().unwrap().1, random.last().unwrap().1);
     assert!(e_end < 0.1 * r_end, "final metric {e_end} vs {r_end}");

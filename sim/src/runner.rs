@@ -15,10 +15,11 @@ use clarity_agents::backup::HoverSingle;
 use clarity_agents::coverage::baselines::{
     GreedyController, LawnmowerConfig, LawnmowerController, RandomWaypoints,
 };
-use clarity_agents::coverage::direct::{DirectConfig, DirectController};
+use clarity_agents::coverage::direct::{Deficit, DirectConfig, DirectController};
 use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitHistory};
 use clarity_agents::coverage::{
     ClarityView, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView,
+    SafeCommand,
 };
 use clarity_agents::gatekeeper::{
     Decision, Gatekeeper, GatekeeperConfig, NeighbourPlan, RobustMargins,
@@ -159,6 +160,8 @@ pub struct FleetConfig {
     /// the filter has no kriging residual (MATH §3), as in the thesis's results; sim/docs/runner.md
     /// measures how much of the clarity gap to the thesis this explains.
     pub readings_on_grid: bool,
+    /// The deficit the direct controller weighs: one-sided (default) or the thesis's signed form.
+    pub deficit: Deficit,
     pub drone: DroneConfig,
 }
 
@@ -174,6 +177,7 @@ impl Default for FleetConfig {
             waypoint_period: 300.0,
             lane_spacing: 600.0,
             readings_on_grid: false,
+            deficit: Deficit::OneSided,
             drone: DroneConfig::default(),
         }
     }
@@ -380,7 +384,10 @@ pub fn start_positions(scenario: &Scenario, n: usize) -> Vec<Vector2<f64>> {
         .collect()
 }
 
-/// Builds agent `i` of `n`'s controller.
+/// Builds agent `i` of `n`'s controller, whose commands keep `margin` (m) from the scenario's
+/// walls and no-fly zones (gatekeeper's backup margin R + r: a nominal that keeps it passes the
+/// tube and backup-set checks).
+#[allow(clippy::too_many_arguments)]
 pub fn controller(
     kind: ControllerKind,
     scenario: &Scenario,
@@ -389,54 +396,63 @@ pub fn controller(
     i: usize,
     n: usize,
     seed: u64,
+    margin: f64,
 ) -> Result<AnyController, RunError> {
+    let guard = SafeCommand::new(safe_region(scenario)?, margin, fleet.plan_step)?;
     let sensing = scenario.model.sensing(scenario.sample_period)?;
     let modes = resolved_modes(fleet.modes, grid);
     let u = scenario.speed;
     let tau = fleet.plan_step;
     Ok(match kind {
-        ControllerKind::Direct => AnyController::Direct(DirectController::new(
-            sensing,
-            grid,
-            DirectConfig {
-                u_max: u,
-                modes,
-                sobolev_length: None,
-                boundary_time: tau,
-            },
-        )?),
-        ControllerKind::Ergodic => AnyController::Ergodic(ErgodicController::new(
-            sensing,
-            grid,
-            ErgodicConfig {
-                u_max: u,
-                modes,
-                sobolev_length: None,
-                boundary_time: tau,
-                unreachable_factor: 2.0,
-            },
-        )?),
-        ControllerKind::Lawnmower => AnyController::Lawnmower(LawnmowerController::new(
-            &scenario.domain,
-            i,
-            n,
-            LawnmowerConfig {
-                u_max: u,
-                lane_spacing: fleet.lane_spacing,
-                lookahead: 2.0 * u * tau,
-                boundary_time: tau,
-            },
-        )?),
-        ControllerKind::Greedy => {
-            AnyController::Greedy(GreedyController::new(&scenario.domain, u, tau)?)
-        }
-        ControllerKind::Random => AnyController::Random(RandomWaypoints::new(
-            &scenario.domain,
-            u,
-            fleet.waypoint_period,
-            seed,
-            tau,
-        )?),
+        ControllerKind::Direct => AnyController::Direct(
+            DirectController::new(
+                sensing,
+                grid,
+                DirectConfig {
+                    u_max: u,
+                    modes,
+                    sobolev_length: None,
+                    boundary_time: tau,
+                    deficit: fleet.deficit,
+                },
+            )?
+            .with_safe_command(guard),
+        ),
+        ControllerKind::Ergodic => AnyController::Ergodic(
+            ErgodicController::new(
+                sensing,
+                grid,
+                ErgodicConfig {
+                    u_max: u,
+                    modes,
+                    sobolev_length: None,
+                    boundary_time: tau,
+                    unreachable_factor: 2.0,
+                },
+            )?
+            .with_safe_command(guard),
+        ),
+        ControllerKind::Lawnmower => AnyController::Lawnmower(
+            LawnmowerController::new(
+                &scenario.domain,
+                i,
+                n,
+                LawnmowerConfig {
+                    u_max: u,
+                    lane_spacing: fleet.lane_spacing,
+                    lookahead: 2.0 * u * tau,
+                    boundary_time: tau,
+                },
+            )?
+            .with_safe_command(guard),
+        ),
+        ControllerKind::Greedy => AnyController::Greedy(
+            GreedyController::new(&scenario.domain, u, tau)?.with_safe_command(guard),
+        ),
+        ControllerKind::Random => AnyController::Random(
+            RandomWaypoints::new(&scenario.domain, u, fleet.waypoint_period, seed, tau)?
+                .with_safe_command(guard),
+        ),
     })
 }
 
@@ -488,6 +504,7 @@ pub fn build_agent(
         i,
         options.agents,
         options.seed,
+        margins.backup(),
     )?;
     Agent::new(gk, c, drone, 1.0 / fleet.plan_step)
         .map_err(|source| RunError::Agent { agent: i, source })

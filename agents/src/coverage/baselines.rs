@@ -10,9 +10,9 @@
 //!   time is known without replaying the stream.
 
 use super::{
-    BoundaryGuard, CoverageController, CoverageError, CoverageMaps, FleetView, go_to, point,
-    positive,
+    CoverageController, CoverageError, CoverageMaps, FleetView, SafeCommand, go_to, point, positive,
 };
+use crate::safe_set::{NoFlyZone, SafeRegion, SafeSet};
 use clarity_server::grid::Domain;
 use nalgebra::Vector2;
 
@@ -20,7 +20,7 @@ use nalgebra::Vector2;
 #[derive(Debug, Clone)]
 pub struct GreedyController {
     u_max: f64,
-    guard: BoundaryGuard,
+    guard: SafeCommand,
 }
 
 impl GreedyController {
@@ -28,8 +28,14 @@ impl GreedyController {
     pub fn new(domain: &Domain, u_max: f64, boundary_time: f64) -> Result<Self, CoverageError> {
         Ok(Self {
             u_max: positive("u_max", u_max)?,
-            guard: BoundaryGuard::new(domain, boundary_time)?,
+            guard: SafeCommand::domain(domain, boundary_time)?,
         })
+    }
+
+    /// The same controller keeping `guard`'s margin from its walls and zones.
+    pub fn with_safe_command(mut self, guard: SafeCommand) -> Self {
+        self.guard = guard;
+        self
     }
 }
 
@@ -42,7 +48,7 @@ impl CoverageController for GreedyController {
     }
     fn command(
         &mut self,
-        _t: f64,
+        t: f64,
         p: Vector2<f64>,
         maps: &CoverageMaps<'_>,
         _fleet: &FleetView<'_>,
@@ -50,8 +56,8 @@ impl CoverageController for GreedyController {
         match super::largest_deficit(maps) {
             Some(i) => {
                 let goal = point(maps.grid().points()[i]);
-                self.guard
-                    .apply(p, go_to(p, goal, self.u_max, self.guard.tau()), self.u_max)
+                let u = go_to(p, goal, self.u_max, self.guard.tau());
+                self.guard.apply(t, p, u, self.u_max)
             }
             None => Vector2::zeros(),
         }
@@ -75,7 +81,7 @@ pub struct LawnmowerConfig {
 #[derive(Debug, Clone)]
 pub struct LawnmowerController {
     config: LawnmowerConfig,
-    guard: BoundaryGuard,
+    guard: SafeCommand,
     /// Closed loop: the last vertex connects back to the first.
     loop_points: Vec<Vector2<f64>>,
     /// Arc length at each vertex; `cumulative[n]` is the loop length.
@@ -94,7 +100,7 @@ impl LawnmowerController {
         positive("lane_spacing", config.lane_spacing)?;
         positive("lookahead", config.lookahead)?;
         FleetView::new(agent_index, fleet_size, None)?;
-        let guard = BoundaryGuard::new(domain, config.boundary_time)?;
+        let guard = SafeCommand::domain(domain, config.boundary_time)?;
         let [x0, y0] = domain.origin();
         let [w, h] = domain.size();
         let strip = h / fleet_size as f64;
@@ -121,17 +127,48 @@ impl LawnmowerController {
         let x_ret = x0 + 0.5 * margin;
         pts.push(Vector2::new(x_ret, hi - 0.5 * spacing));
         pts.push(Vector2::new(x_ret, lo + 0.5 * spacing));
+        let mut controller = Self {
+            config,
+            guard,
+            loop_points: Vec::new(),
+            cumulative: Vec::new(),
+        };
+        controller.set_loop(pts);
+        Ok(controller)
+    }
+
+    /// The same controller keeping `guard`'s margin from its walls and zones, with its loop routed
+    /// around every zone of the guard's region (active or not): where a leg passes within a zone's
+    /// reach (its bounding circle, inflated by the margin and one step), the leg follows that
+    /// circle's arc on the side that stays further inside the boundary.
+    pub fn with_safe_command(mut self, guard: SafeCommand) -> Self {
+        let inflate = guard.margin() + self.config.u_max * guard.tau();
+        let circles: Vec<(Vector2<f64>, f64)> = guard
+            .region()
+            .zones()
+            .iter()
+            .map(|z| {
+                let (c, r) = bounding_circle(&z.zone);
+                (c, r + inflate)
+            })
+            .collect();
+        let mut pts = self.loop_points.clone();
+        for &(c, r) in &circles {
+            pts = route_around(&pts, c, r, guard.region());
+        }
+        self.guard = guard;
+        self.set_loop(pts);
+        self
+    }
+
+    fn set_loop(&mut self, pts: Vec<Vector2<f64>>) {
         let mut cumulative = vec![0.0];
         for i in 0..pts.len() {
             let d = (pts[(i + 1) % pts.len()] - pts[i]).norm();
             cumulative.push(cumulative[i] + d);
         }
-        Ok(Self {
-            config,
-            guard,
-            loop_points: pts,
-            cumulative,
-        })
+        self.loop_points = pts;
+        self.cumulative = cumulative;
     }
 
     /// The loop's vertices (closed: the last connects to the first).
@@ -183,7 +220,7 @@ impl CoverageController for LawnmowerController {
     }
     fn command(
         &mut self,
-        _t: f64,
+        t: f64,
         p: Vector2<f64>,
         _maps: &CoverageMaps<'_>,
         _fleet: &FleetView<'_>,
@@ -195,8 +232,84 @@ impl CoverageController for LawnmowerController {
         let u = super::direction(goal - p, 0.0)
             .map(|d| d * self.config.u_max)
             .unwrap_or_else(Vector2::zeros);
-        self.guard.apply(p, u, self.config.u_max)
+        self.guard.apply(t, p, u, self.config.u_max)
     }
+}
+
+/// A circle that holds the zone: the zone's own, or the polygon's vertices about their mean.
+fn bounding_circle(zone: &NoFlyZone) -> (Vector2<f64>, f64) {
+    match zone {
+        NoFlyZone::Circle(c) => (c.center(), c.radius()),
+        NoFlyZone::Polygon(p) => {
+            let vs = p.vertices();
+            let c = vs.iter().sum::<Vector2<f64>>() / vs.len() as f64;
+            let r = vs.iter().map(|v| (v - c).norm()).fold(0.0, f64::max);
+            (c, r)
+        }
+    }
+}
+
+/// The closed loop `pts` with every leg that enters the disc (c, r) replaced by an arc around it.
+fn route_around(
+    pts: &[Vector2<f64>],
+    c: Vector2<f64>,
+    r: f64,
+    region: &SafeRegion,
+) -> Vec<Vector2<f64>> {
+    let n = pts.len();
+    let mut out = Vec::with_capacity(n + 32);
+    for i in 0..n {
+        let (a, b) = (pts[i], pts[(i + 1) % n]);
+        // A vertex inside the disc is replaced by the arc the legs through it get.
+        if (a - c).norm() >= r {
+            out.push(a);
+        }
+        let d = b - a;
+        let len2 = d.norm_squared();
+        if len2 == 0.0 {
+            continue;
+        }
+        // |a + s d − c|² = r²: s² |d|² + 2 s d·(a − c) + |a − c|² − r² = 0.
+        let f = a - c;
+        let (half_b, cc) = (d.dot(&f) / len2, (f.norm_squared() - r * r) / len2);
+        let disc = half_b * half_b - cc;
+        if disc <= 0.0 {
+            continue;
+        }
+        let (s1, s2) = (-half_b - disc.sqrt(), -half_b + disc.sqrt());
+        if s2 <= 0.0 || s1 >= 1.0 {
+            continue;
+        }
+        let angle = |p: Vector2<f64>| (p.y - c.y).atan2(p.x - c.x);
+        let (t1, t2) = (angle(a + d * s1.max(0.0)), angle(a + d * s2.min(1.0)));
+        let ccw = (t2 - t1).rem_euclid(std::f64::consts::TAU);
+        // Both ways round; keep the one whose points stay further inside the boundary.
+        let arc = |sweep: f64| -> Vec<Vector2<f64>> {
+            let k = ((sweep.abs() / 0.3).ceil() as usize).max(1);
+            // Chords of a polygon through points at r / cos(step/2) stay outside radius r.
+            let rr = r / (0.5 * sweep.abs() / k as f64).cos();
+            (0..=k)
+                .map(|j| {
+                    let th = t1 + sweep * j as f64 / k as f64;
+                    c + Vector2::new(th.cos(), th.sin()) * rr
+                })
+                .collect()
+        };
+        let worst = |arc: &[Vector2<f64>]| {
+            arc.iter()
+                .map(|p| region.boundary().clearance(0.0, p))
+                .fold(f64::INFINITY, f64::min)
+        };
+        let (left, right) = (arc(ccw), arc(ccw - std::f64::consts::TAU));
+        let (wl, wr) = (worst(&left), worst(&right));
+        let pick = if wl > wr || (wl == wr && ccw <= std::f64::consts::PI) {
+            left
+        } else {
+            right
+        };
+        out.extend(pick);
+    }
+    out
 }
 
 /// Random waypoints, re-drawn every `period` seconds.
@@ -207,7 +320,7 @@ pub struct RandomWaypoints {
     seed: u64,
     origin: Vector2<f64>,
     size: Vector2<f64>,
-    guard: BoundaryGuard,
+    guard: SafeCommand,
 }
 
 /// SplitMix64 finaliser: a bijective 64-bit mix, so distinct (seed, agent, k) give unrelated outputs.
@@ -239,8 +352,14 @@ impl RandomWaypoints {
             seed,
             origin: Vector2::new(x0, y0),
             size: Vector2::new(w, h),
-            guard: BoundaryGuard::new(domain, boundary_time)?,
+            guard: SafeCommand::domain(domain, boundary_time)?,
         })
+    }
+
+    /// The same controller keeping `guard`'s margin from its walls and zones.
+    pub fn with_safe_command(mut self, guard: SafeCommand) -> Self {
+        self.guard = guard;
+        self
     }
 
     /// Waypoint `k` of agent `agent`.
@@ -270,7 +389,7 @@ impl CoverageController for RandomWaypoints {
         }
         let k = (t / self.period).floor().max(0.0) as u64;
         let goal = self.waypoint(fleet.agent_index(), k);
-        self.guard
-            .apply(p, go_to(p, goal, self.u_max, self.guard.tau()), self.u_max)
+        let u = go_to(p, goal, self.u_max, self.guard.tau());
+        self.guard.apply(t, p, u, self.u_max)
     }
 }

@@ -5,14 +5,17 @@
 //! Σ_c f_c b_l(p_c) ΔA is the DCT-II, which keeps them exactly orthonormal for l_i < n_i; that is why
 //! the number of modes is capped by the grid shape.
 //!
-//! Sobolev weights Λ_l = (1 + ℓ² ‖k_l‖²)^{−s}, s = (d + 1)/2 = 3/2 (Mathew & Mezić 2011; thesis 5.32).
-//! MATH §5 writes them with k_l in rad/m, i.e. ℓ = 1 m, and that is the default. On a 12.7 km domain
-//! it makes every Λ_l equal to 1 within 4·10⁻⁴ for 40 modes (J is then close to the L² distance of the
-//! K-mode projections). A larger ℓ ([`CosineBasis::with_sobolev_length`]; ℓ = the longer side is
-//! Mathew & Mezić's unit domain) shifts the emphasis to coarse scales; for the direct method it also
-//! spreads a single spot's deficit over the domain and weakens the pull towards it (measured on the
-//! thesis grid with one low cell: cos(u, towards the spot) ≥ 0.99 at ℓ = 1 m, down to 0.94 at
-//! ℓ = 800 m and 0.77 at ℓ = 1.61 km). The basis gradients always carry the physical π l_i / L_i.
+//! Sobolev weights Λ_l = (1 + ℓ² ‖k_l‖²)^{−s}, s = (d + 1)/2 = 3/2 (Mathew & Mezić 2011; thesis 5.32),
+//! on a non-dimensional domain: the default length unit is ℓ = L/π with L the longer side, so that
+//! ℓ ‖k_l‖ is the mode index along that side (Mathew & Mezić's convention, Λ = (1 + |l|²)^{−3/2} on a
+//! square) and coarse scales count most. With k in rad/m and ℓ = 1 m, as MATH §5 prints it, every
+//! Λ_l on a 12.7 km domain is within 2·10⁻⁴ of 1, which inverts the metric's scale priority: the finest
+//! of K = 20 modes then counts ~43× the coarsest in the ergodic metric (their coefficients are
+//! weighted alike while fine modes carry more of a point's mass). [`CosineBasis::with_sobolev_length`]
+//! sets another ℓ (1 m restores the literal form). On the thesis mission (10 ergodic drones, 2 h)
+//! L/π gave a time-averaged RMSE of 1.123 m/s and 12 holds against 1.172 m/s and 27 holds at 1 m.
+//! The direct controller keeps ℓ = 1 m by default (see [`super::direct::DirectConfig`]). The basis
+//! gradients always carry the physical π l_i / L_i.
 //!
 //! Transforms are separable: a grid of n_x × n_y cells and K × K modes costs O(N K + n_y K²), from
 //! cosine tables built once.
@@ -72,7 +75,7 @@ impl CosineBasis {
             cos_y: Vec::with_capacity(modes * shape.ny),
             inv_h: Vec::with_capacity(modes * modes),
             weights: Vec::new(),
-            sobolev_length: 1.0,
+            sobolev_length: w.max(h) / PI,
         };
         for l in 0..modes {
             let k = b.wavenumbers[0][l];

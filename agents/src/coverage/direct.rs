@@ -11,19 +11,38 @@
 //! cached: gatekeeper's rollout calls the controller many times on the same map); each command is
 //! then one pass of N sensing gradients — exactly the same L, not an approximation.
 //!
+//! The deficit. Thesis 5.46 weighs the signed deficit q̄ − q, so a cell above its target pushes the
+//! robot away as hard as a cell below it pulls. Next to a wall the over-covered cells behind the robot
+//! then outweigh the rest, the command points out of the domain, the robot holds, hovering raises q
+//! there and the push grows: on the ERA5 run of sim/docs/runner.md the direct fleet held on 80 % of
+//! its steps. The default [`Deficit::OneSided`] weighs (q̄ − q)⁺, the part still to gather (J is then
+//! the Sobolev norm of the remaining deficit), which removed those holds (11,559 → 67 there);
+//! [`Deficit::Signed`] keeps the literal form.
+//!
 //! Defined behaviour: when ‖L‖ is negligible against the L1 bound Σ_c |ΔA (1 − q_c)² W_c| ‖∇S‖
-//! (a stationary point of J's sensing term, or q = q̄), or when the boundary guard removes the whole
-//! command, the controller falls back to the greedy direction (fly to the largest deficit q̄ − q);
-//! with no deficit anywhere it holds (u = 0). Commands never point out of the domain
-//! ([`super::BoundaryGuard`]).
+//! (a stationary point of J's sensing term, or q = q̄), or when the safe command keeps less than half
+//! of u (a wall or zone in the way), the controller tries the greedy direction (fly to the largest
+//! deficit q̄ − q) and takes the stronger safe command; with no deficit anywhere it holds (u = 0).
+//! Every command keeps gatekeeper's margin from walls and zones ([`super::SafeCommand`]).
 
 use super::{
-    BoundaryGuard, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView, go_to,
-    largest_deficit, point, positive,
+    CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView, SafeCommand,
+    largest_deficit, point, positive, safe_or_greedy,
 };
 use clarity_server::clarity::SensingModel;
 use clarity_server::grid::Grid;
 use nalgebra::Vector2;
+
+/// Which deficit the direct objective weighs (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Deficit {
+    /// (q̄ − q)⁺: only what is still to gather pulls; over-covered cells do not push.
+    #[default]
+    OneSided,
+    /// q̄ − q, thesis 5.46 literally.
+    Signed,
+}
 
 /// Direct-controller parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -32,10 +51,15 @@ pub struct DirectConfig {
     pub u_max: f64,
     /// K: K × K cosine modes.
     pub modes: usize,
-    /// Sobolev length unit ℓ (m); `None`: 1 m, MATH §5 literally (see [`super::basis`]).
+    /// Sobolev length unit ℓ (m); `None`: 1 m, MATH §5 literally. Unlike the ergodic metric's L/π
+    /// default ([`super::basis`]), a long ℓ spreads a single spot's deficit over the domain and blurs
+    /// the pull towards it: on the thesis mission (10 drones, 2 h) ℓ = L/π gave a time-averaged RMSE
+    /// of 1.068 m/s against 1.036 at 1 m.
     pub sobolev_length: Option<f64>,
-    /// Boundary guard and arrival time constant τ (s); at least the control step.
+    /// Safe-command and arrival time constant τ (s); at least the control step.
     pub boundary_time: f64,
+    /// The deficit J weighs.
+    pub deficit: Deficit,
 }
 
 /// The direct coverage controller for one agent.
@@ -44,7 +68,7 @@ pub struct DirectController {
     sensing: SensingModel,
     basis: CosineBasis,
     config: DirectConfig,
-    guard: BoundaryGuard,
+    guard: SafeCommand,
     points: Vec<[f64; 2]>,
     // Cache of the maps it was prepared for, and what depends on them alone.
     cached_q: Vec<f64>,
@@ -56,6 +80,8 @@ pub struct DirectController {
     deficit: Vec<f64>,
     q_coef: Vec<f64>,
     target_coef: Vec<f64>,
+    /// (q̄ − q)⁺ per cell (one-sided deficit).
+    positive_part: Vec<f64>,
     w_field: Vec<f64>,
     scratch: Vec<f64>,
     greedy_goal: Option<Vector2<f64>>,
@@ -69,11 +95,9 @@ impl DirectController {
         config: DirectConfig,
     ) -> Result<Self, CoverageError> {
         positive("u_max", config.u_max)?;
-        let mut basis = CosineBasis::new(grid, config.modes)?;
-        if let Some(l) = config.sobolev_length {
-            basis = basis.with_sobolev_length(l)?;
-        }
-        let guard = BoundaryGuard::new(grid.domain(), config.boundary_time)?;
+        let basis = CosineBasis::new(grid, config.modes)?
+            .with_sobolev_length(config.sobolev_length.unwrap_or(1.0))?;
+        let guard = SafeCommand::domain(grid.domain(), config.boundary_time)?;
         let (n, k2) = (grid.len(), basis.len());
         Ok(Self {
             sensing,
@@ -86,12 +110,21 @@ impl DirectController {
             deficit: vec![0.0; k2],
             q_coef: vec![0.0; k2],
             target_coef: vec![0.0; k2],
+            positive_part: vec![0.0; n],
             w_field: vec![0.0; n],
             scratch: Vec::new(),
             greedy_goal: None,
             basis,
             config,
         })
+    }
+
+    /// The same controller keeping `guard`'s margin from its walls and zones (by default it keeps
+    /// only the domain, with no margin). Its τ replaces `boundary_time`.
+    pub fn with_safe_command(mut self, guard: SafeCommand) -> Self {
+        self.config.boundary_time = guard.tau();
+        self.guard = guard;
+        self
     }
 
     /// The basis.
@@ -113,13 +146,31 @@ impl DirectController {
         }
         self.cached_q.clear();
         self.cached_q.extend_from_slice(q);
-        self.basis.project(q, &mut self.q_coef, &mut self.scratch);
-        // The target map rarely changes during a mission: project it only when it does.
+        match self.config.deficit {
+            Deficit::Signed => {
+                self.basis.project(q, &mut self.q_coef, &mut self.scratch);
+                // The target map rarely changes during a mission: project it only when it does.
+                if !same_target {
+                    self.basis
+                        .project(qb, &mut self.target_coef, &mut self.scratch);
+                }
+            }
+            Deficit::OneSided => {
+                // target_coef − q_coef is then the projection of (q̄ − q)⁺: keep q_coef at 0.
+                for ((d, a), b) in self.positive_part.iter_mut().zip(qb).zip(q) {
+                    *d = (a - b).max(0.0);
+                }
+                self.basis.project(
+                    &self.positive_part,
+                    &mut self.target_coef,
+                    &mut self.scratch,
+                );
+                self.q_coef.iter_mut().for_each(|c| *c = 0.0);
+            }
+        }
         if !same_target {
             self.cached_target.clear();
             self.cached_target.extend_from_slice(qb);
-            self.basis
-                .project(qb, &mut self.target_coef, &mut self.scratch);
         }
         for (l, d) in self.deficit.iter_mut().enumerate() {
             *d = self.basis.weights()[l] * (self.target_coef[l] - self.q_coef[l]);
@@ -134,7 +185,7 @@ impl DirectController {
         self.prepared = true;
     }
 
-    /// The Sobolev cost J = Σ_l Λ_l (q̄_l − q_l)² of these maps (5.46).
+    /// The Sobolev cost J = Σ_l Λ_l d_l² of these maps (5.46), d the configured deficit.
     pub fn cost(&mut self, maps: &CoverageMaps<'_>) -> f64 {
         self.prepare(maps);
         self.deficit
@@ -204,17 +255,6 @@ impl DirectController {
             *o = [*x, *y];
         }
     }
-
-    fn fallback(&self, p: Vector2<f64>) -> Vector2<f64> {
-        match self.greedy_goal {
-            Some(goal) => self.guard.apply(
-                p,
-                go_to(p, goal, self.config.u_max, self.guard.tau()),
-                self.config.u_max,
-            ),
-            None => Vector2::zeros(),
-        }
-    }
 }
 
 /// Relative size below which L (or B) is treated as zero.
@@ -235,7 +275,7 @@ impl CoverageController for DirectController {
 
     fn command(
         &mut self,
-        _t: f64,
+        t: f64,
         p: Vector2<f64>,
         maps: &CoverageMaps<'_>,
         fleet: &FleetView<'_>,
@@ -245,12 +285,7 @@ impl CoverageController for DirectController {
         }
         let (l, bound) = self.lead_with_bound(p, maps);
         let u_max = self.config.u_max;
-        if let Some(dir) = super::direction(l, NEGLIGIBLE * bound) {
-            let u = self.guard.apply(p, dir * u_max, u_max);
-            if u.norm() > 1e-6 * u_max {
-                return u;
-            }
-        }
-        self.fallback(p)
+        let desired = super::direction(l, NEGLIGIBLE * bound).map(|dir| dir * u_max);
+        safe_or_greedy(&mut self.guard, t, p, desired, self.greedy_goal, u_max)
     }
 }

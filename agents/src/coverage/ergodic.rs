@@ -13,7 +13,7 @@
 //! controller falls back to the greedy direction (largest deficit), else holds.
 
 use super::{
-    BoundaryGuard, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView, go_to,
+    CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView, SafeCommand,
     largest_deficit, point, positive,
 };
 use clarity_server::clarity::SensingModel;
@@ -115,9 +115,9 @@ pub struct ErgodicConfig {
     pub u_max: f64,
     /// K: K × K cosine modes.
     pub modes: usize,
-    /// Sobolev length unit ℓ (m); `None`: 1 m, MATH §5 literally (see [`super::basis`]).
+    /// Sobolev length unit ℓ (m); `None`: L/π, L the domain's longer side (see [`super::basis`]).
     pub sobolev_length: Option<f64>,
-    /// Boundary guard and arrival time constant τ (s).
+    /// Safe-command and arrival time constant τ (s).
     pub boundary_time: f64,
     /// Weight of an unreachable target, as a multiple (≥ 1) of the largest finite time to target.
     pub unreachable_factor: f64,
@@ -129,7 +129,7 @@ pub struct ErgodicController {
     sensing: SensingModel,
     basis: CosineBasis,
     config: ErgodicConfig,
-    guard: BoundaryGuard,
+    guard: SafeCommand,
     points: Vec<[f64; 2]>,
     cached_q: Vec<f64>,
     cached_target: Vec<f64>,
@@ -160,7 +160,7 @@ impl ErgodicController {
         if let Some(l) = config.sobolev_length {
             basis = basis.with_sobolev_length(l)?;
         }
-        let guard = BoundaryGuard::new(grid.domain(), config.boundary_time)?;
+        let guard = SafeCommand::domain(grid.domain(), config.boundary_time)?;
         let (n, k2) = (grid.len(), basis.len());
         Ok(Self {
             sensing,
@@ -177,6 +177,14 @@ impl ErgodicController {
             basis,
             config,
         })
+    }
+
+    /// The same controller keeping `guard`'s margin from its walls and zones (by default it keeps
+    /// only the domain, with no margin). Its τ replaces `boundary_time`.
+    pub fn with_safe_command(mut self, guard: SafeCommand) -> Self {
+        self.config.boundary_time = guard.tau();
+        self.guard = guard;
+        self
     }
 
     /// The basis (build the fleet's [`VisitHistory`] on it).
@@ -308,7 +316,7 @@ impl CoverageController for ErgodicController {
 
     fn command(
         &mut self,
-        _t: f64,
+        t: f64,
         p: Vector2<f64>,
         maps: &CoverageMaps<'_>,
         fleet: &FleetView<'_>,
@@ -320,17 +328,8 @@ impl CoverageController for ErgodicController {
         let u_max = self.config.u_max;
         // ‖B‖ against its bound Σ Λ |c − φ| ‖k_l‖ / h_l (`coef` now holds Λ (c − φ)).
         let bound = self.basis.gradient_bound(&self.coef);
-        if let Some(dir) = super::direction(b, super::direct::NEGLIGIBLE * bound) {
-            let u = self.guard.apply(p, -dir * u_max, u_max);
-            if u.norm() > 1e-6 * u_max {
-                return u;
-            }
-        }
-        match self.greedy_goal {
-            Some(goal) => self
-                .guard
-                .apply(p, go_to(p, goal, u_max, self.guard.tau()), u_max),
-            None => Vector2::zeros(),
-        }
+        let desired =
+            super::direction(b, super::direct::NEGLIGIBLE * bound).map(|dir| -dir * u_max);
+        super::safe_or_greedy(&mut self.guard, t, p, desired, self.greedy_goal, u_max)
     }
 }

@@ -7,6 +7,7 @@
 //! - [`direct`]: the direct method (thesis 5.43-5.48, MATH §5);
 //! - [`ergodic`]: the indirect method: time-to-target TSD and Mathew–Mezić spectral multiscale
 //!   coverage with a shared [`ergodic::VisitHistory`] (thesis 5.49-5.50, MATH §6);
+//! - [`guard`]: the closest command that keeps gatekeeper's margin from walls and no-fly zones;
 //! - [`baselines`]: lawnmower, greedy and random-waypoint controllers to compare against;
 //! - [`policy`]: any controller as gatekeeper's [`crate::gatekeeper::NominalPolicy`].
 //!
@@ -18,6 +19,7 @@ pub mod baselines;
 pub mod basis;
 pub mod direct;
 pub mod ergodic;
+pub mod guard;
 pub mod policy;
 
 use clarity_server::ModelError;
@@ -26,6 +28,7 @@ use nalgebra::Vector2;
 use thiserror::Error;
 
 pub use basis::CosineBasis;
+pub use guard::SafeCommand;
 
 /// A coverage input or configuration is invalid; names the field.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -260,47 +263,38 @@ pub trait CoverageController {
     ) -> Vector2<f64>;
 }
 
-/// How commands are kept inside the domain: the outward component of the velocity towards each wall
-/// is limited to (distance to the wall)/τ, so a zero-order-hold step of length ≤ τ never leaves the
-/// domain, and a robot outside is sent back at up to u_max. Tangential and inward motion are free.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct BoundaryGuard {
-    lo: Vector2<f64>,
-    hi: Vector2<f64>,
-    tau: f64,
-}
+/// Below this fraction of the desired command's norm, the safe command counts as much weaker: a
+/// wall or a zone takes most of it away, and the greedy direction is tried instead.
+pub(crate) const WEAK_COMMAND: f64 = 0.5;
 
-impl BoundaryGuard {
-    /// Guard for `domain` with time constant `tau` (s, > 0; at least the control step).
-    pub fn new(domain: &Domain, tau: f64) -> Result<Self, CoverageError> {
-        let [x0, y0] = domain.origin();
-        let [w, h] = domain.size();
-        Ok(Self {
-            lo: Vector2::new(x0, y0),
-            hi: Vector2::new(x0 + w, y0 + h),
-            tau: positive("boundary_time", tau)?,
-        })
+/// The safe version of `u_des` ([`SafeCommand`]); when that keeps less than [`WEAK_COMMAND`] of it
+/// and there is a greedy `goal`, the safe command towards the goal if that one is stronger.
+pub(crate) fn safe_or_greedy(
+    guard: &mut SafeCommand,
+    t: f64,
+    p: Vector2<f64>,
+    u_des: Option<Vector2<f64>>,
+    goal: Option<Vector2<f64>>,
+    u_max: f64,
+) -> Vector2<f64> {
+    let safe = u_des.map(|u| (guard.apply(t, p, u, u_max), u.norm()));
+    if let Some((u, want)) = safe
+        && u.norm() >= WEAK_COMMAND * want
+    {
+        return u;
     }
-    /// τ (s).
-    pub fn tau(&self) -> f64 {
-        self.tau
-    }
-    /// `u` with its outward components limited, then projected onto ‖u‖ ≤ u_max.
-    pub fn apply(&self, p: Vector2<f64>, u: Vector2<f64>, u_max: f64) -> Vector2<f64> {
-        if !(p.iter().all(|c| c.is_finite()) && u.iter().all(|c| c.is_finite())) {
-            return Vector2::zeros();
+    let greedy = goal.map(|g| guard.apply(t, p, go_to(p, g, u_max, guard.tau()), u_max));
+    match (safe, greedy) {
+        (Some((u, _)), Some(g)) => {
+            if g.norm() > u.norm() {
+                g
+            } else {
+                u
+            }
         }
-        let mut v = u;
-        for i in 0..2 {
-            v[i] = v[i]
-                .max(-(p[i] - self.lo[i]) / self.tau)
-                .min((self.hi[i] - p[i]) / self.tau);
-        }
-        crate::model::clamp_norm(v, u_max)
-    }
-    /// Whether `p` is in the closed domain.
-    pub fn contains(&self, p: Vector2<f64>) -> bool {
-        (0..2).all(|i| p[i] >= self.lo[i] && p[i] <= self.hi[i])
+        (Some((u, _)), None) => u,
+        (None, Some(g)) => g,
+        (None, None) => Vector2::zeros(),
     }
 }
 
