@@ -561,7 +561,7 @@ impl MissionCore {
         }
     }
 
-    fn not_finished(&self) -> ApiResult<()> {
+    pub fn not_finished(&self) -> ApiResult<()> {
         if self.status == MissionStatus::Finished {
             Err(ApiError::conflict(format!(
                 "mission {} is finished",

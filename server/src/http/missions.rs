@@ -120,13 +120,7 @@ pub async fn launch_fleet(
     {
         let core = m.core();
         req.validate(core.grid.domain())?;
-        core.check_register(None)?;
-        if core.agents.len() + req.count as usize > super::core::MAX_AGENTS {
-            return Err(ApiError::invalid(
-                "count",
-                "too many agents for one mission",
-            ));
-        }
+        core.not_finished()?;
     }
     let bin = &app.config.agent_bin;
     if !is_executable(bin) {
@@ -137,18 +131,38 @@ pub async fn launch_fleet(
             bin.display()
         )));
     }
-    let fleet_size = m.core().agents.len() + req.count as usize;
-    for i in 0..req.count as usize {
-        let token = new_token();
-        let Effect::Registered { agent, .. } = m
-            .check_and_change(|_| {
-                Ok(Change::RegisterAgent {
+    // Every agent of the fleet is registered under one hold of the mission's lock, after the
+    // agent limit was checked under it: concurrent launches cannot pass the limit together.
+    let count = req.count as usize;
+    let tokens: Vec<String> = (0..count).map(|_| new_token()).collect();
+    let mut fleet_size = 0;
+    let effects = m
+        .check_and_change_all(|core| {
+            core.not_finished()?;
+            if core.agents.len() + count > super::core::MAX_AGENTS {
+                return Err(ApiError::invalid(
+                    "count",
+                    format!(
+                        "mission {id} has {} agents; {count} more would pass the limit of {} agents per mission",
+                        core.agents.len(),
+                        super::core::MAX_AGENTS
+                    ),
+                ));
+            }
+            core.check_register(None)?;
+            fleet_size = core.agents.len() + count;
+            Ok(tokens
+                .iter()
+                .enumerate()
+                .map(|(i, token)| Change::RegisterAgent {
                     name: Some(format!("fleet-{i}")),
-                    token_hash: hash_token(&token),
+                    token_hash: hash_token(token),
                 })
-            })
-            .await?
-        else {
+                .collect())
+        })
+        .await?;
+    for (i, (effect, token)) in effects.into_iter().zip(tokens).enumerate() {
+        let Effect::Registered { agent, .. } = effect else {
             return Err(ApiError::internal("registration produced no credentials"));
         };
         let launch = Launch {

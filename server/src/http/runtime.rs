@@ -70,6 +70,35 @@ impl ServerConfig {
 /// Most missions at once.
 pub const MAX_MISSIONS: usize = 64;
 
+/// What the registered missions and those being created take: the count and the filters' bytes.
+#[derive(Debug, Default)]
+struct Usage {
+    missions: usize,
+    bytes: u64,
+}
+
+/// A place reserved for a mission being created; given back on drop unless kept.
+struct Reservation<'a> {
+    app: &'a App,
+    bytes: u64,
+    kept: bool,
+}
+
+impl Reservation<'_> {
+    /// The mission is registered: its place stays taken until it is deleted.
+    fn keep(mut self) {
+        self.kept = true;
+    }
+}
+
+impl Drop for Reservation<'_> {
+    fn drop(&mut self) {
+        if !self.kept {
+            self.app.release(self.bytes);
+        }
+    }
+}
+
 /// What a restore did.
 #[derive(Debug, Default)]
 pub struct RestoreReport {
@@ -94,6 +123,8 @@ pub struct App {
     /// Where every mission is journaled.
     pub store: Arc<Store>,
     missions: RwLock<BTreeMap<u64, Arc<MissionHandle>>>,
+    /// The limits' accounting (mission count, filter bytes), reserved before a mission is built.
+    usage: Mutex<Usage>,
     next_id: AtomicU64,
     /// Set once when the server shuts down: ends event streams and long polls.
     pub shutdown: watch::Sender<bool>,
@@ -131,6 +162,7 @@ impl App {
             config,
             store: Arc::new(store),
             missions: RwLock::new(BTreeMap::new()),
+            usage: Mutex::new(Usage::default()),
             next_id: AtomicU64::new(1),
             shutdown: watch::channel(false).0,
         })
@@ -230,23 +262,17 @@ impl App {
 
     /// A stored mission rebuilt and registered, if it still fits the server's limits.
     fn reserve_restored(&self, id: u64, spec: MissionSpec) -> Result<Arc<MissionHandle>, String> {
+        let grid = spec
+            .grid(self.config.mission_budget)
+            .map_err(|e| e.message)?;
+        let n = (grid.len() * spec.model.temporal.order()) as u64;
+        let reservation = self.reserve(n * n * 8).map_err(|e| e.message)?;
         let handle = self.build(id, spec).map_err(|e| e.message)?;
-        let mut missions = self.missions.write().unwrap_or_else(|e| e.into_inner());
-        if missions.len() >= MAX_MISSIONS {
-            return Err(format!(
-                "the server already runs the maximum of {MAX_MISSIONS} missions"
-            ));
-        }
-        let used: u64 = missions.values().map(|m| m.dense_bytes).sum();
-        if used + handle.dense_bytes > self.config.total_budget {
-            return Err(format!(
-                "its filter needs {} bytes; the server has {} of its {} bytes (--memory-budget) left",
-                handle.dense_bytes,
-                self.config.total_budget.saturating_sub(used),
-                self.config.total_budget
-            ));
-        }
-        missions.insert(id, handle.clone());
+        self.missions
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(id, handle.clone());
+        reservation.keep();
         Ok(handle)
     }
 
@@ -268,33 +294,16 @@ impl App {
             .collect()
     }
 
-    /// Validates `spec` against the per-mission and the server's memory budgets, builds its
-    /// estimator and step-0 maps off the async workers, stores it, registers the mission and starts
-    /// its driver.
+    /// Validates `spec` against the per-mission and the server's memory budgets, reserves its
+    /// place (the mission count and its filter's bytes, under the one lock every reservation takes,
+    /// so concurrent creates cannot pass the limits together), builds its estimator and step-0 maps
+    /// off the async workers, stores it, registers the mission and starts its driver. A create that
+    /// fails or is abandoned gives its reservation back.
     pub async fn create(self: &Arc<Self>, spec: MissionSpec) -> ApiResult<Arc<MissionHandle>> {
         spec.validate()?;
         let grid = spec.grid(self.config.mission_budget)?;
         let n = (grid.len() * spec.model.temporal.order()) as u64;
-        let bytes = n * n * 8;
-        {
-            let missions = self.missions.read().unwrap_or_else(|e| e.into_inner());
-            if missions.len() >= MAX_MISSIONS {
-                return Err(ApiError::conflict(format!(
-                    "the server already runs the maximum of {MAX_MISSIONS} missions"
-                )));
-            }
-            let used: u64 = missions.values().map(|m| m.dense_bytes).sum();
-            if used + bytes > self.config.total_budget {
-                return Err(ApiError::invalid(
-                    "grid",
-                    format!(
-                        "the mission's filter needs {bytes} bytes; the server has {} of its {} bytes left",
-                        self.config.total_budget.saturating_sub(used),
-                        self.config.total_budget
-                    ),
-                ));
-            }
-        }
+        let reservation = self.reserve(n * n * 8)?;
         let id = self.next_id.fetch_add(1, Ordering::Relaxed);
         let app = self.clone();
         let stored_spec = spec.clone();
@@ -306,8 +315,44 @@ impl App {
             .write()
             .unwrap_or_else(|e| e.into_inner())
             .insert(id, handle.clone());
+        reservation.keep();
         tokio::spawn(drive(handle.clone()));
         Ok(handle)
+    }
+
+    /// Reserves one mission and `bytes` of filter memory, or says which limit it would pass (409
+    /// for the mission count, 422 `grid` for the memory budget).
+    fn reserve(&self, bytes: u64) -> ApiResult<Reservation<'_>> {
+        let mut usage = lock(&self.usage);
+        if usage.missions >= MAX_MISSIONS {
+            return Err(ApiError::conflict(format!(
+                "the server already runs the maximum of {MAX_MISSIONS} missions"
+            )));
+        }
+        if usage.bytes.saturating_add(bytes) > self.config.total_budget {
+            return Err(ApiError::invalid(
+                "grid",
+                format!(
+                    "the mission's filter needs {bytes} bytes; the server has {} of its {} bytes (--memory-budget) left",
+                    self.config.total_budget.saturating_sub(usage.bytes),
+                    self.config.total_budget
+                ),
+            ));
+        }
+        usage.missions += 1;
+        usage.bytes += bytes;
+        Ok(Reservation {
+            app: self,
+            bytes,
+            kept: false,
+        })
+    }
+
+    /// Gives back one mission's place and `bytes`.
+    fn release(&self, bytes: u64) {
+        let mut usage = lock(&self.usage);
+        usage.missions = usage.missions.saturating_sub(1);
+        usage.bytes = usage.bytes.saturating_sub(bytes);
     }
 
     /// A mission's handle with its step-0 state: estimator, prior maps, core. Blocking (it builds
@@ -358,6 +403,7 @@ impl App {
             let _core = handle.core();
             handle.removed.store(true, Ordering::Release);
         }
+        self.release(handle.dense_bytes);
         handle.deleted.send_replace(true);
         handle.notify();
         handle.fleet.stop_all().await;
@@ -420,6 +466,24 @@ impl MissionHandle {
         };
         self.notify();
         Ok(effect)
+    }
+
+    /// [`Self::check_and_change`] for a request that makes several changes: all are checked and
+    /// applied under one hold of the lock, and answered once all are durable.
+    pub async fn check_and_change_all(
+        &self,
+        check: impl FnOnce(&MissionCore) -> ApiResult<Vec<Change>>,
+    ) -> ApiResult<Vec<Effect>> {
+        let effects = {
+            let mut core = self.core();
+            let changes = check(&core)?;
+            let now = Instant::now();
+            let effects = changes.into_iter().map(|c| core.apply(c, now)).collect();
+            self.flush(&mut core)?;
+            effects
+        };
+        self.notify();
+        Ok(effects)
     }
 
     /// Writes the core's new journal entries to the store and waits until they are committed,
