@@ -11,9 +11,13 @@
 //!
 //! Robust validity (Def. 3.13), as checked here on the piecewise-linear reference (see `trajectory`):
 //! - (3.59) the candidate starts at x̂(t_k) (by construction);
-//! - (3.60) for each sample interval [t_j, t_{j+1}], the segment lies in the disc of its half length h
-//!   about its midpoint m, so the tube of radius R around it is in S(t) on that interval if
-//!   `clearance_over(t_j, t_{j+1}, m) ≥ R + h` (exact containment, no sampling gap);
+//! - (3.60) for each sample interval [t_j, t_{j+1}], the tube of radius R around the reference segment
+//!   [p_j, p_{j+1}] is in S(t) on that interval iff every point of the segment has clearance ≥ R over
+//!   the interval, which is checked as `segment_clearance_over(t_j, t_{j+1}, p_j, p_{j+1}) ≥ R`:
+//!   the exact segment-to-set clearance for the shapes of `safe_set` (for a polygonal zone, whenever
+//!   the segment misses it), sound for any `SafeSet`, with no sampling gap. It replaces the disc
+//!   test `clearance_over(m) ≥ R + h` (the disc of half length h about the midpoint m), which is
+//!   sound but rejects a 75 m step along a wall unless its midpoint is 40.8 m away at R = 3.3 m;
 //! - (3.61)/(3.62) the final state is settled in the backup set and its rest region is R + r inside
 //!   S(t) for all t ≥ t_{k,B} (`BackupController::in_backup_set`);
 //! - inter-agent separation: against every neighbour's committed trajectory, the distance between the
@@ -208,8 +212,8 @@ impl<S: Copy> Committed<S> {
 /// Why a candidate was not robustly valid.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Rejection {
-    /// (3.60) the tube leaves the safe set on the interval starting at `time`; `clearance` is the room
-    /// the segment's disc had (< R).
+    /// (3.60) the tube leaves the safe set on the interval starting at `time`; `clearance` is the
+    /// segment's clearance over the interval (< R).
     LeavesSafeSet {
         /// Start of the offending interval (s).
         time: f64,
@@ -553,15 +557,14 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
     ) -> Result<(), Rejection> {
         let dt = self.config.dt;
         let tube = self.config.margins.tube();
-        let mid = (a + b) * 0.5;
-        let half = 0.5 * (b - a).norm();
-        let clearance = safe.clearance_over(t, t + dt, &mid) - half;
+        let clearance = safe.segment_clearance_over(t, t + dt, &a, &b);
         if short_of(clearance, tube) {
             return Err(Rejection::LeavesSafeSet { time: t, clearance });
         }
+        // The separation geometry is the server arbiter's, which bounds each interval by this disc.
         let segment = Disc {
-            center: mid,
-            radius: half,
+            center: (a + b) * 0.5,
+            radius: 0.5 * (b - a).norm(),
         };
         for (idx, nb) in neighbours.iter().enumerate() {
             let required = self.config.separation + tube + nb.tube_radius;

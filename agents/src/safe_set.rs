@@ -5,6 +5,14 @@
 //! t in [t_lo, t_hi]" is then `clearance_over(t_lo, t_hi, p) ≥ ρ`. Intersections of safe sets take the
 //! minimum of clearances, which answers that question exactly: a disc lies in A ∩ B iff it lies in both.
 //! The interval form is what lets gatekeeper check time-varying sets between samples soundly.
+//!
+//! The same question is asked of a whole segment: `segment_clearance_over(t_lo, t_hi, a, b) ≥ ρ` says
+//! that the ρ-neighbourhood of [a, b] (a stadium, the tube around a piecewise-linear reference on one
+//! sample interval) lies in S(t) for all t in [t_lo, t_hi]. Every set answers it at least as well as
+//! the disc bound (the segment lies in the disc of its half length h about its midpoint m, so
+//! `clearance_over(m) − h` is sound), and each shape here answers it exactly (a polygonal zone the
+//! segment meets gets the disc bound, which is ≤ 0 then): a 75 m step along a wall 10 m away has
+//! segment clearance 10 m, where the disc bound gives −27.5 m.
 
 use nalgebra::Vector2;
 use thiserror::Error;
@@ -61,11 +69,75 @@ pub trait SafeSet {
     fn contains_disc(&self, t: f64, p: &Vector2<f64>, radius: f64) -> bool {
         self.clearance(t, p) >= radius
     }
+
+    /// A lower bound c on the clearance of every point of the segment [a, b] for every t in
+    /// [t_lo, t_hi]: when c ≥ 0, the set of points within c of the segment lies in every such S(t).
+    /// Negative when the segment may leave the set. Never NaN for finite input.
+    ///
+    /// Every implementation returns at least [`disc_segment_clearance`], the default (sound for any
+    /// set, loose for long segments). The shapes of this module override it with their exact segment
+    /// clearance: the minimum of `clearance_over` over the points of [a, b].
+    fn segment_clearance_over(
+        &self,
+        t_lo: f64,
+        t_hi: f64,
+        a: &Vector2<f64>,
+        b: &Vector2<f64>,
+    ) -> f64 {
+        disc_segment_clearance(self, t_lo, t_hi, a, b)
+    }
+}
+
+/// The disc bound on a segment's clearance: `clearance_over(t_lo, t_hi, m) − h` for the midpoint m
+/// and half length h of [a, b]. Sound for every [`SafeSet`] by the contract of `clearance_over`
+/// alone: if it is ρ ≥ 0, the disc of radius h + ρ about m is safe, and it contains the disc of
+/// radius ρ about every point of the segment. The floor every [`SafeSet::segment_clearance_over`]
+/// must reach; for a 75 m step it is 37.5 m below the midpoint's clearance, whatever the shape.
+pub fn disc_segment_clearance<S: SafeSet + ?Sized>(
+    set: &S,
+    t_lo: f64,
+    t_hi: f64,
+    a: &Vector2<f64>,
+    b: &Vector2<f64>,
+) -> f64 {
+    let (mid, half) = midpoint_and_half(a, b);
+    set.clearance_over(t_lo, t_hi, &mid) - half
+}
+
+/// Midpoint and half length of [a, b], computed one way everywhere so that the disc bounds of a set
+/// and of its parts agree to the bit.
+fn midpoint_and_half(a: &Vector2<f64>, b: &Vector2<f64>) -> (Vector2<f64>, f64) {
+    ((a + b) * 0.5, 0.5 * (b - a).norm())
+}
+
+/// The segment clearance of a set whose clearance is concave in p (see [`Geofence`] and
+/// [`ConvexRegion`]): the smaller endpoint clearance, floored at the disc bound (equal or smaller
+/// in exact arithmetic; the max only absorbs rounding).
+fn concave_segment_clearance<S: SafeSet + ?Sized>(
+    set: &S,
+    t_lo: f64,
+    t_hi: f64,
+    a: &Vector2<f64>,
+    b: &Vector2<f64>,
+) -> f64 {
+    let ends = set
+        .clearance_over(t_lo, t_hi, a)
+        .min(set.clearance_over(t_lo, t_hi, b));
+    ends.max(disc_segment_clearance(set, t_lo, t_hi, a, b))
 }
 
 impl<S: SafeSet + ?Sized> SafeSet for &S {
     fn clearance_over(&self, t_lo: f64, t_hi: f64, p: &Vector2<f64>) -> f64 {
         (**self).clearance_over(t_lo, t_hi, p)
+    }
+    fn segment_clearance_over(
+        &self,
+        t_lo: f64,
+        t_hi: f64,
+        a: &Vector2<f64>,
+        b: &Vector2<f64>,
+    ) -> f64 {
+        (**self).segment_clearance_over(t_lo, t_hi, a, b)
     }
 }
 
@@ -124,6 +196,23 @@ impl SafeSet for Geofence {
             -(dx * dx + dy * dy).sqrt()
         }
     }
+
+    /// Exact: the smaller clearance of the two endpoints. The signed distance to the boundary of a
+    /// convex set K (positive inside) is concave: it is the infimum over unit directions n of the
+    /// affine functions h_K(n) − n·p (h_K the support function; inside this is the distance to the
+    /// nearest supporting line, outside minus the distance to K, by the separating-hyperplane
+    /// theorem). A concave function on a segment is at least the smaller of its endpoint values
+    /// (f(a + s(b − a)) ≥ (1 − s) f(a) + s f(b)), and it attains it, so the minimum of the clearance
+    /// over [a, b] is at an endpoint.
+    fn segment_clearance_over(
+        &self,
+        t_lo: f64,
+        t_hi: f64,
+        a: &Vector2<f64>,
+        b: &Vector2<f64>,
+    ) -> f64 {
+        concave_segment_clearance(self, t_lo, t_hi, a, b)
+    }
 }
 
 /// A circular no-fly zone: the unsafe set is the closed disc of `radius` about `center`.
@@ -162,6 +251,19 @@ impl SafeSet for CircularZone {
     fn clearance_over(&self, _t_lo: f64, _t_hi: f64, p: &Vector2<f64>) -> f64 {
         (p - self.center).norm() - self.radius
     }
+
+    /// Exact: the distance from the centre to the segment minus the radius (the point of [a, b]
+    /// nearest the centre has the smallest clearance).
+    fn segment_clearance_over(
+        &self,
+        t_lo: f64,
+        t_hi: f64,
+        a: &Vector2<f64>,
+        b: &Vector2<f64>,
+    ) -> f64 {
+        (segment_distance(&self.center, a, b) - self.radius)
+            .max(disc_segment_clearance(self, t_lo, t_hi, a, b))
+    }
 }
 
 /// Distance from `p` to the segment [a, b].
@@ -174,6 +276,20 @@ fn segment_distance(p: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64
         0.0
     };
     (p - (a + ab * s)).norm()
+}
+
+/// Distance between two segments that do not meet: the smallest of the four endpoint-to-segment
+/// distances (the nearest pair of points of two disjoint segments includes an endpoint of one).
+fn disjoint_segments_distance(
+    a: &Vector2<f64>,
+    b: &Vector2<f64>,
+    c: &Vector2<f64>,
+    d: &Vector2<f64>,
+) -> f64 {
+    segment_distance(a, c, d)
+        .min(segment_distance(b, c, d))
+        .min(segment_distance(c, a, b))
+        .min(segment_distance(d, a, b))
 }
 
 fn cross(a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
@@ -270,6 +386,33 @@ impl SafeSet for PolygonZone {
         let d = self.boundary_distance(p);
         if self.contains(p) { -d } else { d }
     }
+
+    /// When [a, b] does not meet the closed polygon (neither endpoint inside, no edge touched), every
+    /// point of it is outside and its clearance is its distance to the boundary, so the segment's
+    /// clearance is exactly the smallest segment-to-edge distance. Otherwise some point of the
+    /// segment has clearance ≤ 0 and the disc bound, which is then ≤ 0 too, is returned.
+    fn segment_clearance_over(
+        &self,
+        t_lo: f64,
+        t_hi: f64,
+        a: &Vector2<f64>,
+        b: &Vector2<f64>,
+    ) -> f64 {
+        let disc = disc_segment_clearance(self, t_lo, t_hi, a, b);
+        if self.contains(a) || self.contains(b) {
+            return disc;
+        }
+        let n = self.vertices.len();
+        let mut nearest = f64::INFINITY;
+        for i in 0..n {
+            let (c, d) = (&self.vertices[i], &self.vertices[(i + 1) % n]);
+            if segments_intersect(a, b, c, d) {
+                return disc;
+            }
+            nearest = nearest.min(disjoint_segments_distance(a, b, c, d));
+        }
+        nearest.max(disc)
+    }
 }
 
 /// A convex polygon the agents must stay inside, stored as unit half-planes nᵢ·p ≤ bᵢ.
@@ -358,6 +501,28 @@ impl SafeSet for ConvexRegion {
             .map(|(n, b)| b - n.dot(p))
             .fold(f64::INFINITY, f64::min)
     }
+
+    /// The smaller clearance of the two endpoints: min over edges of bᵢ − nᵢ·p is a minimum of
+    /// affine functions, hence concave, so its minimum on [a, b] is at an endpoint (the argument of
+    /// [`Geofence`]'s segment clearance). Exact inside the region, where the clearance is the
+    /// distance to the boundary; ≤ 0 whenever an endpoint is outside. One pass over the edges for
+    /// both endpoints and the midpoint (whose clearance is bit-for-bit `clearance_over`'s).
+    fn segment_clearance_over(
+        &self,
+        _t_lo: f64,
+        _t_hi: f64,
+        a: &Vector2<f64>,
+        b: &Vector2<f64>,
+    ) -> f64 {
+        let (mid, half) = midpoint_and_half(a, b);
+        let (mut at_a, mut at_b, mut at_mid) = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
+        for (n, o) in self.halfplanes() {
+            at_a = at_a.min(o - n.dot(a));
+            at_b = at_b.min(o - n.dot(b));
+            at_mid = at_mid.min(o - n.dot(&mid));
+        }
+        at_a.min(at_b).max(at_mid - half)
+    }
 }
 
 /// A closed time window [start, end] in seconds (either end may be infinite).
@@ -415,6 +580,19 @@ impl<Z: SafeSet> SafeSet for Timed<Z> {
             f64::INFINITY
         }
     }
+    fn segment_clearance_over(
+        &self,
+        t_lo: f64,
+        t_hi: f64,
+        a: &Vector2<f64>,
+        b: &Vector2<f64>,
+    ) -> f64 {
+        if self.window.overlaps(t_lo, t_hi) {
+            self.zone.segment_clearance_over(t_lo, t_hi, a, b)
+        } else {
+            f64::INFINITY
+        }
+    }
 }
 
 /// One no-fly zone of a [`SafeRegion`].
@@ -433,6 +611,18 @@ impl SafeSet for NoFlyZone {
             NoFlyZone::Polygon(z) => z.clearance_over(t_lo, t_hi, p),
         }
     }
+    fn segment_clearance_over(
+        &self,
+        t_lo: f64,
+        t_hi: f64,
+        a: &Vector2<f64>,
+        b: &Vector2<f64>,
+    ) -> f64 {
+        match self {
+            NoFlyZone::Circle(z) => z.segment_clearance_over(t_lo, t_hi, a, b),
+            NoFlyZone::Polygon(z) => z.segment_clearance_over(t_lo, t_hi, a, b),
+        }
+    }
 }
 
 /// The outer boundary of a [`SafeRegion`].
@@ -449,6 +639,18 @@ impl SafeSet for Boundary {
         match self {
             Boundary::Rectangle(g) => g.clearance_over(t_lo, t_hi, p),
             Boundary::Convex(c) => c.clearance_over(t_lo, t_hi, p),
+        }
+    }
+    fn segment_clearance_over(
+        &self,
+        t_lo: f64,
+        t_hi: f64,
+        a: &Vector2<f64>,
+        b: &Vector2<f64>,
+    ) -> f64 {
+        match self {
+            Boundary::Rectangle(g) => g.segment_clearance_over(t_lo, t_hi, a, b),
+            Boundary::Convex(c) => c.segment_clearance_over(t_lo, t_hi, a, b),
         }
     }
 }
@@ -497,6 +699,26 @@ impl SafeSet for SafeRegion {
             .iter()
             .map(|z| z.clearance_over(t_lo, t_hi, p))
             .fold(self.boundary.clearance_over(t_lo, t_hi, p), f64::min)
+    }
+
+    /// The minimum of the parts' segment clearances. Exact when theirs are: the segment's minimum of
+    /// a minimum of clearances is the minimum of the segments' minima. It is at least the region's
+    /// disc bound, since each part's is at least its own and min over parts of (cᵢ(m) − h) is
+    /// (min cᵢ(m)) − h, also in floating point (rounding is monotone).
+    fn segment_clearance_over(
+        &self,
+        t_lo: f64,
+        t_hi: f64,
+        a: &Vector2<f64>,
+        b: &Vector2<f64>,
+    ) -> f64 {
+        self.zones
+            .iter()
+            .map(|z| z.segment_clearance_over(t_lo, t_hi, a, b))
+            .fold(
+                self.boundary.segment_clearance_over(t_lo, t_hi, a, b),
+                f64::min,
+            )
     }
 }
 
@@ -611,6 +833,210 @@ mod tests {
                     })
                     .collect()
             })
+    }
+
+    /// Checks a segment clearance against its floor and its oracle: it is ≥ the disc bound, and ≤
+    /// `clearance_over` (exact for these shapes) at 257 points of [a, b], both endpoints exactly.
+    /// When `exact`, it is also within half a sample spacing of the sampled minimum (clearances are
+    /// 1-Lipschitz, so the true minimum is no further below the sampled one).
+    fn check_segment_clearance<S: SafeSet + ?Sized>(
+        set: &S,
+        (t_lo, t_hi): (f64, f64),
+        a: Vector2<f64>,
+        b: Vector2<f64>,
+        exact: bool,
+    ) -> Result<(), TestCaseError> {
+        const K: usize = 256;
+        let c = set.segment_clearance_over(t_lo, t_hi, &a, &b);
+        prop_assert!(!c.is_nan());
+        let disc = disc_segment_clearance(set, t_lo, t_hi, &a, &b);
+        prop_assert!(
+            c >= disc,
+            "segment clearance {c} below the disc bound {disc}"
+        );
+        let mut lowest = f64::INFINITY;
+        for k in 0..=K {
+            let q = if k == K {
+                b
+            } else {
+                a + (b - a) * (k as f64 / K as f64)
+            };
+            let cq = set.clearance_over(t_lo, t_hi, &q);
+            prop_assert!(c <= cq + 1e-9, "segment clearance {c} above {cq} at {q:?}");
+            lowest = lowest.min(cq);
+        }
+        if exact {
+            let gap = 0.5 * (b - a).norm() / K as f64;
+            prop_assert!(
+                c >= lowest - gap - 1e-9,
+                "segment clearance {c} not exact: sampled minimum {lowest}"
+            );
+        }
+        Ok(())
+    }
+
+    /// A convex polygon: vertices at increasing angles on an ellipse.
+    fn ellipse_polygon() -> impl Strategy<Value = ConvexRegion> {
+        (
+            3usize..9,
+            (-3.0..3.0f64, -3.0..3.0f64),
+            (2.0..12.0f64, 2.0..12.0f64),
+            0.0..std::f64::consts::TAU,
+        )
+            .prop_map(|(n, (cx, cy), (rx, ry), phase)| {
+                let verts = (0..n)
+                    .map(|i| {
+                        let a = phase + i as f64 * std::f64::consts::TAU / n as f64;
+                        v(cx + rx * a.cos(), cy + ry * a.sin())
+                    })
+                    .collect();
+                ConvexRegion::new(verts).unwrap()
+            })
+    }
+
+    fn point() -> impl Strategy<Value = Vector2<f64>> {
+        (-15.0..15.0f64, -15.0..15.0f64).prop_map(|(x, y)| v(x, y))
+    }
+
+    /// [t_lo, t_hi] with t_hi sometimes +∞ (the rest phase's interval).
+    fn interval() -> impl Strategy<Value = (f64, f64)> {
+        (0.0..30.0f64, 0.0..10.0f64, any::<bool>())
+            .prop_map(|(t, dt, open)| (t, if open { f64::INFINITY } else { t + dt }))
+    }
+
+    /// A long step along a wall 10 m away (75 m, 15 m/s for 5 s): its tube clearance is 10 m, where
+    /// the disc bound says −27.5 m.
+    #[test]
+    fn a_long_step_along_a_wall_keeps_its_distance_to_the_wall() {
+        let (a, b) = (v(100.0, 10.0), v(175.0, 10.0));
+        let g = Geofence::new(v(0.0, 0.0), v(1000.0, 1000.0)).unwrap();
+        let c = ConvexRegion::rectangle(v(0.0, 0.0), v(1000.0, 1000.0)).unwrap();
+        assert_eq!(g.segment_clearance_over(0.0, 5.0, &a, &b), 10.0);
+        assert_eq!(disc_segment_clearance(&g, 0.0, 5.0, &a, &b), -27.5);
+        assert_eq!(c.segment_clearance_over(0.0, 5.0, &a, &b), 10.0);
+        // A square zone 4 m above the step and a circle 6 m below it, seen through a region.
+        let square = vec![
+            v(130.0, 14.0),
+            v(140.0, 14.0),
+            v(140.0, 24.0),
+            v(130.0, 24.0),
+        ];
+        let region = SafeRegion::new(Boundary::Rectangle(
+            Geofence::new(v(0.0, -100.0), v(1000.0, 1000.0)).unwrap(),
+        ))
+        .with_zone(NoFlyZone::Polygon(PolygonZone::new(square).unwrap()))
+        .with_timed_zone(
+            NoFlyZone::Circle(CircularZone::new(v(150.0, 2.0), 2.0).unwrap()),
+            TimeWindow::new(3.0, 4.0).unwrap(),
+        );
+        assert!((region.segment_clearance_over(0.0, 5.0, &a, &b) - 4.0).abs() < 1e-12);
+        assert!(region.segment_clearance_over(10.0, 15.0, &a, &b) == 4.0);
+        let shifted = (a + v(0.0, -1.5), b + v(0.0, -1.5));
+        let c = region.segment_clearance_over(0.0, 5.0, &shifted.0, &shifted.1);
+        assert!((c - 4.5).abs() < 1e-12, "{c}");
+        // Through the square: negative, never above the deepest point's clearance (−5 m).
+        let across = (v(135.0, 0.0), v(135.0, 40.0));
+        assert!(region.segment_clearance_over(0.0, 5.0, &across.0, &across.1) <= -5.0);
+    }
+
+    /// A set that only answers point queries gets the disc bound, which is sound for any set.
+    #[test]
+    fn sets_without_a_segment_clearance_get_the_disc_bound() {
+        struct LowerHalfPlane;
+        impl SafeSet for LowerHalfPlane {
+            fn clearance_over(&self, _: f64, _: f64, p: &Vector2<f64>) -> f64 {
+                -p.y
+            }
+        }
+        let (a, b) = (v(0.0, -10.0), v(6.0, -2.0));
+        assert_eq!(
+            LowerHalfPlane.segment_clearance_over(0.0, 1.0, &a, &b),
+            6.0 - 5.0
+        );
+        assert_eq!(
+            <&LowerHalfPlane as SafeSet>::segment_clearance_over(
+                &&LowerHalfPlane,
+                0.0,
+                1.0,
+                &a,
+                &b
+            ),
+            1.0
+        );
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 512, ..ProptestConfig::default() })]
+
+        #[test]
+        fn geofence_and_convex_segment_clearances_are_exact(
+            lo in point(), size in (1.0..20.0f64, 1.0..20.0f64), region in ellipse_polygon(),
+            a in point(), b in point(), span in interval()
+        ) {
+            let g = Geofence::new(lo, lo + v(size.0, size.1)).unwrap();
+            check_segment_clearance(&g, span, a, b, true)?;
+            check_segment_clearance(&region, span, a, b, true)?;
+            check_segment_clearance(&Boundary::Convex(region), span, a, b, true)?;
+            check_segment_clearance(&Boundary::Rectangle(g), span, a, b, true)?;
+        }
+
+        #[test]
+        fn circle_segment_clearance_is_exact(
+            center in point(), radius in 0.3..6.0f64, a in point(), b in point(), span in interval()
+        ) {
+            let z = CircularZone::new(center, radius).unwrap();
+            check_segment_clearance(&z, span, a, b, true)?;
+            check_segment_clearance(&NoFlyZone::Circle(z), span, a, b, true)?;
+        }
+
+        #[test]
+        fn polygon_segment_clearance_is_sound_and_exact_when_disjoint(
+            verts in star_polygon(), a in point(), b in point(), span in interval()
+        ) {
+            let z = PolygonZone::new(verts).unwrap();
+            // Exact when every sample is further out than the sampling resolution, which by
+            // 1-Lipschitz continuity means the segment misses the polygon.
+            let gap = 0.5 * (b - a).norm() / 256.0;
+            let lowest = (0..=256)
+                .map(|k| z.clearance(0.0, &(a + (b - a) * (k as f64 / 256.0))))
+                .fold(f64::INFINITY, f64::min);
+            check_segment_clearance(&z, span, a, b, lowest > gap)?;
+            check_segment_clearance(&NoFlyZone::Polygon(z), span, a, b, lowest > gap)?;
+        }
+
+        #[test]
+        fn timed_and_composite_segment_clearances_are_sound(
+            verts in star_polygon(), boundary in ellipse_polygon(), rect in any::<bool>(),
+            center in point(), radius in 0.3..4.0f64, start in 0.0..30.0f64, len in 0.0..10.0f64,
+            a in point(), b in point(), span in interval()
+        ) {
+            let window = TimeWindow::new(start, start + len).unwrap();
+            let circle = Timed {
+                zone: NoFlyZone::Circle(CircularZone::new(center, radius).unwrap()),
+                window,
+            };
+            check_segment_clearance(&circle, span, a, b, true)?;
+            let boundary = if rect {
+                Boundary::Rectangle(Geofence::new(v(-12.0, -9.0), v(11.0, 13.0)).unwrap())
+            } else {
+                Boundary::Convex(boundary)
+            };
+            let region = SafeRegion::new(boundary)
+                .with_zone(NoFlyZone::Polygon(PolygonZone::new(verts.clone()).unwrap()))
+                .with_timed_zone(circle.zone.clone(), window);
+            let polygon = Timed {
+                zone: NoFlyZone::Polygon(PolygonZone::new(verts).unwrap()),
+                window,
+            };
+            // Exact when the segment misses the polygon, the one part whose bound is not.
+            let gap = 0.5 * (b - a).norm() / 256.0;
+            let misses = (0..=256)
+                .map(|k| polygon.zone.clearance(0.0, &(a + (b - a) * (k as f64 / 256.0))))
+                .all(|c| c > gap);
+            check_segment_clearance(&polygon, span, a, b, misses)?;
+            check_segment_clearance(&region, span, a, b, misses)?;
+            check_segment_clearance(&&region, span, a, b, misses)?;
+        }
     }
 
     proptest! {

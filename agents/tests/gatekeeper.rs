@@ -138,6 +138,58 @@ fn gatekeeper_cuts_the_nominal_before_a_wall_and_stops_in_time() {
     assert!(v.is_none(), "{v:?}");
 }
 
+/// Issue 15, root cause 3: the thesis drone (15 m/s single integrator, ΔT = 5 s, R = 3.3 m) flying
+/// along a wall 10 m away. Each 75 m step's tube stays 10 − R = 6.7 m clear of the wall, so the whole
+/// nominal is committed; the disc test (midpoint clearance − 37.5 m ≥ R) rejected every step and the
+/// drone never moved.
+#[test]
+fn a_drone_flying_along_a_wall_at_15_m_s_commits_its_whole_nominal() {
+    let margins = RobustMargins::new(3.3, 1.0).unwrap();
+    let m = SingleIntegrator::new(15.0).unwrap();
+    let cfg = GatekeeperConfig {
+        horizon: 20.0,
+        backup_horizon: 5.0,
+        dt: 5.0,
+        candidates: 4,
+        margins,
+        separation: 0.0,
+    };
+    let mut gk = Gatekeeper::new(m.clone(), HoverSingle::new(&m).unwrap(), cfg).unwrap();
+    let region = SafeRegion::new(Boundary::Rectangle(
+        Geofence::new(Vector2::new(0.0, 0.0), Vector2::new(12_700.0, 6_300.0)).unwrap(),
+    ));
+    let mut along = |_: f64, _: &Vector2<f64>| Vector2::new(15.0, 0.0);
+    let x0 = Vector2::new(5_000.0, 10.0);
+    gk.initialize(0.0, x0, &region, &[]).unwrap();
+    let report = gk.step(0.0, x0, &mut along, &region, &[]).clone();
+    assert_eq!(
+        report.decision,
+        Decision::Committed { switch_time: 20.0 },
+        "{:?}",
+        report.candidates
+    );
+    let c = gk.committed().unwrap();
+    let end = c.trajectory().track().position(20.0).unwrap();
+    assert!((end - Vector2::new(5_300.0, 10.0)).norm() < 1e-9, "{end:?}");
+    let v = oracle_violation(c, &region, &[], margins, 0.0);
+    assert!(v.is_none(), "{v:?}");
+    // 2 m from the wall the tube (R = 3.3 m) does not fit: the rejection reports the segment's
+    // clearance, 2 m (the disc test reported −35.5 m).
+    let mut gk = Gatekeeper::new(m.clone(), HoverSingle::new(&m).unwrap(), cfg).unwrap();
+    let report = gk.step(0.0, Vector2::new(5_000.0, 2.0), &mut along, &region, &[]);
+    assert_eq!(report.decision, Decision::NoneValid);
+    let Some(Rejection::LeavesSafeSet { time, clearance }) = report.candidates[0].rejection else {
+        panic!("{:?}", report.candidates);
+    };
+    assert_eq!((time, clearance), (0.0, 2.0));
+    // Along the opposite wall too, heading −x.
+    let x1 = Vector2::new(8_000.0, 6_290.0);
+    let mut back = |_: f64, _: &Vector2<f64>| Vector2::new(-15.0, 0.0);
+    gk.initialize(5.0, x1, &region, &[]).unwrap();
+    let report = gk.step(5.0, x1, &mut back, &region, &[]);
+    assert_eq!(report.decision, Decision::Committed { switch_time: 20.0 });
+}
+
 #[test]
 fn a_neighbour_in_the_way_cuts_the_plan_and_is_reported() {
     let margins = RobustMargins::new(0.2, 0.1).unwrap();
