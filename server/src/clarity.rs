@@ -5,7 +5,7 @@
 use nalgebra::DMatrix;
 
 use crate::error::{ModelError, Result, finite, in_range, positive};
-use crate::kernel::{SpatialKernel, TemporalKernel};
+use crate::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
 /// Clarity of a scalar Gaussian with variance σ²: 1/(1 + σ²).
 pub fn clarity(variance: f64) -> f64 {
@@ -288,6 +288,68 @@ impl SensingModel {
         let ds_dd = 2.0 * rho * (m2 + s2) / (self.sample_period * denom * denom) * drho_dd;
         let g = ds_dd / d;
         ([g * dx, g * dy], ds_dd.abs())
+    }
+
+    /// (Σ_c w_c ∇_r S(r, p_c), Σ_c |w_c| ‖∇_r S(r, p_c)‖) over `points` and `weights`: the direct
+    /// controller's L and its L1 bound (MATH §5) in one pass. The same sums as
+    /// [`SensingModel::sensing_gradient_and_norm`] cell by cell, with the kernel's shape resolved once
+    /// and one division per cell (the loop is most of a headless mission's time).
+    pub fn weighted_gradient_sum(
+        &self,
+        r: [f64; 2],
+        points: &[[f64; 2]],
+        weights: &[f64],
+    ) -> ([f64; 2], f64) {
+        let inv_l = 1.0 / self.spatial.lengthscale();
+        match self.spatial.shape() {
+            SpatialShape::Matern12 => self.gradient_sum(r, points, weights, inv_l, |z| {
+                let e = (-z).exp();
+                (e, -e)
+            }),
+            SpatialShape::Matern32 => self.gradient_sum(r, points, weights, inv_l, |z| {
+                Matern::ThreeHalves.correlation_and_derivative(z)
+            }),
+            SpatialShape::Matern52 => self.gradient_sum(r, points, weights, inv_l, |z| {
+                Matern::FiveHalves.correlation_and_derivative(z)
+            }),
+            SpatialShape::SquaredExponential => self.gradient_sum(r, points, weights, inv_l, |z| {
+                let e = (-0.5 * z * z).exp();
+                (e, -z * e)
+            }),
+        }
+    }
+
+    /// [`SensingModel::weighted_gradient_sum`] for one shape: `shape(z)` is (ρ, dρ/dz) at z = d/ℓ.
+    #[inline(always)]
+    fn gradient_sum(
+        &self,
+        r: [f64; 2],
+        points: &[[f64; 2]],
+        weights: &[f64],
+        inv_l: f64,
+        shape: impl Fn(f64) -> (f64, f64),
+    ) -> ([f64; 2], f64) {
+        let s2 = self.temporal.variance();
+        let m2 = self.noise_std * self.noise_std;
+        // dS/dd = 2ρ (σ_m² + σ²) dρ/dd / (ΔT (σ_m² + σ²(1 − ρ²))²), dρ/dd = dρ/dz / ℓ.
+        let k = 2.0 * (m2 + s2) / self.sample_period * inv_l;
+        let (mut gx, mut gy, mut bound) = (0.0, 0.0, 0.0);
+        for (p, &w) in points.iter().zip(weights) {
+            let (dx, dy) = (r[0] - p[0], r[1] - p[1]);
+            let d2 = dx * dx + dy * dy;
+            if w == 0.0 || d2 == 0.0 {
+                continue;
+            }
+            let d = d2.sqrt();
+            let (rho, drho_dz) = shape(d * inv_l);
+            let denom = m2 + s2 * (1.0 - rho * rho);
+            // w dS/dd / d: the gradient is that times (dx, dy), and its norm times d.
+            let g = w * k * rho * drho_dz / (denom * denom * d);
+            gx += g * dx;
+            gy += g * dy;
+            bound += g.abs() * d;
+        }
+        ([gx, gy], bound)
     }
 
     /// ∇_r S(r, p) = dS/dρ · ∇_r ρ(r, p).

@@ -44,7 +44,7 @@ impl Matern {
 
     /// The correlation and its z-derivative d/dz, sharing one exponential (the controllers' inner
     /// loop needs both).
-    fn correlation_and_derivative(self, z: f64) -> (f64, f64) {
+    pub(crate) fn correlation_and_derivative(self, z: f64) -> (f64, f64) {
         match self {
             Matern::Half => {
                 let e = (-z).exp();

@@ -255,6 +255,58 @@ fn sensing_gradient_matches_finite_differences_for_every_shape() {
     }
 }
 
+/// The direct controller's one-pass sum equals the sum of the cell-by-cell gradients and norms, for
+/// every shape, with zero weights and a cell at the robot's own position skipped.
+#[test]
+fn weighted_gradient_sum_is_the_sum_of_the_cell_gradients() {
+    for shape in [
+        SpatialShape::Matern12,
+        SpatialShape::Matern32,
+        SpatialShape::Matern52,
+        SpatialShape::SquaredExponential,
+    ] {
+        let base = common::thesis_sensing();
+        let m = SensingModel::new(
+            *base.temporal(),
+            SpatialKernel::new(shape, 1610.0).unwrap(),
+            0.5,
+            5.0,
+        )
+        .unwrap();
+        let r = [4_321.0, 2_345.0];
+        let mut points = vec![r];
+        let mut weights = vec![3.0];
+        for i in 0..40 {
+            for j in 0..20 {
+                points.push([i as f64 * 320.0 + 160.0, j as f64 * 320.0 + 160.0]);
+                weights.push(if (i + j) % 7 == 0 {
+                    0.0
+                } else {
+                    ((i * 13 + j * 7) % 11) as f64 - 5.0
+                });
+            }
+        }
+        let (mut want, mut want_bound) = ([0.0, 0.0], 0.0);
+        for (p, w) in points.iter().zip(&weights) {
+            let (g, n) = m.sensing_gradient_and_norm(r, *p);
+            want[0] += w * g[0];
+            want[1] += w * g[1];
+            want_bound += w.abs() * n;
+        }
+        let (got, bound) = m.weighted_gradient_sum(r, &points, &weights);
+        for axis in 0..2 {
+            assert!(
+                (got[axis] - want[axis]).abs() <= 1e-12 * want_bound,
+                "{shape:?}: {got:?} vs {want:?}"
+            );
+        }
+        assert!(
+            (bound - want_bound).abs() <= 1e-12 * want_bound,
+            "{shape:?}"
+        );
+    }
+}
+
 #[test]
 fn decay_has_the_prior_as_fixed_point_and_the_general_form_reduces_to_nu_half() {
     let m = common::thesis_sensing();

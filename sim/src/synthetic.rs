@@ -72,22 +72,24 @@ pub fn sample_gp_wind(
     let lq = chol(&ss.process_noise(dt))?;
     let steps = (duration / dt).ceil() as usize;
     let mut rng = StdRng::seed_from_u64(seed);
-    let mut normal = |rows: usize, cols: usize| {
-        Mat::<f64>::from_fn(rows, cols, |_, _| StandardNormal.sample(&mut rng))
-    };
-    // Correlated draw: L_s Z L_tᵀ, Z standard normal (N × n_k): Cov = R ⊗ L_t L_tᵀ.
+    // Correlated draw: L_s Z L_tᵀ, Z standard normal (N × n_k): Cov = R ⊗ L_t L_tᵀ. Every draw's
+    // L_s Z is computed in one product: the N × N factor is read once for the whole mission
+    // instead of once per component and step (those reads were seconds of a 2 h run).
     let small = |l: &nalgebra::DMatrix<f64>| Mat::from_fn(nk, nk, |a, b| l[(a, b)]);
     let (lp, lq) = (small(&lp), small(&lq));
     let phi_t = Mat::from_fn(nk, nk, |a, b| phi[(b, a)]);
-    let mut states: Vec<Mat<f64>> = (0..2)
-        .map(|_| &ls * normal(n, nk) * lp.transpose())
-        .collect();
+    // Columns: component 0 then 1 at step 0, then at step 1, …; n_k columns each.
+    let draws = 2 * (steps + 1);
+    let z = Mat::<f64>::from_fn(n, draws * nk, |_, _| StandardNormal.sample(&mut rng));
+    let lz = &ls * &z;
+    let draw = |d: usize| lz.subcols(d * nk, nk);
+    let mut states: Vec<Mat<f64>> = (0..2).map(|c| draw(c) * lp.transpose()).collect();
     let mut u = Vec::with_capacity((steps + 1) * n);
     let mut v = Vec::with_capacity((steps + 1) * n);
     for k in 0..=steps {
         if k > 0 {
-            for s in states.iter_mut() {
-                *s = &*s * &phi_t + &ls * normal(n, nk) * lq.transpose();
+            for (c, s) in states.iter_mut().enumerate() {
+                *s = &*s * &phi_t + draw(2 * k + c) * lq.transpose();
             }
         }
         u.extend((0..n).map(|i| states[0][(i, 0)] as f32));

@@ -203,19 +203,10 @@ impl DirectController {
         maps: &CoverageMaps<'_>,
     ) -> (Vector2<f64>, f64) {
         self.prepare(maps);
-        let r = [r.x, r.y];
-        let mut l = Vector2::zeros();
-        let mut bound = 0.0;
-        for (p, cw) in self.points.iter().zip(&self.cell_weight) {
-            if *cw == 0.0 {
-                continue;
-            }
-            let (g, norm) = self.sensing.sensing_gradient_and_norm(r, *p);
-            l.x += cw * g[0];
-            l.y += cw * g[1];
-            bound += cw.abs() * norm;
-        }
-        (l, bound)
+        let (l, bound) =
+            self.sensing
+                .weighted_gradient_sum([r.x, r.y], &self.points, &self.cell_weight);
+        (Vector2::new(l[0], l[1]), bound)
     }
 
     /// L(t, x) at robot position r.
