@@ -11,6 +11,7 @@ use std::time::Duration;
 use clap::Parser;
 use clarity_server::http::auth::new_token;
 use clarity_server::http::runtime::AGENT_RATE;
+use clarity_server::http::serve::{Timeouts, connection_limit, serve};
 use clarity_server::http::store::Store;
 use clarity_server::http::{App, ServerConfig, router};
 
@@ -50,6 +51,20 @@ struct Args {
     /// The burst of requests an agent may make at once before its rate applies.
     #[arg(long, default_value_t = AGENT_RATE.1, value_name = "REQUESTS")]
     agent_burst: f64,
+    /// Seconds a connection may take to send a whole request head, after it opened or after its
+    /// previous answer (also the idle timeout of kept-alive connections).
+    #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
+    header_timeout: f64,
+    /// Seconds a request body may take to arrive whole (beyond: 408).
+    #[arg(long, default_value_t = 30.0, value_name = "SECONDS")]
+    body_timeout: f64,
+    /// Seconds a connection may accept none of an answer's bytes before it is closed.
+    #[arg(long, default_value_t = 30.0, value_name = "SECONDS")]
+    write_timeout: f64,
+    /// Most connections at once; never more than the file descriptor limit allows (that limit
+    /// less max(128, a eighth of it)).
+    #[arg(long, default_value_t = 10_000)]
+    max_connections: usize,
 }
 
 /// The temporary database of a server started without `--db`, removed with its WAL and
@@ -107,6 +122,26 @@ async fn main() -> anyhow::Result<()> {
         "--agent-burst must be a number >= 1, got {}",
         args.agent_burst
     );
+    for (name, v) in [
+        ("--header-timeout", args.header_timeout),
+        ("--body-timeout", args.body_timeout),
+        ("--write-timeout", args.write_timeout),
+    ] {
+        anyhow::ensure!(
+            v.is_finite() && v > 0.0 && v <= 86_400.0,
+            "{name} must be a number of seconds in (0, 86400], got {v}"
+        );
+    }
+    anyhow::ensure!(
+        args.max_connections >= 1,
+        "--max-connections must be at least 1"
+    );
+    let timeouts = Timeouts {
+        header: Duration::from_secs_f64(args.header_timeout),
+        body: Duration::from_secs_f64(args.body_timeout),
+        write_stall: Duration::from_secs_f64(args.write_timeout),
+    };
+    let max_connections = connection_limit(args.max_connections);
     // The log (refused filter steps, failures) on stderr, beside the notes; stdout keeps the two
     // start lines launchers read.
     tracing_subscriber::fmt()
@@ -189,15 +224,17 @@ async fn main() -> anyhow::Result<()> {
             "warning: mission {id}: journal entry {seq} quarantined: {reason}"
         ));
     }
-    let service = router(app.clone()).into_make_service_with_connect_info::<SocketAddr>();
-    let mut shutdown = app.shutdown.subscribe();
-    let mut server = tokio::spawn(
-        axum::serve(listener, service)
-            .with_graceful_shutdown(async move {
-                let _ = shutdown.wait_for(|v| *v).await;
-            })
-            .into_future(),
-    );
+    note(&format!(
+        "connections: at most {max_connections}; header/idle timeout {} s, body {} s, write stall {} s",
+        args.header_timeout, args.body_timeout, args.write_timeout
+    ));
+    let mut server = tokio::spawn(serve(
+        listener,
+        router(app.clone()),
+        timeouts,
+        max_connections,
+        app.shutdown.subscribe(),
+    ));
     tokio::select! {
         _ = terminated() => {},
         r = &mut server => {

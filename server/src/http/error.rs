@@ -183,8 +183,40 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for Body<T> {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
-        let bytes = Bytes::from_request(req, state)
+        // A body announced larger than the limit is refused before any of it is read.
+        let announced = req
+            .headers()
+            .get(axum::http::header::CONTENT_LENGTH)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.trim().parse::<u128>().ok());
+        if let Some(n) = announced
+            && n > super::BODY_LIMIT as u128
+        {
+            return Err(ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                format!(
+                    "the body is {n} bytes; the limit is {} bytes",
+                    super::BODY_LIMIT
+                ),
+            ));
+        }
+        let limit = req
+            .extensions()
+            .get::<super::serve::Timeouts>()
+            .copied()
+            .unwrap_or_default()
+            .body;
+        let bytes = tokio::time::timeout(limit, Bytes::from_request(req, state))
             .await
+            .map_err(|_| {
+                ApiError::new(
+                    StatusCode::REQUEST_TIMEOUT,
+                    format!(
+                        "the request body did not arrive within {} s",
+                        limit.as_secs_f64()
+                    ),
+                )
+            })?
             .map_err(|e: BytesRejection| ApiError::new(e.status(), e.body_text()))?;
         parse_json(&bytes).map(Body)
     }

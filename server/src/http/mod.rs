@@ -8,6 +8,7 @@
 //!   error type and the extractors that validate requests; [`fleet`]: launched agent processes.
 //! - [`store`]: the SQLite journal every mission is written to and restored from.
 //! - [`limit`]: the per-agent rate limit; [`strict`]: request bodies read as their schemas say.
+//! - [`serve`]: the accept loop: header, idle, body and write timeouts, the connection limit.
 //!
 //! Invariants: handlers never block a worker on the filter (it runs on the blocking pool); a
 //! refused request changes nothing; every route is declared once, with its OpenAPI description,
@@ -24,6 +25,7 @@ pub mod limit;
 pub mod missions;
 pub mod queries;
 pub mod runtime;
+pub mod serve;
 pub mod store;
 pub mod strict;
 
