@@ -266,8 +266,12 @@ impl SafeSet for CircularZone {
     }
 }
 
-/// Distance from `p` to the segment [a, b].
-fn segment_distance(p: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
+/// The point of the segment [a, b] nearest `p`.
+pub(crate) fn nearest_on_segment(
+    p: &Vector2<f64>,
+    a: &Vector2<f64>,
+    b: &Vector2<f64>,
+) -> Vector2<f64> {
     let ab = b - a;
     let l2 = ab.norm_squared();
     let s = if l2 > 0.0 {
@@ -275,7 +279,12 @@ fn segment_distance(p: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64
     } else {
         0.0
     };
-    (p - (a + ab * s)).norm()
+    a + ab * s
+}
+
+/// Distance from `p` to the segment [a, b].
+fn segment_distance(p: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
+    (p - nearest_on_segment(p, a, b)).norm()
 }
 
 /// Distance between two segments that do not meet: the smallest of the four endpoint-to-segment

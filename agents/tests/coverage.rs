@@ -2,6 +2,7 @@
 //! sums, finite differences), the qualitative behaviour the thesis claims, and totality (bounded,
 //! finite commands for every input).
 
+mod common;
 use clarity_agents::coverage::baselines::{
     GreedyController, LawnmowerConfig, LawnmowerController, RandomWaypoints,
 };
@@ -10,25 +11,13 @@ use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitH
 use clarity_agents::coverage::{
     ClarityView, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView,
 };
-use clarity_server::clarity::SensingModel;
 use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use common::thesis_sensing;
 use nalgebra::Vector2;
 use proptest::prelude::*;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::f64::consts::PI;
-
-/// The thesis wind model (Ch. 5.2.5): σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5, ΔT = 5 s.
-fn thesis_sensing() -> SensingModel {
-    SensingModel::new(
-        TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
-        0.5,
-        5.0,
-    )
-    .unwrap()
-}
 
 fn thesis_grid() -> Grid {
     Grid::regular(Domain::from_size(12_700.0, 6_300.0).unwrap(), 320.0, 160.0).unwrap()

@@ -2,6 +2,7 @@
 //! step it commands (the whole segment keeps the margin), sliding along walls and zones, and the
 //! controllers that use it (one-sided direct deficit next to a wall, lawnmower loops around zones).
 
+mod common;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SecondOrderConeT,
@@ -16,9 +17,8 @@ use clarity_agents::coverage::{
 use clarity_agents::safe_set::{
     Boundary, CircularZone, Geofence, NoFlyZone, PolygonZone, SafeRegion, SafeSet,
 };
-use clarity_server::clarity::SensingModel;
 use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use common::thesis_sensing;
 use nalgebra::Vector2;
 use proptest::prelude::*;
 
@@ -162,16 +162,6 @@ fn a_command_into_a_zone_slides_round_it_and_timed_zones_bind_only_when_active()
     // Before the zone opens and after it closes the command is free.
     assert_eq!(guard.apply(10.0, p, v(12.0, 9.0), 15.0), v(12.0, 9.0));
     assert_eq!(guard.apply(300.0, p, v(12.0, 9.0), 15.0), v(12.0, 9.0));
-}
-
-fn thesis_sensing() -> SensingModel {
-    SensingModel::new(
-        TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
-        0.5,
-        5.0,
-    )
-    .unwrap()
 }
 
 /// A drone next to the west wall whose surroundings are above target, with the deficit far to the

@@ -23,7 +23,7 @@
 //! the least common slack that makes them feasible: the command violates the margin least.
 
 use crate::model::clamp_norm;
-use crate::safe_set::{Boundary, NoFlyZone, SafeRegion};
+use crate::safe_set::{Boundary, NoFlyZone, SafeRegion, nearest_on_segment};
 use nalgebra::Vector2;
 
 use super::{CoverageError, positive};
@@ -153,7 +153,7 @@ impl SafeCommand {
                     let vs = poly.vertices();
                     for (i, a) in vs.iter().enumerate() {
                         let b = vs[(i + 1) % vs.len()];
-                        let q = nearest_on_segment(p, *a, b);
+                        let q = nearest_on_segment(&p, a, &b);
                         let d = p - q;
                         let dist = d.norm();
                         if dist > 0.0 && dist < reach {
@@ -164,17 +164,6 @@ impl SafeCommand {
             }
         }
     }
-}
-
-fn nearest_on_segment(p: Vector2<f64>, a: Vector2<f64>, b: Vector2<f64>) -> Vector2<f64> {
-    let ab = b - a;
-    let l2 = ab.norm_squared();
-    let s = if l2 > 0.0 {
-        ((p - a).dot(&ab) / l2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    a + ab * s
 }
 
 /// The solution of min ‖u − u_des‖² s.t. aᵢ·u ≤ bᵢ, ‖u‖ ≤ u_max (see the module docs); when the
