@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use axum::Json;
 use axum::extract::State;
-use axum::http::{HeaderMap, StatusCode};
+use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 
 use crate::api::{
@@ -14,9 +14,10 @@ use crate::api::{
     ProposalOutcome, RegisterAgent, Rejoined, StepState, Telemetry, TruthUpload,
 };
 
-use super::auth::{self, Admin, hash_token, new_token};
+use super::auth::{Admin, MissionCaller, hash_token, new_token};
 use super::core::{Change, Effect, ProposalCheck};
 use super::error::{ApiError, ApiResult, Body, PathParams};
+use super::polls::PollPermit;
 use super::runtime::App;
 
 /// How long `GET .../steps/{k}` waits before answering 204 (the client asks again).
@@ -77,12 +78,11 @@ pub async fn list_agents(
     responses((status = 200, body = Rejoined), (status = 409, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn rejoin(
-    State(app): State<Arc<App>>,
-    headers: HeaderMap,
-    PathParams((id, agent)): PathParams<(u64, u32)>,
+    caller: MissionCaller,
+    PathParams((_, agent)): PathParams<(u64, u32)>,
 ) -> ApiResult<Json<Rejoined>> {
-    let m = app.mission(id)?;
-    auth::agent(&headers, &m, agent)?;
+    caller.agent(agent)?;
+    let m = caller.mission;
     let effect = m
         .check_and_change(|core| {
             core.check_rejoin(agent)?;
@@ -102,13 +102,12 @@ pub async fn rejoin(
     responses((status = 204, description = "recorded"), (status = 422, body = ErrorBody)),
     security(("bearer" = [])))]
 pub async fn heartbeat(
-    State(app): State<Arc<App>>,
-    headers: HeaderMap,
-    PathParams((id, agent)): PathParams<(u64, u32)>,
+    caller: MissionCaller,
+    PathParams((_, agent)): PathParams<(u64, u32)>,
     Body(telemetry): Body<Telemetry>,
 ) -> ApiResult<StatusCode> {
-    let m = app.mission(id)?;
-    auth::agent(&headers, &m, agent)?;
+    caller.agent(agent)?;
+    let m = caller.mission;
     m.check_and_change(|core| {
         core.check_heartbeat(agent, &telemetry)?;
         Ok(Change::Heartbeat { agent, telemetry })
@@ -132,13 +131,11 @@ pub async fn heartbeat(
     ),
     security(("bearer" = [])))]
 pub async fn post_measurements(
-    State(app): State<Arc<App>>,
-    headers: HeaderMap,
-    PathParams(id): PathParams<u64>,
+    caller: MissionCaller,
     Body(batch): Body<MeasurementBatch>,
 ) -> ApiResult<Json<MeasurementAck>> {
-    let m = app.mission(id)?;
-    auth::agent(&headers, &m, batch.agent)?;
+    caller.agent(batch.agent)?;
+    let m = caller.mission;
     let effect = m
         .check_and_change(|core| {
             let (readings, duplicates) = core.check_readings(&batch)?;
@@ -170,6 +167,7 @@ pub async fn post_measurements(
 pub async fn get_step(
     State(app): State<Arc<App>>,
     PathParams((id, k)): PathParams<(u64, u64)>,
+    _poll: PollPermit,
 ) -> ApiResult<Response> {
     let m = app.mission(id)?;
     let found = m.wait_for(&app, STEP_POLL, |core| core.snapshot(k)).await?;
@@ -193,12 +191,13 @@ pub async fn get_step(
     security(("bearer" = [])))]
 pub async fn propose(
     State(app): State<Arc<App>>,
-    headers: HeaderMap,
-    PathParams((id, agent)): PathParams<(u64, u32)>,
+    caller: MissionCaller,
+    PathParams((_, agent)): PathParams<(u64, u32)>,
+    poll: PollPermit,
     Body(proposal): Body<Proposal>,
 ) -> ApiResult<Json<ProposalOutcome>> {
-    let m = app.mission(id)?;
-    auth::agent(&headers, &m, agent)?;
+    caller.agent(agent)?;
+    let m = caller.mission;
     let step = proposal.step;
     let deadline = match m.core().spec.clock {
         ClockSpec::Lockstep { deadline_s } => super::core::seconds(deadline_s),
@@ -227,6 +226,8 @@ pub async fn propose(
     if let Effect::Proposed(Some(o)) = effect {
         return Ok(Json(o));
     }
+    // Waiting for the arbitration: a long poll like any other.
+    let _poll = poll;
     let outcome = m
         .wait_for(&app, deadline + PROPOSAL_SLACK, |core| {
             if let Some(o) = core.outcome(agent, step) {
@@ -259,13 +260,11 @@ pub async fn propose(
     ),
     security(("bearer" = [])))]
 pub async fn put_truth(
-    State(app): State<Arc<App>>,
-    headers: HeaderMap,
-    PathParams(id): PathParams<u64>,
+    caller: MissionCaller,
     Body(upload): Body<TruthUpload>,
 ) -> ApiResult<StatusCode> {
-    let m = app.mission(id)?;
-    auth::any_agent(&app, &headers, &m)?;
+    // Any agent of the mission, or the admin (checked by the extractor before the body is read).
+    let m = caller.mission;
     m.check_and_change(|core| {
         core.check_truth(&upload)?;
         Ok(Change::Truth {

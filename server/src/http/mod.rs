@@ -8,6 +8,7 @@
 //!   error type and the extractors that validate requests; [`fleet`]: launched agent processes.
 //! - [`store`]: the SQLite journal every mission is written to and restored from.
 //! - [`limit`]: the per-agent rate limit; [`strict`]: request bodies read as their schemas say.
+//! - [`polls`]: the bound on long polls and event streams per client and in total.
 //! - [`serve`]: the accept loop: header, idle, body and write timeouts, the connection limit.
 //!
 //! Invariants: handlers never block a worker on the filter (it runs on the blocking pool); a
@@ -23,6 +24,7 @@ pub mod error;
 pub mod fleet;
 pub mod limit;
 pub mod missions;
+pub mod polls;
 pub mod queries;
 pub mod runtime;
 pub mod serve;

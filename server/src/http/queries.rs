@@ -668,6 +668,7 @@ fn encode_recording(
 pub async fn events(
     State(app): State<Arc<App>>,
     PathParams(id): PathParams<u64>,
+    poll: super::polls::PollPermit,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
     let m = app.mission(id)?;
     let rx = m.events.subscribe();
@@ -680,7 +681,9 @@ pub async fn events(
         }
     };
     let stream = BroadcastStream::new(rx)
-        .map(|item| {
+        .map(move |item| {
+            // The stream holds its place among the long-lived requests while it lasts.
+            let _held = &poll;
             Ok(match item {
                 Ok(ev) => Event::default()
                     .event("step")

@@ -128,6 +128,8 @@ pub struct App {
     next_id: AtomicU64,
     /// Set once when the server shuts down: ends event streams and long polls.
     pub shutdown: watch::Sender<bool>,
+    /// The long polls and event streams held, per client and in total.
+    pub polls: Arc<super::polls::Polls>,
 }
 
 /// One mission at run time.
@@ -165,6 +167,7 @@ impl App {
             usage: Mutex::new(Usage::default()),
             next_id: AtomicU64::new(1),
             shutdown: watch::channel(false).0,
+            polls: Arc::default(),
         })
     }
 

@@ -1,0 +1,169 @@
+//! Issue 16, item 6: no work before authentication, and long-lived requests are bounded.
+//!
+//! - An agent route checks the token from the headers before it reads or parses the body: a body
+//!   that is not even JSON, sent without a token or with a wrong one, is a 401 or 403 (it was a 400
+//!   after parsing it), answered without the server reading 15 MiB of it.
+//! - Long polls (`GET .../steps/{k}`) are bounded per client: 8 per valid token, 32 per address
+//!   without one; past that 429 at once, while the client's other requests go on.
+
+use clarity_server::api::{AgentCredentials, MissionView};
+use clarity_tests::start_server_with;
+use reqwest::blocking::Client;
+use serde_json::{Value, json};
+use std::time::{Duration, Instant};
+
+const ADMIN: &str = "auth-first-admin";
+
+fn spec() -> Value {
+    json!({
+        "name": "auth first",
+        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
+        "grid": {"dx_m": 250.0, "dy_m": 250.0},
+        "model": {
+            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
+            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
+            "noise_std": 0.5, "components": 1
+        },
+        "sample_period_s": 5.0,
+        "target": {"default": 0.7},
+        "safety": {"separation_m": 50.0, "base": [500.0, 300.0]},
+        "clock": {"mode": "lockstep", "deadline_s": 600.0},
+        "duration_s": 600.0
+    })
+}
+
+fn setup(http: &Client, url: &str) -> anyhow::Result<(u64, Vec<AgentCredentials>)> {
+    let m: MissionView = http
+        .post(format!("{url}/api/missions"))
+        .bearer_auth(ADMIN)
+        .json(&spec())
+        .send()?
+        .error_for_status()?
+        .json()?;
+    let agents = (0..2)
+        .map(|_| -> anyhow::Result<AgentCredentials> {
+            Ok(http
+                .post(format!("{url}/api/missions/{}/agents", m.id))
+                .bearer_auth(ADMIN)
+                .json(&json!({}))
+                .send()?
+                .error_for_status()?
+                .json()?)
+        })
+        .collect::<anyhow::Result<_>>()?;
+    Ok((m.id, agents))
+}
+
+#[test]
+fn agent_routes_check_the_token_before_they_read_the_body() -> anyhow::Result<()> {
+    let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
+    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
+    let (id, agents) = setup(&http, &server.url)?;
+    let garbage = vec![b'x'; 15 << 20];
+    let routes = [
+        format!("/api/missions/{id}/measurements"),
+        format!("/api/missions/{id}/agents/0/heartbeat"),
+        format!("/api/missions/{id}/agents/0/proposals"),
+        format!("/api/missions/{id}/truth"),
+    ];
+    for path in &routes {
+        let put = path.ends_with("/truth");
+        for (token, status) in [(None, 401), (Some("not-a-token"), 403)] {
+            let mut req = if put {
+                http.put(format!("{}{path}", server.url))
+            } else {
+                http.post(format!("{}{path}", server.url))
+            }
+            .header("content-type", "application/json")
+            .body(garbage.clone());
+            if let Some(t) = token {
+                req = req.bearer_auth(t);
+            }
+            let t = Instant::now();
+            let r = req.send()?;
+            let took = t.elapsed();
+            let got = r.status().as_u16();
+            let body: Value = r.json().unwrap_or(Value::Null);
+            assert_eq!(got, status, "{path} with token {token:?}: {body}");
+            println!("{path} token {token:?}: {got} in {took:?}");
+        }
+    }
+    // Agent 1's token on agent 0's route: 403 before the body, not naming the token's owner.
+    let r = http
+        .post(format!("{}{}", server.url, routes[1]))
+        .bearer_auth(&agents[1].token)
+        .header("content-type", "application/json")
+        .body(garbage)
+        .send()?;
+    let status = r.status().as_u16();
+    let body: Value = r.json()?;
+    assert_eq!(status, 403, "{body}");
+    let error = body["error"].as_str().unwrap_or_default();
+    assert!(
+        !error.contains("agent 1"),
+        "names the token's owner: {error}"
+    );
+    Ok(())
+}
+
+/// `n` concurrent `GET .../steps/{k}` of a step that will not be ready, with `token`; the statuses
+/// (0 for a request still waiting when the client gave up after 3 s).
+fn long_polls(url: &str, id: u64, token: Option<&str>, n: usize) -> anyhow::Result<Vec<u16>> {
+    let threads: Vec<_> = (0..n)
+        .map(|_| {
+            let (url, token) = (url.to_string(), token.map(str::to_string));
+            std::thread::spawn(move || -> anyhow::Result<u16> {
+                let http = Client::builder().timeout(Duration::from_secs(3)).build()?;
+                let mut req = http.get(format!("{url}/api/missions/{id}/steps/5"));
+                if let Some(t) = token {
+                    req = req.bearer_auth(t);
+                }
+                Ok(match req.send() {
+                    Ok(r) => r.status().as_u16(),
+                    Err(e) if e.is_timeout() => 0,
+                    Err(e) => return Err(e.into()),
+                })
+            })
+        })
+        .collect();
+    threads
+        .into_iter()
+        .map(|t| t.join().map_err(|_| anyhow::anyhow!("a client panicked"))?)
+        .collect()
+}
+
+#[test]
+fn long_polls_are_bounded_per_client() -> anyhow::Result<()> {
+    let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
+    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
+    let (id, agents) = setup(&http, &server.url)?;
+
+    // Without a token, from loopback: 32 wait, the rest are refused at once.
+    let statuses = long_polls(&server.url, id, None, 40)?;
+    let waiting = statuses.iter().filter(|s| **s == 0).count();
+    let refused = statuses.iter().filter(|s| **s == 429).count();
+    assert_eq!((waiting, refused), (32, 8), "{statuses:?}");
+
+    // One agent's token: 8 wait, the rest are refused; meanwhile its writes go on.
+    let url = server.url.clone();
+    let token = agents[0].token.clone();
+    let polls = std::thread::spawn(move || long_polls(&url, id, Some(&token), 10));
+    std::thread::sleep(Duration::from_millis(1_000));
+    let r = http
+        .post(format!("{}/api/missions/{id}/measurements", server.url))
+        .bearer_auth(&agents[0].token)
+        .json(&json!({"agent": 0, "readings": [
+            {"sequence": 0, "time": 1.0, "position": [100.0, 100.0], "values": [0.5]}]}))
+        .send()?;
+    assert_eq!(r.status().as_u16(), 200);
+    let statuses = polls
+        .join()
+        .map_err(|_| anyhow::anyhow!("a client panicked"))??;
+    let waiting = statuses.iter().filter(|s| **s == 0).count();
+    let refused = statuses.iter().filter(|s| **s == 429).count();
+    assert_eq!((waiting, refused), (8, 2), "{statuses:?}");
+    // All given back: a new poll waits again.
+    let statuses = long_polls(&server.url, id, Some(&agents[0].token), 1)?;
+    assert_eq!(statuses, vec![0]);
+    Ok(())
+}
