@@ -73,8 +73,6 @@ impl Launch {
             self.mission.to_string(),
             "--agent".into(),
             self.agent.to_string(),
-            "--token".into(),
-            self.token.clone(),
             "--controller".into(),
             self.controller.as_str().into(),
             "--fleet-size".into(),
@@ -145,11 +143,19 @@ async fn supervise(
     }
 }
 
+/// The environment variable a launched agent finds its token in (`clarity-agent` reads it when
+/// `--token` is not given).
+pub const TOKEN_ENV: &str = "CLARITY_AGENT_TOKEN";
+
 impl Fleet {
     /// Starts `bin` with `launch`'s arguments; its output goes to the server's stderr.
     pub fn spawn(&self, bin: &Path, launch: &Launch) -> std::io::Result<u32> {
         let mut cmd = Command::new(bin);
+        // The token goes in the environment, never on the command line: a process's arguments
+        // are readable by every local user (/proc/PID/cmdline), its environment only by its
+        // owner (/proc/PID/environ, mode 0400).
         cmd.args(launch.args())
+            .env(TOKEN_ENV, &launch.token)
             .stdin(Stdio::null())
             .stdout(stderr_stdio())
             .stderr(Stdio::inherit())
