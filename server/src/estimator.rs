@@ -290,6 +290,9 @@ struct ResidualClone {
     time: f64,
     /// Prior residual correlation c(r_j, r_j) (the residual variance over σ²).
     self_corr: f64,
+    /// ρ(G, r_j) with exact kriging (empty otherwise): the clone's correlations with every node,
+    /// kept so that a residual correlation with it costs a dot product instead of N kernel calls.
+    rho: Vec<f64>,
 }
 
 /// The node set X = G ∪ {measured positions} of the exact assimilation.
@@ -327,6 +330,8 @@ impl ExactNodes {
 
 /// What a conservative update computed about its batch's residuals, for rolling the clones.
 struct BatchCorrelations<'a> {
+    /// The readings' columns ρ(G, r_b), one after another, with exact kriging.
+    rho: Option<&'a [f64]>,
     /// Each reading's clones and regression coefficients.
     cond: &'a [Vec<(usize, f64)>],
     /// Each reading's time-weighted residual correlation with every clone.
@@ -672,7 +677,10 @@ impl Estimator {
             batch
                 .iter()
                 .zip(weights)
-                .map(|(meas, w)| self.clone_correlations(meas.position, w))
+                .enumerate()
+                .map(|(b, (meas, w))| {
+                    self.clone_correlations(meas.position, w, column(rho_gr, b, big_n))
+                })
                 .collect()
         } else {
             Vec::new()
@@ -687,7 +695,7 @@ impl Estimator {
             vec![Vec::new(); m]
         };
         let innovations =
-            conservative.then(|| self.innovation_covariance(batch, weights, &cond, &rc));
+            conservative.then(|| self.innovation_covariance(batch, weights, &cond, &rc, rho_gr));
         let v_eta = innovations.as_ref().map(|(v, _)| v);
         let kc = self.clones.members.len();
         // U_z = Cov(z, y), K × m.
@@ -816,12 +824,7 @@ impl Estimator {
                         s2 * self.residual_correlation(
                             (batch[k].position, &weights[k]),
                             (batch[j].position, &weights[j]),
-                            rho_gr.map(|r| {
-                                (
-                                    &r[k * big_n..(k + 1) * big_n],
-                                    &r[j * big_n..(j + 1) * big_n],
-                                )
-                            }),
+                            (column(rho_gr, k, big_n), column(rho_gr, j, big_n)),
                         )
                     }
                 };
@@ -917,6 +920,7 @@ impl Estimator {
                 cond: &cond,
                 rc: &rc,
                 cbb,
+                rho: rho_gr,
             };
             self.roll_clones(batch, weights, &context, &uz, v_eta, &chol, &x, &scratch.z);
         }
@@ -1086,13 +1090,14 @@ impl Estimator {
 
     /// k_T(t − t_j)/σ² · c(r, r_j) for every clone j: the prior correlation of the residual at
     /// `r` now with each clone.
-    fn clone_correlations(&self, r: [f64; 2], w: &Weights) -> Vec<f64> {
+    /// `rho` is ρ(G, r) with exact kriging when at hand (else empty).
+    fn clone_correlations(&self, r: [f64; 2], w: &Weights, rho: &[f64]) -> Vec<f64> {
         self.clones
             .members
             .iter()
             .map(|c| {
                 self.time_correlation(self.time - c.time)
-                    * self.residual_correlation((r, w), (c.position, &c.weights), None)
+                    * self.residual_correlation((r, w), (c.position, &c.weights), (rho, &c.rho))
             })
             .collect()
     }
@@ -1112,8 +1117,10 @@ impl Estimator {
         weights: &[Weights],
         cond: &[Vec<(usize, f64)>],
         rc: &[Vec<f64>],
+        rho: Option<&[f64]>,
     ) -> (DMatrix<f64>, DMatrix<f64>) {
         let m = batch.len();
+        let big_n = self.grid.len();
         let s2 = self.model.temporal.variance();
         let corr = &self.clones.corr;
         let mut cbb = DMatrix::zeros(m, m);
@@ -1122,7 +1129,7 @@ impl Estimator {
                 let c = self.residual_correlation(
                     (batch[b].position, &weights[b]),
                     (batch[bp].position, &weights[bp]),
-                    None,
+                    (column(rho, b, big_n), column(rho, bp, big_n)),
                 );
                 cbb[(b, bp)] = c;
                 cbb[(bp, b)] = c;
@@ -1189,6 +1196,7 @@ impl Estimator {
                     weights: weights[b].clone(),
                     time: self.time,
                     self_corr,
+                    rho: column(context.rho, b, self.grid.len()).to_vec(),
                 },
             ));
             origin.push(Ok(b));
@@ -1394,27 +1402,37 @@ impl Estimator {
 
     /// Prior correlation of the kriging residuals e_k = f(r_k) − w_kᵀ f_G and e_j, over σ²:
     /// ρ(r_k, r_j) − w_kᵀ ρ(G, r_j) − w_jᵀ ρ(G, r_k) + w_kᵀ R w_j (MATH §3).
-    /// `rho` holds the columns ρ(G, r_k), ρ(G, r_j) when they are at hand.
+    /// `rho` holds the columns ρ(G, r_k), ρ(G, r_j) when they are at hand (empty when not).
     fn residual_correlation(
         &self,
         (rk, wk): ([f64; 2], &Weights),
         (rj, wj): ([f64; 2], &Weights),
-        rho: Option<(&[f64], &[f64])>,
+        rho: (&[f64], &[f64]),
     ) -> f64 {
         let sp = &self.model.spatial;
         let pts = self.grid.points();
-        let cross = |w: &Weights, r: [f64; 2], col: Option<&[f64]>| -> f64 {
-            match col {
-                Some(col) => w.entries.iter().map(|&(i, wi)| wi * col[i]).sum(),
-                None => w
-                    .entries
+        let cross = |w: &Weights, r: [f64; 2], col: &[f64]| -> f64 {
+            if col.is_empty() {
+                w.entries
                     .iter()
                     .map(|&(i, wi)| wi * sp.correlation(pts[i], r))
-                    .sum(),
+                    .sum()
+            } else {
+                w.entries.iter().map(|&(i, wi)| wi * col[i]).sum()
             }
         };
-        let a = cross(wk, rj, rho.map(|r| r.1));
-        let b = cross(wj, rk, rho.map(|r| r.0));
+        if self.is_exact(wk) && self.is_exact(wj) {
+            // Exact kriging on both: R w = ρ(G, r), so the residual correlation is
+            // ρ(r_k, r_j) − ρ(G, r_k)ᵀ R⁻¹ ρ(G, r_j), one cross term from whichever column is at hand.
+            let v = if rho.1.is_empty() && !rho.0.is_empty() {
+                cross(wj, rk, rho.0)
+            } else {
+                cross(wk, rj, rho.1)
+            };
+            return sp.correlation(rk, rj) - v;
+        }
+        let a = cross(wk, rj, rho.1);
+        let b = cross(wj, rk, rho.0);
         let quad = if self.is_exact(wj) {
             // Exact kriging: R w_j = ρ(G, r_j), so w_kᵀ R w_j = w_kᵀ ρ(G, r_j).
             a
@@ -1547,7 +1565,7 @@ impl Estimator {
         let mut variance = self.model.temporal.variance() - explained;
         let mut mean: Vec<f64> = mean;
         let c_r = if self.config.assimilation == Assimilation::Conservative {
-            self.clone_correlations(r, &w)
+            self.clone_correlations(r, &w, &[])
         } else {
             Vec::new()
         };
@@ -1561,7 +1579,7 @@ impl Estimator {
             // e(r) = aᵀz + η_r, so Var f(r) = Var(wᵀ f_G + aᵀ z) + κ Var η_r under the same model.
             let s2 = self.model.temporal.variance();
             let n = self.e_tilde.nrows();
-            let c_rr = self.residual_correlation((r, &w), (r, &w), None);
+            let c_rr = self.residual_correlation((r, &w), (r, &w), (&[], &[]));
             let mut eta = c_rr;
             let unconditioned = variance;
             let (mut cross, mut clone_part) = (0.0, 0.0);
@@ -1799,6 +1817,11 @@ fn apply_blockwise(b: &DMatrix<f64>, mut m: MatMut<'_, f64>, nk: usize) {
             }
         }
     }
+}
+
+/// Column `k` (of length `n`) of a block of columns, or empty when there is no block.
+fn column(block: Option<&[f64]>, k: usize, n: usize) -> &[f64] {
+    block.map_or(&[], |b| &b[k * n..(k + 1) * n])
 }
 
 /// How many measured positions the exact assimilation holds besides the N grid points within
