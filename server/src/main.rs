@@ -156,17 +156,6 @@ async fn main() -> anyhow::Result<()> {
         Some(t) => (t, false),
         None => (new_token(), true),
     };
-    // Tests and launchers read the bound address (the port may be ephemeral) from this line. A
-    // reader that stops reading (a closed pipe) must not stop the server: errors are ignored.
-    {
-        use std::io::Write;
-        let mut out = std::io::stdout().lock();
-        let _ = writeln!(out, "listening on http://{local}");
-        if generated {
-            let _ = writeln!(out, "admin token: {admin_token}");
-        }
-        let _ = out.flush();
-    }
     if !args.web.join("index.html").is_file() {
         note(&format!(
             "warning: no dashboard at {}/index.html (--web DIR)",
@@ -223,6 +212,18 @@ async fn main() -> anyhow::Result<()> {
         note(&format!(
             "warning: mission {id}: journal entry {seq} quarantined: {reason}"
         ));
+    }
+    // Tests and launchers read the bound address (the port may be ephemeral) from this line,
+    // printed once the restore is done (requests before it wait in the listener's backlog). A
+    // reader that stops reading (a closed pipe) must not stop the server: errors are ignored.
+    {
+        use std::io::Write;
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "listening on http://{local}");
+        if generated {
+            let _ = writeln!(out, "admin token: {}", app.config.admin_token);
+        }
+        let _ = out.flush();
     }
     note(&format!(
         "connections: at most {max_connections}; header/idle timeout {} s, body {} s, write stall {} s",

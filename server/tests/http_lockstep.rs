@@ -163,9 +163,9 @@ fn two_crossing_plans_are_never_both_accepted_and_proposals_are_idempotent() {
     let id = server.mission(&spec(20.0));
     let a = server.agent(id);
     let b = server.agent(id);
-    // Both cross the domain's centre at t = 4 s.
+    // Both cross the domain's centre at t = 4 s (b diagonally, clear of the no-fly zone at (500, 700)).
     let pa = line_plan(0.0, [100.0, 400.0], [900.0, 400.0], 8, 5.0);
-    let pb = line_plan(0.0, [500.0, 0.0], [500.0, 800.0], 8, 5.0);
+    let pb = line_plan(0.0, [300.0, 0.0], [700.0, 800.0], 8, 5.0);
     let (a2, pa2) = (a.clone(), pa.clone());
     let ta = std::thread::spawn(move || a2.propose(0, pa2).ok());
     let (b2, pb2) = (b.clone(), pb.clone());
@@ -361,7 +361,7 @@ fn an_accelerated_mission_steps_on_its_own_and_decides_proposals_on_arrival() {
     assert_eq!(state["step"], 0);
     // Decided at once, in arrival order: a first, so b's crossing plan is refused.
     let pa = line_plan(0.0, [100.0, 400.0], [900.0, 400.0], 8, 5.0);
-    let pb = line_plan(0.0, [500.0, 0.0], [500.0, 800.0], 8, 5.0);
+    let pb = line_plan(0.0, [300.0, 0.0], [700.0, 800.0], 8, 5.0);
     let oa = a.propose(0, pa);
     let ob = b.propose(0, pb);
     if oa.status.is_success() && ob.status.is_success() {

@@ -347,6 +347,66 @@ pub fn seconds(s: f64) -> Duration {
     }
 }
 
+/// Most reference positions one plan may hold (as many as a nominal trajectory in telemetry).
+pub const MAX_PLAN_POSITIONS: usize = crate::api::MAX_NOMINAL;
+
+/// Whether the segment a–b meets the zone (closed).
+fn crosses(zone: &crate::api::NoFlyZone, a: [f64; 2], b: [f64; 2]) -> bool {
+    use crate::api::NoFlyZone;
+    match zone {
+        NoFlyZone::Circle { center, radius_m } => {
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let len2 = dx * dx + dy * dy;
+            let s = if len2 > 0.0 {
+                (((center[0] - a[0]) * dx + (center[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let (px, py) = (a[0] + s * dx, a[1] + s * dy);
+            (px - center[0]).hypot(py - center[1]) <= *radius_m
+        }
+        NoFlyZone::Polygon { vertices } => {
+            if zone.contains(a) || zone.contains(b) {
+                return true;
+            }
+            let n = vertices.len();
+            (0..n).any(|i| segments_cross(a, b, vertices[i], vertices[(i + 1) % n]))
+        }
+    }
+}
+
+/// Whether segments p1–p2 and q1–q2 intersect (touching counts).
+fn segments_cross(p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]) -> bool {
+    let orient = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| {
+        (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+    };
+    let on = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| {
+        c[0] >= a[0].min(b[0])
+            && c[0] <= a[0].max(b[0])
+            && c[1] >= a[1].min(b[1])
+            && c[1] <= a[1].max(b[1])
+    };
+    let (d1, d2) = (orient(q1, q2, p1), orient(q1, q2, p2));
+    let (d3, d4) = (orient(p1, p2, q1), orient(p1, p2, q2));
+    if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0))
+        && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0))
+    {
+        return true;
+    }
+    (d1 == 0.0 && on(q1, q2, p1))
+        || (d2 == 0.0 && on(q1, q2, p2))
+        || (d3 == 0.0 && on(p1, p2, q1))
+        || (d4 == 0.0 && on(p1, p2, q2))
+}
+
+/// Bitwise equality of two sets of maps.
+fn same_maps(a: &[Vec<f64>], b: &[Vec<f64>]) -> bool {
+    a.len() == b.len()
+        && a.iter().zip(b).all(|(x, y)| {
+            x.len() == y.len() && x.iter().zip(y).all(|(u, v)| u.to_bits() == v.to_bits())
+        })
+}
+
 fn same_reading(a: &Reading, b: &Reading) -> bool {
     a.agent == b.agent
         && a.sequence == b.sequence
@@ -460,6 +520,19 @@ impl MissionCore {
                 Ok(self.snapshots.iter().find(|s| s.step == k).cloned())
             }
             _ => {
+                if let Some(n) = self.spec.steps()
+                    && k > n
+                {
+                    return Err(ApiError::gone(format!(
+                        "the mission ends at step {n}; step {k} will never be ready"
+                    )));
+                }
+                if k as f64 > crate::api::MAX_STEPS {
+                    return Err(ApiError::gone(format!(
+                        "step {k} is past the most steps a mission may have ({})",
+                        crate::api::MAX_STEPS
+                    )));
+                }
                 if let (MissionStatus::Finished, Some(n)) = (self.status, self.spec.steps())
                     && k > n
                 {
@@ -852,7 +925,77 @@ impl MissionCore {
                 };
             }
         }
+        if let Some(p) = plan {
+            self.check_plan(p)?;
+        }
         Ok(ProposalCheck::New)
+    }
+
+    /// A plan the fleet may hold: at most [`MAX_PLAN_POSITIONS`] positions, every reference
+    /// position and its rest disc's centre inside the domain (the geofence), and no segment of the
+    /// reference (nor the rest centre) inside a no-fly zone. 422 naming the position and the reason.
+    pub fn check_plan(&self, plan: &Plan) -> ApiResult<()> {
+        let positions = plan.track.positions();
+        if positions.len() > MAX_PLAN_POSITIONS {
+            return Err(ApiError::invalid(
+                "plan.track.positions",
+                format!(
+                    "{} positions; at most {MAX_PLAN_POSITIONS} per plan",
+                    positions.len()
+                ),
+            ));
+        }
+        let domain = self.grid.domain();
+        let rest = plan.track.rest().center;
+        let points: Vec<[f64; 2]> = positions.iter().map(|q| [q.x, q.y]).collect();
+        for (i, p) in points.iter().enumerate() {
+            if !domain.contains(*p) {
+                return Err(ApiError::invalid(
+                    format!("plan.track.positions[{i}]"),
+                    format!(
+                        "({}, {}) is outside the mission's domain (the geofence)",
+                        p[0], p[1]
+                    ),
+                ));
+            }
+        }
+        if !domain.contains([rest.x, rest.y]) {
+            return Err(ApiError::invalid(
+                "plan.track.rest.center",
+                format!(
+                    "({}, {}) is outside the mission's domain (the geofence)",
+                    rest.x, rest.y
+                ),
+            ));
+        }
+        for (z, zone) in self.spec.safety.no_fly.iter().enumerate() {
+            if zone.contains([rest.x, rest.y]) {
+                return Err(ApiError::invalid(
+                    "plan.track.rest.center",
+                    format!("the rest position is inside no-fly zone {z}"),
+                ));
+            }
+            for (i, w) in points.windows(2).enumerate() {
+                if crosses(zone, w[0], w[1]) {
+                    return Err(ApiError::invalid(
+                        format!("plan.track.positions[{}]", i + 1),
+                        format!(
+                            "the plan's segment {i}-{} passes through no-fly zone {z}",
+                            i + 1
+                        ),
+                    ));
+                }
+            }
+            if let [only] = points[..]
+                && zone.contains(only)
+            {
+                return Err(ApiError::invalid(
+                    "plan.track.positions[0]",
+                    format!("the plan's position is inside no-fly zone {z}"),
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// The decision on `agent`'s proposal for `step`, once made.
@@ -911,6 +1054,15 @@ impl MissionCore {
                     "must be finite",
                 ));
             }
+        }
+        if let Some(known) = self.truths.get(&upload.step)
+            && !same_maps(known, &upload.components)
+        {
+            return Err(ApiError::conflict(format!(
+                "the truth of step {} was already received with other values",
+                upload.step
+            ))
+            .with_field("components"));
         }
         Ok(())
     }

@@ -227,6 +227,62 @@ fn metrics_text(app: &App) -> String {
     out
 }
 
+/// The dashboard's files: only regular files inside `--web` are served. A path with a segment
+/// that starts with a dot (`.git`, `.env`, `%2e%2e`), or that goes through a symbolic link, is 404.
+async fn static_guard(
+    State(dir): State<Arc<std::path::PathBuf>>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let hidden = || ApiError::not_found("no such file").into_response();
+    let mut path = (*dir).clone();
+    let mut segments = Vec::new();
+    for raw in req.uri().path().split('/').filter(|s| !s.is_empty()) {
+        let Some(segment) = percent_decoded(raw) else {
+            return hidden();
+        };
+        if segment.starts_with('.') || segment.contains(['/', '\\', '\0']) {
+            return hidden();
+        }
+        segments.push(segment);
+    }
+    for segment in &segments {
+        path.push(segment);
+        match std::fs::symlink_metadata(&path) {
+            Ok(m) if m.file_type().is_symlink() => return hidden(),
+            Ok(_) => {}
+            // Absent: the file service answers 404.
+            Err(_) => return next.run(req).await,
+        }
+    }
+    // A folder is served as its index.html: that must be a regular file too.
+    if std::fs::symlink_metadata(&path).is_ok_and(|m| m.is_dir()) {
+        let index = path.join("index.html");
+        if std::fs::symlink_metadata(&index).is_ok_and(|m| !m.is_file()) {
+            return hidden();
+        }
+    }
+    next.run(req).await
+}
+
+/// A path segment with its %XX escapes decoded, if it is valid UTF-8.
+fn percent_decoded(segment: &str) -> Option<String> {
+    let bytes = segment.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        if bytes[i] == b'%' {
+            let hex = segment.get(i + 1..i + 3)?;
+            out.push(u8::from_str_radix(hex, 16).ok()?);
+            i += 3;
+        } else {
+            out.push(bytes[i]);
+            i += 1;
+        }
+    }
+    String::from_utf8(out).ok()
+}
+
 async fn api_not_found() -> ApiError {
     ApiError::not_found("no such API route")
 }
@@ -290,7 +346,11 @@ pub fn router(app: Arc<App>) -> Router {
         app.config.agent_rate,
         app.config.agent_burst,
     ));
-    let web = tower_http::services::ServeDir::new(&app.config.web_dir);
+    let web = axum::routing::get_service(tower_http::services::ServeDir::new(&app.config.web_dir))
+        .layer(axum::middleware::from_fn_with_state(
+            Arc::new(app.config.web_dir.clone()),
+            static_guard,
+        ));
     api.route(
         "/api/openapi.json",
         get(move || {

@@ -455,7 +455,8 @@ pub async fn history(
 }
 
 /// The same series as CSV (`step,time_s,mean_clarity,p5_clarity,min_clarity,fraction_at_target,rmse`;
-/// the RMSE is empty until the step's truth is known), for download.
+/// the RMSE is empty until the step's truth is known; a value that is not finite is an empty cell,
+/// as it is `null` in the JSON history), for download.
 #[utoipa::path(get, path = "/api/missions/{id}/series.csv", tag = "queries",
     params(("id" = u64, Path, description = "mission id")),
     responses((status = 200, description = "CSV with a header row", content_type = "text/csv", body = String)))]
@@ -468,12 +469,22 @@ pub async fn series_csv(
     let history = m.core().history.clone();
     let mut csv =
         String::from("step,time_s,mean_clarity,p5_clarity,min_clarity,fraction_at_target,rmse\n");
+    // One rule with the JSON history: a number that is not finite (JSON `null`) is an empty cell.
+    let cell = |v: Option<f64>| {
+        v.filter(|x| x.is_finite())
+            .map_or(String::new(), |x| x.to_string())
+    };
     for h in &history {
-        let rmse = h.rmse.map_or(String::new(), |r| r.to_string());
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{},{rmse}",
-            h.step, h.time_s, h.mean, h.p5, h.min, h.fraction_at_target
+            "{},{},{},{},{},{},{}",
+            h.step,
+            cell(Some(h.time_s)),
+            cell(Some(h.mean)),
+            cell(Some(h.p5)),
+            cell(Some(h.min)),
+            cell(Some(h.fraction_at_target)),
+            cell(h.rmse)
         );
     }
     let disposition = format!("attachment; filename=\"mission-{id}-series.csv\"");
