@@ -770,6 +770,13 @@ pub struct AgentView {
     pub commits: u64,
     pub refusals: u64,
     pub holds: u64,
+    /// Readings of this agent the server refused (every reading of a refused batch: invalid, too
+    /// late, past a limit), since the server started.
+    #[serde(default)]
+    pub readings_refused: u64,
+    /// Of those, the ones that arrived after their step had closed (too late).
+    #[serde(default)]
+    pub readings_late: u64,
 }
 
 // ---------------------------------------------------------------------------------------------

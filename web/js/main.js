@@ -456,7 +456,7 @@ function drawTable() {
     tr.innerHTML = `<td><span class="swatch" style="background:${droneColour(i)}"></span></td>`
       + '<td class="c-agent"></td><td><span class="state c-state"></span></td><td class="c-ctrl"></td>'
       + '<td><span class="battery"><span class="c-bar"></span></span><span class="c-batt"></span></td>'
-      + '<td class="c-speed"></td><td class="c-ch"></td><td class="c-last"></td>';
+      + '<td class="c-speed"></td><td class="c-ch"></td><td class="c-last"></td><td class="c-refused"></td>';
     tr.addEventListener('click', () => {
       S.highlight = S.highlight === i ? null : i;
       markDirty('overlay', 'table', 'charts');
@@ -487,6 +487,11 @@ function drawTable() {
     set('.c-speed', tel ? `${Math.hypot(tel.velocity[0], tel.velocity[1]).toFixed(1)} m/s` : '–');
     set('.c-ch', `${commits} / ${holds}`);
     set('.c-last', tel && v.readings > 0 ? clock(tel.time_s) : '–');
+    // Every refused reading is shown, never dropped in silence: total (late).
+    const refused = v ? (v.readings_refused || 0) : 0;
+    const late = v ? (v.readings_late || 0) : 0;
+    set('.c-refused', v ? (late > 0 ? `${refused} (${late} late)` : `${refused}`) : '–');
+    tr.querySelector('.c-refused').classList.toggle('warn', refused > 0);
     tr.classList.toggle('selected', S.highlight === i);
   }
 }

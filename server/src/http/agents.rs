@@ -136,7 +136,7 @@ pub async fn post_measurements(
 ) -> ApiResult<Json<MeasurementAck>> {
     caller.agent(batch.agent)?;
     let m = caller.mission;
-    let effect = m
+    let result = m
         .check_and_change(|core| {
             let (readings, duplicates) = core.check_readings(&batch)?;
             Ok(Change::Readings {
@@ -146,7 +146,18 @@ pub async fn post_measurements(
                 duplicates,
             })
         })
-        .await?;
+        .await;
+    let effect = match result {
+        Ok(e) => e,
+        Err(e) => {
+            // Every reading of a refused batch is refused: counted for the agent (the API and the
+            // dashboard show it), never dropped in silence.
+            let late = e.message.contains(super::core::TOO_LATE);
+            m.core()
+                .count_refused(batch.agent, batch.readings.len() as u64, late);
+            return Err(e);
+        }
+    };
     match effect {
         Effect::Ack(ack) => Ok(Json(ack)),
         _ => Err(ApiError::internal(

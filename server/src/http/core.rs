@@ -28,7 +28,8 @@
 //! # The timed clocks
 //!
 //! `realtime` and `accelerated`: step k closes at wall time t_k / factor after the start (pauses
-//! excluded) with the readings of time ≤ t_k that have arrived; proposals are arbitrated on arrival
+//! excluded), plus a lag of min(ΔT / (2 factor), 2 s) for readings still on their way, with the
+//! readings of time ≤ t_k that have arrived; proposals are arbitrated on arrival
 //! at t_k of the current step; an agent silent for max(3 ΔT / factor, 10 s) is marked lost.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
@@ -54,6 +55,14 @@ pub const TRAIL: usize = 200;
 /// 410.
 pub const KEPT_STEPS: usize = 16;
 pub use crate::mission::MAX_AGENTS;
+/// What the refusal of a reading that came after its step closed says.
+pub const TOO_LATE: &str = "(too late)";
+
+/// Timed clocks: how long after its due time a step stays open for readings still on their way,
+/// as a fraction of a step's wall time, and at most [`MAX_LAG_S`] seconds.
+pub const LAG_FRACTION: f64 = 0.5;
+pub const MAX_LAG_S: f64 = 2.0;
+
 /// Most seconds a reading may lie beyond the next step time.
 pub const MAX_FUTURE_S: f64 = 1.0;
 
@@ -97,6 +106,10 @@ pub struct AgentRecord {
     pub commits: u64,
     pub refusals: u64,
     pub holds: u64,
+    /// Readings refused, and of those the late ones (runtime only: counted since the server
+    /// started, not journaled, so a refused request still writes nothing).
+    pub readings_refused: u64,
+    pub readings_late: u64,
     /// Last request from the agent (runtime only: not state, not journaled).
     pub last_contact: Instant,
 }
@@ -606,6 +619,8 @@ impl MissionCore {
                 commits: a.commits,
                 refusals: a.refusals,
                 holds: a.holds,
+                readings_refused: a.readings_refused,
+                readings_late: a.readings_late,
             })
             .collect()
     }
@@ -625,6 +640,16 @@ impl MissionCore {
         self.agents
             .get(agent as usize)
             .map(|a| a.token_hash.as_str())
+    }
+
+    /// Counts `n` refused readings of `agent` (`late`: they came after their step closed).
+    pub fn count_refused(&mut self, agent: u32, n: u64, late: bool) {
+        if let Some(a) = self.agents.get_mut(agent as usize) {
+            a.readings_refused += n;
+            if late {
+                a.readings_late += n;
+            }
+        }
     }
 
     /// Marks contact from `agent` (runtime bookkeeping for the timed clocks' silence rule).
@@ -779,7 +804,7 @@ impl MissionCore {
                 return Err(ApiError::invalid(
                     f("time"),
                     format!(
-                        "time {} s is not after the last closed step time {} s (too late)",
+                        "time {} s is not after the last closed step time {} s {TOO_LATE}",
                         r.time, self.closed_time
                     ),
                 ));
@@ -1097,6 +1122,8 @@ impl MissionCore {
                     commits: 0,
                     refusals: 0,
                     holds: 0,
+                    readings_refused: 0,
+                    readings_late: 0,
                     last_contact: now,
                 });
                 Effect::Registered {
@@ -1519,10 +1546,12 @@ impl MissionCore {
         if !silent.is_empty() {
             self.apply(Change::MarkLost { agents: silent }, now);
         }
-        // A due time past what an Instant can hold never comes.
+        // A due time past what an Instant can hold never comes. The step closes a lag after it
+        // is due, so readings still on their way (a busy server, a slow network) make it in.
+        let lag = (LAG_FRACTION * dt / factor).min(MAX_LAG_S);
         let Some(due) = self
             .origin
-            .checked_add(seconds(self.time_of(self.step + 1) / factor))
+            .checked_add(seconds(self.time_of(self.step + 1) / factor + lag))
         else {
             return Poll::Wait(None);
         };

@@ -113,6 +113,9 @@ async fn metrics(State(app): State<Arc<App>>) -> impl IntoResponse {
     )
 }
 
+/// One agent's refused readings: (agent, refused, of them late).
+type RefusedRow = (usize, u64, u64);
+
 fn metrics_text(app: &App) -> String {
     let mut out = String::new();
     let missions: Vec<_> = app
@@ -121,6 +124,20 @@ fn metrics_text(app: &App) -> String {
         .map(|m| {
             let c = m.core();
             (m.id, c.metrics.clone(), c.agent_counts(), c.pending())
+        })
+        .collect();
+    let refused: Vec<(u64, Vec<RefusedRow>)> = app
+        .missions()
+        .iter()
+        .map(|m| {
+            let c = m.core();
+            let rows = c
+                .agents
+                .iter()
+                .enumerate()
+                .map(|(i, a)| (i, a.readings_refused, a.readings_late))
+                .collect();
+            (m.id, rows)
         })
         .collect();
     let mut family = |name: &str, kind: &str, help: &str, rows: &mut dyn FnMut(&mut String)| {
@@ -211,6 +228,36 @@ fn metrics_text(app: &App) -> String {
                      clarity_assimilation_seconds_count{{mission=\"{id}\"}} {}",
                     m.seconds_count, m.seconds_sum, m.seconds_count
                 );
+            }
+        },
+    );
+    family(
+        "clarity_readings_refused_total",
+        "counter",
+        "Readings refused, per agent (since the server started).",
+        &mut |o| {
+            for (id, refused) in &refused {
+                for (agent, n, _) in refused {
+                    let _ = writeln!(
+                        o,
+                        "clarity_readings_refused_total{{mission=\"{id}\",agent=\"{agent}\"}} {n}"
+                    );
+                }
+            }
+        },
+    );
+    family(
+        "clarity_readings_late_total",
+        "counter",
+        "Readings refused because their step had closed, per agent (since the server started).",
+        &mut |o| {
+            for (id, refused) in &refused {
+                for (agent, _, n) in refused {
+                    let _ = writeln!(
+                        o,
+                        "clarity_readings_late_total{{mission=\"{id}\",agent=\"{agent}\"}} {n}"
+                    );
+                }
             }
         },
     );

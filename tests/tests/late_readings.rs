@@ -1,0 +1,124 @@
+//! Issue 16, item 8: under a timed clock a step stays open a lag after it is due, so a reading
+//! still on its way is assimilated in its step; a reading that comes after that is refused, and
+//! every refused reading is counted per agent (`GET .../agents`: `readings_refused`,
+//! `readings_late`; `/metrics`) and shown in the dashboard's fleet table.
+//!
+//! Not done: a reading later than the lag is refused, not assimilated at its own time.
+
+use clarity_server::api::{AgentCredentials, AgentView, MissionView, StepState};
+use clarity_tests::start_server_with;
+use reqwest::blocking::Client;
+use serde_json::{Value, json};
+use std::time::{Duration, Instant};
+
+const ADMIN: &str = "late-readings-admin";
+
+#[test]
+fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused()
+-> anyhow::Result<()> {
+    let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
+    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
+    // ΔT 5 s at ×5: a step every second of wall time, open 0.5 s more for late readings.
+    let spec = json!({
+        "name": "late readings",
+        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
+        "grid": {"dx_m": 250.0, "dy_m": 250.0},
+        "model": {
+            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
+            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
+            "noise_std": 0.5, "components": 1
+        },
+        "sample_period_s": 5.0,
+        "target": {"default": 0.7},
+        "safety": {"separation_m": 50.0, "base": [500.0, 300.0]},
+        "clock": {"mode": "accelerated", "factor": 5.0},
+        "duration_s": 600.0
+    });
+    let t0 = Instant::now();
+    let m: MissionView = http
+        .post(format!("{}/api/missions", server.url))
+        .bearer_auth(ADMIN)
+        .json(&spec)
+        .send()?
+        .error_for_status()?
+        .json()?;
+    let created = t0.elapsed();
+    let c: AgentCredentials = http
+        .post(format!("{}/api/missions/{}/agents", server.url, m.id))
+        .bearer_auth(ADMIN)
+        .json(&json!({}))
+        .send()?
+        .error_for_status()?
+        .json()?;
+    let post = |seq: u64, time: f64| -> anyhow::Result<(u16, Value)> {
+        let r = http
+            .post(format!("{}/api/missions/{}/measurements", server.url, m.id))
+            .bearer_auth(&c.token)
+            .json(&json!({"agent": 0, "readings": [
+                {"sequence": seq, "time": time, "position": [1000.0, 1000.0], "values": [0.5]}]}))
+            .send()?;
+        let s = r.status().as_u16();
+        Ok((s, r.json().unwrap_or(Value::Null)))
+    };
+    // Step 1 is due 1 s after creation; 150 ms later a reading of it arrives.
+    std::thread::sleep((created + Duration::from_millis(1_150)).saturating_sub(t0.elapsed()));
+    let (s, v) = post(0, 4.9)?;
+    assert_eq!(s, 200, "a reading within the lag was refused: {v}");
+    let step1: StepState = http
+        .get(format!("{}/api/missions/{}/steps/1", server.url, m.id))
+        .send()?
+        .json()?;
+    assert_eq!(
+        step1.visits,
+        vec![[1000.0, 1000.0]],
+        "the late reading is in its step"
+    );
+
+    // Once step 3 is ready, a reading of step 1 is too late: refused and counted.
+    let until = Instant::now() + Duration::from_secs(20);
+    loop {
+        let v: MissionView = http
+            .get(format!("{}/api/missions/{}", server.url, m.id))
+            .send()?
+            .json()?;
+        if v.step >= 3 {
+            break;
+        }
+        anyhow::ensure!(Instant::now() < until, "step 3 never came");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let (s, v) = post(1, 4.95)?;
+    assert_eq!(s, 422, "{v}");
+    assert!(
+        v["error"].as_str().is_some_and(|e| e.contains("too late")),
+        "{v}"
+    );
+    // And a batch refused for another reason: counted, not late.
+    let (s, v) = post(2, f64::MAX)?;
+    assert_eq!(s, 422, "{v}");
+    let agents: Vec<AgentView> = http
+        .get(format!("{}/api/missions/{}/agents", server.url, m.id))
+        .send()?
+        .json()?;
+    assert_eq!(agents[0].readings, 1);
+    assert_eq!(
+        (agents[0].readings_refused, agents[0].readings_late),
+        (2, 1)
+    );
+    let metrics = http.get(format!("{}/metrics", server.url)).send()?.text()?;
+    assert!(
+        metrics.contains(&format!(
+            "clarity_readings_refused_total{{mission=\"{}\",agent=\"0\"}} 2",
+            m.id
+        )),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains(&format!(
+            "clarity_readings_late_total{{mission=\"{}\",agent=\"0\"}} 1",
+            m.id
+        )),
+        "{metrics}"
+    );
+    Ok(())
+}
