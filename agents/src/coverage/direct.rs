@@ -14,9 +14,9 @@
 //! The deficit. Thesis 5.46 weighs the signed deficit q̄ − q, so a cell above its target pushes the
 //! robot away as hard as a cell below it pulls. Next to a wall the over-covered cells behind the robot
 //! then outweigh the rest, the command points out of the domain, the robot holds, hovering raises q
-//! there and the push grows: on the ERA5 run of sim/docs/runner.md the direct fleet held on 80 % of
-//! its steps. The default [`Deficit::OneSided`] weighs (q̄ − q)⁺, the part still to gather (J is then
-//! the Sobolev norm of the remaining deficit), which removed those holds (11,559 → 67 there);
+//! there and the push grows: with a smooth field model on real wind the direct fleet held on 80-85 %
+//! of its steps (sim/docs/runner.md, "Fleets that keep moving"). The default [`Deficit::OneSided`] weighs (q̄ − q)⁺, the part still to gather (J is then
+//! the Sobolev norm of the remaining deficit), which removed those holds (12,237 → 5 there);
 //! [`Deficit::Signed`] keeps the literal form.
 //!
 //! Defined behaviour: when ‖L‖ is negligible against the L1 bound Σ_c |ΔA (1 − q_c)² W_c| ‖∇S‖
