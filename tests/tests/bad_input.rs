@@ -386,9 +386,40 @@ impl Api {
         }
         paths
             .into_iter()
-            .map(|p| self.get(&p).map(|b| (p, b)))
+            .map(|p| {
+                self.get(&p)
+                    .map(|b| (p.clone(), without_refusal_counts(&p, b)))
+            })
             .collect()
     }
+}
+
+/// A state answer without the counts of refused readings: refusing a reading changes nothing of
+/// the mission, but it is counted (issue 16, item 8), so the counters must move and the rest not.
+fn without_refusal_counts(path: &str, body: Vec<u8>) -> Vec<u8> {
+    if path == "/metrics" {
+        let text = String::from_utf8_lossy(&body);
+        return text
+            .lines()
+            .filter(|l| {
+                !l.contains("clarity_readings_refused") && !l.contains("clarity_readings_late")
+            })
+            .collect::<Vec<_>>()
+            .join("\n")
+            .into_bytes();
+    }
+    if path.ends_with("/agents")
+        && let Ok(serde_json::Value::Array(mut agents)) = serde_json::from_slice(&body)
+    {
+        for a in &mut agents {
+            if let Some(o) = a.as_object_mut() {
+                o.remove("readings_refused");
+                o.remove("readings_late");
+            }
+        }
+        return serde_json::to_vec(&agents).unwrap_or(body);
+    }
+    body
 }
 
 fn compare(before: &[(String, Vec<u8>)], after: &[(String, Vec<u8>)]) -> Vec<String> {
