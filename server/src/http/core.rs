@@ -362,6 +362,9 @@ pub fn seconds(s: f64) -> Duration {
 
 /// Most reference positions one plan may hold (as many as a nominal trajectory in telemetry).
 pub const MAX_PLAN_POSITIONS: usize = crate::api::MAX_NOMINAL;
+/// Most reference positions all committed plans of a mission may hold together (every kept step's
+/// snapshot copies them: 16 × 100 000 × 16 bytes = 26 MB at most).
+pub const MAX_MISSION_PLAN_POSITIONS: usize = 100_000;
 
 /// Whether the segment a–b meets the zone (closed).
 fn crosses(zone: &crate::api::NoFlyZone, a: [f64; 2], b: [f64; 2]) -> bool {
@@ -951,7 +954,7 @@ impl MissionCore {
             }
         }
         if let Some(p) = plan {
-            self.check_plan(p)?;
+            self.check_plan(agent, p)?;
         }
         Ok(ProposalCheck::New)
     }
@@ -959,7 +962,7 @@ impl MissionCore {
     /// A plan the fleet may hold: at most [`MAX_PLAN_POSITIONS`] positions, every reference
     /// position and its rest disc's centre inside the domain (the geofence), and no segment of the
     /// reference (nor the rest centre) inside a no-fly zone. 422 naming the position and the reason.
-    pub fn check_plan(&self, plan: &Plan) -> ApiResult<()> {
+    pub fn check_plan(&self, agent: u32, plan: &Plan) -> ApiResult<()> {
         let positions = plan.track.positions();
         if positions.len() > MAX_PLAN_POSITIONS {
             return Err(ApiError::invalid(
@@ -969,6 +972,30 @@ impl MissionCore {
                     positions.len()
                 ),
             ));
+        }
+        // The other agents' plans, committed or waiting for arbitration: this agent's own is
+        // replaced.
+        let held: usize = (0..self.agents.len())
+            .filter(|i| *i != agent as usize)
+            .filter_map(|i| self.arbiter.plan(i))
+            .chain(
+                self.proposals
+                    .iter()
+                    .filter(|(a, _)| **a != agent)
+                    .filter_map(|(_, p)| p.as_ref()),
+            )
+            .map(|p| p.track.positions().len())
+            .sum();
+        if held + positions.len() > MAX_MISSION_PLAN_POSITIONS {
+            return Err(ApiError::new(
+                axum::http::StatusCode::PAYLOAD_TOO_LARGE,
+                format!(
+                    "the mission's committed plans hold {held} positions; {} more would pass its \
+                     limit of {MAX_MISSION_PLAN_POSITIONS}",
+                    positions.len()
+                ),
+            )
+            .with_field("plan.track.positions"));
         }
         let domain = self.grid.domain();
         let rest = plan.track.rest().center;

@@ -582,6 +582,18 @@ pub async fn recording(
         e => e.unwrap_or(1),
     };
     let m = app.mission(id)?;
+    // At most MAX_RECORDINGS recordings are built and sent at once: each takes a copy of the
+    // archive and its encoding (105 MB for a 2 h demo mission); the place is held until the last
+    // byte is sent (a client that stops reading is cut off by the write timeout).
+    let permit = app.recordings.clone().try_acquire_owned().map_err(|_| {
+        ApiError::new(
+            axum::http::StatusCode::TOO_MANY_REQUESTS,
+            format!(
+                "the server already builds {} recordings at once; retry when one is done",
+                super::runtime::MAX_RECORDINGS
+            ),
+        )
+    })?;
     // A copy of the archive (f32 maps, 46 MB for a 2 h demo mission) so that the encoding runs
     // without the mission's lock.
     let (grid, zones, steps, history) = {
@@ -610,7 +622,19 @@ pub async fn recording(
     if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"mission-{id}.rrd\"")) {
         headers.insert(header::CONTENT_DISPOSITION, v);
     }
-    Ok((headers, bytes).into_response())
+    if let Ok(v) = HeaderValue::from_str(&bytes.len().to_string()) {
+        headers.insert(header::CONTENT_LENGTH, v);
+    }
+    let bytes = axum::body::Bytes::from(bytes);
+    const CHUNK: usize = 1 << 20;
+    let chunks: Vec<axum::body::Bytes> = (0..bytes.len().div_ceil(CHUNK))
+        .map(|i| bytes.slice(i * CHUNK..((i + 1) * CHUNK).min(bytes.len())))
+        .collect();
+    let body = futures_util::stream::iter(chunks).map(move |c| {
+        let _held = &permit;
+        Ok::<_, Infallible>(c)
+    });
+    Ok((headers, axum::body::Body::from_stream(body)).into_response())
 }
 
 /// The `.rrd` bytes of archived steps.

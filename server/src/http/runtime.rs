@@ -70,6 +70,9 @@ impl ServerConfig {
 /// Most missions at once.
 pub const MAX_MISSIONS: usize = 64;
 
+/// Most recordings (`GET .../recording.rrd`) built or sent at once, all missions together.
+pub const MAX_RECORDINGS: usize = 2;
+
 /// What the registered missions and those being created take: the count and the filters' bytes.
 #[derive(Debug, Default)]
 struct Usage {
@@ -130,6 +133,8 @@ pub struct App {
     pub shutdown: watch::Sender<bool>,
     /// The long polls and event streams held, per client and in total.
     pub polls: Arc<super::polls::Polls>,
+    /// Places for recordings being built or sent ([`MAX_RECORDINGS`]).
+    pub recordings: Arc<tokio::sync::Semaphore>,
 }
 
 /// One mission at run time.
@@ -168,6 +173,7 @@ impl App {
             next_id: AtomicU64::new(1),
             shutdown: watch::channel(false).0,
             polls: Arc::default(),
+            recordings: Arc::new(tokio::sync::Semaphore::new(MAX_RECORDINGS)),
         })
     }
 

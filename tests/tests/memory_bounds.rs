@@ -1,0 +1,91 @@
+//! Issue 16, item 5: memory outside the filter budget is bounded. Plans: at most 10 000 positions
+//! each and 100 000 for all committed plans of a mission together (before: 850 000 positions in 8
+//! steps took 382 MiB and 11 MiB per `steps/k` answer). Pending readings are bounded by the
+//! per-step limits (tests/tests/step_limits.rs).
+
+use clarity_server::api::{AgentCredentials, MissionView};
+use clarity_tests::start_server_with;
+use reqwest::blocking::Client;
+use serde_json::{Value, json};
+use std::time::Duration;
+
+const ADMIN: &str = "memory-bounds-admin";
+
+/// A stationary plan at `spot` with `n` positions.
+fn plan(spot: [f64; 2], n: usize) -> Value {
+    json!({"track": {"t0": 0.0, "dt": 1.0, "positions": vec![spot; n],
+                     "rest": {"center": spot, "radius": 1.0}},
+           "tube_radius": 1.0})
+}
+
+#[test]
+fn plans_are_bounded_per_plan_and_per_mission() -> anyhow::Result<()> {
+    let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
+    let http = Client::builder().timeout(Duration::from_secs(60)).build()?;
+    // Accelerated ×1 with 60 s steps: every proposal below is decided on arrival in step 0.
+    let spec = json!({
+        "name": "memory bounds",
+        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
+        "grid": {"dx_m": 250.0, "dy_m": 250.0},
+        "model": {
+            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
+            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
+            "noise_std": 0.5, "components": 1
+        },
+        "sample_period_s": 60.0,
+        "target": {"default": 0.7},
+        "safety": {"separation_m": 10.0, "base": [500.0, 300.0]},
+        "clock": {"mode": "accelerated", "factor": 1.0},
+        "duration_s": 6000.0
+    });
+    let m: MissionView = http
+        .post(format!("{}/api/missions", server.url))
+        .bearer_auth(ADMIN)
+        .json(&spec)
+        .send()?
+        .error_for_status()?
+        .json()?;
+    let agents: Vec<AgentCredentials> = (0..11)
+        .map(|_| -> anyhow::Result<AgentCredentials> {
+            Ok(http
+                .post(format!("{}/api/missions/{}/agents", server.url, m.id))
+                .bearer_auth(ADMIN)
+                .json(&json!({}))
+                .send()?
+                .error_for_status()?
+                .json()?)
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let propose = |a: usize, p: Value| -> anyhow::Result<(u16, Value)> {
+        let r = http
+            .post(format!(
+                "{}/api/missions/{}/agents/{a}/proposals",
+                server.url, m.id
+            ))
+            .bearer_auth(&agents[a].token)
+            .json(&json!({"step": 0, "plan": p}))
+            .send()?;
+        let s = r.status().as_u16();
+        Ok((s, r.json().unwrap_or(Value::Null)))
+    };
+    let spot = |a: usize| [200.0 + 300.0 * a as f64, 1500.0];
+    let (s, v) = propose(0, plan(spot(0), 10_001))?;
+    assert_eq!(s, 422, "{v}");
+    assert_eq!(v["field"], "plan.track.positions", "{v}");
+    for a in 0..10 {
+        let (s, v) = propose(a, plan(spot(a), 10_000))?;
+        assert_eq!(s, 200, "agent {a}: {v}");
+        assert_eq!(v["accepted"], true, "agent {a}: {v}");
+    }
+    let (s, v) = propose(10, plan(spot(10), 1))?;
+    assert_eq!(s, 413, "{v}");
+    assert!(
+        v["error"].as_str().is_some_and(|e| e.contains("100000")),
+        "{v}"
+    );
+    // An agent replacing its own plan is measured without it.
+    let (s, v) = propose(0, plan(spot(0), 10_000))?;
+    assert!(s == 200 || s == 409, "{s} {v}");
+    assert_ne!(s, 413, "{v}");
+    Ok(())
+}
