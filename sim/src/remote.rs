@@ -548,9 +548,12 @@ fn report(
         let ack: MeasurementAck = parse(&path, &answer.body)?;
         return Ok(ack.accepted + ack.duplicates > 0);
     }
+    // Only these two refusals drop the reading; any other (a reading the mission cannot take,
+    // such as the wrong number of values) is the server's error, reported as it is.
+    let too_late = String::from_utf8_lossy(&answer.body).contains("(too late)");
     let dropped = match answer.status {
         StatusCode::CONFLICT => "the server holds another reading of this step",
-        StatusCode::UNPROCESSABLE_ENTITY => "the step closed before it arrived",
+        StatusCode::UNPROCESSABLE_ENTITY if too_late => "the step closed before it arrived",
         _ => return Err(refused("POST", &path, &answer)),
     };
     if batch.readings.is_empty() {
