@@ -336,7 +336,8 @@ fn fleet_processes_get_their_command_line_and_are_stopped_cleanly() {
         assert!(a.contains(&format!("--server {}", server.base)), "{a}");
         assert!(a.contains(&format!("--mission {id}")), "{a}");
         assert!(a.contains("--controller ergodic"), "{a}");
-        assert!(a.contains("--token "), "{a}");
+        // The token goes in the environment (CLARITY_AGENT_TOKEN), never on the command line.
+        assert!(!a.contains("--token"), "{a}");
     }
     assert!(
         args.iter()
