@@ -561,17 +561,13 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         if short_of(clearance, tube) {
             return Err(Rejection::LeavesSafeSet { time: t, clearance });
         }
-        // The separation geometry is the server arbiter's, which bounds each interval by this disc.
-        let segment = Disc {
-            center: (a + b) * 0.5,
-            radius: 0.5 * (b - a).norm(),
-        };
+        // The separation geometry is the server arbiter's: the same segment on the same interval.
         for (idx, nb) in neighbours.iter().enumerate() {
             let required = self.config.separation + tube + nb.tube_radius;
             // The bound on everything the neighbour does from t_k on skips the finer test when far.
             let bound = self.neighbour_bounds.get(idx).and_then(Option::as_ref);
             nb.track
-                .segment_gap(segment, t, t + dt, bound, required)
+                .segment_gap((a, b), t, t + dt, bound, required)
                 .map_err(|c| neighbour_rejection(idx, c))?;
         }
         Ok(())

@@ -25,13 +25,12 @@
 //! with the same arithmetic: whatever a gatekeeper accepted against a neighbour's plan, the arbiter
 //! accepts against that plan.
 //!
-//! The check is **not symmetric**, and the server checks only the proposer's direction. It steps the
-//! proposer's segments and bounds the other reference by its envelope over each segment's interval;
-//! the reverse direction steps the other's segments, on its own time grid, with its own discs. Each
-//! direction alone is sound (a pass proves the bound for all later time), so a second direction would
-//! add nothing to safety; it would only refuse proposals that the proposer's gatekeeper, having
-//! checked exactly this, had accepted. On a common time grid the two directions agree up to the
-//! segment lengths (see `server/tests/plan.rs`).
+//! Between samples the check is exact: both references are linear in time on each piece of the
+//! common time line, so the smallest distance of two references over an interval is the distance of
+//! a segment from the origin ([`PositionTrack::segment_gap`]). The server checks only the proposer's
+//! direction, which is sound alone (a pass proves the bound for all later time). The two directions
+//! can still differ where a plan is in its rest phase, which is bounded by discs
+//! ([`PositionTrack::rest_gap`]); `server/tests/plan.rs` measures both.
 //!
 //! # Wire form
 //!
@@ -46,6 +45,18 @@ use crate::error::{ModelError, Result, finite, in_range, positive};
 
 /// `value < needed`, with NaN counting as short: a check that cannot be evaluated fails.
 #[allow(clippy::neg_cmp_op_on_partial_ord)]
+/// Distance from `p` to the segment [a, b].
+fn segment_distance(p: Vector2<f64>, a: Vector2<f64>, b: Vector2<f64>) -> f64 {
+    let ab = b - a;
+    let l2 = ab.norm_squared();
+    let s = if l2 > 0.0 {
+        ((p - a).dot(&ab) / l2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (p - (a + ab * s)).norm()
+}
+
 fn short_of(value: f64, needed: f64) -> bool {
     !(value >= needed)
 }
@@ -322,31 +333,35 @@ impl PositionTrack {
         }
     }
 
-    /// The separation test on one interval [t_lo, t_hi] (MATH §7): `segment` contains another
-    /// reference over the interval; returns a lower bound on its distance from this reference over the
-    /// same interval, or the conflict if that bound is short of `required` (NaN is short).
+    /// The separation test on one interval [t_lo, t_hi] (MATH §7): another reference runs linearly
+    /// from `a` at t_lo to `b` at t_hi; returns a lower bound on its distance from this reference over
+    /// the same interval, or the conflict if that bound is short of `required` (NaN is short).
     ///
     /// `bound`, if given, must contain this reference for every t ≥ t_lo (e.g. `envelope(t_k, ∞)`,
-    /// computed once for many intervals): a segment that clears it by `required` needs no finer test,
-    /// and that clearance is the bound returned.
+    /// computed once for many intervals): a segment whose disc clears it by `required` needs no finer
+    /// test, and that clearance is the bound returned. Otherwise the distance is exact: both
+    /// references are linear in time between this track's samples, so on each piece their difference
+    /// is a segment and its smallest norm is that segment's distance from the origin; in the rest
+    /// phase this reference is somewhere in the rest disc, whose distance from the other's segment
+    /// is the point-to-segment distance less its radius. (A disc about each reference, the test
+    /// before, needed two drones passing 120 m apart at 15 m/s to be 75 m further apart.)
     pub fn segment_gap(
         &self,
-        segment: Disc,
+        (a, b): (Vector2<f64>, Vector2<f64>),
         t_lo: f64,
         t_hi: f64,
         bound: Option<&Disc>,
         required: f64,
     ) -> Result<f64, Conflict> {
         if let Some(all) = bound {
-            let far = (segment.center - all.center).norm() - segment.radius - all.radius;
+            let far = ((a + b) * 0.5 - all.center).norm() - 0.5 * (b - a).norm() - all.radius;
             if far >= required {
                 return Ok(far);
             }
         }
-        let Some(env) = self.envelope(t_lo, t_hi) else {
+        let Some(distance) = self.linear_gap(a, b, t_lo, t_hi) else {
             return Err(Conflict::Unknown { time: t_lo });
         };
-        let distance = (segment.center - env.center).norm() - segment.radius - env.radius;
         if short_of(distance, required) {
             return Err(Conflict::TooClose {
                 time: t_lo,
@@ -355,6 +370,51 @@ impl PositionTrack {
             });
         }
         Ok(distance)
+    }
+
+    /// min over t in [t_lo, t_hi] of ‖o(t) − p(t)‖, o running linearly from `a` to `b` and p this
+    /// reference (its rest disc after t_end); `None` if t_lo precedes t0 or is not finite.
+    fn linear_gap(&self, a: Vector2<f64>, b: Vector2<f64>, t_lo: f64, t_hi: f64) -> Option<f64> {
+        self.position(t_lo)?;
+        let span = t_hi - t_lo;
+        let other = |t: f64| {
+            if span > 0.0 {
+                a + (b - a) * ((t - t_lo) / span).clamp(0.0, 1.0)
+            } else {
+                a
+            }
+        };
+        let t_end = self.t_end();
+        let mut worst = f64::INFINITY;
+        let mut t = t_lo;
+        // One piece per interval of this track's grid that the window meets (one when the grids
+        // agree), then the rest phase.
+        while t < t_hi.min(t_end) {
+            let k = ((t - self.t0) / self.dt).floor();
+            let mut next = (self.t0 + (k + 1.0) * self.dt).min(t_hi).min(t_end);
+            if next <= t {
+                // Rounding left t on a grid point: step to the following one.
+                next = (self.t0 + (k + 2.0) * self.dt).min(t_hi).min(t_end);
+            }
+            if next <= t {
+                // No progress (a step below rounding): the disc bound of the whole window is sound.
+                let env = self.envelope(t_lo, t_hi)?;
+                return Some(
+                    ((a + b) * 0.5 - env.center).norm() - 0.5 * (b - a).norm() - env.radius,
+                );
+            }
+            let (p0, p1) = (self.position(t)?, self.position(next)?);
+            let (d0, d1) = (other(t) - p0, other(next) - p1);
+            worst = worst.min(segment_distance(Vector2::zeros(), d0, d1));
+            t = next;
+        }
+        if t_hi >= t_end {
+            let rest = self.rest_covering(self.positions[self.positions.len() - 1]);
+            let from = t_lo.max(t_end);
+            let d = segment_distance(rest.center, other(from), other(t_hi)) - rest.radius;
+            worst = worst.min(d);
+        }
+        Some(worst)
     }
 
     /// The separation test of a rest phase: `rest` contains another reference for every t ≥ `from`;
@@ -483,19 +543,15 @@ impl Plan {
                     (grid, track.positions[k])
                 };
                 let b = track.positions[k + 1];
-                let segment = Disc {
-                    center: (a + b) * 0.5,
-                    radius: 0.5 * (b - a).norm(),
-                };
                 let t_hi = (grid + track.dt).max(t_lo);
                 // The decision is gatekeeper's (coarse bound first); the bound reported is the
                 // better of the coarse and the fine one, both being sound.
                 let gap = other
                     .track
-                    .segment_gap(segment, t_lo, t_hi, Some(&bound), required)?;
+                    .segment_gap((a, b), t_lo, t_hi, Some(&bound), required)?;
                 let fine = other
                     .track
-                    .segment_gap(segment, t_lo, t_hi, None, f64::NEG_INFINITY)
+                    .segment_gap((a, b), t_lo, t_hi, None, f64::NEG_INFINITY)
                     .unwrap_or(gap);
                 worst = worst.min(gap.max(fine));
             }

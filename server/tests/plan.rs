@@ -172,13 +172,13 @@ fn crossing_straight_tracks_are_refused_and_parallel_far_apart_ones_pass() {
     }
     assert!(b.separation_from(&a, 0.0, 2.0).is_err());
 
-    // Parallel, 10 m apart, same speed: the bound is the gap minus both tubes and, the check being
-    // on segment discs, both half segment lengths.
+    // Parallel, 10 m apart, same speed: the check is exact between samples, so the bound is the
+    // gap minus both tubes.
     let shifted: Vec<_> = east.iter().map(|&(x, y)| (x, y + 10.0)).collect();
     let c = plan(0.0, 1.0, &shifted, 0.5);
     let bound = a.separation_from(&c, 0.0, 2.0).unwrap();
-    assert!((bound - 8.0).abs() < TOL, "{bound}");
-    assert!((c.separation_from(&a, 0.0, 2.0).unwrap() - 8.0).abs() < TOL);
+    assert!((bound - 9.0).abs() < TOL, "{bound}");
+    assert!((c.separation_from(&a, 0.0, 2.0).unwrap() - 9.0).abs() < TOL);
     // ... and refused once the separation asks for more than that.
     assert!(matches!(
         a.separation_from(&c, 0.0, 9.5),
@@ -377,22 +377,25 @@ proptest! {
 }
 
 #[test]
-fn the_check_is_not_symmetric_off_a_common_grid() {
+fn the_check_is_exact_between_samples_on_any_grid() {
     // a dashes past the origin 5 m away, 8 m in 2 s on a fine grid; b hovers at the origin on a
-    // coarse grid (one segment of 2 s).
+    // coarse grid (one segment of 2 s). Both references are linear between samples, so on each piece
+    // of the common time line their difference is a segment: both directions find the 5 m exactly,
+    // where discs about the segments found 5 − 0.2 m one way and 1 m the other.
     let dash: Vec<_> = (0..=20).map(|k| (-4.0 + 0.4 * k as f64, 5.0)).collect();
     let a = plan(0.0, 0.1, &dash, 0.0);
     let b = plan(0.0, 2.0, &[(0.0, 0.0), (0.0, 0.0)], 0.0);
-    // a's short segments (half length 0.2 m) are each held against where b is during them; the two
-    // next to the origin are centred (±0.2, 5).
-    let bound = a.separation_from(&b, 0.0, 3.0).unwrap();
-    assert!((bound - (25.04f64.sqrt() - 0.2)).abs() < TOL, "{bound}");
-    // b's one segment is held against a disc containing a's whole dash (radius 4 about (0, 5)),
-    // which comes within 1 m of it: refused, although the same two plans are 5 m apart.
-    assert!(matches!(
-        b.separation_from(&a, 0.0, 3.0),
-        Err(Conflict::TooClose { distance, .. }) if (distance - 1.0).abs() < TOL
-    ));
+    let ab = a.separation_from(&b, 0.0, 3.0).unwrap();
+    let ba = b.separation_from(&a, 0.0, 3.0).unwrap();
+    assert!((ab - 5.0).abs() < TOL, "{ab}");
+    assert!((ba - 5.0).abs() < TOL, "{ba}");
+    // Two drones passing each other 120 m apart at 15 m/s on 5 s steps (75 m segments) keep a
+    // 56.6 m requirement; the disc test saw 120 − 75 = 45 m and refused them.
+    let west: Vec<_> = (0..=6).map(|k| (450.0 - 75.0 * k as f64, 120.0)).collect();
+    let east: Vec<_> = (0..=6).map(|k| (75.0 * k as f64, 0.0)).collect();
+    let (w, e) = (plan(0.0, 5.0, &west, 3.28), plan(0.0, 5.0, &east, 3.28));
+    let gap = w.separation_from(&e, 0.0, 50.0).unwrap();
+    assert!((gap - (120.0 - 2.0 * 3.28)).abs() < 1e-9, "{gap}");
 }
 
 // ---------------------------------------------------------------------------------------------
