@@ -43,8 +43,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result, finite, in_range, positive};
 
-/// `value < needed`, with NaN counting as short: a check that cannot be evaluated fails.
-#[allow(clippy::neg_cmp_op_on_partial_ord)]
 /// Distance from `p` to the segment [a, b].
 fn segment_distance(p: Vector2<f64>, a: Vector2<f64>, b: Vector2<f64>) -> f64 {
     let ab = b - a;
@@ -57,6 +55,8 @@ fn segment_distance(p: Vector2<f64>, a: Vector2<f64>, b: Vector2<f64>) -> f64 {
     (p - (a + ab * s)).norm()
 }
 
+/// `value < needed`, with NaN counting as short: a check that cannot be evaluated fails.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 fn short_of(value: f64, needed: f64) -> bool {
     !(value >= needed)
 }
