@@ -171,6 +171,11 @@ impl Geofence {
         }
         Ok(Self { min, max })
     }
+    /// The rectangle of a mission domain.
+    pub fn of_domain(domain: &clarity_server::grid::Domain) -> Result<Self, SafeSetError> {
+        let ([x0, y0], [w, h]) = (domain.origin(), domain.size());
+        Self::new(Vector2::new(x0, y0), Vector2::new(x0 + w, y0 + h))
+    }
     /// Lower-left corner.
     pub fn min(&self) -> Vector2<f64> {
         self.min

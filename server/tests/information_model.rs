@@ -213,6 +213,18 @@ fn kernel_constructors_name_the_bad_field() {
     assert!(SpatialKernel::new(SpatialShape::SquaredExponential, f64::INFINITY).is_err());
 }
 
+/// The thesis sensing model with another spatial shape (same ℓ_s).
+fn thesis_sensing_with(shape: SpatialShape) -> SensingModel {
+    let base = common::thesis_sensing();
+    SensingModel::new(
+        *base.temporal(),
+        SpatialKernel::new(shape, 1610.0).unwrap(),
+        0.5,
+        5.0,
+    )
+    .unwrap()
+}
+
 #[test]
 fn sensing_gradient_matches_finite_differences_for_every_shape() {
     for shape in [
@@ -221,14 +233,7 @@ fn sensing_gradient_matches_finite_differences_for_every_shape() {
         SpatialShape::Matern52,
         SpatialShape::SquaredExponential,
     ] {
-        let base = common::thesis_sensing();
-        let m = SensingModel::new(
-            *base.temporal(),
-            SpatialKernel::new(shape, 1610.0).unwrap(),
-            0.5,
-            5.0,
-        )
-        .unwrap();
+        let m = thesis_sensing_with(shape);
         let p = [4000.0, 3000.0];
         for r in [[4500.0, 3200.0], [1000.0, 5000.0], [4000.0, 2000.0]] {
             let g = m.sensing_gradient(r, p);
@@ -265,14 +270,7 @@ fn weighted_gradient_sum_is_the_sum_of_the_cell_gradients() {
         SpatialShape::Matern52,
         SpatialShape::SquaredExponential,
     ] {
-        let base = common::thesis_sensing();
-        let m = SensingModel::new(
-            *base.temporal(),
-            SpatialKernel::new(shape, 1610.0).unwrap(),
-            0.5,
-            5.0,
-        )
-        .unwrap();
+        let m = thesis_sensing_with(shape);
         let r = [4_321.0, 2_345.0];
         let mut points = vec![r];
         let mut weights = vec![3.0];

@@ -354,10 +354,8 @@ pub type FleetAgent = Agent<SingleIntegrator, HoverSingle, AnyController, SimDro
 
 /// The fleet's safe set: the domain as geofence and the scenario's no-fly zones.
 pub fn safe_region(scenario: &Scenario) -> Result<SafeRegion, RunError> {
-    let [x0, y0] = scenario.domain.origin();
-    let [w, h] = scenario.domain.size();
-    let fence = Geofence::new(Vector2::new(x0, y0), Vector2::new(x0 + w, y0 + h))
-        .map_err(|e| RunError::Setup(e.to_string()))?;
+    let fence =
+        Geofence::of_domain(&scenario.domain).map_err(|e| RunError::Setup(e.to_string()))?;
     let mut region = SafeRegion::new(Boundary::Rectangle(fence));
     let v = |p: &[f64; 2]| Vector2::new(p[0], p[1]);
     for (i, z) in scenario.zones.iter().enumerate() {

@@ -9,8 +9,9 @@
 //!
 //! Spectral multiscale coverage: φ_l = ⟨TSD, b_l⟩, c_l the fleet's visit coefficients from the shared
 //! [`VisitHistory`], B = Σ_l Λ_l (c_l − φ_l) ∇b_l(x) with ∇b_l carrying π l_i / L_i, and
-//! u = −u_max B/‖B‖. When ‖B‖ is negligible, or the boundary guard removes the whole command, the
-//! controller falls back to the greedy direction (largest deficit), else holds.
+//! u = −u_max B/‖B‖ through the safe command ([`super::SafeCommand`]). When ‖B‖ is negligible, or the
+//! safe command keeps less than half of u, the safe command towards the largest deficit is taken if it
+//! is stronger; with no deficit anywhere it holds.
 
 use super::{
     CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView, SafeCommand,

@@ -64,11 +64,10 @@ impl SafeCommand {
 
     /// The filter for the domain's rectangle alone, with no margin: commands never leave it.
     pub fn domain(domain: &Domain, tau: f64) -> Result<Self, CoverageError> {
-        let [x0, y0] = domain.origin();
-        let [w, h] = domain.size();
-        let fence =
-            crate::safe_set::Geofence::new(Vector2::new(x0, y0), Vector2::new(x0 + w, y0 + h))
-                .map_err(|_| super::param("domain", "must have a positive size", w.min(h)))?;
+        let fence = crate::safe_set::Geofence::of_domain(domain).map_err(|_| {
+            let [w, h] = domain.size();
+            super::param("domain", "must have a positive size", w.min(h))
+        })?;
         Self::new(SafeRegion::new(Boundary::Rectangle(fence)), 0.0, tau)
     }
 
