@@ -207,6 +207,12 @@ where
     pub fn neighbour_plan(&self) -> Option<NeighbourPlan> {
         self.gatekeeper.committed().map(|c| c.neighbour_plan())
     }
+    /// Plans from the next iteration on with `model` and `backup`
+    /// ([`Gatekeeper::set_planning_model`]); the nominal policy uses the same model.
+    pub fn set_planning_model(&mut self, model: M, backup: B) {
+        self.model = model.clone();
+        self.gatekeeper.set_planning_model(model, backup);
+    }
     /// The gatekeeper (its committed trajectory and last report).
     pub fn gatekeeper(&self) -> &Gatekeeper<M, B> {
         &self.gatekeeper

@@ -365,6 +365,13 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
     pub fn model(&self) -> &M {
         &self.model
     }
+    /// Plans the candidates of later iterations with `model` and `backup` (a lower speed bound in
+    /// strong wind, say). The committed trajectory stays: it was robustly valid for all future time
+    /// when it was committed, whichever model planned it, so Thm 3.8 still holds.
+    pub fn set_planning_model(&mut self, model: M, backup: B) {
+        self.model = model;
+        self.backup = backup;
+    }
     /// The backup controller.
     pub fn backup(&self) -> &B {
         &self.backup

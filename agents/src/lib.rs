@@ -13,7 +13,8 @@
 //! - [`backup`]: backup controllers π_B and their backup sets C_k;
 //! - [`gatekeeper`]: Algorithm 3.1 with robust validity (thesis Def. 3.13, MATH §7) and inter-agent
 //!   separation; a coverage controller is its [`gatekeeper::NominalPolicy`];
-//! - [`mpc_filter`]: the MPC safety-filter baseline of thesis 3.2.5.2 (clarabel), for comparison.
+//! - [`mpc_filter`]: the MPC safety-filter baseline of thesis 3.2.5.2 (clarabel), for comparison;
+//! - [`wind`]: the wind a plan must be flyable in, a bound from the fleet's wind estimate.
 //!
 //! Invariants: gatekeeper never exposes an unvalidated trajectory; `Gatekeeper::committed` is always a
 //! robustly valid trajectory (or `None` before the first commit), and an [`agent::Agent`] hands its
@@ -28,3 +29,4 @@ pub mod model;
 pub mod mpc_filter;
 pub mod safe_set;
 pub mod trajectory;
+pub mod wind;

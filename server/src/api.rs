@@ -828,6 +828,9 @@ pub struct StepState {
     pub time_s: f64,
     /// q(t_k) on the grid (grid order), exact.
     pub clarity: Vec<f64>,
+    /// The filter's mean at t_k, one map per component (grid order), exact: with the clarity, what
+    /// an agent bounds the wind it plans for with.
+    pub mean: Vec<Vec<f64>>,
     /// Every agent's committed plan after the arbitration of step k − 1, by agent index.
     pub plans: Vec<Option<Plan>>,
     /// Positions of the readings assimilated at step k, in canonical (time, agent, sequence) order.

@@ -6,10 +6,12 @@
 //! 1. reads its reference p(t) from the committed trajectory (the piecewise-linear interpolation of
 //!    the samples, `trajectory::PositionTrack::position`) and the reference velocity over the step,
 //!    v_ref = (p(t + h) − p(t)) / h;
-//! 2. commands u = v_ref + k (p(t) − x̂), with x̂ = x + η its position estimate (η uniform in the disc
-//!    of radius r, redrawn every step), saturated to ‖u‖ ≤ `max_airspeed`;
-//! 3. moves over the ground at ẋ = u + d, d = e·w(t, x) the fraction e (`wind_exposure`) of the true
-//!    wind its autopilot does not reject, integrated by explicit Euler.
+//! 2. wants the ground velocity u = v_ref + k (p(t) − x̂), with x̂ = x + η its position estimate (η
+//!    uniform in the disc of radius r, redrawn every step);
+//! 3. flies the air velocity a = u − (1 − e) w(t, x), saturated to ‖a‖ ≤ `max_airspeed`: its
+//!    autopilot knows all but the fraction e (`wind_exposure`) of the true wind w and leans into it;
+//! 4. moves over the ground at ẋ = a + w, integrated by explicit Euler: unsaturated, ẋ = u + d with
+//!    d = e·w the wind it does not reject.
 //!
 //! **The tube radius.** With e_n = x_n − p(t_n), one Euler step is exactly
 //! e_{n+1} = (1 − k h) e_n − k h η_n + h d_n, so with k h ≤ 1, ‖η‖ ≤ r and ‖d‖ ≤ d̄ = e·w̄,
@@ -17,17 +19,21 @@
 //! commitment starts at x̂ (Def. 3.13, (3.59)), i.e. ‖e‖ = ‖η‖ ≤ r ≤ R, so the true position stays
 //! within R of every committed reference at every step: the R the gatekeeper must be given,
 //! `RobustMargins::new(drone.tube_radius(), drone.estimation_error())` (MATH §7). Two things would
-//! break it, and both are refused rather than assumed away: a saturated command (the constructor
-//! requires `max_airspeed ≥ planning_speed + k (R + r)`, since ‖v_ref‖ ≤ planning_speed and
-//! ‖p − x̂‖ ≤ ‖e‖ + ‖η‖ ≤ R + r), and a wind above the declared `wind_bound` (an error from
-//! [`SimDrone::advance_to`]).
+//! break it: a wind above the declared `wind_bound` (an error from [`SimDrone::advance_to`]), and a
+//! saturated command. ‖a‖ ≤ ‖v_ref‖ + k (R + r) + (1 − e)‖w‖, since ‖p − x̂‖ ≤ ‖e‖ + ‖η‖ ≤ R + r, so
+//! a reference no faster than [`DroneConfig::planning_speed_in`] of a bound W on the wind never
+//! saturates while the wind stays below W. The constructor requires that hovering holds in the
+//! declared wind, `max_airspeed > (1 − e) w̄ + k (R + r)`, so the backup every committed trajectory
+//! ends in stays flyable for all future time; the agents plan each step with the speed the
+//! estimated wind leaves ([`clarity_agents::wind`]).
 //!
 //! **Sensor.** At every t0 + j ΔT (counted in whole physics steps, never from float time) it measures
 //! both wind components at its *true* position with independent N(0, σ_m²) noise and keeps the newest
 //! reading until [`Vehicle::read_sensor`] takes it. The reading is tagged with the position the drone
 //! believes it is at (x̂), as a real one would be.
 //!
-//! **Battery.** Electrical power P = P_hover + c ‖u‖² ([`PowerModel`]), drawn for each step. An empty
+//! **Battery.** Electrical power P = P_hover + c ‖a‖² ([`PowerModel`]) at the airspeed flown, so a
+//! drone holding against the wind pays for it, drawn for each step. An empty
 //! battery is reported ([`SimDrone::is_depleted`], [`SimDrone::depleted_at`]), but the drone keeps
 //! following: a real drone would land, and whether that ends its mission is the runner's decision.
 //!
@@ -148,8 +154,8 @@ fn whole_steps(span: f64, step: f64) -> Option<u64> {
     (whole && r < 9.0e15).then_some(r as u64)
 }
 
-/// Electrical power drawn by the airframe: P = `hover` + `speed_coefficient` · ‖u‖² (W), u the
-/// commanded air velocity. The constant is the induced power of hovering (plus avionics and the
+/// Electrical power drawn by the airframe: P = `hover` + `speed_coefficient` · ‖a‖² (W), a the
+/// air velocity flown. The constant is the induced power of hovering (plus avionics and the
 /// sensor); the quadratic term a simple, conservative fit of the growth with airspeed (measured
 /// multirotor power first dips slightly and then rises steeply above ~10 m/s; the dip is ignored).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -183,11 +189,13 @@ impl PowerModel {
 /// run's report can record the drones it flew.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct DroneConfig {
-    /// Bound on the commanded air velocity ‖u‖ (m/s). Default 20: must be at least
-    /// `planning_speed + k (R + r)` = 15 + 0.5 · (3.28 + 2) = 17.64 so that tracking never saturates.
+    /// Bound on the air velocity ‖a‖ (m/s). Default 35: hovering in the declared 32 m/s wind takes
+    /// (1 − e) w̄ = 31.36 m/s of it and tracking k (R + r) = 0.5 · (3.28 + 2) = 2.64 m/s more, which
+    /// the constructor requires; in calm air 15 + 2.64 of it fly the planning speed.
     pub max_airspeed: f64,
-    /// Bound on the reference's ground speed (m/s): the planning model's u_max
-    /// (`SingleIntegrator::u_max` with zero drift). Default 15, the thesis demo (MATH §9).
+    /// Bound on the reference's ground speed in calm air (m/s): the planning model's u_max
+    /// (`SingleIntegrator::u_max` with zero drift) when the wind leaves the airspeed for it
+    /// ([`DroneConfig::planning_speed_in`]). Default 15, the thesis demo (MATH §9).
     pub planning_speed: f64,
     /// Tracking gain k (1/s). Default 0.5: a 2 s time constant, gentle next to the 1 s planning step.
     pub tracking_gain: f64,
@@ -224,7 +232,7 @@ pub struct DroneConfig {
 impl Default for DroneConfig {
     fn default() -> Self {
         Self {
-            max_airspeed: 20.0,
+            max_airspeed: 35.0,
             planning_speed: 15.0,
             tracking_gain: 0.5,
             physics_step: 0.1,
@@ -249,6 +257,21 @@ impl DroneConfig {
     /// The tube radius R = r + d̄/k (m) (module note).
     pub fn tube_radius(&self) -> f64 {
         self.estimation_error + self.disturbance_bound() / self.tracking_gain
+    }
+
+    /// The largest reference ground speed (m/s) that never saturates while the wind speed stays
+    /// at most `wind` (module note): min(planning_speed, a_max − k (R + r) − (1 − e) min(W, w̄)).
+    /// Positive for every W once the configuration is valid; NaN counts as the declared bound.
+    pub fn planning_speed_in(&self, wind: f64) -> f64 {
+        let w = if wind.is_nan() {
+            self.wind_bound
+        } else {
+            wind.clamp(0.0, self.wind_bound)
+        };
+        let left = self.max_airspeed
+            - self.tracking_gain * (self.tube_radius() + self.estimation_error)
+            - (1.0 - self.wind_exposure) * w;
+        self.planning_speed.min(left)
     }
 
     /// Checks every field; returns the number of physics steps per sensor period.
@@ -289,12 +312,20 @@ impl DroneConfig {
         positive("battery_capacity", self.battery_capacity)?;
         positive("power.hover", self.power.hover)?;
         non_negative("power.speed_coefficient", self.power.speed_coefficient)?;
-        let needed = planning_speed + k * (self.tube_radius() + r);
-        if max_airspeed < needed {
+        let tracking = k * (self.tube_radius() + r);
+        if max_airspeed < planning_speed + tracking {
             return Err(DroneError::OutOfRange {
                 field: "max_airspeed",
                 reason: "must be >= planning_speed + tracking_gain · (tube radius + estimation_error), \
-                         or tracking saturates and the tube bound fails",
+                         or tracking saturates in calm air and the tube bound fails",
+                value: max_airspeed,
+            });
+        }
+        if max_airspeed <= (1.0 - e) * self.wind_bound + tracking {
+            return Err(DroneError::OutOfRange {
+                field: "max_airspeed",
+                reason: "must be > (1 − wind_exposure) · wind_bound + tracking_gain · (tube radius + \
+                         estimation_error), or the drone cannot hover in the declared wind",
                 value: max_airspeed,
             });
         }
@@ -420,7 +451,7 @@ impl SimDrone {
     pub fn ground_speed(&self) -> f64 {
         self.ground_velocity.norm()
     }
-    /// Commanded air velocity u over the last step (m/s), after saturation.
+    /// Air velocity a flown over the last step (m/s), after saturation.
     pub fn air_velocity(&self) -> Vector2<f64> {
         self.air_velocity
     }
@@ -461,7 +492,8 @@ impl SimDrone {
     pub fn max_tracking_error(&self) -> f64 {
         self.max_tracking_error
     }
-    /// Steps whose command was saturated to `max_airspeed` (zero unless the configuration lied).
+    /// Steps whose air velocity was saturated to `max_airspeed`: zero while the wind stays below the
+    /// bound the plan was made for ([`DroneConfig::planning_speed_in`]).
     pub fn saturated_steps(&self) -> u64 {
         self.saturated_steps
     }
@@ -567,17 +599,18 @@ impl SimDrone {
         let w = self.checked_wind(wind, t)?;
 
         let v_ref = (p_next - p) / h;
-        let command = v_ref + (p - self.estimate()) * cfg.tracking_gain;
-        let u = clamp_norm(command, cfg.max_airspeed);
-        if command.norm() > cfg.max_airspeed {
+        let wanted = v_ref + (p - self.estimate()) * cfg.tracking_gain;
+        let lean = wanted - w * (1.0 - cfg.wind_exposure);
+        let a = clamp_norm(lean, cfg.max_airspeed);
+        if lean.norm() > cfg.max_airspeed {
             self.saturated_steps += 1;
         }
-        let v = u + w * cfg.wind_exposure;
+        let v = a + w;
         self.x += v * h;
         self.step += 1;
         self.eta = in_disc(&mut self.estimate_rng, cfg.estimation_error);
 
-        self.air_velocity = u;
+        self.air_velocity = a;
         self.ground_velocity = v;
         let speed = v.norm();
         if speed > 1e-9 {
@@ -586,7 +619,7 @@ impl SimDrone {
         self.distance += speed * h;
 
         // Power is constant over the step, so the crossing time is exact within it.
-        self.power = cfg.power.power(u.norm());
+        self.power = cfg.power.power(a.norm());
         let capacity = cfg.battery_capacity * 3600.0;
         let before = self.energy_used;
         self.energy_used += self.power * h;

@@ -315,6 +315,7 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
     let mut history = VisitHistory::new(&basis, Some(options.fleet.forgetting))
         .map_err(runner::RunError::from)?;
     let last_step = mission.spec.steps();
+    let mut envelope = runner::wind_envelope(&scenario.model, &grid, &options.fleet)?;
     log(&format!(
         "agent {me} of {n} ({}) joins mission {} at step {join}, at ({:.0}, {:.0}) m",
         config.controller.name(),
@@ -394,6 +395,18 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
             break;
         }
 
+        if let Some(e) = envelope.as_mut() {
+            let [u, v] = state.mean.as_slice() else {
+                return Err(RemoteError::Protocol(format!(
+                    "step {k}: {} mean maps for a two-component field",
+                    state.mean.len()
+                )));
+            };
+            e.update(u, v, &state.clarity)
+                .map_err(|e| RemoteError::Protocol(format!("step {k}: {e}")))?;
+        }
+        runner::plan_in_wind(&mut agent, envelope.as_ref(), &grid, &options.fleet)
+            .map_err(RemoteError::Protocol)?;
         let maps = CoverageMaps::new(
             ClarityView::new("clarity", &grid, &state.clarity).map_err(runner::RunError::from)?,
             ClarityView::new("target clarity", &grid, &target).map_err(runner::RunError::from)?,

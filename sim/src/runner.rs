@@ -28,7 +28,8 @@ use clarity_agents::model::SingleIntegrator;
 use clarity_agents::safe_set::{
     Boundary, CircularZone, Geofence, NoFlyZone, PolygonZone, SafeRegion,
 };
-use clarity_server::estimator::{Estimator, EstimatorConfig};
+use clarity_agents::wind::WindEnvelope;
+use clarity_server::estimator::{Estimator, EstimatorConfig, FieldModel};
 use clarity_server::grid::Grid;
 use clarity_server::mission::{
     Arbiter, ClarityStats, Reading, assimilate_batch, mean_squared_error,
@@ -331,6 +332,12 @@ pub struct Summary {
     /// Steps whose update the filter refused (the run went on from its last good state).
     pub steps_refused: u64,
     pub min_separation: f64,
+    /// Physics steps, over all drones, whose air velocity saturated (the wind beat the bound the
+    /// plan was made for), and the largest distance of a drone from its committed reference (m).
+    pub saturated_steps: u64,
+    pub max_tracking_error: f64,
+    /// The lowest planning speed any drone was given for the wind around it (m/s).
+    pub min_planning_speed: f64,
     /// Total wall time (s) and its parts.
     pub wall_s: f64,
     pub filter_s: f64,
@@ -519,6 +526,45 @@ pub enum StepOutcome {
     Refused,
 }
 
+/// The wind envelope ([`clarity_agents::wind`]) the fleet plans with, for plans of the fleet's
+/// horizon; `None` for a field that is not the wind (not two components): its drones then plan
+/// for their declared wind bound.
+pub fn wind_envelope(
+    model: &FieldModel,
+    grid: &Grid,
+    fleet: &FleetConfig,
+) -> Result<Option<WindEnvelope>, RunError> {
+    if model.components != 2 {
+        return Ok(None);
+    }
+    WindEnvelope::new(model, grid, fleet.horizon)
+        .map(Some)
+        .map_err(|e| RunError::Setup(format!("wind envelope: {e}")))
+}
+
+/// Gives `agent` the planning speed the wind around it leaves for this step
+/// ([`DroneConfig::planning_speed_in`] of the envelope's bound over the reach of one horizon) and
+/// returns it. Before every [`propose_step`], in the headless runner and in `clarity-agent` alike.
+pub fn plan_in_wind(
+    agent: &mut FleetAgent,
+    envelope: Option<&WindEnvelope>,
+    grid: &Grid,
+    fleet: &FleetConfig,
+) -> Result<f64, String> {
+    let drone = *agent.vehicle().config();
+    let reach = drone.planning_speed * fleet.horizon + drone.tube_radius();
+    let wind = envelope.map_or(f64::INFINITY, |e| {
+        e.around(grid, agent.vehicle().state(), reach)
+    });
+    let speed = drone.planning_speed_in(wind);
+    if speed != agent.gatekeeper().model().u_max() {
+        let model = SingleIntegrator::new(speed).map_err(|e| format!("planning model: {e}"))?;
+        let backup = HoverSingle::new(&model).map_err(|e| format!("backup: {e}"))?;
+        agent.set_planning_model(model, backup);
+    }
+    Ok(speed)
+}
+
 /// Agent's proposal at `t` for the arbiter. At the step it joins (`joining`) that is its initial
 /// commitment, the backup from where it stands (Thm 3.8's p_0), against `others`; after that
 /// gatekeeper's new commitment from the controller on `maps`, or `None` when it holds. The headless
@@ -676,6 +722,8 @@ pub fn run(
     let mut counts = vec![(0u64, 0u64); n];
     let (mut filter_total, mut agents_total, mut world_total) = (0.0, 0.0, 0.0);
 
+    let mut envelope = wind_envelope(&scenario.model, &grid, fleet_cfg)?;
+    let mut slowest = f64::INFINITY;
     let mut step_counts = (0u32, 0u32, 0u32);
     let mut steps_refused = 0u64;
     let mut timings = (0.0, 0.0, 0.0, 0.0);
@@ -687,6 +735,10 @@ pub fn run(
         estimator.variance_map_into(&mut var)?;
         estimator.mean_map_into(0, &mut mu)?;
         estimator.mean_map_into(1, &mut mv)?;
+        if let Some(e) = envelope.as_mut() {
+            e.update(&mu, &mv, &q)
+                .map_err(|e| RunError::Setup(format!("wind envelope: {e}")))?;
+        }
         let map_ms = filter_start.elapsed().as_secs_f64() * 1e3;
         timings.0 += map_ms;
         wind.truth_map(t, &grid, &mut tu, &mut tv);
@@ -758,7 +810,8 @@ pub fn run(
         let snapshot: Vec<Option<NeighbourPlan>> = arbiter.plans().cloned().collect();
         let history_ref = use_history.then_some(&history);
         let joining = k == 0;
-        let proposals: Vec<Result<Option<NeighbourPlan>, RunError>> = agents
+        let wind_now = envelope.as_ref();
+        let proposals: Vec<Result<(Option<NeighbourPlan>, f64), RunError>> = agents
             .par_iter_mut()
             .enumerate()
             .map(|(i, agent)| {
@@ -769,15 +822,19 @@ pub fn run(
                     .filter_map(|(_, p)| p.clone())
                     .collect();
                 let fleet = FleetView::new(i, n, history_ref)?;
-                propose_step(agent, joining, t, maps, fleet, &region, &others)
-                    .map_err(|source| RunError::Agent { agent: i, source })
+                let speed = plan_in_wind(agent, wind_now, &grid, fleet_cfg)
+                    .map_err(|e| RunError::Setup(format!("agent {i}: {e}")))?;
+                let plan = propose_step(agent, joining, t, maps, fleet, &region, &others)
+                    .map_err(|source| RunError::Agent { agent: i, source })?;
+                Ok((plan, speed))
             })
             .collect();
         // Arbitration in agent order: a commit is accepted only if it keeps separation from every
         // other agent's current commitment.
         step_counts = (0, 0, 0);
         for (i, proposal) in proposals.into_iter().enumerate() {
-            let plan = proposal?;
+            let (plan, speed) = proposal?;
+            slowest = slowest.min(speed);
             let proposed = plan.is_some();
             let accepted = plan.is_some_and(|p| arbiter.propose(i, p, t).is_ok());
             let outcome = settle_step(&mut agents[i], joining, proposed, accepted)
@@ -864,6 +921,12 @@ pub fn run(
         (filter_total, agents_total, world_total),
     );
     summary.steps_refused = steps_refused;
+    summary.min_planning_speed = slowest;
+    for a in &agents {
+        let v = a.vehicle();
+        summary.saturated_steps += v.saturated_steps();
+        summary.max_tracking_error = summary.max_tracking_error.max(v.max_tracking_error());
+    }
     let shape = grid
         .regular_shape()
         .ok_or_else(|| RunError::Setup("grid is not regular".into()))?;
@@ -964,6 +1027,9 @@ fn summarise(
         holds: totals.1,
         refused: totals.2,
         steps_refused: 0,
+        saturated_steps: 0,
+        max_tracking_error: 0.0,
+        min_planning_speed: f64::INFINITY,
         min_separation: series
             .iter()
             .map(|r| r.min_separation)

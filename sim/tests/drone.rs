@@ -61,10 +61,16 @@ fn region() -> SafeRegion {
     ))
 }
 
-/// A gatekeeper on the demo's planning model (15 m/s single integrator, zero drift) with the
-/// drone's own margins.
+/// A gatekeeper on the demo's planning model (single integrator, zero drift) with the drone's own
+/// margins, at the speed the drone can fly in its declared worst wind.
 fn gatekeeper(drone: &SimDrone) -> Gatekeeper<SingleIntegrator, HoverSingle> {
-    let model = SingleIntegrator::new(drone.config().planning_speed).unwrap();
+    let cfg = drone.config();
+    planned_at(drone, cfg.planning_speed_in(cfg.wind_bound))
+}
+
+/// The same gatekeeper planning at `speed` (m/s).
+fn planned_at(drone: &SimDrone, speed: f64) -> Gatekeeper<SingleIntegrator, HoverSingle> {
+    let model = SingleIntegrator::new(speed).unwrap();
     let cfg = GatekeeperConfig {
         horizon: 20.0,
         backup_horizon: 1.0,
@@ -110,8 +116,19 @@ fn fly<W: WindField + ?Sized, P: FnMut(f64, &Vector2<f64>) -> Vector2<f64>>(
     wind: &W,
     duration: f64,
 ) -> (usize, Vec<Sample>) {
+    let gk = gatekeeper(drone);
+    fly_with(drone, gk, policy, wind, duration)
+}
+
+/// [`fly`] with a given gatekeeper.
+fn fly_with<W: WindField + ?Sized, P: FnMut(f64, &Vector2<f64>) -> Vector2<f64>>(
+    drone: &mut SimDrone,
+    mut gk: Gatekeeper<SingleIntegrator, HoverSingle>,
+    policy: &mut P,
+    wind: &W,
+    duration: f64,
+) -> (usize, Vec<Sample>) {
     let safe = region();
-    let mut gk = gatekeeper(drone);
     gk.initialize(drone.time(), drone.state(), &safe, &[])
         .unwrap();
     drone.follow(gk.committed().unwrap());
@@ -183,7 +200,8 @@ fn tracking_error_stays_within_the_tube_along_committed_circles_in_strong_wind()
             // reference (each recommit resets the error to ‖η‖ ≤ r, so it reaches about
             // r-ish + (1 − e^{−k·5 s}) d̄/k between commits).
             assert!(commits > 100, "{commits} commits");
-            assert!(drone.distance_flown() > 0.9 * 15.0 * 600.0);
+            let speed = cfg.planning_speed_in(20.0);
+            assert!(drone.distance_flown() > 0.9 * speed * 600.0);
             assert!(max > 0.5 * tube, "{name}: max error only {max}");
             // A reading every replanning step, since ΔT = 5 s.
             assert!(samples.iter().all(|s| s.reading.is_some()));
@@ -328,6 +346,8 @@ fn battery_drains_at_the_modelled_power_and_runs_out_on_time() {
     let cfg = DroneConfig {
         estimation_error: 0.0,
         wind_exposure: 0.0,
+        // Calm air, declared so: the gatekeeper plans at the full 15 m/s.
+        wind_bound: 0.0,
         battery_capacity: 5.0, // Wh
         power: PowerModel {
             hover: 150.0,
@@ -377,6 +397,92 @@ fn battery_drains_at_the_modelled_power_and_runs_out_on_time() {
     assert!(cruise.heading().abs() < 1e-9);
 }
 
+/// The airframe flies the air velocity a = u − (1 − e) w: holding still against a 20 m/s wind takes
+/// all 20 m/s of airspeed (the tracking loop makes up the fraction e the autopilot leaves) and the
+/// power for it, not the hover power of calm air.
+#[test]
+fn holding_against_the_wind_flies_and_pays_for_the_airspeed() {
+    let cfg = DroneConfig {
+        estimation_error: 0.0,
+        ..DroneConfig::default()
+    };
+    let mut drone = SimDrone::new(cfg, Vector2::new(500.0, 500.0), 0.0).unwrap();
+    drone.advance_to(120.0, &Uniform([0.0, 20.0])).unwrap();
+    let a = 20.0;
+    assert!(
+        (drone.air_velocity() - Vector2::new(0.0, -a)).norm() < 1e-6,
+        "{}",
+        drone.air_velocity()
+    );
+    assert!(
+        (drone.power() - (150.0 + 0.5 * a * a)).abs() < 1e-4,
+        "{}",
+        drone.power()
+    );
+    assert!(drone.ground_speed() < 1e-6);
+    assert_eq!(drone.saturated_steps(), 0);
+}
+
+/// Planning at the calm-air speed in a strong wind asks for more airspeed than the airframe has:
+/// the command saturates and the drone leaves its tube. Planning at `planning_speed_in` of the
+/// wind keeps every step unsaturated and the error within R, on the same circles in the same wind.
+#[test]
+fn plans_at_the_speed_the_wind_leaves_never_saturate_and_calm_air_plans_do() {
+    let cfg = DroneConfig {
+        max_airspeed: 25.0,
+        wind_bound: 20.0,
+        estimation_error: 1.0,
+        ..DroneConfig::default()
+    };
+    // R = r + e w̄ / k = 1 + 0.02 · 20 / 0.5; tracking takes k (R + r) = 0.5 · 2.8.
+    let tube = 1.8;
+    let wind = Uniform([12.0, -16.0]);
+    let speed = cfg.planning_speed_in(20.0);
+    assert!((speed - (25.0 - 0.5 * (tube + 1.0) - 0.98 * 20.0)).abs() < 1e-12);
+    let start = CENTRE + Vector2::new(150.0, 0.0);
+
+    let mut calm_plan = SimDrone::new(cfg, start, 0.0).unwrap();
+    let gk = planned_at(&calm_plan, cfg.planning_speed);
+    fly_with(&mut calm_plan, gk, &mut circles, &wind, 300.0);
+    assert!(calm_plan.saturated_steps() > 0);
+    assert!(
+        calm_plan.max_tracking_error() > tube,
+        "{}",
+        calm_plan.max_tracking_error()
+    );
+
+    let mut wind_plan = SimDrone::new(cfg, start, 0.0).unwrap();
+    let gk = planned_at(&wind_plan, speed);
+    let (commits, _) = fly_with(&mut wind_plan, gk, &mut circles, &wind, 300.0);
+    assert_eq!(wind_plan.saturated_steps(), 0);
+    assert!(wind_plan.max_tracking_error() <= tube + 1e-9);
+    assert!(commits > 50 && wind_plan.distance_flown() > 0.9 * speed * 300.0);
+}
+
+/// The planning speed: the calm-air one while the wind leaves room for it, lower as the wind
+/// grows, still positive at the declared bound (the constructor's hover condition), and the
+/// declared bound for a NaN or larger estimate.
+#[test]
+fn the_planning_speed_falls_with_the_wind_and_stays_positive() {
+    let cfg = DroneConfig::default();
+    assert_eq!(cfg.planning_speed_in(0.0), 15.0);
+    assert_eq!(cfg.planning_speed_in(5.0), 15.0);
+    let at_bound = cfg.planning_speed_in(32.0);
+    assert!(
+        (at_bound - (35.0 - 2.64 - 0.98 * 32.0)).abs() < 1e-9,
+        "{at_bound}"
+    );
+    assert!(at_bound > 0.0);
+    assert_eq!(cfg.planning_speed_in(f64::NAN), at_bound);
+    assert_eq!(cfg.planning_speed_in(1e9), at_bound);
+    let mut last = f64::INFINITY;
+    for w in 0..=32 {
+        let s = cfg.planning_speed_in(f64::from(w));
+        assert!(s <= last && s > 0.0);
+        last = s;
+    }
+}
+
 #[test]
 fn the_default_is_the_demo_drone_and_its_margins_are_accepted() {
     let cfg = DroneConfig::default();
@@ -387,6 +493,7 @@ fn the_default_is_the_demo_drone_and_its_margins_are_accepted() {
     assert!((drone.disturbance_bound() - 0.64).abs() < 1e-12);
     assert!(RobustMargins::new(drone.tube_radius(), drone.estimation_error()).is_ok());
     assert!(cfg.max_airspeed >= 15.0 + 0.5 * (3.28 + 2.0));
+    assert!(cfg.max_airspeed > 0.98 * 32.0 + 0.5 * (3.28 + 2.0));
     assert_eq!(drone.battery(), 1.0);
     assert!(drone.committed().is_none());
 }
@@ -402,11 +509,21 @@ fn invalid_configurations_are_refused_naming_the_field() {
                 ..base
             },
         ),
-        // Above zero but too slow to track without saturating: 15 + 0.5 · (3.28 + 2) = 17.64.
+        // Above zero but too slow to track without saturating in calm air: with w̄ = 0, R = r = 2
+        // and 15 + 0.5 · (2 + 2) = 17.
         (
             "max_airspeed",
             DroneConfig {
-                max_airspeed: 17.5,
+                max_airspeed: 16.5,
+                wind_bound: 0.0,
+                ..base
+            },
+        ),
+        // Enough for calm air but not to hover in the declared wind: 0.98 · 32 + 2.64 = 34.
+        (
+            "max_airspeed",
+            DroneConfig {
+                max_airspeed: 30.0,
                 ..base
             },
         ),

@@ -1,7 +1,9 @@
 //! Fleets that keep moving: on the thesis and demo scenarios and on the blizzard file with a smooth
 //! field model (the setting where the direct fleet used to hold on 80 % of its steps), with 3 and 10
 //! drones and every controller, drones hold on at most 5 % of their steps and never more than 60
-//! steps in a row. A short run of each; the 2 h figures are in sim/docs/runner.md.
+//! steps in a row, and none of them asks its airframe for more airspeed than it has (the plan
+//! knows the wind: no saturated step, every drone within its tube). A short run of each; the 2 h
+//! figures are in sim/docs/runner.md.
 
 use clarity_server::estimator::FieldModel;
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
@@ -28,13 +30,17 @@ fn smooth_blizzard() -> Scenario {
     .unwrap()
 }
 
-/// (holds, drone-steps, longest run of consecutive holds of one drone).
-fn holds(
-    scenario: &Scenario,
-    controller: ControllerKind,
-    agents: usize,
-    duration: f64,
-) -> (u64, u64, u64) {
+/// What a short run showed.
+struct Moving {
+    holds: u64,
+    drone_steps: u64,
+    /// Longest run of consecutive holds of one drone.
+    longest: u64,
+    saturated: u64,
+    max_tracking_error: f64,
+}
+
+fn holds(scenario: &Scenario, controller: ControllerKind, agents: usize, duration: f64) -> Moving {
     let options = RunOptions {
         agents,
         controller,
@@ -62,7 +68,13 @@ fn holds(
         Ok(())
     };
     let report = run(scenario, &options, &mut observe).unwrap();
-    (report.summary.holds, steps, longest)
+    Moving {
+        holds: report.summary.holds,
+        drone_steps: steps,
+        longest,
+        saturated: report.summary.saturated_steps,
+        max_tracking_error: report.summary.max_tracking_error,
+    }
 }
 
 #[test]
@@ -77,18 +89,21 @@ fn no_controller_holds_more_than_five_percent_of_its_steps() {
         for agents in [3, 10] {
             for kind in ControllerKind::ALL {
                 // 15 min: 180 steps per drone, long enough for a stuck drone to show a streak of 60.
-                let (h, steps, longest) = holds(s, kind, agents, 900.0);
-                eprintln!(
-                    "{} {} x{agents}: {h} holds of {steps} drone-steps, longest streak {longest}",
+                let m = holds(s, kind, agents, 900.0);
+                let (h, steps, longest) = (m.holds, m.drone_steps, m.longest);
+                let line = format!(
+                    "{} {} x{agents}: {h} holds of {steps} drone-steps, longest streak {longest}, \
+                     {} saturated physics steps, tracking error up to {:.2} m",
                     s.name,
-                    kind.name()
+                    kind.name(),
+                    m.saturated,
+                    m.max_tracking_error
                 );
-                if h * 20 > steps || longest > 60 {
-                    failures.push(format!(
-                        "{} {} x{agents}: {h}/{steps} holds, streak {longest}",
-                        s.name,
-                        kind.name()
-                    ));
+                eprintln!("{line}");
+                // R = 3.28 m, the demo drone's tube (sim/tests/drone.rs pins it).
+                if h * 20 > steps || longest > 60 || m.saturated > 0 || m.max_tracking_error > 3.28
+                {
+                    failures.push(line);
                 }
             }
         }

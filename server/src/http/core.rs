@@ -154,6 +154,7 @@ impl StepSnapshot {
             step: self.step,
             time_s: self.time_s,
             clarity: self.clarity.clone(),
+            mean: self.mean.clone(),
             plans: self.plans.clone(),
             visits: self.visits.clone(),
             statuses: self.statuses.clone(),
