@@ -3,15 +3,20 @@
 //! At start it prints `listening on http://ADDR` and, when it generated the admin token,
 //! `admin token: TOKEN` on the next line (launchers and tests read both). Ctrl-C or SIGTERM stops
 //! every launched agent process before the server exits.
+//!
+//! A mistake in how it was started (an option out of range, an address in use, a database it
+//! cannot open) is one `error: ...` line on stderr and exit code 1, never a backtrace.
 
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::path::PathBuf;
+use std::process::ExitCode;
 use std::time::Duration;
 
-use clap::Parser;
+use anyhow::Context;
+use clap::{CommandFactory, FromArgMatches, Parser};
 use clarity_server::http::auth::new_token;
 use clarity_server::http::runtime::AGENT_RATE;
-use clarity_server::http::serve::{Timeouts, connection_limit, serve};
+use clarity_server::http::serve::{Timeouts, connection_limit, serve, unpack_dashboard};
 use clarity_server::http::store::Store;
 use clarity_server::http::{App, ServerConfig, router};
 
@@ -21,8 +26,8 @@ use clarity_server::http::{App, ServerConfig, router};
     about = "Clarity's mission server: estimator, API and dashboard"
 )]
 struct Args {
-    /// Address to listen on.
-    #[arg(long, default_value = "127.0.0.1:8080")]
+    /// Address to listen on, HOST:PORT (port 0: any free one; 0.0.0.0 or [::]: every interface).
+    #[arg(long, default_value = "127.0.0.1:8080", value_name = "ADDR")]
     bind: SocketAddr,
     /// The admin token (mission setup, fleet launch); default: $CLARITY_ADMIN_TOKEN, else a
     /// random one printed at start.
@@ -31,9 +36,10 @@ struct Args {
     /// The agent binary the fleet launcher runs; default: `clarity-agent` next to this binary.
     #[arg(long)]
     agent_bin: Option<PathBuf>,
-    /// Folder of the dashboard's static files.
-    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../web"))]
-    web: PathBuf,
+    /// Serve the dashboard from this folder (for work on web/: edits show on reload) instead of
+    /// the copy built into this binary.
+    #[arg(long, value_name = "DIR")]
+    web: Option<PathBuf>,
     /// Answer read-only GETs without a token from any address (default: only from loopback).
     #[arg(long)]
     open_reads: bool,
@@ -82,6 +88,72 @@ impl Drop for TempDb {
     }
 }
 
+/// The built-in dashboard unpacked for the file service (see `http::serve::Dashboard`), removed
+/// when the server exits (not after SIGKILL).
+struct UnpackedDashboard {
+    dir: PathBuf,
+    files: usize,
+}
+
+impl UnpackedDashboard {
+    /// A new private folder in the temporary directory, named for this process.
+    fn new() -> anyhow::Result<Self> {
+        let dir = std::env::temp_dir().join(format!(
+            "clarity-dashboard-{}-{}",
+            std::process::id(),
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos())
+        ));
+        let files = unpack_dashboard(&dir).with_context(|| {
+            format!(
+                "unpacking the built-in dashboard into {} (or serve web/ with --web DIR)",
+                dir.display()
+            )
+        })?;
+        Ok(Self { dir, files })
+    }
+}
+
+impl Drop for UnpackedDashboard {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// Every option that takes a value also takes a negative number (`--agent-rate -1`), so that the
+/// option's own check answers instead of clap's "unexpected argument '-1'".
+fn negative_numbers_are_values(cmd: clap::Command) -> clap::Command {
+    cmd.mut_args(|a| {
+        let takes = a.get_action().takes_values();
+        a.allow_negative_numbers(takes)
+    })
+    .mut_subcommands(negative_numbers_are_values)
+}
+
+/// Why the server cannot listen on `addr`, and what to do about it.
+fn cannot_listen(addr: SocketAddr, e: std::io::Error) -> anyhow::Error {
+    use std::io::ErrorKind;
+    let what = match e.kind() {
+        ErrorKind::AddrInUse => format!(
+            "the address is in use (another clarity-server, or another program, is listening on \
+             port {}): stop it, or choose another address with --bind, e.g. --bind 127.0.0.1:0 \
+             for any free port",
+            addr.port()
+        ),
+        ErrorKind::AddrNotAvailable => "no interface of this machine has that address: choose \
+             another with --bind (127.0.0.1:PORT for this machine only, 0.0.0.0:PORT for every \
+             interface)"
+            .to_string(),
+        ErrorKind::PermissionDenied => format!(
+            "permission denied ({e}; ports below 1024 need privileges): choose another port with \
+             --bind"
+        ),
+        _ => format!("{e}: choose another address with --bind"),
+    };
+    anyhow::anyhow!("cannot listen on {addr}: {what}")
+}
+
 /// A line on stderr; a closed stderr is not a reason to stop.
 fn note(line: &str) {
     use std::io::Write;
@@ -109,9 +181,34 @@ async fn terminated() {
     let _ = ctrl_c.await;
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
-    let args = Args::parse();
+fn main() -> ExitCode {
+    let matches = negative_numbers_are_values(Args::command()).get_matches();
+    let args = match Args::from_arg_matches(&matches) {
+        Ok(a) => a,
+        Err(e) => e.exit(),
+    };
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            note(&format!("error: cannot start the async runtime: {e}"));
+            return ExitCode::FAILURE;
+        }
+    };
+    // `{:#}`: the error and its causes on one line. Returned from main, anyhow would print a
+    // backtrace when RUST_BACKTRACE is set; those are for panics, not for how a server was started.
+    match runtime.block_on(run(args)) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            note(&format!("error: {e:#}"));
+            ExitCode::FAILURE
+        }
+    }
+}
+
+async fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(
         args.agent_rate.is_finite() && args.agent_rate >= 0.0,
         "--agent-rate must be a number >= 0, got {}",
@@ -150,21 +247,41 @@ async fn main() -> anyhow::Result<()> {
         .with_target(false)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    let listener = tokio::net::TcpListener::bind(args.bind).await?;
+    let listener = tokio::net::TcpListener::bind(args.bind)
+        .await
+        .map_err(|e| cannot_listen(args.bind, e))?;
     let local = listener.local_addr()?;
     let (admin_token, generated) = match args.admin_token.filter(|t| !t.trim().is_empty()) {
         Some(t) => (t, false),
         None => (new_token(), true),
     };
-    if !args.web.join("index.html").is_file() {
-        note(&format!(
-            "warning: no dashboard at {}/index.html (--web DIR)",
-            args.web.display()
-        ));
-    }
+    // Declared before the app: removed after it, on every way out.
+    let (web_dir, _unpacked) = match args.web {
+        Some(dir) => {
+            anyhow::ensure!(dir.is_dir(), "--web {}: no such folder", dir.display());
+            if !dir.join("index.html").is_file() {
+                note(&format!(
+                    "warning: no dashboard at {}/index.html (--web DIR)",
+                    dir.display()
+                ));
+            }
+            note(&format!("dashboard: {} (--web)", dir.display()));
+            (dir, None)
+        }
+        None => {
+            let unpacked = UnpackedDashboard::new()?;
+            note(&format!(
+                "dashboard: built in ({} files; --web DIR serves a folder instead)",
+                unpacked.files
+            ));
+            (unpacked.dir.clone(), Some(unpacked))
+        }
+    };
     let agent_bin = match args.agent_bin {
         Some(p) => p,
-        None => std::env::current_exe()?.with_file_name("clarity-agent"),
+        None => std::env::current_exe()
+            .context("locating this binary (to find clarity-agent next to it; or --agent-bin)")?
+            .with_file_name("clarity-agent"),
     };
     // Agents are told an address they can reach: loopback when bound to every interface.
     let public_addr = if local.ip().is_unspecified() {
@@ -174,7 +291,7 @@ async fn main() -> anyhow::Result<()> {
     };
     let mut config = ServerConfig::new(admin_token, public_addr);
     config.agent_bin = agent_bin;
-    config.web_dir = args.web;
+    config.web_dir = web_dir;
     config.open_reads = args.open_reads;
     config.total_budget = args.memory_budget;
     config.mission_budget = config.mission_budget.min(args.memory_budget);
@@ -250,4 +367,36 @@ async fn main() -> anyhow::Result<()> {
     app.shutdown().await;
     let _ = tokio::time::timeout(Duration::from_secs(5), server).await;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_option_has_a_help_text_and_negative_numbers_are_values() {
+        let cmd = Args::command();
+        cmd.clone().debug_assert();
+        let missing: Vec<_> = cmd
+            .get_arguments()
+            .filter(|a| a.get_help().is_none_or(|h| h.to_string().trim().is_empty()))
+            .map(|a| a.get_id().to_string())
+            .collect();
+        assert!(missing.is_empty(), "no help text: {missing:?}");
+        let m = negative_numbers_are_values(cmd)
+            .try_get_matches_from(["clarity-server", "--agent-rate", "-1"])
+            .unwrap();
+        assert_eq!(Args::from_arg_matches(&m).unwrap().agent_rate, -1.0);
+    }
+
+    #[test]
+    fn a_busy_address_is_named_with_the_option_that_changes_it() {
+        let addr: SocketAddr = "127.0.0.1:8080".parse().unwrap();
+        let e = cannot_listen(addr, std::io::Error::from(std::io::ErrorKind::AddrInUse));
+        let text = format!("{e:#}");
+        assert!(
+            text.contains("127.0.0.1:8080") && text.contains("--bind") && text.contains("in use"),
+            "{text}"
+        );
+    }
 }

@@ -13,10 +13,17 @@
 //!   (they do at once; connections in the middle of an exchange finish it first) and takes the first
 //!   slot freed; so `/healthz` and every real client are answered however many idle or slow
 //!   connections are held open. If no slot frees within a second the new connection is closed.
+//!
+//! It also holds the dashboard built into the binary ([`Dashboard`], issue 17): web/ embedded at
+//! build time, so a copied or `cargo install`ed server serves it without the source tree. The
+//! server unpacks it into a private folder at start ([`unpack_dashboard`]) and serves that folder
+//! like a `--web DIR`, through the same guard (only regular files inside the folder, no dotfiles,
+//! no symbolic links).
 
 use std::future::Future;
 use std::io;
 use std::net::SocketAddr;
+use std::path::Path;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::task::{Context, Poll, ready};
@@ -335,5 +342,115 @@ impl AsyncWrite for Stalling {
 
     fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
         Pin::new(&mut self.inner).poll_shutdown(cx)
+    }
+}
+
+/// The dashboard (the workspace's web/ folder), built into the binary in every profile. Dotfiles
+/// and dot-folders are left out; the test below checks that it holds exactly web/'s regular files,
+/// so a symbolic link added to web/ (which the embedding would follow) fails the build's tests.
+#[derive(rust_embed::Embed)]
+#[folder = "../web/"]
+#[exclude = ".*"]
+#[exclude = "*/.*"]
+pub struct Dashboard;
+
+/// Writes the built-in [`Dashboard`] into `dir`, a folder that must not exist yet: it is created
+/// readable by this user only (0700 on Unix), so no other user can change what is served. Returns
+/// the number of files written.
+pub fn unpack_dashboard(dir: &Path) -> io::Result<usize> {
+    let mut builder = std::fs::DirBuilder::new();
+    #[cfg(unix)]
+    std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
+    builder.create(dir)?;
+    let mut files = 0;
+    for name in <Dashboard as rust_embed::Embed>::iter() {
+        // Names are web/'s own relative paths with `/` separators; never one that leaves `dir`.
+        if name.split('/').any(|s| s.is_empty() || s.starts_with('.')) {
+            continue;
+        }
+        let Some(file) = <Dashboard as rust_embed::Embed>::get(&name) else {
+            continue;
+        };
+        let path = dir.join(name.as_ref());
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent)?;
+        }
+        std::fs::write(&path, &file.data)?;
+        files += 1;
+    }
+    Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeSet;
+    use std::path::PathBuf;
+
+    /// web/'s regular files (relative, `/`-separated), not following symbolic links, without any
+    /// whose path has a segment starting with a dot: what the guard would serve from web/.
+    fn servable(root: &Path, dir: &Path, out: &mut BTreeSet<String>) {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let entry = entry.unwrap();
+            if entry.file_name().to_string_lossy().starts_with('.') {
+                continue;
+            }
+            let kind = entry.file_type().unwrap();
+            if kind.is_dir() {
+                servable(root, &entry.path(), out);
+            } else if kind.is_file() {
+                let rel = entry.path().strip_prefix(root).unwrap().to_path_buf();
+                let parts: Vec<String> = rel
+                    .components()
+                    .map(|c| c.as_os_str().to_string_lossy().into_owned())
+                    .collect();
+                out.insert(parts.join("/"));
+            }
+        }
+    }
+
+    fn web() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../web")
+    }
+
+    #[test]
+    fn the_built_in_dashboard_is_exactly_the_regular_files_of_web() {
+        let embedded: BTreeSet<String> = <Dashboard as rust_embed::Embed>::iter()
+            .map(|n| n.into_owned())
+            .collect();
+        let mut expected = BTreeSet::new();
+        servable(&web(), &web(), &mut expected);
+        assert!(expected.contains("index.html") && expected.contains("js/main.js"));
+        assert_eq!(embedded, expected);
+    }
+
+    #[test]
+    fn the_unpacked_dashboard_has_web_s_bytes_in_a_private_folder() {
+        let dir = std::env::temp_dir().join(format!(
+            "clarity-dashboard-unit-{}-{:?}",
+            std::process::id(),
+            std::thread::current().id()
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
+        let n = unpack_dashboard(&dir).unwrap();
+        let mut names = BTreeSet::new();
+        servable(&web(), &web(), &mut names);
+        assert_eq!(n, names.len());
+        for name in &names {
+            assert_eq!(
+                std::fs::read(dir.join(name)).unwrap(),
+                std::fs::read(web().join(name)).unwrap(),
+                "{name}"
+            );
+        }
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = std::fs::metadata(&dir).unwrap().permissions().mode();
+            assert_eq!(mode & 0o777, 0o700);
+        }
+        // The folder must be new: an existing one (perhaps another user's) is refused.
+        assert!(unpack_dashboard(&dir).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -1,0 +1,61 @@
+//! Issue 17, packaging: the server binary carries its dashboard. A copy in an empty folder, away
+//! from the source tree and started from there, serves the dashboard's page and scripts, byte for
+//! byte those of web/, from its built-in copy (its log says so).
+//!
+//! `cargo install --path server --root DIR` and `--path sim` build the same binaries; that check
+//! is too slow for the suite and is described in README.md ("Building and installing").
+
+use clarity_sim::launch::{ServerProcess, sibling_binary};
+use reqwest::blocking::Client;
+use std::path::Path;
+
+#[test]
+fn a_copied_server_binary_in_an_empty_folder_serves_the_built_in_dashboard() -> anyhow::Result<()> {
+    let dir = std::env::temp_dir().join(format!("clarity-copied-server-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    let bin = dir.join("clarity-server");
+    std::fs::copy(sibling_binary("clarity-server")?, &bin)?;
+    let args: Vec<String> = ["--bind", "127.0.0.1:0", "--admin-token", "packaging-admin"]
+        .map(String::from)
+        .into();
+    let mut server = ServerProcess::start(&bin, &args, true)?;
+    assert!(
+        server
+            .startup_log
+            .iter()
+            .any(|l| l.starts_with("dashboard: built in")),
+        "{:?}",
+        server.startup_log
+    );
+    let web = Path::new(env!("CARGO_MANIFEST_DIR")).join("../web");
+    let http = Client::new();
+    for (path, file, kind) in [
+        ("/", "index.html", "text/html"),
+        ("/js/main.js", "js/main.js", "javascript"),
+        ("/style.css", "style.css", "text/css"),
+    ] {
+        let r = http.get(format!("{}{path}", server.url)).send()?;
+        assert_eq!(r.status().as_u16(), 200, "{path}");
+        let content_type = r
+            .headers()
+            .get("content-type")
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or_default()
+            .to_string();
+        assert!(content_type.contains(kind), "{path}: {content_type}");
+        assert_eq!(
+            r.bytes()?.as_ref(),
+            std::fs::read(web.join(file))?,
+            "{path}"
+        );
+    }
+    // The built-in copy keeps the folder's rule: no dotfiles, nothing outside.
+    for path in ["/.git/config", "/%2e%2e/Cargo.toml", "/../Cargo.toml"] {
+        let r = http.get(format!("{}{path}", server.url)).send()?;
+        assert_eq!(r.status().as_u16(), 404, "{path}");
+    }
+    server.stop(std::time::Duration::from_secs(10))?;
+    std::fs::remove_dir_all(&dir)?;
+    Ok(())
+}
