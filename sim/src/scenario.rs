@@ -9,7 +9,7 @@
 //!   no-fly zone.
 
 use crate::synthetic::sample_gp_wind;
-use crate::variogram::{EmpiricalVariogram, KernelFit, fit_all};
+use crate::variogram::{EmpiricalVariogram, KernelFit, fit_all, preferred};
 use crate::wind::{GriddedWind, WindDataset, WindError, WindField, blizzard_1996_path};
 use clarity_server::ModelError;
 use clarity_server::api::{
@@ -35,6 +35,8 @@ pub enum ScenarioError {
     NoFit(String),
     #[error("{field}: {reason}")]
     Invalid { field: &'static str, reason: String },
+    #[error(transparent)]
+    Misfit(#[from] Misfit),
 }
 
 /// How a dataset is laid onto the mission: its centre (fraction of the data's x and y extent), data
@@ -58,6 +60,229 @@ pub const DEMO_PLACEMENT: DataPlacement = DataPlacement {
     time_scale: 4.6,
     start_s: 24.0 * 3600.0,
 };
+
+/// The largest factors at which a dataset holds a mission, for a placement's centre and start
+/// ([`DataPlacement::largest_scales`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScaleLimits {
+    /// The largest spatial scale at which the domain, centred where the placement centres it,
+    /// lies inside the data's x and y extent.
+    pub spatial_scale: f64,
+    /// The largest time scale at which the mission, from the placement's start, ends inside the
+    /// data's time span; `None` when the start itself lies outside it.
+    pub time_scale: Option<f64>,
+    /// The largest time scale from the data's first step (start 0).
+    pub time_scale_from_first_step: f64,
+}
+
+/// A placement that does not fit its dataset: which factor, by how much, and the largest values
+/// that would fit.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum Misfit {
+    #[error(
+        "spatial scale {scale} does not fit {path}: the mission's {w_km:.1} × {h_km:.1} km domain \
+         becomes {dw_km:.0} × {dh_km:.0} km of data, but the data cover {data_w_km:.0} × \
+         {data_h_km:.0} km; the largest spatial scale that fits is {largest:.3}"
+    )]
+    Spatial {
+        path: String,
+        scale: f64,
+        w_km: f64,
+        h_km: f64,
+        dw_km: f64,
+        dh_km: f64,
+        data_w_km: f64,
+        data_h_km: f64,
+        largest: f64,
+    },
+    #[error(
+        "start {start_h} h lies outside {path}, whose steps span 0 to {span_h:.2} h after its \
+         first; from 0 h, time scales up to {from_first:.3} fit"
+    )]
+    Start {
+        path: String,
+        start_h: f64,
+        span_h: f64,
+        from_first: f64,
+    },
+    #[error(
+        "time scale {scale} from {start_h} h does not fit {path}: {duration_min:.0} min of mission \
+         need {need_h:.2} h of data, and {left_h:.2} h are left after {start_h} h; the largest time \
+         scale that fits from {start_h} h is {largest:.3}{}",
+        if *start_h > 0.0 { format!(" ({from_first:.3} from 0 h)") } else { String::new() }
+    )]
+    Time {
+        path: String,
+        scale: f64,
+        start_h: f64,
+        duration_min: f64,
+        need_h: f64,
+        left_h: f64,
+        largest: f64,
+        from_first: f64,
+    },
+}
+
+/// A value rounded down to 3 decimals, so that a printed "largest that fits" does fit.
+fn floor3(x: f64) -> f64 {
+    (x * 1000.0).floor() / 1000.0
+}
+
+/// A largest factor chosen for a mission: a hair inside the exact limit, so that rounding in the
+/// placement's arithmetic never puts the mission's edge outside the data.
+fn just_inside(x: f64) -> f64 {
+    x * (1.0 - 1e-9)
+}
+
+impl DataPlacement {
+    /// The largest factors at which `data` holds `domain` over `duration` s with this placement's
+    /// centre and start.
+    pub fn largest_scales(
+        &self,
+        data: &WindDataset,
+        domain: &Domain,
+        duration: f64,
+    ) -> ScaleLimits {
+        let span = |c: &[f64]| c[c.len() - 1] - c[0];
+        let [w, h] = domain.size();
+        // Centred at fraction f of a span, the domain may reach min(f, 1 − f) of it either side.
+        let room = |f: f64, span: f64, size: f64| 2.0 * f.min(1.0 - f).max(0.0) * span / size;
+        let spatial_scale = room(self.centre_fraction[0], span(&data.x), w).min(room(
+            self.centre_fraction[1],
+            span(&data.y),
+            h,
+        ));
+        let span_t = span(&data.times);
+        let time_scale = (self.start_s >= 0.0 && self.start_s < span_t)
+            .then(|| (span_t - self.start_s) / duration);
+        ScaleLimits {
+            spatial_scale,
+            time_scale,
+            time_scale_from_first_step: span_t / duration,
+        }
+    }
+
+    /// Whether `data` (read from `path`) holds `domain` over `duration` s with this placement.
+    pub fn check(
+        &self,
+        data: &WindDataset,
+        path: &Path,
+        domain: &Domain,
+        duration: f64,
+    ) -> Result<(), Misfit> {
+        let limits = self.largest_scales(data, domain, duration);
+        let span = |c: &[f64]| c[c.len() - 1] - c[0];
+        let path = path.display().to_string();
+        let [w, h] = domain.size();
+        if self.spatial_scale > limits.spatial_scale {
+            return Err(Misfit::Spatial {
+                path,
+                scale: self.spatial_scale,
+                w_km: w / 1000.0,
+                h_km: h / 1000.0,
+                dw_km: w * self.spatial_scale / 1000.0,
+                dh_km: h * self.spatial_scale / 1000.0,
+                data_w_km: span(&data.x) / 1000.0,
+                data_h_km: span(&data.y) / 1000.0,
+                largest: floor3(limits.spatial_scale),
+            });
+        }
+        let span_h = span(&data.times) / 3600.0;
+        let Some(largest) = limits.time_scale else {
+            return Err(Misfit::Start {
+                path,
+                start_h: self.start_s / 3600.0,
+                span_h,
+                from_first: floor3(limits.time_scale_from_first_step),
+            });
+        };
+        if self.time_scale > largest {
+            return Err(Misfit::Time {
+                path,
+                scale: self.time_scale,
+                start_h: self.start_s / 3600.0,
+                duration_min: duration / 60.0,
+                need_h: duration * self.time_scale / 3600.0,
+                left_h: span_h - self.start_s / 3600.0,
+                largest: floor3(largest),
+                from_first: floor3(limits.time_scale_from_first_step),
+            });
+        }
+        Ok(())
+    }
+
+    /// A placement of `data` for `domain` over `duration` s from what a user gave (`None`: not
+    /// given), and a sentence saying what was chosen and why. Each factor not given is the demo's
+    /// when that fits, else the largest that fits: the domain spans the data's whole width or
+    /// height, the mission plays the data to its last step. A start not given is the demo's when
+    /// the mission then fits, else the data's first step. Given factors are kept as they are
+    /// (check them with [`DataPlacement::check`]).
+    pub fn fitting(
+        data: &WindDataset,
+        domain: &Domain,
+        duration: f64,
+        spatial_scale: Option<f64>,
+        time_scale: Option<f64>,
+        start_s: Option<f64>,
+    ) -> (Self, String) {
+        let mut p = DataPlacement {
+            spatial_scale: spatial_scale.unwrap_or(DEMO_PLACEMENT.spatial_scale),
+            time_scale: time_scale.unwrap_or(DEMO_PLACEMENT.time_scale),
+            start_s: start_s.unwrap_or(DEMO_PLACEMENT.start_s),
+            ..DEMO_PLACEMENT
+        };
+        let mut chosen = Vec::new();
+        let limits = p.largest_scales(data, domain, duration);
+        if spatial_scale.is_none() {
+            if p.spatial_scale <= limits.spatial_scale {
+                chosen.push(format!("spatial scale {} (the demo's)", p.spatial_scale));
+            } else {
+                p.spatial_scale = just_inside(limits.spatial_scale);
+                chosen.push(format!(
+                    "spatial scale {:.3} (the largest that fits: the demo's {} does not)",
+                    p.spatial_scale, DEMO_PLACEMENT.spatial_scale
+                ));
+            }
+        }
+        if start_s.is_none()
+            && limits
+                .time_scale
+                .is_none_or(|largest| p.time_scale > largest)
+        {
+            // The demo's start leaves too little data: start at the first step instead.
+            p.start_s = 0.0;
+        }
+        if start_s.is_none() {
+            chosen.push(if p.start_s == DEMO_PLACEMENT.start_s {
+                format!("start {} h (the demo's)", p.start_s / 3600.0)
+            } else {
+                "start 0 h (the data's first step)".to_string()
+            });
+        }
+        if time_scale.is_none() {
+            let largest = p.largest_scales(data, domain, duration).time_scale;
+            match largest {
+                Some(l) if p.time_scale > l => {
+                    p.time_scale = just_inside(l);
+                    chosen.push(format!(
+                        "time scale {:.3} (the largest that fits: the demo's {} does not)",
+                        p.time_scale, DEMO_PLACEMENT.time_scale
+                    ));
+                }
+                _ => chosen.push(format!("time scale {} (the demo's)", p.time_scale)),
+            }
+        }
+        let said = if chosen.is_empty() {
+            "as given".to_string()
+        } else {
+            format!(
+                "{}; --spatial-scale, --time-scale and --start-hours choose others",
+                chosen.join(", ")
+            )
+        };
+        (p, said)
+    }
+}
 
 /// Where the truth comes from.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -148,6 +373,22 @@ impl Scenario {
         model: Option<FieldModel>,
         name: &str,
     ) -> Result<Self, ScenarioError> {
+        let data = match model {
+            Some(_) => None,
+            None => Some(WindDataset::open(path)?),
+        };
+        Self::from_opened(path, data.as_ref(), placement, model, name)
+    }
+
+    /// [`Scenario::from_dataset`] with the dataset already read (`data` is needed only to fit the
+    /// kernel, when `model` is `None`).
+    pub fn from_opened(
+        path: &Path,
+        data: Option<&WindDataset>,
+        placement: DataPlacement,
+        model: Option<FieldModel>,
+        name: &str,
+    ) -> Result<Self, ScenarioError> {
         let mut s = Self::thesis();
         s.name = name.into();
         s.truth = Truth::Dataset {
@@ -165,8 +406,15 @@ impl Scenario {
                 s.kernel_source = "given".into();
             }
             None => {
-                let data = WindDataset::open(path)?;
-                let fit = fit_dataset(&data)
+                let opened;
+                let data = match data {
+                    Some(d) => d,
+                    None => {
+                        opened = WindDataset::open(path)?;
+                        &opened
+                    }
+                };
+                let fit = fit_dataset(data)
                     .ok_or_else(|| ScenarioError::NoFit(path.display().to_string()))?;
                 let temporal = TemporalKernel::new(
                     fit.temporal.smoothness(),
@@ -213,6 +461,7 @@ impl Scenario {
             }
             Truth::Dataset { path, placement } => {
                 let data = WindDataset::open(path)?;
+                placement.check(&data, path, &self.domain, duration)?;
                 let span = |c: &[f64]| c[c.len() - 1] - c[0];
                 let centre = [
                     data.x[0] + placement.centre_fraction[0] * span(&data.x),
@@ -353,18 +602,13 @@ impl Scenario {
 }
 
 /// The variogram fit the scenarios use: lags up to a third of the data's span in time and space, a
-/// fixed seed so a scenario is the same every time. Pairs whose temporal part is Matérn-1/2 are
-/// preferred when they fit within 10% of the best residual, because a ν = 1/2 filter has one state
-/// per grid point instead of two or three (4-9× less filter work, MATH §3); the choice is reported.
+/// fixed seed so a scenario is the same every time, and the pair [`preferred`] picks (a
+/// Matérn-1/2 temporal kernel within 10 % of the best residual); the choice is reported.
 pub fn fit_dataset(data: &WindDataset) -> Option<KernelFit> {
     let span = |c: &[f64]| c[c.len() - 1] - c[0];
     let max_t = span(&data.times) / 3.0;
     let max_s = span(&data.x).min(span(&data.y)) / 3.0;
     let v = EmpiricalVariogram::from_dataset(data, max_t, max_s, (12, 12), 400_000, 1);
     let fits = fit_all(&v);
-    let best = fits.first()?.residual;
-    fits.iter()
-        .find(|f| f.temporal.smoothness() == Matern::Half && f.residual <= 1.1 * best)
-        .or(fits.first())
-        .cloned()
+    preferred(&fits).map(|(f, _)| *f)
 }

@@ -2,6 +2,8 @@
 //! Def. 5.9-5.10, Corollary 5.6): γ(d_t, d_s) = σ²(1 − k_t(d_t) ρ(d_s)) for a separable kernel with
 //! unit-variance factors, fitted by weighted least squares for every kernel pair.
 
+use std::fmt;
+
 use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -98,6 +100,105 @@ pub struct KernelFit {
     pub spatial: SpatialKernel,
     /// √(Σ w (γ − γ̂)² / Σ w γ²), w = pairs per bin: the fit's relative RMS residual.
     pub residual: f64,
+}
+
+impl KernelFit {
+    /// The pair's name, `temporal × spatial` in the mission spec's spelling.
+    pub fn name(&self) -> KernelPair {
+        KernelPair {
+            temporal: self.temporal.smoothness(),
+            spatial: self.spatial.shape(),
+        }
+    }
+}
+
+/// A kernel's name as the mission spec's JSON spells it (`model.temporal.kind`,
+/// `model.spatial.kind`): `matern12`, `matern32`, `matern52`, `squared_exponential`. The command
+/// line prints these names only, so that what it says can be pasted into a spec, the API answers
+/// with the same words and the dashboard's setup form submits them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KernelName {
+    Temporal(Matern),
+    Spatial(SpatialShape),
+}
+
+impl fmt::Display for KernelName {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        // The serde names of clarity_server::kernel (a test checks them against serde).
+        f.write_str(match self {
+            KernelName::Temporal(Matern::Half) => "matern12",
+            KernelName::Temporal(Matern::ThreeHalves) => "matern32",
+            KernelName::Temporal(Matern::FiveHalves) => "matern52",
+            KernelName::Spatial(SpatialShape::Matern12) => "matern12",
+            KernelName::Spatial(SpatialShape::Matern32) => "matern32",
+            KernelName::Spatial(SpatialShape::Matern52) => "matern52",
+            KernelName::Spatial(SpatialShape::SquaredExponential) => "squared_exponential",
+        })
+    }
+}
+
+/// A separable kernel's two names, printed `temporal × spatial` (`matern12 × matern32`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct KernelPair {
+    pub temporal: Matern,
+    pub spatial: SpatialShape,
+}
+
+impl KernelPair {
+    /// The names of a field model's kernels.
+    pub fn of(temporal: &TemporalKernel, spatial: &SpatialKernel) -> Self {
+        Self {
+            temporal: temporal.smoothness(),
+            spatial: spatial.shape(),
+        }
+    }
+}
+
+impl fmt::Display for KernelPair {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} × {}",
+            KernelName::Temporal(self.temporal),
+            KernelName::Spatial(self.spatial)
+        )
+    }
+}
+
+/// How much worse than the best residual a pair with a Matérn-1/2 temporal kernel may fit and
+/// still be preferred: 10 %.
+pub const HALF_PREFERENCE: f64 = 1.1;
+
+/// Why [`preferred`] picked its pair.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Preference {
+    /// The best fit already has a Matérn-1/2 temporal kernel.
+    BestIsHalf,
+    /// A Matérn-1/2 temporal pair within 10 % of the best residual, instead of the best.
+    HalfWithinTenPercent,
+    /// No Matérn-1/2 temporal pair fits within 10 %: the best.
+    Best,
+}
+
+/// The pair a scenario flies with among `fits` (best first, as [`fit_all`] returns them): the
+/// best-fitting pair whose temporal kernel is Matérn-1/2, if its residual is within 10 % of the
+/// best ([`HALF_PREFERENCE`]), else the best. A ν = 1/2 filter has one state per grid node instead
+/// of two or three: 4-9× less filter work (MATH §3) for a fit barely worse.
+pub fn preferred(fits: &[KernelFit]) -> Option<(&KernelFit, Preference)> {
+    let best = fits.first()?;
+    if best.temporal.smoothness() == Matern::Half {
+        return Some((best, Preference::BestIsHalf));
+    }
+    Some(
+        fits.iter()
+            .find(|f| {
+                f.temporal.smoothness() == Matern::Half
+                    && f.residual <= HALF_PREFERENCE * best.residual
+            })
+            .map_or((best, Preference::Best), |f| {
+                (f, Preference::HalfWithinTenPercent)
+            }),
+    )
 }
 
 /// The temporal and spatial shapes a fit tries, every pair of them.
@@ -199,4 +300,57 @@ pub fn fit_all(v: &EmpiricalVariogram) -> Vec<KernelFit> {
         .collect();
     fits.sort_by(|a, b| a.residual.total_cmp(&b.residual));
     fits
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kernel_names_are_the_mission_spec_s() {
+        for nu in TEMPORAL_SHAPES {
+            assert_eq!(
+                serde_json::to_value(nu).unwrap(),
+                KernelName::Temporal(nu).to_string()
+            );
+        }
+        for shape in SPATIAL_SHAPES {
+            assert_eq!(
+                serde_json::to_value(shape).unwrap(),
+                KernelName::Spatial(shape).to_string()
+            );
+        }
+        let pair = KernelPair {
+            temporal: Matern::FiveHalves,
+            spatial: SpatialShape::SquaredExponential,
+        };
+        assert_eq!(pair.to_string(), "matern52 × squared_exponential");
+    }
+
+    fn fit(nu: Matern, residual: f64) -> KernelFit {
+        KernelFit {
+            temporal: TemporalKernel::new(nu, 1.0, 1.0).unwrap(),
+            spatial: SpatialKernel::new(SpatialShape::Matern12, 1.0).unwrap(),
+            residual,
+        }
+    }
+
+    #[test]
+    fn a_matern12_temporal_pair_within_ten_percent_of_the_best_is_preferred() {
+        let within = [fit(Matern::FiveHalves, 0.10), fit(Matern::Half, 0.109)];
+        let (f, why) = preferred(&within).unwrap();
+        assert_eq!(
+            (f.temporal.smoothness(), why),
+            (Matern::Half, Preference::HalfWithinTenPercent)
+        );
+        let beyond = [fit(Matern::FiveHalves, 0.10), fit(Matern::Half, 0.111)];
+        let (f, why) = preferred(&beyond).unwrap();
+        assert_eq!(
+            (f.temporal.smoothness(), why),
+            (Matern::FiveHalves, Preference::Best)
+        );
+        let (_, why) = preferred(&[fit(Matern::Half, 0.2)]).unwrap();
+        assert_eq!(why, Preference::BestIsHalf);
+        assert!(preferred(&[]).is_none());
+    }
 }

@@ -89,10 +89,8 @@ impl WindDataset {
     /// speed (m/s or knots); any `_FillValue` / `missing_value` / NaN in the data is refused.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, WindError> {
         let path = path.as_ref();
-        let read_err = |e: netcdf3::error::ReadError| WindError::Read {
-            path: path.display().to_string(),
-            reason: format!("{e:?}"),
-        };
+        check_signature(path)?;
+        let read_err = |e: netcdf3::error::ReadError| read_error(path, e);
         // The header, owned, so the reader stays free to read variables.
         let (ds, _) = FileReader::open(path).map_err(read_err)?.close();
         let mut reader = FileReader::open(path).map_err(read_err)?;
@@ -262,6 +260,78 @@ fn as_f64(d: DataVector) -> Vec<f64> {
     }
 }
 
+/// Refuses, with a reason a person can act on, a path that is not a readable netCDF-3 file: one
+/// that is missing, a folder, unreadable, or whose first bytes are not the netCDF-3 signature
+/// (`CDF` then version 1 or 2). A netCDF-4 file (HDF5 inside) is named as such, with the command
+/// that converts it.
+fn check_signature(path: &Path) -> Result<(), WindError> {
+    use std::io::Read;
+    let refuse = |reason: String| WindError::Read {
+        path: path.display().to_string(),
+        reason,
+    };
+    let io_reason = |e: std::io::Error| match e.kind() {
+        std::io::ErrorKind::NotFound => "there is no such file".to_string(),
+        std::io::ErrorKind::PermissionDenied => "permission denied".to_string(),
+        _ => e.to_string(),
+    };
+    if path.is_dir() {
+        return Err(refuse("it is a folder, not a file".into()));
+    }
+    let mut head = Vec::with_capacity(8);
+    std::fs::File::open(path)
+        .and_then(|f| f.take(8).read_to_end(&mut head))
+        .map_err(|e| refuse(io_reason(e)))?;
+    match head.as_slice() {
+        [b'C', b'D', b'F', 1 | 2, ..] => Ok(()),
+        [b'C', b'D', b'F', 5, ..] => Err(refuse(
+            "a CDF-5 (64-bit data) netCDF file; this reader takes netCDF-3 classic and 64-bit \
+             offset files: convert it with `nccopy -k classic IN OUT`"
+                .into(),
+        )),
+        [0x89, b'H', b'D', b'F', ..] => Err(refuse(
+            "a netCDF-4 (HDF5) file, not a netCDF-3 one: convert it with \
+             `nccopy -k classic IN OUT`"
+                .into(),
+        )),
+        [] => Err(refuse("not a netCDF-3 file: it is empty".into())),
+        other => Err(refuse(format!(
+            "not a netCDF-3 file: it starts with {:?}, a netCDF-3 file with \"CDF\" and version \
+             byte 1 or 2",
+            String::from_utf8_lossy(&other[..other.len().min(4)])
+        ))),
+    }
+}
+
+/// A netCDF-3 reader's error as a sentence (its own `Display` is its `Debug`: a dump of the bytes
+/// it could not parse).
+fn read_error(path: &Path, e: netcdf3::error::ReadError) -> WindError {
+    use netcdf3::error::ReadError;
+    let reason = match e {
+        ReadError::IOErrorKind(kind) => format!("reading failed: {}", std::io::Error::from(kind)),
+        ReadError::ParseHeader(h) if h.header_is_incomplete() => {
+            "the netCDF-3 header is truncated (an incomplete download?)".to_string()
+        }
+        ReadError::ParseHeader(h) => format!(
+            "the netCDF-3 header is damaged (its {:?} is invalid)",
+            h.kind
+        ),
+        ReadError::DataSet(d) => format!("the netCDF-3 header is inconsistent: {d:?}"),
+        ReadError::VariableNotDefined(v) => format!("no variable {v:?}"),
+        ReadError::VariableMismatchDataType { var_name, req, get } => {
+            format!("variable {var_name:?} holds {get:?} values where {req:?} was expected")
+        }
+        ReadError::ComputationNumberOfRecords | ReadError::RecordIndexExceeded { .. } => {
+            "the file is shorter than its header says (an incomplete download?)".to_string()
+        }
+        ReadError::Unexpected => "the netCDF-3 reader failed unexpectedly".to_string(),
+    };
+    WindError::Read {
+        path: path.display().to_string(),
+        reason,
+    }
+}
+
 /// "hours since 1996-01-05 00:00:00" → 3600.
 fn time_unit_seconds(units: &str) -> Option<f64> {
     let unit = units.split_whitespace().next()?.to_ascii_lowercase();
@@ -284,10 +354,7 @@ enum ValueError {
 impl ValueError {
     fn into_wind(self, path: &Path) -> WindError {
         match self {
-            ValueError::Read(e) => WindError::Read {
-                path: path.display().to_string(),
-                reason: format!("{e:?}"),
-            },
+            ValueError::Read(e) => read_error(path, e),
             ValueError::Wind(w) => w,
         }
     }
