@@ -6,6 +6,11 @@
 //! server/docs/api.md). On Linux it is asked to receive SIGTERM if this process dies
 //! (`PR_SET_PDEATHSIG`), and it does the same for the agents it launches, so no process outlives
 //! the launcher.
+//!
+//! The server's stderr (its log, and that of every agent it launches, which inherit it) is read
+//! here and written to this stderr one whole line at a time, so that lines of different processes
+//! never mix within a line. Until the server reports its address its lines are held: if it exits
+//! first, they become the error (`cannot listen on ADDR: ...`) instead of being printed twice.
 
 use crate::runner::ControllerKind;
 use crate::scenario::Scenario;
@@ -14,9 +19,11 @@ use clarity_server::api::{ClockSpec, MissionSpec, MissionView};
 use reqwest::blocking::Client;
 use serde::Serialize;
 use serde::de::DeserializeOwned;
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 /// A binary of this workspace built next to the running executable: the same folder, or its
@@ -40,29 +47,90 @@ pub fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
         })
 }
 
+/// Where the lines of a server's stderr go: held until it reports its address, then written to
+/// this stderr (or dropped, quiet).
+#[derive(Default)]
+struct LogState {
+    live: bool,
+    quiet: bool,
+    held: Vec<String>,
+}
+
+/// One line, written with one `write` call (a pipe or terminal then never splits it).
+fn write_line(line: &str) {
+    let mut buf = String::with_capacity(line.len() + 1);
+    buf.push_str(line);
+    buf.push('\n');
+    let _ = std::io::stderr().lock().write_all(buf.as_bytes());
+}
+
+/// Reads `from` line by line into `state` until every writer has closed it.
+fn forward_lines(from: impl Read + Send + 'static, state: Arc<Mutex<LogState>>) -> JoinHandle<()> {
+    std::thread::spawn(move || {
+        let mut reader = BufReader::new(from);
+        let mut raw = Vec::new();
+        loop {
+            raw.clear();
+            match reader.read_until(b'\n', &mut raw) {
+                Ok(0) | Err(_) => return,
+                Ok(_) => {}
+            }
+            let line = String::from_utf8_lossy(&raw);
+            let line = line.trim_end_matches(['\n', '\r']);
+            let mut s = state.lock().unwrap_or_else(|e| e.into_inner());
+            if !s.live {
+                s.held.push(line.to_string());
+            } else if !s.quiet {
+                drop(s);
+                write_line(line);
+            }
+        }
+    })
+}
+
+/// What a server that exited before reporting its address said: its `error: ...` line (the
+/// reason it stopped), else its last lines.
+fn why_it_stopped(held: &[String]) -> String {
+    if let Some(e) = held.iter().rev().find_map(|l| l.strip_prefix("error: ")) {
+        return e.to_string();
+    }
+    let tail: Vec<&str> = held
+        .iter()
+        .rev()
+        .filter(|l| !l.trim().is_empty())
+        .take(3)
+        .map(String::as_str)
+        .collect();
+    if tail.is_empty() {
+        "it printed nothing".to_string()
+    } else {
+        tail.into_iter().rev().collect::<Vec<_>>().join("; ")
+    }
+}
+
 /// A running `clarity-server`.
 pub struct ServerProcess {
     child: Child,
     /// `http://ADDR` as the server reported it.
     pub url: String,
     pub admin_token: String,
+    /// What it wrote on stderr before it reported its address (the database, restored missions,
+    /// the dashboard it serves).
+    pub startup_log: Vec<String>,
 }
 
 impl ServerProcess {
     /// Starts `bin` with `args` (`--bind` among them; port 0 for an ephemeral one) and waits until it
-    /// reports its address (a restored database is replayed before that). `quiet` sends its log
-    /// (stderr) to /dev/null instead of this stderr.
+    /// reports its address (a restored database is replayed before that). Its log (stderr) then
+    /// goes to this stderr line by line, or nowhere when `quiet`. If it exits before, the error
+    /// says why in its own words (an address in use, a database it cannot open).
     pub fn start(bin: &Path, args: &[String], quiet: bool) -> anyhow::Result<Self> {
         let mut cmd = Command::new(bin);
         cmd.args(args)
             .env_remove("CLARITY_ADMIN_TOKEN")
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
-            .stderr(if quiet {
-                Stdio::null()
-            } else {
-                Stdio::inherit()
-            });
+            .stderr(Stdio::piped());
         die_with_parent(&mut cmd);
         let mut child = cmd
             .spawn()
@@ -71,14 +139,33 @@ impl ServerProcess {
             .stdout
             .take()
             .ok_or_else(|| anyhow!("no stdout pipe"))?;
+        let stderr = child
+            .stderr
+            .take()
+            .ok_or_else(|| anyhow!("no stderr pipe"))?;
+        let log = Arc::new(Mutex::new(LogState {
+            quiet,
+            ..LogState::default()
+        }));
+        let mut log_thread = Some(forward_lines(stderr, log.clone()));
         let mut lines = BufReader::new(stdout).lines();
-        let mut next = || -> anyhow::Result<String> {
-            lines
-                .next()
-                .ok_or_else(|| anyhow!("{} exited before reporting its address", bin.display()))?
-                .context("reading the server's stdout")
+        let mut next = |child: &mut Child| -> anyhow::Result<String> {
+            if let Some(line) = lines.next() {
+                return line.context("reading the server's stdout");
+            }
+            // Its stdout closed: it exited. Its stderr ends too (no agent was launched yet).
+            let status = child.wait().context("waiting for the server")?;
+            if let Some(t) = log_thread.take() {
+                let _ = t.join();
+            }
+            let held = std::mem::take(&mut log.lock().unwrap_or_else(|e| e.into_inner()).held);
+            bail!(
+                "{} exited ({status}) before reporting its address: {}",
+                bin.display(),
+                why_it_stopped(&held)
+            )
         };
-        let first = next()?;
+        let first = next(&mut child)?;
         let url = first
             .strip_prefix("listening on ")
             .ok_or_else(|| anyhow!("unexpected first line from the server: {first:?}"))?
@@ -92,7 +179,7 @@ impl ServerProcess {
         let admin_token = match given {
             Some(t) => t.clone(),
             None => {
-                let second = next()?;
+                let second = next(&mut child)?;
                 second
                     .strip_prefix("admin token: ")
                     .ok_or_else(|| anyhow!("unexpected second line from the server: {second:?}"))?
@@ -102,10 +189,24 @@ impl ServerProcess {
         };
         // Keep draining stdout so the server never blocks on a full pipe.
         std::thread::spawn(move || for _ in lines {});
+        // From now on its log is written as it comes, after what it said while starting.
+        let startup_log = {
+            // Under the lock: a line the server writes meanwhile comes after these.
+            let mut s = log.lock().unwrap_or_else(|e| e.into_inner());
+            let held = std::mem::take(&mut s.held);
+            if !quiet {
+                for line in &held {
+                    write_line(line);
+                }
+            }
+            s.live = true;
+            held
+        };
         Ok(Self {
             child,
             url,
             admin_token,
+            startup_log,
         })
     }
 
