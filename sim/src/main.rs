@@ -1,9 +1,14 @@
 //! `clarity-sim`: the simulated world's command line. `--help` lists the subcommands.
+//!
+//! A user's mistake (a missing or wrong file, an option out of range, a busy address) is one
+//! `error: ...` line naming the file, option or address, and exit code 1; never a backtrace.
 
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::process::ExitCode;
 
 use anyhow::Context;
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use clarity_server::analysis::{
     self, DwellRequest, PerceivabilityRequest, RobotWire, solve_perceivability,
 };
@@ -19,8 +24,10 @@ use clarity_sim::record::Recorder;
 use clarity_sim::runner::{
     self, ControllerKind, FleetConfig, Frame, Observer, RunOptions, RunReport,
 };
-use clarity_sim::scenario::{DEMO_PLACEMENT, DataPlacement, Scenario};
-use clarity_sim::variogram::{EmpiricalVariogram, fit_all};
+use clarity_sim::scenario::{DataPlacement, Scenario};
+use clarity_sim::variogram::{
+    EmpiricalVariogram, KernelName, KernelPair, Preference, fit_all, preferred,
+};
 use clarity_sim::wind::WindDataset;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::time::Duration;
@@ -41,20 +48,26 @@ struct MissionArgs {
     /// Fly through any CF netCDF-3 wind file instead, laid onto the thesis geometry.
     #[arg(long)]
     data: Option<PathBuf>,
-    /// With --data: data metres per mission metre, data seconds per mission second, and the data
-    /// time (hours after its first step) at mission start. Default: the demo's placement.
-    #[arg(long, requires = "data")]
+    /// With --data: data metres per mission metre (the demo's 340 lays 4318 km of the 1996 storm
+    /// onto the 12.7 km domain). Default: the demo's if it fits the file, else the largest that
+    /// fits.
+    #[arg(long, requires = "data", value_name = "FACTOR")]
     spatial_scale: Option<f64>,
-    #[arg(long, requires = "data")]
+    /// With --data: data seconds per mission second (the demo's 4.6 plays 9.2 h of data in the 2 h
+    /// mission). Default: the demo's if it fits the file, else the largest that fits.
+    #[arg(long, requires = "data", value_name = "FACTOR")]
     time_scale: Option<f64>,
-    #[arg(long, requires = "data")]
+    /// With --data: the data time at mission start, in hours after the file's first step.
+    /// Default: the demo's (24) if the mission then fits the file, else 0.
+    #[arg(long, requires = "data", value_name = "HOURS")]
     start_hours: Option<f64>,
     /// With --data: the field model as JSON (`FieldModel`), instead of fitting it by variogram.
     #[arg(long, requires = "data")]
     model: Option<PathBuf>,
-    /// Mission length (s); default: the scenario's (2 h).
-    #[arg(long)]
+    /// Mission length (s), a whole number of 5 s steps; default: the scenario's (2 h).
+    #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
+    /// Seed of the synthetic truth, the fleet's random choices and the sensor noise.
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Analysis idealisation: move each reading to the nearest grid node (no kriging residual, as in
@@ -71,6 +84,17 @@ struct MissionArgs {
     quiet: bool,
 }
 
+/// `--duration`, if given: a positive number of seconds.
+fn checked_duration(duration: Option<f64>) -> anyhow::Result<Option<f64>> {
+    if let Some(d) = duration {
+        anyhow::ensure!(
+            d.is_finite() && d > 0.0,
+            "--duration must be a positive number of seconds, got {d}"
+        );
+    }
+    Ok(duration)
+}
+
 impl MissionArgs {
     fn scenario(&self) -> anyhow::Result<Scenario> {
         let mut scenario = self.scenario_as_given()?;
@@ -79,28 +103,64 @@ impl MissionArgs {
     }
 
     fn scenario_as_given(&self) -> anyhow::Result<Scenario> {
+        let duration = checked_duration(self.duration)?;
         let Some(path) = &self.data else {
             return Ok(Scenario::preset(&self.scenario)?);
         };
-        let placement = DataPlacement {
-            spatial_scale: self.spatial_scale.unwrap_or(DEMO_PLACEMENT.spatial_scale),
-            time_scale: self.time_scale.unwrap_or(DEMO_PLACEMENT.time_scale),
-            start_s: self
-                .start_hours
-                .map_or(DEMO_PLACEMENT.start_s, |h| h * 3600.0),
-            ..DEMO_PLACEMENT
-        };
+        for (flag, v) in [
+            ("--spatial-scale", self.spatial_scale),
+            ("--time-scale", self.time_scale),
+        ] {
+            if let Some(v) = v {
+                anyhow::ensure!(
+                    v.is_finite() && v > 0.0,
+                    "{flag} must be a number > 0, got {v}"
+                );
+            }
+        }
+        if let Some(h) = self.start_hours {
+            anyhow::ensure!(
+                h.is_finite() && h >= 0.0,
+                "--start-hours must be a number of hours >= 0 (after the file's first step), got {h}"
+            );
+        }
         let model: Option<FieldModel> = match &self.model {
-            Some(m) => Some(
-                serde_json::from_str(&std::fs::read_to_string(m)?)
-                    .with_context(|| format!("reading the field model {}", m.display()))?,
-            ),
+            Some(m) => {
+                let text = std::fs::read_to_string(m)
+                    .with_context(|| format!("reading the field model {}", m.display()))?;
+                Some(serde_json::from_str(&text).with_context(|| {
+                    format!(
+                        "{} is not a valid field model (FieldModel JSON)",
+                        m.display()
+                    )
+                })?)
+            }
             None => None,
         };
+        let data = WindDataset::open(path)?;
+        // The geometry every --data scenario flies (Scenario::from_dataset).
+        let thesis = Scenario::thesis();
+        let duration = duration.unwrap_or(thesis.duration);
+        let (placement, said) = DataPlacement::fitting(
+            &data,
+            &thesis.domain,
+            duration,
+            self.spatial_scale,
+            self.time_scale,
+            self.start_hours.map(|h| h * 3600.0),
+        );
+        placement.check(&data, path, &thesis.domain, duration)?;
+        eprintln!("placement of {}: {said}", path.display());
         let name = path
             .file_stem()
             .map_or("data".into(), |s| s.to_string_lossy().into_owned());
-        Ok(Scenario::from_dataset(path, placement, model, &name)?)
+        Ok(Scenario::from_opened(
+            path,
+            Some(&data),
+            placement,
+            model,
+            &name,
+        )?)
     }
 }
 
@@ -129,16 +189,21 @@ enum Command {
         /// Scenarios to compare on.
         #[arg(long, value_delimiter = ',', default_value = "demo,thesis")]
         scenarios: Vec<String>,
+        /// Fleet sizes to fly, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "3,10")]
         agents: Vec<usize>,
+        /// Controllers to fly, comma-separated.
         #[arg(
             long,
             value_delimiter = ',',
             default_value = "direct,ergodic,lawnmower,greedy,random"
         )]
         controllers: Vec<ControllerKind>,
-        #[arg(long)]
+        /// Mission length (s) of every run, a whole number of 5 s steps; default: each
+        /// scenario's (2 h).
+        #[arg(long, value_name = "SECONDS")]
         duration: Option<f64>,
+        /// The seed of every run, as `run --seed`.
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Move each reading to the nearest grid node, as `run --readings-on-grid`.
@@ -150,6 +215,7 @@ enum Command {
         /// Where the table (comparison.md), plots and each run's report go.
         #[arg(long, default_value = "compare-out")]
         out: PathBuf,
+        /// No progress bars (the tables and plot paths are still printed).
         #[arg(long)]
         quiet: bool,
     },
@@ -160,10 +226,13 @@ enum Command {
         /// Preset: demo (the 1996 blizzard) or thesis (synthetic GP truth).
         #[arg(long, default_value = "demo")]
         scenario: String,
-        #[arg(long, default_value = "127.0.0.1:8080")]
-        bind: String,
+        /// The server's address, HOST:PORT (port 0: any free one).
+        #[arg(long, default_value = "127.0.0.1:8080", value_name = "ADDR")]
+        bind: SocketAddr,
+        /// Number of drones (agent processes).
         #[arg(long, default_value_t = 10)]
         agents: usize,
+        /// direct, ergodic, lawnmower, greedy or random.
         #[arg(long, default_value = "direct")]
         controller: ControllerKind,
         /// Mission seconds per wall second.
@@ -172,6 +241,7 @@ enum Command {
         /// Step as fast as the fleet computes (lockstep clock) instead of a timed one.
         #[arg(long)]
         lockstep: bool,
+        /// The mission's seed (its synthetic truth and sensor noise).
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// The server binary; default: `clarity-server` next to this one.
@@ -267,6 +337,7 @@ enum Command {
         /// Random sample pairs.
         #[arg(long, default_value_t = 2_000_000)]
         pairs: usize,
+        /// Seed of the sample pairs.
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Also print the lengthscales on a mission that lays the data down with these factors
@@ -443,14 +514,15 @@ fn estimate(
     Ok(())
 }
 
-/// A progress bar over mission steps showing simulated time and the speed-up over real time.
+/// A progress bar over mission steps showing the wall time left (from the steps' rate so far),
+/// simulated time and the speed-up over real time.
 fn progress(steps: usize, label: &str, quiet: bool) -> ProgressBar {
     if quiet {
         return ProgressBar::hidden();
     }
     let bar = ProgressBar::new(steps as u64);
     bar.set_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps {msg}")
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps, {eta} left; {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar())
             .progress_chars("=> "),
     );
@@ -481,9 +553,13 @@ fn run_one(
     let mut recorder = match record {
         Some(p) => {
             if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir)?;
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
             }
-            Some(Recorder::create(p, "clarity-sim")?)
+            Some(
+                Recorder::create(p, "clarity-sim")
+                    .with_context(|| format!("creating the recording {}", p.display()))?,
+            )
         }
         None => None,
     };
@@ -532,7 +608,7 @@ fn print_summary(r: &RunReport) {
 #[allow(clippy::too_many_arguments)]
 fn demo(
     scenario: &str,
-    bind: &str,
+    bind: SocketAddr,
     agents: usize,
     controller: ControllerKind,
     speedup: f64,
@@ -543,8 +619,9 @@ fn demo(
     assimilation: clarity_server::estimator::Assimilation,
 ) -> anyhow::Result<()> {
     if !(speedup.is_finite() && speedup > 0.0) {
-        anyhow::bail!("--speedup must be a positive number");
+        anyhow::bail!("--speedup must be a positive number, got {speedup}");
     }
+    anyhow::ensure!(agents >= 1, "--agents must be at least 1");
     let server_bin = match server_bin {
         Some(p) => p,
         None => clarity_sim::launch::sibling_binary("clarity-server")?,
@@ -561,7 +638,8 @@ fn demo(
         &server_bin,
         &["--bind".to_string(), bind.to_string()],
         false,
-    )?;
+    )
+    .context("starting the server")?;
     let admin = server.admin()?;
     let clock = if lockstep {
         ClockSpec::Lockstep { deadline_s: 30.0 }
@@ -587,6 +665,7 @@ fn demo(
         server.url, mission.id
     );
     println!("Ctrl-C stops the server and the fleet.");
+    let mut finished = false;
     loop {
         match stop_rx.recv_timeout(Duration::from_millis(500)) {
             Ok(()) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
@@ -594,17 +673,31 @@ fn demo(
                 if let Some(status) = server.try_wait()? {
                     anyhow::bail!("the server exited: {status}");
                 }
-                if until_finished {
-                    let view: clarity_server::api::MissionView =
-                        admin.get(&format!("/api/missions/{}", mission.id))?;
-                    if view.status == clarity_server::api::MissionStatus::Finished {
-                        println!(
-                            "mission finished at step {} in {:.2} s of wall time from the launch",
-                            view.step,
-                            launched.elapsed().as_secs_f64()
-                        );
+                if finished {
+                    continue;
+                }
+                // A poll that fails (the server busy for a moment) is tried again; a server that
+                // died is caught above.
+                let Ok(view) = admin.get::<clarity_server::api::MissionView>(&format!(
+                    "/api/missions/{}",
+                    mission.id
+                )) else {
+                    continue;
+                };
+                if view.status == clarity_server::api::MissionStatus::Finished {
+                    finished = true;
+                    println!(
+                        "mission {} finished at step {}, {:.2} s of wall time after the launch",
+                        mission.id,
+                        view.step,
+                        launched.elapsed().as_secs_f64()
+                    );
+                    if until_finished {
                         break;
                     }
+                    println!(
+                        "The dashboard still shows it (replay, downloads); Ctrl-C stops the server."
+                    );
                 }
             }
         }
@@ -615,21 +708,40 @@ fn demo(
     Ok(())
 }
 
-fn main() -> anyhow::Result<()> {
-    match Cli::parse().command {
+/// Every option that takes a value also takes a negative number (`--duration -5`), so that the
+/// option's own check answers instead of clap's "unexpected argument '-5'".
+fn negative_numbers_are_values(cmd: clap::Command) -> clap::Command {
+    cmd.mut_args(|a| {
+        let takes = a.get_action().takes_values();
+        a.allow_negative_numbers(takes)
+    })
+    .mut_subcommands(negative_numbers_are_values)
+}
+
+fn main() -> ExitCode {
+    let matches = negative_numbers_are_values(Cli::command()).get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    // A user's mistake is one plain line (`{:#}`: the error and its causes). Returned from main,
+    // anyhow would print it with `{:?}` and, when RUST_BACKTRACE is set, a backtrace: those are
+    // for panics.
+    match command(cli.command) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn command(command: Command) -> anyhow::Result<()> {
+    match command {
         Command::Estimate {
             spec,
             readings,
             out,
             method,
-        } => {
-            // A user's mistake is one plain line, never `{:?}` with a backtrace.
-            if let Err(e) = estimate(&spec, &readings, &out, method) {
-                eprintln!("error: {e:#}");
-                std::process::exit(1);
-            }
-            Ok(())
-        }
+        } => estimate(&spec, &readings, &out, method),
         Command::Perceivability {
             request,
             robot,
@@ -662,7 +774,7 @@ fn main() -> anyhow::Result<()> {
             assimilation,
         } => demo(
             &scenario,
-            &bind,
+            bind,
             agents,
             controller,
             speedup,
@@ -690,12 +802,17 @@ fn main() -> anyhow::Result<()> {
                     ..Default::default()
                 },
             };
+            anyhow::ensure!(options.agents >= 1, "--agents must be at least 1");
+            // Before the run, so that a folder that cannot be made does not waste it.
+            if let Some(dir) = &out {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating the output folder {}", dir.display()))?;
+            }
             let m = &scenario.model;
             eprintln!(
-                "scenario {}: {:?} x {:?}, σ = {:.2} m/s, ℓ_t = {:.1} min, ℓ_s = {:.2} km (kernel from {})",
+                "scenario {}: {}, σ = {:.2} m/s, ℓ_t = {:.1} min, ℓ_s = {:.2} km (kernel from {})",
                 scenario.name,
-                m.temporal.smoothness(),
-                m.spatial.shape(),
+                KernelPair::of(&m.temporal, &m.spatial),
                 m.temporal.sigma(),
                 m.temporal.lengthscale() / 60.0,
                 m.spatial.lengthscale() / 1000.0,
@@ -710,7 +827,9 @@ fn main() -> anyhow::Result<()> {
             )?;
             print_summary(&report);
             if let Some(dir) = out {
-                report.write(&dir)?;
+                report
+                    .write(&dir)
+                    .with_context(|| format!("writing {}", dir.display()))?;
                 println!("wrote {}", dir.display());
             }
             if let Some(p) = record {
@@ -733,7 +852,13 @@ fn main() -> anyhow::Result<()> {
             out,
             quiet,
         } => {
-            std::fs::create_dir_all(&out)?;
+            let duration = checked_duration(duration)?;
+            anyhow::ensure!(
+                !agents.is_empty() && agents.iter().all(|n| *n >= 1),
+                "--agents must list fleet sizes of at least 1, got {agents:?}"
+            );
+            std::fs::create_dir_all(&out)
+                .with_context(|| format!("creating the output folder {}", out.display()))?;
             let mut markdown = String::new();
             for name in &scenarios {
                 let mut scenario = Scenario::preset(name)?;
@@ -753,14 +878,18 @@ fn main() -> anyhow::Result<()> {
                         };
                         let label = format!("{name} {} x{n}", c.name());
                         let report = run_one(&scenario, &options, None, &label, quiet)?;
-                        report.write(&out.join(format!("{name}_{}_{n}", c.name())))?;
+                        let dir = out.join(format!("{name}_{}_{n}", c.name()));
+                        report
+                            .write(&dir)
+                            .with_context(|| format!("writing {}", dir.display()))?;
                         reports.push(report);
                     }
                 }
                 let refs: Vec<&RunReport> = reports.iter().collect();
                 let table = markdown_table(&refs);
                 let section = format!(
-                    "## {name} (kernel: {}; {} assimilation)\n\n{table}\n",
+                    "## {name} (kernel: {}, {}; {} assimilation)\n\n{table}\n",
+                    KernelPair::of(&scenario.model.temporal, &scenario.model.spatial),
                     scenario.kernel_source,
                     scenario.assimilation.name()
                 );
@@ -770,7 +899,9 @@ fn main() -> anyhow::Result<()> {
                     println!("plot: {}", p.display());
                 }
             }
-            std::fs::write(out.join("comparison.md"), markdown)?;
+            let table = out.join("comparison.md");
+            std::fs::write(&table, markdown)
+                .with_context(|| format!("writing {}", table.display()))?;
             Ok(())
         }
         Command::FitKernel {
@@ -780,59 +911,176 @@ fn main() -> anyhow::Result<()> {
             pairs,
             seed,
             placement,
-        } => {
-            let data = WindDataset::open(&file)?;
-            let span = |c: &[f64]| c[c.len() - 1] - c[0];
-            let max_t = max_lag_hours.map_or(span(&data.times) / 3.0, |h| h * 3600.0);
-            let max_s = max_lag_km.map_or(span(&data.x).min(span(&data.y)) / 3.0, |k| k * 1000.0);
-            anyhow::ensure!(max_t > 0.0 && max_s > 0.0, "lags must be > 0");
-            let v = EmpiricalVariogram::from_dataset(&data, max_t, max_s, (12, 12), pairs, seed);
-            println!("{}", data.description);
-            println!(
-                "variogram: lags up to {:.1} h and {:.1} km, {pairs} pairs\n",
-                max_t / 3600.0,
-                max_s / 1000.0
+        } => fit_kernel(
+            &file,
+            max_lag_hours,
+            max_lag_km,
+            pairs,
+            seed,
+            placement.as_deref(),
+        ),
+    }
+}
+
+/// `fit-kernel`: the table of every pair's fit, the best, and the pair a mission built from the
+/// file flies (the 10 % rule of [`preferred`]) with the reason.
+fn fit_kernel(
+    file: &Path,
+    max_lag_hours: Option<f64>,
+    max_lag_km: Option<f64>,
+    pairs: usize,
+    seed: u64,
+    placement: Option<&[f64]>,
+) -> anyhow::Result<()> {
+    for (flag, v) in [
+        ("--max-lag-hours", max_lag_hours),
+        ("--max-lag-km", max_lag_km),
+    ] {
+        if let Some(v) = v {
+            anyhow::ensure!(
+                v.is_finite() && v > 0.0,
+                "{flag} must be a number > 0, got {v}"
             );
-            println!(
-                "| temporal | spatial | σ (m/s) | ℓ_t | ℓ_s | residual |{}",
-                if placement.is_some() {
-                    " ℓ_t mission | ℓ_s mission |"
-                } else {
-                    ""
-                }
-            );
-            println!(
-                "|---|---|---|---|---|---|{}",
-                if placement.is_some() { "---|---|" } else { "" }
-            );
-            let fits = fit_all(&v);
-            for f in &fits {
-                let mission = placement.as_ref().map_or(String::new(), |p| {
-                    format!(
-                        " {:.1} min | {:.2} km |",
-                        f.temporal.lengthscale() / p[1] / 60.0,
-                        f.spatial.lengthscale() / p[0] / 1000.0
-                    )
-                });
-                println!(
-                    "| {:?} | {:?} | {:.3} | {:.2} h | {:.1} km | {:.4} |{mission}",
-                    f.temporal.smoothness(),
-                    f.spatial.shape(),
-                    f.temporal.sigma(),
-                    f.temporal.lengthscale() / 3600.0,
-                    f.spatial.lengthscale() / 1000.0,
-                    f.residual,
-                );
-            }
-            let best = fits
-                .first()
-                .ok_or_else(|| anyhow::anyhow!("no kernel pair could be fitted"))?;
-            println!(
-                "\nbest: {:?} x {:?}",
-                best.temporal.smoothness(),
-                best.spatial.shape()
-            );
-            Ok(())
         }
+    }
+    for (name, v) in ["SPATIAL", "TIME"]
+        .iter()
+        .zip(placement.unwrap_or_default())
+    {
+        anyhow::ensure!(
+            v.is_finite() && *v > 0.0,
+            "--placement {name} must be a number > 0, got {v}"
+        );
+    }
+    anyhow::ensure!(pairs >= 1, "--pairs must be at least 1");
+    let data = WindDataset::open(file)?;
+    let span = |c: &[f64]| c[c.len() - 1] - c[0];
+    let max_t = max_lag_hours.map_or(span(&data.times) / 3.0, |h| h * 3600.0);
+    let max_s = max_lag_km.map_or(span(&data.x).min(span(&data.y)) / 3.0, |k| k * 1000.0);
+    let v = EmpiricalVariogram::from_dataset(&data, max_t, max_s, (12, 12), pairs, seed);
+    println!("{}", data.description);
+    println!(
+        "variogram: lags up to {:.1} h and {:.1} km, {pairs} pairs\n",
+        max_t / 3600.0,
+        max_s / 1000.0
+    );
+    println!(
+        "| temporal | spatial | σ (m/s) | ℓ_t | ℓ_s | residual |{}",
+        if placement.is_some() {
+            " ℓ_t mission | ℓ_s mission |"
+        } else {
+            ""
+        }
+    );
+    println!(
+        "|---|---|---|---|---|---|{}",
+        if placement.is_some() { "---|---|" } else { "" }
+    );
+    let fits = fit_all(&v);
+    for f in &fits {
+        let mission = placement.map_or(String::new(), |p| {
+            format!(
+                " {:.1} min | {:.2} km |",
+                f.temporal.lengthscale() / p[1] / 60.0,
+                f.spatial.lengthscale() / p[0] / 1000.0
+            )
+        });
+        println!(
+            "| {} | {} | {:.3} | {:.2} h | {:.1} km | {:.4} |{mission}",
+            KernelName::Temporal(f.temporal.smoothness()),
+            KernelName::Spatial(f.spatial.shape()),
+            f.temporal.sigma(),
+            f.temporal.lengthscale() / 3600.0,
+            f.spatial.lengthscale() / 1000.0,
+            f.residual,
+        );
+    }
+    let Some((chosen, why)) = preferred(&fits) else {
+        anyhow::bail!("no kernel pair could be fitted to {}", file.display());
+    };
+    let best = &fits[0];
+    println!("\nbest: {} (residual {:.4})", best.name(), best.residual);
+    let half = KernelName::Temporal(clarity_server::kernel::Matern::Half);
+    match why {
+        Preference::BestIsHalf => println!(
+            "a mission built from this file (`run --data`, the demo) flies it: its temporal \
+             kernel is {half}, the cheapest to filter"
+        ),
+        Preference::HalfWithinTenPercent => {
+            let order = best.temporal.smoothness().order();
+            println!(
+                "a mission built from this file (`run --data`, the demo) flies {} instead \
+                 (residual {:.4}, {:.1} % above the best): a pair with a {half} temporal kernel is \
+                 preferred when it fits within 10 % of the best, because its filter keeps one \
+                 state per grid node instead of {order} ({}× less filter work, MATH §3)",
+                chosen.name(),
+                chosen.residual,
+                100.0 * (chosen.residual / best.residual - 1.0),
+                order * order
+            );
+        }
+        Preference::Best => println!(
+            "a mission built from this file (`run --data`, the demo) flies it too: no pair with a \
+             {half} temporal kernel (4-9× less filter work, MATH §3) fits within 10 % of it"
+        ),
+    }
+    // Scenarios fit with their own sample (scenario::fit_dataset): close residuals may rank
+    // otherwise than in this table.
+    if let Some(own) = clarity_sim::scenario::fit_dataset(&data)
+        && own.name() != chosen.name()
+    {
+        println!(
+            "(`run --data` fits its own sample, 400 000 pairs at the default lags, and by the same \
+             rule flies {})",
+            own.name()
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every option and positional argument of every subcommand, with its help text.
+    fn undocumented(cmd: &clap::Command, path: &str, out: &mut Vec<String>) {
+        for a in cmd.get_arguments() {
+            let help = a.get_help().map(|h| h.to_string()).unwrap_or_default();
+            if help.trim().is_empty() {
+                out.push(format!("{path} {}", a.get_id()));
+            }
+        }
+        for sub in cmd.get_subcommands() {
+            if sub
+                .get_about()
+                .is_none_or(|h| h.to_string().trim().is_empty())
+            {
+                out.push(format!("{path} {} (no about)", sub.get_name()));
+            }
+            undocumented(sub, &format!("{path} {}", sub.get_name()), out);
+        }
+    }
+
+    #[test]
+    fn every_option_of_every_subcommand_has_a_help_text() {
+        let cmd = Cli::command();
+        cmd.clone().debug_assert();
+        let mut missing = Vec::new();
+        undocumented(&cmd, "clarity-sim", &mut missing);
+        assert!(missing.is_empty(), "no help text: {missing:?}");
+    }
+
+    #[test]
+    fn negative_numbers_are_read_as_values() {
+        let cmd = negative_numbers_are_values(Cli::command());
+        let m = cmd
+            .try_get_matches_from(["clarity-sim", "run", "--duration", "-5"])
+            .unwrap();
+        let Command::Run { mission, .. } = Cli::from_arg_matches(&m).unwrap().command else {
+            panic!("not run");
+        };
+        assert_eq!(mission.duration, Some(-5.0));
+        let err = checked_duration(mission.duration).unwrap_err().to_string();
+        assert!(err.contains("--duration") && err.contains("-5"), "{err}");
     }
 }

@@ -19,11 +19,11 @@ fn fit_kernel_prints_every_kernel_pair_and_the_best() {
         String::from_utf8_lossy(&out.stderr)
     );
     let text = String::from_utf8(out.stdout).unwrap();
-    let rows = text
-        .lines()
-        .filter(|l| l.starts_with("| Half") || l.starts_with("| Three") || l.starts_with("| Five"));
+    // Kernels by their mission-spec names (issue 17), and why a mission may fly another pair.
+    let rows = text.lines().filter(|l| l.starts_with("| matern"));
     assert_eq!(rows.count(), 12, "{text}");
     assert!(text.contains("best: "), "{text}");
+    assert!(text.contains("a mission built from this file"), "{text}");
 }
 
 #[test]
