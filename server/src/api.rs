@@ -646,6 +646,14 @@ pub struct MissionView {
     pub steps_refused: u64,
     /// The latest such refusal.
     pub last_refusal: Option<StepRefusal>,
+    /// Readings remembered whole for idempotency (the pending ones and those of the last 16
+    /// closed steps; server/docs/api.md "Measurements").
+    #[serde(default)]
+    pub remembered_readings: u64,
+    /// Intervals of sequences remembered for the older readings (one per agent that numbers its
+    /// readings contiguously; at most 64 per agent).
+    #[serde(default)]
+    pub remembered_intervals: u64,
 }
 
 /// A step whose update the filter refused: its readings from the refused time on were not

@@ -5,12 +5,18 @@
 //! - at the end of each mission every agent's readings are all there: one per step it flew, none
 //!   lost, none twice (an acknowledged reading that was not durable would be missing, because the
 //!   agent never sends it again).
+//!
+//! And the counts of refused readings (`AgentView.readings_refused`, `readings_late`) survive a
+//! kill: a refused request writes nothing, the counts go into the journal with the next step close
+//! (issue 16, item 8; before, they started again from zero at every restart).
 
 use clarity_server::api::{
     AgentCredentials, AgentStatus, AgentView, ClockSpec, MapView, MissionStatus, MissionView,
 };
 use clarity_sim::launch::{AdminClient, ServerProcess};
 use clarity_tests::{small_scenario, spawn_agent, start_server_with};
+use reqwest::blocking::Client;
+use serde_json::{Value, json};
 use std::path::Path;
 use std::process::Child;
 use std::time::{Duration, Instant};
@@ -176,4 +182,110 @@ fn twenty_kills_lose_no_acknowledged_measurement() -> anyhow::Result<()> {
 #[ignore = "long: 100 kills (cargo test -p clarity-tests --test durability -- --ignored)"]
 fn a_hundred_kills_lose_no_acknowledged_measurement() -> anyhow::Result<()> {
     kill_and_restart(100)
+}
+
+/// Readings refused in steps 1 and 2 (too late, outside the domain), each step then closed: after
+/// a SIGKILL and a restart on the same database the agent's refusal counts are the same.
+#[test]
+fn refusal_counts_survive_a_kill() -> anyhow::Result<()> {
+    let dir = TempDir(std::env::temp_dir().join(format!(
+        "clarity-durability-{}-refusals",
+        std::process::id()
+    )));
+    let _ = std::fs::remove_dir_all(&dir.0);
+    std::fs::create_dir_all(&dir.0)?;
+    let db = dir.0.join("missions.sqlite");
+    let mut server = start(&db, "127.0.0.1:0")?;
+    let bind = server.url.trim_start_matches("http://").to_string();
+    let http = Client::builder().timeout(Duration::from_secs(60)).build()?;
+    let spec = json!({
+        "name": "refusal counts",
+        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
+        "grid": {"dx_m": 500.0, "dy_m": 500.0},
+        "model": {
+            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
+            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
+            "noise_std": 0.5, "components": 1
+        },
+        "sample_period_s": 5.0,
+        "target": {"default": 0.7},
+        "safety": {"separation_m": 10.0, "base": [500.0, 300.0]},
+        "clock": {"mode": "lockstep", "deadline_s": 30.0},
+        "duration_s": 100.0
+    });
+    let m: MissionView = http
+        .post(format!("{}/api/missions", server.url))
+        .bearer_auth(ADMIN)
+        .json(&spec)
+        .send()?
+        .error_for_status()?
+        .json()?;
+    let c: AgentCredentials = http
+        .post(format!("{}/api/missions/{}/agents", server.url, m.id))
+        .bearer_auth(ADMIN)
+        .json(&json!({}))
+        .send()?
+        .error_for_status()?
+        .json()?;
+    let url = |server: &ServerProcess| format!("{}/api/missions/{}", server.url, m.id);
+    let post = |server: &ServerProcess, step: Option<u64>, readings: Value| {
+        http.post(format!("{}/measurements", url(server)))
+            .bearer_auth(&c.token)
+            .json(&json!({"agent": 0, "step": step, "readings": readings}))
+            .send()
+    };
+    let reading = |sequence: u64, time: f64, x: f64| json!({"sequence": sequence, "time": time, "position": [x, 1000.0], "values": [0.5]});
+    let counts = |server: &ServerProcess| -> anyhow::Result<(u64, u64)> {
+        let agents: Vec<AgentView> = http
+            .get(format!("{}/agents", url(server)))
+            .send()?
+            .error_for_status()?
+            .json()?;
+        Ok((agents[0].readings_refused, agents[0].readings_late))
+    };
+    for k in 0..2u64 {
+        let s: MissionView = http.get(url(&server)).send()?.error_for_status()?.json()?;
+        anyhow::ensure!(s.step == k, "step {} ready, expected {k}", s.step);
+        http.post(format!("{}/agents/0/proposals", url(&server)))
+            .bearer_auth(&c.token)
+            .json(&json!({"step": k, "plan": null}))
+            .send()?
+            .error_for_status()?;
+        let t = 5.0 * k as f64;
+        // Too late: at the last closed step time. Then outside the domain.
+        let late = json!([reading(100 + k, t, 1000.0), reading(200 + k, t, 1000.0)]);
+        assert_eq!(post(&server, None, late)?.status().as_u16(), 422);
+        let outside = json!([reading(300 + k, t + 1.0, -5.0)]);
+        assert_eq!(post(&server, None, outside)?.status().as_u16(), 422);
+        // The step's one reading closes it.
+        post(
+            &server,
+            Some(k + 1),
+            json!([reading(k + 1, t + 5.0, 1000.0)]),
+        )?
+        .error_for_status()?;
+        let s: Value = http
+            .get(format!("{}/steps/{}", url(&server), k + 1))
+            .send()?
+            .error_for_status()?
+            .json()?;
+        assert_eq!(s["step"], k + 1);
+    }
+    let before = counts(&server)?;
+    assert_eq!(before, (6, 4), "3 readings refused a step, 2 of them late");
+    server.kill()?;
+    server = start(&db, &bind)?;
+    assert_eq!(
+        counts(&server)?,
+        before,
+        "the refusal counts after the restart"
+    );
+    let metrics = http.get(format!("{}/metrics", server.url)).send()?.text()?;
+    let line = format!(
+        "clarity_readings_refused_total{{mission=\"{}\",agent=\"0\"}} 6",
+        m.id
+    );
+    assert!(metrics.contains(&line), "{metrics}");
+    server.stop(Duration::from_secs(10))?;
+    Ok(())
 }

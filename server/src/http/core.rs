@@ -66,6 +66,15 @@ pub const MAX_LAG_S: f64 = 2.0;
 /// Most seconds a reading may lie beyond the next step time.
 pub const MAX_FUTURE_S: f64 = 1.0;
 
+/// Closed steps whose readings are remembered whole (with the pending ones) for idempotency:
+/// as many as the step snapshots kept, the steps an agent that lags or retries can still fetch
+/// (`GET .../steps/{k}`) and so still resend the readings of. A reading of an older step is
+/// remembered only by its sequence, in its agent's [`SequenceSet`].
+pub const REMEMBERED_STEPS: usize = KEPT_STEPS;
+/// Most intervals of forgotten sequences remembered per agent. An agent that numbers its readings
+/// contiguously (as `clarity-agent` does) needs one; past this the two closest are merged.
+pub const MAX_SEQUENCE_INTERVALS: usize = 64;
+
 /// Most readings one agent may have waiting for assimilation: accepted and not yet taken by a
 /// closed step (they span the step being measured and at most the first second of the next, so
 /// this bounds one agent's readings per step). A batch larger than this alone is refused with 413,
@@ -106,10 +115,12 @@ pub struct AgentRecord {
     pub commits: u64,
     pub refusals: u64,
     pub holds: u64,
-    /// Readings refused, and of those the late ones (runtime only: counted since the server
-    /// started, not journaled, so a refused request still writes nothing).
+    /// Readings refused, and of those the late ones. A refused request writes nothing: the
+    /// counts are journaled with the next step close ([`Change::CloseStep`]).
     pub readings_refused: u64,
     pub readings_late: u64,
+    /// `(readings_refused, readings_late)` as last journaled.
+    pub refused_journaled: (u64, u64),
     /// Last request from the agent (runtime only: not state, not journaled).
     pub last_contact: Instant,
 }
@@ -212,8 +223,13 @@ pub enum Change {
     Rejoin {
         agent: u32,
     },
-    /// Take the pending readings up to the next step time.
-    CloseStep,
+    /// Take the pending readings up to the next step time. Carries the refusal counts of the
+    /// agents whose counts changed since they were last journaled (a refused request writes
+    /// nothing); a replay restores them from here.
+    CloseStep {
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        refused: Vec<RefusedCount>,
+    },
     /// Derived (the filter's maps): never stored, recomputed by a replay. The journal records
     /// where it happened as [`Change::Assimilated`].
     #[serde(skip)]
@@ -232,6 +248,84 @@ pub enum Change {
     Finish {
         error: Option<String>,
     },
+}
+
+/// An agent's refused readings so far, and of them the late ones.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RefusedCount {
+    pub agent: u32,
+    pub refused: u64,
+    pub late: u64,
+}
+
+/// A set of sequence numbers as sorted, disjoint, non-adjacent closed intervals, at most
+/// [`MAX_SEQUENCE_INTERVALS`] of them: the sequences of one agent's readings whose content the
+/// mission no longer remembers. Contiguous numbering is one interval whatever its length. Past the
+/// cap the two intervals with the smallest gap between them are merged, so the set then holds
+/// sequences that were never accepted (see [`MissionCore::check_readings`] for why that is safe).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SequenceSet {
+    intervals: Vec<(u64, u64)>,
+}
+
+impl SequenceSet {
+    /// How many intervals it holds.
+    pub fn len(&self) -> usize {
+        self.intervals.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.intervals.is_empty()
+    }
+
+    /// The intervals, lowest first.
+    pub fn intervals(&self) -> &[(u64, u64)] {
+        &self.intervals
+    }
+
+    /// The first interval whose lower end is above `s`.
+    fn after(&self, s: u64) -> usize {
+        self.intervals.partition_point(|&(lo, _)| lo <= s)
+    }
+
+    pub fn contains(&self, s: u64) -> bool {
+        let i = self.after(s);
+        i > 0 && self.intervals[i - 1].1 >= s
+    }
+
+    pub fn insert(&mut self, s: u64) {
+        let i = self.after(s);
+        if i > 0 && self.intervals[i - 1].1 >= s {
+            return;
+        }
+        // Below: every interval before i ends below s, the one at i starts above it, so neither
+        // `hi + 1` nor `s + 1` overflows.
+        let left = i > 0 && self.intervals[i - 1].1 + 1 == s;
+        let right = i < self.intervals.len() && s + 1 == self.intervals[i].0;
+        match (left, right) {
+            (true, true) => {
+                self.intervals[i - 1].1 = self.intervals[i].1;
+                self.intervals.remove(i);
+            }
+            (true, false) => self.intervals[i - 1].1 = s,
+            (false, true) => self.intervals[i].0 = s,
+            (false, false) => {
+                self.intervals.insert(i, (s, s));
+                if self.intervals.len() > MAX_SEQUENCE_INTERVALS {
+                    self.merge_closest();
+                }
+            }
+        }
+    }
+
+    /// Merges the two neighbours with the smallest gap (the lowest such pair on ties).
+    fn merge_closest(&mut self) {
+        let gap = |j: usize| self.intervals[j + 1].0 - self.intervals[j].1;
+        if let Some(j) = (0..self.intervals.len().saturating_sub(1)).min_by_key(|&j| gap(j)) {
+            self.intervals[j].1 = self.intervals[j + 1].1;
+            self.intervals.remove(j + 1);
+        }
+    }
 }
 
 /// What a change produced.
@@ -328,8 +422,16 @@ pub struct MissionCore {
     deadline: Option<Instant>,
     /// Readings must be later than this: the time of the latest closed step.
     closed_time: f64,
-    /// Every accepted reading, by (agent, sequence).
+    /// The accepted readings remembered whole, by (agent, sequence): the pending ones and those
+    /// of the last [`REMEMBERED_STEPS`] closed steps.
     known: HashMap<(u32, u64), Reading>,
+    /// The keys in `known` of each of those closed steps, with the step's time, oldest first.
+    remembered_steps: VecDeque<(f64, Vec<(u32, u64)>)>,
+    /// Per agent, the sequences of its older readings, whose content is forgotten.
+    forgotten: Vec<SequenceSet>,
+    /// The time of the newest step whose readings were forgotten: every forgotten reading's time
+    /// is at or before it.
+    forgotten_until: f64,
     /// Accepted, not yet assimilated.
     pending: Vec<Reading>,
     /// How many of `pending` each agent sent (by agent index).
@@ -471,6 +573,9 @@ impl MissionCore {
             deadline: None,
             closed_time: 0.0,
             known: HashMap::new(),
+            remembered_steps: VecDeque::new(),
+            forgotten: Vec::new(),
+            forgotten_until: 0.0,
             pending: Vec::new(),
             pending_per_agent: Vec::new(),
             pending_limit: limit,
@@ -604,6 +709,8 @@ impl MissionCore {
             feasibility: self.feasibility.clone(),
             steps_refused: self.metrics.steps_refused,
             last_refusal: self.metrics.last_refusal.clone(),
+            remembered_readings: self.known.len() as u64,
+            remembered_intervals: self.forgotten.iter().map(|s| s.len() as u64).sum(),
         }
     }
 
@@ -783,6 +890,28 @@ impl MissionCore {
                 return Err(ApiError::conflict(format!(
                     "reading ({agent}, {}) was already received with different content",
                     r.sequence
+                ))
+                .with_field(f("sequence")));
+            }
+            // A reading older than the remembered steps is known by its sequence only. Its time
+            // was at or before `forgotten_until`, so a resend of it is a duplicate (its content is
+            // no longer compared), and a reading with its sequence and a later time is another
+            // reading reusing the sequence (409). Where merging made the set hold sequences never
+            // accepted (an agent numbering sparsely, in more than MAX_SEQUENCE_INTERVALS runs), a
+            // reading of one at or before `forgotten_until` lies before the last closed step and
+            // would be refused as too late anyway: answering "duplicate" loses nothing.
+            if self
+                .forgotten
+                .get(agent as usize)
+                .is_some_and(|s| s.contains(r.sequence))
+            {
+                if r.time <= self.forgotten_until {
+                    duplicates += 1;
+                    continue;
+                }
+                return Err(ApiError::conflict(format!(
+                    "sequence {} of agent {agent} was already taken by a reading at or before {} s",
+                    r.sequence, self.forgotten_until
                 ))
                 .with_field(f("sequence")));
             }
@@ -1152,6 +1281,7 @@ impl MissionCore {
                     holds: 0,
                     readings_refused: 0,
                     readings_late: 0,
+                    refused_journaled: (0, 0),
                     last_contact: now,
                 });
                 Effect::Registered {
@@ -1271,12 +1401,20 @@ impl MissionCore {
                     None => Effect::Nothing,
                 }
             }
-            Change::CloseStep => {
+            Change::CloseStep { refused } => {
+                for c in refused {
+                    if let Some(a) = self.agents.get_mut(c.agent as usize) {
+                        a.readings_refused = c.refused;
+                        a.readings_late = c.late;
+                        a.refused_journaled = (c.refused, c.late);
+                    }
+                }
                 let step = self.step + 1;
                 let time_s = self.time_of(step);
                 let (batch, rest): (Vec<Reading>, Vec<Reading>) = std::mem::take(&mut self.pending)
                     .into_iter()
                     .partition(|r| r.time <= time_s);
+                self.remember(time_s, &batch);
                 self.pending = rest;
                 self.pending_per_agent.iter_mut().for_each(|n| *n = 0);
                 for r in &self.pending {
@@ -1339,6 +1477,43 @@ impl MissionCore {
                 Effect::Nothing
             }
         }
+    }
+
+    /// Remembers whole the readings of the step of `time_s` just closed, and forgets the content
+    /// of the step that leaves the last [`REMEMBERED_STEPS`], keeping its readings' sequences.
+    fn remember(&mut self, time_s: f64, batch: &[Reading]) {
+        let keys = batch.iter().map(|r| (r.agent, r.sequence)).collect();
+        self.remembered_steps.push_back((time_s, keys));
+        while self.remembered_steps.len() > REMEMBERED_STEPS {
+            let Some((time, keys)) = self.remembered_steps.pop_front() else {
+                break;
+            };
+            for (agent, sequence) in keys {
+                self.known.remove(&(agent, sequence));
+                if self.forgotten.len() <= agent as usize {
+                    self.forgotten
+                        .resize_with(agent as usize + 1, SequenceSet::default);
+                }
+                self.forgotten[agent as usize].insert(sequence);
+            }
+            self.forgotten_until = time;
+        }
+    }
+
+    /// The step close, carrying the refusal counts not yet journaled.
+    fn close_step(&self) -> Change {
+        let refused = self
+            .agents
+            .iter()
+            .enumerate()
+            .filter(|(_, a)| (a.readings_refused, a.readings_late) != a.refused_journaled)
+            .map(|(i, a)| RefusedCount {
+                agent: i as u32,
+                refused: a.readings_refused,
+                late: a.readings_late,
+            })
+            .collect();
+        Change::CloseStep { refused }
     }
 
     fn finish(&mut self, error: Option<String>) {
@@ -1552,7 +1727,7 @@ impl MissionCore {
         {
             return Poll::Wait(None);
         }
-        match self.apply(Change::CloseStep, now) {
+        match self.apply(self.close_step(), now) {
             Effect::Job(job) => Poll::Run(job),
             _ => Poll::Wait(None),
         }
@@ -1584,7 +1759,7 @@ impl MissionCore {
             return Poll::Wait(None);
         };
         if now >= due {
-            return match self.apply(Change::CloseStep, now) {
+            return match self.apply(self.close_step(), now) {
                 Effect::Job(job) => Poll::Run(job),
                 _ => Poll::Wait(None),
             };
@@ -1614,5 +1789,285 @@ impl MissionCore {
             }] += 1;
         }
         c
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::api::ReadingIn;
+    use crate::api::tests_support::example_spec;
+    use proptest::prelude::*;
+
+    fn core(steps: u64) -> MissionCore {
+        let mut spec = example_spec();
+        spec.duration_s = Some(steps as f64 * spec.sample_period_s);
+        let grid = spec.grid(1 << 30).unwrap();
+        let feasibility = crate::feasibility::report(&spec, &grid).unwrap();
+        let now = Instant::now();
+        let mut core = MissionCore::new(1, spec, grid, feasibility, now).unwrap();
+        core.apply(Change::StepReady(maps(&core, 0)), now);
+        // Step 0 is part of creation, not of the journal.
+        core.journal.clear();
+        core
+    }
+
+    /// Stand-in maps for step `k` (the core only stores them).
+    fn maps(core: &MissionCore, k: u64) -> StepMaps {
+        let n = core.grid.len();
+        StepMaps {
+            step: k,
+            time_s: core.time_of(k),
+            clarity: vec![0.5; n],
+            variance: vec![1.0; n],
+            mean: vec![vec![0.0; n]; core.spec.model.components],
+            visits: Vec::new(),
+            seconds: 0.0,
+            refused: None,
+        }
+    }
+
+    fn reading(sequence: u64, time: f64, value: f64) -> ReadingIn {
+        ReadingIn {
+            agent: None,
+            sequence,
+            time,
+            position: [120.0, 130.0],
+            values: vec![value, -value],
+        }
+    }
+
+    /// Checks and applies `agent`'s batch as the measurements route does; the refusal counted.
+    fn post(
+        core: &mut MissionCore,
+        agent: u32,
+        readings: Vec<ReadingIn>,
+    ) -> ApiResult<MeasurementAck> {
+        let batch = MeasurementBatch {
+            agent,
+            step: None,
+            readings,
+        };
+        let now = Instant::now();
+        match core.check_readings(&batch) {
+            Ok((readings, duplicates)) => {
+                let change = Change::Readings {
+                    agent,
+                    step: None,
+                    readings,
+                    duplicates,
+                };
+                match core.apply(change, now) {
+                    Effect::Ack(ack) => Ok(ack),
+                    e => panic!("no acknowledgement: {e:?}"),
+                }
+            }
+            Err(e) => {
+                let late = e.message.contains(TOO_LATE);
+                core.count_refused(agent, batch.readings.len() as u64, late);
+                Err(e)
+            }
+        }
+    }
+
+    /// Closes the next step and publishes stand-in maps for it, as the driver would.
+    fn step(core: &mut MissionCore) {
+        let now = Instant::now();
+        let close = core.close_step();
+        let Effect::Job(job) = core.apply(close, now) else {
+            panic!("the step did not close");
+        };
+        let ready = maps(core, job.step);
+        core.apply(Change::StepReady(ready), now);
+    }
+
+    fn register(core: &mut MissionCore) {
+        core.apply(
+            Change::RegisterAgent {
+                name: None,
+                token_hash: String::new(),
+            },
+            Instant::now(),
+        );
+    }
+
+    #[test]
+    fn contiguous_sequences_are_one_interval_whatever_their_order() {
+        let mut s = SequenceSet::default();
+        for q in [5, 3, 4, 7, 6, 2, 1, 0, 9, 8, 8, 3] {
+            s.insert(q);
+        }
+        assert_eq!(s.intervals(), &[(0, 9)]);
+        assert!(s.contains(0) && s.contains(9) && !s.contains(10));
+        s.insert(u64::MAX);
+        s.insert(u64::MAX - 1);
+        assert_eq!(s.intervals(), &[(0, 9), (u64::MAX - 1, u64::MAX)]);
+    }
+
+    #[test]
+    fn past_the_cap_the_closest_intervals_are_merged() {
+        let mut s = SequenceSet::default();
+        // Every third sequence: 100 runs, and one pair of runs closer than the rest.
+        for q in (0..100).map(|i| 3 * i) {
+            s.insert(q);
+        }
+        assert_eq!(s.len(), MAX_SEQUENCE_INTERVALS);
+        for q in (0..100).map(|i| 3 * i) {
+            assert!(s.contains(q), "{q} was inserted");
+        }
+        // Merging fills the lowest gaps first (all gaps are equal here).
+        assert!(s.contains(1));
+        assert!(!s.contains(3 * 99 - 1));
+        assert!(!s.contains(3 * 99 + 1));
+    }
+
+    proptest! {
+        /// Without merging the set is exactly what was inserted; with it, a superset held in at
+        /// most the cap, its intervals sorted, disjoint and not adjacent.
+        #[test]
+        fn a_sequence_set_holds_what_was_inserted_within_its_cap(
+            seqs in proptest::collection::vec(0u64..400, 0..300)
+        ) {
+            let mut s = SequenceSet::default();
+            for &q in &seqs {
+                s.insert(q);
+            }
+            prop_assert!(s.len() <= MAX_SEQUENCE_INTERVALS);
+            for w in s.intervals().windows(2) {
+                prop_assert!(w[0].0 <= w[0].1 && w[0].1 + 1 < w[1].0, "{:?}", s.intervals());
+            }
+            let inserted: BTreeSet<u64> = seqs.iter().copied().collect();
+            for q in &inserted {
+                prop_assert!(s.contains(*q));
+            }
+            let runs = inserted
+                .iter()
+                .zip(inserted.iter().skip(1))
+                .filter(|(a, b)| **a + 1 != **b)
+                .count()
+                + usize::from(!inserted.is_empty());
+            if runs <= MAX_SEQUENCE_INTERVALS {
+                prop_assert_eq!(s.len(), runs);
+                for q in 0..400 {
+                    prop_assert_eq!(s.contains(q), inserted.contains(&q));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn remembered_readings_are_bounded_and_old_resends_stay_duplicates() {
+        let steps = 200;
+        let mut core = core(steps);
+        register(&mut core);
+        let per_step = 5;
+        for k in 1..steps {
+            let t = core.time_of(k);
+            let batch = (0..per_step)
+                .map(|i| reading(k * per_step + i, t - i as f64 * 0.5, 1.0))
+                .collect();
+            assert_eq!(post(&mut core, 0, batch).unwrap().accepted, per_step as u32);
+            step(&mut core);
+            let view = core.view();
+            let bound = REMEMBERED_STEPS as u64 * per_step;
+            assert!(view.remembered_readings <= bound, "{view:?}");
+            assert_eq!(
+                view.remembered_intervals,
+                u64::from(k > REMEMBERED_STEPS as u64)
+            );
+        }
+        // A resend of step 1's readings: duplicates, though their content is forgotten.
+        let old = (0..per_step).map(|i| reading(per_step + i, 5.0 - i as f64 * 0.5, 1.0));
+        let ack = post(&mut core, 0, old.collect()).unwrap();
+        assert_eq!((ack.accepted, ack.duplicates), (0, per_step as u32));
+        // A forgotten sequence with a time after the forgotten steps is another reading: 409.
+        let t = core.time_of(core.step);
+        let e = post(&mut core, 0, vec![reading(per_step, t + 1.0, 1.0)]).unwrap_err();
+        assert_eq!(e.status, axum::http::StatusCode::CONFLICT, "{e:?}");
+        // Inside the window the content is compared.
+        let k = core.step - 3;
+        let t = core.time_of(k);
+        let e = post(&mut core, 0, vec![reading(k * per_step, t, 2.0)]).unwrap_err();
+        assert_eq!(e.status, axum::http::StatusCode::CONFLICT, "{e:?}");
+        let ack = post(&mut core, 0, vec![reading(k * per_step, t, 1.0)]).unwrap();
+        assert_eq!((ack.accepted, ack.duplicates), (0, 1));
+    }
+
+    /// Memory and file agree: a replay of the journal (through its stored form) rebuilds the
+    /// remembered readings, the forgotten sequences and the refusal counts the live core had.
+    #[test]
+    fn a_replay_rebuilds_the_remembered_readings_and_the_refusal_counts() {
+        let steps = 60;
+        let mut live = core(steps);
+        register(&mut live);
+        register(&mut live);
+        for k in 1..40 {
+            let t = live.time_of(k);
+            post(&mut live, 0, vec![reading(k, t, 1.0)]).unwrap();
+            // Agent 1 numbers sparsely, in 3 runs a step: its forgotten sequences pass the cap
+            // and merge.
+            let sparse = (0..3).map(|j| reading(1000 * k * k + 10 * j, t, 1.0));
+            post(&mut live, 1, sparse.collect()).unwrap();
+            if k % 7 == 0 {
+                // Too late, and invalid: refused, counted, not journaled until the step closes.
+                assert!(post(&mut live, 0, vec![reading(10_000, t - 5.0, 1.0)]).is_err());
+                assert!(post(&mut live, 1, vec![reading(u64::MAX, t, f64::INFINITY)]).is_err());
+            }
+            step(&mut live);
+        }
+        let stored: Vec<String> = live
+            .journal
+            .iter()
+            .map(|c| serde_json::to_string(c).unwrap())
+            .collect();
+        let mut replayed = core(steps);
+        let now = Instant::now();
+        for text in &stored {
+            match serde_json::from_str::<Change>(text).unwrap() {
+                Change::Assimilated { step } => {
+                    let ready = maps(&replayed, step);
+                    replayed.apply(Change::StepReady(ready), now);
+                }
+                change => {
+                    replayed.apply(change, now);
+                }
+            }
+        }
+        let state = |c: &MissionCore| {
+            let mut known: Vec<_> = c.known.keys().copied().collect();
+            known.sort();
+            let refused: Vec<_> = c
+                .agents
+                .iter()
+                .map(|a| (a.readings_refused, a.readings_late))
+                .collect();
+            (
+                known,
+                c.forgotten.clone(),
+                c.forgotten_until.to_bits(),
+                refused,
+            )
+        };
+        assert_eq!(state(&replayed), state(&live));
+        assert_eq!(
+            state(&live).3,
+            vec![(5, 5), (5, 0)],
+            "5 refusals each, agent 0's too late"
+        );
+        assert_eq!(live.forgotten[1].len(), MAX_SEQUENCE_INTERVALS);
+        assert_eq!(live.forgotten[0].len(), 1);
+    }
+
+    /// A journal written before the step close carried refusal counts reads as it did, and a close
+    /// without counts is written as before.
+    #[test]
+    fn a_step_close_without_refusals_keeps_its_stored_form() {
+        let old: Change = serde_json::from_str(r#"{"change":"close_step"}"#).unwrap();
+        assert!(matches!(old, Change::CloseStep { refused } if refused.is_empty()));
+        let text = serde_json::to_string(&Change::CloseStep {
+            refused: Vec::new(),
+        })
+        .unwrap();
+        assert_eq!(text, r#"{"change":"close_step"}"#);
     }
 }

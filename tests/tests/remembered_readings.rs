@@ -1,0 +1,183 @@
+//! Issue 16, item 5: the readings a mission remembers for idempotency are bounded. The server keeps
+//! whole only the pending readings and those of the last 16 closed steps (as many as the step
+//! snapshots it keeps); of older readings it keeps per agent the intervals of sequences accepted,
+//! at most 64 (server/docs/api.md "Measurements"). A resend of a reading long assimilated is still
+//! a duplicate; a resend with other content inside the window is still a 409.
+//!
+//! Before: every accepted reading of a mission stayed in memory for the mission's life (here all
+//! 1 100 of them; the mission's view had no count), so a mission at the per-step maximum grew
+//! without bound.
+
+use anyhow::Context;
+use clarity_server::api::{AgentCredentials, MeasurementAck, MissionView, StepState};
+use clarity_tests::start_server_with;
+use reqwest::blocking::Client;
+use serde_json::{Value, json};
+use std::time::Duration;
+
+const ADMIN: &str = "remembered-readings-admin";
+/// The documented window: closed steps whose readings are remembered whole.
+const WINDOW: u64 = 16;
+/// The documented cap on intervals of older sequences, per agent.
+const INTERVALS: u64 = 64;
+/// Steps the test runs: far past the window, and past the cap for the sparse agent.
+const STEPS: u64 = 100;
+/// Readings of agent 0 a step, numbered contiguously.
+const PER_STEP: u64 = 10;
+
+/// Agent 0's readings of step `k` (times in (t_{k-1}, t_k], ΔT = 5 s), with `value`.
+fn contiguous(k: u64, value: f64) -> Vec<Value> {
+    (0..PER_STEP)
+        .map(|i| {
+            json!({"sequence": k * PER_STEP + i, "time": 5.0 * k as f64 - 0.4 * i as f64,
+                   "position": [1000.0 + 10.0 * i as f64, 1000.0], "values": [value]})
+        })
+        .collect()
+}
+
+/// Agent 1's one reading of step `k`, its sequences far apart (one interval each).
+fn sparse(k: u64) -> Vec<Value> {
+    vec![json!({"sequence": 1000 * k, "time": 5.0 * k as f64,
+                "position": [2000.0, 1500.0], "values": [0.25]})]
+}
+
+#[test]
+fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> anyhow::Result<()> {
+    let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
+    let http = Client::builder().timeout(Duration::from_secs(60)).build()?;
+    let spec = json!({
+        "name": "remembered readings",
+        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
+        "grid": {"dx_m": 500.0, "dy_m": 500.0},
+        "model": {
+            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
+            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
+            "noise_std": 0.5, "components": 1
+        },
+        "sample_period_s": 5.0,
+        "target": {"default": 0.7},
+        "safety": {"separation_m": 10.0, "base": [500.0, 300.0]},
+        "clock": {"mode": "lockstep", "deadline_s": 30.0},
+        "duration_s": 5.0 * (STEPS + 50) as f64
+    });
+    let m: MissionView = http
+        .post(format!("{}/api/missions", server.url))
+        .bearer_auth(ADMIN)
+        .json(&spec)
+        .send()?
+        .error_for_status()?
+        .json()?;
+    let url = format!("{}/api/missions/{}", server.url, m.id);
+    let agents: Vec<AgentCredentials> = (0..2)
+        .map(|_| -> anyhow::Result<AgentCredentials> {
+            Ok(http
+                .post(format!("{url}/agents"))
+                .bearer_auth(ADMIN)
+                .json(&json!({}))
+                .send()?
+                .error_for_status()?
+                .json()?)
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let post = |agent: usize, step: Option<u64>, readings: Vec<Value>| {
+        http.post(format!("{url}/measurements"))
+            .bearer_auth(&agents[agent].token)
+            .json(&json!({"agent": agent, "step": step, "readings": readings}))
+            .send()
+    };
+    let remembered = || -> anyhow::Result<(u64, u64)> {
+        let v: Value = http.get(&url).send()?.error_for_status()?.json()?;
+        let readings = v["remembered_readings"]
+            .as_u64()
+            .with_context(|| format!("the mission's view has no remembered_readings: {v}"))?;
+        let intervals = v["remembered_intervals"]
+            .as_u64()
+            .with_context(|| format!("the mission's view has no remembered_intervals: {v}"))?;
+        Ok((readings, intervals))
+    };
+
+    // Whole: the last WINDOW closed steps of both agents (nothing is pending once a step is
+    // ready). Intervals: one for agent 0, at most the cap for agent 1.
+    let bound = (WINDOW * (PER_STEP + 1), 1 + INTERVALS);
+    let mut most = (0, 0);
+    for k in 0..STEPS {
+        let s: StepState = http
+            .get(format!("{url}/steps/{k}"))
+            .send()?
+            .error_for_status()?
+            .json()?;
+        assert_eq!(s.step, k);
+        let (r, i) = remembered()?;
+        assert!(
+            r <= bound.0 && i <= bound.1,
+            "step {k}: {r} readings and {i} intervals remembered, past the bound {bound:?}"
+        );
+        most = (most.0.max(r), most.1.max(i));
+        // Lockstep: both proposals wait for each other.
+        std::thread::scope(|scope| -> anyhow::Result<()> {
+            let proposals: Vec<_> = (0..2)
+                .map(|a| {
+                    let (http, url, token) = (&http, &url, &agents[a].token);
+                    scope.spawn(move || -> anyhow::Result<()> {
+                        http.post(format!("{url}/agents/{a}/proposals"))
+                            .bearer_auth(token)
+                            .json(&json!({"step": k, "plan": null}))
+                            .send()?
+                            .error_for_status()?;
+                        Ok(())
+                    })
+                })
+                .collect();
+            for p in proposals {
+                p.join()
+                    .map_err(|_| anyhow::anyhow!("a proposal panicked"))??;
+            }
+            Ok(())
+        })?;
+        let ack: MeasurementAck = post(0, Some(k + 1), contiguous(k + 1, 0.5))?
+            .error_for_status()?
+            .json()?;
+        assert_eq!(ack.accepted as u64, PER_STEP);
+        post(1, Some(k + 1), sparse(k + 1))?.error_for_status()?;
+    }
+    let total = STEPS * (PER_STEP + 1);
+    assert!(
+        total > 5 * bound.0,
+        "the test remembers {total} readings in all"
+    );
+    assert_eq!(
+        most.1,
+        1 + INTERVALS,
+        "the sparse agent's intervals reached the cap"
+    );
+
+    // A resend of step 1's readings, long assimilated: duplicates, for both agents.
+    let ack: MeasurementAck = post(0, None, contiguous(1, 0.5))?
+        .error_for_status()?
+        .json()?;
+    assert_eq!((ack.accepted, ack.duplicates as u64), (0, PER_STEP));
+    let ack: MeasurementAck = post(1, None, sparse(1))?.error_for_status()?.json()?;
+    assert_eq!((ack.accepted, ack.duplicates), (0, 1));
+
+    // Inside the window: the same content is a duplicate, other content a 409.
+    let recent = STEPS - 3;
+    let ack: MeasurementAck = post(0, None, contiguous(recent, 0.5))?
+        .error_for_status()?
+        .json()?;
+    assert_eq!(ack.duplicates as u64, PER_STEP);
+    let r = post(0, None, contiguous(recent, 0.75))?;
+    let status = r.status().as_u16();
+    let body: Value = r.json()?;
+    assert_eq!(status, 409, "{body}");
+    assert_eq!(body["field"], "readings[0].sequence", "{body}");
+
+    // An old sequence with a new time is another reading reusing the sequence: 409, not taken.
+    let t = 5.0 * STEPS as f64 + 1.0;
+    let reuse =
+        json!({"sequence": PER_STEP, "time": t, "position": [1000.0, 1000.0], "values": [0.5]});
+    let r = post(0, None, vec![reuse])?;
+    assert_eq!(r.status().as_u16(), 409, "{}", r.text()?);
+    let (r, i) = remembered()?;
+    assert!(r <= bound.0 && i <= bound.1, "{r} readings, {i} intervals");
+    Ok(())
+}
