@@ -71,6 +71,10 @@ pub const MAX_FUTURE_S: f64 = 1.0;
 /// (`GET .../steps/{k}`) and so still resend the readings of. A reading of an older step is
 /// remembered only by its sequence, in its agent's [`SequenceSet`].
 pub const REMEMBERED_STEPS: usize = KEPT_STEPS;
+/// Most points the per-step history keeps (`GET .../history`; 64 bytes each, 6.4 MB). Past it
+/// every other point before the last [`KEPT_STEPS`] is dropped (the first stays), as the archive
+/// thins its maps, so a long mission keeps an evenly thinned series.
+pub const MAX_HISTORY: usize = 100_000;
 /// Most intervals of forgotten sequences remembered per agent. An agent that numbers its readings
 /// contiguously (as `clarity-agent` does) needs one; past this the two closest are merged.
 pub const MAX_SEQUENCE_INTERVALS: usize = 64;
@@ -444,6 +448,7 @@ pub struct MissionCore {
     pub archive: Archive,
     /// Journaled changes applied since the runtime last took them for the store.
     pub journal: Vec<Change>,
+    /// One point a step, sorted by step; thinned past [`MAX_HISTORY`] points.
     pub history: Vec<HistoryPoint>,
     last_commits: Vec<CommitBrief>,
     /// Timed clocks: wall instant of mission time 0 (moved on by pauses).
@@ -524,6 +529,18 @@ fn same_maps(a: &[Vec<f64>], b: &[Vec<f64>]) -> bool {
         && a.iter().zip(b).all(|(x, y)| {
             x.len() == y.len() && x.iter().zip(y).all(|(u, v)| u.to_bits() == v.to_bits())
         })
+}
+
+/// Drops every other point of `history` but the first and the last `recent` ones (those of the
+/// kept steps, whose truth may still come).
+fn thin(history: &mut Vec<HistoryPoint>, recent: usize) {
+    let old = history.len().saturating_sub(recent);
+    let mut i = 0;
+    history.retain(|_| {
+        let keep = i % 2 == 0 || i >= old;
+        i += 1;
+        keep
+    });
 }
 
 fn same_reading(a: &Reading, b: &Reading) -> bool {
@@ -1443,8 +1460,8 @@ impl MissionCore {
                         .sum::<f64>()
                         .sqrt()
                 });
-                if let Some(h) = self.history.get_mut(step as usize) {
-                    h.rmse = rmse;
+                if let Ok(i) = self.history.binary_search_by_key(&step, |h| h.step) {
+                    self.history[i].rmse = rmse;
                 }
                 self.archive.put_truth(step, &components);
                 self.truths.insert(step, Arc::new(components));
@@ -1640,6 +1657,9 @@ impl MissionCore {
             fraction_at_target: stats.fraction_at_target,
             rmse: None,
         });
+        if self.history.len() > MAX_HISTORY {
+            thin(&mut self.history, KEPT_STEPS);
+        }
         let event = StepEvent {
             step: snapshot.step,
             time_s: snapshot.time_s,
@@ -2056,6 +2076,33 @@ mod tests {
         );
         assert_eq!(live.forgotten[1].len(), MAX_SEQUENCE_INTERVALS);
         assert_eq!(live.forgotten[0].len(), 1);
+    }
+
+    #[test]
+    fn a_thinned_history_keeps_its_first_and_recent_points_in_step_order() {
+        let point = |step: u64| HistoryPoint {
+            step,
+            time_s: 5.0 * step as f64,
+            mean: 0.5,
+            p5: 0.1,
+            min: 0.0,
+            fraction_at_target: 0.0,
+            rmse: None,
+        };
+        let mut h: Vec<HistoryPoint> = (0..=100).map(point).collect();
+        thin(&mut h, KEPT_STEPS);
+        let steps: Vec<u64> = h.iter().map(|p| p.step).collect();
+        let old = 101 - KEPT_STEPS as u64;
+        let mut expected: Vec<u64> = (0..old).step_by(2).collect();
+        expected.extend(old..=100);
+        assert_eq!(steps, expected);
+        // Thinned again later: still sorted, the first and the recent ones still there.
+        h.extend((101..=150).map(point));
+        thin(&mut h, KEPT_STEPS);
+        let steps: Vec<u64> = h.iter().map(|p| p.step).collect();
+        assert!(steps.windows(2).all(|w| w[0] < w[1]));
+        assert_eq!(steps[0], 0);
+        assert!(steps.ends_with(&(135..=150).collect::<Vec<u64>>()));
     }
 
     /// A journal written before the step close carried refusal counts reads as it did, and a close
