@@ -389,6 +389,7 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
                 wind.as_ref(),
                 &grid,
                 [&mut truth_u, &mut truth_v],
+                scenario.model.components,
             )?;
         }
         if last_step.is_some_and(|last| k >= last) {
@@ -455,8 +456,16 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
         }
 
         let t_next = (k + 1) as f64 * dt;
-        let reading = fly_step(agent.vehicle_mut(), me, k, t_next, wind.as_ref(), None)
-            .map_err(RemoteError::Protocol)?;
+        let reading = fly_step(
+            agent.vehicle_mut(),
+            me,
+            k,
+            t_next,
+            wind.as_ref(),
+            None,
+            scenario.model.components,
+        )
+        .map_err(RemoteError::Protocol)?;
         summary.readings += report(&api, &m, me, k + 1, reading, log)? as u64;
         heartbeat(&api, &m, me, &agent, t_next, config.controller, &summary)?;
         summary.steps += 1;
@@ -510,11 +519,15 @@ fn post_truth(
     wind: &dyn WindField,
     grid: &clarity_server::grid::Grid,
     [u, v]: [&mut Vec<f64>; 2],
+    components: usize,
 ) -> Result<(), RemoteError> {
     wind.truth_map(t, grid, u, v);
+    let mut maps = vec![u.clone(), v.clone()];
+    // The components the drones measure (`runner::fly_step`): the east wind alone for one.
+    maps.truncate(components);
     let upload = TruthUpload {
         step: k,
-        components: vec![u.clone(), v.clone()],
+        components: maps,
     };
     let answer = api.call_raw("PUT", &format!("{m}/truth"), Some(&upload))?;
     // A mission that finished at this step no longer takes truths (409), nor does a step the server

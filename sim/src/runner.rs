@@ -615,8 +615,10 @@ pub fn settle_step(
 }
 
 /// Flies agent `agent` through the true wind from t_k to `t_next` and returns the reading it took,
-/// as the server receives it: sequence number k + 1, the step it ends. With `on_grid`
-/// ([`FleetConfig::readings_on_grid`]) the reading is moved to the nearest node of that grid.
+/// as the server receives it: sequence number k + 1, the step it ends, and the first `components`
+/// of the wind's (east, north) components (a one-component mission measures the east wind). With
+/// `on_grid` ([`FleetConfig::readings_on_grid`]) the reading is moved to the nearest node of that
+/// grid.
 pub fn fly_step(
     vehicle: &mut SimDrone,
     agent: u32,
@@ -624,6 +626,7 @@ pub fn fly_step(
     t_next: f64,
     wind: &dyn WindField,
     on_grid: Option<&Grid>,
+    components: usize,
 ) -> Result<Option<Reading>, String> {
     vehicle
         .advance_to(t_next, wind)
@@ -646,6 +649,7 @@ pub fn fly_step(
         }
         position = node;
     }
+    values.truncate(components);
     Ok(Some(Reading {
         agent,
         sequence: k + 1,
@@ -876,6 +880,7 @@ pub fn run(
                     t_next,
                     wind_ref,
                     on_grid,
+                    scenario.model.components,
                 )
             })
             .collect();

@@ -1,33 +1,29 @@
-//! Issue 16, item 9 (last): `clarity-agent` reports a refusal of its reading as the server gave
-//! it. A simulated mission of one component cannot take the simulated drone's wind readings (two
-//! values): the agent stops with the server's 422 ("expected 1 values, got 2") instead of logging
-//! "reading dropped ... the step closed before it arrived" step after step.
-//!
-//! Not done: flying such a mission (the simulated sensor measures both wind components).
+//! `clarity-agent` flies a simulated mission of one component (its drone measures the east wind,
+//! and the truth it posts is that component), and reports a refusal of its reading as the server
+//! gave it: a mission of three components cannot take the simulated drone's two wind values, and
+//! the agent stops with the server's 422 instead of logging "reading dropped" step after step.
 
-use clarity_server::api::{AgentCredentials, MissionView};
+use clarity_server::api::{AgentCredentials, AgentView, HistoryPoint, MissionView};
 use clarity_sim::launch::sibling_binary;
 use clarity_tests::start_server_with;
 use reqwest::blocking::Client;
 use serde_json::json;
 use std::io::Read;
-use std::process::{Command, Stdio};
+use std::process::{Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 const ADMIN: &str = "agent-errors-admin";
 
-#[test]
-fn the_agent_reports_the_servers_refusal_of_its_reading_as_it_is() -> anyhow::Result<()> {
-    let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
-    let spec = json!({
-        "name": "one component",
+/// A 100 s simulated thesis mission with `components` field components.
+fn spec(components: usize) -> serde_json::Value {
+    json!({
+        "name": format!("{components} components"),
         "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
         "grid": {"dx_m": 250.0, "dy_m": 250.0},
         "model": {
             "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
             "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
-            "noise_std": 0.5, "components": 1
+            "noise_std": 0.5, "components": components
         },
         "sample_period_s": 5.0,
         "target": {"default": 0.7},
@@ -35,23 +31,32 @@ fn the_agent_reports_the_servers_refusal_of_its_reading_as_it_is() -> anyhow::Re
         "source": {"scenario": "thesis", "seed": 1},
         "clock": {"mode": "lockstep", "deadline_s": 30.0},
         "duration_s": 100.0
-    });
+    })
+}
+
+/// Creates the mission, registers one agent and runs `clarity-agent` for it until it stops (at
+/// most 90 s): the mission, its exit status and its log.
+fn fly(
+    http: &Client,
+    url: &str,
+    components: usize,
+) -> anyhow::Result<(MissionView, Option<ExitStatus>, String)> {
     let m: MissionView = http
-        .post(format!("{}/api/missions", server.url))
+        .post(format!("{url}/api/missions"))
         .bearer_auth(ADMIN)
-        .json(&spec)
+        .json(&spec(components))
         .send()?
         .error_for_status()?
         .json()?;
     let c: AgentCredentials = http
-        .post(format!("{}/api/missions/{}/agents", server.url, m.id))
+        .post(format!("{url}/api/missions/{}/agents", m.id))
         .bearer_auth(ADMIN)
         .json(&json!({}))
         .send()?
         .error_for_status()?
         .json()?;
     let mut agent = Command::new(sibling_binary("clarity-agent")?)
-        .args(["--server", &server.url, "--mission", &m.id.to_string()])
+        .args(["--server", url, "--mission", &m.id.to_string()])
         .args(["--agent", &c.agent.to_string(), "--fleet-size", "1"])
         .env("CLARITY_AGENT_TOKEN", &c.token)
         .stdin(Stdio::null())
@@ -74,9 +79,38 @@ fn the_agent_reports_the_servers_refusal_of_its_reading_as_it_is() -> anyhow::Re
     if let Some(mut e) = agent.stderr.take() {
         e.read_to_string(&mut log)?;
     }
+    Ok((m, status, log))
+}
+
+#[test]
+fn the_agent_flies_a_one_component_mission_to_the_end() -> anyhow::Result<()> {
+    let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
+    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
+    let (m, status, log) = fly(&http, &server.url, 1)?;
+    let status = status.ok_or_else(|| anyhow::anyhow!("the agent did not stop: {log}"))?;
+    assert!(status.success(), "{log}");
+    assert!(!log.contains("reading dropped"), "{log}");
+    let base = format!("{}/api/missions/{}", server.url, m.id);
+    let agents: Vec<AgentView> = http.get(format!("{base}/agents")).send()?.json()?;
+    // 20 steps of 5 s, one reading each, none refused.
+    assert_eq!((agents[0].readings, agents[0].readings_refused), (20, 0));
+    // The truth it posted has the mission's one component: every step after the first is scored.
+    let history: Vec<HistoryPoint> = http.get(format!("{base}/history")).send()?.json()?;
+    let last = history
+        .last()
+        .ok_or_else(|| anyhow::anyhow!("no history"))?;
+    assert!(last.rmse.is_some_and(f64::is_finite), "{history:?}");
+    Ok(())
+}
+
+#[test]
+fn the_agent_reports_the_servers_refusal_of_its_reading_as_it_is() -> anyhow::Result<()> {
+    let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
+    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
+    let (_, status, log) = fly(&http, &server.url, 3)?;
     assert!(!log.contains("reading dropped"), "{log}");
     let status = status.ok_or_else(|| anyhow::anyhow!("the agent did not stop: {log}"))?;
     assert!(!status.success(), "{log}");
-    assert!(log.contains("422") && log.contains("expected 1"), "{log}");
+    assert!(log.contains("422") && log.contains("expected 3"), "{log}");
     Ok(())
 }
