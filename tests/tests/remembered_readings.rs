@@ -1,12 +1,13 @@
 //! Issue 16, item 5: the readings a mission remembers for idempotency are bounded. The server keeps
-//! whole only the pending readings and those of the last 16 closed steps (as many as the step
-//! snapshots it keeps); of older readings it keeps per agent the intervals of sequences accepted,
-//! at most 64 (server/docs/api.md "Measurements"). A resend of a reading long assimilated is still
-//! a duplicate; a resend with other content inside the window is still a 409.
+//! whole the pending readings and those of the last 16 closed steps (as many as the step snapshots
+//! it keeps), and of older steps while it remembers at most 10 000; of the readings it forgets it
+//! keeps per agent the intervals of sequences accepted, at most 64 (server/docs/api.md
+//! "Measurements"). A resend of a reading long assimilated is still a duplicate; a resend with
+//! other content of a reading remembered whole is still a 409.
 //!
 //! Before: every accepted reading of a mission stayed in memory for the mission's life (here all
-//! 1 100 of them; the mission's view had no count), so a mission at the per-step maximum grew
-//! without bound.
+//! 15 300 of them; the mission's view had no count: with a count and nothing forgotten this test
+//! fails at step 99), so a mission at the per-step maximum grew without bound.
 
 use anyhow::Context;
 use clarity_server::api::{AgentCredentials, MeasurementAck, MissionView, StepState};
@@ -16,29 +17,36 @@ use serde_json::{Value, json};
 use std::time::Duration;
 
 const ADMIN: &str = "remembered-readings-admin";
-/// The documented window: closed steps whose readings are remembered whole.
-const WINDOW: u64 = 16;
+/// The documented window: readings remembered whole, whatever their age, before old steps are
+/// forgotten (never the last 16 closed steps, which hold fewer here).
+const WINDOW: u64 = 10_000;
 /// The documented cap on intervals of older sequences, per agent.
 const INTERVALS: u64 = 64;
 /// Steps the test runs: far past the window, and past the cap for the sparse agent.
-const STEPS: u64 = 100;
+const STEPS: u64 = 150;
 /// Readings of agent 0 a step, numbered contiguously.
-const PER_STEP: u64 = 10;
+const PER_STEP: u64 = 100;
+/// Readings of agent 1 a step, each its own interval.
+const SPARSE: u64 = 2;
 
 /// Agent 0's readings of step `k` (times in (t_{k-1}, t_k], ΔT = 5 s), with `value`.
 fn contiguous(k: u64, value: f64) -> Vec<Value> {
     (0..PER_STEP)
         .map(|i| {
-            json!({"sequence": k * PER_STEP + i, "time": 5.0 * k as f64 - 0.4 * i as f64,
+            json!({"sequence": k * PER_STEP + i, "time": 5.0 * k as f64 - 0.04 * i as f64,
                    "position": [1000.0 + 10.0 * i as f64, 1000.0], "values": [value]})
         })
         .collect()
 }
 
-/// Agent 1's one reading of step `k`, its sequences far apart (one interval each).
+/// Agent 1's readings of step `k`, their sequences far apart (one interval each).
 fn sparse(k: u64) -> Vec<Value> {
-    vec![json!({"sequence": 1000 * k, "time": 5.0 * k as f64,
-                "position": [2000.0, 1500.0], "values": [0.25]})]
+    (0..SPARSE)
+        .map(|j| {
+            json!({"sequence": 1000 * k + 500 * j, "time": 5.0 * k as f64 - j as f64,
+                   "position": [2000.0, 1500.0], "values": [0.25]})
+        })
+        .collect()
 }
 
 #[test]
@@ -96,9 +104,9 @@ fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> an
         Ok((readings, intervals))
     };
 
-    // Whole: the last WINDOW closed steps of both agents (nothing is pending once a step is
-    // ready). Intervals: one for agent 0, at most the cap for agent 1.
-    let bound = (WINDOW * (PER_STEP + 1), 1 + INTERVALS);
+    // Whole: at most WINDOW (nothing is pending once a step is ready, and 16 steps hold fewer).
+    // Intervals: one for agent 0, at most the cap for agent 1.
+    let bound = (WINDOW, 1 + INTERVALS);
     let mut most = (0, 0);
     for k in 0..STEPS {
         let s: StepState = http
@@ -139,11 +147,16 @@ fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> an
             .json()?;
         assert_eq!(ack.accepted as u64, PER_STEP);
         post(1, Some(k + 1), sparse(k + 1))?.error_for_status()?;
+        if k == 50 {
+            // Nothing forgotten yet: a resend of step 1 with other content is a 409.
+            let r = post(0, None, contiguous(1, 0.75))?;
+            assert_eq!(r.status().as_u16(), 409, "{}", r.text()?);
+        }
     }
-    let total = STEPS * (PER_STEP + 1);
+    let total = STEPS * (PER_STEP + SPARSE);
     assert!(
-        total > 5 * bound.0,
-        "the test remembers {total} readings in all"
+        2 * total > 3 * bound.0,
+        "the test sends {total} readings in all"
     );
     assert_eq!(
         most.1,
@@ -157,9 +170,9 @@ fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> an
         .json()?;
     assert_eq!((ack.accepted, ack.duplicates as u64), (0, PER_STEP));
     let ack: MeasurementAck = post(1, None, sparse(1))?.error_for_status()?.json()?;
-    assert_eq!((ack.accepted, ack.duplicates), (0, 1));
+    assert_eq!((ack.accepted, ack.duplicates as u64), (0, SPARSE));
 
-    // Inside the window: the same content is a duplicate, other content a 409.
+    // Remembered whole: the same content is a duplicate, other content a 409.
     let recent = STEPS - 3;
     let ack: MeasurementAck = post(0, None, contiguous(recent, 0.5))?
         .error_for_status()?

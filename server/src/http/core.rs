@@ -66,11 +66,17 @@ pub const MAX_LAG_S: f64 = 2.0;
 /// Most seconds a reading may lie beyond the next step time.
 pub const MAX_FUTURE_S: f64 = 1.0;
 
-/// Closed steps whose readings are remembered whole (with the pending ones) for idempotency:
-/// as many as the step snapshots kept, the steps an agent that lags or retries can still fetch
-/// (`GET .../steps/{k}`) and so still resend the readings of. A reading of an older step is
-/// remembered only by its sequence, in its agent's [`SequenceSet`].
+/// Closed steps whose readings are always remembered whole (with the pending ones) for
+/// idempotency: as many as the step snapshots kept, the steps an agent that lags or retries can
+/// still fetch (`GET .../steps/{k}`) and so still resend the readings of. Older steps are
+/// remembered whole too while the mission remembers at most [`REMEMBERED_READINGS`]; past that
+/// the oldest are forgotten, their readings remembered only by their sequences, in their agents'
+/// [`SequenceSet`]s. So at most 17 × the mission's per-step limit are remembered whole (the
+/// pending readings and 16 steps of them; [`REMEMBERED_READINGS`] is below that).
 pub const REMEMBERED_STEPS: usize = KEPT_STEPS;
+/// Readings a mission remembers whole, whatever their age, before it forgets old steps' content:
+/// a mission that never passes it answers a resend with other content with 409 at any time.
+pub const REMEMBERED_READINGS: usize = 10_000;
 /// Most points the per-step history keeps (`GET .../history`; 64 bytes each, 6.4 MB). Past it
 /// every other point before the last [`KEPT_STEPS`] is dropped (the first stays), as the archive
 /// thins its maps, so a long mission keeps an evenly thinned series.
@@ -427,7 +433,8 @@ pub struct MissionCore {
     /// Readings must be later than this: the time of the latest closed step.
     closed_time: f64,
     /// The accepted readings remembered whole, by (agent, sequence): the pending ones and those
-    /// of the last [`REMEMBERED_STEPS`] closed steps.
+    /// of the last [`REMEMBERED_STEPS`] closed steps, and of older steps while there are at most
+    /// [`REMEMBERED_READINGS`].
     known: HashMap<(u32, u64), Reading>,
     /// The keys in `known` of each of those closed steps, with the step's time, oldest first.
     remembered_steps: VecDeque<(f64, Vec<(u32, u64)>)>,
@@ -1496,12 +1503,15 @@ impl MissionCore {
         }
     }
 
-    /// Remembers whole the readings of the step of `time_s` just closed, and forgets the content
-    /// of the step that leaves the last [`REMEMBERED_STEPS`], keeping its readings' sequences.
+    /// Remembers whole the readings of the step of `time_s` just closed and, while more than
+    /// [`REMEMBERED_READINGS`] are remembered, forgets the content of the oldest steps but the
+    /// last [`REMEMBERED_STEPS`], keeping their readings' sequences.
     fn remember(&mut self, time_s: f64, batch: &[Reading]) {
         let keys = batch.iter().map(|r| (r.agent, r.sequence)).collect();
         self.remembered_steps.push_back((time_s, keys));
-        while self.remembered_steps.len() > REMEMBERED_STEPS {
+        while self.remembered_steps.len() > REMEMBERED_STEPS
+            && self.known.len() > REMEMBERED_READINGS
+        {
             let Some((time, keys)) = self.remembered_steps.pop_front() else {
                 break;
             };
@@ -1980,25 +1990,35 @@ mod tests {
         let steps = 200;
         let mut core = core(steps);
         register(&mut core);
-        let per_step = 5;
+        let per_step = 100;
+        let old = || (0..per_step).map(|i| reading(per_step + i, 5.0 - i as f64 * 0.04, 1.0));
         for k in 1..steps {
             let t = core.time_of(k);
             let batch = (0..per_step)
-                .map(|i| reading(k * per_step + i, t - i as f64 * 0.5, 1.0))
+                .map(|i| reading(k * per_step + i, t - i as f64 * 0.04, 1.0))
                 .collect();
             assert_eq!(post(&mut core, 0, batch).unwrap().accepted, per_step as u32);
             step(&mut core);
             let view = core.view();
-            let bound = REMEMBERED_STEPS as u64 * per_step;
-            assert!(view.remembered_readings <= bound, "{view:?}");
-            assert_eq!(
-                view.remembered_intervals,
-                u64::from(k > REMEMBERED_STEPS as u64)
+            // 16 steps of 100 readings are fewer than REMEMBERED_READINGS: that is the bound.
+            assert!(
+                view.remembered_readings <= REMEMBERED_READINGS as u64,
+                "{view:?}"
             );
+            let forgetting = k * per_step > REMEMBERED_READINGS as u64;
+            assert_eq!(view.remembered_intervals, u64::from(forgetting));
+            if k == 50 {
+                // Nothing forgotten yet: other content is a 409 at any age.
+                let changed = old().map(|mut r| {
+                    r.values[0] = 3.0;
+                    r
+                });
+                let e = post(&mut core, 0, changed.collect()).unwrap_err();
+                assert_eq!(e.status, axum::http::StatusCode::CONFLICT, "{e:?}");
+            }
         }
         // A resend of step 1's readings: duplicates, though their content is forgotten.
-        let old = (0..per_step).map(|i| reading(per_step + i, 5.0 - i as f64 * 0.5, 1.0));
-        let ack = post(&mut core, 0, old.collect()).unwrap();
+        let ack = post(&mut core, 0, old().collect()).unwrap();
         assert_eq!((ack.accepted, ack.duplicates), (0, per_step as u32));
         // A forgotten sequence with a time after the forgotten steps is another reading: 409.
         let t = core.time_of(core.step);
@@ -2021,16 +2041,19 @@ mod tests {
         let mut live = core(steps);
         register(&mut live);
         register(&mut live);
-        for k in 1..40 {
+        for k in 1..50 {
             let t = live.time_of(k);
-            post(&mut live, 0, vec![reading(k, t, 1.0)]).unwrap();
+            // Agent 0 numbers contiguously, 400 readings a step: the mission passes
+            // REMEMBERED_READINGS and forgets its oldest steps.
+            let bulk = (0..400).map(|i| reading(400 * k + i, t - i as f64 * 0.01, 1.0));
+            post(&mut live, 0, bulk.collect()).unwrap();
             // Agent 1 numbers sparsely, in 3 runs a step: its forgotten sequences pass the cap
             // and merge.
             let sparse = (0..3).map(|j| reading(1000 * k * k + 10 * j, t, 1.0));
             post(&mut live, 1, sparse.collect()).unwrap();
             if k % 7 == 0 {
                 // Too late, and invalid: refused, counted, not journaled until the step closes.
-                assert!(post(&mut live, 0, vec![reading(10_000, t - 5.0, 1.0)]).is_err());
+                assert!(post(&mut live, 0, vec![reading(u64::MAX, t - 5.0, 1.0)]).is_err());
                 assert!(post(&mut live, 1, vec![reading(u64::MAX, t, f64::INFINITY)]).is_err());
             }
             step(&mut live);
@@ -2071,8 +2094,8 @@ mod tests {
         assert_eq!(state(&replayed), state(&live));
         assert_eq!(
             state(&live).3,
-            vec![(5, 5), (5, 0)],
-            "5 refusals each, agent 0's too late"
+            vec![(7, 7), (7, 0)],
+            "7 refusals each, agent 0's too late"
         );
         assert_eq!(live.forgotten[1].len(), MAX_SEQUENCE_INTERVALS);
         assert_eq!(live.forgotten[0].len(), 1);
