@@ -779,7 +779,8 @@ pub struct AgentView {
     pub refusals: u64,
     pub holds: u64,
     /// Readings of this agent the server refused (every reading of a refused batch: invalid, too
-    /// late, past a limit), since the server started.
+    /// late, past a limit), over the mission (journaled with the next step close, so a restart
+    /// keeps them).
     #[serde(default)]
     pub readings_refused: u64,
     /// Of those, the ones that arrived after their step had closed (too late).

@@ -234,7 +234,7 @@ fn metrics_text(app: &App) -> String {
     family(
         "clarity_readings_refused_total",
         "counter",
-        "Readings refused, per agent (since the server started).",
+        "Readings refused, per agent (over the mission).",
         &mut |o| {
             for (id, refused) in &refused {
                 for (agent, n, _) in refused {
@@ -249,7 +249,7 @@ fn metrics_text(app: &App) -> String {
     family(
         "clarity_readings_late_total",
         "counter",
-        "Readings refused because their step had closed, per agent (since the server started).",
+        "Readings refused because their step had closed, per agent (over the mission).",
         &mut |o| {
             for (id, refused) in &refused {
                 for (agent, _, n) in refused {
