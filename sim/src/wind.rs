@@ -87,13 +87,34 @@ impl WindDataset {
     /// Reads a CF-convention netCDF-3 file with (time, lat, lon) or (time, y, x) wind variables,
     /// found by `standard_name` eastward_wind / northward_wind or by name (u, v, …). Units must be a
     /// speed (m/s or knots); any `_FillValue` / `missing_value` / NaN in the data is refused.
+    ///
+    /// The shipped dataset ([`blizzard_1996_path`]) is built into the binary: where that path does
+    /// not exist (a binary installed or copied away from the source tree), its built-in copy is
+    /// read instead.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, WindError> {
         let path = path.as_ref();
-        check_signature(path)?;
+        Self::read(path, path == blizzard_1996_path() && !path.exists())
+    }
+
+    /// Reads `path`, or with `built_in` the built-in copy of the shipped dataset under its name.
+    fn read(path: &Path, built_in: bool) -> Result<Self, WindError> {
+        if !built_in {
+            check_signature(path)?;
+        }
         let read_err = |e: netcdf3::error::ReadError| read_error(path, e);
+        let open = || {
+            if built_in {
+                FileReader::open_seek_read(
+                    &path.display().to_string(),
+                    Box::new(std::io::Cursor::new(BLIZZARD_1996)),
+                )
+            } else {
+                FileReader::open(path)
+            }
+        };
         // The header, owned, so the reader stays free to read variables.
-        let (ds, _) = FileReader::open(path).map_err(read_err)?.close();
-        let mut reader = FileReader::open(path).map_err(read_err)?;
+        let (ds, _) = open().map_err(read_err)?.close();
+        let mut reader = open().map_err(read_err)?;
         let find = |standard: &str, names: &[&str]| -> Option<String> {
             ds.get_vars()
                 .iter()
@@ -544,8 +565,35 @@ impl WindField for GriddedWind {
     }
 }
 
+/// The bytes of the shipped dataset (365 KB), built in so that the demo runs from an installed or
+/// copied `clarity-sim` (and the `clarity-agent`s it launches) without the source tree.
+const BLIZZARD_1996: &[u8] = include_bytes!("../data/blizzard1996_wind.nc");
+
 /// The wind dataset shipped with the repository: surface wind of the January 1996 blizzard
-/// (`sim/data/README.md` has its origin and licence).
+/// (`sim/data/README.md` has its origin and licence). [`WindDataset::open`] reads its built-in
+/// copy when this path does not exist.
 pub fn blizzard_1996_path() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("data/blizzard1996_wind.nc")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_built_in_blizzard_reads_as_the_shipped_file() {
+        let path = blizzard_1996_path();
+        let file = WindDataset::read(&path, false).unwrap();
+        let built_in = WindDataset::read(&path, true).unwrap();
+        assert_eq!(
+            (&file.times, &file.x, &file.y, &file.description),
+            (
+                &built_in.times,
+                &built_in.x,
+                &built_in.y,
+                &built_in.description
+            )
+        );
+        assert!(file.u == built_in.u && file.v == built_in.v);
+    }
 }
