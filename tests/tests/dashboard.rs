@@ -17,7 +17,7 @@ use clarity_server::estimator::Assimilation;
 use clarity_tests::{small_scenario, start_server};
 use headless_chrome::browser::tab::point::Point;
 use headless_chrome::protocol::cdp::types::Event;
-use headless_chrome::protocol::cdp::{HeapProfiler, Log, Page, Performance, Runtime};
+use headless_chrome::protocol::cdp::{Emulation, HeapProfiler, Log, Page, Performance, Runtime};
 use headless_chrome::{Browser, LaunchOptions, Tab};
 use serde_json::{Value, json};
 use std::ffi::OsStr;
@@ -300,6 +300,34 @@ impl Dashboard {
             .lock()
             .map(|v| v.iter().filter(|e| !expected(e)).cloned().collect())
             .unwrap_or_default()
+    }
+
+    /// Presses `key` (a key name of headless_chrome's US layout: "ArrowLeft", " ", "l", "Escape")
+    /// at whatever has the focus, as a person would (keydown and keyup, trusted).
+    fn press(&self, key: &str) -> anyhow::Result<()> {
+        self.tab.press_key(key)?;
+        Ok(())
+    }
+
+    /// Lays the page out as a window of `width` × `height` CSS px (`mobile`: a phone's viewport).
+    fn viewport(&self, width: u32, height: u32, mobile: bool) -> anyhow::Result<()> {
+        self.tab.call_method(Emulation::SetDeviceMetricsOverride {
+            width,
+            height,
+            device_scale_factor: 1.0,
+            mobile,
+            scale: None,
+            screen_width: None,
+            screen_height: None,
+            position_x: None,
+            position_y: None,
+            dont_set_visible_size: None,
+            screen_orientation: None,
+            viewport: None,
+            display_feature: None,
+            device_posture: None,
+        })?;
+        Ok(())
     }
 
     fn metrics(
@@ -732,6 +760,14 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
             .all(|p| p.state == ProcessState::Exited),
         "{fleet:?}"
     );
+    // The table says so at once, not "active" until the server marks them lost for their silence.
+    dash.wait_for(
+        "the table shows the stopped drones",
+        5,
+        "const rows = [...document.querySelectorAll('#fleet-table tbody tr')];
+         return rows.length === 3 && rows.every((r) => ['stopped', 'lost'].includes(r.querySelector('.c-state').textContent)
+           && r.querySelector('.c-link').textContent === 'exited')",
+    )?;
 
     // No console errors but the one 422 the refused form caused.
     let errors = dash.unexpected_errors(|e| {
@@ -744,7 +780,392 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
     Ok(())
 }
 
-/// Ten drones flown by this test through the agents' API, one step at a time: each posts its
+/// How a [`ScriptedFleet`] flies.
+#[derive(Debug, Clone, Copy)]
+struct Script {
+    drones: u32,
+    /// The battery drains linearly from full to empty over this many mission seconds.
+    battery_life_s: f64,
+    /// Drone `.0` falls silent (no proposal, reading or heartbeat) from step `.1` on.
+    silent: Option<(u32, u64)>,
+}
+
+/// The map's size on screen: the canvases' box and the domain drawn in it (CSS px).
+fn map_size(dash: &Dashboard) -> anyhow::Result<Value> {
+    dash.eval(
+        "const r = document.getElementById('map-stack').getBoundingClientRect();
+         const s = clarity.state.spec.domain;
+         const a = clarity.screenOf(s.x0_m || 0, s.y0_m || 0);
+         const b = clarity.screenOf((s.x0_m || 0) + s.width_m, (s.y0_m || 0) + s.height_m);
+         return {w: r.width, h: r.height, left: r.left, right: r.right,
+                 domain_w: b.x - a.x, domain_h: a.y - b.y, page_w: document.documentElement.clientWidth}",
+    )
+}
+
+/// Replay after a reload, states that stay true, what the user must see, the keyboard and the
+/// narrow layouts (issue 17), against four drones scripted through the agents' API on a short
+/// mission under an accelerated clock of 6 steps per wall second: drone 3 falls silent at step 10
+/// (the server marks it lost after 10 s, about step 70) and the mission ends at step 200.
+#[test]
+fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() -> anyhow::Result<()>
+{
+    let _one = BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let server = start_server()?;
+    let admin = server.admin()?;
+    let steps = 200u64;
+    let scenario = small_scenario(5.0 * steps as f64, false)?;
+    let mission =
+        admin.create_mission(&scenario, 3, 50.0, ClockSpec::Accelerated { factor: 30.0 })?;
+    let id = mission.id;
+    let map: MapView = admin.get(&format!("/api/missions/{id}/maps/clarity"))?;
+    let life = 5.0 * steps as f64;
+    let script = Script {
+        drones: 4,
+        battery_life_s: life,
+        silent: Some((3, 10)),
+    };
+    let _fleet = ScriptedFleet::start(&server.url, &server.admin_token, id, script, map.grid)?;
+    let dash = Dashboard::open(&format!("{}/?mission={id}", server.url), "reload")?;
+    dash.wait_for(
+        "4 drones fly and 40 steps have passed",
+        60,
+        "const d = clarity.debug(); return d.agents === 4 && d.latestStep >= 40 && d.shown",
+    )?;
+
+    // Reload, and replay step 20 at once: its map (the server is asked at once whether it keeps
+    // past steps) and every drone where the server's archive has it then.
+    dash.tab.reload(false, None)?;
+    dash.wait_for(
+        "the reloaded page has its mission",
+        30,
+        &format!(
+            "return !!window.clarity && clarity.debug().mission === {id} && clarity.debug().latestStep >= 40
+               && clarity.debug().agents === 4"
+        ),
+    )?;
+    let k = 20u64;
+    dash.eval(&format!(
+        "const s = document.getElementById('scrub'); s.value = '{k}';
+         s.dispatchEvent(new Event('input', {{bubbles: true}})); return true"
+    ))?;
+    // Well under the 10 s the page used to wait before asking.
+    dash.wait_for(
+        "the replayed step's map is drawn after the reload",
+        6,
+        &format!(
+            "const d = clarity.debug();
+             return d.mode === 'replay' && d.serverSteps && d.shown && d.shown.step === {k} && d.shown.mapStep === {k}"
+        ),
+    )?;
+    let then: Value = admin.get(&format!("/api/missions/{id}/trajectories?step={k}"))?;
+    let want: Vec<(u64, f64, f64)> = then["agents"]
+        .as_array()
+        .ok_or_else(|| anyhow::anyhow!("no agents in {then}"))?
+        .iter()
+        .filter_map(|a| {
+            let p = a["position"].as_array()?;
+            Some((a["agent"].as_u64()?, p[0].as_f64()?, p[1].as_f64()?))
+        })
+        .collect();
+    assert_eq!(
+        want.len(),
+        4,
+        "the archive has every drone at step {k}: {then}"
+    );
+    let markers = dash.wait_for(
+        "every drone is drawn where the archive has it at the replayed step",
+        10,
+        &format!(
+            "const want = {};
+             const m = clarity.debug().markers;
+             const ok = want.every(([i, x, y]) => m.some((q) => q.i === i && Math.abs(q.x - x) < 0.01 && Math.abs(q.y - y) < 0.01));
+             return m.length === want.length && ok ? m : null",
+            serde_json::to_string(&want)?
+        ),
+    )?;
+    // Labels beside nearby markers never overlap.
+    let overlap = dash.eval(
+        "const l = clarity.debug().labels;
+         for (let a = 0; a < l.length; a++) for (let b = a + 1; b < l.length; b++) {
+           const p = l[a], q = l[b];
+           if (p.x < q.x + q.w && q.x < p.x + p.w && p.y < q.y + q.h && q.y < p.y + p.h) return [p, q];
+         }
+         return null",
+    )?;
+    assert_eq!(overlap, Value::Null, "labels overlap; markers {markers}");
+    // The table follows the replayed step.
+    let when = dash.wait_for(
+        "the fleet table says which step it shows",
+        5,
+        "const t = document.getElementById('fleet-when').textContent; return t.includes('step') ? t : null",
+    )?;
+    assert!(
+        when.as_str()
+            .is_some_and(|t| t.contains(&format!("step {k}"))),
+        "{when}"
+    );
+    dash.screenshot("1-replay-after-reload")?;
+
+    // A step this page received: the table shows that step's battery, not the latest one.
+    let seen = dash
+        .eval("return clarity.debug().latestStep")?
+        .as_u64()
+        .unwrap_or(0)
+        + 3;
+    dash.wait_for(
+        "15 more steps pass",
+        30,
+        &format!("return clarity.debug().latestStep >= {}", seen + 15),
+    )?;
+    dash.eval(&format!(
+        "const s = document.getElementById('scrub'); s.value = '{seen}';
+         s.dispatchEvent(new Event('input', {{bubbles: true}})); return true"
+    ))?;
+    let shown = dash.wait_for(
+        "the table shows the replayed step's batteries",
+        10,
+        &format!(
+            "if (clarity.debug().replayStep !== {seen}) return null;
+             const t = [...document.querySelectorAll('#fleet-table tbody tr')].slice(0, 3).map((r) => r.querySelector('.c-batt').textContent);
+             return t.every((x) => x.endsWith('%')) ? t.map((x) => parseFloat(x)) : null"
+        ),
+    )?;
+    // The scripted battery at step k is 1 − 5 k / life; the event of step k carries the
+    // heartbeat of step k or k − 1.
+    let expected = 100.0 * (1.0 - 5.0 * seen as f64 / life);
+    for b in shown.as_array().into_iter().flatten() {
+        let b = b.as_f64().unwrap_or(f64::NAN);
+        assert!(
+            (b - expected).abs() <= 2.0,
+            "battery {b}% at step {seen}, expected about {expected:.0}%"
+        );
+    }
+    let legend = dash.eval(
+        "return [...document.querySelectorAll('#battery-legend .legend-item')].map((e) => e.textContent)",
+    )?;
+    assert_eq!(
+        legend.as_array().map(Vec::len),
+        Some(4),
+        "the battery chart's legend: {legend}"
+    );
+
+    // Drone 3 is lost: an alert, and the table says so.
+    let lost = dash.wait_for(
+        "drone 3 is shown lost, with an alert",
+        40,
+        "if (clarity.debug().mode !== 'live') document.getElementById('go-live').click();
+         const row = document.querySelector('#fleet-table tbody tr:nth-child(4)');
+         const a = clarity.debug().alerts.find((t) => t.includes('#3') && t.includes('lost'));
+         return row && row.querySelector('.c-state').textContent === 'lost'
+           && row.querySelector('.c-link').textContent === 'lost' && a ? a : null",
+    )?;
+    eprintln!("alert: {lost}");
+
+    // The keyboard: ← / → step, Space plays and pauses, L goes live; not while typing.
+    dash.eval(&format!(
+        "const s = document.getElementById('scrub'); s.value = '{seen}';
+         s.dispatchEvent(new Event('input', {{bubbles: true}})); return true"
+    ))?;
+    dash.eval("document.activeElement.blur(); return true")?;
+    dash.press("ArrowLeft")?;
+    dash.wait_for(
+        "← steps back",
+        5,
+        &format!("return clarity.debug().replayStep === {}", seen - 1),
+    )?;
+    dash.press("ArrowRight")?;
+    dash.wait_for(
+        "→ steps forward",
+        5,
+        &format!("return clarity.debug().replayStep === {seen}"),
+    )?;
+    dash.press(" ")?;
+    dash.wait_for(
+        "Space plays the replay",
+        5,
+        &format!("const d = clarity.debug(); return d.playing && d.replayStep > {seen}"),
+    )?;
+    dash.press(" ")?;
+    dash.wait_for("Space pauses it", 5, "return !clarity.debug().playing")?;
+    dash.press("l")?;
+    dash.wait_for("L goes live", 5, "return clarity.debug().mode === 'live'")?;
+    dash.press(" ")?;
+    dash.wait_for(
+        "Space freezes the live view",
+        5,
+        "const d = clarity.debug(); return d.mode === 'replay' && !d.playing",
+    )?;
+    dash.eval("document.getElementById('trail-length').focus(); return true")?;
+    let before = dash.debug()?;
+    dash.press("l")?;
+    dash.press("ArrowLeft")?;
+    std::thread::sleep(Duration::from_millis(300));
+    let after = dash.debug()?;
+    assert_eq!(
+        (after["mode"].clone(), after["replayStep"].clone()),
+        (before["mode"].clone(), before["replayStep"].clone()),
+        "keys typed in a form field moved the timeline"
+    );
+    dash.eval("document.activeElement.blur(); return true")?;
+    dash.press("l")?;
+    dash.wait_for(
+        "L goes live again",
+        5,
+        "return clarity.debug().mode === 'live'",
+    )?;
+    // Esc closes the dialogs: the setup form, and a confirmation (which then launches nothing).
+    dash.click("#new-mission")?;
+    dash.wait_for(
+        "the form opens",
+        5,
+        "return !document.getElementById('setup').hidden",
+    )?;
+    dash.press("Escape")?;
+    dash.wait_for(
+        "Esc closes the form",
+        5,
+        "return document.getElementById('setup').hidden",
+    )?;
+    dash.set(&[("token", server.admin_token.clone())])?;
+    dash.eval("document.activeElement.blur(); return true")?;
+    dash.click("#fleet-launch")?;
+    dash.wait_for(
+        "the launch asks for confirmation",
+        5,
+        "return !document.getElementById('confirm').hidden",
+    )?;
+    dash.press("Escape")?;
+    dash.wait_for(
+        "Esc closes the confirmation",
+        5,
+        "return document.getElementById('confirm').hidden",
+    )?;
+    let launched: FleetView = admin.get(&format!("/api/missions/{id}/fleet"))?;
+    assert!(launched.processes.is_empty(), "Esc launched: {launched:?}");
+
+    // Narrow windows keep a usable map: a tablet's 800 px and a phone's 390 px.
+    for (w, h, mobile) in [(800, 900, false), (390, 844, true)] {
+        dash.viewport(w, h, mobile)?;
+        let size = dash.wait_for(
+            &format!("the map is laid out at {w} px"),
+            10,
+            &format!(
+                "if (window.innerWidth !== {w}) return null;
+                 const d = clarity.debug(); return d.shown ? true : null"
+            ),
+        )?;
+        std::thread::sleep(Duration::from_millis(300));
+        let size = map_size(&dash).map(|s| json!([size, s]))?;
+        let s = &size[1];
+        let f = |k: &str| s[k].as_f64().unwrap_or(0.0);
+        assert!(
+            f("w") >= 300.0 && f("h") >= 250.0 && f("domain_w") >= 280.0,
+            "at {w} px the map is too small: {s}"
+        );
+        assert!(
+            f("left") >= 0.0 && f("right") <= f64::from(w) + 0.5,
+            "at {w} px the map does not fit the width: {s}"
+        );
+        dash.screenshot(&format!("2-narrow-{w}"))?;
+    }
+    dash.tab
+        .call_method(Emulation::ClearDeviceMetricsOverride(None))?;
+
+    // The mission finishes: shown at once, without a reload.
+    let finished = dash.wait_for(
+        "the finished mission is shown without a reload",
+        60,
+        "const states = [...document.querySelectorAll('#fleet-table .c-state')].map((e) => e.textContent);
+         const d = clarity.debug();
+         return document.getElementById('mission-status').textContent === 'finished'
+           && states.length === 4 && states.every((s) => s === 'finished')
+           && document.getElementById('fleet-launch').disabled
+           && d.plansDrawn === 0
+           && d.alerts.some((t) => t.includes('finished')) ? d.alerts : null",
+    )?;
+    let view: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    assert_eq!(view.status, MissionStatus::Finished, "{finished}");
+    dash.screenshot("3-finished")?;
+    // Alerts go with their × or with Esc.
+    let n = finished.as_array().map_or(0, Vec::len);
+    dash.click("#alerts .alert .alert-close")?;
+    dash.wait_for(
+        "× dismisses an alert",
+        5,
+        &format!("return clarity.debug().alerts.length === {}", n - 1),
+    )?;
+    dash.press("Escape")?;
+    dash.wait_for(
+        "Esc dismisses the alerts",
+        5,
+        "return clarity.debug().alerts.length === 0",
+    )?;
+
+    // The per-drone CSV: a row per drone and step the page holds.
+    let csv = dash.eval("return clarity.dronesCsv()")?;
+    let csv = csv.as_str().unwrap_or_default();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next(),
+        Some(
+            "step,time_s,agent,x_m,y_m,battery,state,commits,holds,readings,readings_refused,readings_late"
+        )
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    for a in 0..4 {
+        let full = rows
+            .iter()
+            .filter(|r| {
+                r.len() == 12
+                    && r[2] == a.to_string()
+                    && !r[3].is_empty()
+                    && !r[5].is_empty()
+                    && !r[7].is_empty()
+            })
+            .count();
+        assert!(full >= 20, "drone {a}: {full} full rows in the CSV");
+    }
+    let refused = rows
+        .iter()
+        .filter(|r| r.len() == 12 && !r[10].is_empty())
+        .count();
+    assert!(refused > 0, "no refused-readings counts in the CSV");
+
+    let errors = dash.unexpected_errors(|_| false);
+    assert!(errors.is_empty(), "console errors: {errors:#?}");
+    Ok(())
+}
+
+/// Labels of drones close together are placed apart: none overlaps another or covers a marker
+/// (`placeLabels` of web/js/map.js, run in the page).
+#[test]
+fn labels_of_drones_close_together_do_not_overlap_in_chromium() -> anyhow::Result<()> {
+    let _one = BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let server = start_server()?;
+    let dash = Dashboard::open(&format!("{}/", server.url), "labels")?;
+    let bad = dash.eval(
+        "const { placeLabels } = await import('/js/map.js');
+         const overlap = (a, b) => a.x < b.x + b.w && b.x < a.x + a.w && a.y < b.y + b.h && b.y < a.y + a.h;
+         const cases = [
+           Array.from({length: 10}, (_, i) => ({x: 200 + 3 * i, y: 200 + 2 * (i % 3), r: 6})),
+           Array.from({length: 16}, (_, i) => ({x: 100 + 14 * (i % 4), y: 100 + 14 * Math.floor(i / 4), r: 6})),
+           [{x: 50, y: 50, r: 6}, {x: 58, y: 50, r: 6}],
+         ];
+         for (const markers of cases) {
+           const sizes = markers.map((_, i) => ({w: i < 10 ? 8 : 14, h: 11}));
+           const boxes = placeLabels(markers, sizes);
+           for (let a = 0; a < boxes.length; a++) {
+             for (let b = a + 1; b < boxes.length; b++) if (overlap(boxes[a], boxes[b])) return {labels: [a, b], markers};
+             for (const m of markers) if (overlap(boxes[a], {x: m.x - m.r, y: m.y - m.r, w: 2 * m.r, h: 2 * m.r})) return {label: a, marker: m};
+           }
+         }
+         return null",
+    )?;
+    assert_eq!(bad, Value::Null);
+    Ok(())
+}
+
+/// Drones flown by this test through the agents' API, one step at a time: each posts its
 /// committed plan, a reading and its telemetry (position, velocity, battery, nominal plan, T_S) at
 /// every step, and the admin posts the truth (an analytic wind). The page sees exactly what a fleet
 /// of agent processes shows it, at a rate the dev-profile agent processes cannot sustain on two
@@ -759,9 +1180,14 @@ impl ScriptedFleet {
         url: &str,
         admin_token: &str,
         id: u64,
-        drones: u32,
+        script: Script,
         grid: GridInfo,
     ) -> anyhow::Result<Self> {
+        let Script {
+            drones,
+            battery_life_s,
+            silent,
+        } = script;
         let http = reqwest::blocking::Client::builder()
             .timeout(Duration::from_secs(30))
             .build()?;
@@ -849,6 +1275,9 @@ impl ScriptedFleet {
                     r.status()
                 );
                 for (i, token) in (0u32..).zip(&tokens) {
+                    if silent.is_some_and(|(d, from)| d == i && k >= from) {
+                        continue;
+                    }
                     let plan: Vec<[f64; 2]> =
                         (0..8).map(|j| at(i, t + f64::from(j) * dt)).collect();
                     let nominal: Vec<[f64; 2]> =
@@ -870,7 +1299,7 @@ impl ScriptedFleet {
                     let telemetry = json!({
                         "time_s": t1, "position": p,
                         "velocity": [-15.0 * a.sin(), 15.0 * a.cos()],
-                        "battery": (1.0 - t1 / 20_000.0).max(0.0),
+                        "battery": (1.0 - t1 / battery_life_s).max(0.0),
                         "nominal": nominal, "controller": "scripted",
                         "commits": k + 1, "holds": 0, "switch_time_s": t + 6.0 * dt,
                     });
@@ -918,7 +1347,12 @@ fn page_keeps_up(run: Duration, name: &str) -> anyhow::Result<()> {
     let map: MapView = admin.get(&format!("/api/missions/{id}/maps/clarity"))?;
     let dims = [map.grid.nx, map.grid.ny];
     assert_eq!(dims, [40, 40]);
-    let mut fleet = ScriptedFleet::start(&server.url, &server.admin_token, id, 10, map.grid)?;
+    let script = Script {
+        drones: 10,
+        battery_life_s: 20_000.0,
+        silent: None,
+    };
+    let mut fleet = ScriptedFleet::start(&server.url, &server.admin_token, id, script, map.grid)?;
 
     let dash = Dashboard::open(&format!("{}/?mission={id}", server.url), name)?;
     dash.tab

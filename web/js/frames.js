@@ -1,6 +1,7 @@
 // What the page remembers of the past, within fixed budgets so that a long mission never grows
 // its memory: map frames by step (the replay buffer, or a cache once the server answers
-// `?step=k`), and every step's agent positions and batteries from the SSE `step` events.
+// `?step=k`), and every step's agent positions, batteries, states and counters from the SSE
+// `step` events, the server's archive (`GET .../trajectories?step=k`) and the agents' polls.
 
 /** Maps by step: `{step, time_s, maps: {name: {values, step}}}`, thinned to fit `budget` bytes. */
 export class FrameStore {
@@ -95,9 +96,17 @@ export class FrameStore {
   }
 }
 
+/** The agent states a step can record, by code (0: not known). */
+export const STATES = ['', 'active', 'lost', 'finished'];
+
+/** What one step can record of an agent: every field is optional (null: not known). */
+const FIELDS = ['x', 'y', 'battery', 'status', 'commits', 'holds', 'readings', 'refused', 'late'];
+
 /**
- * Agent positions and batteries per step, in flat typed arrays: `capacity` steps × `agents`
- * slots (NaN where unknown). When full, the older half is thinned to every other step.
+ * Per step and agent, in flat typed arrays of `capacity` steps × `agents` slots (NaN where not
+ * known): position, battery, state (a code of `STATES`), gatekeeper commits and holds, and the
+ * readings accepted and refused (of them late) so far. When full, the older half is thinned to
+ * every other step.
  */
 export class Tracks {
   constructor(capacity = 8192) {
@@ -110,20 +119,17 @@ export class Tracks {
     this.n = 0;
     this.step = new Float64Array(this.capacity);
     this.time = new Float64Array(this.capacity);
-    this.x = new Float32Array(this.capacity * agents).fill(NaN);
-    this.y = new Float32Array(this.capacity * agents).fill(NaN);
-    this.battery = new Float32Array(this.capacity * agents).fill(NaN);
+    for (const k of FIELDS) this[k] = new Float32Array(this.capacity * agents).fill(NaN);
   }
 
   grow(agents) {
     if (agents <= this.agents) return;
-    const old = { x: this.x, y: this.y, battery: this.battery, a: this.agents };
+    const a = this.agents;
     this.agents = agents;
-    for (const k of ['x', 'y', 'battery']) {
+    for (const k of FIELDS) {
+      const old = this[k];
       const next = new Float32Array(this.capacity * agents).fill(NaN);
-      for (let r = 0; r < this.n; r++) {
-        next.set(old[k].subarray(r * old.a, (r + 1) * old.a), r * agents);
-      }
+      for (let r = 0; r < this.n; r++) next.set(old.subarray(r * a, (r + 1) * a), r * agents);
       this[k] = next;
     }
   }
@@ -158,8 +164,12 @@ export class Tracks {
     return lo - 1;
   }
 
-  /** Records agent `a` at `step` (steps arrive mostly in order; older ones are inserted). */
-  put(step, time, a, pos, battery) {
+  /**
+   * Records agent `a` at `step` (steps arrive mostly in order; older ones are inserted): any of
+   * `{pos, battery, status, commits, holds, readings, refused, late}`; what is absent or null
+   * keeps what the row had.
+   */
+  put(step, time, a, rec) {
     this.grow(a + 1);
     let r = this.row(step);
     if (r < 0) {
@@ -170,23 +180,25 @@ export class Tracks {
       this.step[r] = step;
       this.time[r] = time;
       const o = r * this.agents;
-      this.x.fill(NaN, o, o + this.agents);
-      this.y.fill(NaN, o, o + this.agents);
-      this.battery.fill(NaN, o, o + this.agents);
+      for (const k of FIELDS) this[k].fill(NaN, o, o + this.agents);
     }
     const o = r * this.agents + a;
-    if (pos) {
-      this.x[o] = pos[0];
-      this.y[o] = pos[1];
+    const known = (v) => v !== null && v !== undefined && Number.isFinite(v);
+    if (rec.pos) {
+      this.x[o] = rec.pos[0];
+      this.y[o] = rec.pos[1];
     }
-    if (battery !== null && battery !== undefined) this.battery[o] = battery;
+    if (rec.status) this.status[o] = Math.max(0, STATES.indexOf(rec.status));
+    for (const k of ['battery', 'commits', 'holds', 'readings', 'refused', 'late']) {
+      if (known(rec[k])) this[k][o] = rec[k];
+    }
   }
 
   shift(r) {
     const A = this.agents;
     this.step.copyWithin(r + 1, r, this.n);
     this.time.copyWithin(r + 1, r, this.n);
-    for (const k of ['x', 'y', 'battery']) this[k].copyWithin((r + 1) * A, r * A, this.n * A);
+    for (const k of FIELDS) this[k].copyWithin((r + 1) * A, r * A, this.n * A);
   }
 
   thin() {
@@ -199,7 +211,7 @@ export class Tracks {
       if (w !== r) {
         this.step[w] = this.step[r];
         this.time[w] = this.time[r];
-        for (const k of ['x', 'y', 'battery']) this[k].copyWithin(w * A, r * A, (r + 1) * A);
+        for (const k of FIELDS) this[k].copyWithin(w * A, r * A, (r + 1) * A);
       }
       w++;
     }
@@ -235,6 +247,34 @@ export class Tracks {
         }
       }
       return { pos, heading };
+    }
+    return null;
+  }
+
+  /**
+   * What is known of agent `a` at exactly `step` (the row of that step; `null` fields where not
+   * known): `{step, time, battery, status, commits, holds, readings, refused, late}`, or null
+   * without a row.
+   */
+  record(a, step) {
+    const r = this.row(step);
+    if (r < 0 || a >= this.agents) return null;
+    const o = r * this.agents + a;
+    const v = (k) => (Number.isFinite(this[k][o]) ? this[k][o] : null);
+    return {
+      step, time: this.time[r], x: v('x'), y: v('y'), battery: v('battery'),
+      status: STATES[v('status') || 0] || null, commits: v('commits'), holds: v('holds'),
+      readings: v('readings'), refused: v('refused'), late: v('late'),
+    };
+  }
+
+  /** The latest known value of field `k` of agent `a` at or before `step`, within `within` rows. */
+  latest(a, k, step, within = 64) {
+    if (a >= this.agents) return null;
+    const end = this.rowAtOrBefore(step);
+    for (let r = end; r >= 0 && r > end - within; r--) {
+      const v = this[k][r * this.agents + a];
+      if (Number.isFinite(v)) return { value: v, step: this.step[r] };
     }
     return null;
   }

@@ -4,9 +4,11 @@
 // clarity statistics and the agents' positions (kept per step in `Tracks` for trails and replay);
 // the binary f32 maps of the active layer (and, while the server cannot answer `?step=k`, of
 // every layer, kept in the bounded `FrameStore` for replay); `GET .../agents` for plans, nominal
-// plans and telemetry, `GET .../trajectories?step=k` for the plans at a replayed step;
-// `GET .../history` for the RMSE and the steps that have a truth. Drawing
-// happens in one requestAnimationFrame loop, only for what changed.
+// plans and telemetry, `GET .../trajectories?step=k` for every drone's position and plans at a
+// replayed step (`Past`); `GET .../history` for the RMSE and the steps that have a truth;
+// `GET .../fleet` for the launched processes. Drawing happens in one requestAnimationFrame loop,
+// only for what changed. The fleet table is fleet.js, alerts alerts.js, keys keys.js, moving
+// around the map navigate.js, the per-drone CSV export.js.
 
 import * as api from './api.js';
 import { lut, droneColour } from './colors.js';
@@ -15,6 +17,12 @@ import { drawChart } from './charts.js';
 import { FrameStore, Tracks } from './frames.js';
 import { initSetup, openSetup } from './setup.js';
 import * as feasibility from './feasibility.js';
+import { Past } from './past.js';
+import { Alerts, Watch } from './alerts.js';
+import { initKeys } from './keys.js';
+import { dronesCsv, download } from './export.js';
+import { drawFleet, liveStatus, batteryClass, BATTERY_LOW } from './fleet.js';
+import { initNavigate } from './navigate.js';
 
 const $ = (id) => document.getElementById(id);
 
@@ -26,6 +34,8 @@ const AGENTS_PERIOD_MS = 1000;
 const HISTORY_PERIOD_MS = 3000;
 const MISSION_PERIOD_MS = 2000;
 const LIST_PERIOD_MS = 10000;
+const FLEET_PERIOD_MS = 2000;
+/** A failed probe of `?step=` is repeated after this long (the first is made at once). */
 const PROBE_PERIOD_MS = 10000;
 /** `?replay=buffer`: replay from the page's own buffer even if the server answers `?step=`. */
 const FORCE_BUFFER = new URL(window.location.href).searchParams.get('replay') === 'buffer';
@@ -42,6 +52,10 @@ const S = {
   tracks: new Tracks(),
   frames: new FrameStore(BUFFER_BUDGET),
   serverSteps: false,
+  probing: false,
+  probed: false,
+  processes: [], // the server's launched process of each agent, by index
+  seen: new Map(), // agent → {time_s, wall, first}: when the page saw its telemetry change
   mode: 'live',
   replayStep: 0,
   replayTime: 0,
@@ -55,13 +69,29 @@ const S = {
   dirty: { field: true, overlay: true, charts: true, table: true },
   stats: { events: 0, lagged: 0, mapsFetched: 0, fieldDraws: 0, overlayDraws: 0, drawnStep: -1, errors: 0, mapMs: 0 },
   live: { fetching: false, fetched: -1 },
-  replay: { fetching: false, plans: new Map(), plansFetching: false },
-  timers: { agents: 0, history: 0, mission: 0, list: 0, probe: 0 },
-  inflight: { agents: false, history: false, mission: false, list: false, point: false },
+  replay: { fetching: false },
+  timers: { agents: 0, history: 0, mission: 0, list: 0, probe: -Infinity, fleet: 0 },
+  inflight: { agents: false, history: false, mission: false, list: false, point: false, fleet: false },
 };
 
 const map = new MapView($('map-field'), $('map-overlay'));
 map.onResize = () => markDirty('field', 'overlay', 'charts');
+const alerts = new Alerts($('alerts'));
+const watch = new Watch();
+const past = new Past({
+  onFleet: (k, fleet) => {
+    // The archive's positions join the page's tracks: trails and the table's speed use them.
+    for (const a of fleet.agents) {
+      if (a.position) S.tracks.put(fleet.step, fleet.time_s, a.agent, { pos: a.position });
+    }
+    if (S.mode === 'replay') markDirty('overlay', 'table');
+  },
+  onError: (e) => {
+    S.stats.errors++;
+    mapMessage(`fleet at a past step: ${e.message}`);
+  },
+});
+const nav = initNavigate(map, $('map-overlay'), { onChange: () => markDirty('field', 'overlay') });
 
 function markDirty(...what) {
   for (const w of what) S.dirty[w] = true;
@@ -122,6 +152,30 @@ function ticks(lo, hi) {
   return out;
 }
 
+/** The smallest of 1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6, 8 × 10^k that is ≥ v (v > 0). */
+function niceCeil(v) {
+  const p = 10 ** Math.floor(Math.log10(v));
+  for (const m of [1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6, 8, 10]) if (m * p >= v * (1 - 1e-9)) return m * p;
+  return 10 * p;
+}
+
+/**
+ * The range the layer is drawn over: its fixed one, or with "range of the data" (not for clarity,
+ * whose 0..1 is its meaning) one that follows the values drawn: 0 to their maximum, or ± their
+ * largest magnitude for a signed layer, rounded up to a nice number.
+ */
+function rangeOf(def, values) {
+  if (!def.follows || $('range').value !== 'data' || !values) return def.range;
+  let hi = 0;
+  for (let i = 0; i < values.length; i++) {
+    const v = Math.abs(values[i]);
+    if (v > hi && Number.isFinite(v)) hi = v;
+  }
+  if (!(hi > 0)) return def.range;
+  const top = niceCeil(hi);
+  return def.range[0] < 0 ? [-top, top] : [0, top];
+}
+
 /** What a layer draws: its maps, colour map, fixed range, title (with units) and values. */
 function layerDef(name) {
   const spec = S.spec;
@@ -131,11 +185,13 @@ function layerDef(name) {
   const errMax = Math.max(0.5, Math.ceil(4 * sigma) / 2);
   const speedLayer = (base, title) => (vector
     ? {
+      follows: true,
       maps: [`${base}0`, `${base}1`], lut: 'plasma', range: [0, speedMax], title: `${title} speed (m/s)`,
       value: (m) => hypot(m[`${base}0`], m[`${base}1`]),
       arrows: (m) => ({ u: m[`${base}0`], v: m[`${base}1`], max: speedMax }),
     }
     : {
+      follows: true,
       maps: [`${base}0`], lut: 'coolwarm', range: [-speedMax, speedMax], title: `${title} (m/s)`,
       value: (m) => m[`${base}0`],
     });
@@ -147,11 +203,11 @@ function layerDef(name) {
     case 'truth':
       return { ...speedLayer('truth', 'true wind'), truth: true };
     case 'sigma':
-      return { maps: ['variance'], lut: 'magma', range: [0, Math.ceil(sigma * 10) / 10], title: 'uncertainty σ = √variance (m/s)', value: (m) => sqrt(m.variance) };
+      return { follows: true, maps: ['variance'], lut: 'magma', range: [0, Math.ceil(sigma * 10) / 10], title: 'uncertainty σ = √variance (m/s)', value: (m) => sqrt(m.variance) };
     case 'error':
       return vector
-        ? { maps: ['error0', 'error1'], lut: 'inferno', range: [0, errMax], title: '|estimate − truth| (m/s)', value: (m) => hypot(m.error0, m.error1), truth: true }
-        : { maps: ['error0'], lut: 'coolwarm', range: [-errMax, errMax], title: 'estimate − truth (m/s)', value: (m) => m.error0, truth: true };
+        ? { follows: true, maps: ['error0', 'error1'], lut: 'inferno', range: [0, errMax], title: '|estimate − truth| (m/s)', value: (m) => hypot(m.error0, m.error1), truth: true }
+        : { follows: true, maps: ['error0'], lut: 'coolwarm', range: [-errMax, errMax], title: 'estimate − truth (m/s)', value: (m) => m.error0, truth: true };
     default:
       throw new Error(`unknown layer ${name}`);
   }
@@ -254,18 +310,31 @@ async function pumpReplay() {
   }
 }
 
-/** Whether the server answers `?step=k` with the maps of step k (an older one ignores it). */
+/**
+ * Whether the server answers `?step=k` with the maps of step k (an older one ignores it): asked
+ * as soon as the mission has a step 1 (step 0 is then told apart from the latest), again every
+ * 10 s while it fails.
+ */
 async function probeSteps() {
-  if (S.serverSteps || S.latest.step < 1 || S.id === null || FORCE_BUFFER) return;
+  if (S.serverSteps || S.probing || S.latest.step < 1 || S.id === null || FORCE_BUFFER) return;
+  const id = S.id;
+  S.probing = true;
+  S.timers.probe = performance.now();
   try {
-    const m = await api.getMap(S.id, 'clarity', { step: 0 });
-    if (m.step === 0) {
+    const m = await api.getMap(id, 'clarity', { step: 0 });
+    if (id === S.id && m.step === 0) {
       S.serverSteps = true;
       S.frames.trim(CACHE_FRAMES, S.latest.step);
       if (S.mode === 'replay') pumpReplay();
     }
   } catch {
     // Not supported (or not now): ask again later.
+  } finally {
+    if (id === S.id) {
+      S.probing = false;
+      S.probed = true;
+      markDirty('field');
+    }
   }
 }
 
@@ -284,21 +353,31 @@ function drawField() {
   const def = layerDef(S.layer);
   const f = currentFrame(def);
   const table = lut(def.lut);
-  drawColorbar($('colorbar'), table, def.range, ticks(...def.range), (v) => (Math.abs(v) < 10 && !Number.isInteger(v) ? v.toFixed(1) : String(v)));
-  $('colorbar-title').textContent = def.title;
+  const colorbar = (range) => {
+    const fmt = (v) => (Math.abs(v) < 10 && !Number.isInteger(v) ? v.toFixed(1) : String(v));
+    drawColorbar($('colorbar'), table, range, ticks(...range), fmt);
+    const follows = range !== def.range;
+    $('colorbar-title').textContent = follows ? `${def.title}, range of this map` : def.title;
+  };
+  $('range').disabled = !def.follows;
   if (!f) {
+    colorbar(def.range);
     map.drawField({ grid: null });
     S.shown = null;
     if (def.truth && !S.spec.source) mapMessage('not a simulated mission: no truth');
     else if (def.truth) mapMessage(S.mode === 'replay' ? 'no truth at this step' : 'waiting for the first truth');
-    else if (S.mode === 'replay' && !S.serverSteps) mapMessage('no frame buffered this early: the page keeps the frames received since it loaded');
+    else if (S.mode === 'replay' && !S.serverSteps && (S.probed || FORCE_BUFFER)) mapMessage('no frame buffered this early: the page keeps the frames received since it loaded');
     else mapMessage(S.mode === 'replay' ? 'loading…' : 'waiting for the first map…');
     return;
   }
   const m = {};
   for (const n of def.maps) m[n] = f.maps[n].values;
   const grid = S.grid;
-  map.drawField({ grid, values: def.value(m), table, range: def.range, arrows: def.arrows ? def.arrows(m) : null });
+  const values = def.value(m);
+  const range = rangeOf(def, values);
+  colorbar(range);
+  const arrows = def.arrows ? { ...def.arrows(m), max: range[1] } : null;
+  map.drawField({ grid, values, table, range, arrows });
   const mapStep = f.maps[def.maps[0]].step;
   S.shown = { step: f.step, mapStep, layer: S.layer };
   S.stats.fieldDraws++;
@@ -331,31 +410,19 @@ function planAt(track, t) {
   return [ps[k][0] * (1 - a) + ps[k + 1][0] * a, ps[k][1] * (1 - a) + ps[k + 1][1] * a];
 }
 
-/** The replayed step's plans, from the server's archive (`GET .../trajectories?step=k`). */
-async function pumpReplayPlans() {
-  const k = S.replayStep;
-  if (S.replay.plansFetching || S.replay.plans.has(k) || S.id === null) return;
-  S.replay.plansFetching = true;
-  try {
-    const fleet = await api.getJson(`/api/missions/${S.id}/trajectories?step=${k}`);
-    S.replay.plans.set(k, fleet);
-    // A bounded cache: the oldest fetched step goes first.
-    if (S.replay.plans.size > 64) S.replay.plans.delete(S.replay.plans.keys().next().value);
-    markDirty('overlay');
-  } catch (e) {
-    S.stats.errors++;
-    mapMessage(`plans: ${e.message}`);
-  } finally {
-    S.replay.plansFetching = false;
-  }
+/** The trail length asked for (steps). */
+function trailLength() {
+  return Math.max(0, Number($('trail-length').value) || 0);
 }
 
 function scene() {
-  const trailLen = Math.max(0, Number($('trail-length').value) || 0);
+  const trailLen = trailLength();
   const showPlans = $('show-plans').checked;
-  const step = S.mode === 'live' ? Number.MAX_SAFE_INTEGER : S.replayStep;
-  const past = S.mode === 'replay' && showPlans ? S.replay.plans.get(S.replayStep) : null;
-  if (S.mode === 'replay' && showPlans && !past) pumpReplayPlans();
+  const replay = S.mode === 'replay';
+  const step = replay ? S.replayStep : Number.MAX_SAFE_INTEGER;
+  // In replay every drone is where the server's archive has it at the replayed step.
+  const fleetThen = replay ? past.at(S.replayStep) : null;
+  const over = S.view && S.view.status === 'finished';
   const drones = [];
   for (let i = 0; i < agentCount(); i++) {
     const view = S.agents[i];
@@ -364,15 +431,21 @@ function scene() {
     const at = S.tracks.at(i, step);
     let pos = at ? at.pos : null;
     let heading = at ? at.heading : null;
-    if (S.mode === 'live') {
+    let status = liveStatus(S, i) || 'active';
+    if (!replay) {
       if (brief && brief.position) pos = brief.position;
       else if (!pos && tel) pos = tel.position;
       if (tel && Math.hypot(tel.velocity[0], tel.velocity[1]) > 1e-6) heading = tel.velocity;
+    } else {
+      const then = fleetThen && fleetThen.agents[i];
+      if (fleetThen) pos = then && then.position ? then.position : null;
+      const rec = S.tracks.record(i, S.replayStep);
+      status = (rec && rec.status) || 'active';
     }
     const d = {
       i,
       colour: droneColour(i),
-      status: (brief && brief.status) || (view && view.status) || 'active',
+      status,
       pos,
       heading,
       trail: trailLen > 0 ? S.tracks.trail(i, step, trailLen + 1) : [],
@@ -380,20 +453,26 @@ function scene() {
       nominal: null,
       ts: null,
     };
-    if (S.mode === 'live') {
-      if (showPlans && view && view.plan) {
+    // Plans only of drones that still fly: not of a finished mission, nor of a lost or finished
+    // drone (a lost drone's committed plan stays reserved by the server: it is drawn, alone).
+    const flying = !over && status === 'active';
+    if (!replay && showPlans && !over && status !== 'finished') {
+      if (view && view.plan) {
         d.plan = { positions: view.plan.track.positions, tube: view.plan.tube_radius };
-        if (tel && Number.isFinite(tel.switch_time_s)) d.ts = planAt(view.plan.track, tel.switch_time_s);
+        if (flying && tel && Number.isFinite(tel.switch_time_s)) d.ts = planAt(view.plan.track, tel.switch_time_s);
       }
-      if (showPlans && tel && tel.nominal && tel.nominal.length) d.nominal = tel.nominal;
-    } else if (past && past.agents[i]) {
+      if (flying && tel && tel.nominal && tel.nominal.length) d.nominal = tel.nominal;
+    } else if (replay && showPlans && fleetThen && fleetThen.agents[i]) {
       // The plans held at the replayed step; the tube radius is the mission's, T_S is not archived.
-      const a = past.agents[i];
+      const a = fleetThen.agents[i];
       if (a.committed.length) d.plan = { positions: a.committed, tube: view && view.plan ? view.plan.tube_radius : 0 };
       if (a.nominal.length) d.nominal = a.nominal;
     }
     drones.push(d);
   }
+  S.plansDrawn = drones.filter((d) => d.plan || d.nominal || d.ts).length;
+  const followed = nav.following !== null ? drones[nav.following] : null;
+  if (followed && nav.track(followed.pos)) markDirty('field');
   return { spec: S.spec, drones, highlight: S.highlight, pin: S.pin, hover: S.hover };
 }
 
@@ -432,68 +511,74 @@ function drawCharts() {
   const T = S.tracks;
   const series = [];
   const txs = Array.from(T.time.subarray(0, T.n));
+  let first = null;
   for (let a = 0; a < T.agents; a++) {
     const ys = new Array(T.n);
-    for (let r = 0; r < T.n; r++) ys[r] = T.battery[r * T.agents + a] * 100;
+    for (let r = 0; r < T.n; r++) {
+      ys[r] = T.battery[r * T.agents + a] * 100;
+      if (Number.isFinite(ys[r]) && (first === null || T.step[r] < first)) first = T.step[r];
+    }
     series.push({ xs: txs, ys, colour: droneColour(a), width: a === S.highlight ? 3 : 1.4 });
   }
   drawChart($('chart-battery'), { series, x, y: [0, 100], cursor, units: '%' });
+  drawBatteryLegend(first);
+}
+
+/**
+ * Under the battery chart: each drone's swatch, number and battery (at the replayed step in
+ * replay), a click highlights it; and from when the page holds batteries (the server keeps
+ * positions of past steps, not batteries, so a page opened mid-mission starts there).
+ */
+function drawBatteryLegend(first) {
+  const box = $('battery-legend');
+  const n = agentCount();
+  while (box.children.length > n) box.lastChild.remove();
+  while (box.children.length < n) {
+    const i = box.children.length;
+    const b = document.createElement('button');
+    b.type = 'button';
+    b.className = 'legend-item';
+    b.dataset.agent = String(i);
+    b.innerHTML = `<span class="swatch" style="background:${droneColour(i)}"></span><span class="legend-text"></span>`;
+    b.addEventListener('click', () => select(i));
+    box.append(b);
+  }
+  for (let i = 0; i < n; i++) {
+    const b = box.children[i];
+    let battery = null;
+    if (S.mode === 'replay') {
+      const rec = S.tracks.record(i, S.replayStep);
+      battery = rec ? rec.battery : null;
+    } else {
+      const v = S.agents[i];
+      const brief = S.briefs[i];
+      battery = brief && Number.isFinite(brief.battery) ? brief.battery : v && v.telemetry ? v.telemetry.battery : null;
+    }
+    const text = `#${i} ${battery === null ? '–' : `${Math.round(battery * 100)}%`}`;
+    const t = b.querySelector('.legend-text');
+    if (t.textContent !== text) t.textContent = text;
+    b.className = `legend-item ${batteryClass(battery)}${S.highlight === i ? ' selected' : ''}`;
+  }
+  const note = first !== null && first > 0 && S.latest.step > 0
+    ? `from step ${first}, when this page began receiving them (the server keeps no past batteries)`
+    : '';
+  if ($('battery-note').textContent !== note) $('battery-note').textContent = note;
 }
 
 // ---------------------------------------------------------------------------------------------
-// Fleet table
+// Fleet table (fleet.js)
 // ---------------------------------------------------------------------------------------------
 
+/** Highlights drone i everywhere (again: clears it). */
+function select(i) {
+  S.highlight = S.highlight === i ? null : i;
+  markDirty('overlay', 'table', 'charts');
+}
+
 function drawTable() {
-  const body = $('fleet-table').querySelector('tbody');
   const n = agentCount();
-  $('fleet-empty').hidden = n > 0;
-  while (body.children.length > n) body.lastChild.remove();
-  while (body.children.length < n) {
-    const i = body.children.length;
-    const tr = document.createElement('tr');
-    tr.dataset.agent = String(i);
-    tr.innerHTML = `<td><span class="swatch" style="background:${droneColour(i)}"></span></td>`
-      + '<td class="c-agent"></td><td><span class="state c-state"></span></td><td class="c-ctrl"></td>'
-      + '<td><span class="battery"><span class="c-bar"></span></span><span class="c-batt"></span></td>'
-      + '<td class="c-speed"></td><td class="c-ch"></td><td class="c-last"></td><td class="c-refused"></td>';
-    tr.addEventListener('click', () => {
-      S.highlight = S.highlight === i ? null : i;
-      markDirty('overlay', 'table', 'charts');
-    });
-    body.append(tr);
-  }
-  for (let i = 0; i < n; i++) {
-    const tr = body.children[i];
-    const v = S.agents[i];
-    const b = S.briefs[i];
-    const tel = v && v.telemetry;
-    const status = (b && b.status) || (v && v.status) || '–';
-    const battery = b && Number.isFinite(b.battery) ? b.battery : tel ? tel.battery : null;
-    const commits = b ? b.commits : v ? v.commits : 0;
-    const holds = b ? b.holds : v ? v.holds : 0;
-    const set = (cls, text) => {
-      const el = tr.querySelector(cls);
-      if (el.textContent !== text) el.textContent = text;
-    };
-    set('.c-agent', `#${i}`);
-    if (v && v.name && tr.title !== v.name) tr.title = v.name;
-    const st = tr.querySelector('.c-state');
-    st.className = `state c-state ${status}`;
-    set('.c-state', status);
-    set('.c-ctrl', tel ? tel.controller : '–');
-    set('.c-batt', battery === null ? '–' : `${Math.round(battery * 100)}%`);
-    tr.querySelector('.c-bar').style.width = `${battery === null ? 0 : Math.round(battery * 100)}%`;
-    set('.c-speed', tel ? `${Math.hypot(tel.velocity[0], tel.velocity[1]).toFixed(1)} m/s` : '–');
-    set('.c-ch', `${commits} / ${holds}`);
-    set('.c-last', tel && v.readings > 0 ? clock(tel.time_s) : '–');
-    // Every refused reading is shown, never dropped in silence: total (late).
-    const refused = v ? (v.readings_refused || 0) : 0;
-    const late = v ? (v.readings_late || 0) : 0;
-    set('.c-refused', v ? (late > 0 ? `${refused} (${late} late)` : `${refused}`) : '–');
-    tr.querySelector('.c-refused').classList.toggle('warn', refused > 0);
-    tr.classList.toggle('selected', S.highlight === i);
-  }
+  drawFleet(S, { count: n, onSelect: select, now: performance.now() });
+  nav.syncDrones(n);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -524,20 +609,68 @@ function drawHeader() {
   $('go-live').disabled = S.mode === 'live';
   $('pause-resume').textContent = v && v.status === 'paused' ? 'Resume…' : 'Pause…';
   $('pause-resume').disabled = !v || v.status === 'finished';
+  // A finished mission takes no new agents (the server refuses them with 409).
+  const launch = $('fleet-launch');
+  launch.disabled = !v || v.status === 'finished';
+  launch.title = v && v.status === 'finished' ? 'The mission has finished: it takes no new drones' : '';
 }
 
-function enterReplay(step) {
+/**
+ * Replays step `step` (the latest goes live, unless `hold`: Space freezes the live view there).
+ * The server is asked at once whether it keeps past maps, and for the trail before the step.
+ */
+function enterReplay(step, { hold = false } = {}) {
+  if (!S.spec) return;
   const k = Math.max(0, Math.min(step, S.latest.step));
-  if (k >= S.latest.step) {
+  if (k >= S.latest.step && !hold) {
     goLive();
     return;
   }
+  const jumped = S.mode !== 'replay' || Math.abs(k - S.replayStep) > 1;
   S.mode = 'replay';
   S.replayStep = k;
   S.replayTime = k * S.spec.sample_period_s;
-  markDirty('field', 'overlay', 'charts');
+  markDirty('field', 'overlay', 'charts', 'table');
   drawHeader();
+  probeSteps();
   pumpReplay();
+  past.at(k);
+  if (jumped) backfillTrail(k);
+}
+
+/** Asks the server for the trail before replayed step k where the page lacks it. */
+function backfillTrail(k) {
+  const n = agentCount();
+  const known = (step) => {
+    const r = S.tracks.row(step);
+    if (r < 0) return false;
+    for (let a = 0; a < Math.min(n, S.tracks.agents); a++) if (!Number.isFinite(S.tracks.x[r * S.tracks.agents + a])) return false;
+    return true;
+  };
+  past.backfill(k, trailLength(), known);
+}
+
+/** Space: plays or pauses the replay; live, freezes the view at the latest step. */
+function togglePlay() {
+  if (!S.spec) return;
+  if (S.mode === 'live') {
+    enterReplay(S.latest.step, { hold: true });
+    S.playing = false;
+  } else {
+    S.playing = !S.playing;
+    S.replayTime = S.replayStep * S.spec.sample_period_s;
+  }
+  drawHeader();
+}
+
+/** ← / →: n steps from the shown one (past the latest: live), the replay paused. */
+function stepBy(n) {
+  if (!S.spec || S.latest.step < 0) return;
+  const from = S.mode === 'live' ? S.latest.step : S.replayStep;
+  const k = from + n;
+  S.playing = false;
+  if (k >= S.latest.step && n > 0) goLive();
+  else enterReplay(Math.max(0, k), { hold: true });
 }
 
 function goLive() {
@@ -563,7 +696,9 @@ function onStepEvent(ev) {
   };
   for (const a of ev.agents) {
     S.briefs[a.agent] = a;
-    if (a.position) S.tracks.put(ev.step, ev.time_s, a.agent, a.position, a.battery);
+    S.tracks.put(ev.step, ev.time_s, a.agent, {
+      pos: a.position, battery: a.battery, status: a.status, commits: a.commits, holds: a.holds,
+    });
   }
   markDirty('charts', 'table');
   if (S.mode === 'live') markDirty('overlay');
@@ -579,19 +714,23 @@ async function selectMission(id) {
   stopMission();
   Object.assign(S, {
     id, view: null, spec: null, grid: null, latest: { step: -1, time_s: 0 }, hist: [], agents: [],
-    briefs: [], serverSteps: false, mode: 'live', playing: false, highlight: null, pin: null, hover: null, shown: null,
+    briefs: [], serverSteps: false, probing: false, probed: false, processes: [], seen: new Map(),
+    mode: 'live', playing: false, highlight: null, pin: null, hover: null, shown: null,
   });
   S.tracks.clear(0);
   S.frames = new FrameStore(BUFFER_BUDGET);
   S.live = { fetching: false, fetched: -1 };
-  S.replay = { fetching: false, plans: new Map(), plansFetching: false };
+  S.replay = { fetching: false };
   S.prefilled = false;
+  past.reset(id);
+  watch.clear();
+  nav.fit();
   $('point-panel').textContent = 'Click the map to read clarity, the estimate ± σ and the truth at a place.';
   const url = new URL(window.location.href);
   if (id === null) url.searchParams.delete('mission');
   else url.searchParams.set('mission', String(id));
   window.history.replaceState(null, '', url);
-  for (const a of [$('dl-rrd'), $('dl-csv')]) a.setAttribute('aria-disabled', String(id === null));
+  for (const a of [$('dl-rrd'), $('dl-csv'), $('dl-drones')]) a.setAttribute('aria-disabled', String(id === null));
   if (id === null) {
     markDirty('field', 'overlay', 'charts', 'table');
     drawHeader();
@@ -616,8 +755,10 @@ async function selectMission(id) {
         S.timers.history = 0;
       }
     }, () => {});
-    S.timers = { agents: 0, history: 0, mission: performance.now(), list: S.timers.list, probe: 0 };
-    await Promise.all([pollHistory(), pollAgents()]);
+    S.timers = { agents: 0, history: 0, mission: performance.now(), list: S.timers.list, probe: -Infinity, fleet: 0 };
+    await Promise.all([pollHistory(), pollAgents(), pollFleet()]);
+    // At once, not after the first period: a replay right after a reload needs the answer.
+    probeSteps();
     pumpLive();
   } catch (e) {
     message(`mission ${id}: ${e.message}`, 'error');
@@ -643,8 +784,15 @@ function assimilationText(a) {
 }
 
 function applyView(view) {
+  if (watch.changed(`mission ${view.id}`, view.status) && view.status === 'finished') {
+    alerts.raise(`finished ${view.id}`, `Mission #${view.id} “${view.spec.name}” finished at step ${view.step} (t = ${clock(view.time_s)}).`, 'info');
+  }
   S.view = view;
   S.spec = view.spec;
+  // The mission menu names the status too: it follows the view, not only the list's poll.
+  const option = $('mission-select').querySelector(`option[value="${view.id}"]`);
+  const label = `#${view.id} ${view.spec.name} (${view.status})`;
+  if (option && option.textContent !== label) option.textContent = label;
   if (view.step > S.latest.step) S.latest = { step: view.step, time_s: view.time_s };
   const info = [];
   const sp = view.spec;
@@ -703,6 +851,7 @@ function pollAgents() {
     const agents = await api.getJson(`/api/missions/${id}/agents`);
     if (id !== S.id) return;
     S.agents = agents;
+    noteAgents(agents);
     // Before the first events: the trails (one reading a step, the newest at the latest step).
     if (!S.prefilled && S.latest.step >= 0) {
       S.prefilled = true;
@@ -711,13 +860,64 @@ function pollAgents() {
         const L = a.trail.length;
         a.trail.forEach((p, j) => {
           const k = S.latest.step - (L - 1 - j);
-          if (k >= 0 && !S.tracks.has(k, i)) S.tracks.put(k, k * dt, i, p, null);
+          if (k >= 0 && !S.tracks.has(k, i)) S.tracks.put(k, k * dt, i, { pos: p });
         });
       });
     }
     markDirty('table', 'charts');
     if (S.mode === 'live') markDirty('overlay');
   });
+}
+
+/**
+ * What a poll of the agents tells beyond their views: when each one's telemetry last changed (its
+ * link), the counters at the latest step (for the per-drone CSV), and the alerts for a drone lost
+ * or low on battery.
+ */
+function noteAgents(agents) {
+  const now = performance.now();
+  const k = S.latest.step;
+  agents.forEach((a, i) => {
+    const tel = a.telemetry;
+    const seen = S.seen.get(i);
+    if (tel && (!seen || seen.time_s !== tel.time_s)) S.seen.set(i, { time_s: tel.time_s, wall: now, first: !seen });
+    if (k >= 0) {
+      S.tracks.put(k, S.latest.time_s, i, {
+        readings: a.readings, refused: a.readings_refused || 0, late: a.readings_late || 0,
+      });
+    }
+    const name = `#${i}${a.name ? ` (${a.name})` : ''}`;
+    if (watch.changed(`agent ${i}`, a.status) && a.status === 'lost') {
+      alerts.raise(`lost ${i}`, `Drone ${name} is lost: it went silent at step ${k}. Its committed plan stays reserved.`, 'bad');
+    }
+    const low = tel ? tel.battery < BATTERY_LOW : false;
+    if (watch.changed(`battery ${i}`, low) && low) {
+      alerts.raise(`battery ${i}`, `Drone ${name}: battery low (${Math.round(tel.battery * 100)}%).`, 'warn');
+    }
+  });
+}
+
+/** The processes the server launched (`GET .../fleet`): an exit the user did not ask for is an alert. */
+function pollFleet() {
+  return guarded('fleet', async () => {
+    const id = S.id;
+    const fleet = await api.getJson(`/api/missions/${id}/fleet`);
+    if (id !== S.id) return;
+    noteProcesses(fleet.processes);
+  });
+}
+
+function noteProcesses(processes) {
+  const byAgent = [];
+  for (const p of processes) {
+    byAgent[p.agent] = p;
+    const exited = p.state !== 'running';
+    if (watch.changed(`process ${p.agent} ${p.pid}`, exited) && exited && !S.stopping) {
+      alerts.raise(`process ${p.agent}`, `The process of drone #${p.agent} (pid ${p.pid}) exited${p.code !== null && p.code !== undefined ? ` with code ${p.code}` : ''}.`, 'bad');
+    }
+  }
+  S.processes = byAgent;
+  markDirty('table');
 }
 
 function pollHistory() {
@@ -774,7 +974,8 @@ function loop(now) {
     if (now - t.agents > AGENTS_PERIOD_MS) { t.agents = now; pollAgents(); }
     if (now - t.history > HISTORY_PERIOD_MS) { t.history = now; pollHistory(); }
     if (now - t.mission > MISSION_PERIOD_MS) { t.mission = now; pollMission(); }
-    if (!S.serverSteps && now - t.probe > PROBE_PERIOD_MS) { t.probe = now; probeSteps(); }
+    if (now - t.fleet > FLEET_PERIOD_MS) { t.fleet = now; pollFleet(); }
+    if (!S.serverSteps && now - t.probe > PROBE_PERIOD_MS) probeSteps();
   }
   if (now - t.list > LIST_PERIOD_MS) { t.list = now; pollList(); }
   if (S.mode === 'replay' && S.playing && S.spec) {
@@ -785,16 +986,19 @@ function loop(now) {
       S.replayStep = k;
       markDirty('field', 'overlay', 'charts', 'table');
       pumpReplay();
+      past.at(k);
     }
   }
   const t0 = performance.now();
+  // The scene first: following a drone moves the view, which the field must be drawn in.
+  const sc = S.dirty.overlay && S.spec ? scene() : null;
   if (S.dirty.field) {
     S.dirty.field = false;
     drawField();
   }
-  if (S.dirty.overlay && S.spec) {
+  if (sc) {
     S.dirty.overlay = false;
-    map.drawOverlay(scene());
+    map.drawOverlay(sc);
     S.stats.overlayDraws++;
   }
   S.stats.mapMs += performance.now() - t0;
@@ -803,7 +1007,8 @@ function loop(now) {
     lastCharts = now;
     drawCharts();
   }
-  if (S.dirty.table && now - lastTable > 250) {
+  // The link's age moves on without any news: the table is redrawn every second at least.
+  if ((S.dirty.table || now - lastTable > 1000) && now - lastTable > 250) {
     S.dirty.table = false;
     lastTable = now;
     drawTable();
@@ -932,6 +1137,11 @@ function initPointQuery() {
     markDirty('overlay');
   });
   canvas.addEventListener('click', async (ev) => {
+    // The end of a drag is not a click.
+    if (map.dragged) {
+      map.dragged = false;
+      return;
+    }
     if (S.id === null || !S.grid) return;
     const { p } = at(ev);
     if (!p) return;
@@ -1016,6 +1226,7 @@ function initActions() {
       const r = await api.send('POST', `/api/missions/${S.id}/fleet`, { count, robot, controller, start: 'from_base' });
       message(`Launched ${r.processes.length}: ${r.processes.map((p) => `#${p.agent} (pid ${p.pid})`).join(', ')}`, 'ok');
       S.timers.agents = 0;
+      S.timers.fleet = 0;
     } catch (e) {
       message(`Launch refused: ${e.field ? `${e.field}: ` : ''}${e.message}`, 'error');
     }
@@ -1058,11 +1269,16 @@ function initActions() {
       `Stop ${running.length}`,
     );
     if (!ok) return;
+    S.stopping = true;
     try {
       const r = await api.send('DELETE', `/api/missions/${S.id}/fleet`);
+      // The table says "stopped" at once, not "active" until the server marks them lost.
+      noteProcesses(r.processes);
       message(`Stopped: ${r.processes.map((p) => `#${p.agent}`).join(', ')}`, 'ok');
     } catch (e) {
       message(`Stop refused: ${e.message}`, 'error');
+    } finally {
+      S.stopping = false;
     }
   });
 }
@@ -1128,12 +1344,31 @@ async function start() {
     enterReplay(Number(ev.target.value));
   });
   $('play').addEventListener('click', () => {
-    if (S.mode !== 'replay') return;
-    S.playing = !S.playing;
-    S.replayTime = S.replayStep * S.spec.sample_period_s;
-    drawHeader();
+    if (S.mode === 'replay') togglePlay();
   });
   $('go-live').addEventListener('click', goLive);
+  $('range').addEventListener('change', () => markDirty('field'));
+  $('dl-drones').addEventListener('click', (ev) => {
+    ev.preventDefault();
+    if (S.id === null) return;
+    download(`mission-${S.id}-drones.csv`, dronesCsv(S.tracks));
+  });
+  initKeys({
+    dialogOpen: () => !$('confirm').hidden || !$('setup').hidden,
+    closeDialog: () => {
+      // Each dialog's own way out: Cancel (a created mission is kept, as with the button).
+      if (!$('confirm').hidden) $('confirm-cancel').click();
+      else if (!$('setup').hidden) $('setup-cancel').click();
+    },
+    dismissAlerts: () => alerts.dismissAll(),
+    togglePlay,
+    step: stepBy,
+    goLive: () => {
+      if (S.mode !== 'live') goLive();
+    },
+    zoom: (f) => nav.zoom(f),
+    fit: () => nav.fit(),
+  });
   S.timers.list = performance.now();
   await pollList();
   const missions = S.missionList || [];
@@ -1152,8 +1387,12 @@ window.clarity = {
       mission: S.id, mode: S.mode, layer: S.layer, latestStep: S.latest.step, replayStep: S.replayStep,
       shown: S.shown, serverSteps: S.serverSteps, frames: S.frames.steps.length, frameBytes: S.frames.bytes,
       agents: agentCount(), status: S.view ? S.view.status : null, highlight: S.highlight, ...S.stats,
+      playing: S.playing, probed: S.probed, plansDrawn: S.plansDrawn, zoom: map.zoom, center: map.center, following: nav.following,
+      markers: map.markers, labels: map.labels, arrowKey: map.arrowKey, alerts: alerts.texts(),
     };
   },
+  /** The per-drone CSV the "Drones (.csv)" button downloads. */
+  dronesCsv: () => dronesCsv(S.tracks),
   /** Page coordinates (CSS px) of the map point (x, y) m. */
   screenOf(x, y) {
     const r = $('map-overlay').getBoundingClientRect();

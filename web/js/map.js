@@ -1,11 +1,16 @@
 // The map of the mission domain in metres, north up: two stacked canvases, the field layer (a
-// heat map on the grid, plus wind arrows) and the overlay (axes in km, scale bar, geofence,
-// no-fly zones, target regions, base, drones with trails, plans and T_S marks, the pinned point).
-// Each is redrawn only when what it shows changed.
+// heat map on the grid, plus wind arrows and their key) and the overlay (axes in km, scale bar,
+// geofence, no-fly zones, target regions, base, drones with trails, plans and T_S rings, labels
+// placed so that they do not overlap, the pinned point). Each is redrawn only when what it shows
+// changed. The view is the whole domain (zoom 1) or a zoomed window around `center`; everything
+// but the axes is clipped to the plot.
 
 import { lutCss } from './colors.js';
 
 const MARGIN = { left: 50, right: 12, top: 10, bottom: 32 };
+/** Narrow maps (a phone) give the y axis less room. */
+const NARROW_MARGIN = { left: 38, right: 8, top: 8, bottom: 30 };
+export const MAX_ZOOM = 64;
 
 /** A "nice" step (1, 2 or 5 × 10^k) of at least `min`. */
 export function niceStep(min) {
@@ -31,6 +36,14 @@ export class MapView {
     this.cssH = 0;
     this.dpr = 1;
     this.onResize = null;
+    /** 1: the whole domain; above: a window of 1/zoom of it around `center` ([x, y] m). */
+    this.zoom = 1;
+    this.center = null;
+    /** The drawn labels' boxes and the drones' markers of the last overlay (for tests). */
+    this.labels = [];
+    this.markers = [];
+    /** The wind arrows' key of the last field draw: {px, value} (px long for value m/s), or null. */
+    this.arrowKey = null;
     new ResizeObserver(() => this.resize()).observe(fieldCanvas.parentElement);
   }
 
@@ -56,11 +69,75 @@ export class MapView {
   layout() {
     const d = this.domain;
     if (!d) return;
-    const W = this.cssW - MARGIN.left - MARGIN.right;
-    const H = this.cssH - MARGIN.top - MARGIN.bottom;
-    this.s = Math.max(1e-9, Math.min(W / d.w, H / d.h));
-    this.ox = MARGIN.left + (W - d.w * this.s) / 2;
-    this.oy = MARGIN.top;
+    const M = this.cssW < 420 ? NARROW_MARGIN : MARGIN;
+    const W = Math.max(1, this.cssW - M.left - M.right);
+    const H = Math.max(1, this.cssH - M.top - M.bottom);
+    this.plot = { x: M.left, y: M.top, w: W, h: H };
+    this.zoom = Math.min(MAX_ZOOM, Math.max(1, this.zoom));
+    this.s = Math.max(1e-9, Math.min(W / d.w, H / d.h) * this.zoom);
+    // The centre stays inside the domain, so the view never loses it entirely.
+    const c = this.center || [d.x0 + d.w / 2, d.y0 + d.h / 2];
+    const cx = Math.min(d.x0 + d.w, Math.max(d.x0, c[0]));
+    const cy = Math.min(d.y0 + d.h, Math.max(d.y0, c[1]));
+    if (this.center) this.center = [cx, cy];
+    this.ox = M.left + W / 2 - (cx - d.x0) * this.s;
+    this.oy = M.top + H / 2 - (d.y0 + d.h - cy) * this.s;
+  }
+
+  /** Zooms by `factor` keeping the map point under (px, py) (CSS px; default the plot's centre) in place. */
+  zoomBy(factor, px = null, py = null) {
+    const d = this.domain;
+    if (!d) return;
+    const P = this.plot;
+    const x = px === null ? P.x + P.w / 2 : px;
+    const y = py === null ? P.y + P.h / 2 : py;
+    const before = this.unclamped(x, y);
+    this.zoom = Math.min(MAX_ZOOM, Math.max(1, this.zoom * factor));
+    if (this.zoom === 1) {
+      this.center = null;
+    } else {
+      this.center = this.center || [d.x0 + d.w / 2, d.y0 + d.h / 2];
+      this.layout();
+      const after = this.unclamped(x, y);
+      this.center = [this.center[0] + before[0] - after[0], this.center[1] + before[1] - after[1]];
+    }
+    this.layout();
+  }
+
+  /** Moves the view by (dx, dy) CSS px (a drag). */
+  panBy(dx, dy) {
+    const d = this.domain;
+    if (!d) return;
+    const c = this.center || [d.x0 + d.w / 2, d.y0 + d.h / 2];
+    this.center = [c[0] - dx / this.s, c[1] + dy / this.s];
+    this.layout();
+  }
+
+  /** Centres the view on (x, y) m, keeping the zoom. */
+  centreOn(p) {
+    this.center = [p[0], p[1]];
+    this.layout();
+  }
+
+  /** The whole domain again. */
+  fit() {
+    this.zoom = 1;
+    this.center = null;
+    this.layout();
+  }
+
+  /** The map point (m) under (px, py) CSS px, inside the domain or not. */
+  unclamped(px, py) {
+    const d = this.domain;
+    return [(px - this.ox) / this.s + d.x0, d.y0 + d.h - (py - this.oy) / this.s];
+  }
+
+  /** Clips `c` to the plot rectangle (call inside save/restore). */
+  clipPlot(c) {
+    const P = this.plot;
+    c.beginPath();
+    c.rect(P.x, P.y, P.w, P.h);
+    c.clip();
   }
 
   sx(x) {
@@ -75,6 +152,8 @@ export class MapView {
   world(px, py) {
     const d = this.domain;
     if (!d) return null;
+    const P = this.plot;
+    if (px < P.x || px > P.x + P.w || py < P.y || py > P.y + P.h) return null;
     const x = (px - this.ox) / this.s + d.x0;
     const y = d.y0 + d.h - (py - this.oy) / this.s;
     if (x < d.x0 || x > d.x0 + d.w || y < d.y0 || y > d.y0 + d.h) return null;
@@ -95,7 +174,17 @@ export class MapView {
   drawField({ grid, values, table, range, arrows }) {
     const c = this.ctx(this.fieldCanvas);
     const d = this.domain;
+    this.arrowKey = null;
     if (!d) return;
+    c.save();
+    this.clipPlot(c);
+    this.fieldInPlot(c, { grid, values, table, range, arrows });
+    c.restore();
+    if (this.arrowKey) this.drawArrowKey(c);
+  }
+
+  fieldInPlot(c, { grid, values, table, range, arrows }) {
+    const d = this.domain;
     c.fillStyle = '#22262d';
     c.fillRect(this.sx(d.x0), this.sy(d.y0 + d.h), d.w * this.s, d.h * this.s);
     if (!grid || !values) return;
@@ -132,11 +221,13 @@ export class MapView {
     if (arrows) this.drawArrows(c, grid, arrows);
   }
 
+  /** Arrows of the wind (u, v) m/s, `max` m/s drawn as long as `stride` cells (longer ones are capped). */
   drawArrows(c, grid, { u, v, max }) {
     const { nx, ny, dx_m, dy_m } = grid;
     const cell = Math.min(dx_m, dy_m) * this.s;
     const stride = Math.max(1, Math.ceil(26 / Math.max(cell, 1e-6)));
     const len = stride * cell * 0.9;
+    this.arrowKey = { px: len, value: max };
     c.lineCap = 'round';
     for (const pass of [0, 1]) {
       c.strokeStyle = pass === 0 ? 'rgba(0,0,0,0.55)' : 'rgba(255,255,255,0.9)';
@@ -172,6 +263,40 @@ export class MapView {
     }
   }
 
+  /**
+   * The arrows' magnitude key, bottom right of the plot: the full-length arrow is `max` m/s (the
+   * longest drawn; faster wind is capped at it), the half-length one `max / 2`.
+   */
+  drawArrowKey(c) {
+    const { px, value } = this.arrowKey;
+    const P = this.plot;
+    const L = Math.max(px, 12);
+    const w = L + 64;
+    const x = P.x + P.w - w - 6;
+    const y = P.y + P.h - 40;
+    c.fillStyle = 'rgba(20,23,28,0.8)';
+    c.fillRect(x, y, w, 36);
+    c.font = '11px system-ui, sans-serif';
+    c.textBaseline = 'middle';
+    const fmt = (v) => (v >= 10 || Number.isInteger(v) ? v.toFixed(0) : v.toFixed(1));
+    [[L, value, y + 11], [L / 2, value / 2, y + 26]].forEach(([l, v, yy]) => {
+      c.strokeStyle = '#fff';
+      c.fillStyle = '#fff';
+      c.lineWidth = 1.3;
+      c.beginPath();
+      c.moveTo(x + 6, yy);
+      c.lineTo(x + 6 + l, yy);
+      const h = Math.min(5, 0.4 * l);
+      c.moveTo(x + 6 + l, yy);
+      c.lineTo(x + 6 + l - h, yy - h * 0.5);
+      c.moveTo(x + 6 + l, yy);
+      c.lineTo(x + 6 + l - h, yy + h * 0.5);
+      c.stroke();
+      c.fillText(`${fmt(v)} m/s`, x + 12 + L, yy);
+    });
+    c.textBaseline = 'alphabetic';
+  }
+
   /** The overlay: see the module comment. `scene` is built by main.js. */
   drawOverlay(scene) {
     const c = this.ctx(this.overlayCanvas);
@@ -179,6 +304,8 @@ export class MapView {
     if (!d) return;
     this.drawAxes(c);
     const spec = scene.spec;
+    c.save();
+    this.clipPlot(c);
     // Target regions (dotted), no-fly zones, geofence, base.
     c.save();
     c.setLineDash([2, 3]);
@@ -220,7 +347,6 @@ export class MapView {
     c.fillRect(-5, -5, 10, 10);
     c.strokeRect(-5, -5, 10, 10);
     c.restore();
-    this.drawScaleBar(c);
 
     const dim = scene.highlight !== null && scene.highlight !== undefined;
     const order = [...scene.drones].sort((a, b) => (a.i === scene.highlight) - (b.i === scene.highlight));
@@ -229,6 +355,7 @@ export class MapView {
       this.drawDrone(c, dr, dr.i === scene.highlight);
     }
     c.globalAlpha = 1;
+    this.drawLabels(c, order, scene.highlight);
     for (const [p, colour] of [[scene.pin, '#fff'], [scene.hover, 'rgba(255,255,255,0.6)']]) {
       if (!p) continue;
       const x = this.sx(p[0]);
@@ -242,6 +369,43 @@ export class MapView {
       c.lineTo(x, y + 8);
       c.stroke();
     }
+    c.restore();
+    this.drawScaleBar(c);
+  }
+
+  /** Each drone's number, placed beside its marker where it overlaps no other label or marker. */
+  drawLabels(c, drones, highlight) {
+    const shown = drones.filter((dr) => dr.pos);
+    const markers = shown.map((dr) => ({
+      i: dr.i, x: this.sx(dr.pos[0]), y: this.sy(dr.pos[1]), r: dr.i === highlight ? 8 : 6,
+      pos: dr.pos,
+    }));
+    c.font = 'bold 10px system-ui, sans-serif';
+    const sizes = markers.map((m) => ({ w: c.measureText(String(m.i)).width + 2, h: 11 }));
+    const boxes = placeLabels(markers, sizes);
+    const P = this.plot;
+    c.textBaseline = 'top';
+    boxes.forEach((b, k) => {
+      const m = markers[k];
+      if (m.x < P.x || m.x > P.x + P.w || m.y < P.y || m.y > P.y + P.h) return;
+      c.globalAlpha = highlight !== null && highlight !== undefined && m.i !== highlight ? 0.45 : 1;
+      if (b.leader) {
+        c.strokeStyle = 'rgba(255,255,255,0.6)';
+        c.lineWidth = 1;
+        c.beginPath();
+        c.moveTo(m.x, m.y);
+        c.lineTo(b.x + b.w / 2, b.y + b.h / 2);
+        c.stroke();
+      }
+      c.fillStyle = 'rgba(20,23,28,0.75)';
+      c.fillRect(b.x, b.y, b.w, b.h);
+      c.fillStyle = '#fff';
+      c.fillText(String(m.i), b.x + 1, b.y + 1);
+    });
+    c.globalAlpha = 1;
+    c.textBaseline = 'alphabetic';
+    this.labels = boxes.map((b, k) => ({ i: markers[k].i, x: b.x, y: b.y, w: b.w, h: b.h }));
+    this.markers = markers.map((m) => ({ i: m.i, x: m.pos[0], y: m.pos[1], px: m.x, py: m.y }));
   }
 
   drawDrone(c, dr, selected) {
@@ -278,15 +442,17 @@ export class MapView {
       c.setLineDash([]);
     }
     if (dr.ts) {
+      // A hollow ring, as in the legend: a filled dot would read as a second drone.
       const x = this.sx(dr.ts[0]);
       const y = this.sy(dr.ts[1]);
       c.beginPath();
       c.arc(x, y, 5, 0, 2 * Math.PI);
+      c.lineWidth = 3.5;
+      c.strokeStyle = 'rgba(0,0,0,0.6)';
+      c.stroke();
       c.lineWidth = 2;
       c.strokeStyle = '#fff';
       c.stroke();
-      c.fillStyle = colour;
-      c.fill();
       c.fillStyle = '#fff';
       c.font = '10px system-ui, sans-serif';
       c.fillText('Tₛ', x + 7, y - 5);
@@ -340,13 +506,20 @@ export class MapView {
     c.lineWidth = 2;
     c.strokeStyle = dr.status === 'lost' ? '#e0524f' : '#fff';
     c.stroke();
-    c.fillStyle = '#fff';
-    c.font = 'bold 10px system-ui, sans-serif';
-    c.fillText(String(dr.i), x + r + 2, y + r + 8);
+  }
+
+  /** The visible part of the domain: [x0, x1, y0, y1] (m). */
+  visible() {
+    const d = this.domain;
+    const P = this.plot;
+    const [ax, ay] = this.unclamped(P.x, P.y + P.h);
+    const [bx, by] = this.unclamped(P.x + P.w, P.y);
+    return [Math.max(d.x0, ax), Math.min(d.x0 + d.w, bx), Math.max(d.y0, ay), Math.min(d.y0 + d.h, by)];
   }
 
   drawAxes(c) {
-    const d = this.domain;
+    const [vx0, vx1, vy0, vy1] = this.visible();
+    const P = this.plot;
     const step = niceStep(70 / this.s);
     c.fillStyle = '#8d96a3';
     c.strokeStyle = '#3a414c';
@@ -354,8 +527,8 @@ export class MapView {
     c.font = '11px system-ui, sans-serif';
     c.textAlign = 'center';
     c.textBaseline = 'top';
-    const yb = this.sy(d.y0);
-    for (let x = Math.ceil(d.x0 / step) * step; x <= d.x0 + d.w + 1e-6; x += step) {
+    const yb = Math.min(this.sy(vy0), P.y + P.h);
+    for (let x = Math.ceil(vx0 / step) * step; x <= vx1 + 1e-6; x += step) {
       const sx = this.sx(x);
       c.beginPath();
       c.moveTo(sx, yb);
@@ -363,11 +536,11 @@ export class MapView {
       c.stroke();
       c.fillText(fmtKm(x, step), sx, yb + 6);
     }
-    c.fillText('x (km)', this.sx(d.x0 + d.w / 2), yb + 18);
+    c.fillText('x (km)', this.sx((vx0 + vx1) / 2), yb + 18);
     c.textAlign = 'right';
     c.textBaseline = 'middle';
-    const xl = this.sx(d.x0);
-    for (let y = Math.ceil(d.y0 / step) * step; y <= d.y0 + d.h + 1e-6; y += step) {
+    const xl = Math.max(this.sx(vx0), P.x);
+    for (let y = Math.ceil(vy0 / step) * step; y <= vy1 + 1e-6; y += step) {
       const sy = this.sy(y);
       c.beginPath();
       c.moveTo(xl - 4, sy);
@@ -376,7 +549,7 @@ export class MapView {
       c.fillText(fmtKm(y, step), xl - 6, sy);
     }
     c.save();
-    c.translate(12, this.sy(d.y0 + d.h / 2));
+    c.translate(10, this.sy((vy0 + vy1) / 2));
     c.rotate(-Math.PI / 2);
     c.textAlign = 'center';
     c.fillText('y (km)', 0, 0);
@@ -386,11 +559,12 @@ export class MapView {
   }
 
   drawScaleBar(c) {
-    const d = this.domain;
-    const len = niceStep((d.w / 5) * 0.8);
+    const [vx0, vx1, vy0] = this.visible();
+    const P = this.plot;
+    const len = niceStep(((vx1 - vx0) / 5) * 0.8);
     const px = len * this.s;
-    const x = this.sx(d.x0) + 12;
-    const y = this.sy(d.y0) - 14;
+    const x = Math.max(this.sx(vx0), P.x) + 12;
+    const y = Math.min(this.sy(vy0), P.y + P.h) - 14;
     c.fillStyle = 'rgba(20,23,28,0.7)';
     c.fillRect(x - 6, y - 16, px + 12, 24);
     c.strokeStyle = '#fff';
@@ -409,7 +583,52 @@ export class MapView {
   }
 }
 
-/** A vertical colour bar of `table` over `range`, with ticks and the units below. */
+/** Whether boxes {x, y, w, h} overlap. */
+function overlaps(a, b) {
+  return a.x < b.x + b.w && b.x < a.x + a.w && a.y < b.y + b.h && b.y < a.y + a.h;
+}
+
+/**
+ * Places one label of size `sizes[k]` {w, h} beside each marker `markers[k]` {x, y, r} (CSS px)
+ * so that no two labels overlap and no label covers a marker: greedily, in order, at the first
+ * free one of eight places around the marker, then on rings farther out (with `leader: true`, a
+ * line to the marker is drawn). Returns the boxes {x, y, w, h, leader}.
+ */
+export function placeLabels(markers, sizes) {
+  const placed = [];
+  const discs = markers.map((m) => ({ x: m.x - m.r, y: m.y - m.r, w: 2 * m.r, h: 2 * m.r }));
+  const free = (b) => !placed.some((p) => overlaps(p, b)) && !discs.some((d) => overlaps(d, b));
+  markers.forEach((m, k) => {
+    const { w, h } = sizes[k];
+    let best = null;
+    for (let ring = 0; ring < 6 && !best; ring++) {
+      const g = m.r + 2 + ring * 12;
+      const spots = [
+        [g, g - h / 2 + 4], [g, -g - h / 2 + 4], [-g - w, g - h / 2 + 4], [-g - w, -g - h / 2 + 4],
+        [g, -h / 2], [-g - w, -h / 2], [-w / 2, g], [-w / 2, -g - h],
+      ];
+      for (const [dx, dy] of spots) {
+        const b = { x: m.x + dx, y: m.y + dy, w, h, leader: ring > 0 };
+        if (free(b)) {
+          best = b;
+          break;
+        }
+      }
+    }
+    // Crowded beyond every ring: stack below the last placed label.
+    if (!best) {
+      const low = placed.reduce((y, p) => Math.max(y, p.y + p.h), m.y);
+      best = { x: m.x + m.r + 2, y: low + 1, w, h, leader: true };
+    }
+    placed.push(best);
+  });
+  return placed;
+}
+
+/**
+ * A colour bar of `table` over `range`, with ticks: vertical (low at the bottom), or horizontal
+ * (low on the left) when the canvas is wider than tall (the narrow layout).
+ */
 export function drawColorbar(canvas, table, range, ticks, format) {
   const dpr = window.devicePixelRatio || 1;
   const W = canvas.clientWidth || 70;
@@ -419,20 +638,43 @@ export function drawColorbar(canvas, table, range, ticks, format) {
   const c = canvas.getContext('2d');
   c.setTransform(dpr, 0, 0, dpr, 0, 0);
   c.clearRect(0, 0, W, H);
+  const [lo, hi] = range;
+  c.font = '11px system-ui, sans-serif';
+  c.strokeStyle = '#8d96a3';
+  c.fillStyle = '#e4e7eb';
+  const bw = 16;
+  if (W > H) {
+    const left = 10;
+    const right = W - 10;
+    for (let x = left; x < right; x++) {
+      c.fillStyle = lutCss(table, Math.round(((x - left) / (right - left)) * 255));
+      c.fillRect(x, 2, 1, bw);
+    }
+    c.strokeRect(left, 2, right - left, bw);
+    c.fillStyle = '#e4e7eb';
+    c.textAlign = 'center';
+    c.textBaseline = 'top';
+    for (const t of ticks) {
+      const x = left + ((t - lo) / (hi - lo)) * (right - left);
+      c.beginPath();
+      c.moveTo(x, 2 + bw);
+      c.lineTo(x, 6 + bw);
+      c.stroke();
+      c.fillText(format(t), x, 8 + bw);
+    }
+    c.textAlign = 'left';
+    return;
+  }
   const top = 8;
   const bottom = H - 8;
-  const bw = 16;
   for (let y = top; y < bottom; y++) {
     const f = 1 - (y - top) / (bottom - top);
     c.fillStyle = lutCss(table, Math.round(f * 255));
     c.fillRect(4, y, bw, 1);
   }
-  c.strokeStyle = '#8d96a3';
   c.strokeRect(4, top, bw, bottom - top);
   c.fillStyle = '#e4e7eb';
-  c.font = '11px system-ui, sans-serif';
   c.textBaseline = 'middle';
-  const [lo, hi] = range;
   for (const t of ticks) {
     const y = bottom - ((t - lo) / (hi - lo)) * (bottom - top);
     c.beginPath();
