@@ -17,7 +17,9 @@ use clarity_server::estimator::Assimilation;
 use clarity_tests::{small_scenario, start_server};
 use headless_chrome::browser::tab::point::Point;
 use headless_chrome::protocol::cdp::types::Event;
-use headless_chrome::protocol::cdp::{Emulation, HeapProfiler, Log, Page, Performance, Runtime};
+use headless_chrome::protocol::cdp::{
+    Emulation, HeapProfiler, Input, Log, Page, Performance, Runtime,
+};
 use headless_chrome::{Browser, LaunchOptions, Tab};
 use serde_json::{Value, json};
 use std::ffi::OsStr;
@@ -306,6 +308,35 @@ impl Dashboard {
     /// at whatever has the focus, as a person would (keydown and keyup, trusted).
     fn press(&self, key: &str) -> anyhow::Result<()> {
         self.tab.press_key(key)?;
+        Ok(())
+    }
+
+    /// A mouse event of the left button at (x, y) page px: pressed, moved with it held, released.
+    fn mouse(
+        &self,
+        what: Input::DispatchMouseEventTypeOption,
+        x: f64,
+        y: f64,
+    ) -> anyhow::Result<()> {
+        let held = !matches!(what, Input::DispatchMouseEventTypeOption::MouseReleased);
+        self.tab.call_method(Input::DispatchMouseEvent {
+            Type: what,
+            x,
+            y,
+            button: Some(Input::MouseButton::Left),
+            click_count: Some(1),
+            modifiers: None,
+            timestamp: None,
+            buttons: Some(u32::from(held)),
+            force: None,
+            tangential_pressure: None,
+            tilt_x: None,
+            tilt_y: None,
+            twist: None,
+            delta_x: None,
+            delta_y: None,
+            pointer_Type: None,
+        })?;
         Ok(())
     }
 
@@ -1013,6 +1044,68 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
         5,
         "return clarity.debug().mode === 'live'",
     )?;
+    // Zoom, pan and follow: the + button and 0; a drag moves the view and pins no point; Follow
+    // keeps drone 1 at the centre.
+    dash.click("#zoom-in")?;
+    dash.wait_for("+ zooms in", 5, "return clarity.debug().zoom === 1.5")?;
+    let c0 = dash.debug()?["center"].clone();
+    let mid = dash.eval("return clarity.screenOf(2000, 1500)")?;
+    let (mx, my) = (
+        mid["x"].as_f64().unwrap_or(0.0),
+        mid["y"].as_f64().unwrap_or(0.0),
+    );
+    dash.mouse(Input::DispatchMouseEventTypeOption::MouseMoved, mx, my)?;
+    dash.mouse(Input::DispatchMouseEventTypeOption::MousePressed, mx, my)?;
+    for step in 1..=6 {
+        let d = 15.0 * f64::from(step);
+        dash.mouse(
+            Input::DispatchMouseEventTypeOption::MouseMoved,
+            mx + d,
+            my + d,
+        )?;
+    }
+    dash.mouse(
+        Input::DispatchMouseEventTypeOption::MouseReleased,
+        mx + 90.0,
+        my + 90.0,
+    )?;
+    let panned = dash.wait_for(
+        "a drag pans the map",
+        5,
+        "const c = clarity.debug().center; return c ? c : null",
+    )?;
+    let s = dash.eval("return clarity.state.pin")?;
+    assert_eq!(s, Value::Null, "the drag pinned a point");
+    assert_ne!(panned, c0, "the drag did not move the view");
+    // 90 px right and down moves the centre left and up (north) by 90 px of the map's scale.
+    let (px, py) = (
+        panned[0].as_f64().unwrap_or(0.0),
+        panned[1].as_f64().unwrap_or(0.0),
+    );
+    assert!(px < 2000.0 && py > 1500.0, "panned to {panned}");
+    dash.press("0")?;
+    dash.wait_for(
+        "0 shows the whole domain",
+        5,
+        "const d = clarity.debug(); return d.zoom === 1 && d.center === null",
+    )?;
+    dash.set(&[("follow", "1".into())])?;
+    dash.wait_for(
+        "the map follows drone 1",
+        10,
+        "const d = clarity.debug();
+         const m = d.markers.find((q) => q.i === 1);
+         return d.following === 1 && d.zoom >= 2 && m && d.center
+           && Math.hypot(d.center[0] - m.x, d.center[1] - m.y) < 1",
+    )?;
+    dash.screenshot("1b-follow")?;
+    dash.click("#zoom-fit")?;
+    dash.wait_for(
+        "Fit stops following and shows the whole domain",
+        5,
+        "const d = clarity.debug(); return d.following === null && d.zoom === 1",
+    )?;
+
     // Esc closes the dialogs: the setup form, and a confirmation (which then launches nothing).
     dash.click("#new-mission")?;
     dash.wait_for(
@@ -1057,6 +1150,7 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
         std::thread::sleep(Duration::from_millis(300));
         let size = map_size(&dash).map(|s| json!([size, s]))?;
         let s = &size[1];
+        eprintln!("map at {w} px: {s}");
         let f = |k: &str| s[k].as_f64().unwrap_or(0.0);
         assert!(
             f("w") >= 300.0 && f("h") >= 250.0 && f("domain_w") >= 280.0,

@@ -7,6 +7,7 @@
 // does not hold is "–".
 
 import { droneColour } from './colors.js';
+import { clock } from './format.js';
 
 /** Battery fractions below which the battery shows amber and red. */
 export const BATTERY_LOW = 0.2;
@@ -17,13 +18,6 @@ export const SILENT_S = 3;
 export function batteryClass(b) {
   if (b === null || b === undefined || !Number.isFinite(b)) return '';
   return b < BATTERY_LOW ? 'low' : b < BATTERY_WARN ? 'warn' : '';
-}
-
-function clock(t) {
-  if (!Number.isFinite(t)) return '–';
-  const s = Math.round(t);
-  const pad = (v) => String(v).padStart(2, '0');
-  return `${pad(Math.floor(s / 3600))}:${pad(Math.floor((s % 3600) / 60))}:${pad(s % 60)}`;
 }
 
 /** Agent i's server state now: the polled view's (fresher after the last event), else the event's. */
@@ -50,7 +44,7 @@ export function linkOf(S, i, now) {
   if (!tel || !seen) return { text: 'no heartbeat', cls: 'warn', title };
   if (S.view && S.view.status === 'paused') return { text: 'paused', cls: '', title };
   const age = (now - seen.wall) / 1000;
-  if (age < SILENT_S) return { text: `ok · ${age < 1 ? '<1' : Math.round(age)} s`, cls: 'ok', title };
+  if (age < SILENT_S) return { text: `${age < 1 ? '<1' : Math.round(age)} s`, cls: 'ok', title };
   return { text: `silent ${Math.round(age)} s`, cls: 'warn', title };
 }
 
@@ -81,7 +75,8 @@ function liveRow(S, i, now) {
     status, statusTitle: title,
     controller: tel ? tel.controller : '–',
     battery,
-    speed: tel ? Math.hypot(tel.velocity[0], tel.velocity[1]) : null,
+    // A drone that no longer flies has no speed (its last telemetry's would be stale).
+    speed: tel && status === 'active' ? Math.hypot(tel.velocity[0], tel.velocity[1]) : null,
     commits: fromView ? (v ? v.commits : null) : b.commits,
     holds: fromView ? (v ? v.holds : null) : b.holds,
     last: tel && v.readings > 0 ? clock(tel.time_s) : '–',

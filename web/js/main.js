@@ -12,7 +12,11 @@
 
 import * as api from './api.js';
 import { lut, droneColour } from './colors.js';
-import { MapView, drawColorbar, niceStep } from './map.js';
+import { MapView, drawColorbar } from './map.js';
+import { layerOf, layerRange, ticks } from './layers.js';
+import { clock, km, escapeHtml } from './format.js';
+import { initPointQuery } from './point.js';
+import { initActions } from './actions.js';
 import { drawChart } from './charts.js';
 import { FrameStore, Tracks } from './frames.js';
 import { initSetup, openSetup } from './setup.js';
@@ -55,6 +59,7 @@ const S = {
   probing: false,
   probed: false,
   processes: [], // the server's launched process of each agent, by index
+  stopping: false, // a Stop is under way: the exits it causes raise no alert
   seen: new Map(), // agent → {time_s, wall, first}: when the page saw its telemetry change
   mode: 'live',
   replayStep: 0,
@@ -98,20 +103,8 @@ function markDirty(...what) {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Formatting
+// Messages
 // ---------------------------------------------------------------------------------------------
-
-function clock(t) {
-  if (!Number.isFinite(t)) return '–';
-  const s = Math.round(t);
-  const h = Math.floor(s / 3600);
-  const m = Math.floor((s % 3600) / 60);
-  const sec = s % 60;
-  return `${String(h).padStart(2, '0')}:${String(m).padStart(2, '0')}:${String(sec).padStart(2, '0')}`;
-}
-
-const km = (m) => (m / 1000).toFixed(2);
-const f2 = (v) => (v === null || v === undefined || !Number.isFinite(v) ? '–' : v.toFixed(2));
 
 function message(text, kind = '') {
   const el = $('action-message');
@@ -125,93 +118,14 @@ function mapMessage(text) {
   el.textContent = text || '';
 }
 
-function escapeHtml(s) {
-  return String(s).replace(/[&<>"']/g, (c) => ({ '&': '&amp;', '<': '&lt;', '>': '&gt;', '"': '&quot;', "'": '&#39;' })[c]);
-}
-
 // ---------------------------------------------------------------------------------------------
 // Layers
 // ---------------------------------------------------------------------------------------------
 
-function hypot(a, b) {
-  const out = new Float32Array(a.length);
-  for (let i = 0; i < a.length; i++) out[i] = Math.hypot(a[i], b[i]);
-  return out;
-}
-
-function sqrt(a) {
-  const out = new Float32Array(a.length);
-  for (let i = 0; i < a.length; i++) out[i] = Math.sqrt(Math.max(0, a[i]));
-  return out;
-}
-
-function ticks(lo, hi) {
-  const step = niceStep((hi - lo) / 5);
-  const out = [];
-  for (let t = Math.ceil(lo / step) * step; t <= hi + 1e-9; t += step) out.push(Math.round(t * 1e6) / 1e6);
-  return out;
-}
-
-/** The smallest of 1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6, 8 × 10^k that is ≥ v (v > 0). */
-function niceCeil(v) {
-  const p = 10 ** Math.floor(Math.log10(v));
-  for (const m of [1, 1.2, 1.5, 2, 2.5, 3, 4, 5, 6, 8, 10]) if (m * p >= v * (1 - 1e-9)) return m * p;
-  return 10 * p;
-}
-
-/**
- * The range the layer is drawn over: its fixed one, or with "range of the data" (not for clarity,
- * whose 0..1 is its meaning) one that follows the values drawn: 0 to their maximum, or ± their
- * largest magnitude for a signed layer, rounded up to a nice number.
- */
-function rangeOf(def, values) {
-  if (!def.follows || $('range').value !== 'data' || !values) return def.range;
-  let hi = 0;
-  for (let i = 0; i < values.length; i++) {
-    const v = Math.abs(values[i]);
-    if (v > hi && Number.isFinite(v)) hi = v;
-  }
-  if (!(hi > 0)) return def.range;
-  const top = niceCeil(hi);
-  return def.range[0] < 0 ? [-top, top] : [0, top];
-}
-
-/** What a layer draws: its maps, colour map, fixed range, title (with units) and values. */
-function layerDef(name) {
-  const spec = S.spec;
-  const sigma = spec.model.temporal.sigma;
-  const vector = spec.model.components >= 2;
-  const speedMax = Math.max(1, Math.ceil(3 * sigma));
-  const errMax = Math.max(0.5, Math.ceil(4 * sigma) / 2);
-  const speedLayer = (base, title) => (vector
-    ? {
-      follows: true,
-      maps: [`${base}0`, `${base}1`], lut: 'plasma', range: [0, speedMax], title: `${title} speed (m/s)`,
-      value: (m) => hypot(m[`${base}0`], m[`${base}1`]),
-      arrows: (m) => ({ u: m[`${base}0`], v: m[`${base}1`], max: speedMax }),
-    }
-    : {
-      follows: true,
-      maps: [`${base}0`], lut: 'coolwarm', range: [-speedMax, speedMax], title: `${title} (m/s)`,
-      value: (m) => m[`${base}0`],
-    });
-  switch (name) {
-    case 'clarity':
-      return { maps: ['clarity'], lut: 'viridis', range: [0, 1], title: 'clarity q = 1/(1+σ²) (unitless)', value: (m) => m.clarity };
-    case 'wind':
-      return speedLayer('mean', 'estimated wind');
-    case 'truth':
-      return { ...speedLayer('truth', 'true wind'), truth: true };
-    case 'sigma':
-      return { follows: true, maps: ['variance'], lut: 'magma', range: [0, Math.ceil(sigma * 10) / 10], title: 'uncertainty σ = √variance (m/s)', value: (m) => sqrt(m.variance) };
-    case 'error':
-      return vector
-        ? { follows: true, maps: ['error0', 'error1'], lut: 'inferno', range: [0, errMax], title: '|estimate − truth| (m/s)', value: (m) => hypot(m.error0, m.error1), truth: true }
-        : { follows: true, maps: ['error0'], lut: 'coolwarm', range: [-errMax, errMax], title: 'estimate − truth (m/s)', value: (m) => m.error0, truth: true };
-    default:
-      throw new Error(`unknown layer ${name}`);
-  }
-}
+/** What layer `name` draws (layers.js) for this mission. */
+const layerDef = (name) => layerOf(S.spec, name);
+/** The range of `def` for `values`, as the Range select says (layers.js). */
+const rangeOf = (def, values) => layerRange(def, values, $('range').value);
 
 const isTruthMap = (name) => name.startsWith('truth') || name.startsWith('error');
 
@@ -1018,272 +932,6 @@ function loop(now) {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Point query
-// ---------------------------------------------------------------------------------------------
-
-/** The nearest grid cell of a point. */
-function cellOf(p) {
-  const g = S.grid;
-  const i = Math.min(g.nx - 1, Math.max(0, Math.floor((p[0] - g.x0_m) / g.dx_m)));
-  const j = Math.min(g.ny - 1, Math.max(0, Math.floor((p[1] - g.y0_m) / g.dy_m)));
-  return j * g.nx + i;
-}
-
-function pointText(p, r) {
-  const lines = [`(${km(p[0])}, ${km(p[1])}) km   step ${r.step} · t = ${clock(r.time_s)}${r.source ? `   (${r.source})` : ''}`];
-  if (r.clarity !== null) lines.push(`clarity   ${r.clarity.toFixed(3)}`);
-  if (r.mean) {
-    const names = r.mean.length === 2 ? ['u', 'v'] : r.mean.map((_, c) => `c${c}`);
-    lines.push(`estimate  ${r.mean.map((m, c) => `${names[c]} = ${f2(m)}${r.std ? ` ± ${f2(r.std[c])}` : ''}`).join(',  ')} m/s`);
-  }
-  if (r.truth) {
-    const names = r.truth.length === 2 ? ['u', 'v'] : r.truth.map((_, c) => `c${c}`);
-    lines.push(`truth     ${r.truth.map((m, c) => `${names[c]} = ${f2(m)}`).join(',  ')} m/s`);
-  } else if (S.spec && S.spec.source) {
-    lines.push('truth     – (not known yet)');
-  }
-  return lines.join('\n');
-}
-
-/** The readout at `p` from the maps of the replayed step (whatever of them the page has). */
-function replayReadout(p) {
-  const k = S.replayStep;
-  const names = ['clarity', 'mean0', 'mean1', 'variance', 'truth0', 'truth1'];
-  const i = cellOf(p);
-  const val = (n) => {
-    const f = S.frames.atOrBefore(k, [n]);
-    return f && (S.serverSteps ? f.step === k : true) ? f.maps[n].values[i] : null;
-  };
-  const v = Object.fromEntries(names.map((n) => [n, val(n)]));
-  const comps = S.spec.model.components >= 2 ? [0, 1] : [0];
-  const mean = comps.map((c) => v[`mean${c}`]);
-  const sd = v.variance === null ? null : Math.sqrt(Math.max(0, v.variance));
-  return {
-    step: k, time_s: k * S.spec.sample_period_s, clarity: v.clarity,
-    mean: mean.every((m) => m !== null) ? mean : null, std: sd === null ? null : comps.map(() => sd),
-    truth: comps.every((c) => v[`truth${c}`] !== null) ? comps.map((c) => v[`truth${c}`]) : null,
-    source: 'from the maps of the nearest cell',
-  };
-}
-
-async function readPoint(p, target) {
-  if (S.mode === 'replay') {
-    if (S.serverSteps) {
-      const k = S.replayStep;
-      const want = ['clarity', 'variance', ...(S.spec.model.components >= 2 ? ['mean0', 'mean1'] : ['mean0'])];
-      if (hasTruth(k)) want.push(...(S.spec.model.components >= 2 ? ['truth0', 'truth1'] : ['truth0']));
-      const missing = want.filter((n) => !S.frames.exact(k, [n]));
-      if (missing.length) await fetchInto(k, missing, { live: false });
-    }
-    target(pointText(p, replayReadout(p)));
-    return;
-  }
-  const r = await api.getJson(`/api/missions/${S.id}/point?x=${p[0]}&y=${p[1]}`);
-  target(pointText(p, r));
-}
-
-let hoverWanted = null;
-
-async function hoverPump() {
-  if (S.inflight.point) return;
-  S.inflight.point = true;
-  try {
-    while (hoverWanted) {
-      const { p, px, py } = hoverWanted;
-      hoverWanted = null;
-      const box = $('hover-readout');
-      await readPoint(p, (text) => {
-        if (!S.hover) return;
-        box.textContent = text;
-        box.hidden = false;
-        const W = map.cssW;
-        box.style.left = `${Math.min(px + 14, W - box.offsetWidth - 4)}px`;
-        box.style.top = `${py + 14}px`;
-      });
-      await new Promise((r) => setTimeout(r, 120));
-    }
-  } catch (e) {
-    $('hover-readout').hidden = true;
-    S.stats.errors++;
-  } finally {
-    S.inflight.point = false;
-  }
-}
-
-function initPointQuery() {
-  const canvas = $('map-overlay');
-  const at = (ev) => {
-    const r = canvas.getBoundingClientRect();
-    const px = ev.clientX - r.left;
-    const py = ev.clientY - r.top;
-    return { p: map.world(px, py), px, py };
-  };
-  canvas.addEventListener('mousemove', (ev) => {
-    if (S.id === null || !S.grid) return;
-    const { p, px, py } = at(ev);
-    S.hover = p;
-    markDirty('overlay');
-    if (!p) {
-      $('hover-readout').hidden = true;
-      return;
-    }
-    hoverWanted = { p, px, py };
-    hoverPump();
-  });
-  canvas.addEventListener('mouseleave', () => {
-    S.hover = null;
-    hoverWanted = null;
-    $('hover-readout').hidden = true;
-    markDirty('overlay');
-  });
-  canvas.addEventListener('click', async (ev) => {
-    // The end of a drag is not a click.
-    if (map.dragged) {
-      map.dragged = false;
-      return;
-    }
-    if (S.id === null || !S.grid) return;
-    const { p } = at(ev);
-    if (!p) return;
-    S.pin = p;
-    markDirty('overlay');
-    try {
-      await readPoint(p, (text) => {
-        $('point-panel').textContent = text;
-      });
-    } catch (e) {
-      $('point-panel').textContent = `point: ${e.message}`;
-    }
-  });
-}
-
-// ---------------------------------------------------------------------------------------------
-// Actions: fleet launch, pause / resume, stop, with confirmation
-// ---------------------------------------------------------------------------------------------
-
-/** Asks for confirmation: `items` (HTML strings) list what the action affects. */
-function confirmAction(title, intro, items, ok) {
-  return new Promise((resolve) => {
-    $('confirm-title').textContent = title;
-    $('confirm-body').innerHTML = `<p>${intro}</p><ul>${items.map((i) => `<li>${i}</li>`).join('')}</ul>`;
-    $('confirm-ok').textContent = ok;
-    $('confirm').hidden = false;
-    const done = (answer) => {
-      $('confirm').hidden = true;
-      $('confirm-ok').onclick = null;
-      $('confirm-cancel').onclick = null;
-      resolve(answer);
-    };
-    $('confirm-ok').onclick = () => done(true);
-    $('confirm-cancel').onclick = () => done(false);
-    $('confirm-ok').focus();
-  });
-}
-
-function needMission() {
-  if (S.id === null || !S.view) {
-    message('Choose or create a mission first.', 'error');
-    return false;
-  }
-  if (!api.token()) {
-    message('Enter the admin token (top right) first.', 'error');
-    $('token').focus();
-    return false;
-  }
-  return true;
-}
-
-function agentItems() {
-  const n = agentCount();
-  const items = [];
-  for (let i = 0; i < n; i++) {
-    const status = (S.briefs[i] && S.briefs[i].status) || (S.agents[i] && S.agents[i].status) || '?';
-    items.push(`<span class="swatch" style="background:${droneColour(i)}"></span> agent #${i} (${status})`);
-  }
-  return items;
-}
-
-function initActions() {
-  $('fleet-form').addEventListener('submit', async (ev) => {
-    ev.preventDefault();
-    if (!needMission()) return;
-    const count = Number($('fleet-count').value);
-    const robot = $('fleet-robot').value;
-    const controller = $('fleet-controller').value;
-    const first = agentCount();
-    const sp = S.spec;
-    const items = [];
-    for (let i = 0; i < Math.min(count, 64); i++) {
-      items.push(`<span class="swatch" style="background:${droneColour(first + i)}"></span> new agent #${first + i}: ${robot.replace('_', ' ')}, ${controller}`);
-    }
-    const ok = await confirmAction(
-      'Launch a fleet',
-      `Registers and starts ${count} agent process${count === 1 ? '' : 'es'} on mission #${S.id} “${escapeHtml(sp.name)}”, from the base at (${km(sp.safety.base[0])}, ${km(sp.safety.base[1])}) km:`,
-      items, `Launch ${count}`,
-    );
-    if (!ok) return;
-    try {
-      const r = await api.send('POST', `/api/missions/${S.id}/fleet`, { count, robot, controller, start: 'from_base' });
-      message(`Launched ${r.processes.length}: ${r.processes.map((p) => `#${p.agent} (pid ${p.pid})`).join(', ')}`, 'ok');
-      S.timers.agents = 0;
-      S.timers.fleet = 0;
-    } catch (e) {
-      message(`Launch refused: ${e.field ? `${e.field}: ` : ''}${e.message}`, 'error');
-    }
-  });
-  $('pause-resume').addEventListener('click', async () => {
-    if (!needMission()) return;
-    const pausing = S.view.status !== 'paused';
-    const ok = await confirmAction(
-      pausing ? 'Pause the mission' : 'Resume the mission',
-      `${pausing ? 'Stops' : 'Restarts'} the clock of mission #${S.id} “${escapeHtml(S.spec.name)}” (step ${S.latest.step}, t = ${clock(S.latest.time_s)}) for every agent:`,
-      agentItems().length ? agentItems() : ['no agents yet'], pausing ? 'Pause' : 'Resume',
-    );
-    if (!ok) return;
-    try {
-      const view = await api.send('POST', `/api/missions/${S.id}/${pausing ? 'pause' : 'resume'}`);
-      applyView(view);
-      message(pausing ? 'Paused.' : 'Resumed.', 'ok');
-    } catch (e) {
-      message(`${pausing ? 'Pause' : 'Resume'} refused: ${e.message}`, 'error');
-    }
-  });
-  $('fleet-stop').addEventListener('click', async () => {
-    if (!needMission()) return;
-    let fleet;
-    try {
-      fleet = await api.getJson(`/api/missions/${S.id}/fleet`);
-    } catch (e) {
-      message(`fleet: ${e.message}`, 'error');
-      return;
-    }
-    const running = fleet.processes.filter((p) => p.state === 'running');
-    if (!running.length) {
-      message('No launched process is running.', '');
-      return;
-    }
-    const ok = await confirmAction(
-      'Stop the fleet',
-      `Stops (SIGTERM, then SIGKILL after 5 s) the ${running.length} running process${running.length === 1 ? '' : 'es'} the server launched for mission #${S.id}; the mission goes on without them:`,
-      running.map((p) => `<span class="swatch" style="background:${droneColour(p.agent)}"></span> agent #${p.agent}, pid ${p.pid}`),
-      `Stop ${running.length}`,
-    );
-    if (!ok) return;
-    S.stopping = true;
-    try {
-      const r = await api.send('DELETE', `/api/missions/${S.id}/fleet`);
-      // The table says "stopped" at once, not "active" until the server marks them lost.
-      noteProcesses(r.processes);
-      message(`Stopped: ${r.processes.map((p) => `#${p.agent}`).join(', ')}`, 'ok');
-    } catch (e) {
-      message(`Stop refused: ${e.message}`, 'error');
-    } finally {
-      S.stopping = false;
-    }
-  });
-}
-
-// ---------------------------------------------------------------------------------------------
 // Wiring
 // ---------------------------------------------------------------------------------------------
 
@@ -1326,8 +974,8 @@ async function start() {
       selectMission(view.id);
     },
   });
-  initActions();
-  initPointQuery();
+  initActions({ S, agentCount, applyView, noteProcesses, message });
+  initPointQuery({ S, map, fetchInto, hasTruth, markDirty });
   $('new-mission').addEventListener('click', openSetup);
   $('fleet-count').addEventListener('input', updateFleetNote);
   $('mission-select').addEventListener('change', (ev) => {

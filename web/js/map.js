@@ -270,10 +270,12 @@ export class MapView {
   drawArrowKey(c) {
     const { px, value } = this.arrowKey;
     const P = this.plot;
+    const [, vx1, vy0] = this.visible();
     const L = Math.max(px, 12);
     const w = L + 64;
-    const x = P.x + P.w - w - 6;
-    const y = P.y + P.h - 40;
+    // Inside the domain's bottom right corner as shown (the plot may be wider than the domain).
+    const x = Math.min(P.x + P.w, this.sx(vx1)) - w - 6;
+    const y = Math.min(P.y + P.h, this.sy(vy0)) - 42;
     c.fillStyle = 'rgba(20,23,28,0.8)';
     c.fillRect(x, y, w, 36);
     c.font = '11px system-ui, sans-serif';
