@@ -1106,6 +1106,31 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
         "const d = clarity.debug(); return d.following === null && d.zoom === 1",
     )?;
 
+    // The wind arrows have a key; σ's range can follow the data.
+    dash.click("input[name=layer][value=wind]")?;
+    let key = dash.wait_for(
+        "the wind layer draws its arrows' key",
+        10,
+        "const d = clarity.debug(); return d.shown && d.shown.layer === 'wind' && d.arrowKey",
+    )?;
+    assert!(
+        key["px"].as_f64().is_some_and(|p| p > 5.0)
+            && key["value"].as_f64().is_some_and(|v| v > 0.0),
+        "{key}"
+    );
+    dash.click("input[name=layer][value=sigma]")?;
+    dash.set(&[("range", "data".into())])?;
+    let title = dash.wait_for(
+        "σ is drawn over the range of its data",
+        10,
+        "const d = clarity.debug(); const t = document.getElementById('colorbar-title').textContent;
+         return d.shown && d.shown.layer === 'sigma' && t.includes('range of this map') ? t : null",
+    )?;
+    eprintln!("colour bar: {title}");
+    dash.screenshot("1c-sigma-data-range")?;
+    dash.set(&[("range", "fixed".into())])?;
+    dash.click("input[name=layer][value=clarity]")?;
+
     // Esc closes the dialogs: the setup form, and a confirmation (which then launches nothing).
     dash.click("#new-mission")?;
     dash.wait_for(
