@@ -381,16 +381,11 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
             history.record(&visits, dt);
         }
         if state.truth_wanted == Some(me) {
-            post_truth(
-                &api,
-                &m,
-                k,
-                t,
-                wind.as_ref(),
-                &grid,
-                [&mut truth_u, &mut truth_v],
-                scenario.model.components,
-            )?;
+            wind.truth_map(t, &grid, &mut truth_u, &mut truth_v);
+            let mut maps = vec![truth_u.clone(), truth_v.clone()];
+            // The components the drones measure (`runner::fly_step`): the east wind alone for one.
+            maps.truncate(scenario.model.components);
+            post_truth(&api, &m, k, maps)?;
         }
         if last_step.is_some_and(|last| k >= last) {
             break;
@@ -510,24 +505,12 @@ fn wait_for_step(api: &Api, m: &str, k: u64) -> Result<Step, RemoteError> {
     }
 }
 
-/// Posts the true field on the grid at t_k (this agent was asked to, `truth_wanted`).
-fn post_truth(
-    api: &Api,
-    m: &str,
-    k: u64,
-    t: f64,
-    wind: &dyn WindField,
-    grid: &clarity_server::grid::Grid,
-    [u, v]: [&mut Vec<f64>; 2],
-    components: usize,
-) -> Result<(), RemoteError> {
-    wind.truth_map(t, grid, u, v);
-    let mut maps = vec![u.clone(), v.clone()];
-    // The components the drones measure (`runner::fly_step`): the east wind alone for one.
-    maps.truncate(components);
+/// Posts the true field on the grid at t_k, one map per component (this agent was asked to,
+/// `truth_wanted`).
+fn post_truth(api: &Api, m: &str, k: u64, components: Vec<Vec<f64>>) -> Result<(), RemoteError> {
     let upload = TruthUpload {
         step: k,
-        components: maps,
+        components,
     };
     let answer = api.call_raw("PUT", &format!("{m}/truth"), Some(&upload))?;
     // A mission that finished at this step no longer takes truths (409), nor does a step the server
