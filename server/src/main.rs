@@ -16,7 +16,7 @@ use anyhow::Context;
 use clap::{CommandFactory, FromArgMatches, Parser};
 use clarity_server::http::auth::new_token;
 use clarity_server::http::runtime::AGENT_RATE;
-use clarity_server::http::serve::{Timeouts, connection_limit, serve, unpack_dashboard};
+use clarity_server::http::serve::{Timeouts, UnpackedDashboard, connection_limit, serve};
 use clarity_server::http::store::Store;
 use clarity_server::http::{App, ServerConfig, router};
 
@@ -88,39 +88,6 @@ impl Drop for TempDb {
     }
 }
 
-/// The built-in dashboard unpacked for the file service (see `http::serve::Dashboard`), removed
-/// when the server exits (not after SIGKILL).
-struct UnpackedDashboard {
-    dir: PathBuf,
-    files: usize,
-}
-
-impl UnpackedDashboard {
-    /// A new private folder in the temporary directory, named for this process.
-    fn new() -> anyhow::Result<Self> {
-        let dir = std::env::temp_dir().join(format!(
-            "clarity-dashboard-{}-{}",
-            std::process::id(),
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_nanos())
-        ));
-        let files = unpack_dashboard(&dir).with_context(|| {
-            format!(
-                "unpacking the built-in dashboard into {} (or serve web/ with --web DIR)",
-                dir.display()
-            )
-        })?;
-        Ok(Self { dir, files })
-    }
-}
-
-impl Drop for UnpackedDashboard {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.dir);
-    }
-}
-
 /// Every option that takes a value also takes a negative number (`--agent-rate -1`), so that the
 /// option's own check answers instead of clap's "unexpected argument '-1'".
 fn negative_numbers_are_values(cmd: clap::Command) -> clap::Command {
@@ -160,25 +127,40 @@ fn note(line: &str) {
     let _ = writeln!(std::io::stderr(), "{line}");
 }
 
-async fn terminated() {
-    let ctrl_c = tokio::signal::ctrl_c();
+/// Ctrl-C (SIGINT) and SIGTERM, listened for from the moment this is made: one that arrives while
+/// the server is still starting (a launcher that stops it at once) is delivered when
+/// [`Termination::recv`] is first awaited, so the server still stops cleanly (its temporary
+/// database and unpacked dashboard removed) instead of dying by the signal's default action.
+struct Termination {
     #[cfg(unix)]
-    {
-        let mut term =
-            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(s) => s,
-                Err(_) => {
-                    let _ = ctrl_c.await;
-                    return;
-                }
-            };
-        tokio::select! {
-            _ = ctrl_c => {},
-            _ = term.recv() => {},
+    signals: Option<(tokio::signal::unix::Signal, tokio::signal::unix::Signal)>,
+}
+
+impl Termination {
+    fn listen() -> Self {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            let signals = signal(SignalKind::terminate())
+                .and_then(|t| Ok((t, signal(SignalKind::interrupt())?)))
+                .ok();
+            Self { signals }
         }
+        #[cfg(not(unix))]
+        Self {}
     }
-    #[cfg(not(unix))]
-    let _ = ctrl_c.await;
+
+    async fn recv(&mut self) {
+        #[cfg(unix)]
+        if let Some((term, int)) = &mut self.signals {
+            tokio::select! {
+                _ = term.recv() => {},
+                _ = int.recv() => {},
+            }
+            return;
+        }
+        let _ = tokio::signal::ctrl_c().await;
+    }
 }
 
 fn main() -> ExitCode {
@@ -209,6 +191,7 @@ fn main() -> ExitCode {
 }
 
 async fn run(args: Args) -> anyhow::Result<()> {
+    let mut termination = Termination::listen();
     anyhow::ensure!(
         args.agent_rate.is_finite() && args.agent_rate >= 0.0,
         "--agent-rate must be a number >= 0, got {}",
@@ -269,12 +252,19 @@ async fn run(args: Args) -> anyhow::Result<()> {
             (dir, None)
         }
         None => {
-            let unpacked = UnpackedDashboard::new()?;
+            let tmp = std::env::temp_dir();
+            let unpacked = UnpackedDashboard::new_in(&tmp).with_context(|| {
+                format!(
+                    "unpacking the built-in dashboard into {} (or serve web/ with --web DIR)",
+                    tmp.display()
+                )
+            })?;
             note(&format!(
-                "dashboard: built in ({} files; --web DIR serves a folder instead)",
-                unpacked.files
+                "dashboard: built in ({} files, unpacked in {}; --web DIR serves a folder instead)",
+                unpacked.files(),
+                unpacked.dir().display()
             ));
-            (unpacked.dir.clone(), Some(unpacked))
+            (unpacked.dir().to_path_buf(), Some(unpacked))
         }
     };
     let agent_bin = match args.agent_bin {
@@ -354,7 +344,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
         app.shutdown.subscribe(),
     ));
     tokio::select! {
-        _ = terminated() => {},
+        _ = termination.recv() => {},
         r = &mut server => {
             // The listener failed: still stop every agent process before exiting.
             app.shutdown().await;

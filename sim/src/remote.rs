@@ -19,7 +19,6 @@ use crate::runner::{
     settle_step,
 };
 use crate::scenario::Scenario;
-use crate::wind::WindField;
 use clarity_agents::coverage::ergodic::VisitHistory;
 use clarity_agents::coverage::{ClarityView, CosineBasis, CoverageMaps, FleetView};
 use clarity_agents::gatekeeper::NeighbourPlan;

@@ -59,3 +59,39 @@ fn a_copied_server_binary_in_an_empty_folder_serves_the_built_in_dashboard() -> 
     std::fs::remove_dir_all(&dir)?;
     Ok(())
 }
+
+/// The folder a server unpacked its dashboard into, from its start-up log.
+fn unpacked(server: &ServerProcess) -> std::path::PathBuf {
+    let line = server
+        .startup_log
+        .iter()
+        .find_map(|l| l.strip_prefix("dashboard: built in ("))
+        .unwrap_or_else(|| panic!("{:?}", server.startup_log));
+    let dir = line
+        .split_once("unpacked in ")
+        .and_then(|(_, rest)| rest.split_once(';'))
+        .map(|(dir, _)| dir)
+        .unwrap_or_else(|| panic!("{line}"));
+    std::path::PathBuf::from(dir)
+}
+
+#[test]
+fn the_unpacked_dashboard_goes_with_its_server_even_after_sigkill() -> anyhow::Result<()> {
+    let args: Vec<String> = ["--bind", "127.0.0.1:0", "--admin-token", "packaging-admin"]
+        .map(String::from)
+        .into();
+    let bin = sibling_binary("clarity-server")?;
+    let mut killed = ServerProcess::start(&bin, &args, true)?;
+    let left = unpacked(&killed);
+    assert!(left.join("index.html").is_file());
+    killed.kill()?;
+    assert!(left.is_dir(), "SIGKILL runs no clean-up");
+    // The next server removes what a killed one left, and its own folder when it stops.
+    let mut next = ServerProcess::start(&bin, &args, true)?;
+    assert!(!left.exists(), "{} is still there", left.display());
+    let own = unpacked(&next);
+    assert!(own.join("index.html").is_file());
+    next.stop(std::time::Duration::from_secs(10))?;
+    assert!(!own.exists());
+    Ok(())
+}

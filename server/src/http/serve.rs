@@ -16,14 +16,15 @@
 //!
 //! It also holds the dashboard built into the binary ([`Dashboard`], issue 17): web/ embedded at
 //! build time, so a copied or `cargo install`ed server serves it without the source tree. The
-//! server unpacks it into a private folder at start ([`unpack_dashboard`]) and serves that folder
+//! server unpacks it into a private folder at start ([`UnpackedDashboard`]) and serves that folder
 //! like a `--web DIR`, through the same guard (only regular files inside the folder, no dotfiles,
-//! no symbolic links).
+//! no symbolic links). (Serving it from memory would need the router, `http::router`, to take the
+//! embedded files instead of a folder.)
 
 use std::future::Future;
 use std::io;
 use std::net::SocketAddr;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::pin::Pin;
 use std::sync::Arc;
 use std::task::{Context, Poll, ready};
@@ -354,14 +355,103 @@ impl AsyncWrite for Stalling {
 #[exclude = "*/.*"]
 pub struct Dashboard;
 
-/// Writes the built-in [`Dashboard`] into `dir`, a folder that must not exist yet: it is created
-/// readable by this user only (0700 on Unix), so no other user can change what is served. Returns
-/// the number of files written.
-pub fn unpack_dashboard(dir: &Path) -> io::Result<usize> {
+/// The prefix of the folders [`UnpackedDashboard`] makes.
+const UNPACKED_PREFIX: &str = "clarity-dashboard-";
+
+/// The lock file in an unpacked folder: held (an exclusive file lock) as long as its server runs.
+/// A dotfile, so it is never served.
+const UNPACKED_LOCK: &str = ".lock";
+
+/// The built-in [`Dashboard`] unpacked into a new private folder for the file service, removed
+/// when dropped. A server killed with SIGKILL cannot remove its folder; the next one to start in
+/// the same parent removes it, knowing it stale because its lock is free (file locks go with their
+/// process, so this holds across PID namespaces and never takes a running server's folder).
+pub struct UnpackedDashboard {
+    dir: PathBuf,
+    files: usize,
+    _lock: std::fs::File,
+}
+
+impl UnpackedDashboard {
+    /// Unpacks into a new folder under `parent` (the temporary directory), after removing the
+    /// stale folders of servers that were killed.
+    pub fn new_in(parent: &Path) -> io::Result<Self> {
+        remove_stale_unpacked(parent);
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let dir = parent.join(format!("{UNPACKED_PREFIX}{}-{nanos}", std::process::id()));
+        create_private_dir(&dir)?;
+        // Locked under another name first: a sweeping server never finds the lock file free.
+        let making = dir.join(".lock-new");
+        let lock = std::fs::File::create(&making)?;
+        lock.try_lock().map_err(|e| match e {
+            std::fs::TryLockError::Error(e) => e,
+            std::fs::TryLockError::WouldBlock => io::Error::other("the new folder's lock is held"),
+        })?;
+        std::fs::rename(&making, dir.join(UNPACKED_LOCK))?;
+        let files = unpack_dashboard(&dir)?;
+        Ok(Self {
+            dir,
+            files,
+            _lock: lock,
+        })
+    }
+
+    /// The folder to serve.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The number of dashboard files in it.
+    pub fn files(&self) -> usize {
+        self.files
+    }
+}
+
+impl Drop for UnpackedDashboard {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// Removes the folders under `parent` that an [`UnpackedDashboard`] made and whose lock is free
+/// (their server is gone). Folders without a lock file (one being made), another user's (not
+/// readable) and symbolic links are left alone; failures are ignored.
+fn remove_stale_unpacked(parent: &Path) {
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let is_ours = entry
+            .file_name()
+            .to_str()
+            .is_some_and(|n| n.starts_with(UNPACKED_PREFIX));
+        // DirEntry::file_type does not follow a symbolic link.
+        if !is_ours || !entry.file_type().is_ok_and(|t| t.is_dir()) {
+            continue;
+        }
+        let dir = entry.path();
+        let Ok(lock) = std::fs::File::open(dir.join(UNPACKED_LOCK)) else {
+            continue;
+        };
+        if lock.try_lock().is_ok() {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
+}
+
+/// Creates `dir`, which must not exist yet, readable by this user only (0700 on Unix).
+fn create_private_dir(dir: &Path) -> io::Result<()> {
     let mut builder = std::fs::DirBuilder::new();
     #[cfg(unix)]
     std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
-    builder.create(dir)?;
+    builder.create(dir)
+}
+
+/// Writes the built-in [`Dashboard`] into `dir`, an existing folder, and returns the number of
+/// files written.
+fn unpack_dashboard(dir: &Path) -> io::Result<usize> {
     let mut files = 0;
     for name in <Dashboard as rust_embed::Embed>::iter() {
         // Names are web/'s own relative paths with `/` separators; never one that leaves `dir`.
@@ -424,18 +514,23 @@ mod tests {
         assert_eq!(embedded, expected);
     }
 
-    #[test]
-    fn the_unpacked_dashboard_has_web_s_bytes_in_a_private_folder() {
-        let dir = std::env::temp_dir().join(format!(
-            "clarity-dashboard-unit-{}-{:?}",
-            std::process::id(),
-            std::thread::current().id()
-        ));
+    /// A fresh parent folder for one test.
+    fn parent(name: &str) -> PathBuf {
+        let dir =
+            std::env::temp_dir().join(format!("clarity-serve-unit-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let n = unpack_dashboard(&dir).unwrap();
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn the_unpacked_dashboard_has_web_s_bytes_in_a_private_folder_removed_when_dropped() {
+        let parent = parent("bytes");
+        let unpacked = UnpackedDashboard::new_in(&parent).unwrap();
+        let dir = unpacked.dir().to_path_buf();
         let mut names = BTreeSet::new();
         servable(&web(), &web(), &mut names);
-        assert_eq!(n, names.len());
+        assert_eq!(unpacked.files(), names.len());
         for name in &names {
             assert_eq!(
                 std::fs::read(dir.join(name)).unwrap(),
@@ -449,8 +544,34 @@ mod tests {
             let mode = std::fs::metadata(&dir).unwrap().permissions().mode();
             assert_eq!(mode & 0o777, 0o700);
         }
-        // The folder must be new: an existing one (perhaps another user's) is refused.
-        assert!(unpack_dashboard(&dir).is_err());
-        std::fs::remove_dir_all(&dir).unwrap();
+        // A folder that exists already (perhaps another user's) is never written into.
+        assert!(create_private_dir(&dir).is_err());
+        drop(unpacked);
+        assert!(!dir.exists());
+        std::fs::remove_dir_all(&parent).unwrap();
+    }
+
+    #[test]
+    fn a_killed_server_s_folder_is_removed_by_the_next_and_a_running_one_s_kept() {
+        let parent = parent("stale");
+        let running = UnpackedDashboard::new_in(&parent).unwrap();
+        // What a server killed with SIGKILL leaves: the folder and its lock file, unlocked.
+        let stale = parent.join(format!("{UNPACKED_PREFIX}1-2"));
+        create_private_dir(&stale).unwrap();
+        std::fs::write(stale.join(UNPACKED_LOCK), "").unwrap();
+        std::fs::write(stale.join("index.html"), "old").unwrap();
+        // One being made (no lock file yet) and an unrelated folder.
+        let making = parent.join(format!("{UNPACKED_PREFIX}3-4"));
+        create_private_dir(&making).unwrap();
+        let other = parent.join("clarity-web-5");
+        std::fs::create_dir(&other).unwrap();
+        std::fs::write(other.join(UNPACKED_LOCK), "").unwrap();
+
+        let next = UnpackedDashboard::new_in(&parent).unwrap();
+        assert!(!stale.exists());
+        assert!(running.dir().join("index.html").is_file());
+        assert!(making.exists() && other.exists());
+        drop((running, next));
+        std::fs::remove_dir_all(&parent).unwrap();
     }
 }
