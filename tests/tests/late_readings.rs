@@ -34,7 +34,6 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
         "clock": {"mode": "accelerated", "factor": 5.0},
         "duration_s": 600.0
     });
-    let t0 = Instant::now();
     let m: MissionView = http
         .post(format!("{}/api/missions", server.url))
         .bearer_auth(ADMIN)
@@ -42,7 +41,8 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
         .send()?
         .error_for_status()?
         .json()?;
-    let created = t0.elapsed();
+    // The clock starts when the first agent registers.
+    let t0 = Instant::now();
     let c: AgentCredentials = http
         .post(format!("{}/api/missions/{}/agents", server.url, m.id))
         .bearer_auth(ADMIN)
@@ -60,8 +60,8 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
         let s = r.status().as_u16();
         Ok((s, r.json().unwrap_or(Value::Null)))
     };
-    // Step 1 is due 1 s after creation; 150 ms later a reading of it arrives.
-    std::thread::sleep((created + Duration::from_millis(1_150)).saturating_sub(t0.elapsed()));
+    // Step 1 is due 1 s after the registration; 150 ms later a reading of it arrives.
+    std::thread::sleep(Duration::from_millis(1_150).saturating_sub(t0.elapsed()));
     let (s, v) = post(0, 4.9)?;
     assert_eq!(s, 200, "a reading within the lag was refused: {v}");
     let step1: StepState = http

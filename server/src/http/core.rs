@@ -458,7 +458,8 @@ pub struct MissionCore {
     /// One point a step, sorted by step; thinned past [`MAX_HISTORY`] points.
     pub history: Vec<HistoryPoint>,
     last_commits: Vec<CommitBrief>,
-    /// Timed clocks: wall instant of mission time 0 (moved on by pauses).
+    /// Timed clocks: wall instant of mission time 0 (moved on by pauses); the clock stands at 0 until
+    /// the first agent registers, and then starts from that instant.
     origin: Instant,
     paused_at: Option<Instant>,
     pub metrics: MissionMetrics,
@@ -1290,6 +1291,10 @@ impl MissionCore {
         }
         match change {
             Change::RegisterAgent { name, token_hash } => {
+                // A timed mission's clock starts with its first agent: steps nobody flies are empty.
+                if self.agents.is_empty() && self.step == 0 {
+                    self.origin = now;
+                }
                 let first_step = self.joining_step();
                 let index = self.arbiter.add_agent() as u32;
                 self.agents.push(AgentRecord {
@@ -1764,6 +1769,10 @@ impl MissionCore {
     }
 
     fn poll_timed(&mut self, now: Instant, factor: f64) -> Poll {
+        if self.agents.is_empty() {
+            // Not started: the first registration starts the clock (and polls again).
+            return Poll::Wait(None);
+        }
         let dt = self.dt();
         let silence = seconds((3.0 * dt / factor).max(10.0));
         let silent: Vec<u32> = self

@@ -1,0 +1,76 @@
+//! A timed mission's clock starts with its first agent: a mission created and left without drones
+//! stays at step 0 (before, an accelerated mission had passed step 17 before anyone launched), and
+//! once an agent registers its steps come at the clock's pace.
+
+use clarity_server::api::MissionView;
+use clarity_tests::start_server_with;
+use reqwest::blocking::Client;
+use serde_json::json;
+use std::time::{Duration, Instant};
+
+const ADMIN: &str = "clock-start-admin";
+
+#[test]
+fn a_timed_clock_stands_until_the_first_agent_registers() -> anyhow::Result<()> {
+    let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
+    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
+    // ΔT 5 s at ×10: a step every half second of wall time once the clock runs.
+    let spec = json!({
+        "name": "clock start",
+        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
+        "grid": {"dx_m": 250.0, "dy_m": 250.0},
+        "model": {
+            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
+            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
+            "noise_std": 0.5, "components": 1
+        },
+        "sample_period_s": 5.0,
+        "target": {"default": 0.7},
+        "safety": {"separation_m": 50.0, "base": [500.0, 300.0]},
+        "clock": {"mode": "accelerated", "factor": 10.0},
+        "duration_s": 600.0
+    });
+    let m: MissionView = http
+        .post(format!("{}/api/missions", server.url))
+        .bearer_auth(ADMIN)
+        .json(&spec)
+        .send()?
+        .error_for_status()?
+        .json()?;
+    let view = |http: &Client| -> anyhow::Result<MissionView> {
+        Ok(http
+            .get(format!("{}/api/missions/{}", server.url, m.id))
+            .send()?
+            .error_for_status()?
+            .json()?)
+    };
+    // Four steps' worth of wall time with nobody flying: still step 0.
+    std::thread::sleep(Duration::from_secs(2));
+    assert_eq!(view(&http)?.step, 0, "the clock ran without agents");
+
+    http.post(format!("{}/api/missions/{}/agents", server.url, m.id))
+        .bearer_auth(ADMIN)
+        .json(&json!({}))
+        .send()?
+        .error_for_status()?;
+    let registered = Instant::now();
+    let until = registered + Duration::from_secs(20);
+    let step = loop {
+        let step = view(&http)?.step;
+        if step >= 3 || Instant::now() > until {
+            break step;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(
+        step >= 3,
+        "the clock did not start with the agent: step {step}"
+    );
+    // Step 3 is due 1.5 s after the registration (plus its lag): it cannot be earlier.
+    assert!(
+        registered.elapsed() >= Duration::from_millis(1_400),
+        "step 3 came {:?} after the first agent",
+        registered.elapsed()
+    );
+    Ok(())
+}
