@@ -206,6 +206,16 @@ fn main() -> anyhow::Result<()> {
         max as f64 / 1024.0,
         last as f64 / 1024.0
     );
+    let every_30s: Vec<String> = rss
+        .iter()
+        .step_by(30)
+        .map(|k| format!("{:.0}", *k as f64 / 1024.0))
+        .collect();
+    println!("server RSS every 30 s (MiB): {}", every_30s.join(" "));
+    println!(
+        "remembered for idempotency: {} readings whole, {} intervals of older sequences",
+        view_after.remembered_readings, view_after.remembered_intervals
+    );
     if lost.is_empty() {
         println!("readings lost: none");
     } else {
