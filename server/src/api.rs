@@ -1002,6 +1002,35 @@ pub struct AgentAt {
     pub nominal: Vec<[f64; 2]>,
 }
 
+/// One archived step of the fleet's series (`GET .../agents/series`): what each agent was and had
+/// done at the step, from the mission's archive.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetSeriesStep {
+    pub step: u64,
+    pub time_s: f64,
+    /// By agent id: the agents registered by then.
+    pub agents: Vec<AgentSeriesPoint>,
+}
+
+/// One agent in a [`FleetSeriesStep`] (f32 position and battery, as archived).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct AgentSeriesPoint {
+    pub agent: u32,
+    /// Its reading position at the step (m); `None` before its first reading.
+    pub position: Option<[f64; 2]>,
+    /// State of charge in [0, 1] of its latest telemetry at the step; `None` before its first.
+    pub battery: Option<f64>,
+    pub status: AgentStatus,
+    /// Its proposals accepted so far, and the steps it proposed no new plan.
+    pub commits: u64,
+    pub holds: u64,
+    /// Readings accepted so far.
+    pub readings: u64,
+    /// Readings refused so far, and of those the late ones.
+    pub readings_refused: u64,
+    pub readings_late: u64,
+}
+
 /// An agent in a [`StepEvent`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct AgentBrief {

@@ -1,11 +1,14 @@
 //! The maps of every past step of a mission, for replay (`?step=k` on the map routes).
 //!
 //! The kept snapshots hold the last [`super::core::KEPT_STEPS`] steps exactly; the archive holds
-//! every step as f32, which is what a dashboard draws, with where each agent was and the plans it
-//! had committed to (the replay's drones and the mission's Rerun recording). The variance is not stored: it is
+//! every step as f32, which is what a dashboard draws, with where each agent was, the plans it
+//! had committed to (the replay's drones and the mission's Rerun recording), and its battery, state
+//! and counters (the fleet's series, `GET .../agents/series`). The variance is not stored: it is
 //! 1/clarity − 1. When an archive outgrows its byte budget it drops every other step (oldest
 //! first stays), so a long mission keeps an evenly thinned history instead of failing; a query for a
 //! dropped step answers the nearest earlier one, and says which.
+
+use crate::api::AgentStatus;
 
 /// One archived step.
 #[derive(Debug, Clone, PartialEq)]
@@ -21,8 +24,18 @@ pub struct ArchivedStep {
     pub agents: Vec<ArchivedAgent>,
 }
 
+/// An agent's counters at an archived step, as [`super::core::AgentRecord`] had them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct AgentCounts {
+    pub commits: u64,
+    pub holds: u64,
+    pub readings: u64,
+    pub readings_refused: u64,
+    pub readings_late: u64,
+}
+
 /// An agent at an archived step.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ArchivedAgent {
     /// Its last reported reading position (m), the drone's place at the step's time.
     pub position: Option<[f32; 2]>,
@@ -30,6 +43,10 @@ pub struct ArchivedAgent {
     pub committed: Box<[[f32; 2]]>,
     /// The nominal plan of its last heartbeat.
     pub nominal: Box<[[f32; 2]]>,
+    /// The state of charge of its latest telemetry at the step, if it had sent any.
+    pub battery: Option<f32>,
+    pub status: AgentStatus,
+    pub counts: AgentCounts,
 }
 
 /// Every how many of a plan's reference positions are archived: enough to draw it.
@@ -37,7 +54,14 @@ pub const PLAN_STRIDE: usize = 2;
 
 impl ArchivedAgent {
     /// An agent's archived form; plans keep every [`PLAN_STRIDE`]-th point and their last.
-    pub fn new(position: Option<[f64; 2]>, committed: &[[f64; 2]], nominal: &[[f64; 2]]) -> Self {
+    pub fn new(
+        position: Option<[f64; 2]>,
+        committed: &[[f64; 2]],
+        nominal: &[[f64; 2]],
+        battery: Option<f64>,
+        status: AgentStatus,
+        counts: AgentCounts,
+    ) -> Self {
         let thin = |p: &[[f64; 2]]| -> Box<[[f32; 2]]> {
             let last = p.len().saturating_sub(1);
             p.iter()
@@ -50,6 +74,9 @@ impl ArchivedAgent {
             position: position.map(|p| [p[0] as f32, p[1] as f32]),
             committed: thin(committed),
             nominal: thin(nominal),
+            battery: battery.map(|b| b as f32),
+            status,
+            counts,
         }
     }
 
@@ -63,8 +90,14 @@ impl ArchivedAgent {
         }
     }
 
+    /// What it holds: the position and the plans' points (f32 pairs), the battery, the state and
+    /// the counters.
     fn bytes(&self) -> usize {
+        use std::mem::size_of;
         8 * (1 + self.committed.len() + self.nominal.len())
+            + size_of::<Option<f32>>()
+            + size_of::<AgentStatus>()
+            + size_of::<AgentCounts>()
     }
 }
 
@@ -214,5 +247,32 @@ mod tests {
         a.put_truth(99, &[vec![1.0; cells], vec![2.0; cells]]);
         assert!(a.at(99).and_then(|s| s.truth.as_ref()).is_some());
         assert!((a.at(5).map_or(0.0, |s| s.variance()[0]) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn an_agents_battery_state_and_counters_count_in_the_budget() {
+        let agent = |commits| {
+            ArchivedAgent::new(
+                Some([1.0, 2.0]),
+                &[[0.0, 0.0]; 3],
+                &[],
+                Some(0.5),
+                AgentStatus::Active,
+                AgentCounts {
+                    commits,
+                    ..AgentCounts::default()
+                },
+            )
+        };
+        let mut a = Archive::new(ARCHIVE_BUDGET);
+        a.push(0, 0.0, &[0.5], &[vec![0.0]], Vec::new());
+        let bare = a.bytes();
+        a.push(1, 5.0, &[0.5], &[vec![0.0]], vec![agent(1), agent(2)]);
+        // Two agents: their position and plan points (8 bytes each), battery, state and 5 counters.
+        let each = 8 * (1 + 2) + 8 + 1 + 5 * 8;
+        assert_eq!(a.bytes(), 2 * bare + 2 * each);
+        let s = a.at(1).expect("kept");
+        assert_eq!(s.agents[1].counts.commits, 2);
+        assert_eq!(s.agents[0].battery, Some(0.5));
     }
 }

@@ -46,7 +46,7 @@ use crate::grid::Grid;
 use crate::mission::{Arbiter, ClarityStats, Reading};
 use crate::plan::Plan;
 
-use super::archive::{ARCHIVE_BUDGET, Archive, ArchivedAgent};
+use super::archive::{ARCHIVE_BUDGET, AgentCounts, Archive, ArchivedAgent};
 use super::error::{ApiError, ApiResult};
 
 /// Positions kept in an agent's trail.
@@ -1641,7 +1641,20 @@ impl MissionCore {
                     p.track.positions().iter().map(|q| [q.x, q.y]).collect()
                 });
                 let nominal = a.telemetry.as_ref().map_or(&[][..], |t| &t.nominal[..]);
-                ArchivedAgent::new(a.trail.back().copied(), &committed, nominal)
+                ArchivedAgent::new(
+                    a.trail.back().copied(),
+                    &committed,
+                    nominal,
+                    a.telemetry.as_ref().map(|t| t.battery),
+                    a.status,
+                    AgentCounts {
+                        commits: a.commits,
+                        holds: a.holds,
+                        readings: a.readings,
+                        readings_refused: a.readings_refused,
+                        readings_late: a.readings_late,
+                    },
+                )
             })
             .collect();
         self.archive.push(

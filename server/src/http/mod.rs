@@ -374,6 +374,8 @@ pub fn routes() -> (Router<Arc<App>>, utoipa::openapi::OpenApi) {
         .routes(routes!(queries::series_csv))
         .routes(routes!(queries::recording))
         .routes(routes!(queries::trajectories))
+        .routes(routes!(queries::agents_series))
+        .routes(routes!(queries::agents_series_csv))
         .routes(routes!(queries::events))
         .routes(routes!(analysis::perceivability))
         .routes(routes!(analysis::dwell))

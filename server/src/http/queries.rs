@@ -19,7 +19,8 @@ use tokio_stream::wrappers::errors::BroadcastStreamRecvError;
 use utoipa::IntoParams;
 
 use crate::api::{
-    AgentAt, ErrorBody, FleetAt, GridInfo, HistoryPoint, MapView, PointView, StatsView, StepEvent,
+    AgentAt, AgentSeriesPoint, AgentStatus, ErrorBody, FleetAt, FleetSeriesStep, GridInfo,
+    HistoryPoint, MapView, PointView, StatsView, StepEvent,
 };
 use crate::mission::ClarityStats;
 use crate::recording::{
@@ -549,6 +550,145 @@ pub async fn trajectories(
             })
             .collect(),
     }))
+}
+
+/// Bounds of the fleet's series: archived steps `from ≤ k ≤ to` (both optional).
+#[derive(Debug, Clone, Copy, Default, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct StepRange {
+    /// The first step (default 0).
+    #[serde(default)]
+    pub from: Option<u64>,
+    /// The last step (default the latest).
+    #[serde(default)]
+    pub to: Option<u64>,
+}
+
+impl StepRange {
+    /// 400 naming `from` when the range is empty (`from > to`).
+    fn check(self) -> ApiResult<Self> {
+        match (self.from, self.to) {
+            (Some(f), Some(t)) if f > t => Err(ApiError::bad_request(format!(
+                "from ({f}) is after to ({t})"
+            ))
+            .with_field("from")),
+            _ => Ok(self),
+        }
+    }
+
+    fn holds(&self, k: u64) -> bool {
+        self.from.is_none_or(|f| k >= f) && self.to.is_none_or(|t| k <= t)
+    }
+}
+
+/// The archived steps of `range`, as the fleet's series (copied under the mission's lock).
+fn fleet_series(app: &App, id: u64, range: StepRange) -> ApiResult<Vec<FleetSeriesStep>> {
+    let range = range.check()?;
+    let m = app.mission(id)?;
+    let core = m.core();
+    let widen2 = |p: [f32; 2]| [p[0] as f64, p[1] as f64];
+    Ok(core
+        .archive
+        .steps()
+        .iter()
+        .filter(|s| range.holds(s.step))
+        .map(|s| FleetSeriesStep {
+            step: s.step,
+            time_s: s.time_s,
+            agents: s
+                .agents
+                .iter()
+                .enumerate()
+                .map(|(i, a)| AgentSeriesPoint {
+                    agent: i as u32,
+                    position: a.position.map(widen2),
+                    battery: a.battery.map(f64::from),
+                    status: a.status,
+                    commits: a.counts.commits,
+                    holds: a.counts.holds,
+                    readings: a.counts.readings,
+                    readings_refused: a.counts.readings_refused,
+                    readings_late: a.counts.readings_late,
+                })
+                .collect(),
+        })
+        .collect())
+}
+
+/// Every agent at every archived step (`?from=&to=` bound the steps): position, battery, state
+/// and counters, for charts and replay after a reload. A long mission's archive is evenly thinned
+/// (see the map routes), and so is this series.
+#[utoipa::path(get, path = "/api/missions/{id}/agents/series", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), StepRange),
+    responses((status = 200, body = Vec<FleetSeriesStep>), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn agents_series(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<StepRange>,
+) -> ApiResult<Json<Vec<FleetSeriesStep>>> {
+    fleet_series(&app, id, q).map(Json)
+}
+
+/// The same series as CSV, one row per (step, agent), for download:
+/// `step,time_s,agent,x_m,y_m,battery,state,commits,holds,readings,readings_refused,readings_late`
+/// (an unknown position or battery is an empty cell).
+#[utoipa::path(get, path = "/api/missions/{id}/agents/series.csv", tag = "queries",
+    params(("id" = u64, Path, description = "mission id"), StepRange),
+    responses(
+        (status = 200, description = "CSV with a header row", content_type = "text/csv", body = String),
+        (status = 400, body = ErrorBody),
+        (status = 404, body = ErrorBody),
+    ))]
+pub async fn agents_series_csv(
+    State(app): State<Arc<App>>,
+    PathParams(id): PathParams<u64>,
+    QueryParams(q): QueryParams<StepRange>,
+) -> ApiResult<Response> {
+    use std::fmt::Write as _;
+    let series = fleet_series(&app, id, q)?;
+    let mut csv = String::from(
+        "step,time_s,agent,x_m,y_m,battery,state,commits,holds,readings,readings_refused,readings_late\n",
+    );
+    let cell = |v: Option<f64>| {
+        v.filter(|x| x.is_finite())
+            .map_or(String::new(), |x| x.to_string())
+    };
+    for s in &series {
+        for a in &s.agents {
+            let state = match a.status {
+                AgentStatus::Active => "active",
+                AgentStatus::Lost => "lost",
+                AgentStatus::Finished => "finished",
+            };
+            let _ = writeln!(
+                csv,
+                "{},{},{},{},{},{},{},{},{},{},{},{}",
+                s.step,
+                cell(Some(s.time_s)),
+                a.agent,
+                cell(a.position.map(|p| p[0])),
+                cell(a.position.map(|p| p[1])),
+                cell(a.battery),
+                state,
+                a.commits,
+                a.holds,
+                a.readings,
+                a.readings_refused,
+                a.readings_late
+            );
+        }
+    }
+    let disposition = format!("attachment; filename=\"mission-{id}-drones.csv\"");
+    let mut headers = HeaderMap::new();
+    headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("text/csv; charset=utf-8"),
+    );
+    if let Ok(v) = HeaderValue::from_str(&disposition) {
+        headers.insert(header::CONTENT_DISPOSITION, v);
+    }
+    Ok((headers, csv).into_response())
 }
 
 /// Query of a recording.
