@@ -874,6 +874,26 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
                && clarity.debug().agents === 4"
         ),
     )?;
+    // The battery chart has the batteries from before the reload (the server's fleet series):
+    // every drone's at step 5, the script's (± 2 %), and no note that they start later.
+    let early = 5u64;
+    let before = dash.wait_for(
+        "the battery chart has the batteries from before the reload",
+        10,
+        &format!(
+            "const T = clarity.state.tracks;
+             const b = [0, 1, 2, 3].map((a) => {{ const r = T.record(a, {early}); return r ? r.battery : null; }});
+             return b.every((x) => x !== null) && document.getElementById('battery-note').textContent === '' ? b : null"
+        ),
+    )?;
+    let expected = 1.0 - 5.0 * early as f64 / life;
+    for b in before.as_array().into_iter().flatten() {
+        let b = b.as_f64().unwrap_or(f64::NAN);
+        assert!(
+            (b - expected).abs() <= 0.02,
+            "battery {b} at step {early} after the reload, expected about {expected:.3}"
+        );
+    }
     let k = 20u64;
     dash.eval(&format!(
         "const s = document.getElementById('scrub'); s.value = '{k}';
@@ -1220,8 +1240,12 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
         "return clarity.debug().alerts.length === 0",
     )?;
 
-    // The per-drone CSV: a row per drone and step the page holds.
-    let csv = dash.eval("return clarity.dronesCsv()")?;
+    // The per-drone CSV the button links: the server's, a row per drone and archived step.
+    let csv = dash.eval(
+        "const a = document.getElementById('dl-drones');
+         if (!a.getAttribute('href').endsWith('/agents/series.csv')) return a.getAttribute('href');
+         return await (await fetch(a.href)).text()",
+    )?;
     let csv = csv.as_str().unwrap_or_default();
     let mut lines = csv.lines();
     assert_eq!(
@@ -1244,11 +1268,11 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
             .count();
         assert!(full >= 20, "drone {a}: {full} full rows in the CSV");
     }
-    let refused = rows
-        .iter()
-        .filter(|r| r.len() == 12 && !r[10].is_empty())
-        .count();
-    assert!(refused > 0, "no refused-readings counts in the CSV");
+    assert!(
+        rows.iter()
+            .all(|r| r.len() == 12 && !r[10].is_empty() && !r[11].is_empty()),
+        "rows without their refused-readings counts"
+    );
 
     let errors = dash.unexpected_errors(|_| false);
     assert!(errors.is_empty(), "console errors: {errors:#?}");

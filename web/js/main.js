@@ -5,10 +5,12 @@
 // the binary f32 maps of the active layer (and, while the server cannot answer `?step=k`, of
 // every layer, kept in the bounded `FrameStore` for replay); `GET .../agents` for plans, nominal
 // plans and telemetry, `GET .../trajectories?step=k` for every drone's position and plans at a
-// replayed step (`Past`); `GET .../history` for the RMSE and the steps that have a truth;
-// `GET .../fleet` for the launched processes. Drawing happens in one requestAnimationFrame loop,
-// only for what changed. The fleet table is fleet.js, alerts alerts.js, keys keys.js, moving
-// around the map navigate.js, the per-drone CSV export.js.
+// replayed step (`Past`); `GET .../agents/series` once on load (and after missed events) for every
+// drone's battery, state and counters at every archived step (the battery chart and the replayed
+// table), and `?from=k&to=k` of it for a replayed step; `GET .../history` for the RMSE and the
+// steps that have a truth; `GET .../fleet` for the launched processes. Drawing happens in one
+// requestAnimationFrame loop, only for what changed. The fleet table is fleet.js, alerts
+// alerts.js, keys keys.js, moving around the map navigate.js.
 
 import * as api from './api.js';
 import { lut, droneColour } from './colors.js';
@@ -21,10 +23,9 @@ import { drawChart } from './charts.js';
 import { FrameStore, Tracks } from './frames.js';
 import { initSetup, openSetup } from './setup.js';
 import * as feasibility from './feasibility.js';
-import { Past } from './past.js';
+import { Past, putSeries } from './past.js';
 import { Alerts, Watch } from './alerts.js';
 import { initKeys } from './keys.js';
-import { dronesCsv, download } from './export.js';
 import { drawFleet, liveStatus, batteryClass, BATTERY_LOW } from './fleet.js';
 import { initNavigate } from './navigate.js';
 
@@ -76,7 +77,8 @@ const S = {
   live: { fetching: false, fetched: -1 },
   replay: { fetching: false },
   timers: { agents: 0, history: 0, mission: 0, list: 0, probe: -Infinity, fleet: 0 },
-  inflight: { agents: false, history: false, mission: false, list: false, point: false, fleet: false },
+  inflight: { agents: false, history: false, mission: false, list: false, point: false, fleet: false, series: false },
+  seriesLoaded: false, // the server's fleet series has filled `tracks` up to when the page loaded
 };
 
 const map = new MapView($('map-field'), $('map-overlay'));
@@ -90,6 +92,11 @@ const past = new Past({
       if (a.position) S.tracks.put(fleet.step, fleet.time_s, a.agent, { pos: a.position });
     }
     if (S.mode === 'replay') markDirty('overlay', 'table');
+  },
+  onSeries: (k, series) => {
+    // The replayed step's batteries, states and counters as the server archived them.
+    putSeries(S.tracks, series);
+    markDirty('charts', 'table');
   },
   onError: (e) => {
     S.stats.errors++;
@@ -440,8 +447,8 @@ function drawCharts() {
 
 /**
  * Under the battery chart: each drone's swatch, number and battery (at the replayed step in
- * replay), a click highlights it; and from when the page holds batteries (the server keeps
- * positions of past steps, not batteries, so a page opened mid-mission starts there).
+ * replay), a click highlights it; and, if the server's fleet series did not load, from when the
+ * page holds batteries.
  */
 function drawBatteryLegend(first) {
   const box = $('battery-legend');
@@ -473,8 +480,8 @@ function drawBatteryLegend(first) {
     if (t.textContent !== text) t.textContent = text;
     b.className = `legend-item ${batteryClass(battery)}${S.highlight === i ? ' selected' : ''}`;
   }
-  const note = first !== null && first > 0 && S.latest.step > 0
-    ? `from step ${first}, when this page began receiving them (the server keeps no past batteries)`
+  const note = !S.seriesLoaded && first !== null && first > 0 && S.latest.step > 0
+    ? `from step ${first}, when this page began receiving them (the server's series did not load)`
     : '';
   if ($('battery-note').textContent !== note) $('battery-note').textContent = note;
 }
@@ -636,6 +643,7 @@ async function selectMission(id) {
   S.live = { fetching: false, fetched: -1 };
   S.replay = { fetching: false };
   S.prefilled = false;
+  S.seriesLoaded = false;
   past.reset(id);
   watch.clear();
   nav.fit();
@@ -652,6 +660,7 @@ async function selectMission(id) {
   }
   $('dl-rrd').href = `/api/missions/${id}/recording.rrd`;
   $('dl-csv').href = `/api/missions/${id}/series.csv`;
+  $('dl-drones').href = `/api/missions/${id}/agents/series.csv`;
   $('mission-select').value = String(id);
   try {
     const view = await api.getJson(`/api/missions/${id}`);
@@ -667,10 +676,11 @@ async function selectMission(id) {
       else if (name === 'lagged') {
         S.stats.lagged += data.missed || 0;
         S.timers.history = 0;
+        loadSeries();
       }
     }, () => {});
     S.timers = { agents: 0, history: 0, mission: performance.now(), list: S.timers.list, probe: -Infinity, fleet: 0 };
-    await Promise.all([pollHistory(), pollAgents(), pollFleet()]);
+    await Promise.all([pollHistory(), pollAgents(), pollFleet(), loadSeries()]);
     // At once, not after the first period: a replay right after a reload needs the answer.
     probeSteps();
     pumpLive();
@@ -847,6 +857,22 @@ function pollHistory() {
   });
 }
 
+/**
+ * Every drone's position, battery, state and counters at every archived step (the server's fleet
+ * series): the battery chart from the mission's start, and the table of any replayed step, after a
+ * reload too.
+ */
+function loadSeries() {
+  return guarded('series', async () => {
+    const id = S.id;
+    const series = await api.getJson(`/api/missions/${id}/agents/series`);
+    if (id !== S.id) return;
+    putSeries(S.tracks, series);
+    S.seriesLoaded = true;
+    markDirty('charts', 'table');
+  });
+}
+
 function pollMission() {
   return guarded('mission', async () => {
     const id = S.id;
@@ -996,11 +1022,6 @@ async function start() {
   });
   $('go-live').addEventListener('click', goLive);
   $('range').addEventListener('change', () => markDirty('field'));
-  $('dl-drones').addEventListener('click', (ev) => {
-    ev.preventDefault();
-    if (S.id === null) return;
-    download(`mission-${S.id}-drones.csv`, dronesCsv(S.tracks));
-  });
   initKeys({
     dialogOpen: () => !$('confirm').hidden || !$('setup').hidden,
     closeDialog: () => {
@@ -1039,8 +1060,6 @@ window.clarity = {
       markers: map.markers, labels: map.labels, arrowKey: map.arrowKey, alerts: alerts.texts(),
     };
   },
-  /** The per-drone CSV the "Drones (.csv)" button downloads. */
-  dronesCsv: () => dronesCsv(S.tracks),
   /** Page coordinates (CSS px) of the map point (x, y) m. */
   screenOf(x, y) {
     const r = $('map-overlay').getBoundingClientRect();
