@@ -96,7 +96,8 @@ impl WindEnvelope {
         for (i, b) in self.bounds.iter_mut().enumerate() {
             let p = (1.0 / clarity[i] - 1.0).max(0.0);
             let s = p.sqrt() + self.offset_std;
-            let bound = mean_u[i].hypot(mean_v[i]) + Z * s;
+            // sqrt of the sum of squares, not libm's slower hypot: the means are a few m/s.
+            let bound = (mean_u[i] * mean_u[i] + mean_v[i] * mean_v[i]).sqrt() + Z * s;
             // A NaN map entry must not hide as a small bound.
             *b = if bound.is_nan() { f64::INFINITY } else { bound };
         }
