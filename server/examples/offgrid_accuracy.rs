@@ -4,7 +4,9 @@
 //! compared with the exact dense batch GP over all measurements at every grid point and at random
 //! off-grid points.
 //!
-//! `cargo run --release -p clarity-server --example offgrid_accuracy`
+//! `cargo run --release -p clarity-server --example offgrid_accuracy [METHOD] [mission]`: `mission`
+//! flies the whole 2 h thesis mission (10 drones, 14 400 readings; the dense oracle then needs
+//! about 5 GB and some minutes) instead of the three short flights.
 
 #[path = "../tests/common/batch_gp.rs"]
 mod batch_gp;
@@ -59,17 +61,18 @@ fn main() {
         Some(name) => vec![name.parse().expect("exact, conservative or white")],
         None => vec![Assimilation::White, Assimilation::Conservative],
     };
+    let flights: &[(&str, usize, usize)] = match std::env::args().nth(2).as_deref() {
+        Some("mission") => &[("lines", 10, 120)],
+        Some(other) => panic!("unknown flight set {other:?} (mission)"),
+        None => &[("lines", 10, 20), ("lines", 3, 60), ("hover", 1, 30)],
+    };
     println!(
         "| flight | drones | minutes | readings | assimilation | grid: mean excess | max excess | worst | points over-confident | off-grid points: mean excess | worst | step |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     // Between grid points (20, 10), (21, 10), (20, 11), (21, 11).
     let hover = [317.5 * 20.9, 157.5 * 10.4];
-    for &(flight, drones, minutes) in &[
-        ("lines", 10usize, 20usize),
-        ("lines", 3, 60),
-        ("hover", 1, 30),
-    ] {
+    for &(flight, drones, minutes) in flights {
         let steps = minutes * 60 / 5;
         let mut rng = StdRng::seed_from_u64(7);
         let points: Vec<(f64, [f64; 2])> = (1..=steps)
