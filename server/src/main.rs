@@ -273,6 +273,12 @@ async fn run(args: Args) -> anyhow::Result<()> {
             .context("locating this binary (to find clarity-agent next to it; or --agent-bin)")?
             .with_file_name("clarity-agent"),
     };
+    if !agent_bin.is_file() {
+        note(&format!(
+            "warning: no agent binary at {} (--agent-bin PATH): fleet launches will fail",
+            agent_bin.display()
+        ));
+    }
     // Agents are told an address they can reach: loopback when bound to every interface.
     let public_addr = if local.ip().is_unspecified() {
         SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), local.port())
