@@ -443,9 +443,10 @@ fn dwell(
     };
     if let Some(path) = &plot {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)?;
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
-        plot_pareto_front(path, &view, req.start_clarity)?;
+        plot_pareto_front(path, &view, req.start_clarity)
+            .with_context(|| format!("writing the plot {}", path.display()))?;
     }
     if json {
         print_json(&view)?;
