@@ -10,11 +10,13 @@ use clarity_sim::wind::WindDataset;
 use netcdf3::{DataSet, FileWriter, Version};
 
 /// A wind file much smaller than the 1996 storm: 20 × 10 km, 6 hourly steps after the first (so
-/// neither the demo's spatial scale, 340, nor its start, 24 h, fits).
-fn small_file() -> PathBuf {
+/// neither the demo's spatial scale, 340, nor its start, 24 h, fits), as `name`-PID.nc (one per
+/// test and process: tests run at once).
+fn small_file(name: &str) -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("any-wind-file");
     std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("small.nc");
+    // The process id too: two runs of this suite at once (a shared target dir) write their own.
+    let path = dir.join(format!("{name}-{}.nc", std::process::id()));
     let _ = std::fs::remove_file(&path);
     let times: Vec<f64> = (0..7).map(f64::from).collect();
     let ys: Vec<f64> = (0..12).map(|j| f64::from(j) * 10_000.0 / 11.0).collect();
@@ -64,7 +66,7 @@ fn small_file() -> PathBuf {
 
 #[test]
 fn a_file_of_another_extent_gets_the_largest_placement_that_fits_and_says_so() {
-    let path = small_file();
+    let path = small_file("placement");
     let data = WindDataset::open(&path).unwrap();
     let domain = Scenario::thesis().domain;
     let duration = 7200.0;
@@ -118,7 +120,7 @@ fn a_file_of_another_extent_gets_the_largest_placement_that_fits_and_says_so() {
 
 #[test]
 fn run_flies_a_file_of_another_extent_out_of_the_box() {
-    let path = small_file();
+    let path = small_file("small");
     let out = Command::new(env!("CARGO_BIN_EXE_clarity-sim"))
         .args(["run", "--data", path.to_str().unwrap()])
         .args(["--agents", "1", "--duration", "30", "--quiet"])
