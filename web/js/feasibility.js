@@ -9,7 +9,7 @@ function fixed(v, digits) {
 /** One sentence: q∞, the fleet bound with 3 and 10 drones, and the drones the mean target needs. */
 export function summary(f) {
   if (!f) return '';
-  if (f.hold_limit === null) return 'Feasibility: targets not checked (the bounds need a Matérn-1/2 temporal kernel).';
+  if (f.hold_limit === null) return 'Feasibility: targets not checked (the bounds need a matern12 temporal kernel).';
   const parts = [`one drone dwelling at a point holds clarity ≤ ${fixed(f.hold_limit, 3)} (q∞)`];
   const row = (n) => f.fleet.find((r) => r.agents === n);
   const [r3, r10] = [row(3), row(10)];
