@@ -1974,15 +1974,24 @@ mod tests {
     }
 
     proptest! {
-        /// Without merging the set is exactly what was inserted; with it, a superset held in at
-        /// most the cap, its intervals sorted, disjoint and not adjacent.
+        /// While what was inserted never needed more than the cap (no merging), the set is
+        /// exactly what was inserted; else a superset held in at most the cap; its intervals
+        /// always sorted, disjoint and not adjacent.
         #[test]
         fn a_sequence_set_holds_what_was_inserted_within_its_cap(
             seqs in proptest::collection::vec(0u64..400, 0..300)
         ) {
+            let runs = |set: &BTreeSet<u64>| {
+                set.iter().zip(set.iter().skip(1)).filter(|(a, b)| **a + 1 != **b).count()
+                    + usize::from(!set.is_empty())
+            };
             let mut s = SequenceSet::default();
+            let mut prefix = BTreeSet::new();
+            let mut merged = false;
             for &q in &seqs {
                 s.insert(q);
+                prefix.insert(q);
+                merged |= runs(&prefix) > MAX_SEQUENCE_INTERVALS;
             }
             prop_assert!(s.len() <= MAX_SEQUENCE_INTERVALS);
             for w in s.intervals().windows(2) {
@@ -1992,14 +2001,8 @@ mod tests {
             for q in &inserted {
                 prop_assert!(s.contains(*q));
             }
-            let runs = inserted
-                .iter()
-                .zip(inserted.iter().skip(1))
-                .filter(|(a, b)| **a + 1 != **b)
-                .count()
-                + usize::from(!inserted.is_empty());
-            if runs <= MAX_SEQUENCE_INTERVALS {
-                prop_assert_eq!(s.len(), runs);
+            if !merged {
+                prop_assert_eq!(s.len(), runs(&inserted));
                 for q in 0..400 {
                     prop_assert_eq!(s.contains(q), inserted.contains(&q));
                 }
