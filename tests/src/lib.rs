@@ -64,3 +64,28 @@ pub fn spawn_agent(
         })
         .spawn()?)
 }
+
+/// The small mission the API tests create: a 4 × 3 km domain at 250 m, the thesis kernels with
+/// `components` components, 5 s steps, `clock` (the spec's `clock` object) and `duration_s`.
+pub fn small_mission_spec(
+    name: &str,
+    components: usize,
+    clock: serde_json::Value,
+    duration_s: f64,
+) -> serde_json::Value {
+    serde_json::json!({
+        "name": name,
+        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
+        "grid": {"dx_m": 250.0, "dy_m": 250.0},
+        "model": {
+            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
+            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
+            "noise_std": 0.5, "components": components
+        },
+        "sample_period_s": 5.0,
+        "target": {"default": 0.7},
+        "safety": {"separation_m": 50.0, "base": [500.0, 300.0]},
+        "clock": clock,
+        "duration_s": duration_s
+    })
+}

@@ -5,7 +5,7 @@
 
 use clarity_server::api::{AgentCredentials, AgentView, HistoryPoint, MissionView};
 use clarity_sim::launch::sibling_binary;
-use clarity_tests::start_server_with;
+use clarity_tests::{small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::json;
 use std::io::Read;
@@ -16,22 +16,14 @@ const ADMIN: &str = "agent-errors-admin";
 
 /// A 100 s simulated thesis mission with `components` field components.
 fn spec(components: usize) -> serde_json::Value {
-    json!({
-        "name": format!("{components} components"),
-        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
-        "grid": {"dx_m": 250.0, "dy_m": 250.0},
-        "model": {
-            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
-            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
-            "noise_std": 0.5, "components": components
-        },
-        "sample_period_s": 5.0,
-        "target": {"default": 0.7},
-        "safety": {"separation_m": 50.0, "base": [500.0, 300.0]},
-        "source": {"scenario": "thesis", "seed": 1},
-        "clock": {"mode": "lockstep", "deadline_s": 30.0},
-        "duration_s": 100.0
-    })
+    let mut spec = small_mission_spec(
+        &format!("{components} components"),
+        components,
+        json!({"mode": "lockstep", "deadline_s": 30.0}),
+        100.0,
+    );
+    spec["source"] = json!({"scenario": "thesis", "seed": 1});
+    spec
 }
 
 /// Creates the mission, registers one agent and runs `clarity-agent` for it until it stops (at

@@ -3,7 +3,7 @@
 //! once an agent registers its steps come at the clock's pace.
 
 use clarity_server::api::MissionView;
-use clarity_tests::start_server_with;
+use clarity_tests::{small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::json;
 use std::time::{Duration, Instant};
@@ -15,21 +15,12 @@ fn a_timed_clock_stands_until_the_first_agent_registers() -> anyhow::Result<()> 
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
     let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
     // ΔT 5 s at ×10: a step every half second of wall time once the clock runs.
-    let spec = json!({
-        "name": "clock start",
-        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
-        "grid": {"dx_m": 250.0, "dy_m": 250.0},
-        "model": {
-            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
-            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
-            "noise_std": 0.5, "components": 1
-        },
-        "sample_period_s": 5.0,
-        "target": {"default": 0.7},
-        "safety": {"separation_m": 50.0, "base": [500.0, 300.0]},
-        "clock": {"mode": "accelerated", "factor": 10.0},
-        "duration_s": 600.0
-    });
+    let spec = small_mission_spec(
+        "clock start",
+        1,
+        json!({"mode": "accelerated", "factor": 10.0}),
+        600.0,
+    );
     let m: MissionView = http
         .post(format!("{}/api/missions", server.url))
         .bearer_auth(ADMIN)

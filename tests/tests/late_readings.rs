@@ -6,7 +6,7 @@
 //! Not done: a reading later than the lag is refused, not assimilated at its own time.
 
 use clarity_server::api::{AgentCredentials, AgentView, MissionView, StepState};
-use clarity_tests::start_server_with;
+use clarity_tests::{small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
@@ -19,21 +19,12 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
     let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
     // ΔT 5 s at ×5: a step every second of wall time, open 0.5 s more for late readings.
-    let spec = json!({
-        "name": "late readings",
-        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
-        "grid": {"dx_m": 250.0, "dy_m": 250.0},
-        "model": {
-            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
-            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
-            "noise_std": 0.5, "components": 1
-        },
-        "sample_period_s": 5.0,
-        "target": {"default": 0.7},
-        "safety": {"separation_m": 50.0, "base": [500.0, 300.0]},
-        "clock": {"mode": "accelerated", "factor": 5.0},
-        "duration_s": 600.0
-    });
+    let spec = small_mission_spec(
+        "late readings",
+        1,
+        json!({"mode": "accelerated", "factor": 5.0}),
+        600.0,
+    );
     let m: MissionView = http
         .post(format!("{}/api/missions", server.url))
         .bearer_auth(ADMIN)
