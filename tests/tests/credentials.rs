@@ -109,15 +109,19 @@ fn launched_agents_get_their_token_in_the_environment_not_on_the_command_line() 
     assert_eq!(r.status().as_u16(), 201, "{}", r.text()?);
     // Both processes wrote their files.
     let until = Instant::now() + Duration::from_secs(10);
+    // Each file is named for the process that wrote it; sorting by that name pairs a
+    // process's arguments with its environment (directory order pairs nothing).
     let files = |prefix: &str| -> anyhow::Result<Vec<String>> {
-        let mut out = Vec::new();
+        let mut named = Vec::new();
         for e in std::fs::read_dir(&dir)? {
             let e = e?;
-            if e.file_name().to_string_lossy().starts_with(prefix) {
-                out.push(std::fs::read_to_string(e.path())?);
+            let name = e.file_name().to_string_lossy().into_owned();
+            if let Some(pid) = name.strip_prefix(prefix) {
+                named.push((pid.to_string(), std::fs::read_to_string(e.path())?));
             }
         }
-        Ok(out)
+        named.sort();
+        Ok(named.into_iter().map(|(_, text)| text).collect())
     };
     while (files("args.")?.len() < 2 || files("env.")?.len() < 2) && Instant::now() < until {
         std::thread::sleep(Duration::from_millis(50));
