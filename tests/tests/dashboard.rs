@@ -10,8 +10,8 @@
 //! Screenshots and the performance figures go to `target/dashboard-artifacts/`.
 
 use clarity_server::api::{
-    AgentCredentials, ClockSpec, FleetView, GridInfo, MapView, MissionStatus, MissionView,
-    ProcessState,
+    AgentCredentials, ClockSpec, FleetSeriesStep, FleetView, GridInfo, MapView, MissionStatus,
+    MissionView, ProcessState,
 };
 use clarity_server::estimator::Assimilation;
 use clarity_tests::{small_scenario, start_server};
@@ -981,14 +981,30 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
              return t.every((x) => x.endsWith('%')) ? t.map((x) => parseFloat(x)) : null"
         ),
     )?;
-    // The scripted battery at step k is 1 − 5 k / life; the event of step k carries the
-    // heartbeat of step k or k − 1.
-    let expected = 100.0 * (1.0 - 5.0 * seen as f64 / life);
-    for b in shown.as_array().into_iter().flatten() {
+    // What the server had of each drone at that step (its archive): the scripted fleet may
+    // fall behind the 6 steps/s clock on loaded cores, so its formula is not the reference.
+    let archived: Vec<FleetSeriesStep> = admin.get(&format!(
+        "/api/missions/{id}/agents/series?from={seen}&to={seen}"
+    ))?;
+    let latest: Vec<FleetSeriesStep> = admin.get(&format!(
+        "/api/missions/{id}/agents/series?from={}",
+        seen + 15
+    ))?;
+    let battery_of = |steps: &[FleetSeriesStep], a: u32| {
+        steps
+            .first()
+            .and_then(|s| s.agents.iter().find(|p| p.agent == a))
+            .and_then(|p| p.battery)
+            .map_or(f64::NAN, |b| 100.0 * b)
+    };
+    for (a, b) in (0u32..).zip(shown.as_array().into_iter().flatten()) {
         let b = b.as_f64().unwrap_or(f64::NAN);
+        let then = battery_of(&archived, a);
         assert!(
-            (b - expected).abs() <= 2.0,
-            "battery {b}% at step {seen}, expected about {expected:.0}%"
+            (b - then).abs() <= 0.5,
+            "drone {a}: battery {b}% shown at step {seen}, the server had {then:.1}% then \
+             ({:.1}% 15 steps later)",
+            battery_of(&latest, a)
         );
     }
     let legend = dash.eval(
