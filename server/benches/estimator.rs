@@ -106,6 +106,11 @@ fn bench(c: &mut Criterion) {
                 est.clarity_map_into(&mut clarity).unwrap();
             })
         });
+        // The server's fixed-lag buffer refreshes a kept copy every 4 steps (server/src/lag.rs).
+        let mut copy = est.clone();
+        g.bench_function("refresh a kept copy", |b| {
+            b.iter(|| copy.clone_from(black_box(&est)))
+        });
         g.finish();
     }
 }

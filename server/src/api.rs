@@ -551,7 +551,8 @@ impl MissionSpec {
     }
 
     /// The estimation grid, refusing (field `grid`, with the bytes needed) any grid whose filter
-    /// would exceed `budget` bytes, before the grid is allocated. Call after [`MissionSpec::validate`].
+    /// (with its kept copies, [`crate::lag::filter_bytes`]) would exceed `budget` bytes, before the
+    /// grid is allocated. Call after [`MissionSpec::validate`].
     pub fn grid(&self, budget: u64) -> Result<Grid, FieldError> {
         let domain = Domain::try_from(self.domain).map_err(|e| FieldError::model("domain", &e))?;
         let [w, h] = domain.size();
@@ -560,18 +561,22 @@ impl MissionSpec {
         let points = cells(w, self.grid.dx_m) * cells(h, self.grid.dy_m);
         let states = self.model.temporal.order();
         let n = points * states as f64;
-        let bytes = n * n * 8.0;
+        let copies = crate::lag::FILTER_COPIES;
+        let bytes = n * n * 8.0 * copies as f64;
         if bytes > budget as f64 {
-            // Exact in u128 while 8 n² fits it; past that (n ≥ 2^62) to three digits.
-            let message = if n < 2f64.powi(62) {
+            // Exact in u128 while 8 c n² fits it; past that (n ≥ 2^61) to three digits.
+            let message = if n < 2f64.powi(61) {
                 let n = n as u128;
-                ModelError::OverMemoryBudget {
+                let e = ModelError::OverMemoryBudget {
                     points: points as u128,
                     states,
-                    bytes_needed: 8 * n * n,
+                    bytes_needed: crate::lag::filter_bytes(n),
                     budget,
-                }
-                .to_string()
+                };
+                format!(
+                    "{e} (the filter and the {} copies kept for late readings)",
+                    copies - 1
+                )
             } else {
                 format!(
                     "a grid of {points:.2e} points with {states} temporal states each needs \

@@ -13,6 +13,8 @@
 //! a symmetric rank-m term to Ẽ, and A is folded back into Ẽ whenever it grows ill-conditioned.
 //! All field components (wind u, v) share the one covariance; only their means differ.
 
+use std::sync::Arc;
+
 use faer::linalg::matmul::matmul;
 use faer::linalg::solvers::Solve;
 use faer::reborrow::{Reborrow, ReborrowMut};
@@ -268,10 +270,10 @@ pub struct Estimator {
     a_inv: DMatrix<f64>,
     /// Posterior mean of the state, n × components.
     mean: Mat<f64>,
-    /// Cholesky factor of R, for exact kriging.
-    chol_r: Option<faer::linalg::solvers::Llt<f64>>,
-    /// R between grid points.
-    grid_corr: GridCorrelation,
+    /// Cholesky factor of R, for exact kriging (fixed per mission: shared by copies).
+    chol_r: Option<Arc<faer::linalg::solvers::Llt<f64>>>,
+    /// R between grid points (fixed per mission: shared by copies).
+    grid_corr: Arc<GridCorrelation>,
     /// Kriging residuals of recent readings, kept as state (conservative assimilation only).
     clones: ClonePool,
     /// Exact assimilation only: every node of the state (the grid points, then each measured
@@ -296,6 +298,7 @@ struct ResidualClone {
 }
 
 /// The node set X = G ∪ {measured positions} of the exact assimilation.
+#[derive(Clone)]
 struct ExactNodes {
     positions: Vec<[f64; 2]>,
     chol: DMatrix<f64>,
@@ -341,7 +344,7 @@ struct BatchCorrelations<'a> {
 }
 
 /// The clones and their joint posterior with the grid state.
-#[derive(Default)]
+#[derive(Default, Clone)]
 struct ClonePool {
     members: Vec<ResidualClone>,
     /// P̃_gz, n × K column-major: Cov(g, z) = (I⊗A) P̃_gz, so prediction leaves it alone.
@@ -368,6 +371,90 @@ struct Scratch {
     rho: Vec<f64>,
     /// N: one column of R Wᵀ.
     rho_col: Vec<f64>,
+}
+
+/// A copy of the filter, as the server's fixed-lag buffer keeps them (server/docs/estimator.md,
+/// "Late readings"): the mission's fixed matrices (R's factor, the correlation table) are shared,
+/// the scratch buffers start empty, and `clone_from` reuses the target's buffers, so refreshing a
+/// kept copy allocates nothing.
+impl Clone for Estimator {
+    fn clone(&self) -> Self {
+        let mut copy = Estimator {
+            grid: self.grid.clone(),
+            model: self.model,
+            config: self.config,
+            ss: self.ss.clone(),
+            nk: self.nk,
+            time: self.time,
+            e_tilde: Mat::zeros(0, 0),
+            pending: Vec::new(),
+            pending_cols: 0,
+            diagonal: Vec::new(),
+            a: DMatrix::zeros(0, 0),
+            state_scale: Vec::new(),
+            a_inv: DMatrix::zeros(0, 0),
+            mean: Mat::zeros(0, 0),
+            chol_r: self.chol_r.clone(),
+            grid_corr: self.grid_corr.clone(),
+            clones: ClonePool::default(),
+            exact: None,
+            scratch: Scratch::default(),
+        };
+        copy.clone_from(self);
+        copy
+    }
+
+    fn clone_from(&mut self, source: &Self) {
+        // Every field named, so that a new one cannot be forgotten here.
+        let Estimator {
+            grid,
+            model,
+            config,
+            ss,
+            nk,
+            time,
+            e_tilde,
+            pending,
+            pending_cols,
+            diagonal,
+            a,
+            state_scale,
+            a_inv,
+            mean,
+            chol_r,
+            grid_corr,
+            clones,
+            exact,
+            scratch: _,
+        } = source;
+        self.grid.clone_from(grid);
+        self.model = *model;
+        self.config = *config;
+        self.ss.clone_from(ss);
+        self.nk = *nk;
+        self.time = *time;
+        copy_mat(&mut self.e_tilde, e_tilde);
+        self.pending.clone_from(pending);
+        self.pending_cols = *pending_cols;
+        self.diagonal.clone_from(diagonal);
+        self.a.clone_from(a);
+        self.state_scale.clone_from(state_scale);
+        self.a_inv.clone_from(a_inv);
+        copy_mat(&mut self.mean, mean);
+        self.chol_r.clone_from(chol_r);
+        self.grid_corr.clone_from(grid_corr);
+        self.clones.clone_from(clones);
+        self.exact.clone_from(exact);
+    }
+}
+
+/// `to` becomes a copy of `from`, in place when the shapes agree.
+fn copy_mat(to: &mut Mat<f64>, from: &Mat<f64>) {
+    if to.nrows() == from.nrows() && to.ncols() == from.ncols() {
+        to.copy_from(from);
+    } else {
+        *to = from.clone();
+    }
 }
 
 impl Estimator {
@@ -400,7 +487,7 @@ impl Estimator {
         }
         let n = n as usize;
         let chol_r = match config.kriging {
-            Kriging::Exact => Some(correlation_cholesky(&grid, &model.spatial)?),
+            Kriging::Exact => Some(Arc::new(correlation_cholesky(&grid, &model.spatial)?)),
             Kriging::Local { .. } => None,
         };
         let ss = model.temporal.state_space();
@@ -441,7 +528,7 @@ impl Estimator {
             a_inv: DMatrix::identity(nk, nk),
             mean: Mat::zeros(n, model.components),
             chol_r,
-            grid_corr: GridCorrelation::new(&grid, &model.spatial),
+            grid_corr: Arc::new(GridCorrelation::new(&grid, &model.spatial)),
             clones: ClonePool::default(),
             exact,
             scratch: Scratch::default(),

@@ -18,6 +18,8 @@
 //!   and the separation arbiter that accepts or refuses each newly committed one (MATH §7).
 //! - [`mission`]: what a mission step means — canonical batch assimilation, arbitration of
 //!   commitments, clarity statistics — shared by the HTTP service and the headless runner.
+//! - [`lag`]: readings that arrive after their step closed, assimilated at their own time by
+//!   re-filtering from a kept copy of the filter (the server's fixed-lag buffer).
 //! - [`api`]: the wire types of the HTTP API (plain serde data with OpenAPI schemas), so that an
 //!   agent speaks exactly the shapes the server does.
 //! - [`error`]: the one error type; every variant names the field that was wrong.
@@ -37,6 +39,7 @@ pub mod estimator;
 pub mod feasibility;
 pub mod grid;
 pub mod kernel;
+pub mod lag;
 pub mod mission;
 pub mod perceivability;
 pub mod plan;

@@ -13,7 +13,8 @@ use std::time::Duration;
 const ADMIN: &str = "concurrent-limits-admin";
 
 /// A mission on a `cols` × `rows` grid of 100 m cells (one component, Matérn-1/2: the filter's
-/// dense covariance is (cols·rows)² × 8 bytes).
+/// dense covariance is (cols·rows)² × 8 bytes, held three times: the live filter and the two
+/// copies kept for late readings).
 fn spec(cols: u32, rows: u32) -> Value {
     json!({
         "name": "concurrent limits",
@@ -63,14 +64,14 @@ fn count(statuses: &[u16], status: u16) -> usize {
 
 #[test]
 fn concurrent_creates_never_pass_the_memory_budget() -> anyhow::Result<()> {
-    // 1 200 points: 11.5 MB of covariance each; the budget holds one, not two.
+    // 1 200 points: 3 × 11.5 MB of covariance each; the budget holds one, not two.
     let server = start_server_with(&[
         "--bind",
         "127.0.0.1:0",
         "--admin-token",
         ADMIN,
         "--memory-budget",
-        "20000000",
+        "60000000",
     ])?;
     let url = format!("{}/api/missions", server.url);
     let statuses = at_once(4, move |http| {

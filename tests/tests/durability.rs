@@ -184,8 +184,9 @@ fn a_hundred_kills_lose_no_acknowledged_measurement() -> anyhow::Result<()> {
     kill_and_restart(100)
 }
 
-/// Readings refused in steps 1 and 2 (too late, outside the domain), each step then closed: after
-/// a SIGKILL and a restart on the same database the agent's refusal counts are the same.
+/// Readings refused in steps 1 and 2 (too late, outside the domain) and one accepted late (within
+/// the horizon), each step then closed: after a SIGKILL and a restart on the same database the
+/// agent's refusal counts are the same, and so is step 2's clarity (the late reading re-filtered).
 #[test]
 fn refusal_counts_survive_a_kill() -> anyhow::Result<()> {
     let dir = TempDir(std::env::temp_dir().join(format!(
@@ -252,11 +253,16 @@ fn refusal_counts_survive_a_kill() -> anyhow::Result<()> {
             .send()?
             .error_for_status()?;
         let t = 5.0 * k as f64;
-        // Too late: at the last closed step time. Then outside the domain.
-        let late = json!([reading(100 + k, t, 1000.0), reading(200 + k, t, 1000.0)]);
+        // Too late: at the horizon (mission time 0 until step 8 closes). Then outside the domain.
+        let late = json!([reading(100 + k, 0.0, 1000.0), reading(200 + k, 0.0, 1000.0)]);
         assert_eq!(post(&server, None, late)?.status().as_u16(), 422);
         let outside = json!([reading(300 + k, t + 1.0, -5.0)]);
         assert_eq!(post(&server, None, outside)?.status().as_u16(), 422);
+        if k == 1 {
+            // Late but after the horizon: accepted, assimilated at its own time (2.5 s) with step 2.
+            let late = json!([reading(400, 2.5, 1500.0)]);
+            post(&server, None, late)?.error_for_status()?;
+        }
         // The step's one reading closes it.
         post(
             &server,
@@ -273,8 +279,19 @@ fn refusal_counts_survive_a_kill() -> anyhow::Result<()> {
     }
     let before = counts(&server)?;
     assert_eq!(before, (6, 4), "3 readings refused a step, 2 of them late");
+    let map = |server: &ServerProcess| -> anyhow::Result<Vec<u64>> {
+        let m: MapView = http
+            .get(format!("{}/maps/clarity?step=2", url(server)))
+            .send()?
+            .error_for_status()?
+            .json()?;
+        Ok(m.values.iter().map(|x| x.to_bits()).collect())
+    };
+    let clarity = map(&server)?;
     server.kill()?;
     server = start(&db, &bind)?;
+    // The replay re-filters the late reading the same way.
+    assert_eq!(map(&server)?, clarity, "step 2's clarity after the restart");
     assert_eq!(
         counts(&server)?,
         before,

@@ -1,9 +1,10 @@
 //! Issue 16, item 8: under a timed clock a step stays open a lag after it is due, so a reading
-//! still on its way is assimilated in its step; a reading that comes after that is refused, and
-//! every refused reading is counted per agent (`GET .../agents`: `readings_refused`,
-//! `readings_late`; `/metrics`) and shown in the dashboard's fleet table.
-//!
-//! Not done: a reading later than the lag is refused, not assimilated at its own time.
+//! still on its way is assimilated in its step; one that comes after its step closed is still
+//! accepted while it is later than the horizon (at least 4 steps back) and assimilated at its own
+//! time by the server's fixed-lag re-filter (its exactness is the unit test in server/src/lag.rs);
+//! an older one is refused as too late, and every refused reading is counted per agent
+//! (`GET .../agents`: `readings_refused`, `readings_late`; `/metrics`) and shown in the dashboard's
+//! fleet table.
 
 use clarity_server::api::{AgentCredentials, AgentView, MissionView, StepState};
 use clarity_tests::{small_mission_spec, start_server_with};
@@ -65,20 +66,43 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
         "the late reading is in its step"
     );
 
-    // Once step 3 is ready, a reading of step 1 is too late: refused and counted.
-    let until = Instant::now() + Duration::from_secs(20);
-    loop {
-        let v: MissionView = http
-            .get(format!("{}/api/missions/{}", server.url, m.id))
-            .send()?
-            .json()?;
-        if v.step >= 3 {
-            break;
+    let wait_for_step = |k: u64| -> anyhow::Result<()> {
+        let until = Instant::now() + Duration::from_secs(30);
+        loop {
+            let v: MissionView = http
+                .get(format!("{}/api/missions/{}", server.url, m.id))
+                .send()?
+                .json()?;
+            if v.step >= k {
+                return Ok(());
+            }
+            anyhow::ensure!(Instant::now() < until, "step {k} never came");
+            std::thread::sleep(Duration::from_millis(50));
         }
-        anyhow::ensure!(Instant::now() < until, "step 3 never came");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    };
+    // Once step 3 is ready, a reading of step 1 is late but within the horizon: accepted, and
+    // assimilated with a later step (its position is among that step's visits).
+    wait_for_step(3)?;
     let (s, v) = post(1, 4.95)?;
+    assert_eq!(s, 200, "a reading two steps late was refused: {v}");
+    let ready: MissionView = http
+        .get(format!("{}/api/missions/{}", server.url, m.id))
+        .send()?
+        .json()?;
+    let after = ready.step + 1;
+    wait_for_step(after + 1)?;
+    let visited = (after..=after + 1).any(|k| {
+        http.get(format!("{}/api/missions/{}/steps/{k}", server.url, m.id))
+            .send()
+            .and_then(|r| r.json::<StepState>())
+            .is_ok_and(|st| st.visits.contains(&[1000.0, 1000.0]))
+    });
+    assert!(visited, "the late reading was not assimilated");
+
+    // Once step 9 is closed the horizon is step 4 (20 s): a reading of step 1 is too late,
+    // refused and counted.
+    wait_for_step(9)?;
+    let (s, v) = post(3, 4.97)?;
     assert_eq!(s, 422, "{v}");
     assert!(
         v["error"].as_str().is_some_and(|e| e.contains("too late")),
@@ -91,7 +115,7 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
         .get(format!("{}/api/missions/{}/agents", server.url, m.id))
         .send()?
         .json()?;
-    assert_eq!(agents[0].readings, 1);
+    assert_eq!(agents[0].readings, 2);
     assert_eq!(
         (agents[0].readings_refused, agents[0].readings_late),
         (2, 1)

@@ -210,7 +210,7 @@ fn a_mission_that_no_longer_fits_the_budget_at_restart_is_skipped_and_the_rest_s
         http: http.clone(),
         url: server.url.clone(),
     };
-    // 192 points (0.3 MB) and 1 200 points (11.5 MB).
+    // 192 points (3 × 0.3 MB of covariance) and 1 200 points (3 × 11.5 MB).
     let small = api.mission(&spec(16, 12))?;
     let big = api.mission(&spec(40, 30))?;
     server.stop(Duration::from_secs(10))?;

@@ -31,6 +31,13 @@
 //! excluded), plus a lag of min(ΔT / (2 factor), 2 s) for readings still on their way, with the
 //! readings of time ≤ t_k that have arrived; proposals are arbitrated on arrival
 //! at t_k of the current step; an agent silent for max(3 ΔT / factor, 10 s) is marked lost.
+//!
+//! # Late readings
+//!
+//! Under every clock a reading that comes after its step closed is still accepted while it is later
+//! than the horizon, the time of [`crate::lag::horizon_step`] of the latest closed step (at least
+//! 4 steps back): it goes with the next step's readings, and the runtime's fixed-lag buffer
+//! assimilates it at its own time. Only an older one is refused as too late, and counted.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::sync::Arc;
@@ -74,6 +81,8 @@ pub const MAX_FUTURE_S: f64 = 1.0;
 /// [`SequenceSet`]s. So at most 17 × the mission's per-step limit are remembered whole (the
 /// pending readings and 16 steps of them; [`REMEMBERED_READINGS`] is below that).
 pub const REMEMBERED_STEPS: usize = KEPT_STEPS;
+// A late reading within the horizon must still be recognised as a duplicate when resent.
+const _: () = assert!(REMEMBERED_STEPS as u64 >= 2 * crate::lag::CHECKPOINT_PERIOD);
 /// Readings a mission remembers whole, whatever their age, before it forgets old steps' content:
 /// a mission that never passes it answers a resend with other content with 409 at any time.
 pub const REMEMBERED_READINGS: usize = 10_000;
@@ -430,8 +439,11 @@ pub struct MissionCore {
     /// Agents that reported step `step + 1`.
     reported: BTreeSet<u32>,
     deadline: Option<Instant>,
-    /// Readings must be later than this: the time of the latest closed step.
+    /// The time of the latest closed step.
     closed_time: f64,
+    /// Readings must be later than this: the time of the oldest step the filter can go back to
+    /// once the latest closed step is assimilated ([`crate::lag::horizon_step`]).
+    horizon: f64,
     /// The accepted readings remembered whole, by (agent, sequence): the pending ones and those
     /// of the last [`REMEMBERED_STEPS`] closed steps, and of older steps while there are at most
     /// [`REMEMBERED_READINGS`].
@@ -597,6 +609,7 @@ impl MissionCore {
             reported: BTreeSet::new(),
             deadline: None,
             closed_time: 0.0,
+            horizon: 0.0,
             known: HashMap::new(),
             remembered_steps: VecDeque::new(),
             forgotten: Vec::new(),
@@ -923,8 +936,9 @@ impl MissionCore {
             // no longer compared), and a reading with its sequence and a later time is another
             // reading reusing the sequence (409). Where merging made the set hold sequences never
             // accepted (an agent numbering sparsely, in more than MAX_SEQUENCE_INTERVALS runs), a
-            // reading of one at or before `forgotten_until` lies before the last closed step and
-            // would be refused as too late anyway: answering "duplicate" loses nothing.
+            // reading of one at or before `forgotten_until` lies before the horizon (remembered
+            // steps reach further back) and would be refused as too late anyway: answering
+            // "duplicate" loses nothing.
             if self
                 .forgotten
                 .get(agent as usize)
@@ -958,12 +972,13 @@ impl MissionCore {
                     "must be finite",
                 ));
             }
-            if r.time <= self.closed_time {
+            if r.time <= self.horizon {
                 return Err(ApiError::invalid(
                     f("time"),
                     format!(
-                        "time {} s is not after the last closed step time {} s {TOO_LATE}",
-                        r.time, self.closed_time
+                        "time {} s is not after {} s, the oldest step time the filter can still \
+                         go back to {TOO_LATE}",
+                        r.time, self.horizon
                     ),
                 ));
             }
@@ -1452,6 +1467,7 @@ impl MissionCore {
                     }
                 }
                 self.closed_time = time_s;
+                self.horizon = self.time_of(crate::lag::horizon_step(step));
                 self.phase = Phase::Assimilating;
                 self.reported.clear();
                 self.deadline = None;
@@ -2058,6 +2074,32 @@ mod tests {
         assert_eq!((ack.accepted, ack.duplicates), (0, 1));
     }
 
+    /// A reading of a closed step later than the horizon is accepted and handed to the runtime
+    /// with the next step's readings (which assimilates it at its own time); one at the horizon
+    /// is too late.
+    #[test]
+    fn a_reading_after_the_horizon_goes_with_the_next_step_and_one_at_it_is_too_late() {
+        let mut core = core(40);
+        register(&mut core);
+        for _ in 1..=9 {
+            step(&mut core);
+        }
+        let dt = core.dt();
+        let horizon = core.time_of(crate::lag::horizon_step(9));
+        assert_eq!(horizon, 4.0 * dt);
+        let ack = post(&mut core, 0, vec![reading(1, horizon + 0.5 * dt, 1.0)]).unwrap();
+        assert_eq!(ack.accepted, 1);
+        let e = post(&mut core, 0, vec![reading(2, horizon, 1.0)]).unwrap_err();
+        assert!(e.message.contains(TOO_LATE), "{e:?}");
+        let close = core.close_step();
+        let Effect::Job(job) = core.apply(close, Instant::now()) else {
+            panic!("the step did not close");
+        };
+        assert_eq!(job.step, 10);
+        let sequences: Vec<u64> = job.batch.iter().map(|r| r.sequence).collect();
+        assert_eq!(sequences, vec![1]);
+    }
+
     /// Memory and file agree: a replay of the journal (through its stored form) rebuilds the
     /// remembered readings, the forgotten sequences and the refusal counts the live core had.
     #[test]
@@ -2077,8 +2119,9 @@ mod tests {
             let sparse = (0..3).map(|j| reading(1000 * k * k + 10 * j, t, 1.0));
             post(&mut live, 1, sparse.collect()).unwrap();
             if k % 7 == 0 {
-                // Too late, and invalid: refused, counted, not journaled until the step closes.
-                assert!(post(&mut live, 0, vec![reading(u64::MAX, t - 5.0, 1.0)]).is_err());
+                // Too late (at the horizon or before), and invalid: refused, counted, not
+                // journaled until the step closes.
+                assert!(post(&mut live, 0, vec![reading(u64::MAX, 0.0, 1.0)]).is_err());
                 assert!(post(&mut live, 1, vec![reading(u64::MAX, t, f64::INFINITY)]).is_err());
             }
             step(&mut live);

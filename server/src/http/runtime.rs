@@ -17,7 +17,7 @@ use tokio::sync::{Notify, broadcast, oneshot, watch};
 
 use crate::api::{MissionSpec, StepEvent};
 use crate::estimator::{DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig};
-use crate::mission::assimilate_batch;
+use crate::lag::{FILTER_COPIES, FixedLag};
 
 use super::core::{Change, Effect, MissionCore, Poll, StepJob, StepMaps};
 use super::error::{ApiError, ApiResult};
@@ -142,6 +142,9 @@ pub struct MissionHandle {
     pub id: u64,
     core: Mutex<MissionCore>,
     pub estimator: Arc<Mutex<Estimator>>,
+    /// Kept copies of the filter for late readings; taken only by the step job, before the
+    /// estimator.
+    lag: Arc<Mutex<FixedLag>>,
     /// Bumped on every change waiters may care about (step ready, arbitration, deletion).
     changed: watch::Sender<u64>,
     /// Wakes the driver.
@@ -236,7 +239,7 @@ impl App {
                         // A refused update replays as refused (same readings, same filter).
                         let step = job.step;
                         let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                            run_step(&handle.estimator, job)
+                            run_step(&handle.estimator, &handle.lag, job)
                         }))
                         .unwrap_or_else(|_| Err("the filter step panicked".to_string()));
                         match ran {
@@ -274,8 +277,9 @@ impl App {
         let grid = spec
             .grid(self.config.mission_budget)
             .map_err(|e| e.message)?;
-        let n = (grid.len() * spec.model.temporal.order()) as u64;
-        let reservation = self.reserve(n * n * 8).map_err(|e| e.message)?;
+        let reservation = self
+            .reserve(mission_bytes(&grid, &spec))
+            .map_err(|e| e.message)?;
         let handle = self.build(id, spec).map_err(|e| e.message)?;
         self.missions
             .write()
@@ -311,8 +315,7 @@ impl App {
     pub async fn create(self: &Arc<Self>, spec: MissionSpec) -> ApiResult<Arc<MissionHandle>> {
         spec.validate()?;
         let grid = spec.grid(self.config.mission_budget)?;
-        let n = (grid.len() * spec.model.temporal.order()) as u64;
-        let reservation = self.reserve(n * n * 8)?;
+        let reservation = self.reserve(mission_bytes(&grid, &spec))?;
         let id = self.next_id.fetch_add(1, Ordering::Relaxed);
         let app = self.clone();
         let stored_spec = spec.clone();
@@ -369,9 +372,9 @@ impl App {
     fn build(&self, id: u64, spec: MissionSpec) -> ApiResult<Arc<MissionHandle>> {
         spec.validate()?;
         let grid = spec.grid(self.config.mission_budget)?;
-        let n = (grid.len() * spec.model.temporal.order()) as u64;
         let config = EstimatorConfig {
-            memory_budget: self.config.mission_budget,
+            // The live filter and its kept copies share the mission's budget.
+            memory_budget: self.config.mission_budget / FILTER_COPIES,
             ..EstimatorConfig::for_model(&spec.model, spec.assimilation)
         };
         let est = Estimator::new(grid.clone(), spec.model, config, 0.0)
@@ -380,6 +383,7 @@ impl App {
         // O(M²), beside the filter's O(M³) Cholesky: on the blocking pool with it.
         let feasibility = crate::feasibility::report(&spec, &grid)?;
         let now = Instant::now();
+        let dense_bytes = mission_bytes(&grid, &spec);
         let mut core = MissionCore::new(id, spec, grid, feasibility, now)?;
         core.apply(Change::StepReady(maps), now);
         // Step 0 is part of creation, not of the journal.
@@ -387,6 +391,7 @@ impl App {
         Ok(Arc::new(MissionHandle {
             id,
             core: Mutex::new(core),
+            lag: Arc::new(Mutex::new(FixedLag::new(&est, 0))),
             estimator: Arc::new(Mutex::new(est)),
             changed: watch::channel(0).0,
             wake: Notify::new(),
@@ -394,7 +399,7 @@ impl App {
             deleted: watch::channel(false).0,
             removed: std::sync::atomic::AtomicBool::new(false),
             fleet: Fleet::default(),
-            dense_bytes: n * n * 8,
+            dense_bytes,
             store: self.store.clone(),
         }))
     }
@@ -599,6 +604,13 @@ impl MissionHandle {
     }
 }
 
+/// What the memory budgets count of a mission on `grid` ([`crate::lag::filter_bytes`]); `grid`
+/// passed [`MissionSpec::grid`], which refuses what does not fit a u64.
+fn mission_bytes(grid: &crate::grid::Grid, spec: &MissionSpec) -> u64 {
+    let states = grid.len() as u128 * spec.model.temporal.order() as u128;
+    u64::try_from(crate::lag::filter_bytes(states)).unwrap_or(u64::MAX)
+}
+
 /// The filter's maps after a step. Maps that no valid filter state gives (a variance that is not
 /// finite and positive, a mean that is not finite) are an error, never published: a covariance that
 /// stopped being positive definite must not show as clarity 1.
@@ -658,39 +670,42 @@ fn step_failure(mission: u64, step: u64, error: &str) -> String {
     format!("the filter failed at step {step}: {error}")
 }
 
-/// One step of the filter, on the blocking pool: the step's readings in canonical order, one
-/// batch update per distinct time (`mission::assimilate_batch`), then the prediction to the step
-/// time. When every reading is at the step time (as the headless runner's are) this is exactly the
-/// runner's `predict_to(t) ; assimilate_batch`, bit for bit: `assimilate` predicts to its time
-/// first, and a prediction by zero is the identity.
+/// One step of the filter, on the blocking pool ([`FixedLag::step`]): the step's readings in
+/// canonical order, one batch update per distinct time (`mission::assimilate_batch`), then the
+/// prediction to the step time; readings of earlier steps (late ones the core accepted within the
+/// horizon) at their own times, by a replay from a kept copy. When every reading is at the step
+/// time (as the headless runner's are) this is exactly the runner's
+/// `predict_to(t) ; assimilate_batch`, bit for bit: `assimilate` predicts to its time first, and a
+/// prediction by zero is the identity.
 ///
 /// An update the filter refuses (a covariance no longer positive definite, the exact
-/// assimilation's state over the memory budget) changes nothing in it: the step's readings from the refused time on are dropped,
-/// the filter is still predicted to the step time, and the maps come back with `refused` set, so
-/// the step closes on the last good state and the mission goes on. `Err` only when no valid maps
-/// can be given at all (see [`maps_of`]).
-pub fn run_step(estimator: &Mutex<Estimator>, job: StepJob) -> Result<StepMaps, String> {
+/// assimilation's state over the memory budget) changes nothing in it: the step's readings from the
+/// refused time on are dropped, the filter is still predicted to the step time, and the maps come
+/// back with `refused` set, so the step closes on the last good state and the mission goes on.
+/// `Err` only when no valid maps can be given at all (see [`maps_of`]).
+pub fn run_step(
+    estimator: &Mutex<Estimator>,
+    lag: &Mutex<FixedLag>,
+    job: StepJob,
+) -> Result<StepMaps, String> {
     let started = Instant::now();
-    let mut est = estimator
-        .lock()
-        .map_err(|_| "the estimator was poisoned by an earlier failure".to_string())?;
-    let mut batch = job.batch;
-    let mut refused = assimilate_batch(&mut est, &mut batch)
-        .err()
-        .map(|e| format!("assimilating the step's readings: {e}"));
-    if let Err(e) = est.predict_to(job.time_s) {
-        let e = format!("predicting to the step time: {e}");
-        refused = Some(match refused {
-            Some(r) => format!("{r}; {e}"),
-            None => e,
-        });
-    }
-    let seconds = started.elapsed().as_secs_f64();
+    let poisoned = "the estimator was poisoned by an earlier failure";
+    let mut lag = lag.lock().map_err(|_| poisoned.to_string())?;
+    let mut est = estimator.lock().map_err(|_| poisoned.to_string())?;
     // Where the agents measured, assimilated or not (the ergodic history of every agent records
     // them, as the headless runner's does).
-    let visits = batch.iter().map(|r| r.position).collect();
+    let visits = job.batch.iter().map(|r| r.position).collect();
+    let stepped = lag.step(&mut est, job.step, job.time_s, job.batch);
+    if stepped.late > 0 {
+        tracing::debug!(
+            step = job.step,
+            late = stepped.late,
+            "late readings assimilated at their own times"
+        );
+    }
+    let seconds = started.elapsed().as_secs_f64();
     let mut maps = maps_of(&est, job.step, job.time_s, visits, seconds)?;
-    maps.refused = refused;
+    maps.refused = stepped.refused;
     Ok(maps)
 }
 
@@ -725,9 +740,9 @@ async fn drive(handle: Arc<MissionHandle>) {
                 }
             }
             Poll::Run(job) => {
-                let est = handle.estimator.clone();
+                let (est, lag) = (handle.estimator.clone(), handle.lag.clone());
                 let step = job.step;
-                let result = tokio::task::spawn_blocking(move || run_step(&est, job)).await;
+                let result = tokio::task::spawn_blocking(move || run_step(&est, &lag, job)).await;
                 let change = match result {
                     Ok(Ok(maps)) => {
                         log_refusal(handle.id, &maps);
@@ -776,7 +791,7 @@ mod tests {
         v.iter().map(|x| x.to_bits()).collect()
     }
 
-    /// The estimator refuses a reading older than its time without changing anything (the check
+    /// The estimator refuses a reading outside the domain without changing anything (the check
     /// the core makes first, so here it stands for any refused update): the step closes on the last
     /// good state, predicted to the step time, exactly as a step without readings; it is counted in
     /// the mission's view; the next step assimilates again.
@@ -789,20 +804,23 @@ mod tests {
             Mutex::new(Estimator::new(grid.clone(), spec.model, config, 0.0).unwrap())
         };
         let (est, twin) = (filter(), filter());
+        let lag = |e: &Mutex<Estimator>| Mutex::new(FixedLag::new(&e.lock().unwrap(), 0));
+        let (est_lag, twin_lag) = (lag(&est), lag(&twin));
         let job = |step: u64, batch: Vec<Reading>| StepJob {
             step,
             time_s: step as f64 * spec.sample_period_s,
             batch,
         };
         let first = vec![reading(0, 5.0, [130.0, 170.0])];
-        let one = run_step(&est, job(1, first.clone())).unwrap();
+        let one = run_step(&est, &est_lag, job(1, first.clone())).unwrap();
         assert_eq!(one.refused, None);
-        run_step(&twin, job(1, first)).unwrap();
+        run_step(&twin, &twin_lag, job(1, first)).unwrap();
 
-        let refused = run_step(&est, job(2, vec![reading(1, 2.0, [420.0, 330.0])])).unwrap();
+        let outside = [-5.0, 330.0];
+        let refused = run_step(&est, &est_lag, job(2, vec![reading(1, 7.0, outside)])).unwrap();
         let message = refused.refused.clone().expect("the update was refused");
-        assert!(message.contains("before the filter time"), "{message}");
-        let empty = run_step(&twin, job(2, Vec::new())).unwrap();
+        assert!(message.contains("outside the domain"), "{message}");
+        let empty = run_step(&twin, &twin_lag, job(2, Vec::new())).unwrap();
         assert_eq!(bits(&refused.clarity), bits(&empty.clarity));
         assert_eq!(bits(&refused.variance), bits(&empty.variance));
         for c in 0..2 {
@@ -816,9 +834,14 @@ mod tests {
                 .zip(&one.clarity)
                 .all(|(now, before)| now <= before && *now < 1.0)
         );
-        assert_eq!(refused.visits, vec![[420.0, 330.0]]);
+        assert_eq!(refused.visits, vec![outside]);
 
-        let three = run_step(&est, job(3, vec![reading(2, 15.0, [420.0, 330.0])])).unwrap();
+        let three = run_step(
+            &est,
+            &est_lag,
+            job(3, vec![reading(2, 15.0, [420.0, 330.0])]),
+        )
+        .unwrap();
         assert_eq!(three.refused, None);
         let mut near = Vec::new();
         grid.nearest([420.0, 330.0], 1, &mut near);
