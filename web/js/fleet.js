@@ -172,7 +172,7 @@ export function drawFleet(S, { count, onSelect, now }) {
     const refused = r.refused;
     const late = r.late || 0;
     const text = refused === null ? '–' : late > 0 ? `${refused} (${late} late)` : `${refused}`;
-    set('.c-refused', text, r.refusedTitle || 'readings the server refused (of them late: their step had closed)')
+    set('.c-refused', text, r.refusedTitle || 'readings the server refused (of them late: older than the steps the filter can still go back to)')
       .classList.toggle('warn', refused > 0);
     const link = set('.c-link', r.link.text, r.link.title);
     link.className = `c-link ${r.link.cls}`;
