@@ -7,6 +7,11 @@
 //! `cargo run --release -p clarity-server --example offgrid_accuracy [METHOD] [mission]`: `mission`
 //! flies the whole 2 h thesis mission (10 drones, 14 400 readings; the dense oracle then needs
 //! about 5 GB and some minutes) instead of the three short flights.
+//!
+//! `... offgrid_accuracy certificate [mission]`: instead of comparing, checks on the same flights
+//! whether the conservative assimilation's model of the residuals dominates the truth
+//! ([`Estimator::conditioning_certificate`]; server/docs/estimator.md, "When the default is
+//! provably conservative"). For the whole mission it needs about 3.5 GB and some minutes.
 
 #[path = "../tests/common/batch_gp.rs"]
 mod batch_gp;
@@ -57,8 +62,13 @@ fn main() {
         ell_t,
         ell_s,
     };
+    let certificate = std::env::args().nth(1).as_deref() == Some("certificate");
     let methods: Vec<Assimilation> = match std::env::args().nth(1) {
-        Some(name) => vec![name.parse().expect("exact, conservative or white")],
+        _ if certificate => vec![Assimilation::Conservative],
+        Some(name) => vec![
+            name.parse()
+                .expect("exact, conservative, white or certificate"),
+        ],
         None => vec![Assimilation::White, Assimilation::Conservative],
     };
     let flights: &[(&str, usize, usize)] = match std::env::args().nth(2).as_deref() {
@@ -66,10 +76,17 @@ fn main() {
         Some(other) => panic!("unknown flight set {other:?} (mission)"),
         None => &[("lines", 10, 20), ("lines", 3, 60), ("hover", 1, 30)],
     };
-    println!(
-        "| flight | drones | minutes | readings | assimilation | grid: mean excess | max excess | worst | points over-confident | off-grid points: mean excess | worst | step |"
-    );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    if certificate {
+        println!(
+            "| flight | drones | minutes | readings | κ | ν (power iteration) | Gershgorin bound | (κ − 1) D ⪰ S_× |"
+        );
+        println!("|---|---|---|---|---|---|---|---|");
+    } else {
+        println!(
+            "| flight | drones | minutes | readings | assimilation | grid: mean excess | max excess | worst | points over-confident | off-grid points: mean excess | worst | worst direction | step |"
+        );
+        println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    }
     // Between grid points (20, 10), (21, 10), (20, 11), (21, 11).
     let hover = [317.5 * 20.9, 157.5 * 10.4];
     for &(flight, drones, minutes) in flights {
@@ -92,12 +109,47 @@ fn main() {
             .collect();
         let mut normal = || rng.sample::<f64, _>(StandardNormal);
         let obs = batch_gp::sample_observations(&oracle, noise, &points, 2, &mut normal);
+        if certificate {
+            let config = EstimatorConfig {
+                assimilation: Assimilation::Conservative,
+                ..Default::default()
+            };
+            let mut est = Estimator::new(grid.clone(), model, config, 0.0).unwrap();
+            est.record_conditioning().unwrap();
+            for (s, chunk) in obs.chunks(drones).enumerate() {
+                let batch: Vec<Measurement> = chunk
+                    .iter()
+                    .map(|o| Measurement {
+                        position: o.p,
+                        values: o.y.clone(),
+                    })
+                    .collect();
+                est.assimilate(5.0 * (s + 1) as f64, &batch).unwrap();
+            }
+            let started = Instant::now();
+            let c = est.conditioning_certificate().unwrap();
+            eprintln!("certificate: {:.1} s", started.elapsed().as_secs_f64());
+            println!(
+                "| {flight} | {drones} | {minutes} | {} | {} | {:.3} | {:.3} | {} |",
+                c.readings,
+                c.kappa,
+                c.nu,
+                c.row_sum,
+                if c.certified { "yes" } else { "no" }
+            );
+            continue;
+        }
         let t_end = 5.0 * steps as f64;
         let mut rng = StdRng::seed_from_u64(11);
         let off_grid: Vec<[f64; 2]> = (0..400)
             .map(|_| [rng.random_range(0.0..W), rng.random_range(0.0..H)])
             .collect();
         let post = batch_gp::posterior(&oracle, noise, &obs, t_end, grid.points());
+        // The exact posterior covariance of the grid field, factored, for the worst direction.
+        let exact_cov = batch_gp::posterior_covariance(&oracle, noise, &obs, t_end, grid.points());
+        let exact_chol = exact_cov
+            .llt(faer::Side::Lower)
+            .expect("the exact posterior covariance is positive definite");
         let post_off = batch_gp::posterior(&oracle, noise, &obs, t_end, &off_grid);
         for &assimilation in &methods {
             let config = EstimatorConfig {
@@ -128,11 +180,26 @@ fn main() {
                 .zip(&post_off.variance)
                 .map(|(p, b)| (est.estimate_at(*p).unwrap().variance - b) / b)
                 .collect();
+            // min over every linear functional a of the grid field of aᵀP a / aᵀP_exact a − 1:
+            // the smallest eigenvalue of L⁻¹ P L⁻ᵀ (P_exact = L Lᵀ), less one.
+            let worst_direction = {
+                use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+                let mut m = est.field_covariance();
+                solve_lower_triangular_in_place(exact_chol.L(), m.as_mut(), faer::Par::rayon(0));
+                let mut m = m.transpose().to_owned();
+                solve_lower_triangular_in_place(exact_chol.L(), m.as_mut(), faer::Par::rayon(0));
+                let sym =
+                    faer::Mat::from_fn(m.nrows(), m.ncols(), |i, j| 0.5 * (m[(i, j)] + m[(j, i)]));
+                let eig = sym
+                    .self_adjoint_eigenvalues(faer::Side::Lower)
+                    .expect("a symmetric matrix has eigenvalues");
+                eig.iter().copied().fold(f64::INFINITY, f64::min) - 1.0
+            };
             let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
             let worst = |v: &[f64]| v.iter().fold(f64::INFINITY, |a, r| a.min(*r));
             let over = rel.iter().chain(&rel_off).filter(|r| **r < -1e-9).count();
             println!(
-                "| {flight} | {drones} | {minutes} | {} | {} | {:+.1}% | {:+.1}% | {:+.1}% | {over} of {} | {:+.1}% | {:+.1}% | {step_ms:.2} ms |",
+                "| {flight} | {drones} | {minutes} | {} | {} | {:+.1}% | {:+.1}% | {:+.1}% | {over} of {} | {:+.1}% | {:+.1}% | {:+.1}% | {step_ms:.2} ms |",
                 obs.len(),
                 assimilation.name(),
                 100.0 * mean(&rel),
@@ -141,6 +208,7 @@ fn main() {
                 rel.len() + rel_off.len(),
                 100.0 * mean(&rel_off),
                 100.0 * worst(&rel_off),
+                100.0 * worst_direction,
             );
         }
     }

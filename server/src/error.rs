@@ -56,6 +56,11 @@ pub enum ModelError {
         needed: usize,
         budget: u64,
     },
+    #[error("{field}: {reason}")]
+    NotApplicable {
+        field: &'static str,
+        reason: &'static str,
+    },
 }
 
 impl ModelError {
@@ -66,7 +71,8 @@ impl ModelError {
             | ModelError::NotPositive { field, .. }
             | ModelError::OutOfRange { field, .. }
             | ModelError::OutsideDomain { field, .. }
-            | ModelError::WrongLength { field, .. } => field,
+            | ModelError::WrongLength { field, .. }
+            | ModelError::NotApplicable { field, .. } => field,
             ModelError::Empty { what } | ModelError::NotPositiveDefinite { what } => what,
             ModelError::InThePast { .. } => "time",
             ModelError::OverMemoryBudget { .. } => "grid",

@@ -280,6 +280,8 @@ pub struct Estimator {
     /// position), the lower Cholesky factor of their correlation matrix R_X, and where each
     /// measured position sits.
     exact: Option<ExactNodes>,
+    /// The conditioning of every reading, when asked for ([`Estimator::record_conditioning`]).
+    log: Option<ConditioningLog>,
     scratch: Scratch,
 }
 
@@ -295,6 +297,45 @@ struct ResidualClone {
     /// ρ(G, r_j) with exact kriging (empty otherwise): the clone's correlations with every node,
     /// kept so that a residual correlation with it costs a dot product instead of N kernel calls.
     rho: Vec<f64>,
+    /// Its reading's index in the conditioning log, when one is kept.
+    logged: Option<usize>,
+}
+
+/// Every reading a conservative filter assimilated since [`Estimator::record_conditioning`], with
+/// the clones (earlier readings) its residual was regressed on: the Vecchia structure that
+/// [`Estimator::conditioning_certificate`] checks.
+#[derive(Debug, Clone, Default)]
+struct ConditioningLog {
+    readings: Vec<LoggedReading>,
+    batches: usize,
+}
+
+#[derive(Debug, Clone)]
+struct LoggedReading {
+    batch: usize,
+    time: f64,
+    position: [f64; 2],
+    weights: Weights,
+    rho: Vec<f64>,
+    /// (index in the log, regression coefficient a_bj).
+    parents: Vec<(usize, f64)>,
+}
+
+/// What [`Estimator::conditioning_certificate`] found (server/docs/estimator.md, "When the
+/// default is provably conservative").
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConditioningCertificate {
+    /// Readings checked.
+    pub readings: usize,
+    /// The inflation κ of the innovation variances the filter used.
+    pub kappa: f64,
+    /// ν: the largest eigenvalue of D^{-1/2} S_× D^{-1/2} (power iteration: a lower estimate).
+    pub nu: f64,
+    /// The Gershgorin bound on ν: the largest absolute row sum.
+    pub row_sum: f64,
+    /// Whether (κ − 1) I − D^{-1/2} S_× D^{-1/2} has a Cholesky factor (so ν < κ − 1 and the
+    /// filter's reported covariance dominates the exact posterior's on these readings).
+    pub certified: bool,
 }
 
 /// The node set X = G ∪ {measured positions} of the exact assimilation.
@@ -398,6 +439,7 @@ impl Clone for Estimator {
             grid_corr: self.grid_corr.clone(),
             clones: ClonePool::default(),
             exact: None,
+            log: None,
             scratch: Scratch::default(),
         };
         copy.clone_from(self);
@@ -425,6 +467,7 @@ impl Clone for Estimator {
             grid_corr,
             clones,
             exact,
+            log,
             scratch: _,
         } = source;
         self.grid.clone_from(grid);
@@ -445,6 +488,7 @@ impl Clone for Estimator {
         self.grid_corr.clone_from(grid_corr);
         self.clones.clone_from(clones);
         self.exact.clone_from(exact);
+        self.log.clone_from(log);
     }
 }
 
@@ -531,6 +575,7 @@ impl Estimator {
             grid_corr: Arc::new(GridCorrelation::new(&grid, &model.spatial)),
             clones: ClonePool::default(),
             exact,
+            log: None,
             scratch: Scratch::default(),
             grid,
             model,
@@ -1002,6 +1047,24 @@ impl Estimator {
         let xm = MatRef::from_column_major_slice(x.as_slice(), m, nc);
         let u = MatRef::from_column_major_slice(&scratch.u, n, m);
         matmul(self.mean.as_mut(), Accum::Add, u, xm, 1.0, par);
+        if let Some(log) = &mut self.log {
+            let batch_index = log.batches;
+            log.batches += 1;
+            for (b, meas) in batch.iter().enumerate() {
+                let parents = cond[b]
+                    .iter()
+                    .filter_map(|&(j, a)| Some((self.clones.members[j].logged?, a)))
+                    .collect();
+                log.readings.push(LoggedReading {
+                    batch: batch_index,
+                    time: self.time,
+                    position: meas.position,
+                    weights: weights[b].clone(),
+                    rho: column(rho_gr, b, big_n).to_vec(),
+                    parents,
+                });
+            }
+        }
         if let Some((v_eta, cbb)) = &innovations {
             let context = BatchCorrelations {
                 cond: &cond,
@@ -1284,6 +1347,7 @@ impl Estimator {
                     time: self.time,
                     self_corr,
                     rho: column(context.rho, b, self.grid.len()).to_vec(),
+                    logged: self.log.as_ref().map(|l| l.readings.len() - m + b),
                 },
             ));
             origin.push(Ok(b));
@@ -1696,6 +1760,154 @@ impl Estimator {
             mean,
             variance,
             clarity: clarity(variance),
+        })
+    }
+
+    /// Starts logging, for every reading the conservative assimilation takes from now on, which
+    /// earlier readings its residual is regressed on, for [`Estimator::conditioning_certificate`].
+    /// A diagnostic of bounded missions: the log grows by a reading's kriging weights per reading.
+    /// Refused once readings are held as clones (their conditioning was not logged).
+    pub fn record_conditioning(&mut self) -> Result<()> {
+        if self.config.assimilation != Assimilation::Conservative {
+            return Err(ModelError::NotApplicable {
+                field: "assimilation",
+                reason: "only the conservative assimilation regresses residuals on earlier readings",
+            });
+        }
+        if !self.clones.members.is_empty() {
+            return Err(ModelError::NotApplicable {
+                field: "assimilation",
+                reason: "the conditioning log must start before the first reading",
+            });
+        }
+        self.log.get_or_insert_with(ConditioningLog::default);
+        Ok(())
+    }
+
+    /// The check of server/docs/estimator.md ("When the default is provably conservative") over
+    /// the readings logged since [`Estimator::record_conditioning`] (None without a log). With
+    /// the residuals e of those readings, their regressions on earlier readings η = (I − A) e,
+    /// S = Cov(η) under the prior, D = diag(S) and S_× = S without its within-batch blocks: the
+    /// filter's model of the residuals dominates the truth iff (κ − 1) D ⪰ S_×. Memory and time
+    /// O(M²) and O(M³) in the M readings: for the pessimism table's missions, not the server.
+    pub fn conditioning_certificate(&self) -> Option<ConditioningCertificate> {
+        use rayon::prelude::*;
+        let log = self.log.as_ref()?;
+        let readings = &log.readings;
+        let m = readings.len();
+        let kappa = innovation_inflation(&self.model.spatial);
+        // C: the prior residual correlations k_T(Δt)/σ² · c(r, r'), row by row.
+        let mut s = Mat::<f64>::zeros(m, m);
+        let rows: Vec<Vec<f64>> = (0..m)
+            .into_par_iter()
+            .map(|b| {
+                let rb = &readings[b];
+                (0..m)
+                    .map(|c| {
+                        let rc = &readings[c];
+                        self.time_correlation(rb.time - rc.time)
+                            * self.residual_correlation(
+                                (rb.position, &rb.weights),
+                                (rc.position, &rc.weights),
+                                (&rb.rho, &rc.rho),
+                            )
+                    })
+                    .collect()
+            })
+            .collect();
+        for (b, row) in rows.into_iter().enumerate() {
+            for (c, v) in row.into_iter().enumerate() {
+                s[(b, c)] = v;
+            }
+        }
+        // T = (I − A) C in place, newest row first (a row's parents are older rows, still C).
+        let mut row = vec![0.0; m];
+        for b in (0..m).rev() {
+            for (c, r) in row.iter_mut().enumerate() {
+                *r = s[(b, c)];
+            }
+            for &(j, a) in &readings[b].parents {
+                for (c, r) in row.iter_mut().enumerate() {
+                    *r -= a * s[(j, c)];
+                }
+            }
+            for (c, r) in row.iter().enumerate() {
+                s[(b, c)] = *r;
+            }
+        }
+        // S = T (I − A)ᵀ in place, row by row (a row of S needs only the same row of T).
+        for b in 0..m {
+            for (c, r) in row.iter_mut().enumerate() {
+                *r = s[(b, c)];
+                for &(j, a) in &readings[c].parents {
+                    *r -= a * s[(b, j)];
+                }
+            }
+            for (c, r) in row.iter().enumerate() {
+                s[(b, c)] = *r;
+            }
+        }
+        // Symmetrise (rounding), normalise, and drop the within-batch blocks (modelled exactly).
+        let d: Vec<f64> = (0..m).map(|b| s[(b, b)]).collect();
+        let scale = d.iter().copied().fold(0.0, f64::max);
+        let inv: Vec<f64> = d
+            .iter()
+            .map(|&v| {
+                if v > 1e-12 * scale {
+                    1.0 / v.sqrt()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        for b in 0..m {
+            for c in 0..=b {
+                let v = if readings[b].batch == readings[c].batch {
+                    0.0
+                } else {
+                    0.5 * (s[(b, c)] + s[(c, b)]) * inv[b] * inv[c]
+                };
+                s[(b, c)] = v;
+                s[(c, b)] = v;
+            }
+        }
+        let row_sum = (0..m)
+            .map(|b| s.col(b).iter().map(|v| v.abs()).sum::<f64>())
+            .fold(0.0, f64::max);
+        // ν by power iteration on S̃ + row_sum I (positive semi-definite, so its largest
+        // eigenvalue is S̃'s largest plus the shift).
+        let mut x = vec![1.0 / (m.max(1) as f64).sqrt(); m];
+        let mut nu = 0.0;
+        for _ in 0..200 {
+            // S̃ is symmetric: row b is column b, which is contiguous.
+            let y: Vec<f64> = (0..m)
+                .into_par_iter()
+                .map(|b| {
+                    let col = s.col(b);
+                    (0..m).map(|c| col[c] * x[c]).sum::<f64>() + row_sum * x[b]
+                })
+                .collect();
+            let rq: f64 = y.iter().zip(&x).map(|(a, b)| a * b).sum();
+            nu = rq - row_sum;
+            let norm = y.iter().map(|v| v * v).sum::<f64>().sqrt();
+            if norm == 0.0 {
+                break;
+            }
+            x = y.into_iter().map(|v| v / norm).collect();
+        }
+        // The certificate: (κ − 1) I − S̃ ≻ 0, by a Cholesky factorisation.
+        for b in 0..m {
+            for c in 0..m {
+                s[(b, c)] = if b == c { kappa - 1.0 } else { 0.0 } - s[(b, c)];
+            }
+        }
+        let certified = m == 0 || s.llt(Side::Lower).is_ok();
+        Some(ConditioningCertificate {
+            readings: m,
+            kappa,
+            nu,
+            row_sum,
+            certified,
         })
     }
 

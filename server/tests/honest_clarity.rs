@@ -443,3 +443,96 @@ fn on_the_grid_every_assimilation_is_the_batch_gp() {
         assert!(dm < 1e-9 && dv < 1e-9, "{assimilation:?}: {dm:e} {dv:e}");
     }
 }
+
+/// min over every linear functional a of the grid field of aᵀ P a / aᵀ P_exact a − 1: the
+/// smallest eigenvalue of L⁻¹ P L⁻ᵀ (P_exact = L Lᵀ), less one.
+fn worst_direction(p: &faer::Mat<f64>, exact: &faer::Mat<f64>) -> f64 {
+    use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+    let l = exact
+        .llt(faer::Side::Lower)
+        .expect("the exact posterior covariance is positive definite");
+    let mut m = p.clone();
+    solve_lower_triangular_in_place(l.L(), m.as_mut(), faer::Par::Seq);
+    let mut m = m.transpose().to_owned();
+    solve_lower_triangular_in_place(l.L(), m.as_mut(), faer::Par::Seq);
+    let sym = faer::Mat::from_fn(m.nrows(), m.ncols(), |i, j| 0.5 * (m[(i, j)] + m[(j, i)]));
+    let eig = sym
+        .self_adjoint_eigenvalues(faer::Side::Lower)
+        .expect("a symmetric matrix has eigenvalues");
+    eig.iter().copied().fold(f64::INFINITY, f64::min) - 1.0
+}
+
+/// The Loewner argument of server/docs/estimator.md ("When the default is provably
+/// conservative"): where the conditioning certificate holds, the conservative filter's covariance
+/// of the grid field dominates the exact posterior's in every direction, not only on its diagonal.
+/// A drone hovering still (ν = 1/2) is certified with ν = 0: conditioning its residual on the
+/// previous reading at the same place leaves a white innovation. Exact kriging, so that the
+/// residual is independent of the grid (the argument's premise; local kriging leaves ~1e-5).
+#[test]
+fn where_the_conditioning_certificate_holds_the_grid_covariance_dominates_in_every_direction() {
+    let model = Model {
+        ell_t: 183.0 * 60.0,
+        ..rough()
+    };
+    let config = EstimatorConfig {
+        kriging: clarity_server::estimator::Kriging::Exact,
+        ..EstimatorConfig::for_model(&model.field(), Assimilation::Conservative)
+    };
+    let mut certified = Vec::new();
+    for (flight, drones, seed) in [
+        (Flight::Hover, 1, 1),
+        (Flight::Hover, 2, 2),
+        (Flight::Lines, 1, 3),
+        (Flight::Lines, 2, 4),
+        (Flight::Revisit, 1, 5),
+        (Flight::Waypoints, 2, 6),
+    ] {
+        let flights = trajectories(flight, drones, 120, seed);
+        let mut est = Estimator::new(grid(), model.field(), config, 0.0).unwrap();
+        est.record_conditioning().unwrap();
+        let mut obs = Vec::new();
+        for (k, positions) in flights.iter().enumerate() {
+            let t = 5.0 * (k + 1) as f64;
+            let batch: Vec<Measurement> = positions
+                .iter()
+                .map(|&position| Measurement {
+                    position,
+                    values: vec![0.1, -0.2],
+                })
+                .collect();
+            obs.extend(batch.iter().map(|b| Obs {
+                t,
+                p: b.position,
+                y: b.values.clone(),
+            }));
+            est.assimilate(t, &batch).unwrap();
+        }
+        let c = est.conditioning_certificate().unwrap();
+        let exact = batch_gp::posterior_covariance(
+            &model.oracle(),
+            model.noise,
+            &obs,
+            est.time(),
+            grid().points(),
+        );
+        let worst = worst_direction(&est.field_covariance(), &exact);
+        println!(
+            "{flight:?} × {drones}: ν {:.4}, certified {}, worst direction {worst:+.2e}",
+            c.nu, c.certified
+        );
+        if c.certified {
+            assert!(
+                worst >= -1e-8,
+                "{flight:?} × {drones}: certified, yet {worst:e} in some direction"
+            );
+            certified.push(format!("{flight:?} × {drones}"));
+        }
+        if matches!(flight, Flight::Hover) {
+            assert!(
+                c.certified && c.nu.abs() < 1e-6,
+                "{flight:?} × {drones}: {c:?}"
+            );
+        }
+    }
+    println!("certified: {certified:?}");
+}

@@ -126,6 +126,40 @@ pub fn posterior(
     Posterior { mean, variance }
 }
 
+/// The dense GP posterior covariance between the `queries` at time `t`:
+/// k(Q, Q) − k_*ᵀ K⁻¹ k_* (|Q| × |Q|), with K as in [`posterior`].
+pub fn posterior_covariance(
+    kernel: &Kernel,
+    noise_std: f64,
+    obs: &[Obs],
+    t: f64,
+    queries: &[[f64; 2]],
+) -> faer::Mat<f64> {
+    let n = obs.len();
+    let prior = faer::Mat::from_fn(queries.len(), queries.len(), |a, b| {
+        kernel.k(t, queries[a], t, queries[b])
+    });
+    if n == 0 {
+        return prior;
+    }
+    let k = faer::Mat::from_fn(n, n, |i, j| {
+        kernel.k(obs[i].t, obs[i].p, obs[j].t, obs[j].p)
+            + if i == j { noise_std * noise_std } else { 0.0 }
+    });
+    let chol = k
+        .llt(faer::Side::Lower)
+        .expect("K + σ²I is positive definite");
+    let mut ks = faer::Mat::from_fn(n, queries.len(), |i, q| {
+        kernel.k(t, queries[q], obs[i].t, obs[i].p)
+    });
+    faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+        chol.L(),
+        ks.as_mut(),
+        faer::Par::rayon(0),
+    );
+    &prior - ks.transpose() * &ks
+}
+
 /// A draw of the observations from the model itself: y = L z with L Lᵀ = k(X, X) + σ_m² I.
 pub fn sample_observations(
     kernel: &Kernel,
