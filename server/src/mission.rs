@@ -15,6 +15,16 @@ use crate::estimator::{Estimator, Measurement};
 use crate::plan::{Conflict, Plan};
 use serde::{Deserialize, Serialize};
 
+/// Puts readings in the one order every step assimilates them in: (time, agent, sequence).
+pub fn canonical_order(readings: &mut [Reading]) {
+    readings.sort_by(|a, b| {
+        a.time
+            .total_cmp(&b.time)
+            .then(a.agent.cmp(&b.agent))
+            .then(a.sequence.cmp(&b.sequence))
+    });
+}
+
 /// Most agents one mission takes (the server refuses more; the feasibility report's fleet bound
 /// goes up to it).
 pub const MAX_AGENTS: usize = 256;
@@ -55,12 +65,7 @@ pub fn assimilate_batch(estimator: &mut Estimator, batch: &mut [Reading]) -> Res
             value: r.time,
         });
     }
-    batch.sort_by(|a, b| {
-        a.time
-            .total_cmp(&b.time)
-            .then(a.agent.cmp(&b.agent))
-            .then(a.sequence.cmp(&b.sequence))
-    });
+    canonical_order(batch);
     let mut scratch: Vec<Measurement> = Vec::new();
     for group in batch.chunk_by(|a, b| a.time == b.time) {
         for block in group.chunks(ASSIMILATION_BLOCK) {

@@ -265,10 +265,14 @@ fn duplicate_and_out_of_order_batches_change_nothing() {
     assimilate_batch(&mut est, &mut batch).unwrap();
     est.predict_to(DT).unwrap();
     assert_eq!(floats(&s1["clarity"]), est.clarity_map());
-    // After the step, duplicates are still duplicates; new readings of the closed step are late.
+    // After the step, duplicates are still duplicates; a new reading of the closed step is late
+    // but within the horizon (server/src/lag.rs): accepted for the next step, which assimilates
+    // it at its own time; one at the horizon (time 0) is too late.
     let late = a.measure(Some(1), &ra).ok();
     assert_eq!(late, json!({"accepted": 0, "duplicates": 3}));
-    a.measure(None, &[(20, 4.5, [1.0, 1.0], [0.0, 0.0])])
+    let accepted = a.measure(None, &[(20, 4.5, [1.0, 1.0], [0.0, 0.0])]).ok();
+    assert_eq!(accepted, json!({"accepted": 1, "duplicates": 0}));
+    a.measure(None, &[(21, 0.0, [1.0, 1.0], [0.0, 0.0])])
         .refused(422, Some("readings[0].time"));
     let map = server.get(&format!("/api/missions/{id}/maps/clarity")).ok();
     assert_eq!(floats(&map["values"]), est.clarity_map());
@@ -394,15 +398,17 @@ fn an_accelerated_mission_steps_on_its_own_and_decides_proposals_on_arrival() {
 /// updates, and a later reading at an already measured position is assimilated again.
 #[test]
 fn an_exact_mission_over_its_memory_budget_refuses_steps_and_goes_on_from_its_last_good_state() {
-    // 101² entries of (1 + n_k²) doubles: the grid's and 20 positions' Ẽ and kriging factor.
+    // 101² entries of (1 + n_k²) doubles: the grid's and 20 positions' Ẽ and kriging factor,
+    // for the live filter; the server's budget holds it and the two copies kept for late readings.
     let budget: u64 = 101 * 101 * 16;
+    let server_budget = budget * clarity_server::lag::FILTER_COPIES;
     let db = std::env::temp_dir().join(format!(
         "clarity-exact-refusal-{}.sqlite",
         std::process::id()
     ));
     let args = [
         "--memory-budget".to_string(),
-        budget.to_string(),
+        server_budget.to_string(),
         "--db".to_string(),
         db.display().to_string(),
     ];

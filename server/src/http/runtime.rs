@@ -692,10 +692,12 @@ pub fn run_step(
     let poisoned = "the estimator was poisoned by an earlier failure";
     let mut lag = lag.lock().map_err(|_| poisoned.to_string())?;
     let mut est = estimator.lock().map_err(|_| poisoned.to_string())?;
-    // Where the agents measured, assimilated or not (the ergodic history of every agent records
-    // them, as the headless runner's does).
-    let visits = job.batch.iter().map(|r| r.position).collect();
-    let stepped = lag.step(&mut est, job.step, job.time_s, job.batch);
+    // Where the agents measured, assimilated or not, in the canonical order (the ergodic history
+    // of every agent records them, as the headless runner's does).
+    let mut batch = job.batch;
+    crate::mission::canonical_order(&mut batch);
+    let visits = batch.iter().map(|r| r.position).collect();
+    let stepped = lag.step(&mut est, job.step, job.time_s, batch);
     if stepped.late > 0 {
         tracing::debug!(
             step = job.step,
