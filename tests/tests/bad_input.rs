@@ -1037,7 +1037,10 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         .json(&big)
         .expect(&[422])
         .field("grid")
-        .message(&format!("{} bytes", 12_000_000u128 * 12_000_000 * 8)),
+        .message(&format!(
+            "{} bytes",
+            clarity_server::lag::filter_bytes(12_000_000)
+        )),
     );
     big["grid"] = json!({"dx_m": 0.001, "dy_m": 0.001});
     big["domain"] = json!({"x0_m": 0.0, "y0_m": 0.0, "width_m": 12700.0, "height_m": 6300.0});
@@ -1066,7 +1069,10 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         .expect(&[422])
         .field("grid")
         .message_not("18446744073709551615")
-        .message(&format!("{} bytes", 80_010_000_000_000u128.pow(2) * 8)),
+        .message(&format!(
+            "{} bytes",
+            clarity_server::lag::filter_bytes(80_010_000_000_000)
+        )),
     );
     big["grid"] = json!({"dx_m": 25.0, "dy_m": 25.0});
     big["domain"] = json!({"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0});
@@ -1141,10 +1147,12 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         |what: String| Case::new(format!("measurements: {what}"), Method::POST, &mpath, &tok0);
     let mut cases = leaf_mutations(&batch, &["step"], meas);
     let t_closed = STEPS as f64 * DT;
+    // Readings of closed steps are accepted back to the horizon (server/src/lag.rs), not before.
+    let t_horizon = clarity_server::lag::horizon_step(STEPS) as f64 * DT;
     let r = |f: &str| format!("readings[0].{f}");
     let value_cases: Vec<(String, Value, u16, String)> = vec![
-        (r("time"), json!(t_closed), 422, r("time")),
-        (r("time"), json!(t_closed - 0.001), 422, r("time")),
+        (r("time"), json!(t_horizon), 422, r("time")),
+        (r("time"), json!(t_horizon - 0.001), 422, r("time")),
         (r("time"), json!(0.0), 422, r("time")),
         (r("time"), json!(-5.0), 422, r("time")),
         (r("time"), json!(-1e300), 422, r("time")),

@@ -977,6 +977,8 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
         10,
         &format!(
             "if (clarity.debug().replayStep !== {seen}) return null;
+             // The rows are drawn with their label, on the next frame after the scrub.
+             if (document.getElementById('fleet-when').textContent !== 'at step {seen} (replay)') return null;
              const t = [...document.querySelectorAll('#fleet-table tbody tr')].slice(0, 3).map((r) => r.querySelector('.c-batt').textContent);
              return t.every((x) => x.endsWith('%')) ? t.map((x) => parseFloat(x)) : null"
         ),
