@@ -6,7 +6,7 @@
 //! the readings of every step since the oldest copy. A step whose readings include some of an
 //! earlier step restarts the filter from the newest copy before them and replays the steps since,
 //! each with the late readings of its interval merged in: the result is the filter that had them on
-//! time, bit for bit ([`mission::assimilate_batch`] puts every step's readings in one canonical
+//! time, bit for bit ([`crate::mission::filter_step`] puts every step's readings in one canonical
 //! order). Copies are taken every [`CHECKPOINT_PERIOD`] steps and the two newest are kept, so a
 //! reading is accepted if it is later than [`horizon_step`] of the last closed step: at least
 //! [`CHECKPOINT_PERIOD`] steps back. A step with late readings costs up to
@@ -15,7 +15,7 @@
 use std::collections::VecDeque;
 
 use crate::estimator::Estimator;
-use crate::mission::{self, Reading};
+use crate::mission::{Reading, filter_step};
 
 /// Steps between two kept copies of the filter.
 pub const CHECKPOINT_PERIOD: u64 = 4;
@@ -89,7 +89,7 @@ impl FixedLag {
     }
 
     /// Steps `live` (the filter after the previous step) to `step` at `time` with `readings`:
-    /// those of this step's interval as [`advance`] does, those of earlier intervals at their own
+    /// those of this step's interval as [`filter_step`] does, those of earlier intervals at their own
     /// times by the replay described in the module docs.
     pub fn step(
         &mut self,
@@ -116,7 +116,7 @@ impl FixedLag {
             // What the replay did not place (none, when the core's horizon held) is dropped.
             late.clear();
         }
-        if let Some(e) = advance(live, &mut current, time) {
+        if let Some(e) = filter_step(live, &mut current, time) {
             refusals.push(e);
         }
         self.passed.push_back(Passed {
@@ -155,7 +155,7 @@ impl FixedLag {
             // The step's readings as first assimilated, or with late ones added: either way the
             // same function on the same state gives the same numbers.
             let mut readings = p.readings.clone();
-            if let Some(e) = advance(live, &mut readings, p.time) {
+            if let Some(e) = filter_step(live, &mut readings, p.time) {
                 refusals.push(format!("replaying step {}: {e}", p.step));
             }
             p.readings = readings;
@@ -185,24 +185,6 @@ impl FixedLag {
             self.passed.retain(|p| p.step > oldest);
         }
     }
-}
-
-/// One step of the filter: `readings` in canonical order, one batch update per distinct time
-/// ([`mission::assimilate_batch`]), then the prediction to `time`. An update the filter refuses
-/// changes nothing in it: the readings from the refused time on are dropped, the filter is still
-/// predicted to `time`, and the reason comes back.
-pub fn advance(filter: &mut Estimator, readings: &mut [Reading], time: f64) -> Option<String> {
-    let mut refused = mission::assimilate_batch(filter, readings)
-        .err()
-        .map(|e| format!("assimilating the step's readings: {e}"));
-    if let Err(e) = filter.predict_to(time) {
-        let e = format!("predicting to the step time: {e}");
-        refused = Some(match refused {
-            Some(r) => format!("{r}; {e}"),
-            None => e,
-        });
-    }
-    refused
 }
 
 #[cfg(test)]

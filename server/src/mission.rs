@@ -1,11 +1,13 @@
 //! What one mission step means, shared by the HTTP service and the headless runner in `clarity-sim`,
-//! so that a multi-process mission and an in-process one are the same computation (DESIGN "Data flow"):
+//! so that a multi-process mission and an in-process one are the same computation (design.md "Data flow"):
 //!
-//! - [`Reading`] and [`assimilate_batch`]: a step's measurements are put in one canonical order,
-//!   (time, agent, sequence), and each distinct time is assimilated in one batch update (MATH §3);
-//!   the order in which they arrived over the network does not change a single bit of the result.
+//! - [`Reading`], [`assimilate_batch`] and [`filter_step`]: a step's measurements are put in one
+//!   canonical order, (time, agent, sequence), each distinct time is assimilated in one batch update
+//!   (math.md §3), then the filter is predicted to the step time; the order in which they arrived
+//!   over the network does not change a single bit of the result, and the server and the headless
+//!   runner call the same [`filter_step`].
 //! - [`Arbiter`]: the fleet's committed plans; a new commitment is accepted only if it keeps
-//!   separation from every other agent's current one (DESIGN "Safety, in layers"), so after every
+//!   separation from every other agent's current one (design.md "Safety, in layers"), so after every
 //!   round of proposals all pairs are separated, whatever order they came in.
 //! - [`ClarityStats`]: the summary of a clarity map both report (mean, 5th percentile, minimum,
 //!   fraction at or above target).
@@ -48,7 +50,7 @@ pub struct Reading {
 /// Most readings in one update of the filter. An update of m readings builds an m × m innovation
 /// matrix and its Cholesky factor (O(m²) memory, O(m³) time); readings at one time beyond this go
 /// in consecutive updates of at most this many at that same time. For independent noise (a
-/// diagonal R) sequential updates are the batch update exactly (MATH §3: the posterior after
+/// diagonal R) sequential updates are the batch update exactly (math.md §3: the posterior after
 /// conditioning on y₁ then y₂ is the posterior given both), so under the exact and white
 /// assimilations the block size changes rounding only (the conservative one treats the blocks as
 /// it treats readings at distinct times of a step); batches of at most this many are assimilated bit for bit as before.
@@ -78,6 +80,26 @@ pub fn assimilate_batch(estimator: &mut Estimator, batch: &mut [Reading]) -> Res
         }
     }
     Ok(())
+}
+
+/// One step of the filter, the one the server's missions and the headless runner both take:
+/// `readings` in canonical order, one batch update per distinct time ([`assimilate_batch`]), then
+/// the prediction to the step `time`. An update the filter refuses (a covariance no longer positive
+/// definite, the exact assimilation's state over its memory budget) changes nothing in it: the
+/// readings from the refused time on are dropped, the filter is still predicted to `time`, and the
+/// reason comes back.
+pub fn filter_step(filter: &mut Estimator, readings: &mut [Reading], time: f64) -> Option<String> {
+    let mut refused = assimilate_batch(filter, readings)
+        .err()
+        .map(|e| format!("assimilating the step's readings: {e}"));
+    if let Err(e) = filter.predict_to(time) {
+        let e = format!("predicting to the step time: {e}");
+        refused = Some(match refused {
+            Some(r) => format!("{r}; {e}"),
+            None => e,
+        });
+    }
+    refused
 }
 
 /// The committed plan of every agent of a mission, and the separation they must keep.

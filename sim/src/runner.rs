@@ -1,5 +1,5 @@
 //! The headless mission runner: the server's estimator, N agents and the simulated world in one
-//! process, stepping exactly as a lockstep mission of the HTTP service does (DESIGN "Time"):
+//! process, stepping exactly as a lockstep mission of the HTTP service does (design.md "Time"):
 //!
 //! at step k (t_k = k ΔT) every agent reads the clarity map q(t_k) and proposes a gatekeeper
 //! commitment against the others' current ones (in parallel, rayon); the arbiter accepts them in
@@ -31,9 +31,7 @@ use clarity_agents::safe_set::{
 use clarity_agents::wind::WindEnvelope;
 use clarity_server::estimator::{Estimator, EstimatorConfig, FieldModel};
 use clarity_server::grid::Grid;
-use clarity_server::mission::{
-    Arbiter, ClarityStats, Reading, assimilate_batch, mean_squared_error,
-};
+use clarity_server::mission::{Arbiter, ClarityStats, Reading, filter_step, mean_squared_error};
 use nalgebra::Vector2;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -158,7 +156,7 @@ pub struct FleetConfig {
     pub lane_spacing: f64,
     /// An analysis idealisation, off by default: each reading is moved to the grid node nearest the
     /// drone, keeping its noise draw (value − truth(r) + truth(node)). With every reading on the grid
-    /// the filter has no kriging residual (MATH §3), as in the thesis's results; sim/docs/runner.md
+    /// the filter has no kriging residual (math.md §3), as in the thesis's results; sim/docs/runner.md
     /// measures how much of the clarity gap to the thesis this explains.
     pub readings_on_grid: bool,
     /// The deficit the direct controller weighs: one-sided (default) or the thesis's signed form.
@@ -900,14 +898,9 @@ pub fn run(
         let world_ms = world_start.elapsed().as_secs_f64() * 1e3;
 
         let filter_start = Instant::now();
-        // An update the filter refuses (the exact assimilation over the memory budget, a covariance
-        // no longer positive definite) changes nothing in it: the step goes on from the last good
-        // state, as the server's does (`clarity_server::http::runtime::run_step`).
-        if estimator
-            .predict_to(t_next)
-            .and_then(|()| assimilate_batch(&mut estimator, &mut batch))
-            .is_err()
-        {
+        // The server's filter step: an update the filter refuses changes nothing in it, and the
+        // step goes on from the last good state.
+        if filter_step(&mut estimator, &mut batch, t_next).is_some() {
             steps_refused += 1;
         }
         let filter_ms = filter_start.elapsed().as_secs_f64() * 1e3;

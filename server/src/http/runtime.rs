@@ -670,19 +670,14 @@ fn step_failure(mission: u64, step: u64, error: &str) -> String {
     format!("the filter failed at step {step}: {error}")
 }
 
-/// One step of the filter, on the blocking pool ([`FixedLag::step`]): the step's readings in
-/// canonical order, one batch update per distinct time (`mission::assimilate_batch`), then the
-/// prediction to the step time; readings of earlier steps (late ones the core accepted within the
-/// horizon) at their own times, by a replay from a kept copy. When every reading is at the step
-/// time (as the headless runner's are) this is exactly the runner's
-/// `predict_to(t) ; assimilate_batch`, bit for bit: `assimilate` predicts to its time first, and a
-/// prediction by zero is the identity.
+/// One step of the filter, on the blocking pool ([`FixedLag::step`]): the step's readings by
+/// [`crate::mission::filter_step`], the one the headless runner takes too, and readings of earlier
+/// steps (late ones the core accepted within the horizon) at their own times, by a replay from a
+/// kept copy.
 ///
-/// An update the filter refuses (a covariance no longer positive definite, the exact
-/// assimilation's state over the memory budget) changes nothing in it: the step's readings from the
-/// refused time on are dropped, the filter is still predicted to the step time, and the maps come
-/// back with `refused` set, so the step closes on the last good state and the mission goes on.
-/// `Err` only when no valid maps can be given at all (see [`maps_of`]).
+/// An update the filter refuses changes nothing in it (see `filter_step`): the maps come back with
+/// `refused` set, so the step closes on the last good state and the mission goes on. `Err` only
+/// when no valid maps can be given at all (see [`maps_of`]).
 pub fn run_step(
     estimator: &Mutex<Estimator>,
     lag: &Mutex<FixedLag>,
