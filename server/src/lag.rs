@@ -102,19 +102,22 @@ impl FixedLag {
         let (mut late, mut current): (Vec<Reading>, Vec<Reading>) =
             readings.into_iter().partition(|r| r.time <= previous);
         let mut refusals = Vec::new();
-        let late_count = late.len();
+        let mut placed = 0;
         if !late.is_empty() {
             let earliest = late.iter().map(|r| r.time).fold(f64::INFINITY, f64::min);
-            match self.kept.iter().rposition(|k| k.time < earliest) {
-                Some(from) => self.replay(live, from, &mut late, &mut refusals),
-                None => refusals.push(format!(
+            let before = late.len();
+            if let Some(from) = self.kept.iter().rposition(|k| k.time < earliest) {
+                self.replay(live, from, &mut late, &mut refusals);
+            }
+            placed = before - late.len();
+            // What the replay could not place (none, when the core's horizon held) is dropped.
+            if !late.is_empty() {
+                refusals.push(format!(
                     "{} readings at or before {} s, the oldest time the filter can go back to, were dropped",
                     late.len(),
                     self.kept.front().map_or(f64::NAN, |k| k.time)
-                )),
+                ));
             }
-            // What the replay did not place (none, when the core's horizon held) is dropped.
-            late.clear();
         }
         if let Some(e) = filter_step(live, &mut current, time) {
             refusals.push(e);
@@ -129,7 +132,7 @@ impl FixedLag {
         }
         Stepped {
             refused: (!refusals.is_empty()).then(|| refusals.join("; ")),
-            late: late_count,
+            late: placed,
         }
     }
 
@@ -154,11 +157,9 @@ impl FixedLag {
             p.readings.extend(mine);
             // The step's readings as first assimilated, or with late ones added: either way the
             // same function on the same state gives the same numbers.
-            let mut readings = p.readings.clone();
-            if let Some(e) = filter_step(live, &mut readings, p.time) {
+            if let Some(e) = filter_step(live, &mut p.readings, p.time) {
                 refusals.push(format!("replaying step {}: {e}", p.step));
             }
-            p.readings = readings;
             previous = p.time;
             if let Some(k) = self.kept.iter_mut().find(|k| k.step == p.step) {
                 k.filter.clone_from(live);
