@@ -1,4 +1,5 @@
-//! gatekeeper vs the clarabel MPC safety filter on the same scenario (issue 3 benchmarks).
+//! gatekeeper vs the clarabel MPC safety filter on the same scenario: the benchmarks of
+//! agents/docs/gatekeeper.md.
 //!
 //! Scenario: a convex hexagonal corridor about 20 m × 8 m (the polytopic safe set both filters accept),
 //! dt = 0.05 s, T_H = 2 s, T_B = 2 s, N = 10 candidates, R = 0.1 m, r = 0.1 m (the thesis' quadrotor

@@ -1,4 +1,4 @@
-//! Backup controllers π_B and their backup sets C_k (thesis Assumption 3.7, MATH §7).
+//! Backup controllers π_B and their backup sets C_k (thesis Assumption 3.7, math.md §7).
 //!
 //! A backup controller drives the planning model into a state from which it can stay forever inside a
 //! known *rest region* (a [`Disc`]): hovering at a point, or loitering on a circle. Its backup set is

@@ -1,4 +1,4 @@
-//! gatekeeper (thesis Ch. 3.2, Algorithm 3.1 with robust validity Def. 3.13; MATH §7).
+//! gatekeeper (thesis Ch. 3.2, Algorithm 3.1 with robust validity Def. 3.13; math.md §7).
 //!
 //! At iteration k, from the state estimate x̂(t_k):
 //! 1. the *nominal* trajectory is the rollout of a [`NominalPolicy`] on the planning model over T_H;

@@ -1,4 +1,5 @@
-//! Safe sets S(t) ⊂ ℝ² (perceived safe set B_k of MATH §7): geofences, no-fly zones and time windows.
+//! Safe sets S(t) ⊂ ℝ² (perceived safe set B_k of math.md §7): geofences, no-fly zones and time
+//! windows.
 //!
 //! Every set answers one question, its *clearance*: a lower bound on how far a point is from the
 //! unsafe region, valid over a whole time interval. "The disc of radius ρ around p lies in S(t) for all

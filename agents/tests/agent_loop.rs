@@ -3,8 +3,8 @@
 //! The toy vehicle is a single integrator with a gust d (‖d‖ ≤ d̄) and an estimation error η
 //! (‖η‖ ≤ r), tracking the committed reference with u = ṗ_ref + k (p_ref − x̂). As in
 //! `closed_loop.rs`, the error then stays within R = r + d̄/k under explicit Euler with k h ≤ 1, and the
-//! test asserts that bound too. The clarity map evolves by MATH §4 (q̇ = S(1 − q)² − D(q), composed
-//! from `SensingModel`), so the controllers keep moving the fleet around a no-fly zone.
+//! test asserts that bound too. The clarity map evolves by math.md §4 (q̇ = S(1 − q)² − D(q),
+//! composed from `SensingModel`), so the controllers keep moving the fleet around a no-fly zone.
 
 use clarity_agents::agent::{Agent, AgentError, SensorReading, Vehicle};
 use clarity_agents::backup::HoverSingle;
@@ -209,7 +209,7 @@ fn fleet_run<C: CoverageController>(
                 }
             }
             history.record(&positions, H);
-            // Clarity map: q̇ = Σ_agents S(r_i, p)(1 − q)² − D(q) (MATH §4), explicit Euler.
+            // Clarity map: q̇ = Σ_agents S(r_i, p)(1 − q)² − D(q) (math.md §4), explicit Euler.
             for (c, p) in grid.points().iter().enumerate() {
                 let sens: f64 = positions.iter().map(|r| s.sensing([r.x, r.y], *p)).sum();
                 let rate = s.clarity_rate(sens, q[c]).unwrap();

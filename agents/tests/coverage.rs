@@ -1,6 +1,6 @@
-//! Coverage controllers (MATH §5-6): the mathematics against independent computations (naive cosine
-//! sums, finite differences), the qualitative behaviour the thesis claims, and totality (bounded,
-//! finite commands for every input).
+//! Coverage controllers (math.md §5-§6): the mathematics against independent computations (naive
+//! cosine sums, finite differences), the qualitative behaviour the thesis claims, and totality
+//! (bounded, finite commands for every input).
 
 mod common;
 use clarity_agents::coverage::baselines::{
@@ -51,7 +51,7 @@ fn maps<'a>(grid: &'a Grid, q: &'a [f64], target: &'a [f64]) -> CoverageMaps<'a>
     .unwrap()
 }
 
-/// The basis function written out from MATH §5, independently of the tables in `CosineBasis`.
+/// The basis function written out from math.md §5, independently of the tables in `CosineBasis`.
 fn naive_basis(domain: &Domain, lx: usize, ly: usize, p: [f64; 2]) -> f64 {
     let [x0, y0] = domain.origin();
     let [w, h] = domain.size();
@@ -107,7 +107,7 @@ fn sobolev_weights_follow_the_declared_length_unit() {
     assert!((b.weights()[24] - want).abs() < 1e-12 * want);
     // Coarse modes count most: the weights fall with the mode index along each axis.
     assert!(b.weights().windows(2).take(4).all(|w| w[1] < w[0]));
-    // ℓ = 1 m is MATH §5 as printed, k in rad/m: nearly flat on a 12.7 km domain.
+    // ℓ = 1 m is the literal form of math.md §5, k in rad/m: nearly flat on a 12.7 km domain.
     let literal = b.clone().with_sobolev_length(1.0).unwrap();
     let (kx, ky) = (PI * 4.0 / 12_700.0, PI * 4.0 / 6_300.0);
     let flat = (1.0 + kx * kx + ky * ky).powf(-1.5);
@@ -250,8 +250,8 @@ fn direct_lead_matches_its_definition(deficit: Deficit) {
     let mut ctl = DirectController::new(s, &grid, config).unwrap();
     let r = Vector2::new(2_711.1, 1_503.3);
     let lead = ctl.lead(r, &m);
-    // L = Σ_l Λ_l d_l B̂_l with d_l from naive projections: d = q̄ − q (MATH §5 as written) or its
-    // positive part.
+    // L = Σ_l Λ_l d_l B̂_l with d_l from naive projections: d = q̄ − q (the thesis's signed form,
+    // math.md §5) or its positive part.
     let positive: Vec<f64> = t.iter().zip(&q).map(|(a, b)| (a - b).max(0.0)).collect();
     let da = 400.0 * 300.0;
     let coef = |f: &[f64], l: usize| -> f64 {
@@ -499,12 +499,13 @@ fn log_log_slope(samples: &[(f64, f64)], t_min: f64) -> f64 {
 
 #[test]
 fn ergodic_metric_decays_like_one_over_t_for_a_fixed_tsd() {
-    // MATH §6 expects "roughly 1/t"; Mathew & Mezić's law gives at least that. Measured here with the
-    // default weights (ℓ = L/π): the ergodic controller falls faster (slope −1.82, towards the 1/t² of
-    // a bounded Σ Λ (t(c − φ))²), the random-waypoint reference at −0.22, because the coarse modes
-    // that now dominate the metric are the ones random flights fill slowly (with ℓ = 1 m: −1.73 and
-    // −0.53). The check is the 1/t envelope: slope in [−2.5, −0.5] (decays at least about as fast as
-    // 1/t, not yet saturated) and clearly faster than the reference.
+    // math.md §6 records the expectation "roughly 1/t"; Mathew & Mezić's law gives at least that.
+    // Measured here with the default weights (ℓ = L/π): the ergodic controller falls faster (slope
+    // −1.82, towards the 1/t² of a bounded Σ Λ (t(c − φ))²), the random-waypoint reference at
+    // −0.22, because the coarse modes that now dominate the metric are the ones random flights fill
+    // slowly (with ℓ = 1 m: −1.73 and −0.53). The check is the 1/t envelope: slope in [−2.5, −0.5]
+    // (decays at least about as fast as 1/t, not yet saturated) and clearly faster than the
+    // reference.
     let ergodic = ergodic_run(40_000, 1.0, true);
     let random = ergodic_run(40_000, 1.0, false);
     let (se, sr) = (

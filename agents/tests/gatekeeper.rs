@@ -138,7 +138,7 @@ fn gatekeeper_cuts_the_nominal_before_a_wall_and_stops_in_time() {
     assert!(v.is_none(), "{v:?}");
 }
 
-/// Issue 15, root cause 3: the thesis drone (15 m/s single integrator, ΔT = 5 s, R = 3.3 m) flying
+/// The thesis drone (15 m/s single integrator, ΔT = 5 s, R = 3.3 m) flying
 /// along a wall 10 m away. Each 75 m step's tube stays 10 − R = 6.7 m clear of the wall, so the whole
 /// nominal is committed; the disc test (midpoint clearance − 37.5 m ≥ R) rejected every step and the
 /// drone never moved.

@@ -1,4 +1,4 @@
-//! Pre-flight analysis as the API speaks it (thesis 5.1, issue 8): the requests and answers of
+//! Pre-flight analysis as the API speaks it (thesis 5.1): the requests and answers of
 //! `POST /api/analysis/perceivability` and `POST /api/analysis/dwell`, and the pure functions that
 //! turn one into the other. The HTTP handlers (`http::analysis`) and the `clarity-sim
 //! perceivability` / `clarity-sim dwell` subcommands both call these, so the CLI prints exactly the
@@ -125,9 +125,9 @@ pub struct PerceivabilityRequest {
     #[serde(default)]
     pub drift: DriftWire,
     pub region: RegionWire,
-    /// R > 0: measurement noise intensity (MATH §1).
+    /// R > 0: measurement noise intensity (math.md §1).
     pub measurement_noise: f64,
-    /// Q > 0: process noise intensity of the quantity (MATH §1).
+    /// Q > 0: process noise intensity of the quantity (math.md §1).
     pub process_noise: f64,
     /// T > 0 (s).
     pub horizon_s: f64,
@@ -255,8 +255,9 @@ pub fn model_field(e: &ModelError) -> &'static str {
 }
 
 impl PerceivabilityRequest {
-    /// The thesis case of Fig. 5.3 (MATH §9, [`fig_5_3`]) for `robot`, at `nodes_per_m` in x₁ and
-    /// x₂, `heading_n` headings (the Dubins boat only), 11 clarity nodes, from the common start.
+    /// The thesis case of Fig. 5.3 (math.md §9, [`fig_5_3`]) for `robot`, at `nodes_per_m` in x₁
+    /// and x₂, `heading_n` headings (the Dubins boat only), 11 clarity nodes, from the common
+    /// start.
     pub fn fig_5_3(robot: RobotWire, nodes_per_m: f64, heading_n: usize) -> Self {
         let model = robot.model();
         let g = fig_5_3::grid(model, nodes_per_m, heading_n, 11);
@@ -444,7 +445,7 @@ pub fn solve_perceivability(
 }
 
 impl DwellRequest {
-    /// The thesis's Fig. 5.1 case (MATH §9): C = 1, R = 20, Q = 0.001, p₀ = 36 kJ, p₁ = 0.2 kW,
+    /// The thesis's Fig. 5.1 case (math.md §9): C = 1, R = 20, Q = 0.001, p₀ = 36 kJ, p₁ = 0.2 kW,
     /// q₀ = 0.
     pub fn thesis() -> Self {
         let e = EnergyModel::thesis();

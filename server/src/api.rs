@@ -644,7 +644,7 @@ pub struct MissionView {
     pub agents: Vec<AgentSummary>,
     /// Why the mission stopped, if it stopped on an error.
     pub error: Option<String>,
-    /// Its targets against what its drones can hold, with warnings (MATH §4).
+    /// Its targets against what its drones can hold, with warnings (math.md §4).
     pub feasibility: crate::feasibility::FeasibilityReport,
     /// Steps whose update the filter refused (covariance no longer positive definite, `exact` over
     /// the memory budget): each closed on the last good state and the mission went on.

@@ -1,4 +1,4 @@
-//! Clarity (MATH §1, §4; thesis 5.1.1, 5.2.3.2): the measure of how well a quantity is known,
+//! Clarity (math.md §1, §4; thesis 5.1.1, 5.2.3.2): the measure of how well a quantity is known,
 //! q = 1/(1 + det Π) in [0, 1], its closed-form dynamics under Kalman filtering, and the clarity
 //! dynamics at a point that the coverage controllers plan with.
 
@@ -12,7 +12,7 @@ pub fn clarity(variance: f64) -> f64 {
     1.0 / (1.0 + variance.max(0.0))
 }
 
-/// Clarity of an n-dimensional Gaussian with covariance Π: 1/(1 + det Π) (MATH §1).
+/// Clarity of an n-dimensional Gaussian with covariance Π: 1/(1 + det Π) (math.md §1).
 pub fn clarity_of_covariance(cov: &DMatrix<f64>) -> Result<f64> {
     if !cov.is_square() {
         return Err(ModelError::WrongLength {
@@ -53,7 +53,7 @@ const LINEAR_TOL: f64 = 1e-12;
 
 impl Riccati {
     /// y' = −α y² − β y − γ with finite coefficients and β² − 4αγ ≥ 0 (real roots), which holds for
-    /// every clarity equation of MATH §1 and §4.
+    /// every clarity equation of math.md §1 and §4.
     pub fn new(alpha: f64, beta: f64, gamma: f64) -> Result<Self> {
         finite("riccati.alpha", alpha)?;
         finite("riccati.beta", beta)?;
@@ -214,8 +214,8 @@ impl PointClarity {
 }
 
 /// The clarity dynamics at a point p of the field model, as seen by a robot at r that measures every
-/// ΔT with noise σ_m (MATH §4, thesis 5.42 in physical units). This is what the coverage controllers
-/// plan with; the estimator is the ground truth it approximates.
+/// ΔT with noise σ_m (math.md §4, thesis 5.42 in physical units). This is what the coverage
+/// controllers plan with; the estimator is the ground truth it approximates.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SensingModel {
     temporal: TemporalKernel,
@@ -268,13 +268,13 @@ impl SensingModel {
             / (self.sample_period * (self.noise_std * self.noise_std + s2 * (1.0 - rho * rho)))
     }
 
-    /// The sensing function S(r, p) of MATH §4.
+    /// The sensing function S(r, p) of math.md §4.
     pub fn sensing(&self, r: [f64; 2], p: [f64; 2]) -> f64 {
         self.sensing_of_correlation(self.spatial.correlation(r, p))
     }
 
     /// (∇_r S(r, p), ‖∇_r S(r, p)‖) in one pass: ∇_r ρ is dρ/dd along r − p, so the norm is
-    /// |dS/dρ · dρ/dd| and needs no square root (the direct controller's inner loop, MATH §5).
+    /// |dS/dρ · dρ/dd| and needs no square root (the direct controller's inner loop, math.md §5).
     pub fn sensing_gradient_and_norm(&self, r: [f64; 2], p: [f64; 2]) -> ([f64; 2], f64) {
         let (dx, dy) = (r[0] - p[0], r[1] - p[1]);
         let d = (dx * dx + dy * dy).sqrt();
@@ -291,7 +291,7 @@ impl SensingModel {
     }
 
     /// (Σ_c w_c ∇_r S(r, p_c), Σ_c |w_c| ‖∇_r S(r, p_c)‖) over `points` and `weights`: the direct
-    /// controller's L and its L1 bound (MATH §5) in one pass. The same sums as
+    /// controller's L and its L1 bound (math.md §5) in one pass. The same sums as
     /// [`SensingModel::sensing_gradient_and_norm`] cell by cell, with the kernel's shape resolved once
     /// and one division per cell (the loop is most of a headless mission's time).
     pub fn weighted_gradient_sum(
@@ -373,8 +373,9 @@ impl SensingModel {
     }
 
     /// The general decay D = q² H (FΣ + ΣFᵀ + L Qc Lᵀ) Hᵀ with q = 1/(1 + HΣHᵀ), from the point's
-    /// n_k×n_k temporal covariance block Σ. (MATH §4 prints a leading minus; with q̇ = S(1−q)² − D the
-    /// sign must be + so that it reduces to the ν = 1/2 formula, which a test pins.)
+    /// n_k×n_k temporal covariance block Σ (math.md §4). An earlier statement of this formula had a
+    /// leading minus; with q̇ = S(1−q)² − D the sign must be + so that it reduces to the ν = 1/2
+    /// formula, which a test pins.
     pub fn decay_of_block(&self, sigma_block: &DMatrix<f64>) -> Result<f64> {
         let ss = self.temporal.state_space();
         let n = ss.order();
@@ -390,13 +391,13 @@ impl SensingModel {
         Ok(q * q * ss.variance_rate(sigma_block))
     }
 
-    /// q̇ = S(1 − q)² − D(q) for ν = 1/2 (MATH §4).
+    /// q̇ = S(1 − q)² − D(q) for ν = 1/2 (math.md §4).
     pub fn clarity_rate(&self, sensing: f64, q: f64) -> Option<f64> {
         self.decay(q).map(|d| sensing * (1.0 - q) * (1.0 - q) - d)
     }
 
     /// The clarity equation at a point under sensing rate S, for ν = 1/2, as a Riccati equation:
-    /// α = 2λ(1 + σ²) − S, β = 2S − 2λ, γ = −S (MATH §4).
+    /// α = 2λ(1 + σ²) − S, β = 2S − 2λ, γ = −S (math.md §4).
     pub fn riccati(&self, sensing: f64) -> Option<Riccati> {
         (self.temporal.order() == 1).then(|| {
             let l = self.temporal.lambda();

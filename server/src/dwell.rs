@@ -1,12 +1,12 @@
 //! How long it pays to look, and what a fleet can hold at all: the energy-aware dwell time of
-//! thesis 5.1.3.1 (Fig. 5.1) and the feasibility bounds of MATH §4 that a mission's targets are
+//! thesis 5.1.3.1 (Fig. 5.1) and the feasibility bounds of math.md §4 that a mission's targets are
 //! checked against.
 //!
 //! # Dwell time (thesis 5.1.3.1)
 //! A drone flies to a target, measures it for T seconds and flies back, spending
 //! E(T) = p₀ + p₁ T (p₀ the flight there and back, J; p₁ the hovering power, W). While it dwells, the
-//! clarity follows a scalar Riccati equation — MATH §1 (thesis 5.12, 5.13) for y = C m + v with
-//! intensities R, Q, or MATH §4 at a point of the field model — so q(T) has a closed form, and
+//! clarity follows a scalar Riccati equation — math.md §1 (thesis 5.12, 5.13) for y = C m + v with
+//! intensities R, Q, or math.md §4 at a point of the field model — so q(T) has a closed form, and
 //! [`Dwell`] reuses [`crate::clarity`]'s. The dwell time T* maximises the clarity gained per
 //! energy, (q(T) − q₀)/E(T): with q₀ = 0 this is the thesis's clarity/energy ratio, the tangent from
 //! the origin in Fig. 5.1. Because q is increasing and concave in T while q < q∞, the ratio is
@@ -14,11 +14,11 @@
 //! Every point (E(T), q(T)) is Pareto-optimal (more clarity always costs more energy), so the Pareto
 //! front is the curve itself, sampled by [`Dwell::pareto_front`].
 //!
-//! # Feasibility (MATH §4)
+//! # Feasibility (math.md §4)
 //! For the field model with a Matérn-1/2 temporal kernel:
 //! - [`hold_limit`]: the highest clarity one drone dwelling at a point can hold, q∞(S₀); a target at
-//!   or above it is unreachable by one drone however long it stays (MATH §4: "the mission must say
-//!   so").
+//!   or above it is unreachable by one drone however long it stays (math.md §4: "the mission must
+//!   say so").
 //! - [`fleet_bound`]: an upper bound on the mean clarity over the grid that N drones can ever hold
 //!   against the decay, q_ss(NΓ/M), with Γ the largest total sensing rate one drone can spread over
 //!   the M grid points. The argument is in its documentation.
@@ -121,8 +121,8 @@ impl Dwell {
         })
     }
 
-    /// MATH §1 (thesis 5.12): measuring y = C m + v, noise intensity R > 0, the quantity a random
-    /// walk of intensity Q > 0; C ≠ 0.
+    /// math.md §1 (thesis 5.12): measuring y = C m + v, noise intensity R > 0, the quantity a
+    /// random walk of intensity Q > 0; C ≠ 0.
     pub fn for_measurement(
         sensing_gain: f64,
         measurement_noise: f64,
@@ -137,8 +137,8 @@ impl Dwell {
         Dwell::new(point.riccati(), energy, start_clarity)
     }
 
-    /// MATH §4: a drone dwelling at a point of the field model (ρ = 1, S₀ = 1/(ΔT σ_m²)); needs a
-    /// Matérn-1/2 temporal kernel (the closed form).
+    /// math.md §4: a drone dwelling at a point of the field model (ρ = 1, S₀ = 1/(ΔT σ_m²)); needs
+    /// a Matérn-1/2 temporal kernel (the closed form).
     pub fn for_field(
         model: &SensingModel,
         energy: EnergyModel,
@@ -255,11 +255,11 @@ impl Dwell {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Feasibility (MATH §4)
+// Feasibility (math.md §4)
 // ---------------------------------------------------------------------------------------------
 
-/// The clarity equation at a point under a constant sensing rate S (MATH §4, ν = 1/2), or an error
-/// naming the temporal kernel when it is smoother (no closed form).
+/// The clarity equation at a point under a constant sensing rate S (math.md §4, ν = 1/2), or an
+/// error naming the temporal kernel when it is smoother (no closed form).
 fn dwell_dynamics(model: &SensingModel, sensing: f64) -> Result<Riccati> {
     model.riccati(sensing).ok_or_else(|| no_closed_form(model))
 }
@@ -273,14 +273,15 @@ fn no_closed_form(model: &SensingModel) -> ModelError {
 }
 
 /// q_ss(S): the clarity a point holds in the long run under a constant sensing rate S ≥ 0 (1/s),
-/// the stable root of q̇ = S(1 − q)² − D(q) (MATH §4, ν = 1/2). Concave and increasing in S.
+/// the stable root of q̇ = S(1 − q)² − D(q) (math.md §4, ν = 1/2). Concave and increasing in S.
 pub fn held_clarity(model: &SensingModel, sensing_rate: f64) -> Result<f64> {
     let s = in_range("sensing_rate", sensing_rate, 0.0, f64::MAX, "[0, inf)")?;
     Ok(dwell_dynamics(model, s)?.limit())
 }
 
-/// q∞(S₀): the highest clarity one drone dwelling at a point can hold (MATH §4), S₀ = 1/(ΔT σ_m²).
-/// A target at or above it is unreachable by one drone: the time to reach it is infinite.
+/// q∞(S₀): the highest clarity one drone dwelling at a point can hold (math.md §4),
+/// S₀ = 1/(ΔT σ_m²). A target at or above it is unreachable by one drone: the time to reach it is
+/// infinite.
 pub fn hold_limit(model: &SensingModel) -> Result<f64> {
     held_clarity(model, model.dwell_sensing())
 }
@@ -313,9 +314,9 @@ pub struct FleetBound {
 }
 
 /// Upper bound on the mean clarity over the grid that N drones can hold at any time, starting from
-/// the prior, in the point model of MATH §4 (ν = 1/2): q̄(t) ≤ q_ss(NΓ/M).
+/// the prior, in the point model of math.md §4 (ν = 1/2): q̄(t) ≤ q_ss(NΓ/M).
 ///
-/// Why: write each point's clarity through its precision I = 1/P = q/(1 − q). MATH §4 gives
+/// Why: write each point's clarity through its precision I = 1/P = q/(1 − q). math.md §4 gives
 /// İ_p = S_p(t) − φ(I_p) with φ(I) = 2λσ² I² − 2λ I convex, S_p the sum of the drones' sensing
 /// rates at p, and Σ_p S_p(t) ≤ NΓ at every instant. Averaging over the M points and using Jensen,
 /// the mean precision Ī obeys dĪ/dt ≤ NΓ/M − φ(Ī), so by comparison Ī(t) stays below the stable
@@ -370,7 +371,7 @@ pub fn fleet_bound_of_rate(
 }
 
 /// The constant sensing rate S (1/s) under which a point holds clarity q̄ in the long run, the
-/// inverse of [`held_clarity`]: S(1 − q̄)² = D(q̄) (MATH §4, ν = 1/2), so S = D(q̄)/(1 − q̄)²;
+/// inverse of [`held_clarity`]: S(1 − q̄)² = D(q̄) (math.md §4, ν = 1/2), so S = D(q̄)/(1 − q̄)²;
 /// 0 at or below the prior (no sensing needed), infinite at q̄ = 1.
 pub fn sensing_to_hold(model: &SensingModel, target: f64) -> Result<f64> {
     in_range("target_clarity", target, 0.0, 1.0, "[0, 1]")?;
@@ -388,7 +389,7 @@ pub struct TargetFeasibility {
     /// q∞(S₀) of one dwelling drone.
     pub hold_limit: f64,
     /// Time (s) one drone dwelling at a point takes from the prior to the target; `None` when the
-    /// target is at or above the hold limit (unreachable by one drone, MATH §4).
+    /// target is at or above the hold limit (unreachable by one drone, math.md §4).
     pub dwell_time_from_prior_s: Option<f64>,
     pub fleet: FleetBound,
     /// The target as a mean over the grid is above what the fleet can hold: warn.
@@ -403,7 +404,7 @@ impl TargetFeasibility {
     }
 }
 
-/// Checks a target clarity q̄ in [0, 1] for a fleet of `agents` on `grid` (MATH §4).
+/// Checks a target clarity q̄ in [0, 1] for a fleet of `agents` on `grid` (math.md §4).
 pub fn check_target(
     model: &SensingModel,
     grid: &Grid,

@@ -1,4 +1,4 @@
-//! The spatiotemporal GP run as a Kalman filter in the field basis (MATH §3; thesis 5.2.3).
+//! The spatiotemporal GP run as a Kalman filter in the field basis (math.md §3; thesis 5.2.3).
 //!
 //! State g ∈ R^{N n_k}: the n_k-dimensional temporal state at each of the N grid points, stacked.
 //! The prior is g ~ N(0, R ⊗ P∞) and stays the stationary covariance under prediction, so the filter
@@ -9,9 +9,10 @@
 //! ```
 //!
 //! with A the accumulated transition Φ(t − t_fold). Prediction then costs nothing but A ← Φ A
-//! (MATH §3 "predict for free", generalised from the scalar φ² of ν = 1/2 to any ν), an update adds
-//! a symmetric rank-m term to Ẽ, and A is folded back into Ẽ whenever it grows ill-conditioned.
-//! All field components (wind u, v) share the one covariance; only their means differ.
+//! (math.md §3 "predict for free", generalised from the scalar φ² of ν = 1/2 to any ν), an update
+//! adds a symmetric rank-m term to Ẽ, and A is folded back into Ẽ whenever it grows
+//! ill-conditioned. All field components (wind u, v) share the one covariance; only their means
+//! differ.
 
 use std::sync::Arc;
 
@@ -71,7 +72,7 @@ impl FieldModel {
     }
 }
 
-/// How a measurement off the grid is written in terms of the grid values (MATH §3): y = w_rᵀ f_G + e + ε.
+/// How a measurement off the grid is written in terms of the grid values (math.md §3): y = w_rᵀ f_G + e + ε.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind")]
 pub enum Kriging {
@@ -206,7 +207,7 @@ struct Weights {
 /// factor of at most about 10³ and an update loses at most three digits to the scaling.
 const FOLD_CONDITION: f64 = 1e3;
 
-/// Jitter added to the diagonal of R, times N, for smooth spatial kernels (MATH §3).
+/// Jitter added to the diagonal of R, times N, for smooth spatial kernels (math.md §3).
 const JITTER_PER_POINT: f64 = 1e-10;
 
 /// Columns of pending rank-m updates collected before they are added to Ẽ in one pass.
@@ -609,7 +610,7 @@ impl Estimator {
         (n * n + r + x + k + self.pending.capacity()) * 8
     }
 
-    /// Advances the filter to time `t` ≥ its time (MATH §3 predict, in O(N n_k) for the mean and
+    /// Advances the filter to time `t` ≥ its time (math.md §3 predict, in O(N n_k) for the mean and
     /// O(1) for the covariance).
     pub fn predict_to(&mut self, t: f64) -> Result<()> {
         finite("time", t)?;
@@ -709,7 +710,7 @@ impl Estimator {
         self.a_inv = DMatrix::identity(nk, nk);
     }
 
-    /// Assimilates m simultaneous measurements taken at time `t` in one update (MATH §3). The
+    /// Assimilates m simultaneous measurements taken at time `t` in one update (math.md §3). The
     /// filter is first predicted to `t`; measurements older than the filter time are refused. A
     /// refused batch changes nothing.
     pub fn assimilate(&mut self, t: f64, batch: &[Measurement]) -> Result<()> {
@@ -929,7 +930,7 @@ impl Estimator {
             }
         }
 
-        // S = H_y U + V (m × m), with V = σ_m² I + σ² Cov(residuals) (MATH §3, thesis 5.37c).
+        // S = H_y U + V (m × m), with V = σ_m² I + σ² Cov(residuals) (math.md §3, thesis 5.37c).
         let u = MatRef::from_column_major_slice(&scratch.u, n, m);
         let mut s = DMatrix::<f64>::zeros(m, m);
         for k in 0..m {
@@ -1127,7 +1128,7 @@ impl Estimator {
             .collect())
     }
 
-    /// Adds the field at `r` to the state (MATH §3, exact): f(r) = wᵀ f_X + e_X(r) with
+    /// Adds the field at `r` to the state (math.md §3, exact): f(r) = wᵀ f_X + e_X(r) with
     /// w = R_X⁻¹ ρ(X, r) and e_X(r) independent of the state and of every reading so far, so the
     /// explained covariance of the new node is (wᵀ ⊗ I) Ẽ and its mean (wᵀ ⊗ I) μ. No pending
     /// columns may be outstanding.
@@ -1469,7 +1470,7 @@ impl Estimator {
             .sum()
     }
 
-    /// Kriging weights of each position (MATH §3): exactly e_i on a grid point, else per the config.
+    /// Kriging weights of each position (math.md §3): exactly e_i on a grid point, else per the config.
     /// Exact weights of all off-grid positions come from one multi-right-hand-side solve, which
     /// reads the N × N factor once instead of once per measurement.
     fn kriging_weights(
@@ -1552,7 +1553,7 @@ impl Estimator {
     }
 
     /// Prior correlation of the kriging residuals e_k = f(r_k) − w_kᵀ f_G and e_j, over σ²:
-    /// ρ(r_k, r_j) − w_kᵀ ρ(G, r_j) − w_jᵀ ρ(G, r_k) + w_kᵀ R w_j (MATH §3).
+    /// ρ(r_k, r_j) − w_kᵀ ρ(G, r_j) − w_jᵀ ρ(G, r_k) + w_kᵀ R w_j (math.md §3).
     /// `rho` holds the columns ρ(G, r_k), ρ(G, r_j) when they are at hand (empty when not).
     fn residual_correlation(
         &self,
@@ -1681,7 +1682,7 @@ impl Estimator {
     }
 
     /// Mean, variance and clarity at any point of the domain, through the same kriging weights the
-    /// measurements use: Var f(r) = σ² − (w ⊗ h̃)ᵀ Ẽ (w ⊗ h̃) (MATH §3, simplified with R w = ρ(G, r)).
+    /// measurements use: Var f(r) = σ² − (w ⊗ h̃)ᵀ Ẽ (w ⊗ h̃) (math.md §3, simplified with R w = ρ(G, r)).
     pub fn estimate_at(&self, r: [f64; 2]) -> Result<PointEstimate> {
         self.grid.domain().check("position", r)?;
         let mut w = [Weights::default()];

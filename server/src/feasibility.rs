@@ -1,4 +1,4 @@
-//! The feasibility report of a mission (issue 8, MATH §4): before launch, what its targets ask
+//! The feasibility report of a mission (math.md §4): before launch, what its targets ask
 //! against what its drones can hold. `POST /api/missions` and `GET /api/missions/{id}` carry it
 //! in the mission's view; `clarity-sim feasibility` prints it for a spec file.
 //!
@@ -14,8 +14,8 @@
 //! want exactly that, and stored missions created before the check must still restore. The
 //! warning says what cannot happen and what it would take.
 //!
-//! The bounds are the point model's (MATH §4), for a Matérn-1/2 temporal kernel (the closed form).
-//! For smoother kernels the report holds a warning naming `model.temporal.kind` instead.
+//! The bounds are the point model's (math.md §4), for a Matérn-1/2 temporal kernel (the closed
+//! form). For smoother kernels the report holds a warning naming `model.temporal.kind` instead.
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
@@ -70,7 +70,7 @@ pub struct FeasibilityWarning {
     pub message: String,
 }
 
-/// What the mission's targets ask against what its drones can hold (MATH §4).
+/// What the mission's targets ask against what its drones can hold (math.md §4).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct FeasibilityReport {
     /// 1/(1 + σ²): every point starts here and decays back to it.

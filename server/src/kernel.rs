@@ -1,6 +1,6 @@
-//! Covariance kernels of the field model (MATH §2-3): temporal Matérn kernels in state-space form and
-//! spatial correlation functions. The separable field kernel is k_T(t−t')·ρ(p,p'); the variance σ²
-//! lives in the temporal kernel, the spatial correlation has ρ(p,p) = 1.
+//! Covariance kernels of the field model (math.md §2-§3): temporal Matérn kernels in state-space
+//! form and spatial correlation functions. The separable field kernel is k_T(t−t')·ρ(p,p'); the
+//! variance σ² lives in the temporal kernel, the spatial correlation has ρ(p,p) = 1.
 
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
@@ -106,7 +106,8 @@ impl From<TemporalKernel> for TemporalKernelSpec {
 }
 
 /// The linear SDE ds = F s dt + L dβ, f = H s, with white-noise spectral density Qc and stationary
-/// covariance P∞ (solving F P + P Fᵀ + L Qc Lᵀ = 0), of a temporal Matérn kernel (MATH §2 table).
+/// covariance P∞ (solving F P + P Fᵀ + L Qc Lᵀ = 0), of a temporal Matérn kernel
+/// (math.md §2 table).
 #[derive(Debug, Clone, PartialEq)]
 pub struct StateSpace {
     pub f: DMatrix<f64>,
@@ -128,7 +129,7 @@ impl StateSpace {
     }
 
     /// Qd(Δt) = ∫₀^Δt Φ(s) L Qc Lᵀ Φ(s)ᵀ ds, the exact process noise over Δt (equal to
-    /// P∞ − Φ P∞ Φᵀ for a stationary model, MATH §2). Computed with Van Loan's block exponential
+    /// P∞ − Φ P∞ Φᵀ for a stationary model, math.md §2). Computed with Van Loan's block exponential
     /// exp([[−F, L Qc Lᵀ], [0, Fᵀ]] Δt) = [[·, M₁₂], [0, M₂₂]], Qd = M₂₂ᵀ M₁₂: the difference form
     /// cancels to a few digits in the small entries of a smooth kernel over a short step (37 % of
     /// one for ν = 5/2, Δt = 5 s, ℓ = 3 h); this form never subtracts.
@@ -149,7 +150,7 @@ impl StateSpace {
     }
 
     /// Π̇ = H (F Σ + Σ Fᵀ + L Qc Lᵀ) Hᵀ: the rate of change of the field variance of a point whose
-    /// temporal state has covariance Σ, when nothing is measured (MATH §4).
+    /// temporal state has covariance Σ, when nothing is measured (math.md §4).
     pub fn variance_rate(&self, sigma_block: &DMatrix<f64>) -> f64 {
         let fs = &self.f * sigma_block;
         let m = &fs + fs.transpose() + &self.l * self.l.transpose() * self.qc;
@@ -199,7 +200,7 @@ impl TemporalKernel {
         self.variance() * self.smoothness.correlation(tau.abs() / self.lengthscale)
     }
 
-    /// The state-space form of MATH §2.
+    /// The state-space form of math.md §2.
     pub fn state_space(&self) -> StateSpace {
         let l = self.lambda();
         let s2 = self.variance();
@@ -272,7 +273,7 @@ pub enum SpatialShape {
 
 impl SpatialShape {
     /// Whether ρ is smooth enough that its correlation matrix on a grid is numerically singular
-    /// and needs jitter before a Cholesky factorisation (MATH §3).
+    /// and needs jitter before a Cholesky factorisation (math.md §3).
     pub fn is_smooth(self) -> bool {
         !matches!(self, SpatialShape::Matern12)
     }

@@ -1,8 +1,8 @@
-//! Perceivability (thesis 5.1.2, MATH §8): can a robot with given actuation and sensing raise the
-//! clarity of a quantity to q* within a horizon T, from where, and how should it move?
+//! Perceivability (thesis 5.1.2, math.md §8): can a robot with given actuation and sensing raise
+//! the clarity of a quantity to q* within a horizon T, from where, and how should it move?
 //!
 //! The robot state x (single integrator: position; Dubins boat: position and heading) and the
-//! clarity q of one scalar quantity (MATH §1) form the augmented system of thesis (5.18):
+//! clarity q of one scalar quantity (math.md §1) form the augmented system of thesis (5.18):
 //! ẋ = f(x, u), q̇ = g(x, q) = C(x)²(1 − q)²/R − Q q², with C(x) = 1 inside a measurable region and 0
 //! outside. The value V(t, x, q) = max over controls of q(T) solves the HJB equation (5.20)
 //!
@@ -36,7 +36,7 @@
 //!      under the CFL condition Δτ max Σ_i max(|lo_i|, |hi_i|)/Δ_i ≤ 1: monotone; Ĥ_i(p, p) =
 //!      max over s of s p: consistent.
 //! 2. *Clarity*: along q the characteristics are the clarity flow itself, solved exactly by the
-//!    Riccati closed form of MATH §1 ([`PointClarity`]): V(x, q) ← V(x, Φ_Δτ(q)), interpolated
+//!    Riccati closed form of math.md §1 ([`PointClarity`]): V(x, q) ← V(x, Φ_Δτ(q)), interpolated
 //!    between clarity nodes by the monotone cubic (Fritsch–Carlson PCHIP). V is smooth in q, so a
 //!    few clarity nodes suffice (11 reproduce 21 to 1e-4), and the step keeps V monotone in q and
 //!    in [0, 1]. It needs no boundary condition: the flow maps [0, 1] into itself.
@@ -48,8 +48,8 @@
 //! Sensing on the grid: C² at a node is the fraction of its cell inside the region ([`coverage`]).
 //!
 //! Boundaries: the heading is periodic; outside the spatial grid the robot is assumed never to
-//! measure again, V = q/(1 + Q q τ) (the pure-decay solution of MATH §1 with C = 0). That is a lower
-//! bound on the true value, so the computed domain errs on the side of "not perceivable".
+//! measure again, V = q/(1 + Q q τ) (the pure-decay solution of math.md §1 with C = 0). That is a
+//! lower bound on the true value, so the computed domain errs on the side of "not perceivable".
 //!
 //! # Layout and cost
 //! V is stored as f64 in the order (x, y, heading, clarity), clarity fastest. One step costs
@@ -318,8 +318,8 @@ impl Region {
     }
 }
 
-/// The measurement (MATH §1, thesis 5.10-5.12): y = C(x) m + v with noise intensity R, the quantity
-/// a random walk ṁ = w with intensity Q, C(x) = 1 in the region.
+/// The measurement (math.md §1, thesis 5.10-5.12): y = C(x) m + v with noise intensity R, the
+/// quantity a random walk ṁ = w with intensity Q, C(x) = 1 in the region.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sensing {
     pub region: Region,
@@ -852,7 +852,7 @@ impl PerceivabilityProblem {
     }
 
     /// The clarity half of the splitting (module doc): for each coverage class (C² = k/64) and
-    /// clarity node q_j, where the exact flow of q̇ = C²(1 − q)²/R − Q q² (MATH §1, the Riccati
+    /// clarity node q_j, where the exact flow of q̇ = C²(1 − q)²/R − Q q² (math.md §1, the Riccati
     /// closed form of [`PointClarity`]) carries q_j in Δτ, as (interval index, fraction).
     fn clarity_flows(&self, dt: f64) -> Result<Vec<Vec<(usize, f64)>>> {
         let l = &self.lattice;
@@ -971,7 +971,7 @@ impl PerceivabilityProblem {
         };
         let q_noise = self.spec.sensing.process_noise;
         for k in 0..steps {
-            // Outside the grid: no more measurements, V = q/(1 + Q q τ) (MATH §1 with C = 0).
+            // Outside the grid: no more measurements, V = q/(1 + Q q τ) (math.md §1 with C = 0).
             let tau = k as f64 * dt;
             for (j, g) in ghost.iter_mut().enumerate() {
                 let q = l.q(j);
@@ -1614,7 +1614,7 @@ impl Solution {
     }
 }
 
-/// The thesis case of Fig. 5.3 (5.1.3.3, MATH §9): R = 1, Q = 0.001, q* = 0.7, T = 10 s, the
+/// The thesis case of Fig. 5.3 (5.1.3.3, math.md §9): R = 1, Q = 0.001, q* = 0.7, T = 10 s, the
 /// current w = (max(0, 3 x₂), −0.5) m/s; single integrator |u_i| ≤ 2 m/s, Dubins boat v = 2 m/s,
 /// |ω| ≤ 1 rad/s.
 ///

@@ -1,4 +1,4 @@
-//! Committed plans as the fleet shares them, and the server's separation arbiter (MATH §7).
+//! Committed plans as the fleet shares them, and the server's separation arbiter (math.md §7).
 //!
 //! A [`PositionTrack`] is the position part of a uniformly time-sampled trajectory: the samples
 //! p_k = p(t0 + k dt), k = 0..n. Its *reference position* p(t) is the piecewise-linear interpolation of
@@ -333,9 +333,10 @@ impl PositionTrack {
         }
     }
 
-    /// The separation test on one interval [t_lo, t_hi] (MATH §7): another reference runs linearly
-    /// from `a` at t_lo to `b` at t_hi; returns a lower bound on its distance from this reference over
-    /// the same interval, or the conflict if that bound is short of `required` (NaN is short).
+    /// The separation test on one interval [t_lo, t_hi] (math.md §7): another reference runs
+    /// linearly from `a` at t_lo to `b` at t_hi; returns a lower bound on its distance from this
+    /// reference over the same interval, or the conflict if that bound is short of `required` (NaN
+    /// is short).
     ///
     /// `bound`, if given, must contain this reference for every t ≥ t_lo (e.g. `envelope(t_k, ∞)`,
     /// computed once for many intervals): a segment whose disc clears it by `required` needs no finer
@@ -513,7 +514,7 @@ impl Plan {
     /// Returns a conservative lower bound on the distance between the two references over [t, ∞)
     /// minus both tube radii (so a lower bound on the distance between the agents), or why not.
     ///
-    /// The geometry is gatekeeper's (MATH §7): this plan's segments are stepped from t on its own
+    /// The geometry is gatekeeper's (math.md §7): this plan's segments are stepped from t on its own
     /// grid t0 + k dt, each one's disc (midpoint, half length) against `other`'s envelope over the
     /// same interval ([`PositionTrack::segment_gap`], with `other.envelope(t, ∞)` as the coarse
     /// bound); after this plan ends its rest disc is held against `other`'s remaining cover

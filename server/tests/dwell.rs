@@ -1,6 +1,6 @@
-//! The energy-aware dwell time (thesis 5.1.3.1, Fig. 5.1) and the feasibility bounds (MATH §4)
+//! The energy-aware dwell time (thesis 5.1.3.1, Fig. 5.1) and the feasibility bounds (math.md §4)
 //! against independent oracles: RK4 integration of the clarity ODEs, brute-force search over T,
-//! the thesis's numbers (MATH §9), the explicit stationary variance, and simulated fleets.
+//! the thesis's numbers (math.md §9), the explicit stationary variance, and simulated fleets.
 
 use clarity_server::clarity::SensingModel;
 use clarity_server::dwell::{
@@ -15,7 +15,7 @@ mod common;
 use common::rk4;
 
 fn thesis_ode(q: f64) -> f64 {
-    // MATH §1 with C = 1, R = 20, Q = 0.001.
+    // math.md §1 with C = 1, R = 20, Q = 0.001.
     (1.0 - q) * (1.0 - q) / 20.0 - 0.001 * q * q
 }
 
@@ -42,7 +42,7 @@ fn thesis_dwell_curve_rises_49_7_percent_from_10_to_20_s_and_2_6_percent_from_16
             d.clarity_at(t)
         );
     }
-    // q∞ = k/(k + 1) with k = C/√(QR) (MATH §1).
+    // q∞ = k/(k + 1) with k = C/√(QR) (math.md §1).
     let k = 1.0 / (0.001f64 * 20.0).sqrt();
     assert!((d.hold_limit() - k / (k + 1.0)).abs() < 1e-12);
 }
@@ -185,7 +185,7 @@ fn hold_limit_is_the_stationary_kalman_variance() {
     let p_inf = (-lambda + (lambda * lambda + 2.0 * lambda * s2 * s0).sqrt()) / s0;
     let q_inf = 1.0 / (1.0 + p_inf);
     assert!((hold_limit(&m).unwrap() - q_inf).abs() < 1e-12);
-    // And the ODE of MATH §4 settles there from the prior.
+    // And the ODE of math.md §4 settles there from the prior.
     let d = |q: f64| s0 * (1.0 - q) * (1.0 - q) - 2.0 * lambda * ((1.0 + s2) * q * q - q);
     let long = rk4(d, 1.0 / (1.0 + s2), 2000.0, 1e-2);
     assert!((long - q_inf).abs() < 1e-9, "{long} vs {q_inf}");
@@ -252,7 +252,7 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(32))]
 
     /// Fleets that fly any tour of the grid points (each drone hops to a new random point every
-    /// `hop` seconds), simulated in the point model of MATH §4 from the prior, never hold a mean
+    /// `hop` seconds), simulated in the point model of math.md §4 from the prior, never hold a mean
     /// clarity above the bound.
     #[test]
     fn no_simulated_fleet_beats_the_fleet_bound(

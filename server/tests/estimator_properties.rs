@@ -1,6 +1,6 @@
 //! Invariants of the estimator over whole input spaces: the covariance stays symmetric positive
 //! definite, clarity stays in [0, 1] and never falls through an update, bad inputs are errors, and the
-//! point clarity model of MATH §4 is the filter's own clarity rate.
+//! point clarity model of math.md §4 is the filter's own clarity rate.
 
 use clarity_server::ModelError;
 use clarity_server::clarity::clarity;
@@ -158,7 +158,8 @@ fn prior_clarity_is_one_over_one_plus_sigma_squared() {
 
 #[test]
 fn point_clarity_rate_matches_the_filters_own_clarity_change() {
-    // MATH §4 Check, on the thesis kernel shape (Matérn-1/2 × Matérn-1/2).
+    // The check of math.md §4 against the filter, on the thesis kernel shape
+    // (Matérn-1/2 × Matérn-1/2).
     let grid = Grid::regular(Domain::from_size(1000.0, 1000.0).unwrap(), 250.0, 250.0).unwrap();
     let (ip, ir) = (5, 6);
     let (p, r) = (grid.points()[ip], grid.points()[ir]);
@@ -339,8 +340,9 @@ fn memory_budget_refuses_large_grids_and_names_grid_and_bytes() {
 
 #[test]
 fn general_decay_of_a_covariance_block_matches_the_filter_for_smoother_kernels() {
-    // MATH §4 for ν = 3/2 and 5/2: D = q² H(FΣ + ΣFᵀ + L Qc Lᵀ)Hᵀ from the point's temporal block Σ.
-    // (MATH prints a leading minus; this test pins the sign that makes q̇ = −D under prediction.)
+    // math.md §4 for ν = 3/2 and 5/2: D = q² H(FΣ + ΣFᵀ + L Qc Lᵀ)Hᵀ from the point's temporal
+    // block Σ. (An earlier statement had a leading minus; this test pins the sign that makes
+    // q̇ = −D under prediction.)
     let grid = Grid::regular(Domain::from_size(1000.0, 1000.0).unwrap(), 250.0, 250.0).unwrap();
     let ip = 5;
     for nu in [Matern::ThreeHalves, Matern::FiveHalves] {

@@ -1,4 +1,4 @@
-//! The feasibility report of a mission (MATH §4): each target against one dwelling drone's hold
+//! The feasibility report of a mission (math.md §4): each target against one dwelling drone's hold
 //! limit, the fleet's mean-clarity bound, and the warnings a user sees before launch. Oracles: the
 //! stationary precision of the point model solved by hand, and the spec's own target map.
 
@@ -9,7 +9,7 @@ use clarity_server::feasibility::{FLEET_SIZES, FeasibilityReport, report};
 use clarity_server::mission::MAX_AGENTS;
 use serde_json::{Value, json};
 
-/// The thesis wind mission (MATH §9): 12.7 × 6.3 km, 320 × 160 m cells (40 × 40), σ = 2.11 m/s,
+/// The thesis wind mission (math.md §9): 12.7 × 6.3 km, 320 × 160 m cells (40 × 40), σ = 2.11 m/s,
 /// ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5 m/s, ΔT = 5 s, target 0.7.
 fn thesis() -> Value {
     json!({
@@ -38,7 +38,7 @@ fn report_of(spec: &Value) -> (MissionSpec, FeasibilityReport) {
 }
 
 /// q_ss(S) by hand: in precision I = q/(1 − q) the point model is İ = S − 2λσ²I² + 2λI
-/// (MATH §4, ν = 1/2), whose positive root is I = (2λ + √(4λ² + 8λσ²S))/(4λσ²).
+/// (math.md §4, ν = 1/2), whose positive root is I = (2λ + √(4λ² + 8λσ²S))/(4λσ²).
 fn held(sigma: f64, lengthscale_s: f64, s: f64) -> f64 {
     let (l, s2) = (1.0 / lengthscale_s, sigma * sigma);
     let i = (2.0 * l + (4.0 * l * l + 8.0 * l * s2 * s).sqrt()) / (4.0 * l * s2);

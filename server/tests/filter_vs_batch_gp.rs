@@ -1,4 +1,4 @@
-//! The filter equals the batch GP (MATH §3 Check): for measurements at grid points the Kalman filter
+//! The filter equals the batch GP (math.md §3): for measurements at grid points the Kalman filter
 //! in the field basis reproduces an independent dense GP posterior over all past measurements.
 //! Off the grid the white-residual model is an approximation; its mean must stay within 3σ.
 

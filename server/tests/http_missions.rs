@@ -36,7 +36,7 @@ fn a_valid_mission_is_created_with_step_zero_ready() {
 fn a_mission_with_an_unreachable_target_is_created_with_a_warning_naming_it() {
     let server = Server::start(&[]);
     // The test spec: σ = 2, ℓ_t = 600 s, σ_m = 0.5, ΔT = 5 s, so one dwelling drone holds at most
-    // q∞ ≈ 0.887 (MATH §4); its region asks 0.9, the rest 0.7.
+    // q∞ ≈ 0.887 (math.md §4); its region asks 0.9, the rest 0.7.
     let created = server
         .admin("POST", "/api/missions", Some(&spec(10.0)))
         .ok();

@@ -1,4 +1,4 @@
-//! Checks of MATH §1, §2 and §4: closed forms against independent numerical integration, the
+//! Checks of math.md §1, §2 and §4: closed forms against independent numerical integration, the
 //! state-space forms against their kernels, and the sensing function against finite differences.
 
 use clarity_server::clarity::{

@@ -1,4 +1,4 @@
-//! The perceivability solver (thesis 5.1.2, MATH §8) against independent oracles: the Riccati
+//! The perceivability solver (thesis 5.1.2, math.md §8) against independent oracles: the Riccati
 //! solution of a robot that can dwell in the region, travel-then-dwell in still water, the thesis
 //! case of Fig. 5.3 and its convergence under grid refinement, refusals of invalid problems, and
 //! properties of the value function over random problems. Both schemes are checked.
@@ -93,8 +93,8 @@ fn dwell_error(spec: &ProblemSpec) -> f64 {
 #[test]
 fn a_robot_that_can_dwell_in_the_region_has_the_riccati_value() {
     // Inside the region a robot that can hold station keeps C = 1 the whole horizon, so
-    // V(0, x, q) = q(T) of MATH §1 from q; the clarity step follows that flow exactly, so only the
-    // interpolation between clarity nodes is left.
+    // V(0, x, q) = q(T) of math.md §1 from q; the clarity step follows that flow exactly, so only
+    // the interpolation between clarity nodes is left.
     let si = Robot::SingleIntegrator { u_max: 2.0 };
     for scheme in SCHEMES {
         let still = dwell_error(&square_problem(si, Drift::Still, 2.0, 5.0, scheme));

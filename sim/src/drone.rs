@@ -18,14 +18,14 @@
 //! ‖e_{n+1}‖ ≤ (1 − k h) ‖e_n‖ + k h (r + d̄/k): the disc of radius R = r + d̄/k is invariant. A new
 //! commitment starts at x̂ (Def. 3.13, (3.59)), i.e. ‖e‖ = ‖η‖ ≤ r ≤ R, so the true position stays
 //! within R of every committed reference at every step: the R the gatekeeper must be given,
-//! `RobustMargins::new(drone.tube_radius(), drone.estimation_error())` (MATH §7). Two things would
-//! break it: a wind above the declared `wind_bound` (an error from [`SimDrone::advance_to`]), and a
-//! saturated command. ‖a‖ ≤ ‖v_ref‖ + k (R + r) + (1 − e)‖w‖, since ‖p − x̂‖ ≤ ‖e‖ + ‖η‖ ≤ R + r, so
-//! a reference no faster than [`DroneConfig::planning_speed_in`] of a bound W on the wind never
-//! saturates while the wind stays below W. The constructor requires that hovering holds in the
-//! declared wind, `max_airspeed > (1 − e) w̄ + k (R + r)`, so the backup every committed trajectory
-//! ends in stays flyable for all future time; the agents plan each step with the speed the
-//! estimated wind leaves ([`clarity_agents::wind`]).
+//! `RobustMargins::new(drone.tube_radius(), drone.estimation_error())` (math.md §7). Two things
+//! would break it: a wind above the declared `wind_bound` (an error from [`SimDrone::advance_to`]),
+//! and a saturated command. ‖a‖ ≤ ‖v_ref‖ + k (R + r) + (1 − e)‖w‖, since ‖p − x̂‖ ≤ ‖e‖ + ‖η‖ ≤
+//! R + r, so a reference no faster than [`DroneConfig::planning_speed_in`] of a bound W on the wind
+//! never saturates while the wind stays below W. The constructor requires that hovering holds in
+//! the declared wind, `max_airspeed > (1 − e) w̄ + k (R + r)`, so the backup every committed
+//! trajectory ends in stays flyable for all future time; the agents plan each step with the speed
+//! the estimated wind leaves ([`clarity_agents::wind`]).
 //!
 //! **Sensor.** At every t0 + j ΔT (counted in whole physics steps, never from float time) it measures
 //! both wind components at its *true* position with independent N(0, σ_m²) noise and keeps the newest
@@ -195,7 +195,7 @@ pub struct DroneConfig {
     pub max_airspeed: f64,
     /// Bound on the reference's ground speed in calm air (m/s): the planning model's u_max
     /// (`SingleIntegrator::u_max` with zero drift) when the wind leaves the airspeed for it
-    /// ([`DroneConfig::planning_speed_in`]). Default 15, the thesis demo (MATH §9).
+    /// ([`DroneConfig::planning_speed_in`]). Default 15, the thesis demo (math.md §9).
     pub planning_speed: f64,
     /// Tracking gain k (1/s). Default 0.5: a 2 s time constant, gentle next to the 1 s planning step.
     pub tracking_gain: f64,
@@ -215,9 +215,9 @@ pub struct DroneConfig {
     /// peaks at 30.41 m/s (`sim/data/README.md`) and trilinear interpolation never exceeds its
     /// largest grid speed. A stronger wind is an error, not a silent violation of the tube.
     pub wind_bound: f64,
-    /// Sensor period ΔT (s), a whole number of physics steps. Default 5 s (MATH §9).
+    /// Sensor period ΔT (s), a whole number of physics steps. Default 5 s (math.md §9).
     pub sensor_period: f64,
-    /// Sensor noise σ_m (m/s) on each wind component, ≥ 0. Default 0.5 m/s (MATH §9).
+    /// Sensor noise σ_m (m/s) on each wind component, ≥ 0. Default 0.5 m/s (math.md §9).
     pub sensor_noise: f64,
     /// Usable battery energy (Wh). Default 600 Wh: the thesis's 2 h mission at the 15 m/s cruise
     /// draws 262.5 W × 2 h = 525 Wh, so it ends with about 12 % in reserve. (A real small quadrotor

@@ -292,8 +292,8 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// The feasibility report a mission gets when it is created (MATH §4): each target against the
-    /// clarity one dwelling drone can hold, the fleet's mean-clarity bound and the warnings.
+    /// The feasibility report a mission gets when it is created (math.md §4): each target against
+    /// the clarity one dwelling drone can hold, the fleet's mean-clarity bound and the warnings.
     Feasibility {
         /// A mission spec as JSON (the body of `POST /api/missions`): a file, or `-` for stdin.
         spec: Option<PathBuf>,

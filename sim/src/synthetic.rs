@@ -1,5 +1,5 @@
-//! A wind field drawn exactly from the separable GP of the information model (MATH §3), for tests and
-//! scenarios where the model is exactly right. Each component is an independent draw of
+//! A wind field drawn exactly from the separable GP of the information model (math.md §3), for
+//! tests and scenarios where the model is exactly right. Each component is an independent draw of
 //! k_T(t − t') ρ(p, p') on a regular grid finer than the mission grid, sampled in time by the exact
 //! state-space recursion s ← Φ s + w, w ~ N(0, R ⊗ Qd), and interpolated linearly in between.
 

@@ -183,7 +183,7 @@ pub enum Preference {
 /// The pair a scenario flies with among `fits` (best first, as [`fit_all`] returns them): the
 /// best-fitting pair whose temporal kernel is Matérn-1/2, if its residual is within 10 % of the
 /// best ([`HALF_PREFERENCE`]), else the best. A ν = 1/2 filter has one state per grid node instead
-/// of two or three: 4-9× less filter work (MATH §3) for a fit barely worse.
+/// of two or three: 4-9× less filter work (math.md §3) for a fit barely worse.
 pub fn preferred(fits: &[KernelFit]) -> Option<(&KernelFit, Preference)> {
     let best = fits.first()?;
     if best.temporal.smoothness() == Matern::Half {

@@ -1,4 +1,4 @@
-//! Issue 17: `run --data FILE` flies any CF netCDF-3 wind file. Without `--spatial-scale` and
+//! `run --data FILE` flies any CF netCDF-3 wind file. Without `--spatial-scale` and
 //! `--time-scale` a placement that fits the file is chosen and said; a given one that does not
 //! fit is refused with the largest scales that would.
 

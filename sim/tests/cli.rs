@@ -19,7 +19,7 @@ fn fit_kernel_prints_every_kernel_pair_and_the_best() {
         String::from_utf8_lossy(&out.stderr)
     );
     let text = String::from_utf8(out.stdout).unwrap();
-    // Kernels by their mission-spec names (issue 17), and why a mission may fly another pair.
+    // Kernels by their mission-spec names, and why a mission may fly another pair.
     let rows = text.lines().filter(|l| l.starts_with("| matern"));
     assert_eq!(rows.count(), 12, "{text}");
     assert!(text.contains("best: "), "{text}");

@@ -1,4 +1,4 @@
-//! Issue 17: a user's mistake on the `clarity-sim` command line is one line that names the file,
+//! A user's mistake on the `clarity-sim` command line is one line that names the file,
 //! option or value, exit code 1, and never a stack backtrace, even with RUST_BACKTRACE set.
 
 use std::path::PathBuf;

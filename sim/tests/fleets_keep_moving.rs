@@ -11,8 +11,8 @@ use clarity_sim::runner::{ControllerKind, Frame, RunOptions, run};
 use clarity_sim::scenario::{DEMO_PLACEMENT, Scenario};
 use clarity_sim::wind::blizzard_1996_path;
 
-/// The smooth model of issue 15's reproduction: temporal Matérn-1/2, σ = 3.85 m/s, ℓ_t = 340 min;
-/// spatial Matérn-3/2, ℓ_s = 4.77 km.
+/// A smooth model of the blizzard file, on which fleets used to hold: temporal Matérn-1/2,
+/// σ = 3.85 m/s, ℓ_t = 340 min; spatial Matérn-3/2, ℓ_s = 4.77 km.
 fn smooth_blizzard() -> Scenario {
     let model = FieldModel::new(
         TemporalKernel::new(Matern::Half, 3.85, 340.0 * 60.0).unwrap(),

@@ -56,7 +56,7 @@ fn dwell_prints_the_thesis_optimum_and_plots_its_pareto_front() {
     let dir = temp_dir("dwell-cli");
     let svg = dir.join("front.svg");
     let text = ok(&["dwell", "--plot", svg.to_str().unwrap()], None);
-    // MATH §9 / server/docs/perceivability.md: T* = 57.33 s, q(T*) = 0.7311, E = 47.47 kJ.
+    // math.md §9 / server/docs/perceivability.md: T* = 57.33 s, q(T*) = 0.7311, E = 47.47 kJ.
     assert!(text.contains("T* = 57.33 s"), "{text}");
     assert!(text.contains("clarity 0.7311 for 47.47 kJ"), "{text}");
     assert!(text.contains("q∞ = 0.8761"), "{text}");

@@ -1,5 +1,5 @@
-//! The soak benchmark of issue 16 (not a timed test): 10 `clarity-agent` processes stepping a
-//! lockstep mission as fast as the server lets them, while 250 silent connections and 250 sending
+//! The soak benchmark (not a timed test): 10 `clarity-agent` processes stepping a lockstep
+//! mission as fast as the server lets them, while 250 silent connections and 250 sending
 //! a request head a byte at a time keep coming back (each reopens as soon as the server closes it),
 //! for `CLARITY_SOAK_SECONDS` (default 600). It samples the server's RSS every second and
 //! `GET /healthz` on a fresh connection every 100 ms, and at the end checks that no reading was

@@ -1,4 +1,4 @@
-//! Issue 17: the server keeps each agent's battery, state and counters at every archived step, so
+//! The server keeps each agent's battery, state and counters at every archived step, so
 //! that a page opened (or reloaded) mid-mission can draw the batteries from the start and replay
 //! the fleet table of any step: `GET .../agents/series` (JSON, `?from=&to=`) and
 //! `GET .../agents/series.csv` (server/docs/api.md, "Routes").

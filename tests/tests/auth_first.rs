@@ -1,4 +1,4 @@
-//! Issue 16, item 6: no work before authentication, and long-lived requests are bounded.
+//! No work before authentication, and long-lived requests are bounded.
 //!
 //! - An agent route checks the token from the headers before it reads or parses the body: a body
 //!   that is not even JSON, sent without a token or with a wrong one, is a 401 or 403 (it was a 400

@@ -1,4 +1,4 @@
-//! Issue 17: mistakes in how `clarity-server` and `clarity-sim demo` are started are one line that
+//! Mistakes in how `clarity-server` and `clarity-sim demo` are started are one line that
 //! names the address, option or file, exit code 1, and no stack backtrace even with RUST_BACKTRACE
 //! set. (clarity-sim's own file and option errors: sim/tests/cli_errors.rs.)
 

@@ -1,4 +1,4 @@
-//! Issue 16, item 4: the server's limits hold under concurrency. Each is reserved under the same
+//! The server's limits hold under concurrency. Each is reserved under the same
 //! lock that applies the change, so requests released at the same instant cannot pass a limit
 //! together: the memory budget (`--memory-budget`), the mission count (64) and the agents of a
 //! mission (256, through concurrent fleet launches).

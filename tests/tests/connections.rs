@@ -1,4 +1,4 @@
-//! Issue 16, item 2: no client can hold the server's connections. Silent connections, request
+//! No client can hold the server's connections. Silent connections, request
 //! heads sent a byte at a time and bodies that trickle are closed by the header, idle and body
 //! timeouts; and with more idle connections held open than the server has file descriptors,
 //! `/healthz` keeps answering at once (the connection limit sits below the descriptor limit, and a

@@ -1,4 +1,4 @@
-//! Issue 16, item 7: credentials.
+//! Credentials are kept out of sight and out of reach.
 //!
 //! - A launched agent gets its token in its environment (`CLARITY_AGENT_TOKEN`), never on its
 //!   command line (readable by every local user in /proc).

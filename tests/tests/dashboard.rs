@@ -394,7 +394,7 @@ impl Field {
     }
 }
 
-/// The whole dashboard flow of issue 7 on a small thesis mission under an accelerated clock.
+/// The whole dashboard flow, set up, fly and replay, on a small thesis mission under an accelerated clock.
 #[test]
 fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Result<()> {
     let _one = BROWSER.lock().unwrap_or_else(|e| e.into_inner());
@@ -834,7 +834,7 @@ fn map_size(dash: &Dashboard) -> anyhow::Result<Value> {
 }
 
 /// Replay after a reload, states that stay true, what the user must see, the keyboard and the
-/// narrow layouts (issue 17), against four drones scripted through the agents' API on a short
+/// narrow layouts, against four drones scripted through the agents' API on a short
 /// mission under an accelerated clock of 6 steps per wall second: drone 3 falls silent at step 10
 /// (the server marks it lost after 10 s, about step 70) and the mission ends at step 200.
 #[test]

@@ -8,7 +8,7 @@
 //!
 //! And the counts of refused readings (`AgentView.readings_refused`, `readings_late`) survive a
 //! kill: a refused request writes nothing, the counts go into the journal with the next step close
-//! (issue 16, item 8; before, they started again from zero at every restart).
+//! (before, they started again from zero at every restart).
 
 use clarity_server::api::{
     AgentCredentials, AgentStatus, AgentView, ClockSpec, MapView, MissionStatus, MissionView,

@@ -1,4 +1,4 @@
-//! The bounded loopback load test of issue 6: 10 real `clarity-agent` processes stepping a lockstep
+//! The bounded loopback load test: 10 real `clarity-agent` processes stepping a lockstep
 //! mission while 50 reader threads hammer the clarity queries (`/maps/clarity`, `?format=f32`,
 //! `/point`, `/stats`) for 60 s (`CLARITY_LOAD_SECONDS` changes it). Every answer must be a 2xx and
 //! no measurement may be lost: when the mission is paused at the end, each agent's `readings`

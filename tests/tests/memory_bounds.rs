@@ -1,4 +1,4 @@
-//! Issue 16, item 5: memory outside the filter budget is bounded. Plans: at most 10 000 positions
+//! Memory outside the filter budget is bounded. Plans: at most 10 000 positions
 //! each and 100 000 for all committed plans of a mission together (before: 850 000 positions in 8
 //! steps took 382 MiB and 11 MiB per `steps/k` answer). Pending readings are bounded by the
 //! per-step limits (tests/tests/step_limits.rs).

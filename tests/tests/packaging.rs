@@ -1,4 +1,4 @@
-//! Issue 17, packaging: the server binary carries its dashboard. A copy in an empty folder, away
+//! Packaging: the server binary carries its dashboard. A copy in an empty folder, away
 //! from the source tree and started from there, serves the dashboard's page and scripts, byte for
 //! byte those of web/, from its built-in copy (its log says so).
 //!

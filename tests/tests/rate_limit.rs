@@ -1,4 +1,4 @@
-//! The per-agent rate limit (issue 6) against a real `clarity-server` with a tiny budget
+//! The per-agent rate limit against a real `clarity-server` with a tiny budget
 //! (`--agent-rate 0.2 --agent-burst 5`): an agent that floods gets 429 with `Retry-After` and the
 //! JSON error body once its burst is spent, a 429 changes nothing (every kind of agent request is
 //! refused while the mission's state stays byte-identical), another agent of the mission is not

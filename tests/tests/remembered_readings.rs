@@ -1,4 +1,4 @@
-//! Issue 16, item 5: the readings a mission remembers for idempotency are bounded. The server keeps
+//! The readings a mission remembers for idempotency are bounded. The server keeps
 //! whole the pending readings and those of the last 16 closed steps (as many as the step snapshots
 //! it keeps), and of older steps while it remembers at most 10 000; of the readings it forgets it
 //! keeps per agent the intervals of sequences accepted, at most 64 (server/docs/api.md

@@ -1,4 +1,4 @@
-//! Issue 16, item 9: the smaller holes, each pinned.
+//! Smaller checks of the server, each pinned:
 //!
 //! - Plans through a no-fly zone or outside the domain are refused with the reason (422).
 //! - A truth cannot be overwritten with other values (409); the same one again is fine.

@@ -1,4 +1,4 @@
-//! Issue 16, item 1: the work of one step is bounded per agent and per mission, and a restore
+//! The work of one step is bounded per agent and per mission, and a restore
 //! survives what it cannot apply.
 //!
 //! - A batch that alone passes an agent's per-step limit is refused with 413, one that would pass

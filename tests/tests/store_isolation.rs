@@ -1,4 +1,4 @@
-//! Issue 16, item 3: one mission's failure in the store's group commit never touches another, and
+//! One mission's failure in the store's group commit never touches another, and
 //! memory and file agree.
 //!
 //! Mission 1 writes to the journal all the time (four clients repeat a reading: every answer is a

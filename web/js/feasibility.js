@@ -1,5 +1,5 @@
 // A mission's feasibility report (server/docs/perceivability.md, "Feasibility"): what its targets
-// ask against what its drones can hold (MATH §4). The setup form shows it when a created mission
+// ask against what its drones can hold (math.md §4). The setup form shows it when a created mission
 // has warnings; the mission panel always does.
 
 function fixed(v, digits) {

@@ -750,7 +750,7 @@ function applyView(view) {
   drawHeader();
 }
 
-/** Under the fleet form: when the count chosen cannot hold the mean target (MATH §4). */
+/** Under the fleet form: when the count chosen cannot hold the mean target (math.md §4). */
 function updateFleetNote() {
   const count = agentCount() + Number($('fleet-count').value);
   $('fleet-feasibility').textContent = S.view ? feasibility.fleetNote(S.view.feasibility, count) : '';

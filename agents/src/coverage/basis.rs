@@ -1,4 +1,4 @@
-//! The normalised cosine basis of MATH §5 on a rectangle [x0, x0+L1] × [y0, y0+L2]:
+//! The normalised cosine basis of math.md §5 on a rectangle [x0, x0+L1] × [y0, y0+L2]:
 //! b_l(p) = cos(k_{l,1} ξ) cos(k_{l,2} η) / h_l with (ξ, η) = p − (x0, y0), k_{l,i} = π l_i / L_i and
 //! h_l² = ∫ cos²(k_{l,1} ξ) cos²(k_{l,2} η) = L1 L2 · (½ if l_1 > 0) · (½ if l_2 > 0), so that the b_l
 //! are orthonormal in L²(D). On the cell centres of a regular grid the midpoint rule ⟨f, b_l⟩ ≈
@@ -8,14 +8,14 @@
 //! Sobolev weights Λ_l = (1 + ℓ² ‖k_l‖²)^{−s}, s = (d + 1)/2 = 3/2 (Mathew & Mezić 2011; thesis 5.32),
 //! on a non-dimensional domain: the default length unit is ℓ = L/π with L the longer side, so that
 //! ℓ ‖k_l‖ is the mode index along that side (Mathew & Mezić's convention, Λ = (1 + |l|²)^{−3/2} on a
-//! square) and coarse scales count most. With k in rad/m and ℓ = 1 m, as MATH §5 prints it, every
-//! Λ_l on a 12.7 km domain is within 2·10⁻⁴ of 1, which inverts the metric's scale priority: the finest
-//! of K = 20 modes then counts ~43× the coarsest in the ergodic metric (their coefficients are
-//! weighted alike while fine modes carry more of a point's mass). [`CosineBasis::with_sobolev_length`]
-//! sets another ℓ (1 m restores the literal form). On the thesis mission (10 ergodic drones, 2 h)
-//! L/π gave a time-averaged RMSE of 1.123 m/s and 12 holds against 1.172 m/s and 27 holds at 1 m.
-//! The direct controller keeps ℓ = 1 m by default (see [`super::direct::DirectConfig`]). The basis
-//! gradients always carry the physical π l_i / L_i.
+//! square) and coarse scales count most. With k in rad/m and ℓ = 1 m, the literal form of
+//! math.md §5, every Λ_l on a 12.7 km domain is within 2·10⁻⁴ of 1, which inverts the metric's
+//! scale priority: the finest of K = 20 modes then counts ~43× the coarsest in the ergodic metric
+//! (their coefficients are weighted alike while fine modes carry more of a point's mass).
+//! [`CosineBasis::with_sobolev_length`] sets another ℓ (1 m restores the literal form). On the
+//! thesis mission (10 ergodic drones, 2 h) L/π gave a time-averaged RMSE of 1.123 m/s and 12 holds
+//! against 1.172 m/s and 27 holds at 1 m. The direct controller keeps ℓ = 1 m by default (see
+//! [`super::direct::DirectConfig`]). The basis gradients always carry the physical π l_i / L_i.
 //!
 //! Transforms are separable: a grid of n_x × n_y cells and K × K modes costs O(N K + n_y K²), from
 //! cosine tables built once.
@@ -275,7 +275,7 @@ impl CosineBasis {
     }
 
     /// Σ_l a_l ∇b_l(p), with ∇b_l = −(k_{l,1} sin(k_{l,1} ξ) cos(k_{l,2} η),
-    /// k_{l,2} cos(k_{l,1} ξ) sin(k_{l,2} η)) / h_l (the π l_i / L_i factors of MATH §6).
+    /// k_{l,2} cos(k_{l,1} ξ) sin(k_{l,2} η)) / h_l (the π l_i / L_i factors of math.md §6).
     pub fn gradient_sum(
         &self,
         coeffs: &[f64],

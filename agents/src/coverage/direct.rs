@@ -1,4 +1,4 @@
-//! The direct method (thesis 5.2.4.1, eqs. 5.43-5.48; MATH §5).
+//! The direct method (thesis 5.2.4.1, eqs. 5.43-5.48; math.md §5).
 //!
 //! J = Σ_l Λ_l (q̄_l − q_l)² is the Sobolev distance between the target and the clarity map. Its
 //! second derivative depends on the input only through L(t, x) ẋ with
@@ -51,10 +51,10 @@ pub struct DirectConfig {
     pub u_max: f64,
     /// K: K × K cosine modes.
     pub modes: usize,
-    /// Sobolev length unit ℓ (m); `None`: 1 m, MATH §5 literally. Unlike the ergodic metric's L/π
-    /// default ([`super::basis`]), a long ℓ spreads a single spot's deficit over the domain and blurs
-    /// the pull towards it: on the thesis mission (10 drones, 2 h) ℓ = L/π gave a time-averaged RMSE
-    /// of 1.068 m/s against 1.036 at 1 m.
+    /// Sobolev length unit ℓ (m); `None`: 1 m, the literal form of math.md §5. Unlike the ergodic
+    /// metric's L/π default ([`super::basis`]), a long ℓ spreads a single spot's deficit over the
+    /// domain and blurs the pull towards it: on the thesis mission (10 drones, 2 h) ℓ = L/π gave a
+    /// time-averaged RMSE of 1.068 m/s against 1.036 at 1 m.
     pub sobolev_length: Option<f64>,
     /// Safe-command and arrival time constant τ (s); at least the control step.
     pub boundary_time: f64,
@@ -88,7 +88,7 @@ pub struct DirectController {
 }
 
 impl DirectController {
-    /// Controller for maps on `grid` (regular), planning with `sensing` (MATH §4).
+    /// Controller for maps on `grid` (regular), planning with `sensing` (math.md §4).
     pub fn new(
         sensing: SensingModel,
         grid: &Grid,
@@ -196,7 +196,7 @@ impl DirectController {
             .sum()
     }
 
-    /// L(t, x) at robot position r (MATH §5), with the L1 bound used to call it negligible.
+    /// L(t, x) at robot position r (math.md §5), with the L1 bound used to call it negligible.
     pub fn lead_with_bound(
         &mut self,
         r: Vector2<f64>,

@@ -1,4 +1,4 @@
-//! The indirect (ergodic) method (thesis 5.2.4.2, eqs. 5.49-5.50; MATH §6; Mathew & Mezić 2011).
+//! The indirect (ergodic) method (thesis 5.2.4.2, eqs. 5.49-5.50; math.md §6; Mathew & Mezić 2011).
 //!
 //! Target spatial distribution (5.49): TSD(p) = T(q(t, p), q̄(p)), the dwell time to raise clarity
 //! from q to q̄ ([`SensingModel::time_to_target`]), where q < q̄, else 0. A target that dwelling cannot
@@ -22,8 +22,8 @@ use clarity_server::grid::Grid;
 use nalgebra::Vector2;
 
 /// The fleet's shared visit history: c_l(t) = Σ_agents ∫ w(t, τ) b_l(x_i(τ)) dτ / Σ_agents ∫ w(t, τ) dτ,
-/// a probability measure's coefficients, comparable to φ_l of the normalised TSD (MATH §6 writes the
-/// numerator only; dividing by the agent count as well keeps c_0 = φ_0).
+/// a probability measure's coefficients, comparable to φ_l of the normalised TSD (math.md §6:
+/// dividing by the agent count as well as by the time keeps c_0 = φ_0).
 ///
 /// Weighting: w = 1 (uniform time average, Mathew & Mezić) when `forgetting` is `None`; otherwise
 /// w(t, τ) = e^{−(t − τ)/τ_f}, so that visits long ago stop counting as the TSD moves with the
@@ -95,8 +95,8 @@ impl VisitHistory {
         true
     }
 
-    /// The ergodic metric Σ_l Λ_l (c_l − φ_l)² against target coefficients φ (MATH §6); `None` while
-    /// nothing has been recorded.
+    /// The ergodic metric Σ_l Λ_l (c_l − φ_l)² against target coefficients φ (math.md §6); `None`
+    /// while nothing has been recorded.
     pub fn ergodic_metric(&self, phi: &[f64]) -> Option<f64> {
         (self.weight > 0.0).then(|| {
             self.sums
@@ -143,7 +143,7 @@ pub struct ErgodicController {
 }
 
 impl ErgodicController {
-    /// Controller for maps on `grid` (regular), with TSD times from `sensing` (MATH §4).
+    /// Controller for maps on `grid` (regular), with TSD times from `sensing` (math.md §4).
     pub fn new(
         sensing: SensingModel,
         grid: &Grid,
@@ -240,7 +240,7 @@ impl ErgodicController {
         if total > 0.0 && total.is_finite() {
             self.tsd.iter_mut().for_each(|s| *s /= total);
         } else {
-            // Every target met: a uniform TSD keeps the fleet sweeping (MATH §6).
+            // Every target met: a uniform TSD keeps the fleet sweeping (math.md §6).
             self.tsd.iter_mut().for_each(|s| *s = 1.0 / n);
         }
         // φ_l = Σ_c TSD_c b_l(p_c): `project` integrates a density, so divide the mass by ΔA.
@@ -267,8 +267,8 @@ impl ErgodicController {
         &self.phi
     }
 
-    /// B = Σ_l Λ_l (c_l − φ_l) ∇b_l(x) with the fleet's history c (MATH §6). Without a history (or
-    /// before anything is recorded) c_l = b_l(x): the fleet is taken to have just started at x.
+    /// B = Σ_l Λ_l (c_l − φ_l) ∇b_l(x) with the fleet's history c (math.md §6). Without a history
+    /// (or before anything is recorded) c_l = b_l(x): the fleet is taken to have just started at x.
     pub fn ergodic_direction(
         &mut self,
         p: Vector2<f64>,

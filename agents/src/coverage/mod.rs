@@ -1,12 +1,12 @@
-//! Coverage controllers (thesis Ch. 5.2.4, MATH §5-6): from the time, the robot position, the fleet's
-//! clarity map q(t, ·), the target map q̄(·) and fleet-shared data, a 2-D velocity command with
-//! ‖u‖ ≤ u_max. For the single integrator it is the input; for higher-order models it is the
+//! Coverage controllers (thesis Ch. 5.2.4, math.md §5-§6): from the time, the robot position, the
+//! fleet's clarity map q(t, ·), the target map q̄(·) and fleet-shared data, a 2-D velocity command
+//! with ‖u‖ ≤ u_max. For the single integrator it is the input; for higher-order models it is the
 //! reference of an inner loop ([`policy`]).
 //!
 //! - [`basis`]: the normalised cosine basis on the cell centres (DCT-II) and its Sobolev weights;
-//! - [`direct`]: the direct method (thesis 5.43-5.48, MATH §5);
+//! - [`direct`]: the direct method (thesis 5.43-5.48, math.md §5);
 //! - [`ergodic`]: the indirect method: time-to-target TSD and Mathew–Mezić spectral multiscale
-//!   coverage with a shared [`ergodic::VisitHistory`] (thesis 5.49-5.50, MATH §6);
+//!   coverage with a shared [`ergodic::VisitHistory`] (thesis 5.49-5.50, math.md §6);
 //! - [`guard`]: the closest command that keeps gatekeeper's margin from walls and no-fly zones;
 //! - [`baselines`]: lawnmower, greedy and random-waypoint controllers to compare against;
 //! - [`policy`]: any controller as gatekeeper's [`crate::gatekeeper::NominalPolicy`].

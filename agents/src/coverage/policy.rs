@@ -1,6 +1,6 @@
 //! A coverage controller as gatekeeper's [`NominalPolicy`]: the velocity command is the
 //! single integrator's input, and the reference of a simple inner loop for the other models
-//! (MATH §5: "use this as the velocity (or heading) reference of an inner loop").
+//! (math.md §5: the controller's output is the velocity (or heading) reference of an inner loop).
 
 use super::{CoverageController, CoverageError, CoverageMaps, FleetView, positive};
 use crate::gatekeeper::NominalPolicy;

@@ -1,4 +1,4 @@
-//! Pre-flight analysis (thesis 5.1, issue 8): `POST /api/analysis/perceivability` solves the HJB of
+//! Pre-flight analysis (thesis 5.1): `POST /api/analysis/perceivability` solves the HJB of
 //! thesis (5.20) for a robot, a drift field and a measurable region, and answers with the (q*, T)
 //! perceivability domain and, from a start state, the optimal trajectory; `POST
 //! /api/analysis/dwell` answers with the energy-aware dwell time and its Pareto front (thesis

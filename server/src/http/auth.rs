@@ -1,5 +1,5 @@
 //! Access: the admin token for mission setup and fleet launch, per-agent tokens scoped to one
-//! mission and one agent, and read-only GETs open on loopback (DESIGN "Security").
+//! mission and one agent, and read-only GETs open on loopback (design.md "Security").
 //!
 //! Tokens are compared in constant time and never logged.
 
@@ -89,7 +89,7 @@ pub enum Caller {
 
 /// The mission of the request's path and the caller its token proves: found from the path and the
 /// headers alone, before the body is read, so a request without a valid token costs no body
-/// reading or parsing (issue 16, item 6). 400 for a malformed mission id, 404 for no such
+/// reading or parsing. 400 for a malformed mission id, 404 for no such
 /// mission, 401 without a token, 403 for a token that is neither the admin's nor one of the
 /// mission's agents', or, on a route of one agent (`.../agents/{agent}/...`), not that agent's.
 pub struct MissionCaller {

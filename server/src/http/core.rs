@@ -1,8 +1,8 @@
-//! The state of one mission and every change to it (DESIGN "Data flow of one mission", "Time").
+//! The state of one mission and every change to it (design.md "Data flow", "Time").
 //!
 //! [`MissionCore`] is plain data behind the mission's lock: no I/O, no awaiting, nothing slow. Every
 //! change of state is a [`Change`] passed to [`MissionCore::apply`], the one place a store will
-//! journal (issue 6), and only after a `check_*` function validated the request against the current
+//! journal, and only after a `check_*` function validated the request against the current
 //! state: a refused request builds no change and so changes nothing.
 //!
 //! The estimator is not here. When a step closes, [`Change::CloseStep`] hands the runtime the

@@ -1,4 +1,4 @@
-//! The per-agent rate limit (issue 6): a token bucket per (mission, agent), drawn on by every write
+//! The per-agent rate limit: a token bucket per (mission, agent), drawn on by every write
 //! (POST, PUT, DELETE) an agent's token makes under `/api/missions/{id}/` — measurements,
 //! proposals, heartbeats, rejoins, truths. An empty bucket answers 429 with `Retry-After`, before
 //! the body is read and before any check, so a refused request costs little and changes nothing.

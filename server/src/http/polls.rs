@@ -1,4 +1,4 @@
-//! Long-lived requests, bounded (issue 16, item 6): long polls (`GET .../steps/{k}`, a lockstep
+//! Long-lived requests, bounded: long polls (`GET .../steps/{k}`, a lockstep
 //! proposal waiting for its arbitration) and event streams (`GET .../events`) each hold a
 //! [`PollPermit`] while they wait. A client may hold [`PER_CLIENT`] at once, everyone together
 //! [`TOTAL`]; past either the request is refused with 429 at once. Waiting requests cost every

@@ -1,4 +1,4 @@
-//! The accept loop (issue 16, item 2): HTTP/1.1 connections with timeouts and a limit, so that no
+//! The accept loop: HTTP/1.1 connections with timeouts and a limit, so that no
 //! client can hold the server's connections or file descriptors.
 //!
 //! - **Header and idle timeout** ([`Timeouts::header`]): a connection that has not sent a whole
@@ -14,7 +14,7 @@
 //!   slot freed; so `/healthz` and every real client are answered however many idle or slow
 //!   connections are held open. If no slot frees within a second the new connection is closed.
 //!
-//! It also holds the dashboard built into the binary ([`Dashboard`], issue 17): web/ embedded at
+//! It also holds the dashboard built into the binary ([`Dashboard`]): web/ embedded at
 //! build time, so a copied or `cargo install`ed server serves it without the source tree. The
 //! server unpacks it into a private folder at start ([`UnpackedDashboard`]) and serves that folder
 //! like a `--web DIR`, through the same guard (only regular files inside the folder, no dotfiles,

@@ -1,4 +1,4 @@
-//! Durable missions (DESIGN "Storage"): every mission's spec and the journal of its changes in one
+//! Durable missions (design.md "Storage"): every mission's spec and the journal of its changes in one
 //! SQLite file (WAL, `synchronous = FULL`), written by one thread.
 //!
 //! The journal is the source of truth: the [`Change`]s a mission's core applied, in the order it
@@ -461,8 +461,7 @@ mod tests {
         }
     }
 
-    /// Issue 16, item 3: in one group commit, an append to a mission deleted just before fails
-    /// alone; the other missions' jobs around it are committed.
+    /// In one group commit, an append to a mission deleted just before fails alone; the other missions' jobs around it are committed.
     #[test]
     fn one_missions_failure_in_a_group_commit_touches_no_other_mission() {
         let dir = std::env::temp_dir().join(format!(
