@@ -177,7 +177,7 @@ pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, Fiel
         out.warnings.push(FeasibilityWarning {
             field: "model.temporal.kind".into(),
             message: "targets not checked: the hold limit q∞ and the fleet bound have a closed \
-                      form for a Matérn-1/2 temporal kernel only (MATH §4)"
+                      form for a Matérn-1/2 temporal kernel only (server/docs/math.md §4)"
                 .into(),
         });
         return Ok(out);
@@ -224,7 +224,7 @@ pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, Fiel
                 field: field.clone(),
                 message: format!(
                     "target {target:.3} is at or above {limit:.3}, the highest clarity one drone \
-                     dwelling at a point can hold against the decay (q∞, MATH §4): no single \
+                     dwelling at a point can hold against the decay (q∞, server/docs/math.md §4): no single \
                      drone ever reaches it{more}"
                 ),
             });
@@ -284,7 +284,7 @@ pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, Fiel
             message: format!(
                 "the mean target {mean_target:.3} is above what any fleet of up to {MAX_AGENTS} \
                  drones can hold on average over the grid (at most {most:.3} with {MAX_AGENTS}; \
-                 the fleet bound of MATH §4)"
+                 the fleet bound of server/docs/math.md §4)"
             ),
         });
     }

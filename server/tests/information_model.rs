@@ -93,7 +93,7 @@ fn scalar_and_multivariate_clarity() {
     assert_eq!(clarity(0.0), 1.0);
     assert!(
         (clarity(2.11f64.powi(2)) - 0.1834).abs() < 1e-4,
-        "MATH §1: σ = 2.11 gives 0.183"
+        "math.md §1: σ = 2.11 gives 0.183"
     );
     let cov = DMatrix::from_row_slice(2, 2, &[2.0, 0.5, 0.5, 1.0]);
     let q = clarity_of_covariance(&cov).unwrap();

@@ -2,9 +2,10 @@
 //!
 //! Code and docs cite server/docs/math.md by section (`math.md §3`, ranges `math.md §5-§6`, lists
 //! `math.md §1, §2 and §4`) and server/docs/design.md by heading (`design.md "Storage"`). This test
-//! reads every .rs, .md and .js file of the workspace (not target/, node_modules/ or .git/) and
-//! checks that each cited section has its heading, `## §N.` in math.md and `## Name` in design.md,
-//! and that nothing cites the documents that used to live outside the repository.
+//! reads every source, script and doc file of the workspace (.rs, .md, .js, .css, .html, .py, .sh,
+//! .toml; not target/, node_modules/ or .git/) and checks that each cited section has its heading,
+//! `## §N.` in math.md and `## Name` in design.md, and that nothing cites the documents that used
+//! to live outside the repository.
 
 use std::collections::BTreeSet;
 use std::fs;
@@ -18,51 +19,6 @@ const FORBIDDEN: [&str; 5] = [
     "MATH.md",
     "DESIGN.md",
     "/work/shared",
-];
-
-/// Being moved: the other engineer's files, still allowed to cite the old documents.
-const BEING_MOVED: [&str; 3] = [
-    "server/src/mission.rs",
-    "server/src/lag.rs",
-    "sim/src/runner.rs",
-];
-
-/// Citations inside string literals: user-facing messages (and one assertion message) whose text
-/// is code, not a comment, so they were left as they are. Each entry is (file, a piece of the line);
-/// a forbidden pattern on a line containing that piece is allowed. Remove an entry when its message
-/// is reworded.
-const IN_STRING_LITERALS: [(&str, &str); 10] = [
-    (
-        "server/src/feasibility.rs",
-        "form for a Matérn-1/2 temporal kernel only (MATH §4)\"",
-    ),
-    (
-        "server/src/feasibility.rs",
-        "dwelling at a point can hold against the decay (q∞, MATH §4): no single \\",
-    ),
-    ("server/src/feasibility.rs", "the fleet bound of MATH §4)\""),
-    (
-        "server/tests/information_model.rs",
-        "\"MATH §1: σ = 2.11 gives 0.183\"",
-    ),
-    ("web/js/feasibility.js", "return `Feasibility (MATH §4): "),
-    (
-        "web/js/feasibility.js",
-        "return `No fleet can hold the mean target ${mean} (MATH §4).`",
-    ),
-    (
-        "web/js/feasibility.js",
-        "drones can never hold the mean target ${mean} (MATH §4).`",
-    ),
-    (
-        "sim/src/preflight.rs",
-        "\"feasibility of \\\"{name}\\\" (MATH §4): ",
-    ),
-    ("sim/src/main.rs", "({}× less filter work, MATH §3)\","),
-    (
-        "sim/src/main.rs",
-        "(4-9× less filter work, MATH §3) fits within",
-    ),
 ];
 
 const THIS_FILE: &str = "server/tests/math_citations.rs";
@@ -87,7 +43,10 @@ fn sources(root: &Path, dir: &Path, out: &mut Vec<(String, String)>) {
             if !matches!(name, "target" | "node_modules" | ".git") {
                 sources(root, &path, out);
             }
-        } else if [".rs", ".md", ".js"].iter().any(|ext| name.ends_with(ext)) {
+        } else if [".rs", ".md", ".js", ".css", ".html", ".py", ".sh", ".toml"]
+            .iter()
+            .any(|ext| name.ends_with(ext))
+        {
             let rel = path
                 .strip_prefix(root)
                 .expect("under the root")
@@ -183,7 +142,6 @@ fn problems(files: &[(String, String)], math_md: &str, design_md: &str) -> (Vec<
     let headings = design_sections(design_md);
     let mut out = Vec::new();
     let mut checked = 0;
-    let mut literal_used = [false; IN_STRING_LITERALS.len()];
     for (path, text) in files {
         for (i, line) in text.lines().enumerate() {
             let at = format!("{path}:{}", i + 1);
@@ -216,33 +174,16 @@ fn problems(files: &[(String, String)], math_md: &str, design_md: &str) -> (Vec<
                     }
                 }
             }
-            if path == THIS_FILE || BEING_MOVED.contains(&path.as_str()) {
+            if path == THIS_FILE {
                 continue;
             }
             for pattern in FORBIDDEN {
-                if !line.contains(pattern) {
-                    continue;
-                }
-                let allowed = IN_STRING_LITERALS
-                    .iter()
-                    .position(|(file, piece)| file == path && line.contains(piece));
-                match allowed {
-                    Some(k) => literal_used[k] = true,
-                    None => out.push(format!(
+                if line.contains(pattern) {
+                    out.push(format!(
                         "{at}: `{pattern}` cites a document outside the repository: {}",
                         line.trim()
-                    )),
+                    ));
                 }
-            }
-        }
-    }
-    if files.iter().any(|(p, _)| p == THIS_FILE) {
-        for (k, used) in literal_used.iter().enumerate() {
-            if !used {
-                let (file, piece) = IN_STRING_LITERALS[k];
-                out.push(format!(
-                    "{file}: the allowance for `{piece}` matches nothing any more: remove it"
-                ));
             }
         }
     }
@@ -341,9 +282,4 @@ fn a_citation_without_its_heading_is_reported() {
     let old = format!("// {} §4\n", "MATH");
     let (bad, _) = problems(&file(&old), math_md, design_md);
     assert_eq!(bad.len(), 1, "{bad:?}");
-
-    // An old citation in a file being moved is allowed for now.
-    let moved = vec![("server/src/lag.rs".to_string(), old.clone())];
-    let (bad, _) = problems(&moved, math_md, design_md);
-    assert!(bad.is_empty(), "{bad:?}");
 }

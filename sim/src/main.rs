@@ -1013,7 +1013,7 @@ fn fit_kernel(
                 "a mission built from this file (`run --data`, the demo) flies {} instead \
                  (residual {:.4}, {:.1} % above the best): a pair with a {half} temporal kernel is \
                  preferred when it fits within 10 % of the best, because its filter keeps one \
-                 state per grid node instead of {order} ({}× less filter work, MATH §3)",
+                 state per grid node instead of {order} ({}× less filter work, server/docs/math.md §3)",
                 chosen.name(),
                 chosen.residual,
                 100.0 * (chosen.residual / best.residual - 1.0),
@@ -1022,7 +1022,7 @@ fn fit_kernel(
         }
         Preference::Best => println!(
             "a mission built from this file (`run --data`, the demo) flies it too: no pair with a \
-             {half} temporal kernel (4-9× less filter work, MATH §3) fits within 10 % of it"
+             {half} temporal kernel (4-9× less filter work, server/docs/math.md §3) fits within 10 % of it"
         ),
     }
     // Scenarios fit with their own sample (scenario::fit_dataset): close residuals may rank

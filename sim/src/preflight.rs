@@ -161,7 +161,7 @@ pub fn feasibility_summary(name: &str, f: &FeasibilityReport) -> String {
     let mut s = String::new();
     let _ = write!(
         s,
-        "feasibility of \"{name}\" (MATH §4): prior clarity {:.3}; a dwelling drone senses S₀ = {:.4} /s",
+        "feasibility of \"{name}\" (server/docs/math.md §4): prior clarity {:.3}; a dwelling drone senses S₀ = {:.4} /s",
         f.prior_clarity, f.dwell_sensing_per_s
     );
     match f.hold_limit {

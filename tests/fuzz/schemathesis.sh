@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Fuzzing the mission server from its own OpenAPI document (issue 6): zero 5xx over a fixed budget.
+# Fuzzing the mission server from its own OpenAPI document: zero 5xx over a fixed budget.
 #
 # - Installs schemathesis (pinned, from PyPI) into target/schemathesis-venv if it is not there.
 # - Starts target/debug/clarity-server (build it first: `cargo build --workspace --bins`) on a free

@@ -19,7 +19,7 @@ export function summary(f) {
   const mean = fixed(f.mean_target, 2);
   if (f.min_agents === null) parts.push(`no fleet holds the mean target ${mean}`);
   else if (f.min_agents > 0) parts.push(`the mean target ${mean} needs at least ${f.min_agents} drone${f.min_agents > 1 ? 's' : ''}`);
-  return `Feasibility (MATH §4): ${parts.join('; ')}.`;
+  return `Feasibility (server/docs/math.md §4): ${parts.join('; ')}.`;
 }
 
 /**
@@ -47,7 +47,7 @@ export function render(el, f, shownElsewhere = new Set()) {
 export function fleetNote(f, count) {
   if (!f || f.hold_limit === null || !(count > 0)) return '';
   const mean = fixed(f.mean_target, 2);
-  if (f.min_agents === null) return `No fleet can hold the mean target ${mean} (MATH §4).`;
-  if (count < f.min_agents) return `Fewer than ${f.min_agents} drones can never hold the mean target ${mean} (MATH §4).`;
+  if (f.min_agents === null) return `No fleet can hold the mean target ${mean} (server/docs/math.md §4).`;
+  if (count < f.min_agents) return `Fewer than ${f.min_agents} drones can never hold the mean target ${mean} (server/docs/math.md §4).`;
   return '';
 }
