@@ -45,6 +45,20 @@ fn drone(k: usize, drones: usize, t: f64) -> [f64; 2] {
     ]
 }
 
+/// Assimilates the readings, one 5-s step of `drones` readings at a time.
+fn fly(est: &mut Estimator, obs: &[batch_gp::Obs], drones: usize) {
+    for (s, chunk) in obs.chunks(drones).enumerate() {
+        let batch: Vec<Measurement> = chunk
+            .iter()
+            .map(|o| Measurement {
+                position: o.p,
+                values: o.y.clone(),
+            })
+            .collect();
+        est.assimilate(5.0 * (s + 1) as f64, &batch).unwrap();
+    }
+}
+
 fn main() {
     let (sigma, ell_t, ell_s, noise) = (2.11, 183.0 * 60.0, 1610.0, 0.5);
     let grid = Grid::regular(Domain::from_size(W, H).unwrap(), 320.0, 160.0).unwrap();
@@ -116,16 +130,7 @@ fn main() {
             };
             let mut est = Estimator::new(grid.clone(), model, config, 0.0).unwrap();
             est.record_conditioning().unwrap();
-            for (s, chunk) in obs.chunks(drones).enumerate() {
-                let batch: Vec<Measurement> = chunk
-                    .iter()
-                    .map(|o| Measurement {
-                        position: o.p,
-                        values: o.y.clone(),
-                    })
-                    .collect();
-                est.assimilate(5.0 * (s + 1) as f64, &batch).unwrap();
-            }
+            fly(&mut est, &obs, drones);
             let started = Instant::now();
             let c = est.conditioning_certificate().unwrap();
             eprintln!("certificate: {:.1} s", started.elapsed().as_secs_f64());
@@ -158,16 +163,7 @@ fn main() {
             };
             let mut est = Estimator::new(grid.clone(), model, config, 0.0).unwrap();
             let started = Instant::now();
-            for (s, chunk) in obs.chunks(drones).enumerate() {
-                let batch: Vec<Measurement> = chunk
-                    .iter()
-                    .map(|o| Measurement {
-                        position: o.p,
-                        values: o.y.clone(),
-                    })
-                    .collect();
-                est.assimilate(5.0 * (s + 1) as f64, &batch).unwrap();
-            }
+            fly(&mut est, &obs, drones);
             let step_ms = started.elapsed().as_secs_f64() * 1e3 / steps as f64;
             let rel: Vec<f64> = est
                 .variance_map()

@@ -75,6 +75,21 @@ impl Posterior {
     }
 }
 
+/// The Cholesky factor of K = k(X, X) + σ_m² I over the observations.
+fn observation_factor(
+    kernel: &Kernel,
+    noise_std: f64,
+    obs: &[Obs],
+) -> faer::linalg::solvers::Llt<f64> {
+    let n = obs.len();
+    let k = faer::Mat::from_fn(n, n, |i, j| {
+        kernel.k(obs[i].t, obs[i].p, obs[j].t, obs[j].p)
+            + if i == j { noise_std * noise_std } else { 0.0 }
+    });
+    k.llt(faer::Side::Lower)
+        .expect("K + σ²I is positive definite")
+}
+
 /// The dense GP posterior: K = k(X, X) + σ_m² I = L Lᵀ, mean = k_*ᵀ K⁻¹ y,
 /// variance = k(q, q) − ‖L⁻¹ k_*‖². faer does the dense algebra so that thousands of observations
 /// stay cheap; the kernel and the formulas are this file's own.
@@ -94,13 +109,7 @@ pub fn posterior(
             variance: vec![kernel.sigma * kernel.sigma; queries.len()],
         };
     }
-    let k = faer::Mat::from_fn(n, n, |i, j| {
-        kernel.k(obs[i].t, obs[i].p, obs[j].t, obs[j].p)
-            + if i == j { noise_std * noise_std } else { 0.0 }
-    });
-    let chol = k
-        .llt(faer::Side::Lower)
-        .expect("K + σ²I is positive definite");
+    let chol = observation_factor(kernel, noise_std, obs);
     let mut alpha = faer::Mat::from_fn(n, nc, |i, c| obs[i].y[c]);
     chol.solve_in_place(alpha.as_mut());
     let mut ks = faer::Mat::from_fn(n, queries.len(), |i, q| {
@@ -142,13 +151,7 @@ pub fn posterior_covariance(
     if n == 0 {
         return prior;
     }
-    let k = faer::Mat::from_fn(n, n, |i, j| {
-        kernel.k(obs[i].t, obs[i].p, obs[j].t, obs[j].p)
-            + if i == j { noise_std * noise_std } else { 0.0 }
-    });
-    let chol = k
-        .llt(faer::Side::Lower)
-        .expect("K + σ²I is positive definite");
+    let chol = observation_factor(kernel, noise_std, obs);
     let mut ks = faer::Mat::from_fn(n, queries.len(), |i, q| {
         kernel.k(t, queries[q], obs[i].t, obs[i].p)
     });
