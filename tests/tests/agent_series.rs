@@ -7,7 +7,7 @@
 //! events a page happened to receive.
 
 use clarity_server::api::{AgentCredentials, FleetSeriesStep, MissionView, StepState};
-use clarity_tests::start_server_with;
+use clarity_tests::{small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::time::Duration;
@@ -33,21 +33,14 @@ fn the_fleet_series_has_every_agents_battery_state_and_counters_at_each_archived
 -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
     let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
-    let spec = json!({
-        "name": "agent series",
-        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
-        "grid": {"dx_m": 500.0, "dy_m": 500.0},
-        "model": {
-            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
-            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
-            "noise_std": 0.5, "components": 1
-        },
-        "sample_period_s": 5.0,
-        "target": {"default": 0.7},
-        "safety": {"separation_m": 10.0, "base": [500.0, 300.0]},
-        "clock": {"mode": "lockstep", "deadline_s": 30.0},
-        "duration_s": 5.0 * (STEPS + 10) as f64
-    });
+    let mut spec = small_mission_spec(
+        "agent series",
+        1,
+        json!({"mode": "lockstep", "deadline_s": 30.0}),
+        5.0 * (STEPS + 10) as f64,
+    );
+    spec["grid"] = json!({"dx_m": 500.0, "dy_m": 500.0});
+    spec["safety"]["separation_m"] = json!(10.0);
     let m: MissionView = http
         .post(format!("{}/api/missions", server.url))
         .bearer_auth(ADMIN)

@@ -9,7 +9,7 @@
 //! - A refusal never says which agent owns the token presented.
 
 use clarity_server::api::{AgentCredentials, MissionView};
-use clarity_tests::start_server_with;
+use clarity_tests::{small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::io::{Read, Write};
@@ -20,21 +20,12 @@ use std::time::{Duration, Instant};
 const ADMIN: &str = "credentials-admin";
 
 fn spec() -> Value {
-    json!({
-        "name": "credentials",
-        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
-        "grid": {"dx_m": 250.0, "dy_m": 250.0},
-        "model": {
-            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
-            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
-            "noise_std": 0.5, "components": 1
-        },
-        "sample_period_s": 5.0,
-        "target": {"default": 0.7},
-        "safety": {"separation_m": 50.0, "base": [500.0, 300.0]},
-        "clock": {"mode": "lockstep", "deadline_s": 600.0},
-        "duration_s": 600.0
-    })
+    small_mission_spec(
+        "credentials",
+        1,
+        json!({"mode": "lockstep", "deadline_s": 600.0}),
+        600.0,
+    )
 }
 
 fn mission(http: &Client, url: &str) -> anyhow::Result<u64> {

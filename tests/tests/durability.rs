@@ -14,7 +14,7 @@ use clarity_server::api::{
     AgentCredentials, AgentStatus, AgentView, ClockSpec, MapView, MissionStatus, MissionView,
 };
 use clarity_sim::launch::{AdminClient, ServerProcess};
-use clarity_tests::{small_scenario, spawn_agent, start_server_with};
+use clarity_tests::{small_mission_spec, small_scenario, spawn_agent, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::path::Path;
@@ -199,21 +199,14 @@ fn refusal_counts_survive_a_kill() -> anyhow::Result<()> {
     let mut server = start(&db, "127.0.0.1:0")?;
     let bind = server.url.trim_start_matches("http://").to_string();
     let http = Client::builder().timeout(Duration::from_secs(60)).build()?;
-    let spec = json!({
-        "name": "refusal counts",
-        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
-        "grid": {"dx_m": 500.0, "dy_m": 500.0},
-        "model": {
-            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
-            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
-            "noise_std": 0.5, "components": 1
-        },
-        "sample_period_s": 5.0,
-        "target": {"default": 0.7},
-        "safety": {"separation_m": 10.0, "base": [500.0, 300.0]},
-        "clock": {"mode": "lockstep", "deadline_s": 30.0},
-        "duration_s": 100.0
-    });
+    let mut spec = small_mission_spec(
+        "refusal counts",
+        1,
+        json!({"mode": "lockstep", "deadline_s": 30.0}),
+        100.0,
+    );
+    spec["grid"] = json!({"dx_m": 500.0, "dy_m": 500.0});
+    spec["safety"]["separation_m"] = json!(10.0);
     let m: MissionView = http
         .post(format!("{}/api/missions", server.url))
         .bearer_auth(ADMIN)

@@ -4,7 +4,7 @@
 //! per-step limits (tests/tests/step_limits.rs).
 
 use clarity_server::api::{AgentCredentials, MissionView};
-use clarity_tests::start_server_with;
+use clarity_tests::{small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::time::Duration;
@@ -23,21 +23,14 @@ fn plans_are_bounded_per_plan_and_per_mission() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
     let http = Client::builder().timeout(Duration::from_secs(60)).build()?;
     // Accelerated ×1 with 60 s steps: every proposal below is decided on arrival in step 0.
-    let spec = json!({
-        "name": "memory bounds",
-        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0},
-        "grid": {"dx_m": 250.0, "dy_m": 250.0},
-        "model": {
-            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
-            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
-            "noise_std": 0.5, "components": 1
-        },
-        "sample_period_s": 60.0,
-        "target": {"default": 0.7},
-        "safety": {"separation_m": 10.0, "base": [500.0, 300.0]},
-        "clock": {"mode": "accelerated", "factor": 1.0},
-        "duration_s": 6000.0
-    });
+    let mut spec = small_mission_spec(
+        "memory bounds",
+        1,
+        json!({"mode": "accelerated", "factor": 1.0}),
+        6000.0,
+    );
+    spec["sample_period_s"] = json!(60.0);
+    spec["safety"]["separation_m"] = json!(10.0);
     let m: MissionView = http
         .post(format!("{}/api/missions", server.url))
         .bearer_auth(ADMIN)
