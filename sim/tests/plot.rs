@@ -162,14 +162,74 @@ fn no_runs_or_no_finite_data_is_an_error_not_a_panic() {
     ));
 }
 
+/// An axis's tick labels: (value, pixel position along the axis) each.
+type Ticks = Vec<(f64, f64)>;
+
+/// The numeric tick labels of a chart's axes (x, y), read from its SVG: the y axis's are
+/// right-aligned (`text-anchor="end"`), the x axis's centred.
+fn tick_labels(svg: &str) -> (Ticks, Ticks) {
+    let (mut x_ticks, mut y_ticks) = (Vec::new(), Vec::new());
+    for chunk in svg.split("<text").skip(1) {
+        let Some((tag, rest)) = chunk.split_once('>') else {
+            continue;
+        };
+        let Some((body, _)) = rest.split_once("</text>") else {
+            continue;
+        };
+        let Ok(value) = body.trim().parse::<f64>() else {
+            continue;
+        };
+        let attr = |name: &str| -> f64 {
+            let key = format!(" {name}=\"");
+            let start = tag.find(&key).expect("text without position") + key.len();
+            tag[start..].split('"').next().unwrap().parse().unwrap()
+        };
+        if tag.contains("text-anchor=\"end\"") {
+            y_ticks.push((value, attr("y")));
+        } else if tag.contains("text-anchor=\"middle\"") && !tag.contains("rotate") {
+            x_ticks.push((value, attr("x")));
+        }
+    }
+    (x_ticks, y_ticks)
+}
+
+/// Asserts that an axis's ticks span a proper interval around `value`: at least two distinct tick
+/// values at distinct positions, the lowest below `value` and the highest above it.
+fn assert_spans(axis: &str, ticks: &[(f64, f64)], value: f64) {
+    let lo = ticks.iter().map(|t| t.0).fold(f64::INFINITY, f64::min);
+    let hi = ticks.iter().map(|t| t.0).fold(f64::NEG_INFINITY, f64::max);
+    assert!(
+        lo < value && value < hi,
+        "{axis} axis ticks {ticks:?} do not span a proper interval around {value}"
+    );
+    let first = ticks.first().unwrap().1;
+    assert!(
+        ticks.iter().any(|t| t.1 != first),
+        "{axis} axis ticks {ticks:?} all sit at one position"
+    );
+}
+
 #[test]
 fn a_constant_series_still_gets_a_non_degenerate_axis() {
     let path = scratch("constant").join("flat.svg");
     let runs = vec![("flat".to_string(), vec![(0.0, 0.5), (10.0, 0.5)])];
     plot_series(&path, "flat", "y", &runs, None, None).unwrap();
-    elements(&std::fs::read_to_string(&path).unwrap());
+    let svg = std::fs::read_to_string(&path).unwrap();
+    elements(&svg);
+    let (x_ticks, y_ticks) = tick_labels(&svg);
+    // y is constant at 0.5: its axis is still an interval around it, not the point 0.5..0.5.
+    assert_spans("y", &y_ticks, 0.5);
+    assert_spans("x", &x_ticks, 5.0);
+
+    // A single point is constant in both x and y: both axes get an interval around it.
+    let path = scratch("constant").join("one.svg");
     let single = vec![("one".to_string(), vec![(3.0, 0.5)])];
     plot_series(&path, "one point", "y", &single, None, None).unwrap();
+    let svg = std::fs::read_to_string(&path).unwrap();
+    elements(&svg);
+    let (x_ticks, y_ticks) = tick_labels(&svg);
+    assert_spans("y", &y_ticks, 0.5);
+    assert_spans("x", &x_ticks, 3.0);
 }
 
 fn record(t: f64, clarity: f64, rmse: f64) -> StepRecord {
