@@ -352,6 +352,32 @@ fn a_mission_with_a_duration_finishes_and_later_steps_are_gone() {
     a.propose(2, Value::Null).refused(409, None);
 }
 
+/// Pauses a timed mission between two steps: its clock stops, and once the step already closing
+/// (if any) is assimilated no step can close until it resumes. Returns the paused view.
+fn pause_between_steps(server: &Server, id: u64) -> Value {
+    let paused = server
+        .admin("POST", &format!("/api/missions/{id}/pause"), None)
+        .ok();
+    assert_eq!(paused["status"], "paused", "{paused}");
+    let until = Instant::now() + Duration::from_secs(30);
+    loop {
+        let view = server.get(&format!("/api/missions/{id}")).ok();
+        assert_eq!(view["status"], "paused", "{view}");
+        if view["phase"] != "assimilating" {
+            return view;
+        }
+        assert!(Instant::now() < until, "step never assimilated: {view}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn resume(server: &Server, id: u64) {
+    let view = server
+        .admin("POST", &format!("/api/missions/{id}/resume"), None)
+        .ok();
+    assert_eq!(view["status"], "running", "{view}");
+}
+
 #[test]
 fn an_accelerated_mission_steps_on_its_own_and_decides_proposals_on_arrival() {
     let server = Server::start(&[]);
@@ -361,30 +387,31 @@ fn an_accelerated_mission_steps_on_its_own_and_decides_proposals_on_arrival() {
     let id = server.mission(&s);
     let a = server.agent(id);
     let b = server.agent(id);
-    let state = a.step(0);
-    assert_eq!(state["step"], 0);
-    // Decided at once, in arrival order: a first, so b's crossing plan is refused.
-    let pa = line_plan(0.0, [100.0, 400.0], [900.0, 400.0], 8, 5.0);
-    let pb = line_plan(0.0, [300.0, 0.0], [700.0, 800.0], 8, 5.0);
-    let oa = a.propose(0, pa);
-    let ob = b.propose(0, pb);
-    if oa.status.is_success() && ob.status.is_success() {
-        assert_eq!(oa.body["accepted"], true, "{oa:?}");
-        assert_eq!(ob.body["accepted"], false, "{ob:?}");
-    } else {
-        // The clock moved on between the two: a stale step is refused, never decided late.
-        assert!(oa.status.as_u16() == 409 || ob.status.as_u16() == 409);
-    }
+    assert_eq!(a.step(0)["step"], 0);
+    // Paused, the clock cannot move on between the two proposals: both are for the current step,
+    // decided at once, in arrival order: a first, so b's crossing plan is refused.
+    let k = pause_between_steps(&server, id)["step"].as_u64().unwrap();
+    assert_eq!(a.step(k)["step"], k);
+    let t0 = k as f64 * DT;
+    let pa = line_plan(t0, [100.0, 400.0], [900.0, 400.0], 8, 5.0);
+    let pb = line_plan(t0, [300.0, 0.0], [700.0, 800.0], 8, 5.0);
+    let oa = a.propose(k, pa).ok();
+    let ob = b.propose(k, pb).ok();
+    assert_eq!(oa["accepted"], true, "{oa}");
+    assert_eq!(ob["accepted"], false, "{ob}");
+    resume(&server, id);
     // The clock advances without any report.
     let started = Instant::now();
-    let s3 = a.step(3);
-    assert_eq!(s3["time_s"], 15.0);
+    let s3 = a.step(k + 3);
+    assert_eq!(s3["time_s"], (k + 3) as f64 * DT);
     assert!(started.elapsed() < Duration::from_secs(5));
-    // A reading between two step times waits for the later one, then is assimilated there.
-    let view = server.get(&format!("/api/missions/{id}")).ok();
+    // A reading between two step times waits for the later one, then is assimilated there (paused
+    // while it is sent, so step k+1 cannot close before it arrives).
+    let view = pause_between_steps(&server, id);
     let k = view["step"].as_u64().unwrap();
     let t = (k + 1) as f64 * DT + 0.5;
     a.measure(None, &[(0, t, [300.0, 300.0], [1.0, 1.0])]).ok();
+    resume(&server, id);
     let later = a.step(k + 2);
     assert_eq!(later["visits"], json!([[300.0, 300.0]]));
 }
