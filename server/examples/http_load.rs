@@ -1,23 +1,54 @@
-//! Loopback figures (ignored by default; `cargo test --release -p clarity-server --test http_load
-//! -- --ignored --nocapture`): measurement ingest throughput, clarity-map query latency under
-//! concurrent readers, and the wall time of lockstep steps with scripted agents. Bounded in count
-//! and time; prints the figures.
+//! Loopback figures (server/docs/api.md, "Measured on loopback"): measurement ingest throughput,
+//! clarity-map query latency under concurrent readers, and the wall time of lockstep steps with
+//! scripted agents, against the real `clarity-server` binary. Bounded in count and time; prints the
+//! figures.
+//!
+//! `cargo build --release -p clarity-server && cargo run --release -p clarity-server --example
+//! http_load`: it runs the `clarity-server` of its own profile (target/release/), or the one
+//! `CLARITY_SERVER_BIN` names.
 
+// The tests' helpers start the server at `env!("CARGO_BIN_EXE_clarity-server")`, which Cargo sets
+// for tests only: here the name is shadowed to find the binary at run time instead.
+macro_rules! env {
+    ("CARGO_BIN_EXE_clarity-server") => {
+        crate::server_bin()
+    };
+}
+
+#[path = "../tests/http_support/mod.rs"]
 mod http_support;
 
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use http_support::{Server, spec};
 use serde_json::Value;
+
+/// `$CLARITY_SERVER_BIN`, else `clarity-server` in this example's profile folder.
+fn server_bin() -> PathBuf {
+    if let Some(p) = std::env::var_os("CLARITY_SERVER_BIN") {
+        return PathBuf::from(p);
+    }
+    let exe = std::env::current_exe().expect("this example's path");
+    let bin = exe
+        .parent()
+        .and_then(|examples| examples.parent())
+        .expect("target/<profile>/examples/")
+        .join("clarity-server");
+    assert!(
+        bin.exists(),
+        "{} is missing: build it first (cargo build [--release] -p clarity-server) or set CLARITY_SERVER_BIN",
+        bin.display()
+    );
+    bin
+}
 
 fn percentile(sorted: &[Duration], p: f64) -> Duration {
     let i = ((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1;
     sorted[i]
 }
 
-#[test]
-#[ignore]
-fn loopback_ingest_query_and_step_figures() {
+fn main() {
     let server = Server::start(&[]);
     let id = server.mission(&spec(30.0));
     let agents: Vec<_> = (0..10).map(|_| server.agent(id)).collect();
