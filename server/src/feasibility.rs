@@ -17,94 +17,15 @@
 //! The bounds are the point model's (math.md §4), for a Matérn-1/2 temporal kernel (the closed
 //! form). For smoother kernels the report holds a warning naming `model.temporal.kind` instead.
 
-use serde::{Deserialize, Serialize};
-use utoipa::ToSchema;
-
-use crate::api::{FieldError, MissionSpec};
+use crate::api::{
+    FeasibilityReport, FeasibilityWarning, FieldError, FleetRow, MissionSpec, TargetCheck,
+};
 use crate::dwell::{fleet_bound_of_rate, held_clarity, sensing_to_hold, total_sensing_rate};
 use crate::grid::Grid;
 use crate::mission::MAX_AGENTS;
 
 /// Fleet sizes every report gives the bound for (the thesis flies 3 and 10).
 pub const FLEET_SIZES: std::ops::RangeInclusive<u64> = 1..=10;
-
-/// One target of the mission against what a dwelling drone can hold.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct TargetCheck {
-    /// The spec's JSON path of the target: `target.default` or `target.regions[i].target`.
-    pub field: String,
-    pub target: f64,
-    /// Grid cells whose target it is (later regions override earlier ones; a region may have none).
-    pub cells: usize,
-    /// Seconds one drone dwelling at a point takes from the prior to the target (0 at or below
-    /// the prior); null when the target is at or above the hold limit.
-    pub dwell_time_from_prior_s: Option<f64>,
-    /// The target is at or above q∞: no single drone reaches it, however long it stays.
-    pub unreachable_by_one_drone: bool,
-    /// The fewest drones that reach it sensing the point all at once (ρ = 1 for each: a lower
-    /// bound, the separation keeps them apart); 0 at or below the prior, null at clarity 1.
-    pub drones_at_point_needed: Option<u64>,
-}
-
-/// The fleet bound for one fleet size.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct FleetRow {
-    pub agents: u64,
-    /// NΓ/M (1/s): the fleet's sensing spread evenly over the grid.
-    pub mean_sensing_per_s: f64,
-    /// q_ss(NΓ/M): no fleet of this size holds a higher mean clarity over the grid.
-    pub mean_clarity_bound: f64,
-    /// The largest fraction of cells that can be at or above their target at once under that
-    /// mean (every cell stays at or above the prior).
-    pub fraction_at_target_bound: f64,
-    /// The bound is at or above the mean target.
-    pub mean_target_holdable: bool,
-}
-
-/// Something about the targets a user should know before launch.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct FeasibilityWarning {
-    /// The spec's JSON path it is about (`target.regions[0].target`, `target`,
-    /// `model.temporal.kind`).
-    pub field: String,
-    pub message: String,
-}
-
-/// What the mission's targets ask against what its drones can hold (math.md §4).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct FeasibilityReport {
-    /// 1/(1 + σ²): every point starts here and decays back to it.
-    pub prior_clarity: f64,
-    /// S₀ = 1/(ΔT σ_m²) (1/s): the sensing rate of a drone dwelling at a point.
-    pub dwell_sensing_per_s: f64,
-    /// q∞(S₀): the highest clarity one dwelling drone can hold; null without the closed form
-    /// (a temporal kernel smoother than Matérn-1/2), when nothing below is checked.
-    pub hold_limit: Option<f64>,
-    /// M: grid cells.
-    pub grid_points: usize,
-    /// The target map's mean over the grid.
-    pub mean_target: f64,
-    /// Γ (1/s): the largest total sensing rate one drone spreads over the grid.
-    pub per_agent_sensing_per_s: f64,
-    /// `target.default` first, then each region in order.
-    pub targets: Vec<TargetCheck>,
-    /// N = 1..=10, and the least N that could hold the mean target if that is more (up to the
-    /// 256 agents a mission takes).
-    pub fleet: Vec<FleetRow>,
-    /// The fewest drones whose bound reaches the mean target: fewer can never hold it (a
-    /// necessary count, not a sufficient one); 0 if the prior already does, null if no number
-    /// can (a mean target of 1).
-    pub min_agents: Option<u64>,
-    /// Targets beyond reach and anything else to fix; empty when every check passes.
-    pub warnings: Vec<FeasibilityWarning>,
-}
-
-impl FeasibilityReport {
-    /// The warning about `field`, if any.
-    pub fn warning(&self, field: &str) -> Option<&FeasibilityWarning> {
-        self.warnings.iter().find(|w| w.field == field)
-    }
-}
 
 /// The region whose target a cell centre takes: the last one containing it (the rule of
 /// [`MissionSpec::target_map`]).

@@ -2,10 +2,10 @@
 //! limit, the fleet's mean-clarity bound, and the warnings a user sees before launch. Oracles: the
 //! stationary precision of the point model solved by hand, and the spec's own target map.
 
-use clarity_server::api::MissionSpec;
+use clarity_server::api::{FeasibilityReport, MissionSpec};
 use clarity_server::dwell::hold_limit;
 use clarity_server::estimator::DEFAULT_MEMORY_BUDGET;
-use clarity_server::feasibility::{FLEET_SIZES, FeasibilityReport, report};
+use clarity_server::feasibility::{FLEET_SIZES, report};
 use clarity_server::mission::MAX_AGENTS;
 use serde_json::{Value, json};
 

@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use clarity_server::analysis::{
     DwellRequest, DwellView, PerceivabilityRequest, PerceivabilityView, RegionWire, RobotWire,
 };
-use clarity_server::feasibility::FeasibilityReport;
+use clarity_server::api::FeasibilityReport;
 
 fn robot_text(r: &RobotWire) -> String {
     match r {

@@ -7,8 +7,7 @@ use std::path::PathBuf;
 use std::process::{Command, Output, Stdio};
 
 use clarity_server::analysis::{self, DwellRequest, PerceivabilityRequest};
-use clarity_server::api::MissionSpec;
-use clarity_server::feasibility::FeasibilityReport;
+use clarity_server::api::{FeasibilityReport, MissionSpec};
 use serde_json::{Value, json};
 
 /// Runs `clarity-sim args`, with `stdin` piped in if given.

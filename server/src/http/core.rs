@@ -44,11 +44,11 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crate::api::{
-    AgentBrief, AgentStatus, AgentSummary, AgentView, ClockSpec, CommitBrief, GridInfo,
-    HistoryPoint, MeasurementAck, MeasurementBatch, MissionSpec, MissionStatus, MissionView, Phase,
-    ProposalOutcome, StatsView, StepEvent, StepRefusal, StepState, Telemetry, TruthUpload,
+    AgentBrief, AgentStatus, AgentSummary, AgentView, ClockSpec, CommitBrief, FeasibilityReport,
+    GridInfo, HistoryPoint, MeasurementAck, MeasurementBatch, MissionSpec, MissionStatus,
+    MissionView, Phase, ProposalOutcome, StatsView, StepEvent, StepRefusal, StepState, Telemetry,
+    TruthUpload,
 };
-use crate::feasibility::FeasibilityReport;
 use crate::grid::Grid;
 use crate::mission::{Arbiter, ClarityStats, Reading};
 use crate::plan::Plan;
@@ -204,7 +204,7 @@ pub struct StepJob {
     pub batch: Vec<Reading>,
 }
 
-/// Every change of a mission's state. The journaled ones ([`super::store::journaled`]) are what
+/// Every change of a mission's state. The journaled ones ([`Change::is_journaled`]) are what
 /// the store writes and a restart replays, so their serialised form is the storage format.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 #[serde(tag = "change", rename_all = "snake_case")]
@@ -267,6 +267,16 @@ pub enum Change {
     Finish {
         error: Option<String>,
     },
+}
+
+impl Change {
+    /// Whether the change goes into the journal: everything but the derived maps and heartbeats.
+    pub fn is_journaled(&self) -> bool {
+        !matches!(
+            self,
+            Change::StepReady(_) | Change::Heartbeat { .. } | Change::Touch { .. }
+        )
+    }
 }
 
 /// An agent's refused readings so far, and of them the late ones.
@@ -1301,7 +1311,7 @@ impl MissionCore {
     pub fn apply(&mut self, change: Change, now: Instant) -> Effect {
         if let Change::StepReady(maps) = &change {
             self.journal.push(Change::Assimilated { step: maps.step });
-        } else if super::store::journaled(&change) {
+        } else if change.is_journaled() {
             self.journal.push(change.clone());
         }
         match change {

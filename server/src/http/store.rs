@@ -216,14 +216,6 @@ fn failed(reason: String) -> oneshot::Receiver<Result<(), String>> {
     rx
 }
 
-/// Whether a change goes into the journal: everything but the derived maps and heartbeats.
-pub fn journaled(change: &Change) -> bool {
-    !matches!(
-        change,
-        Change::StepReady(_) | Change::Heartbeat { .. } | Change::Touch { .. }
-    )
-}
-
 /// A stored spec. A spec stored before missions chose their assimilation has no `assimilation`:
 /// it ran the white update (the only one then), so it is restored as `white`, and its replay gives
 /// the maps it gave before, bit for bit. (A new request without the field gets `conservative`.)
