@@ -44,12 +44,11 @@ pub enum ModelError {
     },
 }
 
+/// [`clarity_server::error::positive`], its refusal (not finite or not > 0) as
+/// [`ModelError::NotPositive`].
 pub(crate) fn positive(field: &'static str, value: f64) -> Result<f64, ModelError> {
-    if value.is_finite() && value > 0.0 {
-        Ok(value)
-    } else {
-        Err(ModelError::NotPositive { field, value })
-    }
+    clarity_server::error::positive(field, value)
+        .map_err(|_| ModelError::NotPositive { field, value })
 }
 
 pub(crate) fn non_negative(field: &'static str, value: f64) -> Result<f64, ModelError> {

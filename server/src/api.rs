@@ -76,13 +76,13 @@ fn finite(field: &str, v: f64) -> Check {
     }
 }
 
+/// [`crate::error::positive`] for a field named by its JSON path (not a `&'static str`): a value
+/// that is not finite is refused by [`finite`] first, with its message.
 fn positive(field: &str, v: f64) -> Check {
     finite(field, v)?;
-    if v > 0.0 {
-        Ok(())
-    } else {
-        Err(FieldError::new(field, format!("must be > 0, got {v}")))
-    }
+    crate::error::positive("", v)
+        .map(drop)
+        .map_err(|_| FieldError::new(field, format!("must be > 0, got {v}")))
 }
 
 fn unit(field: &str, v: f64) -> Check {

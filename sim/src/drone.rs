@@ -129,12 +129,11 @@ impl DroneError {
     }
 }
 
+/// [`clarity_server::error::positive`], its refusal (not finite or not > 0) as
+/// [`DroneError::NotPositive`].
 fn positive(field: &'static str, value: f64) -> Result<f64, DroneError> {
-    if value.is_finite() && value > 0.0 {
-        Ok(value)
-    } else {
-        Err(DroneError::NotPositive { field, value })
-    }
+    clarity_server::error::positive(field, value)
+        .map_err(|_| DroneError::NotPositive { field, value })
 }
 
 fn non_negative(field: &'static str, value: f64) -> Result<f64, DroneError> {

@@ -88,12 +88,11 @@ pub(crate) fn param(field: &'static str, reason: &'static str, value: f64) -> Co
     }
 }
 
+/// [`clarity_server::error::positive`], its refusal (not finite or not > 0) as a
+/// [`CoverageError::Parameter`].
 pub(crate) fn positive(field: &'static str, value: f64) -> Result<f64, CoverageError> {
-    if value.is_finite() && value > 0.0 {
-        Ok(value)
-    } else {
-        Err(param(field, "must be finite and > 0", value))
-    }
+    clarity_server::error::positive(field, value)
+        .map_err(|_| param(field, "must be finite and > 0", value))
 }
 
 /// A read-only, validated view of a clarity map: a regular grid and one value in [0, 1] per cell
