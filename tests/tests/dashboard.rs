@@ -1530,7 +1530,17 @@ fn page_keeps_up(run: Duration, name: &str) -> anyhow::Result<()> {
     let mut lags = Vec::new();
     let mut heap_peak = 0.0f64;
     // The heap after a collection, every 10 s: a leak shows as a steady rise, noise does not.
-    let mut heap_series = vec![(0.0, m0.get("JSHeapUsedSize").copied().unwrap_or(0.0) / 1e6)];
+    // The heap in MB; Chromium always reports it, so a missing metric is an error, not 0 MB.
+    let mb = |m: &std::collections::HashMap<String, f64>| -> anyhow::Result<f64> {
+        match m.get("JSHeapUsedSize") {
+            Some(bytes) => Ok(bytes / 1e6),
+            None => anyhow::bail!(
+                "Performance.getMetrics reported no JSHeapUsedSize (metrics: {:?}): the heap check cannot run",
+                m.keys().collect::<Vec<_>>()
+            ),
+        }
+    };
+    let mut heap_series = vec![(0.0, mb(&m0)?)];
     let mut next_gc = 10;
     while t0.elapsed() < run {
         std::thread::sleep(Duration::from_secs(1));
@@ -1538,12 +1548,7 @@ fn page_keeps_up(run: Duration, name: &str) -> anyhow::Result<()> {
         lags.push(d["latestStep"].as_i64().unwrap_or(0) - d["drawnStep"].as_i64().unwrap_or(0));
         let elapsed = t0.elapsed().as_secs();
         let gc = elapsed >= next_gc && t0.elapsed() + Duration::from_secs(5) < run;
-        let heap = dash
-            .metrics(gc)?
-            .get("JSHeapUsedSize")
-            .copied()
-            .unwrap_or(0.0)
-            / 1e6;
+        let heap = mb(&dash.metrics(gc)?)?;
         heap_peak = heap_peak.max(heap);
         if gc {
             heap_series.push((t0.elapsed().as_secs_f64(), heap));
@@ -1552,8 +1557,17 @@ fn page_keeps_up(run: Duration, name: &str) -> anyhow::Result<()> {
     }
     let wall = t0.elapsed().as_secs_f64();
     let d1 = dash.debug()?;
+    // The server's latest step now: the page must reach it, however fast this machine steps.
+    let server_step = admin
+        .get::<MissionView>(&format!("/api/missions/{id}"))?
+        .step;
+    let caught_up = dash.wait_for(
+        "the page reaches the server's latest step",
+        30,
+        &format!("const d = clarity.debug(); return d.latestStep >= {server_step} ? d : null"),
+    );
     let m1 = dash.metrics(true)?;
-    heap_series.push((wall, m1.get("JSHeapUsedSize").copied().unwrap_or(0.0) / 1e6));
+    heap_series.push((wall, mb(&m1)?));
     let max_lag = lags.iter().copied().max().unwrap_or(0);
     let mean_lag = lags.iter().sum::<i64>() as f64 / lags.len().max(1) as f64;
     // The growth over the second half of the run, after the page's buffers have filled.
@@ -1563,16 +1577,14 @@ fn page_keeps_up(run: Duration, name: &str) -> anyhow::Result<()> {
         .map_or(0.0, |(_, h)| *h);
     let flown = fleet.stop()?;
     dash.screenshot("40x40-10-drones")?;
+    let delta = |k: &str| d1[k].as_i64().unwrap_or(0) - d0[k].as_i64().unwrap_or(0);
     let rate = |k: &str| (d1[k].as_f64().unwrap_or(0.0) - d0[k].as_f64().unwrap_or(0.0)) / wall;
-    let mb = |m: &std::collections::HashMap<String, f64>| {
-        m.get("JSHeapUsedSize").copied().unwrap_or(0.0) / 1e6
-    };
     let get =
         |m: &std::collections::HashMap<String, f64>, k: &str| m.get(k).copied().unwrap_or(f64::NAN);
     let server_rate = rate("latestStep");
     let events_rate = rate("events");
     let draws_rate = rate("fieldDraws");
-    let (heap0, heap1) = (mb(&m0), mb(&m1));
+    let (heap0, heap1) = (mb(&m0)?, mb(&m1)?);
     let (nodes0, nodes1) = (get(&m0, "Nodes"), get(&m1, "Nodes"));
     let lagged = d1["lagged"].as_i64().unwrap_or(0);
     let figures = json!({
@@ -1581,6 +1593,9 @@ fn page_keeps_up(run: Duration, name: &str) -> anyhow::Result<()> {
         "drones": 10,
         "steps_flown_by_the_drones": flown,
         "server_steps_per_s": server_rate,
+        "server_step_at_end": server_step,
+        "page_steps_seen": delta("latestStep"),
+        "page_step_events": delta("events"),
         "page_events_per_s": events_rate,
         "page_field_draws_per_s": draws_rate,
         "page_maps_fetched_per_s": rate("mapsFetched"),
@@ -1603,14 +1618,25 @@ fn page_keeps_up(run: Duration, name: &str) -> anyhow::Result<()> {
     eprintln!("{name}: {text}");
     let errors = dash.unexpected_errors(|_| false);
     assert!(errors.is_empty(), "console errors: {errors:#?}");
+    // Counted in steps, not per wall second, so a slow machine (which steps slower) passes and a
+    // page that misses steps fails: the page had a step event for every step it advanced over
+    // (none skipped), the field was redrawn, and the page then reached the server's latest step.
+    let (steps_seen, step_events) = (delta("latestStep"), delta("events"));
     assert!(
-        server_rate >= 5.0,
-        "the server made only {server_rate:.1} steps/s: the check needs ≥ 5"
+        steps_seen > 0,
+        "the page saw no step in {wall:.0} s: {text}"
     );
     assert!(
-        draws_rate >= 5.0 && events_rate >= 0.95 * server_rate,
-        "the page fell behind: {text}"
+        step_events >= steps_seen,
+        "the page advanced {steps_seen} steps on only {step_events} step events: {text}"
     );
+    assert!(
+        delta("fieldDraws") > 0,
+        "the page never redrew the field: {text}"
+    );
+    if let Err(e) = caught_up {
+        anyhow::bail!("the page fell behind the server: {e}; {text}");
+    }
     assert!(
         max_lag <= 12 && mean_lag <= 3.0,
         "the map lagged behind: {text}"
