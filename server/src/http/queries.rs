@@ -488,16 +488,7 @@ pub async fn series_csv(
             cell(h.rmse)
         );
     }
-    let disposition = format!("attachment; filename=\"mission-{id}-series.csv\"");
-    let mut headers = HeaderMap::new();
-    headers.insert(
-        header::CONTENT_TYPE,
-        HeaderValue::from_static("text/csv; charset=utf-8"),
-    );
-    if let Ok(v) = HeaderValue::from_str(&disposition) {
-        headers.insert(header::CONTENT_DISPOSITION, v);
-    }
-    Ok((headers, csv).into_response())
+    Ok(csv_attachment(&format!("mission-{id}-series.csv"), csv))
 }
 
 /// A step of the fleet's trajectories; default the latest.
@@ -679,7 +670,12 @@ pub async fn agents_series_csv(
             );
         }
     }
-    let disposition = format!("attachment; filename=\"mission-{id}-drones.csv\"");
+    Ok(csv_attachment(&format!("mission-{id}-drones.csv"), csv))
+}
+
+/// A CSV body served as a download named `filename`.
+fn csv_attachment(filename: &str, csv: String) -> Response {
+    let disposition = format!("attachment; filename=\"{filename}\"");
     let mut headers = HeaderMap::new();
     headers.insert(
         header::CONTENT_TYPE,
@@ -688,7 +684,7 @@ pub async fn agents_series_csv(
     if let Ok(v) = HeaderValue::from_str(&disposition) {
         headers.insert(header::CONTENT_DISPOSITION, v);
     }
-    Ok((headers, csv).into_response())
+    (headers, csv).into_response()
 }
 
 /// Query of a recording.
