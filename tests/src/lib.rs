@@ -23,6 +23,38 @@ pub fn start_server_with(args: &[&str]) -> anyhow::Result<ServerProcess> {
     ServerProcess::start(&sibling_binary("clarity-server")?, &args, quiet)
 }
 
+/// Creates a mission from `spec` on the server at `server_url` with the admin token; its view.
+pub fn create_mission(
+    http: &reqwest::blocking::Client,
+    server_url: &str,
+    admin: &str,
+    spec: &serde_json::Value,
+) -> anyhow::Result<clarity_server::api::MissionView> {
+    Ok(http
+        .post(format!("{server_url}/api/missions"))
+        .bearer_auth(admin)
+        .json(spec)
+        .send()?
+        .error_for_status()?
+        .json()?)
+}
+
+/// Registers an agent in the mission at `mission_url` (`…/api/missions/{id}`) with the admin
+/// token; its credentials.
+pub fn register_agent(
+    http: &reqwest::blocking::Client,
+    mission_url: &str,
+    admin: &str,
+) -> anyhow::Result<clarity_server::api::AgentCredentials> {
+    Ok(http
+        .post(format!("{mission_url}/agents"))
+        .bearer_auth(admin)
+        .json(&serde_json::json!({}))
+        .send()?
+        .error_for_status()?
+        .json()?)
+}
+
 /// The thesis mission shrunk to 4 × 3 km on a 250 m grid (16 × 12 cells) for `duration` s, with the
 /// thesis's model and synthetic truth, and optionally one no-fly zone in the middle.
 pub fn small_scenario(duration: f64, zone: bool) -> anyhow::Result<Scenario> {

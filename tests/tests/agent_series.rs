@@ -6,8 +6,8 @@
 //! Before: no such route (404); the batteries and counters of past steps were only in the SSE
 //! events a page happened to receive.
 
-use clarity_server::api::{AgentCredentials, FleetSeriesStep, MissionView, StepState};
-use clarity_tests::{small_mission_spec, start_server_with};
+use clarity_server::api::{FleetSeriesStep, StepState};
+use clarity_tests::{create_mission, register_agent, small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::time::Duration;
@@ -41,22 +41,10 @@ fn the_fleet_series_has_every_agents_battery_state_and_counters_at_each_archived
     );
     spec["grid"] = json!({"dx_m": 500.0, "dy_m": 500.0});
     spec["safety"]["separation_m"] = json!(10.0);
-    let m: MissionView = http
-        .post(format!("{}/api/missions", server.url))
-        .bearer_auth(ADMIN)
-        .json(&spec)
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
     let url = format!("{}/api/missions/{}", server.url, m.id);
     // Registered after step 0 was ready: step 0 has no agent.
-    let c: AgentCredentials = http
-        .post(format!("{url}/agents"))
-        .bearer_auth(ADMIN)
-        .json(&json!({}))
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let c = register_agent(&http, &url, ADMIN)?;
     for k in 0..STEPS {
         let s: StepState = http
             .get(format!("{url}/steps/{k}"))

@@ -3,7 +3,7 @@
 //! once an agent registers its steps come at the clock's pace.
 
 use clarity_server::api::MissionView;
-use clarity_tests::{small_mission_spec, start_server_with};
+use clarity_tests::{create_mission, small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::json;
 use std::time::{Duration, Instant};
@@ -21,13 +21,7 @@ fn a_timed_clock_stands_until_the_first_agent_registers() -> anyhow::Result<()> 
         json!({"mode": "accelerated", "factor": 10.0}),
         600.0,
     );
-    let m: MissionView = http
-        .post(format!("{}/api/missions", server.url))
-        .bearer_auth(ADMIN)
-        .json(&spec)
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
     let view = |http: &Client| -> anyhow::Result<MissionView> {
         Ok(http
             .get(format!("{}/api/missions/{}", server.url, m.id))

@@ -14,7 +14,10 @@ use clarity_server::api::{
     AgentCredentials, AgentStatus, AgentView, ClockSpec, MapView, MissionStatus, MissionView,
 };
 use clarity_sim::launch::{AdminClient, ServerProcess};
-use clarity_tests::{small_mission_spec, small_scenario, spawn_agent, start_server_with};
+use clarity_tests::{
+    create_mission, register_agent, small_mission_spec, small_scenario, spawn_agent,
+    start_server_with,
+};
 use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::path::Path;
@@ -207,20 +210,12 @@ fn refusal_counts_survive_a_kill() -> anyhow::Result<()> {
     );
     spec["grid"] = json!({"dx_m": 500.0, "dy_m": 500.0});
     spec["safety"]["separation_m"] = json!(10.0);
-    let m: MissionView = http
-        .post(format!("{}/api/missions", server.url))
-        .bearer_auth(ADMIN)
-        .json(&spec)
-        .send()?
-        .error_for_status()?
-        .json()?;
-    let c: AgentCredentials = http
-        .post(format!("{}/api/missions/{}/agents", server.url, m.id))
-        .bearer_auth(ADMIN)
-        .json(&json!({}))
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
+    let c = register_agent(
+        &http,
+        &format!("{}/api/missions/{}", server.url, m.id),
+        ADMIN,
+    )?;
     let url = |server: &ServerProcess| format!("{}/api/missions/{}", server.url, m.id);
     let post = |server: &ServerProcess, step: Option<u64>, readings: Value| {
         http.post(format!("{}/measurements", url(server)))

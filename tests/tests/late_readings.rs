@@ -6,8 +6,8 @@
 //! (`GET .../agents`: `readings_refused`, `readings_late`; `/metrics`) and shown in the dashboard's
 //! fleet table.
 
-use clarity_server::api::{AgentCredentials, AgentView, MissionView, StepState};
-use clarity_tests::{small_mission_spec, start_server_with};
+use clarity_server::api::{AgentView, MissionView, StepState};
+use clarity_tests::{create_mission, register_agent, small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
@@ -26,22 +26,14 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
         json!({"mode": "accelerated", "factor": 5.0}),
         600.0,
     );
-    let m: MissionView = http
-        .post(format!("{}/api/missions", server.url))
-        .bearer_auth(ADMIN)
-        .json(&spec)
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
     // The clock starts when the first agent registers.
     let t0 = Instant::now();
-    let c: AgentCredentials = http
-        .post(format!("{}/api/missions/{}/agents", server.url, m.id))
-        .bearer_auth(ADMIN)
-        .json(&json!({}))
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let c = register_agent(
+        &http,
+        &format!("{}/api/missions/{}", server.url, m.id),
+        ADMIN,
+    )?;
     let post = |seq: u64, time: f64| -> anyhow::Result<(u16, Value)> {
         let r = http
             .post(format!("{}/api/missions/{}/measurements", server.url, m.id))

@@ -3,8 +3,8 @@
 //! steps took 382 MiB and 11 MiB per `steps/k` answer). Pending readings are bounded by the
 //! per-step limits (tests/tests/step_limits.rs).
 
-use clarity_server::api::{AgentCredentials, MissionView};
-use clarity_tests::{small_mission_spec, start_server_with};
+use clarity_server::api::AgentCredentials;
+use clarity_tests::{create_mission, small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::time::Duration;
@@ -31,13 +31,7 @@ fn plans_are_bounded_per_plan_and_per_mission() -> anyhow::Result<()> {
     );
     spec["sample_period_s"] = json!(60.0);
     spec["safety"]["separation_m"] = json!(10.0);
-    let m: MissionView = http
-        .post(format!("{}/api/missions", server.url))
-        .bearer_auth(ADMIN)
-        .json(&spec)
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
     let agents: Vec<AgentCredentials> = (0..11)
         .map(|_| -> anyhow::Result<AgentCredentials> {
             Ok(http

@@ -10,8 +10,8 @@
 //! fails at step 99), so a mission at the per-step maximum grew without bound.
 
 use anyhow::Context;
-use clarity_server::api::{AgentCredentials, MeasurementAck, MissionView, StepState};
-use clarity_tests::{small_mission_spec, start_server_with};
+use clarity_server::api::{AgentCredentials, MeasurementAck, StepState};
+use clarity_tests::{create_mission, small_mission_spec, start_server_with};
 use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::time::Duration;
@@ -61,13 +61,7 @@ fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> an
     );
     spec["grid"] = json!({"dx_m": 500.0, "dy_m": 500.0});
     spec["safety"]["separation_m"] = json!(10.0);
-    let m: MissionView = http
-        .post(format!("{}/api/missions", server.url))
-        .bearer_auth(ADMIN)
-        .json(&spec)
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
     let url = format!("{}/api/missions/{}", server.url, m.id);
     let agents: Vec<AgentCredentials> = (0..2)
         .map(|_| -> anyhow::Result<AgentCredentials> {
