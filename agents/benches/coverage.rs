@@ -21,9 +21,9 @@ use clarity_agents::model::SingleIntegrator;
 use clarity_agents::safe_set::{
     Boundary, CircularZone, Geofence, NoFlyZone, PolygonZone, SafeRegion,
 };
-use clarity_server::clarity::SensingModel;
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::clarity::SensingModel;
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use criterion::{Criterion, criterion_group};
 use nalgebra::Vector2;
 use std::hint::black_box;

@@ -5,7 +5,7 @@
 //! (clarity map, visit history, neighbours' commitments) arrive as arguments.
 //!
 //! A step has two phases so that the server can arbitrate separation between them
-//! (`clarity_server::plan`): [`Agent::propose`] runs gatekeeper, and a new commitment is held back
+//! (`clarity_server::mission::plan`): [`Agent::propose`] runs gatekeeper, and a new commitment is held back
 //! from the vehicle until [`Agent::settle`] says whether the server accepted it; a refused one is
 //! reverted and the vehicle keeps following the previous commitment. [`Agent::step`] is both phases
 //! with acceptance, for a fleet that serialises its commitments some other way.

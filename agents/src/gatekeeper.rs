@@ -26,7 +26,7 @@
 //!   Because an agent commits only against the neighbours' *current* commitments, and commitments are
 //!   made one at a time (the fleet must serialise them, e.g. through the server), every pair of current
 //!   commitments was checked by whichever of the two came later: two agents that each stay within their
-//!   tube never come closer than d_sep. The separation geometry is `clarity_server::plan`'s
+//!   tube never come closer than d_sep. The separation geometry is `clarity_server::mission::plan`'s
 //!   ([`segment_gap`](crate::trajectory::PositionTrack::segment_gap) and
 //!   [`rest_gap`](crate::trajectory::PositionTrack::rest_gap)), so the server's arbiter
 //!   (`Plan::separation_from`) accepts whatever gatekeeper accepted against the same neighbours; when
@@ -40,7 +40,7 @@ use crate::backup::BackupController;
 use crate::model::RobotModel;
 use crate::safe_set::SafeSet;
 use crate::trajectory::{Disc, Trajectory};
-use clarity_server::plan::Conflict;
+use clarity_server::mission::plan::Conflict;
 use nalgebra::Vector2;
 use std::time::{Duration, Instant};
 use thiserror::Error;
@@ -177,7 +177,7 @@ impl<M: RobotModel, F: FnMut(f64, &M::State) -> M::Input> NominalPolicy<M> for F
 
 /// Another agent's committed trajectory as shared by the fleet: its reference positions and its tube
 /// radius R_j (its true position stays within R_j of the reference). The wire type of the server.
-pub use clarity_server::plan::Plan as NeighbourPlan;
+pub use clarity_server::mission::plan::Plan as NeighbourPlan;
 
 /// A committed trajectory p_k^com.
 #[derive(Debug, Clone, PartialEq)]

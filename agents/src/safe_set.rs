@@ -173,7 +173,7 @@ impl Geofence {
         Ok(Self { min, max })
     }
     /// The rectangle of a mission domain.
-    pub fn of_domain(domain: &clarity_server::grid::Domain) -> Result<Self, SafeSetError> {
+    pub fn of_domain(domain: &clarity_server::model::grid::Domain) -> Result<Self, SafeSetError> {
         let ([x0, y0], [w, h]) = (domain.origin(), domain.size());
         Self::new(Vector2::new(x0, y0), Vector2::new(x0 + w, y0 + h))
     }

@@ -3,11 +3,11 @@
 //! A trajectory is the samples x_k = x(t0 + k dt), k = 0..n, with their positions as a
 //! [`PositionTrack`]: the piecewise-linear reference between samples and the rest region after the
 //! end, which is what every safety check refers to. The track and [`Disc`] live in
-//! `clarity_server::plan` (the server arbitrates separation on them) and are re-exported here.
+//! `clarity_server::mission::plan` (the server arbitrates separation on them) and are re-exported here.
 
 use nalgebra::Vector2;
 
-pub use clarity_server::plan::{Disc, PositionTrack};
+pub use clarity_server::mission::plan::{Disc, PositionTrack};
 
 /// A trajectory could not be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -13,8 +13,8 @@
 //! b_i = ‖μ_i‖ + z s_i, and a drone takes the largest b_i over every node whose cell its reach
 //! touches.
 
-use clarity_server::estimator::FieldModel;
-use clarity_server::grid::Grid;
+use clarity_server::model::estimator::FieldModel;
+use clarity_server::model::grid::Grid;
 use nalgebra::Vector2;
 use thiserror::Error;
 
@@ -141,8 +141,8 @@ fn cell_reach(grid: &Grid) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use clarity_server::grid::Domain;
-    use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+    use clarity_server::model::grid::Domain;
+    use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
     fn thesis() -> (FieldModel, Grid) {
         let temporal = TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).unwrap();

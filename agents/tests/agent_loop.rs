@@ -16,9 +16,9 @@ use clarity_agents::gatekeeper::{
 };
 use clarity_agents::model::SingleIntegrator;
 use clarity_agents::safe_set::{Boundary, CircularZone, Geofence, NoFlyZone, SafeRegion, SafeSet};
-use clarity_server::clarity::SensingModel;
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::clarity::SensingModel;
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use nalgebra::Vector2;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};

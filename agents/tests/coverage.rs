@@ -11,7 +11,7 @@ use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitH
 use clarity_agents::coverage::{
     ClarityView, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView,
 };
-use clarity_server::grid::{Domain, Grid};
+use clarity_server::model::grid::{Domain, Grid};
 use common::thesis_sensing;
 use nalgebra::Vector2;
 use proptest::prelude::*;

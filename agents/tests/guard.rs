@@ -17,7 +17,7 @@ use clarity_agents::coverage::{
 use clarity_agents::safe_set::{
     Boundary, CircularZone, Geofence, NoFlyZone, PolygonZone, SafeRegion, SafeSet,
 };
-use clarity_server::grid::{Domain, Grid};
+use clarity_server::model::grid::{Domain, Grid};
 use common::thesis_sensing;
 use nalgebra::Vector2;
 use proptest::prelude::*;

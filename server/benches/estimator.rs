@@ -4,9 +4,11 @@
 
 use std::hint::black_box;
 
-use clarity_server::estimator::{Estimator, EstimatorConfig, FieldModel, Kriging, Measurement};
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::estimator::{
+    Estimator, EstimatorConfig, FieldModel, Kriging, Measurement,
+};
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use criterion::{Criterion, criterion_group, criterion_main};
 use faer::Par;
 
@@ -106,7 +108,7 @@ fn bench(c: &mut Criterion) {
                 est.clarity_map_into(&mut clarity).unwrap();
             })
         });
-        // The server's fixed-lag buffer refreshes a kept copy every 4 steps (server/src/lag.rs).
+        // The server's fixed-lag buffer refreshes a kept copy every 4 steps (server/src/mission/lag.rs).
         let mut copy = est.clone();
         g.bench_function("refresh a kept copy", |b| {
             b.iter(|| copy.clone_from(black_box(&est)))

@@ -7,7 +7,7 @@
 use std::hint::black_box;
 use std::time::Duration;
 
-use clarity_server::perceivability::{PerceivabilityProblem, SolverOptions, fig_5_3};
+use clarity_server::preflight::perceivability::{PerceivabilityProblem, SolverOptions, fig_5_3};
 use criterion::{Criterion, criterion_group, criterion_main};
 
 fn problem(dubins: bool, parallel: bool) -> PerceivabilityProblem {

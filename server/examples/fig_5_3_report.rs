@@ -5,7 +5,7 @@
 //!
 //! `cargo run --release -p clarity-server --example fig_5_3_report`
 
-use clarity_server::perceivability::{
+use clarity_server::preflight::perceivability::{
     PerceivabilityProblem, Robot, Scheme, SolverOptions, fig_5_3,
 };
 

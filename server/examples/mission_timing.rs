@@ -5,11 +5,11 @@
 
 use std::time::Instant;
 
-use clarity_server::estimator::{
+use clarity_server::model::estimator::{
     Assimilation, Estimator, EstimatorConfig, FieldModel, Kriging, Measurement,
 };
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
 /// Peak resident memory of this process in bytes (Linux), from /proc/self/status.
 fn peak_rss() -> Option<u64> {

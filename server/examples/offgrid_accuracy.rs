@@ -19,11 +19,11 @@ mod batch_gp;
 use std::time::Instant;
 
 use batch_gp::{Kernel, Space, Time};
-use clarity_server::estimator::{
+use clarity_server::model::estimator::{
     Assimilation, Estimator, EstimatorConfig, FieldModel, Measurement,
 };
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;

@@ -14,9 +14,9 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::error::ModelError;
-use crate::estimator::{Assimilation, FieldModel};
-use crate::grid::{Domain, DomainSpec, Grid};
-use crate::plan::Plan;
+use crate::mission::plan::Plan;
+use crate::model::estimator::{Assimilation, FieldModel};
+use crate::model::grid::{Domain, DomainSpec, Grid};
 
 /// The largest number of field components a mission may have.
 pub const MAX_COMPONENTS: usize = 16;
@@ -551,7 +551,7 @@ impl MissionSpec {
     }
 
     /// The estimation grid, refusing (field `grid`, with the bytes needed) any grid whose filter
-    /// (with its kept copies, [`crate::lag::filter_bytes`]) would exceed `budget` bytes, before the
+    /// (with its kept copies, [`crate::mission::lag::filter_bytes`]) would exceed `budget` bytes, before the
     /// grid is allocated. Call after [`MissionSpec::validate`].
     pub fn grid(&self, budget: u64) -> Result<Grid, FieldError> {
         let domain = Domain::try_from(self.domain).map_err(|e| FieldError::model("domain", &e))?;
@@ -561,7 +561,7 @@ impl MissionSpec {
         let points = cells(w, self.grid.dx_m) * cells(h, self.grid.dy_m);
         let states = self.model.temporal.order();
         let n = points * states as f64;
-        let copies = crate::lag::FILTER_COPIES;
+        let copies = crate::mission::lag::FILTER_COPIES;
         let bytes = n * n * 8.0 * copies as f64;
         if bytes > budget as f64 {
             // Exact in u128 while 8 c n² fits it; past that (n ≥ 2^61) to three digits.
@@ -570,7 +570,7 @@ impl MissionSpec {
                 let e = ModelError::OverMemoryBudget {
                     points: points as u128,
                     states,
-                    bytes_needed: crate::lag::filter_bytes(n),
+                    bytes_needed: crate::mission::lag::filter_bytes(n),
                     budget,
                 };
                 format!(
@@ -976,7 +976,7 @@ pub struct GridInfo {
 
 impl GridInfo {
     /// The shape of a regular grid; `None` for a point set.
-    pub fn of(grid: &crate::grid::Grid) -> Option<Self> {
+    pub fn of(grid: &crate::model::grid::Grid) -> Option<Self> {
         let shape = grid.regular_shape()?;
         let [x0_m, y0_m] = grid.domain().origin();
         Some(GridInfo {
@@ -1277,8 +1277,8 @@ pub mod wire {
     //! Mirrors of the wire forms of model types from other modules, for their OpenAPI schemas only.
     #![allow(dead_code)]
 
-    use crate::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
-    use crate::plan::{Disc, PositionTrack};
+    use crate::mission::plan::{Disc, PositionTrack};
+    use crate::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
     use utoipa::ToSchema;
 
     /// The domain rectangle [x0, x0 + width] × [y0, y0 + height] (m).
@@ -1386,38 +1386,38 @@ pub mod wire {
 schema_by_mirror!(DomainSpec, "DomainSpec", wire::DomainWire);
 schema_by_mirror!(FieldModel, "FieldModel", wire::FieldModelWire);
 schema_by_mirror!(
-    crate::kernel::TemporalKernel,
+    crate::model::kernel::TemporalKernel,
     "TemporalKernel",
     wire::TemporalKernelWire
 );
-schema_by_mirror!(crate::kernel::Matern, "Matern", wire::MaternWire);
+schema_by_mirror!(crate::model::kernel::Matern, "Matern", wire::MaternWire);
 schema_by_mirror!(
-    crate::kernel::SpatialKernel,
+    crate::model::kernel::SpatialKernel,
     "SpatialKernel",
     wire::SpatialKernelWire
 );
 schema_by_mirror!(
-    crate::kernel::SpatialShape,
+    crate::model::kernel::SpatialShape,
     "SpatialShape",
     wire::SpatialShapeWire
 );
 schema_by_mirror!(
-    crate::estimator::Assimilation,
+    crate::model::estimator::Assimilation,
     "Assimilation",
     wire::AssimilationWire
 );
 schema_by_mirror!(Plan, "Plan", wire::PlanWire);
 schema_by_mirror!(
-    crate::plan::PositionTrack,
+    crate::mission::plan::PositionTrack,
     "PositionTrack",
     wire::PositionTrackWire
 );
-schema_by_mirror!(crate::plan::Disc, "Disc", wire::DiscWire);
+schema_by_mirror!(crate::mission::plan::Disc, "Disc", wire::DiscWire);
 
 #[cfg(test)]
 pub(crate) mod tests_support {
     use super::*;
-    use crate::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+    use crate::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
     /// A small valid lockstep mission.
     pub(crate) fn example_spec() -> MissionSpec {
@@ -1477,8 +1477,8 @@ pub(crate) mod tests_support {
 mod tests {
     use super::tests_support::example_spec;
     use super::*;
-    use crate::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
-    use crate::plan::{Disc, PositionTrack};
+    use crate::mission::plan::{Disc, PositionTrack};
+    use crate::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
     use std::collections::BTreeSet;
     use utoipa::PartialSchema;
     use utoipa::openapi::RefOr;

@@ -27,7 +27,7 @@
 //! the time series.
 
 use crate::api::NoFlyZone;
-use crate::grid::Grid;
+use crate::model::grid::Grid;
 use rerun::blueprint::{Blueprint, ContainerLike, Horizontal, Spatial2DView, TimeSeriesView};
 use rerun::blueprint::{TextDocumentView, Vertical};
 use rerun::{

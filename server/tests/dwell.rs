@@ -2,13 +2,13 @@
 //! against independent oracles: RK4 integration of the clarity ODEs, brute-force search over T,
 //! the thesis's numbers (math.md §9), the explicit stationary variance, and simulated fleets.
 
-use clarity_server::clarity::SensingModel;
-use clarity_server::dwell::{
+use clarity_server::error::ModelError;
+use clarity_server::model::clarity::SensingModel;
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::preflight::dwell::{
     Dwell, EnergyModel, check_target, fleet_bound, held_clarity, hold_limit, total_sensing_rate,
 };
-use clarity_server::error::ModelError;
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use proptest::prelude::*;
 
 mod common;

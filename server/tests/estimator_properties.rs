@@ -3,10 +3,12 @@
 //! point clarity model of math.md §4 is the filter's own clarity rate.
 
 use clarity_server::ModelError;
-use clarity_server::clarity::clarity;
-use clarity_server::estimator::{Estimator, EstimatorConfig, FieldModel, Kriging, Measurement};
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::clarity::clarity;
+use clarity_server::model::estimator::{
+    Estimator, EstimatorConfig, FieldModel, Kriging, Measurement,
+};
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use nalgebra::DMatrix;
 use proptest::prelude::*;
 

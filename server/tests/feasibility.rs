@@ -3,10 +3,10 @@
 //! stationary precision of the point model solved by hand, and the spec's own target map.
 
 use clarity_server::api::{FeasibilityReport, MissionSpec};
-use clarity_server::dwell::hold_limit;
-use clarity_server::estimator::DEFAULT_MEMORY_BUDGET;
-use clarity_server::feasibility::{FLEET_SIZES, report};
-use clarity_server::mission::MAX_AGENTS;
+use clarity_server::mission::step::MAX_AGENTS;
+use clarity_server::model::estimator::DEFAULT_MEMORY_BUDGET;
+use clarity_server::preflight::dwell::hold_limit;
+use clarity_server::preflight::feasibility::{FLEET_SIZES, report};
 use serde_json::{Value, json};
 
 /// The thesis wind mission (math.md §9): 12.7 × 6.3 km, 320 × 160 m cells (40 × 40), σ = 2.11 m/s,

@@ -6,9 +6,11 @@
 
 mod common;
 
-use clarity_server::estimator::{Estimator, EstimatorConfig, FieldModel, Kriging, Measurement};
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::estimator::{
+    Estimator, EstimatorConfig, FieldModel, Kriging, Measurement,
+};
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use common::batch_gp::{self, Kernel, Obs, Space, Time};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};

@@ -7,11 +7,11 @@
 mod common;
 
 use clarity_server::ModelError;
-use clarity_server::estimator::{
+use clarity_server::model::estimator::{
     Assimilation, Estimator, EstimatorConfig, FieldModel, Measurement,
 };
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use common::batch_gp::{self, Kernel, Obs, Space, Time};
 use proptest::prelude::*;
 use rand::rngs::StdRng;
@@ -475,7 +475,7 @@ fn where_the_conditioning_certificate_holds_the_grid_covariance_dominates_in_eve
         ..rough()
     };
     let config = EstimatorConfig {
-        kriging: clarity_server::estimator::Kriging::Exact,
+        kriging: clarity_server::model::estimator::Kriging::Exact,
         ..EstimatorConfig::for_model(&model.field(), Assimilation::Conservative)
     };
     let mut certified = Vec::new();

@@ -8,10 +8,10 @@ mod http_support;
 
 use std::time::{Duration, Instant};
 
-use clarity_server::estimator::{Assimilation, Estimator, EstimatorConfig, FieldModel};
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
-use clarity_server::mission::{Reading, assimilate_batch};
+use clarity_server::mission::step::{Reading, assimilate_batch};
+use clarity_server::model::estimator::{Assimilation, Estimator, EstimatorConfig, FieldModel};
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use http_support::{AgentClient, Server, floats, line_plan, spec};
 use serde_json::{Value, json};
 
@@ -266,7 +266,7 @@ fn duplicate_and_out_of_order_batches_change_nothing() {
     est.predict_to(DT).unwrap();
     assert_eq!(floats(&s1["clarity"]), est.clarity_map());
     // After the step, duplicates are still duplicates; a new reading of the closed step is late
-    // but within the horizon (server/src/lag.rs): accepted for the next step, which assimilates
+    // but within the horizon (server/src/mission/lag.rs): accepted for the next step, which assimilates
     // it at its own time; one at the horizon (time 0) is too late.
     let late = a.measure(Some(1), &ra).ok();
     assert_eq!(late, json!({"accepted": 0, "duplicates": 3}));
@@ -428,7 +428,7 @@ fn an_exact_mission_over_its_memory_budget_refuses_steps_and_goes_on_from_its_la
     // 101² entries of (1 + n_k²) doubles: the grid's and 20 positions' Ẽ and kriging factor,
     // for the live filter; the server's budget holds it and the two copies kept for late readings.
     let budget: u64 = 101 * 101 * 16;
-    let server_budget = budget * clarity_server::lag::FILTER_COPIES;
+    let server_budget = budget * clarity_server::mission::lag::FILTER_COPIES;
     let db = std::env::temp_dir().join(format!(
         "clarity-exact-refusal-{}.sqlite",
         std::process::id()

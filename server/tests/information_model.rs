@@ -1,10 +1,12 @@
 //! Checks of math.md §1, §2 and §4: closed forms against independent numerical integration, the
 //! state-space forms against their kernels, and the sensing function against finite differences.
 
-use clarity_server::clarity::{
+use clarity_server::model::clarity::{
     PointClarity, Riccati, SensingModel, clarity, clarity_of_covariance,
 };
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, StateSpace, TemporalKernel};
+use clarity_server::model::kernel::{
+    Matern, SpatialKernel, SpatialShape, StateSpace, TemporalKernel,
+};
 use nalgebra::DMatrix;
 
 mod common;
@@ -368,9 +370,10 @@ fn wire_forms_are_validated_on_the_way_in() {
     assert!(
         serde_json::from_str::<SpatialKernel>(r#"{"kind":"cubic","lengthscale_m":3}"#).is_err()
     );
-    let err =
-        serde_json::from_str::<clarity_server::grid::Domain>(r#"{"width_m":-5,"height_m":3}"#)
-            .unwrap_err()
-            .to_string();
+    let err = serde_json::from_str::<clarity_server::model::grid::Domain>(
+        r#"{"width_m":-5,"height_m":3}"#,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("width_m"), "{err}");
 }

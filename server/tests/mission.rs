@@ -1,9 +1,9 @@
 //! The mission step semantics shared by the HTTP service and the headless runner.
 
-use clarity_server::estimator::{Estimator, EstimatorConfig, FieldModel, Measurement};
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
-use clarity_server::mission::{Reading, assimilate_batch};
+use clarity_server::mission::step::{Reading, assimilate_batch};
+use clarity_server::model::estimator::{Estimator, EstimatorConfig, FieldModel, Measurement};
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
 fn estimator() -> Estimator {
     let model = FieldModel::new(

@@ -3,7 +3,7 @@
 //! case of Fig. 5.3 and its convergence under grid refinement, refusals of invalid problems, and
 //! properties of the value function over random problems. Both schemes are checked.
 
-use clarity_server::perceivability::{
+use clarity_server::preflight::perceivability::{
     Axis, Control, Drift, GridSpec, PerceivabilityError, PerceivabilityProblem, ProblemSpec,
     Region, Robot, Scheme, Sensing, SolverOptions, Start, fig_5_3,
 };

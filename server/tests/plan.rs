@@ -3,7 +3,9 @@
 //! how far from symmetric it is, and exact, validated JSON round trips.
 
 use clarity_server::ModelError;
-use clarity_server::plan::{Conflict, Disc, Plan, PlanSpec, PositionTrack, PositionTrackSpec};
+use clarity_server::mission::plan::{
+    Conflict, Disc, Plan, PlanSpec, PositionTrack, PositionTrackSpec,
+};
 use nalgebra::Vector2;
 use proptest::prelude::*;
 use rand::rngs::StdRng;

@@ -13,10 +13,10 @@ use std::fmt;
 
 use clarity_server::ModelError;
 use clarity_server::api::{FieldError, GridInfo, MissionSpec};
-use clarity_server::estimator::{
+use clarity_server::model::estimator::{
     Assimilation, DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig, Measurement,
 };
-use clarity_server::grid::Domain;
+use clarity_server::model::grid::Domain;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 

@@ -9,12 +9,12 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
-use clarity_server::analysis::{
+use clarity_server::api::{ClockSpec, ErrorBody, MissionSpec};
+use clarity_server::model::estimator::{Assimilation, DEFAULT_MEMORY_BUDGET, FieldModel};
+use clarity_server::preflight::feasibility;
+use clarity_server::preflight::requests::{
     self, DwellRequest, PerceivabilityRequest, RobotWire, solve_perceivability,
 };
-use clarity_server::api::{ClockSpec, ErrorBody, MissionSpec};
-use clarity_server::estimator::{Assimilation, DEFAULT_MEMORY_BUDGET, FieldModel};
-use clarity_server::feasibility;
 use clarity_sim::compare::markdown_table;
 use clarity_sim::estimate::{self, EstimateError};
 use clarity_sim::launch::ServerProcess;
@@ -78,7 +78,7 @@ struct MissionArgs {
     /// with the positions measured), conservative (never below the exact variance) or white (the
     /// old update, over-confident off the grid). Overrides the scenario's.
     #[arg(long, default_value = "conservative", value_name = "NAME")]
-    assimilation: clarity_server::estimator::Assimilation,
+    assimilation: clarity_server::model::estimator::Assimilation,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -211,7 +211,7 @@ enum Command {
         readings_on_grid: bool,
         /// The filter's assimilation for every run, as `run --assimilation`.
         #[arg(long, default_value = "conservative", value_name = "NAME")]
-        assimilation: clarity_server::estimator::Assimilation,
+        assimilation: clarity_server::model::estimator::Assimilation,
         /// Where the table (comparison.md), plots and each run's report go.
         #[arg(long, default_value = "compare-out")]
         out: PathBuf,
@@ -252,7 +252,7 @@ enum Command {
         until_finished: bool,
         /// The mission's assimilation (its spec's `assimilation`), as `run --assimilation`.
         #[arg(long, default_value = "conservative", value_name = "NAME")]
-        assimilation: clarity_server::estimator::Assimilation,
+        assimilation: clarity_server::model::estimator::Assimilation,
     },
     /// Perceivability (thesis 5.1.2): solve the HJB of thesis (5.20) for a request (the JSON body of
     /// `POST /api/analysis/perceivability`) and print the (q*, T) domain and the optimal closed loop
@@ -437,9 +437,9 @@ fn dwell(
     if print_request {
         return print_json(&req);
     }
-    let view = match analysis::dwell(&req) {
+    let view = match requests::dwell(&req) {
         Ok(v) => v,
-        Err(e) => return refuse(json, analysis::model_field(&e), e.to_string()),
+        Err(e) => return refuse(json, requests::model_field(&e), e.to_string()),
     };
     if let Some(path) = &plot {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -585,7 +585,7 @@ fn print_summary(r: &RunReport) {
         r.options.agents,
         r.scenario.name,
         r.scenario.assimilation.name(),
-        if r.scenario.assimilation == clarity_server::estimator::Assimilation::White {
+        if r.scenario.assimilation == clarity_server::model::estimator::Assimilation::White {
             " (over-confident off the grid)"
         } else {
             ""
@@ -617,7 +617,7 @@ fn demo(
     seed: u64,
     server_bin: Option<PathBuf>,
     until_finished: bool,
-    assimilation: clarity_server::estimator::Assimilation,
+    assimilation: clarity_server::model::estimator::Assimilation,
 ) -> anyhow::Result<()> {
     if !(speedup.is_finite() && speedup > 0.0) {
         anyhow::bail!("--speedup must be a positive number, got {speedup}");
@@ -1001,7 +1001,7 @@ fn fit_kernel(
     };
     let best = &fits[0];
     println!("\nbest: {} (residual {:.4})", best.name(), best.residual);
-    let half = KernelName::Temporal(clarity_server::kernel::Matern::Half);
+    let half = KernelName::Temporal(clarity_server::model::kernel::Matern::Half);
     match why {
         Preference::BestIsHalf => println!(
             "a mission built from this file (`run --data`, the demo) flies it: its temporal \

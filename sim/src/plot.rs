@@ -7,7 +7,7 @@
 //! (thesis Fig. 5.1).
 
 use crate::runner::RunReport;
-use clarity_server::analysis::DwellView;
+use clarity_server::preflight::requests::DwellView;
 use plotters::prelude::*;
 use std::ops::Range;
 use std::path::{Path, PathBuf};

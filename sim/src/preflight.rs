@@ -1,13 +1,13 @@
 //! Human summaries of the pre-flight answers that `clarity-sim perceivability`, `dwell` and
-//! `feasibility` print (the API's own answers, from `clarity_server::analysis` and
-//! `clarity_server::feasibility`; `--json` prints those unchanged).
+//! `feasibility` print (the API's own answers, from `clarity_server::preflight::requests` and
+//! `clarity_server::preflight::feasibility`; `--json` prints those unchanged).
 
 use std::fmt::Write as _;
 
-use clarity_server::analysis::{
+use clarity_server::api::FeasibilityReport;
+use clarity_server::preflight::requests::{
     DwellRequest, DwellView, PerceivabilityRequest, PerceivabilityView, RegionWire, RobotWire,
 };
-use clarity_server::api::FeasibilityReport;
 
 fn robot_text(r: &RobotWire) -> String {
     match r {

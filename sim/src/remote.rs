@@ -532,7 +532,7 @@ fn report(
     m: &str,
     me: u32,
     step: u64,
-    reading: Option<clarity_server::mission::Reading>,
+    reading: Option<clarity_server::mission::step::Reading>,
     log: &mut dyn FnMut(&str),
 ) -> Result<bool, RemoteError> {
     let path = format!("{m}/measurements");

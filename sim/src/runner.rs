@@ -3,7 +3,7 @@
 //!
 //! at step k (t_k = k ΔT) every agent reads the clarity map q(t_k) and proposes a gatekeeper
 //! commitment against the others' current ones (in parallel, rayon); the arbiter accepts them in
-//! agent order ([`clarity_server::mission`]); the drones fly to t_{k+1} through the true wind and
+//! agent order ([`clarity_server::mission::step`]); the drones fly to t_{k+1} through the true wind and
 //! measure; the step's readings are assimilated in one canonical batch. Deterministic for a seed:
 //! nothing depends on thread timing.
 
@@ -29,9 +29,11 @@ use clarity_agents::safe_set::{
     Boundary, CircularZone, Geofence, NoFlyZone, PolygonZone, SafeRegion,
 };
 use clarity_agents::wind::WindEnvelope;
-use clarity_server::estimator::{Estimator, EstimatorConfig, FieldModel};
-use clarity_server::grid::Grid;
-use clarity_server::mission::{Arbiter, ClarityStats, Reading, filter_step, mean_squared_error};
+use clarity_server::mission::step::{
+    Arbiter, ClarityStats, Reading, filter_step, mean_squared_error,
+};
+use clarity_server::model::estimator::{Estimator, EstimatorConfig, FieldModel};
+use clarity_server::model::grid::Grid;
 use nalgebra::Vector2;
 use rayon::prelude::*;
 use serde::Serialize;

@@ -15,9 +15,9 @@ use clarity_server::ModelError;
 use clarity_server::api::{
     ClockSpec, GridSpacing, MissionSpec, Placement, SafetySpec, SimulationSource, TargetSpec,
 };
-use clarity_server::estimator::{Assimilation, FieldModel};
-use clarity_server::grid::{Domain, Grid};
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::estimator::{Assimilation, FieldModel};
+use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use thiserror::Error;

@@ -3,8 +3,8 @@
 //! k_T(t − t') ρ(p, p') on a regular grid finer than the mission grid, sampled in time by the exact
 //! state-space recursion s ← Φ s + w, w ~ N(0, R ⊗ Qd), and interpolated linearly in between.
 
-use clarity_server::estimator::FieldModel;
-use clarity_server::grid::Domain;
+use clarity_server::model::estimator::FieldModel;
+use clarity_server::model::grid::Domain;
 use faer::{Mat, Side};
 use rand::SeedableRng;
 use rand::rngs::StdRng;

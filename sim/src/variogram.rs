@@ -4,7 +4,7 @@
 
 use std::fmt;
 
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -124,7 +124,7 @@ pub enum KernelName {
 
 impl fmt::Display for KernelName {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        // The serde names of clarity_server::kernel (a test checks them against serde).
+        // The serde names of clarity_server::model::kernel (a test checks them against serde).
         f.write_str(match self {
             KernelName::Temporal(Matern::Half) => "matern12",
             KernelName::Temporal(Matern::ThreeHalves) => "matern32",

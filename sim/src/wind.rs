@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use clarity_server::grid::{Domain, Grid};
+use clarity_server::model::grid::{Domain, Grid};
 use netcdf3::{DataVector, FileReader};
 
 /// What was wrong with a wind file or its placement.

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use clarity_server::api::MissionSpec;
-use clarity_server::estimator::{
+use clarity_server::model::estimator::{
     Assimilation, DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig, Measurement,
 };
 use clarity_sim::estimate::Posterior;

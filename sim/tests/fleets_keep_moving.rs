@@ -5,8 +5,8 @@
 //! knows the wind: no saturated step, every drone within its tube). A short run of each; the 2 h
 //! figures are in sim/docs/runner.md.
 
-use clarity_server::estimator::FieldModel;
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::estimator::FieldModel;
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use clarity_sim::runner::{ControllerKind, Frame, RunOptions, run};
 use clarity_sim::scenario::{DEMO_PLACEMENT, Scenario};
 use clarity_sim::wind::blizzard_1996_path;

@@ -6,8 +6,8 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::process::{Command, Output, Stdio};
 
-use clarity_server::analysis::{self, DwellRequest, PerceivabilityRequest};
 use clarity_server::api::{FeasibilityReport, MissionSpec};
+use clarity_server::preflight::requests::{self, DwellRequest, PerceivabilityRequest};
 use serde_json::{Value, json};
 
 /// Runs `clarity-sim args`, with `stdin` piped in if given.
@@ -67,7 +67,7 @@ fn dwell_prints_the_thesis_optimum_and_plots_its_pareto_front() {
     assert!(plot.contains("hold limit"));
 
     // --json is the API's answer exactly; the printed request read back from stdin gives it too.
-    let expected = serde_json::to_value(analysis::dwell(&DwellRequest::thesis()).unwrap()).unwrap();
+    let expected = serde_json::to_value(requests::dwell(&DwellRequest::thesis()).unwrap()).unwrap();
     let answer: Value = serde_json::from_str(&ok(&["dwell", "--json"], None)).unwrap();
     assert_eq!(answer, expected);
     let request = ok(&["dwell", "--print-request"], None);
@@ -103,8 +103,8 @@ fn invalid_requests_are_refused_with_the_api_error_body() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a valid dwell request"));
 }
 
-fn single_integrator() -> analysis::RobotWire {
-    analysis::RobotWire::SingleIntegrator { u_max_m_s: 2.0 }
+fn single_integrator() -> requests::RobotWire {
+    requests::RobotWire::SingleIntegrator { u_max_m_s: 2.0 }
 }
 
 #[test]
@@ -143,7 +143,7 @@ fn perceivability_reproduces_fig_5_3_the_single_integrator_reaches_the_target_th
     .unwrap();
     let problem = req.validate().unwrap();
     let mut expected =
-        serde_json::to_value(analysis::solve_perceivability(&problem, req.start_state()).unwrap())
+        serde_json::to_value(requests::solve_perceivability(&problem, req.start_state()).unwrap())
             .unwrap();
     for v in [&mut answer, &mut expected] {
         v.as_object_mut().unwrap().remove("solve_s");

@@ -5,7 +5,7 @@
 //! `pip install rerun-sdk==0.36.3 && rerun rrd verify FILE.rrd` checks a recording (and `rerun
 //! FILE.rrd` shows it); the tests do not require that CLI.
 
-use clarity_server::grid::{Domain, Grid};
+use clarity_server::model::grid::{Domain, Grid};
 use clarity_sim::record::{Recorder, RecorderOptions, TIMELINE};
 use clarity_sim::runner::{
     ControllerKind, DroneFrame, FleetConfig, Frame, Observer, RunOptions, StepRecord, run,

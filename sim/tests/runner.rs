@@ -3,8 +3,8 @@
 
 use clarity_agents::safe_set::SafeSet;
 use clarity_server::api::ClockSpec;
-use clarity_server::estimator::Assimilation;
-use clarity_server::grid::Domain;
+use clarity_server::model::estimator::Assimilation;
+use clarity_server::model::grid::Domain;
 use clarity_sim::runner::{ControllerKind, Frame, RunOptions, RunReport, run, safe_region};
 use clarity_sim::scenario::{Scenario, Zone};
 use nalgebra::Vector2;

@@ -1,8 +1,8 @@
 //! Variogram fitting recovers the hyperparameters of a field drawn from a known separable GP.
 
-use clarity_server::estimator::FieldModel;
-use clarity_server::grid::Domain;
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::estimator::FieldModel;
+use clarity_server::model::grid::Domain;
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 use clarity_sim::synthetic::sample_gp_wind;
 use clarity_sim::variogram::{EmpiricalVariogram, fit_all, fit_pair};
 

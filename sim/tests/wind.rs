@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use clarity_server::grid::Domain;
+use clarity_server::model::grid::Domain;
 use clarity_sim::wind::{GriddedWind, WindDataset, WindError, WindField, blizzard_1996_path};
 use netcdf3::{DataSet, FileWriter, Version};
 

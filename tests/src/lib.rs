@@ -5,7 +5,7 @@
 //! The binaries (`clarity-server`, `clarity-agent`) are the workspace's own, found next to the test
 //! executable: `cargo test --workspace` builds them.
 
-use clarity_server::grid::Domain;
+use clarity_server::model::grid::Domain;
 use clarity_sim::launch::{ServerProcess, sibling_binary};
 use clarity_sim::scenario::{Scenario, Zone};
 use std::process::{Child, Command, Stdio};

@@ -1039,7 +1039,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         .field("grid")
         .message(&format!(
             "{} bytes",
-            clarity_server::lag::filter_bytes(12_000_000)
+            clarity_server::mission::lag::filter_bytes(12_000_000)
         )),
     );
     big["grid"] = json!({"dx_m": 0.001, "dy_m": 0.001});
@@ -1071,7 +1071,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         .message_not("18446744073709551615")
         .message(&format!(
             "{} bytes",
-            clarity_server::lag::filter_bytes(80_010_000_000_000)
+            clarity_server::mission::lag::filter_bytes(80_010_000_000_000)
         )),
     );
     big["grid"] = json!({"dx_m": 25.0, "dy_m": 25.0});
@@ -1147,8 +1147,8 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         |what: String| Case::new(format!("measurements: {what}"), Method::POST, &mpath, &tok0);
     let mut cases = leaf_mutations(&batch, &["step"], meas);
     let t_closed = STEPS as f64 * DT;
-    // Readings of closed steps are accepted back to the horizon (server/src/lag.rs), not before.
-    let t_horizon = clarity_server::lag::horizon_step(STEPS) as f64 * DT;
+    // Readings of closed steps are accepted back to the horizon (server/src/mission/lag.rs), not before.
+    let t_horizon = clarity_server::mission::lag::horizon_step(STEPS) as f64 * DT;
     let r = |f: &str| format!("readings[0].{f}");
     let value_cases: Vec<(String, Value, u16, String)> = vec![
         (r("time"), json!(t_horizon), 422, r("time")),

@@ -13,7 +13,7 @@ use clarity_server::api::{
     AgentCredentials, ClockSpec, FleetSeriesStep, FleetView, GridInfo, MapView, MissionStatus,
     MissionView, ProcessState,
 };
-use clarity_server::estimator::Assimilation;
+use clarity_server::model::estimator::Assimilation;
 use clarity_tests::{small_scenario, start_server};
 use headless_chrome::browser::tab::point::Point;
 use headless_chrome::protocol::cdp::types::Event;
@@ -545,7 +545,8 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
     assert_eq!(view.steps_refused, 0);
     let spec = &view.spec;
     let expected = scenario.mission_spec(7, 50.0, ClockSpec::Accelerated { factor });
-    let corners = |d: &clarity_server::grid::DomainSpec| [d.x0_m, d.y0_m, d.width_m, d.height_m];
+    let corners =
+        |d: &clarity_server::model::grid::DomainSpec| [d.x0_m, d.y0_m, d.width_m, d.height_m];
     assert_eq!(corners(&spec.domain), corners(&expected.domain));
     assert_eq!(spec.grid, expected.grid);
     assert_eq!(

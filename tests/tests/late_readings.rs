@@ -1,7 +1,7 @@
 //! Under a timed clock a step stays open a lag after it is due, so a reading
 //! still on its way is assimilated in its step; one that comes after its step closed is still
 //! accepted while it is later than the horizon (at least 4 steps back) and assimilated at its own
-//! time by the server's fixed-lag re-filter (its exactness is the unit test in server/src/lag.rs);
+//! time by the server's fixed-lag re-filter (its exactness is the unit test in server/src/mission/lag.rs);
 //! an older one is refused as too late, and every refused reading is counted per agent
 //! (`GET .../agents`: `readings_refused`, `readings_late`; `/metrics`) and shown in the dashboard's
 //! fleet table.

@@ -13,7 +13,7 @@ use super::{
     CoverageController, CoverageError, CoverageMaps, FleetView, SafeCommand, go_to, point, positive,
 };
 use crate::safe_set::{NoFlyZone, SafeRegion, SafeSet};
-use clarity_server::grid::Domain;
+use clarity_server::model::grid::Domain;
 use nalgebra::Vector2;
 
 /// Greedy: largest deficit first.

@@ -21,7 +21,7 @@
 //! cosine tables built once.
 
 use super::{CoverageError, positive};
-use clarity_server::grid::{Domain, Grid};
+use clarity_server::model::grid::{Domain, Grid};
 use nalgebra::Vector2;
 use std::f64::consts::PI;
 

@@ -29,8 +29,8 @@ use super::{
     CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView, SafeCommand,
     largest_deficit, point, positive, safe_or_greedy,
 };
-use clarity_server::clarity::SensingModel;
-use clarity_server::grid::Grid;
+use clarity_server::model::clarity::SensingModel;
+use clarity_server::model::grid::Grid;
 use nalgebra::Vector2;
 
 /// Which deficit the direct objective weighs (see the module docs).

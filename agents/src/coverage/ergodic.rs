@@ -17,8 +17,8 @@ use super::{
     CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView, SafeCommand,
     largest_deficit, point, positive,
 };
-use clarity_server::clarity::SensingModel;
-use clarity_server::grid::Grid;
+use clarity_server::model::clarity::SensingModel;
+use clarity_server::model::grid::Grid;
 use nalgebra::Vector2;
 
 /// The fleet's shared visit history: c_l(t) = Σ_agents ∫ w(t, τ) b_l(x_i(τ)) dτ / Σ_agents ∫ w(t, τ) dτ,

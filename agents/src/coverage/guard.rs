@@ -27,7 +27,7 @@ use crate::safe_set::{Boundary, NoFlyZone, SafeRegion, nearest_on_segment};
 use nalgebra::Vector2;
 
 use super::{CoverageError, positive};
-use clarity_server::grid::Domain;
+use clarity_server::model::grid::Domain;
 
 /// One half-plane a·u ≤ b on the command, ‖a‖ = 1.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -23,7 +23,7 @@ pub mod guard;
 pub mod policy;
 
 use clarity_server::ModelError;
-use clarity_server::grid::{Domain, Grid, RegularGrid};
+use clarity_server::model::grid::{Domain, Grid, RegularGrid};
 use nalgebra::Vector2;
 use thiserror::Error;
 

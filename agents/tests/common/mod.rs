@@ -23,9 +23,9 @@ use rand::{Rng, SeedableRng};
 use std::f64::consts::TAU;
 
 /// The thesis wind model (Ch. 5.2.5): σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5, ΔT = 5 s.
-pub fn thesis_sensing() -> clarity_server::clarity::SensingModel {
-    use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
-    clarity_server::clarity::SensingModel::new(
+pub fn thesis_sensing() -> clarity_server::model::clarity::SensingModel {
+    use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+    clarity_server::model::clarity::SensingModel::new(
         TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).unwrap(),
         SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
         0.5,

@@ -2,7 +2,7 @@
 //! thesis (5.20) for a robot, a drift field and a measurable region, and answers with the (q*, T)
 //! perceivability domain and, from a start state, the optimal trajectory; `POST
 //! /api/analysis/dwell` answers with the energy-aware dwell time and its Pareto front (thesis
-//! 5.1.3.1). The requests, answers and computations are [`crate::analysis`]'s (the CLI uses the
+//! 5.1.3.1). The requests, answers and computations are [`crate::preflight::requests`]'s (the CLI uses the
 //! same); these handlers add the token, the solver slot and the blocking pool.
 //!
 //! Both need the admin token (they are mission planning). The HJB solve runs on the blocking pool,
@@ -13,15 +13,15 @@
 use axum::Json;
 use tokio::sync::Semaphore;
 
-pub use crate::analysis::{
+use crate::api::ErrorBody;
+use crate::error::ModelError;
+use crate::preflight::perceivability::PerceivabilityError;
+pub use crate::preflight::requests::{
     AxisWire, DriftWire, DwellRequest, DwellView, GridWire, MAX_MEMORY_BYTES, MAX_NODE_UPDATES,
     MAX_TRAJECTORY_POINTS, ParetoPointView, PerceivabilityRequest, PerceivabilityView, RegionWire,
     RobotWire, SchemeWire, StartView, StartWire, TrajectoryPointView,
 };
-use crate::analysis::{model_field, solve_perceivability};
-use crate::api::ErrorBody;
-use crate::error::ModelError;
-use crate::perceivability::PerceivabilityError;
+use crate::preflight::requests::{model_field, solve_perceivability};
 
 use super::auth::Admin;
 use super::error::{ApiError, ApiResult, Body};
@@ -84,7 +84,7 @@ pub async fn perceivability(
     ),
     security(("bearer" = [])))]
 pub async fn dwell(_admin: Admin, Body(req): Body<DwellRequest>) -> ApiResult<Json<DwellView>> {
-    crate::analysis::dwell(&req)
+    crate::preflight::requests::dwell(&req)
         .map(Json)
         .map_err(|e: ModelError| ApiError::invalid(model_field(&e), e.to_string()))
 }

@@ -35,7 +35,7 @@
 //! # Late readings
 //!
 //! Under every clock a reading that comes after its step closed is still accepted while it is later
-//! than the horizon, the time of [`crate::lag::horizon_step`] of the latest closed step (at least
+//! than the horizon, the time of [`crate::mission::lag::horizon_step`] of the latest closed step (at least
 //! 4 steps back): it goes with the next step's readings, and the runtime's fixed-lag buffer
 //! assimilates it at its own time. Only an older one is refused as too late, and counted.
 
@@ -49,9 +49,9 @@ use crate::api::{
     MissionView, Phase, ProposalOutcome, StatsView, StepEvent, StepRefusal, StepState, Telemetry,
     TruthUpload,
 };
-use crate::grid::Grid;
-use crate::mission::{Arbiter, ClarityStats, Reading};
-use crate::plan::Plan;
+use crate::mission::plan::Plan;
+use crate::mission::step::{Arbiter, ClarityStats, Reading};
+use crate::model::grid::Grid;
 
 use super::archive::{ARCHIVE_BUDGET, AgentCounts, Archive, ArchivedAgent};
 use super::error::{ApiError, ApiResult};
@@ -61,7 +61,7 @@ pub const TRAIL: usize = 200;
 /// Step snapshots (and truths) kept for `GET .../steps/{k}` and the error maps; older steps answer
 /// 410.
 pub const KEPT_STEPS: usize = 16;
-pub use crate::mission::MAX_AGENTS;
+pub use crate::mission::step::MAX_AGENTS;
 /// What the refusal of a reading that came after its step closed says.
 pub const TOO_LATE: &str = "(too late)";
 
@@ -82,7 +82,7 @@ pub const MAX_FUTURE_S: f64 = 1.0;
 /// pending readings and 16 steps of them; [`REMEMBERED_READINGS`] is below that).
 pub const REMEMBERED_STEPS: usize = KEPT_STEPS;
 // A late reading within the horizon must still be recognised as a duplicate when resent.
-const _: () = assert!(REMEMBERED_STEPS as u64 >= 2 * crate::lag::CHECKPOINT_PERIOD);
+const _: () = assert!(REMEMBERED_STEPS as u64 >= 2 * crate::mission::lag::CHECKPOINT_PERIOD);
 /// Readings a mission remembers whole, whatever their age, before it forgets old steps' content:
 /// a mission that never passes it answers a resend with other content with 409 at any time.
 pub const REMEMBERED_READINGS: usize = 10_000;
@@ -100,7 +100,7 @@ pub const MAX_SEQUENCE_INTERVALS: usize = 64;
 /// one that would pass it with 429 until the step closes (server/docs/api.md "Limits").
 pub const MAX_PENDING_PER_AGENT: usize = 1_000;
 /// The work one step's update may take, as readings × (filter state dimension)²: a dense update
-/// costs about 4 n² flops per reading whatever the block size ([`crate::mission::ASSIMILATION_BLOCK`]),
+/// costs about 4 n² flops per reading whatever the block size ([`crate::mission::step::ASSIMILATION_BLOCK`]),
 /// so this bounds a step to a few seconds of one core at the largest grids the budget allows.
 pub const STEP_WORK: f64 = 2.5e10;
 /// Most readings one mission may have waiting for assimilation, whatever its grid.
@@ -452,7 +452,7 @@ pub struct MissionCore {
     /// The time of the latest closed step.
     closed_time: f64,
     /// Readings must be later than this: the time of the oldest step the filter can go back to
-    /// once the latest closed step is assimilated ([`crate::lag::horizon_step`]).
+    /// once the latest closed step is assimilated ([`crate::mission::lag::horizon_step`]).
     horizon: f64,
     /// The accepted readings remembered whole, by (agent, sequence): the pending ones and those
     /// of the last [`REMEMBERED_STEPS`] closed steps, and of older steps while there are at most
@@ -1477,7 +1477,7 @@ impl MissionCore {
                     }
                 }
                 self.closed_time = time_s;
-                self.horizon = self.time_of(crate::lag::horizon_step(step));
+                self.horizon = self.time_of(crate::mission::lag::horizon_step(step));
                 self.phase = Phase::Assimilating;
                 self.reported.clear();
                 self.deadline = None;
@@ -1494,7 +1494,7 @@ impl MissionCore {
                     s.mean
                         .iter()
                         .zip(&components)
-                        .map(|(m, t)| crate::mission::mean_squared_error(m, t))
+                        .map(|(m, t)| crate::mission::step::mean_squared_error(m, t))
                         .sum::<f64>()
                         .sqrt()
                 });
@@ -1881,7 +1881,7 @@ mod tests {
         let mut spec = example_spec();
         spec.duration_s = Some(steps as f64 * spec.sample_period_s);
         let grid = spec.grid(1 << 30).unwrap();
-        let feasibility = crate::feasibility::report(&spec, &grid).unwrap();
+        let feasibility = crate::preflight::feasibility::report(&spec, &grid).unwrap();
         let now = Instant::now();
         let mut core = MissionCore::new(1, spec, grid, feasibility, now).unwrap();
         core.apply(Change::StepReady(maps(&core, 0)), now);
@@ -2095,7 +2095,7 @@ mod tests {
             step(&mut core);
         }
         let dt = core.dt();
-        let horizon = core.time_of(crate::lag::horizon_step(9));
+        let horizon = core.time_of(crate::mission::lag::horizon_step(9));
         assert_eq!(horizon, 4.0 * dt);
         let ack = post(&mut core, 0, vec![reading(1, horizon + 0.5 * dt, 1.0)]).unwrap();
         assert_eq!(ack.accepted, 1);

@@ -22,7 +22,7 @@ use crate::api::{
     AgentAt, AgentSeriesPoint, AgentStatus, ErrorBody, FleetAt, FleetSeriesStep, GridInfo,
     HistoryPoint, MapView, PointView, StatsView, StepEvent,
 };
-use crate::mission::ClarityStats;
+use crate::mission::step::ClarityStats;
 use crate::recording::{
     DroneTrace, RecordError, RecordFrame, Recorder, RecorderOptions, SeriesPoint, min_separation,
     rmse_speed,
@@ -283,7 +283,7 @@ pub async fn error_map(
 
 /// Which coordinate of a refused point is wrong (`x` unless only `y` is): the domain's own check,
 /// with `y` moved to a coordinate inside.
-fn point_field(p: [f64; 2], grid: &crate::grid::Grid) -> &'static str {
+fn point_field(p: [f64; 2], grid: &crate::model::grid::Grid) -> &'static str {
     let domain = grid.domain();
     if domain.check("x", [p[0], domain.origin()[1]]).is_ok() {
         "y"
@@ -775,7 +775,7 @@ pub async fn recording(
 
 /// The `.rrd` bytes of archived steps.
 fn encode_recording(
-    grid: &crate::grid::Grid,
+    grid: &crate::model::grid::Grid,
     zones: &[crate::api::NoFlyZone],
     steps: &[ArchivedStep],
     history: &[HistoryPoint],

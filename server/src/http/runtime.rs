@@ -16,8 +16,8 @@ use std::time::{Duration, Instant};
 use tokio::sync::{Notify, broadcast, oneshot, watch};
 
 use crate::api::{MissionSpec, StepEvent};
-use crate::estimator::{DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig};
-use crate::lag::{FILTER_COPIES, FixedLag};
+use crate::mission::lag::{FILTER_COPIES, FixedLag};
+use crate::model::estimator::{DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig};
 
 use super::core::{Change, Effect, MissionCore, Poll, StepJob, StepMaps};
 use super::error::{ApiError, ApiResult};
@@ -381,7 +381,7 @@ impl App {
             .map_err(|e| ApiError::invalid("grid", e.to_string()))?;
         let maps = maps_of(&est, 0, 0.0, Vec::new(), 0.0).map_err(ApiError::internal)?;
         // O(M²), beside the filter's O(M³) Cholesky: on the blocking pool with it.
-        let feasibility = crate::feasibility::report(&spec, &grid)?;
+        let feasibility = crate::preflight::feasibility::report(&spec, &grid)?;
         let now = Instant::now();
         let dense_bytes = mission_bytes(&grid, &spec);
         let mut core = MissionCore::new(id, spec, grid, feasibility, now)?;
@@ -604,11 +604,11 @@ impl MissionHandle {
     }
 }
 
-/// What the memory budgets count of a mission on `grid` ([`crate::lag::filter_bytes`]); `grid`
+/// What the memory budgets count of a mission on `grid` ([`crate::mission::lag::filter_bytes`]); `grid`
 /// passed [`MissionSpec::grid`], which refuses what does not fit a u64.
-fn mission_bytes(grid: &crate::grid::Grid, spec: &MissionSpec) -> u64 {
+fn mission_bytes(grid: &crate::model::grid::Grid, spec: &MissionSpec) -> u64 {
     let states = grid.len() as u128 * spec.model.temporal.order() as u128;
-    u64::try_from(crate::lag::filter_bytes(states)).unwrap_or(u64::MAX)
+    u64::try_from(crate::mission::lag::filter_bytes(states)).unwrap_or(u64::MAX)
 }
 
 /// The filter's maps after a step. Maps that no valid filter state gives (a variance that is not
@@ -671,7 +671,7 @@ fn step_failure(mission: u64, step: u64, error: &str) -> String {
 }
 
 /// One step of the filter, on the blocking pool ([`FixedLag::step`]): the step's readings by
-/// [`crate::mission::filter_step`], the one the headless runner takes too, and readings of earlier
+/// [`crate::mission::step::filter_step`], the one the headless runner takes too, and readings of earlier
 /// steps (late ones the core accepted within the horizon) at their own times, by a replay from a
 /// kept copy.
 ///
@@ -690,7 +690,7 @@ pub fn run_step(
     // Where the agents measured, assimilated or not, in the canonical order (the ergodic history
     // of every agent records them, as the headless runner's does).
     let mut batch = job.batch;
-    crate::mission::canonical_order(&mut batch);
+    crate::mission::step::canonical_order(&mut batch);
     let visits = batch.iter().map(|r| r.position).collect();
     let stepped = lag.step(&mut est, job.step, job.time_s, batch);
     if stepped.late > 0 {
@@ -772,7 +772,7 @@ async fn durable(written: oneshot::Receiver<Result<(), String>>) -> ApiResult<()
 mod tests {
     use super::*;
     use crate::api::tests_support::example_spec;
-    use crate::mission::Reading;
+    use crate::mission::step::Reading;
 
     fn reading(sequence: u64, time: f64, position: [f64; 2]) -> Reading {
         Reading {
@@ -845,7 +845,7 @@ mod tests {
         assert!(three.clarity[near[0]] > refused.clarity[near[0]]);
 
         // The core counts the refusal and the view reports it.
-        let feasibility = crate::feasibility::report(&spec, &grid).unwrap();
+        let feasibility = crate::preflight::feasibility::report(&spec, &grid).unwrap();
         let now = Instant::now();
         let mut core = MissionCore::new(1, spec.clone(), grid.clone(), feasibility, now).unwrap();
         for maps in [one, refused, three] {

@@ -23,7 +23,7 @@ use tokio::sync::oneshot;
 
 use super::core::Change;
 use crate::api::MissionSpec;
-use crate::estimator::Assimilation;
+use crate::model::estimator::Assimilation;
 
 /// A mission as stored: its spec and journal, for replay at start.
 #[derive(Debug)]

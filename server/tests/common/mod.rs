@@ -3,8 +3,8 @@
 
 pub mod batch_gp;
 
-use clarity_server::clarity::SensingModel;
-use clarity_server::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::clarity::SensingModel;
+use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
 /// The thesis wind mission's sensing model (math.md §9): σ = 2.11 m/s, ℓ_t = 183 min,
 /// ℓ_s = 1.61 km, σ_m = 0.5 m/s, ΔT = 5 s, Matérn-1/2 × Matérn-1/2.

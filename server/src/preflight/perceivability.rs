@@ -63,8 +63,8 @@ use std::f64::consts::PI;
 
 use rayon::prelude::*;
 
-use crate::clarity::PointClarity;
 use crate::error::ModelError;
+use crate::model::clarity::PointClarity;
 
 /// Default memory budget of one solve (1 GiB).
 pub const DEFAULT_MEMORY_BUDGET_BYTES: u64 = 1 << 30;

@@ -7,7 +7,7 @@
 //! E(T) = p₀ + p₁ T (p₀ the flight there and back, J; p₁ the hovering power, W). While it dwells, the
 //! clarity follows a scalar Riccati equation — math.md §1 (thesis 5.12, 5.13) for y = C m + v with
 //! intensities R, Q, or math.md §4 at a point of the field model — so q(T) has a closed form, and
-//! [`Dwell`] reuses [`crate::clarity`]'s. The dwell time T* maximises the clarity gained per
+//! [`Dwell`] reuses [`crate::model::clarity`]'s. The dwell time T* maximises the clarity gained per
 //! energy, (q(T) − q₀)/E(T): with q₀ = 0 this is the thesis's clarity/energy ratio, the tangent from
 //! the origin in Fig. 5.1. Because q is increasing and concave in T while q < q∞, the ratio is
 //! quasi-concave and T* is the unique root of q̇(T) E(T) = p₁ (q(T) − q₀), found by bisection.
@@ -25,9 +25,9 @@
 
 use rayon::prelude::*;
 
-use crate::clarity::{PointClarity, Riccati, SensingModel};
 use crate::error::{ModelError, Result, finite, in_range, positive};
-use crate::grid::Grid;
+use crate::model::clarity::{PointClarity, Riccati, SensingModel};
+use crate::model::grid::Grid;
 
 /// E(T) = p₀ + p₁ T: the energy (J) of a sortie that dwells T seconds (thesis 5.1.3.1).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -398,7 +398,7 @@ pub struct TargetFeasibility {
 
 impl TargetFeasibility {
     /// One drone can never reach the target at a point: a mission warns about it
-    /// ([`crate::feasibility`]).
+    /// ([`crate::preflight::feasibility`]).
     pub fn unreachable(&self) -> bool {
         self.dwell_time_from_prior_s.is_none()
     }

@@ -3,10 +3,10 @@
 //! in the mission's view; `clarity-sim feasibility` prints it for a spec file.
 //!
 //! For every target (the default and each region of the target map):
-//! - the highest clarity one drone dwelling at a point can hold, q∞ ([`crate::dwell::hold_limit`]), and
+//! - the highest clarity one drone dwelling at a point can hold, q∞ ([`crate::preflight::dwell::hold_limit`]), and
 //!   the dwell time from the prior to the target; a target at or above q∞ is a **warning**;
 //! - the fleet: for N = 1..=10 (and the least N that could hold the mean target), the upper bound
-//!   q_ss(NΓ/M) on the mean clarity over the grid ([`crate::dwell::fleet_bound`]) and what it allows of
+//!   q_ss(NΓ/M) on the mean clarity over the grid ([`crate::preflight::dwell::fleet_bound`]) and what it allows of
 //!   the fraction of cells at their target.
 //!
 //! Targets beyond reach are warned about, not refused: a mission with an ambitious target still
@@ -20,9 +20,11 @@
 use crate::api::{
     FeasibilityReport, FeasibilityWarning, FieldError, FleetRow, MissionSpec, TargetCheck,
 };
-use crate::dwell::{fleet_bound_of_rate, held_clarity, sensing_to_hold, total_sensing_rate};
-use crate::grid::Grid;
-use crate::mission::MAX_AGENTS;
+use crate::mission::step::MAX_AGENTS;
+use crate::model::grid::Grid;
+use crate::preflight::dwell::{
+    fleet_bound_of_rate, held_clarity, sensing_to_hold, total_sensing_rate,
+};
 
 /// Fleet sizes every report gives the bound for (the thesis flies 3 and 10).
 pub const FLEET_SIZES: std::ops::RangeInclusive<u64> = 1..=10;

@@ -11,9 +11,9 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::dwell::{Dwell, EnergyModel, MAX_FRONT_POINTS};
 use crate::error::ModelError;
-use crate::perceivability::{
+use crate::preflight::dwell::{Dwell, EnergyModel, MAX_FRONT_POINTS};
+use crate::preflight::perceivability::{
     Axis, Control, Drift, GridSpec, PerceivabilityError, PerceivabilityProblem, ProblemSpec,
     Region, Robot, Scheme, Sensing, SolverOptions, Start, fig_5_3,
 };

@@ -6,7 +6,7 @@
 //! the readings of every step since the oldest copy. A step whose readings include some of an
 //! earlier step restarts the filter from the newest copy before them and replays the steps since,
 //! each with the late readings of its interval merged in: the result is the filter that had them on
-//! time, bit for bit ([`crate::mission::filter_step`] puts every step's readings in one canonical
+//! time, bit for bit ([`crate::mission::step::filter_step`] puts every step's readings in one canonical
 //! order). Copies are taken every [`CHECKPOINT_PERIOD`] steps and the two newest are kept, so a
 //! reading is accepted if it is later than [`horizon_step`] of the last closed step: at least
 //! [`CHECKPOINT_PERIOD`] steps back. A step with late readings costs up to
@@ -14,8 +14,8 @@
 
 use std::collections::VecDeque;
 
-use crate::estimator::Estimator;
-use crate::mission::{Reading, filter_step};
+use crate::mission::step::{Reading, filter_step};
+use crate::model::estimator::Estimator;
 
 /// Steps between two kept copies of the filter.
 pub const CHECKPOINT_PERIOD: u64 = 4;
@@ -191,9 +191,9 @@ impl FixedLag {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::estimator::{Assimilation, EstimatorConfig, FieldModel};
-    use crate::grid::{Domain, Grid};
-    use crate::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+    use crate::model::estimator::{Assimilation, EstimatorConfig, FieldModel};
+    use crate::model::grid::{Domain, Grid};
+    use crate::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
     fn filter(assimilation: Assimilation, shape: SpatialShape) -> Estimator {
         let grid =

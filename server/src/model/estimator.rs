@@ -23,10 +23,10 @@ use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
-use crate::clarity::{SensingModel, clarity};
 use crate::error::{ModelError, Result, finite, positive};
-use crate::grid::Grid;
-use crate::kernel::{SpatialKernel, StateSpace, TemporalKernel};
+use crate::model::clarity::{SensingModel, clarity};
+use crate::model::grid::Grid;
+use crate::model::kernel::{SpatialKernel, StateSpace, TemporalKernel};
 
 /// The field model of a mission: kernels, measurement noise and the number of field components.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -1214,7 +1214,7 @@ impl Estimator {
             .iter()
             .enumerate()
             .filter(|(_, c)| c.self_corr > CLONE_MIN_CORRELATION)
-            .map(|(j, c)| (crate::kernel::distance(c.position, r), j))
+            .map(|(j, c)| (crate::model::kernel::distance(c.position, r), j))
             .collect();
         near.sort_by(|a, b| a.0.total_cmp(&b.0));
         near.truncate(CONDITIONING_SET);

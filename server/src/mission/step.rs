@@ -13,8 +13,8 @@
 //!   fraction at or above target).
 
 use crate::error::{ModelError, Result};
-use crate::estimator::{Estimator, Measurement};
-use crate::plan::{Conflict, Plan};
+use crate::mission::plan::{Conflict, Plan};
+use crate::model::estimator::{Estimator, Measurement};
 use serde::{Deserialize, Serialize};
 
 /// Puts readings in the one order every step assimilates them in: (time, agent, sequence).

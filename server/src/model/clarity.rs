@@ -5,7 +5,7 @@
 use nalgebra::DMatrix;
 
 use crate::error::{ModelError, Result, finite, in_range, positive};
-use crate::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use crate::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
 /// Clarity of a scalar Gaussian with variance σ²: 1/(1 + σ²).
 pub fn clarity(variance: f64) -> f64 {

@@ -1,0 +1,15 @@
+//! The information model: what the field is believed to be and how well it is known.
+//!
+//! - [`kernel`]: temporal Matérn kernels in state-space form and spatial correlations (math.md §2).
+//! - [`grid`]: the domain rectangle and the grid the field is estimated on.
+//! - [`clarity`]: clarity, its closed-form dynamics, and the point model the controllers plan with
+//!   (math.md §1, §4).
+//! - [`estimator`]: the spatiotemporal GP as a Kalman filter in the field basis (math.md §3), built
+//!   from a kernel and a grid.
+//!
+//! Nothing here knows of missions, agents or the wire: the mission layer and the agents call it.
+
+pub mod clarity;
+pub mod estimator;
+pub mod grid;
+pub mod kernel;
