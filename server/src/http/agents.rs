@@ -15,10 +15,11 @@ use crate::api::{
 };
 
 use super::auth::{Admin, MissionCaller, hash_token, new_token};
-use super::core::{Change, Effect, ProposalCheck};
 use super::error::{ApiError, ApiResult, Body, PathParams};
 use super::polls::PollPermit;
 use super::runtime::App;
+use crate::mission::lockstep::{Change, Effect, ProposalCheck};
+use crate::mission::refusal::Refusal;
 
 /// How long `GET .../steps/{k}` waits before answering 204 (the client asks again).
 pub const STEP_POLL: Duration = Duration::from_secs(25);
@@ -152,7 +153,7 @@ pub async fn post_measurements(
         Err(e) => {
             // Every reading of a refused batch is refused: counted for the agent (the API and the
             // dashboard show it), never dropped in silence.
-            let late = e.message.contains(super::core::TOO_LATE);
+            let late = e.message.contains(crate::mission::lockstep::TOO_LATE);
             m.core()
                 .count_refused(batch.agent, batch.readings.len() as u64, late);
             return Err(e);
@@ -211,7 +212,7 @@ pub async fn propose(
     let m = caller.mission;
     let step = proposal.step;
     let deadline = match m.core().spec.clock {
-        ClockSpec::Lockstep { deadline_s } => super::core::seconds(deadline_s),
+        ClockSpec::Lockstep { deadline_s } => crate::mission::lockstep::seconds(deadline_s),
         _ => Duration::ZERO,
     };
     let mut decided = None;
@@ -245,7 +246,7 @@ pub async fn propose(
                 return Ok(Some(o));
             }
             if core.proposal_dropped(agent, step) {
-                return Err(ApiError::conflict(format!(
+                return Err(Refusal::conflict(format!(
                     "step {step} moved on without deciding agent {agent}'s proposal"
                 )));
             }

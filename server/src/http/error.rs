@@ -15,6 +15,7 @@ use serde::de::DeserializeOwned;
 
 use super::strict::Strict;
 use crate::api::{ErrorBody, FieldError};
+use crate::mission::refusal::{Refusal, RefusalKind};
 
 /// An error answer: status, message and the offending field.
 #[derive(Debug, Clone, PartialEq)]
@@ -79,6 +80,25 @@ impl ApiError {
 impl From<FieldError> for ApiError {
     fn from(e: FieldError) -> Self {
         ApiError::invalid(e.field, e.message)
+    }
+}
+
+impl From<Refusal> for ApiError {
+    fn from(r: Refusal) -> Self {
+        let status = match r.kind {
+            RefusalKind::Invalid => StatusCode::UNPROCESSABLE_ENTITY,
+            RefusalKind::Conflict => StatusCode::CONFLICT,
+            RefusalKind::NotFound => StatusCode::NOT_FOUND,
+            RefusalKind::Gone => StatusCode::GONE,
+            RefusalKind::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+            RefusalKind::Busy => StatusCode::TOO_MANY_REQUESTS,
+            RefusalKind::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+        };
+        ApiError {
+            status,
+            message: r.message,
+            field: r.field,
+        }
     }
 }
 

@@ -9,10 +9,11 @@ use axum::http::StatusCode;
 use crate::api::{ErrorBody, FleetRequest, FleetStart, FleetView, MissionSpec, MissionView};
 
 use super::auth::{Admin, hash_token, new_token};
-use super::core::{Change, Effect};
 use super::error::{ApiError, ApiResult, Body, PathParams};
 use super::fleet::{Launch, is_executable};
 use super::runtime::App;
+use crate::mission::lockstep::{Change, Effect};
+use crate::mission::refusal::Refusal;
 
 /// Creates a mission; step 0 is ready at once.
 #[utoipa::path(post, path = "/api/missions", tag = "missions",
@@ -139,13 +140,13 @@ pub async fn launch_fleet(
     let effects = m
         .check_and_change_all(|core| {
             core.not_finished()?;
-            if core.agents.len() + count > super::core::MAX_AGENTS {
-                return Err(ApiError::invalid(
+            if core.agents.len() + count > crate::mission::lockstep::MAX_AGENTS {
+                return Err(Refusal::invalid(
                     "count",
                     format!(
                         "mission {id} has {} agents; {count} more would pass the limit of {} agents per mission",
                         core.agents.len(),
-                        super::core::MAX_AGENTS
+                        crate::mission::lockstep::MAX_AGENTS
                     ),
                 ));
             }

@@ -1,9 +1,8 @@
 //! The HTTP face of the server (feature `http`): the mission API of server/docs/api.md, the
 //! dashboard's static files, `/healthz`, `/metrics` and `/api/openapi.json`.
 //!
-//! - [`runtime`]: the registry of missions and each mission's driver (clock, filter steps).
-//! - [`core`]: one mission's state and every change to it, in one place; [`archive`]: every past
-//!   step's maps, for replay.
+//! - [`runtime`]: the registry of missions and each mission's driver (clock, filter steps) around
+//!   the mission layer's lockstep state machine (`mission::lockstep`).
 //! - [`missions`], [`agents`], [`queries`]: the handlers; [`auth`]: tokens; [`error`]: the one
 //!   error type and the extractors that validate requests; [`fleet`]: launched agent processes.
 //! - [`store`]: the SQLite journal every mission is written to and restored from.
@@ -17,9 +16,7 @@
 
 pub mod agents;
 pub mod analysis;
-pub mod archive;
 pub mod auth;
-pub mod core;
 pub mod error;
 pub mod fleet;
 pub mod limit;
@@ -215,7 +212,7 @@ fn metrics_text(app: &App) -> String {
         "Wall time of one step of the filter (assimilation, prediction, maps).",
         &mut |o| {
             for (id, m, _, _) in &missions {
-                for (le, count) in core::BUCKETS.iter().zip(m.buckets) {
+                for (le, count) in crate::mission::lockstep::BUCKETS.iter().zip(m.buckets) {
                     let _ = writeln!(
                         o,
                         "clarity_assimilation_seconds_bucket{{mission=\"{id}\",le=\"{le}\"}} {count}"

@@ -28,9 +28,9 @@ use crate::recording::{
     rmse_speed,
 };
 
-use super::archive::{ArchivedAgent, ArchivedStep, widen};
 use super::error::{ApiError, ApiResult, PathParams, QueryParams};
 use super::runtime::App;
+use crate::mission::archive::{ArchivedAgent, ArchivedStep, widen};
 
 /// `?format=` of a map.
 #[derive(Debug, Clone, Copy, Default, Deserialize, utoipa::ToSchema)]
@@ -366,7 +366,11 @@ pub async fn point(
 
 /// Cell `i` at past step `k`: exact while the step is kept, else from the archive (f32, the nearest
 /// earlier archived step).
-fn past_point(core: &super::core::MissionCore, k: u64, i: usize) -> ApiResult<PointView> {
+fn past_point(
+    core: &crate::mission::lockstep::MissionCore,
+    k: u64,
+    i: usize,
+) -> ApiResult<PointView> {
     if let Some(s) = core.snapshot(k).ok().flatten() {
         let std = s.variance[i].max(0.0).sqrt();
         return Ok(PointView {

@@ -19,10 +19,11 @@ use crate::api::{MissionSpec, StepEvent};
 use crate::mission::lag::{FILTER_COPIES, FixedLag};
 use crate::model::estimator::{DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig};
 
-use super::core::{Change, Effect, MissionCore, Poll, StepJob, StepMaps};
 use super::error::{ApiError, ApiResult};
 use super::fleet::Fleet;
-use super::store::{Store, StoredMission};
+use super::store::{Store, StoreError, StoredMission};
+use crate::mission::lockstep::{Change, Effect, MissionCore, Poll, StepJob, StepMaps};
+use crate::mission::refusal::Checked;
 
 /// How the server was started.
 #[derive(Debug, Clone)]
@@ -113,9 +114,9 @@ pub struct RestoreReport {
 }
 
 /// Waits for a store reply from blocking code.
-fn blocking(written: oneshot::Receiver<Result<(), String>>) -> Result<(), String> {
+fn blocking(written: oneshot::Receiver<Result<(), StoreError>>) -> Result<(), String> {
     match written.blocking_recv() {
-        Ok(r) => r,
+        Ok(r) => r.map_err(|e| e.to_string()),
         Err(_) => Err("the store stopped".to_string()),
     }
 }
@@ -196,7 +197,10 @@ impl App {
         for m in stored {
             let id = m.id;
             self.next_id.fetch_max(id + 1, Ordering::Relaxed);
-            let built = m.spec.and_then(|spec| self.reserve_restored(id, spec));
+            let built = m
+                .spec
+                .map_err(|e| e.to_string())
+                .and_then(|spec| self.reserve_restored(id, spec));
             let handle = match built {
                 Ok(h) => h,
                 Err(reason) => {
@@ -213,7 +217,10 @@ impl App {
                 // and the journal says so with the `finish` that follows.
                 let mut failed: Option<String> = None;
                 for entry in m.journal {
-                    let checked = entry.change.and_then(|c| core.check_replay(&c).map(|()| c));
+                    let checked = entry
+                        .change
+                        .map_err(|e| e.to_string())
+                        .and_then(|c| core.check_replay(&c).map(|()| c));
                     let change = match checked {
                         Ok(c) => c,
                         Err(reason) => {
@@ -469,7 +476,7 @@ impl MissionHandle {
     /// only once the change is durable in the store.
     pub async fn check_and_change(
         &self,
-        check: impl FnOnce(&MissionCore) -> ApiResult<Change>,
+        check: impl FnOnce(&MissionCore) -> Checked<Change>,
     ) -> ApiResult<Effect> {
         let effect = {
             let mut core = self.core();
@@ -486,7 +493,7 @@ impl MissionHandle {
     /// applied under one hold of the lock, and answered once all are durable.
     pub async fn check_and_change_all(
         &self,
-        check: impl FnOnce(&MissionCore) -> ApiResult<Vec<Change>>,
+        check: impl FnOnce(&MissionCore) -> Checked<Vec<Change>>,
     ) -> ApiResult<Vec<Effect>> {
         let effects = {
             let mut core = self.core();
@@ -569,7 +576,7 @@ impl MissionHandle {
         &self,
         app: &App,
         timeout: Duration,
-        mut check: impl FnMut(&MissionCore) -> ApiResult<Option<T>>,
+        mut check: impl FnMut(&MissionCore) -> Checked<Option<T>>,
     ) -> ApiResult<Option<T>> {
         let until = tokio::time::Instant::now() + timeout;
         let mut changed = self.changed.subscribe();
@@ -760,7 +767,7 @@ async fn drive(handle: Arc<MissionHandle>) {
 }
 
 /// Waits until the store has committed (503 if it failed: the request may be repeated).
-async fn durable(written: oneshot::Receiver<Result<(), String>>) -> ApiResult<()> {
+async fn durable(written: oneshot::Receiver<Result<(), StoreError>>) -> ApiResult<()> {
     match written.await {
         Ok(Ok(())) => Ok(()),
         Ok(Err(e)) => Err(ApiError::unavailable(format!("the store failed: {e}"))),

@@ -16,13 +16,13 @@
 //! queued while the writer commits go into its next transaction (group commit).
 
 use std::path::{Path, PathBuf};
-use std::sync::mpsc;
+use std::sync::{Arc, mpsc};
 
 use rusqlite::{Connection, params};
 use tokio::sync::oneshot;
 
-use super::core::Change;
 use crate::api::MissionSpec;
+use crate::mission::lockstep::Change;
 use crate::model::estimator::Assimilation;
 
 /// A mission as stored: its spec and journal, for replay at start.
@@ -30,7 +30,7 @@ use crate::model::estimator::Assimilation;
 pub struct StoredMission {
     pub id: u64,
     /// The spec, or why it could not be read (the mission is then skipped and reported).
-    pub spec: Result<MissionSpec, String>,
+    pub spec: Result<MissionSpec, UnreadableSpec>,
     pub journal: Vec<Entry>,
 }
 
@@ -39,7 +39,22 @@ pub struct StoredMission {
 #[derive(Debug)]
 pub struct Entry {
     pub seq: i64,
-    pub change: Result<Change, String>,
+    pub change: Result<Change, UnreadableEntry>,
+}
+
+/// A stored spec that does not read back as a [`MissionSpec`].
+#[derive(Debug, thiserror::Error)]
+#[error("its stored spec does not read: {source}")]
+pub struct UnreadableSpec {
+    pub source: serde_json::Error,
+}
+
+/// A journal row whose text does not read back as a [`Change`].
+#[derive(Debug, thiserror::Error)]
+#[error("journal entry {seq} does not read: {source}")]
+pub struct UnreadableEntry {
+    pub seq: i64,
+    pub source: serde_json::Error,
 }
 
 /// What the writer thread is asked to do.
@@ -62,28 +77,63 @@ enum Job {
     },
 }
 
-type Reply = oneshot::Sender<Result<(), String>>;
+type Reply = oneshot::Sender<Result<(), StoreError>>;
+
+/// A job queued for the writer, and who waits for its result (no one for a test's jobs).
+struct Queued {
+    job: Job,
+    reply: Option<Reply>,
+}
 
 /// The store: a handle to its writer thread.
 pub struct Store {
-    tx: std::sync::Mutex<mpsc::Sender<(Job, Option<Reply>)>>,
+    tx: std::sync::Mutex<mpsc::Sender<Queued>>,
     path: PathBuf,
 }
 
-/// Why the store could not be opened.
+/// What went wrong in the store: opening it, or a write its writer thread was asked for (a
+/// writer's error reaches 503 bodies and logs as "the store failed: …").
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
+    /// SQLite could not open the file, create the schema or read the missions back.
     #[error("database {path}: {source}")]
     Sqlite {
         path: String,
         source: rusqlite::Error,
     },
-    #[error("database {path}: mission {id}: {reason}")]
-    Corrupt {
-        path: String,
-        id: u64,
-        reason: String,
+    /// The writer thread did not start. (The message names a mission 0 that has nothing to do
+    /// with it; kept as it has always read.)
+    #[error("database {path}: mission 0: cannot start the writer thread: {error}")]
+    WriterThread { path: String, error: std::io::Error },
+    /// The writer did not commit a job: rolled back alone, or with its whole transaction.
+    #[error("database {path}: {source}")]
+    Write { path: String, source: WriteError },
+    /// A new mission's spec does not serialise (nothing was sent to the writer).
+    #[error("mission {id}'s spec does not serialise: {source}")]
+    SpecNotSerialisable { id: u64, source: serde_json::Error },
+}
+
+/// Why the writer did not commit one job.
+#[derive(Debug, thiserror::Error)]
+pub enum WriteError {
+    /// A statement of the job failed (the job is rolled back alone).
+    #[error(transparent)]
+    Sqlite(#[from] rusqlite::Error),
+    /// The group's transaction did not begin or did not commit: every job in it fails with it.
+    #[error(transparent)]
+    Transaction(Arc<rusqlite::Error>),
+    /// An append to a mission that is not in the database (deleted meanwhile).
+    #[error("mission {0} is not in the database (deleted)")]
+    MissionGone(u64),
+    /// Reading the mission's next journal sequence number failed.
+    #[error("mission {mission}: {source}")]
+    NextSeq {
+        mission: u64,
+        source: rusqlite::Error,
     },
+    /// A change, or a reading's values, does not serialise.
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
 }
 
 const SCHEMA: &str = "
@@ -145,10 +195,9 @@ impl Store {
         std::thread::Builder::new()
             .name("clarity-store".into())
             .spawn(move || write_loop(conn, rx, &writer_path))
-            .map_err(|e| StoreError::Corrupt {
+            .map_err(|error| StoreError::WriterThread {
                 path: path.display().to_string(),
-                id: 0,
-                reason: format!("cannot start the writer thread: {e}"),
+                error,
             })?;
         Ok((
             Self {
@@ -163,19 +212,22 @@ impl Store {
         &self.path
     }
 
-    fn send(&self, job: Job) -> oneshot::Receiver<Result<(), String>> {
+    fn send(&self, job: Job) -> oneshot::Receiver<Result<(), StoreError>> {
         let (reply, rx) = oneshot::channel();
         let tx = self.tx.lock().unwrap_or_else(|e| e.into_inner());
         // A dead writer drops the reply: the receiver then reports the store as gone.
-        let _ = tx.send((job, Some(reply)));
+        let _ = tx.send(Queued {
+            job,
+            reply: Some(reply),
+        });
         rx
     }
 
     /// Stores a new mission's spec.
-    pub fn create(&self, id: u64, spec: &MissionSpec) -> oneshot::Receiver<Result<(), String>> {
+    pub fn create(&self, id: u64, spec: &MissionSpec) -> oneshot::Receiver<Result<(), StoreError>> {
         match serde_json::to_string(spec) {
             Ok(spec) => self.send(Job::Create { id, spec }),
-            Err(e) => failed(format!("mission {id}'s spec does not serialise: {e}")),
+            Err(source) => failed(StoreError::SpecNotSerialisable { id, source }),
         }
     }
 
@@ -184,7 +236,7 @@ impl Store {
         &self,
         mission: u64,
         entries: Vec<Change>,
-    ) -> oneshot::Receiver<Result<(), String>> {
+    ) -> oneshot::Receiver<Result<(), StoreError>> {
         self.send(Job::Append { mission, entries })
     }
 
@@ -196,7 +248,7 @@ impl Store {
         mission: u64,
         seq: i64,
         reason: String,
-    ) -> oneshot::Receiver<Result<(), String>> {
+    ) -> oneshot::Receiver<Result<(), StoreError>> {
         self.send(Job::Quarantine {
             mission,
             seq,
@@ -205,14 +257,14 @@ impl Store {
     }
 
     /// Forgets a deleted mission.
-    pub fn delete(&self, mission: u64) -> oneshot::Receiver<Result<(), String>> {
+    pub fn delete(&self, mission: u64) -> oneshot::Receiver<Result<(), StoreError>> {
         self.send(Job::Delete { mission })
     }
 }
 
-fn failed(reason: String) -> oneshot::Receiver<Result<(), String>> {
+fn failed(error: StoreError) -> oneshot::Receiver<Result<(), StoreError>> {
     let (tx, rx) = oneshot::channel();
-    let _ = tx.send(Err(reason));
+    let _ = tx.send(Err(error));
     rx
 }
 
@@ -248,7 +300,7 @@ fn load(conn: &Connection, path: &Path) -> Result<Vec<StoredMission>, StoreError
         .map_err(&err)?;
     for (id, spec) in specs {
         let id = id as u64;
-        let spec = stored_spec(&spec).map_err(|e| format!("its stored spec does not read: {e}"));
+        let spec = stored_spec(&spec).map_err(|source| UnreadableSpec { source });
         let rows = entries
             .query_map(params![id as i64], |r| {
                 Ok((r.get::<_, i64>(0)?, r.get::<_, String>(1)?))
@@ -260,7 +312,7 @@ fn load(conn: &Connection, path: &Path) -> Result<Vec<StoredMission>, StoreError
             journal.push(Entry {
                 seq,
                 change: serde_json::from_str(&text)
-                    .map_err(|e| format!("journal entry {seq} does not read: {e}")),
+                    .map_err(|source| UnreadableEntry { seq, source }),
             });
         }
         missions.push(StoredMission { id, spec, journal });
@@ -268,7 +320,7 @@ fn load(conn: &Connection, path: &Path) -> Result<Vec<StoredMission>, StoreError
     Ok(missions)
 }
 
-fn write_loop(mut conn: Connection, rx: mpsc::Receiver<(Job, Option<Reply>)>, path: &Path) {
+fn write_loop(mut conn: Connection, rx: mpsc::Receiver<Queued>, path: &Path) {
     while let Ok(first) = rx.recv() {
         // Group commit: everything queued so far goes into one transaction.
         let mut jobs = vec![first];
@@ -276,9 +328,12 @@ fn write_loop(mut conn: Connection, rx: mpsc::Receiver<(Job, Option<Reply>)>, pa
             jobs.push(more);
         }
         let results = commit(&mut conn, &jobs);
-        for ((_, reply), result) in jobs.into_iter().zip(results) {
-            if let Some(reply) = reply {
-                let _ = reply.send(result.map_err(|e| format!("database {}: {e}", path.display())));
+        for (queued, result) in jobs.into_iter().zip(results) {
+            if let Some(reply) = queued.reply {
+                let _ = reply.send(result.map_err(|source| StoreError::Write {
+                    path: path.display().to_string(),
+                    source,
+                }));
             }
         }
     }
@@ -288,39 +343,43 @@ fn write_loop(mut conn: Connection, rx: mpsc::Receiver<(Job, Option<Reply>)>, pa
 /// to a mission deleted meanwhile) is rolled back alone and only its sender hears of it; the
 /// others are committed as if it had never been queued. One result per job, in order; all fail
 /// only when the transaction itself does (the disk).
-fn commit(conn: &mut Connection, jobs: &[(Job, Option<Reply>)]) -> Vec<Result<(), String>> {
-    let all = |e: String| jobs.iter().map(|_| Err(e.clone())).collect();
+fn commit(conn: &mut Connection, jobs: &[Queued]) -> Vec<Result<(), WriteError>> {
+    let all = |e: rusqlite::Error| {
+        let e = Arc::new(e);
+        jobs.iter()
+            .map(|_| Err(WriteError::Transaction(e.clone())))
+            .collect()
+    };
     let mut tx = match conn.transaction() {
         Ok(tx) => tx,
-        Err(e) => return all(e.to_string()),
+        Err(e) => return all(e),
     };
     let mut results = Vec::with_capacity(jobs.len());
-    for (job, _) in jobs {
+    for queued in jobs {
         let result = match tx.savepoint() {
-            Ok(sp) => match run_job(&sp, job) {
-                Ok(()) => sp.commit().map_err(|e| e.to_string()),
+            Ok(sp) => match run_job(&sp, &queued.job) {
+                Ok(()) => sp.commit().map_err(WriteError::from),
                 // Dropping the savepoint rolls the job back.
                 Err(e) => Err(e),
             },
-            Err(e) => Err(e.to_string()),
+            Err(e) => Err(e.into()),
         };
         results.push(result);
     }
     match tx.commit() {
         Ok(()) => results,
-        Err(e) => all(e.to_string()),
+        Err(e) => all(e),
     }
 }
 
 /// One job's statements.
-fn run_job(tx: &Connection, job: &Job) -> Result<(), String> {
+fn run_job(tx: &Connection, job: &Job) -> Result<(), WriteError> {
     match job {
         Job::Create { id, spec } => {
             tx.execute(
                 "INSERT INTO missions (id, spec, next_seq) VALUES (?1, ?2, 0)",
                 params![*id as i64, spec],
-            )
-            .map_err(|e| e.to_string())?;
+            )?;
         }
         Job::Append { mission, entries } => {
             let m = *mission as i64;
@@ -331,26 +390,25 @@ fn run_job(tx: &Connection, job: &Job) -> Result<(), String> {
                     |r| r.get(0),
                 )
                 .map_err(|e| match e {
-                    rusqlite::Error::QueryReturnedNoRows => {
-                        format!("mission {mission} is not in the database (deleted)")
-                    }
-                    e => format!("mission {mission}: {e}"),
+                    rusqlite::Error::QueryReturnedNoRows => WriteError::MissionGone(*mission),
+                    source => WriteError::NextSeq {
+                        mission: *mission,
+                        source,
+                    },
                 })?;
             for change in entries {
-                let text = serde_json::to_string(change).map_err(|e| e.to_string())?;
+                let text = serde_json::to_string(change)?;
                 tx.execute(
                     "INSERT INTO journal (mission, seq, change) VALUES (?1, ?2, ?3)",
                     params![m, seq, text],
-                )
-                .map_err(|e| e.to_string())?;
+                )?;
                 seq += 1;
                 side_tables(tx, m, change)?;
             }
             tx.execute(
                 "UPDATE missions SET next_seq = ?2 WHERE id = ?1",
                 params![m, seq],
-            )
-            .map_err(|e| e.to_string())?;
+            )?;
         }
         Job::Quarantine {
             mission,
@@ -362,13 +420,11 @@ fn run_job(tx: &Connection, job: &Job) -> Result<(), String> {
                 "INSERT OR REPLACE INTO quarantine (mission, seq, change, reason)
                  SELECT mission, seq, change, ?3 FROM journal WHERE mission = ?1 AND seq = ?2",
                 params![m, seq, reason],
-            )
-            .map_err(|e| e.to_string())?;
+            )?;
             tx.execute(
                 "DELETE FROM journal WHERE mission = ?1 AND seq = ?2",
                 params![m, seq],
-            )
-            .map_err(|e| e.to_string())?;
+            )?;
         }
         Job::Delete { mission } => {
             let m = *mission as i64;
@@ -376,22 +432,20 @@ fn run_job(tx: &Connection, job: &Job) -> Result<(), String> {
                 tx.execute(
                     &format!("DELETE FROM {table} WHERE mission = ?1"),
                     params![m],
-                )
-                .map_err(|e| e.to_string())?;
+                )?;
             }
-            tx.execute("DELETE FROM missions WHERE id = ?1", params![m])
-                .map_err(|e| e.to_string())?;
+            tx.execute("DELETE FROM missions WHERE id = ?1", params![m])?;
         }
     }
     Ok(())
 }
 
 /// The readable copies of readings and agents.
-fn side_tables(tx: &Connection, m: i64, change: &Change) -> Result<(), String> {
+fn side_tables(tx: &Connection, m: i64, change: &Change) -> Result<(), WriteError> {
     match change {
         Change::Readings { readings, .. } => {
             for r in readings {
-                let vals = serde_json::to_string(&r.values).map_err(|e| e.to_string())?;
+                let vals = serde_json::to_string(&r.values)?;
                 tx.execute(
                     "INSERT OR IGNORE INTO measurements (mission, agent, sequence, time, x, y, vals)
                      VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
@@ -404,23 +458,19 @@ fn side_tables(tx: &Connection, m: i64, change: &Change) -> Result<(), String> {
                         r.position[1],
                         vals
                     ],
-                )
-                .map_err(|e| e.to_string())?;
+                )?;
             }
         }
         Change::RegisterAgent { name, token_hash } => {
-            let agent: i64 = tx
-                .query_row(
-                    "SELECT COUNT(*) FROM agents WHERE mission = ?1",
-                    params![m],
-                    |r| r.get(0),
-                )
-                .map_err(|e| e.to_string())?;
+            let agent: i64 = tx.query_row(
+                "SELECT COUNT(*) FROM agents WHERE mission = ?1",
+                params![m],
+                |r| r.get(0),
+            )?;
             tx.execute(
                 "INSERT INTO agents (mission, agent, name, token_sha256) VALUES (?1, ?2, ?3, ?4)",
                 params![m, agent, name, token_hash],
-            )
-            .map_err(|e| e.to_string())?;
+            )?;
         }
         _ => {}
     }
@@ -471,7 +521,7 @@ mod tests {
             mission,
             entries: vec![Change::Pause, Change::Resume],
         };
-        let jobs: Vec<(Job, Option<Reply>)> = vec![
+        let jobs: Vec<Queued> = vec![
             Job::Create {
                 id: 1,
                 spec: spec.clone(),
@@ -483,14 +533,12 @@ mod tests {
             append(1),
         ]
         .into_iter()
-        .map(|j| (j, None))
+        .map(|job| Queued { job, reply: None })
         .collect();
         let results = commit(&mut conn, &jobs);
         assert!(results[..4].iter().all(Result::is_ok), "{results:?}");
         assert!(
-            results[4]
-                .as_ref()
-                .is_err_and(|e| e.contains("mission 2 is not in the database")),
+            matches!(results[4], Err(WriteError::MissionGone(2))),
             "{results:?}"
         );
         assert!(results[5].is_ok(), "{results:?}");

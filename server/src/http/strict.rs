@@ -359,10 +359,16 @@ mod tests {
         list: Vec<Point>,
     }
 
-    fn strict<T: for<'de> Deserialize<'de>>(text: &str) -> Result<T, String> {
+    type PathError = serde_path_to_error::Error<serde_json::Error>;
+
+    fn strict<T: for<'de> Deserialize<'de>>(text: &str) -> Result<T, PathError> {
         let mut de = serde_json::Deserializer::from_str(text);
         serde_path_to_error::deserialize(Strict(&mut de))
-            .map_err(|e| format!("{}: {}", e.path(), e.inner()))
+    }
+
+    /// "path: what", with the path even at the root (the error's own Display leaves "." out).
+    fn at_path(e: &PathError) -> String {
+        format!("{}: {}", e.path(), e.inner())
     }
 
     #[test]
@@ -385,7 +391,7 @@ mod tests {
                 "list[1]",
             ),
         ] {
-            let e = strict::<Body>(text).expect_err(text);
+            let e = at_path(&strict::<Body>(text).expect_err(text));
             assert!(
                 e.starts_with(&format!("{path}: invalid type: sequence")),
                 "{e}"
@@ -395,10 +401,14 @@ mod tests {
 
     #[test]
     fn over_long_fixed_arrays_are_refused_at_their_path() {
-        let e = strict::<Body>(r#"{"at": {"x": 1, "y": 2}, "pair": [3, 4, 5], "list": []}"#)
-            .unwrap_err();
+        let e = at_path(
+            &strict::<Body>(r#"{"at": {"x": 1, "y": 2}, "pair": [3, 4, 5], "list": []}"#)
+                .unwrap_err(),
+        );
         assert!(e.starts_with("pair: invalid length"), "{e}");
-        let e = strict::<Body>(r#"{"at": {"x": 1, "y": 2}, "pair": [3], "list": []}"#).unwrap_err();
+        let e = at_path(
+            &strict::<Body>(r#"{"at": {"x": 1, "y": 2}, "pair": [3], "list": []}"#).unwrap_err(),
+        );
         assert!(e.starts_with("pair: invalid length 1"), "{e}");
     }
 }

@@ -54,7 +54,7 @@ use crate::mission::step::{Arbiter, ClarityStats, Reading};
 use crate::model::grid::Grid;
 
 use super::archive::{ARCHIVE_BUDGET, AgentCounts, Archive, ArchivedAgent};
-use super::error::{ApiError, ApiResult};
+use super::refusal::{Checked, Refusal, RefusalKind};
 
 /// Positions kept in an agent's trail.
 pub const TRAIL: usize = 200;
@@ -595,11 +595,11 @@ impl MissionCore {
         grid: Grid,
         feasibility: FeasibilityReport,
         now: Instant,
-    ) -> ApiResult<Self> {
+    ) -> Checked<Self> {
         let grid_info =
-            GridInfo::of(&grid).ok_or_else(|| ApiError::internal("mission grids are regular"))?;
+            GridInfo::of(&grid).ok_or_else(|| Refusal::internal("mission grids are regular"))?;
         let arbiter = Arbiter::new(0, spec.safety.separation_m)
-            .map_err(|e| ApiError::invalid("safety.separation_m", e.to_string()))?;
+            .map_err(|e| Refusal::invalid("safety.separation_m", e.to_string()))?;
         let limit = pending_limit(grid.len() * spec.model.temporal.order());
         Ok(Self {
             id,
@@ -680,9 +680,9 @@ impl MissionCore {
     }
 
     /// The snapshot of step `k`: `Ok(None)` if not ready yet, 410 if no longer kept.
-    pub fn snapshot(&self, k: u64) -> ApiResult<Option<Arc<StepSnapshot>>> {
+    pub fn snapshot(&self, k: u64) -> Checked<Option<Arc<StepSnapshot>>> {
         match (self.snapshots.front(), self.snapshots.back()) {
-            (Some(first), _) if k < first.step => Err(ApiError::gone(format!(
+            (Some(first), _) if k < first.step => Err(Refusal::gone(format!(
                 "step {k} is no longer kept (oldest kept: {})",
                 first.step
             ))),
@@ -693,12 +693,12 @@ impl MissionCore {
                 if let Some(n) = self.spec.steps()
                     && k > n
                 {
-                    return Err(ApiError::gone(format!(
+                    return Err(Refusal::gone(format!(
                         "the mission ends at step {n}; step {k} will never be ready"
                     )));
                 }
                 if k as f64 > crate::api::MAX_STEPS {
-                    return Err(ApiError::gone(format!(
+                    return Err(Refusal::gone(format!(
                         "step {k} is past the most steps a mission may have ({})",
                         crate::api::MAX_STEPS
                     )));
@@ -706,12 +706,12 @@ impl MissionCore {
                 if let (MissionStatus::Finished, Some(n)) = (self.status, self.spec.steps())
                     && k > n
                 {
-                    return Err(ApiError::gone(format!(
+                    return Err(Refusal::gone(format!(
                         "the mission finished at step {n}; step {k} will never be ready"
                     )));
                 }
                 if self.status == MissionStatus::Finished && k > self.step {
-                    return Err(ApiError::gone(format!(
+                    return Err(Refusal::gone(format!(
                         "the mission finished at step {}; step {k} will never be ready",
                         self.step
                     )));
@@ -784,9 +784,9 @@ impl MissionCore {
             .collect()
     }
 
-    fn agent(&self, agent: u32) -> ApiResult<&AgentRecord> {
+    fn agent(&self, agent: u32) -> Checked<&AgentRecord> {
         self.agents.get(agent as usize).ok_or_else(|| {
-            ApiError::not_found(format!(
+            Refusal::not_found(format!(
                 "mission {} has no agent {agent} ({} registered)",
                 self.id,
                 self.agents.len()
@@ -818,9 +818,9 @@ impl MissionCore {
         }
     }
 
-    pub fn not_finished(&self) -> ApiResult<()> {
+    pub fn not_finished(&self) -> Checked<()> {
         if self.status == MissionStatus::Finished {
-            Err(ApiError::conflict(format!(
+            Err(Refusal::conflict(format!(
                 "mission {} is finished",
                 self.id
             )))
@@ -850,10 +850,10 @@ impl MissionCore {
     // Checks: validate a request against the current state; they change nothing.
     // -----------------------------------------------------------------------------------------
 
-    pub fn check_register(&self, name: Option<&str>) -> ApiResult<()> {
+    pub fn check_register(&self, name: Option<&str>) -> Checked<()> {
         self.not_finished()?;
         if self.agents.len() >= MAX_AGENTS {
-            return Err(ApiError::conflict(format!(
+            return Err(Refusal::conflict(format!(
                 "mission {} already has the maximum of {MAX_AGENTS} agents",
                 self.id
             )));
@@ -861,7 +861,7 @@ impl MissionCore {
         if let Some(n) = name
             && (n.chars().count() > 200 || n.chars().any(char::is_control))
         {
-            return Err(ApiError::invalid(
+            return Err(Refusal::invalid(
                 "name",
                 "at most 200 characters, no control characters",
             ));
@@ -869,24 +869,24 @@ impl MissionCore {
         Ok(())
     }
 
-    pub fn check_heartbeat(&self, agent: u32, telemetry: &Telemetry) -> ApiResult<()> {
+    pub fn check_heartbeat(&self, agent: u32, telemetry: &Telemetry) -> Checked<()> {
         self.not_finished()?;
         if self.agent(agent)?.status == AgentStatus::Finished {
-            return Err(ApiError::conflict(format!("agent {agent} has finished")));
+            return Err(Refusal::conflict(format!("agent {agent} has finished")));
         }
-        telemetry.validate().map_err(ApiError::from)
+        telemetry.validate().map_err(Refusal::from)
     }
 
     /// Validates a batch; returns its new readings (in batch order) and the number of duplicates.
-    pub fn check_readings(&self, batch: &MeasurementBatch) -> ApiResult<(Vec<Reading>, u32)> {
+    pub fn check_readings(&self, batch: &MeasurementBatch) -> Checked<(Vec<Reading>, u32)> {
         self.not_finished()?;
         let agent = batch.agent;
         let record = self.agent(agent)?;
         if record.status == AgentStatus::Finished {
-            return Err(ApiError::conflict(format!("agent {agent} has finished")));
+            return Err(Refusal::conflict(format!("agent {agent} has finished")));
         }
         if batch.readings.len() > crate::api::MAX_BATCH {
-            return Err(ApiError::invalid(
+            return Err(Refusal::invalid(
                 "readings",
                 format!("at most {} readings per batch", crate::api::MAX_BATCH),
             ));
@@ -894,7 +894,7 @@ impl MissionCore {
         if let (Some(s), Some(_)) = (batch.step, self.lockstep_deadline())
             && s > self.step + 1
         {
-            return Err(ApiError::invalid(
+            return Err(Refusal::invalid(
                 "step",
                 format!(
                     "step {s} is beyond the step being measured ({})",
@@ -913,7 +913,7 @@ impl MissionCore {
             if let Some(a) = r.agent
                 && a != agent
             {
-                return Err(ApiError::invalid(
+                return Err(Refusal::invalid(
                     f("agent"),
                     format!("reading of agent {a} in a batch of agent {agent}"),
                 ));
@@ -935,7 +935,7 @@ impl MissionCore {
                     duplicates += 1;
                     continue;
                 }
-                return Err(ApiError::conflict(format!(
+                return Err(Refusal::conflict(format!(
                     "reading ({agent}, {}) was already received with different content",
                     r.sequence
                 ))
@@ -958,32 +958,32 @@ impl MissionCore {
                     duplicates += 1;
                     continue;
                 }
-                return Err(ApiError::conflict(format!(
+                return Err(Refusal::conflict(format!(
                     "sequence {} of agent {agent} was already taken by a reading at or before {} s",
                     r.sequence, self.forgotten_until
                 ))
                 .with_field(f("sequence")));
             }
             if !r.time.is_finite() {
-                return Err(ApiError::invalid(f("time"), "must be finite"));
+                return Err(Refusal::invalid(f("time"), "must be finite"));
             }
             domain
                 .check("position", r.position)
-                .map_err(|e| ApiError::invalid(f("position"), e.to_string()))?;
+                .map_err(|e| Refusal::invalid(f("position"), e.to_string()))?;
             if r.values.len() != components {
-                return Err(ApiError::invalid(
+                return Err(Refusal::invalid(
                     f("values"),
                     format!("expected {components} values, got {}", r.values.len()),
                 ));
             }
             if let Some(j) = r.values.iter().position(|v| !v.is_finite()) {
-                return Err(ApiError::invalid(
+                return Err(Refusal::invalid(
                     format!("readings[{i}].values[{j}]"),
                     "must be finite",
                 ));
             }
             if r.time <= self.horizon {
-                return Err(ApiError::invalid(
+                return Err(Refusal::invalid(
                     f("time"),
                     format!(
                         "time {} s is not after {} s, the oldest step time the filter can still \
@@ -993,7 +993,7 @@ impl MissionCore {
                 ));
             }
             if r.time > latest {
-                return Err(ApiError::invalid(
+                return Err(Refusal::invalid(
                     f("time"),
                     format!(
                         "time {} s is in the future (latest accepted now: {latest} s)",
@@ -1011,12 +1011,11 @@ impl MissionCore {
     /// Whether `agent` may add `fresh` readings to the pending ones: 413 when no step could ever
     /// hold them, 429 (until the step closes) when the agent's or the mission's pending readings
     /// would pass their limit. Named by `field: "readings"`.
-    pub fn check_pending(&self, agent: u32, fresh: usize) -> ApiResult<()> {
-        use axum::http::StatusCode;
+    pub fn check_pending(&self, agent: u32, fresh: usize) -> Checked<()> {
         let limit = MAX_PENDING_PER_AGENT.min(self.pending_limit);
         if fresh > limit {
-            return Err(ApiError::new(
-                StatusCode::PAYLOAD_TOO_LARGE,
+            return Err(Refusal::new(
+                RefusalKind::TooLarge,
                 format!(
                     "{fresh} new readings exceed the limit of {limit} readings per agent per step"
                 ),
@@ -1029,8 +1028,7 @@ impl MissionCore {
             .copied()
             .unwrap_or(0);
         if mine + fresh > limit {
-            return Err(ApiError::new(
-                StatusCode::TOO_MANY_REQUESTS,
+            return Err(Refusal::new(RefusalKind::Busy,
                 format!(
                     "agent {agent} has {mine} readings waiting for the step to close; {fresh} more \
                      would pass the limit of {limit} readings per agent per step (retry after the step closes)"
@@ -1040,8 +1038,8 @@ impl MissionCore {
         }
         let all = self.pending.len();
         if all + fresh > self.pending_limit {
-            return Err(ApiError::new(
-                StatusCode::TOO_MANY_REQUESTS,
+            return Err(Refusal::new(
+                RefusalKind::Busy,
                 format!(
                     "mission {} has {all} readings waiting for the step to close; {fresh} more \
                      would pass its limit of {} readings per step (retry after the step closes)",
@@ -1080,13 +1078,13 @@ impl MissionCore {
         agent: u32,
         step: u64,
         plan: &Option<Plan>,
-    ) -> ApiResult<ProposalCheck> {
+    ) -> Checked<ProposalCheck> {
         let record = self.agent(agent)?;
         if let Some((p, outcome)) = self.outcomes.get(&step).and_then(|m| m.get(&agent)) {
             return if p == plan {
                 Ok(ProposalCheck::Decided(outcome.clone()))
             } else {
-                Err(ApiError::conflict(format!(
+                Err(Refusal::conflict(format!(
                     "agent {agent} already proposed a different plan for step {step}"
                 )))
             };
@@ -1095,30 +1093,30 @@ impl MissionCore {
         match record.status {
             AgentStatus::Active => {}
             AgentStatus::Lost => {
-                return Err(ApiError::conflict(format!(
+                return Err(Refusal::conflict(format!(
                     "agent {agent} is lost; POST .../agents/{agent}/rejoin first"
                 )));
             }
             AgentStatus::Finished => {
-                return Err(ApiError::conflict(format!("agent {agent} has finished")));
+                return Err(Refusal::conflict(format!("agent {agent} has finished")));
             }
         }
         let lockstep = self.lockstep_deadline().is_some();
         if step > self.step || (lockstep && step == self.step && self.phase == Phase::Assimilating)
         {
-            return Err(ApiError::conflict(format!(
+            return Err(Refusal::conflict(format!(
                 "step {step} is not ready (latest ready: {})",
                 self.step
             )));
         }
         if step < self.step || (lockstep && self.phase != Phase::Proposing) {
-            return Err(ApiError::conflict(format!(
+            return Err(Refusal::conflict(format!(
                 "the proposals of step {step} were already arbitrated without agent {agent}'s"
             )));
         }
         if lockstep {
             if record.first_step > step {
-                return Err(ApiError::conflict(format!(
+                return Err(Refusal::conflict(format!(
                     "agent {agent} takes part from step {}",
                     record.first_step
                 )));
@@ -1127,7 +1125,7 @@ impl MissionCore {
                 return if p == plan {
                     Ok(ProposalCheck::Waiting)
                 } else {
-                    Err(ApiError::conflict(format!(
+                    Err(Refusal::conflict(format!(
                         "agent {agent} already proposed a different plan for step {step}"
                     )))
                 };
@@ -1142,10 +1140,10 @@ impl MissionCore {
     /// A plan the fleet may hold: at most [`MAX_PLAN_POSITIONS`] positions, every reference
     /// position and its rest disc's centre inside the domain (the geofence), and no segment of the
     /// reference (nor the rest centre) inside a no-fly zone. 422 naming the position and the reason.
-    pub fn check_plan(&self, agent: u32, plan: &Plan) -> ApiResult<()> {
+    pub fn check_plan(&self, agent: u32, plan: &Plan) -> Checked<()> {
         let positions = plan.track.positions();
         if positions.len() > MAX_PLAN_POSITIONS {
-            return Err(ApiError::invalid(
+            return Err(Refusal::invalid(
                 "plan.track.positions",
                 format!(
                     "{} positions; at most {MAX_PLAN_POSITIONS} per plan",
@@ -1167,8 +1165,8 @@ impl MissionCore {
             .map(|p| p.track.positions().len())
             .sum();
         if held + positions.len() > MAX_MISSION_PLAN_POSITIONS {
-            return Err(ApiError::new(
-                axum::http::StatusCode::PAYLOAD_TOO_LARGE,
+            return Err(Refusal::new(
+                RefusalKind::TooLarge,
                 format!(
                     "the mission's committed plans hold {held} positions; {} more would pass its \
                      limit of {MAX_MISSION_PLAN_POSITIONS}",
@@ -1182,7 +1180,7 @@ impl MissionCore {
         let points: Vec<[f64; 2]> = positions.iter().map(|q| [q.x, q.y]).collect();
         for (i, p) in points.iter().enumerate() {
             if !domain.contains(*p) {
-                return Err(ApiError::invalid(
+                return Err(Refusal::invalid(
                     format!("plan.track.positions[{i}]"),
                     format!(
                         "({}, {}) is outside the mission's domain (the geofence)",
@@ -1192,7 +1190,7 @@ impl MissionCore {
             }
         }
         if !domain.contains([rest.x, rest.y]) {
-            return Err(ApiError::invalid(
+            return Err(Refusal::invalid(
                 "plan.track.rest.center",
                 format!(
                     "({}, {}) is outside the mission's domain (the geofence)",
@@ -1202,14 +1200,14 @@ impl MissionCore {
         }
         for (z, zone) in self.spec.safety.no_fly.iter().enumerate() {
             if zone.contains([rest.x, rest.y]) {
-                return Err(ApiError::invalid(
+                return Err(Refusal::invalid(
                     "plan.track.rest.center",
                     format!("the rest position is inside no-fly zone {z}"),
                 ));
             }
             for (i, w) in points.windows(2).enumerate() {
                 if crosses(zone, w[0], w[1]) {
-                    return Err(ApiError::invalid(
+                    return Err(Refusal::invalid(
                         format!("plan.track.positions[{}]", i + 1),
                         format!(
                             "the plan's segment {i}-{} passes through no-fly zone {z}",
@@ -1221,7 +1219,7 @@ impl MissionCore {
             if let [only] = points[..]
                 && zone.contains(only)
             {
-                return Err(ApiError::invalid(
+                return Err(Refusal::invalid(
                     "plan.track.positions[0]",
                     format!("the plan's position is inside no-fly zone {z}"),
                 ));
@@ -1245,43 +1243,43 @@ impl MissionCore {
             && (self.step > step || self.status == MissionStatus::Finished)
     }
 
-    pub fn check_rejoin(&self, agent: u32) -> ApiResult<()> {
+    pub fn check_rejoin(&self, agent: u32) -> Checked<()> {
         self.not_finished()?;
         if self.agent(agent)?.status == AgentStatus::Finished {
-            return Err(ApiError::conflict(format!("agent {agent} has finished")));
+            return Err(Refusal::conflict(format!("agent {agent} has finished")));
         }
         Ok(())
     }
 
-    pub fn check_truth(&self, upload: &TruthUpload) -> ApiResult<()> {
+    pub fn check_truth(&self, upload: &TruthUpload) -> Checked<()> {
         if !self.spec.is_simulated() {
-            return Err(ApiError::conflict(format!(
+            return Err(Refusal::conflict(format!(
                 "mission {} is not simulated (it has no source): it has no truth",
                 self.id
             )));
         }
         if self.snapshot(upload.step)?.is_none() {
             return Err(
-                ApiError::conflict(format!("step {} is not ready yet", upload.step))
+                Refusal::conflict(format!("step {} is not ready yet", upload.step))
                     .with_field("step"),
             );
         }
         let n = self.spec.model.components;
         if upload.components.len() != n {
-            return Err(ApiError::invalid(
+            return Err(Refusal::invalid(
                 "components",
                 format!("expected {n} maps, got {}", upload.components.len()),
             ));
         }
         for (c, map) in upload.components.iter().enumerate() {
             if map.len() != self.grid.len() {
-                return Err(ApiError::invalid(
+                return Err(Refusal::invalid(
                     format!("components[{c}]"),
                     format!("expected {} values, got {}", self.grid.len(), map.len()),
                 ));
             }
             if let Some(j) = map.iter().position(|v| !v.is_finite()) {
-                return Err(ApiError::invalid(
+                return Err(Refusal::invalid(
                     format!("components[{c}][{j}]"),
                     "must be finite",
                 ));
@@ -1290,7 +1288,7 @@ impl MissionCore {
         if let Some(known) = self.truths.get(&upload.step)
             && !same_maps(known, &upload.components)
         {
-            return Err(ApiError::conflict(format!(
+            return Err(Refusal::conflict(format!(
                 "the truth of step {} was already received with other values",
                 upload.step
             ))
@@ -1299,7 +1297,7 @@ impl MissionCore {
         Ok(())
     }
 
-    pub fn check_pause(&self) -> ApiResult<()> {
+    pub fn check_pause(&self) -> Checked<()> {
         self.not_finished()
     }
 
@@ -1920,7 +1918,7 @@ mod tests {
         core: &mut MissionCore,
         agent: u32,
         readings: Vec<ReadingIn>,
-    ) -> ApiResult<MeasurementAck> {
+    ) -> Checked<MeasurementAck> {
         let batch = MeasurementBatch {
             agent,
             step: None,
@@ -2065,7 +2063,7 @@ mod tests {
                     r
                 });
                 let e = post(&mut core, 0, changed.collect()).unwrap_err();
-                assert_eq!(e.status, axum::http::StatusCode::CONFLICT, "{e:?}");
+                assert_eq!(e.kind, RefusalKind::Conflict, "{e:?}");
             }
         }
         // A resend of step 1's readings: duplicates, though their content is forgotten.
@@ -2074,12 +2072,12 @@ mod tests {
         // A forgotten sequence with a time after the forgotten steps is another reading: 409.
         let t = core.time_of(core.step);
         let e = post(&mut core, 0, vec![reading(per_step, t + 1.0, 1.0)]).unwrap_err();
-        assert_eq!(e.status, axum::http::StatusCode::CONFLICT, "{e:?}");
+        assert_eq!(e.kind, RefusalKind::Conflict, "{e:?}");
         // Inside the window the content is compared.
         let k = core.step - 3;
         let t = core.time_of(k);
         let e = post(&mut core, 0, vec![reading(k * per_step, t, 2.0)]).unwrap_err();
-        assert_eq!(e.status, axum::http::StatusCode::CONFLICT, "{e:?}");
+        assert_eq!(e.kind, RefusalKind::Conflict, "{e:?}");
         let ack = post(&mut core, 0, vec![reading(k * per_step, t, 1.0)]).unwrap();
         assert_eq!((ack.accepted, ack.duplicates), (0, 1));
     }

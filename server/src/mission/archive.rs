@@ -1,6 +1,6 @@
 //! The maps of every past step of a mission, for replay (`?step=k` on the map routes).
 //!
-//! The kept snapshots hold the last [`super::core::KEPT_STEPS`] steps exactly; the archive holds
+//! The kept snapshots hold the last [`super::lockstep::KEPT_STEPS`] steps exactly; the archive holds
 //! every step as f32, which is what a dashboard draws, with where each agent was, the plans it
 //! had committed to (the replay's drones and the mission's Rerun recording), and its battery, state
 //! and counters (the fleet's series, `GET .../agents/series`). The variance is not stored: it is
@@ -24,7 +24,7 @@ pub struct ArchivedStep {
     pub agents: Vec<ArchivedAgent>,
 }
 
-/// An agent's counters at an archived step, as [`super::core::AgentRecord`] had them.
+/// An agent's counters at an archived step, as [`super::lockstep::AgentRecord`] had them.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct AgentCounts {
     pub commits: u64,
@@ -81,6 +81,7 @@ impl ArchivedAgent {
     }
 
     /// The agent in f64, as the trajectories route and the recording give it.
+    #[cfg(feature = "recording")]
     pub fn trace(&self) -> crate::recording::DroneTrace {
         let widen = |v: &[[f32; 2]]| v.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
         crate::recording::DroneTrace {
