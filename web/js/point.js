@@ -4,18 +4,20 @@
 
 import * as api from './api.js';
 import { clock, km, f2 } from './format.js';
+import { markDirty, stats } from './redraw.js';
+import { mission } from './mission.js';
+import { timeline } from './timeline.js';
+import { frames, fetchInto, hasTruth } from './pump.js';
+import { map, scene } from './scene.js';
 
 const $ = (id) => document.getElementById(id);
 
-/**
- * `ctx`: `{S, map, fetchInto(step, names, {live}), hasTruth(step), markDirty(...)}` of main.js.
- */
-export function initPointQuery(ctx) {
-  const { S, map, fetchInto, hasTruth, markDirty } = ctx;
+/** Listens to the map's overlay canvas (once, at start). */
+export function initPointQuery() {
 
   /** The nearest grid cell of a point. */
   function cellOf(p) {
-    const g = S.grid;
+    const g = mission.grid;
     const i = Math.min(g.nx - 1, Math.max(0, Math.floor((p[0] - g.x0_m) / g.dx_m)));
     const j = Math.min(g.ny - 1, Math.max(0, Math.floor((p[1] - g.y0_m) / g.dy_m)));
     return j * g.nx + i;
@@ -31,7 +33,7 @@ export function initPointQuery(ctx) {
     if (r.truth) {
       const names = r.truth.length === 2 ? ['u', 'v'] : r.truth.map((_, c) => `c${c}`);
       lines.push(`truth     ${r.truth.map((m, c) => `${names[c]} = ${f2(m)}`).join(',  ')} m/s`);
-    } else if (S.spec && S.spec.source) {
+    } else if (mission.spec && mission.spec.source) {
       lines.push('truth     – (not known yet)');
     }
     return lines.join('\n');
@@ -39,19 +41,19 @@ export function initPointQuery(ctx) {
 
   /** The readout at `p` from the maps of the replayed step (whatever of them the page has). */
   function replayReadout(p) {
-    const k = S.replayStep;
+    const k = timeline.replayStep;
     const names = ['clarity', 'mean0', 'mean1', 'variance', 'truth0', 'truth1'];
     const i = cellOf(p);
     const val = (n) => {
-      const f = S.frames.atOrBefore(k, [n]);
-      return f && (S.serverSteps ? f.step === k : true) ? f.maps[n].values[i] : null;
+      const f = frames.store.atOrBefore(k, [n]);
+      return f && (frames.serverSteps ? f.step === k : true) ? f.maps[n].values[i] : null;
     };
     const v = Object.fromEntries(names.map((n) => [n, val(n)]));
-    const comps = S.spec.model.components >= 2 ? [0, 1] : [0];
+    const comps = mission.spec.model.components >= 2 ? [0, 1] : [0];
     const mean = comps.map((c) => v[`mean${c}`]);
     const sd = v.variance === null ? null : Math.sqrt(Math.max(0, v.variance));
     return {
-      step: k, time_s: k * S.spec.sample_period_s, clarity: v.clarity,
+      step: k, time_s: k * mission.spec.sample_period_s, clarity: v.clarity,
       mean: mean.every((m) => m !== null) ? mean : null, std: sd === null ? null : comps.map(() => sd),
       truth: comps.every((c) => v[`truth${c}`] !== null) ? comps.map((c) => v[`truth${c}`]) : null,
       source: 'from the maps of the nearest cell',
@@ -59,33 +61,35 @@ export function initPointQuery(ctx) {
   }
 
   async function readPoint(p, target) {
-    if (S.mode === 'replay') {
-      if (S.serverSteps) {
-        const k = S.replayStep;
-        const want = ['clarity', 'variance', ...(S.spec.model.components >= 2 ? ['mean0', 'mean1'] : ['mean0'])];
-        if (hasTruth(k)) want.push(...(S.spec.model.components >= 2 ? ['truth0', 'truth1'] : ['truth0']));
-        const missing = want.filter((n) => !S.frames.exact(k, [n]));
+    if (timeline.mode === 'replay') {
+      if (frames.serverSteps) {
+        const k = timeline.replayStep;
+        const want = ['clarity', 'variance', ...(mission.spec.model.components >= 2 ? ['mean0', 'mean1'] : ['mean0'])];
+        if (hasTruth(k)) want.push(...(mission.spec.model.components >= 2 ? ['truth0', 'truth1'] : ['truth0']));
+        const missing = want.filter((n) => !frames.store.exact(k, [n]));
         if (missing.length) await fetchInto(k, missing, { live: false });
       }
       target(pointText(p, replayReadout(p)));
       return;
     }
-    const r = await api.getJson(`/api/missions/${S.id}/point?x=${p[0]}&y=${p[1]}`);
+    const r = await api.getJson(`/api/missions/${mission.id}/point?x=${p[0]}&y=${p[1]}`);
     target(pointText(p, r));
   }
 
   let hoverWanted = null;
+  /** A readout of the hovered point is under way. */
+  let reading = false;
 
   async function hoverPump() {
-    if (S.inflight.point) return;
-    S.inflight.point = true;
+    if (reading) return;
+    reading = true;
     try {
       while (hoverWanted) {
         const { p, px, py } = hoverWanted;
         hoverWanted = null;
         const box = $('hover-readout');
         await readPoint(p, (text) => {
-          if (!S.hover) return;
+          if (!scene.hover) return;
           box.textContent = text;
           box.hidden = false;
           const W = map.cssW;
@@ -96,9 +100,9 @@ export function initPointQuery(ctx) {
       }
     } catch (e) {
       $('hover-readout').hidden = true;
-      S.stats.errors++;
+      stats.errors++;
     } finally {
-      S.inflight.point = false;
+      reading = false;
     }
   }
 
@@ -111,9 +115,9 @@ export function initPointQuery(ctx) {
       return { p: map.world(px, py), px, py };
     };
     canvas.addEventListener('mousemove', (ev) => {
-      if (S.id === null || !S.grid) return;
+      if (mission.id === null || !mission.grid) return;
       const { p, px, py } = at(ev);
-      S.hover = p;
+      scene.hover = p;
       markDirty('overlay');
       if (!p) {
         $('hover-readout').hidden = true;
@@ -123,7 +127,7 @@ export function initPointQuery(ctx) {
       hoverPump();
     });
     canvas.addEventListener('mouseleave', () => {
-      S.hover = null;
+      scene.hover = null;
       hoverWanted = null;
       $('hover-readout').hidden = true;
       markDirty('overlay');
@@ -134,10 +138,10 @@ export function initPointQuery(ctx) {
         map.dragged = false;
         return;
       }
-      if (S.id === null || !S.grid) return;
+      if (mission.id === null || !mission.grid) return;
       const { p } = at(ev);
       if (!p) return;
-      S.pin = p;
+      scene.pin = p;
       markDirty('overlay');
       try {
         await readPoint(p, (text) => {

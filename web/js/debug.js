@@ -1,0 +1,54 @@
+// `window.clarity`: a handle for tests and for the curious, read-only by convention: `state`, the
+// page's state under the flat names it had when it was one object (`clarity.state.spec`,
+// `.tracks`, `.pin`, …), each read from the module that owns it now; `debug()`, the counters and
+// what is shown; `screenOf(x, y)`, where a map point is on the page.
+
+import { dirty, stats } from './redraw.js';
+import { mission } from './mission.js';
+import { timeline } from './timeline.js';
+import { frames } from './pump.js';
+import { fleet, agentCount } from './fleet.js';
+import { scene, map, nav } from './scene.js';
+import { alerts, timers, inflight } from './polls.js';
+
+/** The flat names, by the state object that owns each. */
+const OWNED = [
+  [mission, ['id', 'view', 'spec', 'grid', 'hist']],
+  [timeline, ['latest', 'mode', 'replayStep', 'replayTime', 'playing']],
+  [frames, ['serverSteps', 'probing', 'probed', 'live', 'replay']],
+  [fleet, ['agents', 'briefs', 'processes', 'seen', 'stopping', 'tracks', 'prefilled', 'seriesLoaded', 'highlight']],
+  [scene, ['layer', 'shown', 'pin', 'hover', 'plansDrawn']],
+];
+
+const state = {};
+for (const [owner, names] of OWNED) {
+  for (const n of names) Object.defineProperty(state, n, { get: () => owner[n], enumerable: true });
+}
+for (const [n, get] of Object.entries({
+  frames: () => frames.store,
+  missionList: () => mission.list,
+  dirty: () => dirty,
+  stats: () => stats,
+  timers: () => timers,
+  inflight: () => inflight,
+})) {
+  Object.defineProperty(state, n, { get, enumerable: true });
+}
+
+window.clarity = {
+  state,
+  debug() {
+    return {
+      mission: mission.id, mode: timeline.mode, layer: scene.layer, latestStep: timeline.latest.step, replayStep: timeline.replayStep,
+      shown: scene.shown, serverSteps: frames.serverSteps, frames: frames.store.steps.length, frameBytes: frames.store.bytes,
+      agents: agentCount(), status: mission.view ? mission.view.status : null, highlight: fleet.highlight, ...stats,
+      playing: timeline.playing, probed: frames.probed, plansDrawn: scene.plansDrawn, zoom: map.zoom, center: map.center, following: nav.following,
+      markers: map.markers, labels: map.labels, arrowKey: map.arrowKey, alerts: alerts.texts(),
+    };
+  },
+  /** Page coordinates (CSS px) of the map point (x, y) m. */
+  screenOf(x, y) {
+    const r = document.getElementById('map-overlay').getBoundingClientRect();
+    return { x: r.left + map.sx(x), y: r.top + map.sy(y) };
+  },
+};
