@@ -14,40 +14,29 @@ use clarity_agents::coverage::direct::{Deficit, DirectConfig, DirectController};
 use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitHistory};
 use clarity_agents::coverage::policy::CoveragePolicy;
 use clarity_agents::coverage::{
-    ClarityView, CoverageController, CoverageMaps, FleetView, SafeCommand,
+    ClarityView, CoverageController, CoverageMaps, FleetContext, SafeCommand,
 };
 use clarity_agents::gatekeeper::{Gatekeeper, GatekeeperConfig, RobustMargins};
 use clarity_agents::model::SingleIntegrator;
 use clarity_agents::safe_set::{
-    Boundary, CircularZone, Geofence, NoFlyZone, PolygonZone, SafeRegion,
+    Boundary, CircularZone, Geofence, PolygonZone, SafeRegion, ZoneGeometry,
 };
 use clarity_server::model::clarity::SensingModel;
-use clarity_server::model::grid::{Domain, Grid};
-use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::grid::Grid;
+use clarity_server::thesis::{self, HEIGHT_M, SAMPLE_PERIOD_S, SPEED_M_S, TARGET_CLARITY, WIDTH_M};
 use criterion::{Criterion, criterion_group};
 use nalgebra::Vector2;
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-const AGENTS: usize = 10;
+const AGENTS: usize = thesis::AGENTS;
 
 fn sensing() -> SensingModel {
-    SensingModel::new(
-        TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).expect("kernel"),
-        SpatialKernel::new(SpatialShape::Matern12, 1_610.0).expect("kernel"),
-        0.5,
-        5.0,
-    )
-    .expect("sensing model")
+    thesis::sensing_model()
 }
 
 fn grid() -> Grid {
-    Grid::regular(
-        Domain::from_size(12_700.0, 6_300.0).expect("domain"),
-        320.0,
-        160.0,
-    )
-    .expect("grid")
+    thesis::grid()
 }
 
 /// Two clarity maps mid-mission (prior 0.18 far from the agents, higher near their tracks).
@@ -82,7 +71,7 @@ fn direct(grid: &Grid, modes: usize) -> DirectController {
         sensing(),
         grid,
         DirectConfig {
-            u_max: 15.0,
+            u_max: SPEED_M_S,
             modes,
             sobolev_length: None,
             boundary_time: 5.0,
@@ -97,7 +86,7 @@ fn ergodic(grid: &Grid, modes: usize) -> ErgodicController {
         sensing(),
         grid,
         ErgodicConfig {
-            u_max: 15.0,
+            u_max: SPEED_M_S,
             modes,
             sobolev_length: None,
             boundary_time: 5.0,
@@ -119,7 +108,7 @@ impl Scenario {
         let grid = grid();
         let positions = positions();
         let maps = clarity_maps(&grid, &positions);
-        let target = vec![0.7; grid.len()];
+        let target = vec![TARGET_CLARITY; grid.len()];
         Self {
             grid,
             maps,
@@ -146,8 +135,8 @@ fn fleet_step<C: CoverageController>(
     let maps = sc.view(k);
     let mut acc = Vector2::zeros();
     for (i, (c, p)) in ctls.iter_mut().zip(&sc.positions).enumerate() {
-        let fleet = FleetView::new(i, AGENTS, history).expect("fleet");
-        acc += c.command(k as f64 * 5.0, *p, &maps, &fleet);
+        let fleet = FleetContext::new(i, AGENTS, history).expect("fleet");
+        acc += c.command(k as f64 * SAMPLE_PERIOD_S, *p, &maps, &fleet);
     }
     acc
 }
@@ -160,7 +149,7 @@ fn history(basis: &clarity_agents::coverage::CosineBasis, sc: &Scenario) -> Visi
             .iter()
             .map(|p| p + Vector2::new(10.0 * k as f64, 0.0))
             .collect();
-        h.record(&ps, 5.0);
+        h.record(&ps, SAMPLE_PERIOD_S);
     }
     h
 }
@@ -177,7 +166,7 @@ fn bench(c: &mut Criterion) {
             })
         });
         let maps = sc.view(0);
-        let fleet = FleetView::single();
+        let fleet = FleetContext::single();
         c.bench_function(&format!("direct/same_map/{modes}"), |b| {
             b.iter(|| black_box(ds[0].command(0.0, sc.positions[0], &maps, &fleet)))
         });
@@ -190,14 +179,14 @@ fn bench(c: &mut Criterion) {
                 black_box(fleet_step(&sc, &mut es, Some(&hist), k))
             })
         });
-        let fleet = FleetView::new(0, AGENTS, Some(&hist)).expect("fleet");
+        let fleet = FleetContext::new(0, AGENTS, Some(&hist)).expect("fleet");
         c.bench_function(&format!("ergodic/same_map/{modes}"), |b| {
             b.iter(|| black_box(es[0].command(0.0, sc.positions[0], &maps, &fleet)))
         });
     }
 
     // One gatekeeper iteration with the coverage controller as nominal (on a new map each time).
-    let model = SingleIntegrator::new(15.0).expect("model");
+    let model = SingleIntegrator::new(SPEED_M_S).expect("model");
     let cfg = GatekeeperConfig {
         horizon: 60.0,
         backup_horizon: 5.0,
@@ -207,7 +196,7 @@ fn bench(c: &mut Criterion) {
         separation: 50.0,
     };
     let region = SafeRegion::new(Boundary::Rectangle(
-        Geofence::new(Vector2::zeros(), Vector2::new(12_700.0, 6_300.0)).expect("geofence"),
+        Geofence::new(Vector2::zeros(), Vector2::new(WIDTH_M, HEIGHT_M)).expect("geofence"),
     ));
     let mut gk = Gatekeeper::new(
         model.clone(),
@@ -220,8 +209,9 @@ fn bench(c: &mut Criterion) {
     c.bench_function("agent_step/direct/20", |b| {
         b.iter(|| {
             k += 1;
-            let mut pol = CoveragePolicy::new(&model, &mut d, sc.view(k), FleetView::single(), 1.0)
-                .expect("policy");
+            let mut pol =
+                CoveragePolicy::new(&model, &mut d, sc.view(k), FleetContext::single(), 1.0)
+                    .expect("policy");
             black_box(
                 gk.step(0.0, sc.positions[0], &mut pol, &region, &[])
                     .decision,
@@ -233,7 +223,7 @@ fn bench(c: &mut Criterion) {
     c.bench_function("agent_step/ergodic/20", |b| {
         b.iter(|| {
             k += 1;
-            let fleet = FleetView::new(0, AGENTS, Some(&hist)).expect("fleet");
+            let fleet = FleetContext::new(0, AGENTS, Some(&hist)).expect("fleet");
             let mut pol =
                 CoveragePolicy::new(&model, &mut e, sc.view(k), fleet, 1.0).expect("policy");
             black_box(
@@ -248,12 +238,12 @@ fn bench(c: &mut Criterion) {
 /// closed-form QP of `coverage::guard`.
 fn bench_safe_command(c: &mut Criterion) {
     let region = SafeRegion::new(Boundary::Rectangle(
-        Geofence::new(Vector2::zeros(), Vector2::new(12_700.0, 6_300.0)).expect("geofence"),
+        Geofence::new(Vector2::zeros(), Vector2::new(WIDTH_M, HEIGHT_M)).expect("geofence"),
     ))
-    .with_zone(NoFlyZone::Circle(
+    .with_zone(ZoneGeometry::Circle(
         CircularZone::new(Vector2::new(6_000.0, 3_000.0), 500.0).expect("circle"),
     ))
-    .with_zone(NoFlyZone::Polygon(
+    .with_zone(ZoneGeometry::Polygon(
         PolygonZone::new(vec![
             Vector2::new(5_000.0, 2_000.0),
             Vector2::new(5_400.0, 2_000.0),

@@ -12,11 +12,12 @@
 //! After criterion, a plain timing loop measures medians in the same run and prints the ratios.
 
 use clarity_agents::backup::{HoverSingle, StopDouble};
-use clarity_agents::gatekeeper::{Gatekeeper, GatekeeperConfig, NeighbourPlan, RobustMargins};
+use clarity_agents::gatekeeper::{Gatekeeper, GatekeeperConfig, RobustMargins};
 use clarity_agents::model::{DoubleIntegrator, NoDrift, SingleIntegrator, di};
 use clarity_agents::mpc_filter::{MpcConfig, MpcSafetyFilter};
 use clarity_agents::safe_set::ConvexRegion;
 use clarity_agents::trajectory::{Disc, PositionTrack};
+use clarity_server::mission::plan::Plan;
 use criterion::{Criterion, criterion_group};
 use nalgebra::{Vector2, Vector4};
 use std::hint::black_box;
@@ -52,7 +53,7 @@ fn gk_config() -> GatekeeperConfig {
     }
 }
 
-fn neighbours(n: usize) -> Vec<NeighbourPlan> {
+fn neighbours(n: usize) -> Vec<Plan> {
     (0..n)
         .map(|j| {
             // Spread along the corridor, drifting +x at 0.5 m/s; the last ones are near the wall agent.
@@ -61,7 +62,7 @@ fn neighbours(n: usize) -> Vec<NeighbourPlan> {
                 .map(|k| start + Vector2::new(0.025 * k as f64, 0.0))
                 .collect();
             let last = positions[80];
-            NeighbourPlan {
+            Plan {
                 track: PositionTrack::new(0.0, DT, positions, Disc::point(last)).expect("valid"),
                 tube_radius: 0.1,
             }

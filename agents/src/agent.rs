@@ -12,11 +12,10 @@
 
 use crate::backup::BackupController;
 use crate::coverage::policy::{CoveragePolicy, VelocityTracking};
-use crate::coverage::{CoverageController, CoverageError, CoverageMaps, FleetView};
-use crate::gatekeeper::{
-    Committed, Decision, Gatekeeper, GatekeeperReport, NeighbourPlan, Rejection,
-};
+use crate::coverage::{CoverageController, CoverageError, CoverageMaps, FleetContext};
+use crate::gatekeeper::{Committed, Decision, Gatekeeper, GatekeeperReport, Rejection};
 use crate::safe_set::SafeSet;
+use clarity_server::mission::plan::Plan;
 use nalgebra::Vector2;
 use thiserror::Error;
 
@@ -111,7 +110,7 @@ where
         &mut self,
         t0: f64,
         safe: &S,
-        neighbours: &[NeighbourPlan],
+        neighbours: &[Plan],
     ) -> Result<(), AgentError> {
         let x0 = self.vehicle.state();
         self.gatekeeper
@@ -130,9 +129,9 @@ where
         &mut self,
         t: f64,
         maps: CoverageMaps<'_>,
-        fleet: FleetView<'_>,
+        fleet: FleetContext<'_>,
         safe: &S,
-        neighbours: &[NeighbourPlan],
+        neighbours: &[Plan],
     ) -> Result<AgentStep, AgentError> {
         let mut step = self.propose(t, maps, fleet, safe, neighbours)?;
         step.decision = self.settle(true);
@@ -147,9 +146,9 @@ where
         &mut self,
         t: f64,
         maps: CoverageMaps<'_>,
-        fleet: FleetView<'_>,
+        fleet: FleetContext<'_>,
         safe: &S,
-        neighbours: &[NeighbourPlan],
+        neighbours: &[Plan],
     ) -> Result<AgentStep, AgentError> {
         if self.gatekeeper.committed().is_none() {
             return Err(AgentError::NotInitialized);
@@ -194,7 +193,7 @@ where
     }
 
     /// The commitment awaiting the server's decision, if `propose` made one that is not settled.
-    pub fn proposal(&self) -> Option<NeighbourPlan> {
+    pub fn proposal(&self) -> Option<Plan> {
         if self.pending {
             self.neighbour_plan()
         } else {
@@ -204,7 +203,7 @@ where
 
     /// What the fleet needs to keep clear of this agent: gatekeeper's committed plan (between
     /// `propose` and `settle`, the proposal).
-    pub fn neighbour_plan(&self) -> Option<NeighbourPlan> {
+    pub fn neighbour_plan(&self) -> Option<Plan> {
         self.gatekeeper.committed().map(|c| c.neighbour_plan())
     }
     /// Plans from the next iteration on with `model` and `backup`

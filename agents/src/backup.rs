@@ -12,7 +12,7 @@
 //! (at construction) models whose drift breaks that: e.g. a loiter circle drifts away in a uniform wind.
 
 use crate::model::{
-    DoubleIntegrator, Drift, ModelError, RobotModel, SingleIntegrator, Unicycle, clamp_norm,
+    DoubleIntegrator, Drift, RobotModel, RobotModelError, SingleIntegrator, Unicycle, clamp_norm,
 };
 use crate::safe_set::SafeSet;
 use crate::trajectory::Disc;
@@ -42,7 +42,7 @@ pub enum BackupError {
     },
     /// A parameter is invalid.
     #[error(transparent)]
-    Parameter(#[from] ModelError),
+    Parameter(#[from] RobotModelError),
 }
 
 /// A backup controller π_B for model `M` together with its backup set.
@@ -260,7 +260,7 @@ impl ReturnToBase {
         let w = model.drift().speed_bound();
         hover_feasible(w, model.u_max())?;
         if !(base.x.is_finite() && base.y.is_finite()) {
-            return Err(BackupError::Parameter(ModelError::Inconsistent {
+            return Err(BackupError::Parameter(RobotModelError::Inconsistent {
                 field: "base",
                 reason: "must be finite",
             }));

@@ -40,7 +40,7 @@ use crate::backup::BackupController;
 use crate::model::RobotModel;
 use crate::safe_set::SafeSet;
 use crate::trajectory::{Disc, Trajectory};
-use clarity_server::mission::plan::Conflict;
+use clarity_server::mission::plan::{Conflict, Plan};
 use nalgebra::Vector2;
 use std::time::{Duration, Instant};
 use thiserror::Error;
@@ -175,10 +175,6 @@ impl<M: RobotModel, F: FnMut(f64, &M::State) -> M::Input> NominalPolicy<M> for F
     }
 }
 
-/// Another agent's committed trajectory as shared by the fleet: its reference positions and its tube
-/// radius R_j (its true position stays within R_j of the reference). The wire type of the server.
-pub use clarity_server::mission::plan::Plan as NeighbourPlan;
-
 /// A committed trajectory p_k^com.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Committed<S> {
@@ -201,8 +197,8 @@ impl<S: Copy> Committed<S> {
         self.trajectory.t0() + self.switch_time
     }
     /// What the fleet needs to keep clear of this agent.
-    pub fn neighbour_plan(&self) -> NeighbourPlan {
-        NeighbourPlan {
+    pub fn neighbour_plan(&self) -> Plan {
+        Plan {
             track: self.trajectory.track().clone(),
             tube_radius: self.tube_radius,
         }
@@ -407,7 +403,7 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         t0: f64,
         x0: M::State,
         safe: &S,
-        neighbours: &[NeighbourPlan],
+        neighbours: &[Plan],
     ) -> Result<(), Rejection> {
         if !(t0.is_finite() && self.model.is_finite(&x0)) {
             return Err(Rejection::NonFinite { time: t0 });
@@ -430,7 +426,7 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         x_hat: M::State,
         policy: &mut P,
         safe: &S,
-        neighbours: &[NeighbourPlan],
+        neighbours: &[Plan],
     ) -> &GatekeeperReport
     where
         P: NominalPolicy<M> + ?Sized,
@@ -475,7 +471,7 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         x_hat: M::State,
         policy: &mut P,
         safe: &S,
-        neighbours: &[NeighbourPlan],
+        neighbours: &[Plan],
     ) -> Decision
     where
         P: NominalPolicy<M> + ?Sized,
@@ -544,7 +540,7 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         not_valid
     }
 
-    fn bound_neighbours(&mut self, t_k: f64, neighbours: &[NeighbourPlan]) {
+    fn bound_neighbours(&mut self, t_k: f64, neighbours: &[Plan]) {
         self.neighbour_bounds.clear();
         self.neighbour_bounds.extend(
             neighbours
@@ -560,7 +556,7 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         a: Vector2<f64>,
         b: Vector2<f64>,
         safe: &S,
-        neighbours: &[NeighbourPlan],
+        neighbours: &[Plan],
     ) -> Result<(), Rejection> {
         let dt = self.config.dt;
         let tube = self.config.margins.tube();
@@ -587,7 +583,7 @@ impl<M: RobotModel, B: BackupController<M>> Gatekeeper<M, B> {
         t_k: f64,
         n_s: usize,
         safe: &S,
-        neighbours: &[NeighbourPlan],
+        neighbours: &[Plan],
     ) -> Result<(), Rejection> {
         let dt = self.config.dt;
         let x_s = self.nominal[n_s];

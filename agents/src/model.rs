@@ -17,7 +17,7 @@ use thiserror::Error;
 
 /// A validation failure of a model parameter; names the field.
 #[derive(Debug, Clone, PartialEq, Error)]
-pub enum ModelError {
+pub enum RobotModelError {
     /// The named parameter must be finite and strictly positive.
     #[error("{field} must be finite and > 0, got {value}")]
     NotPositive {
@@ -45,17 +45,17 @@ pub enum ModelError {
 }
 
 /// [`clarity_server::error::positive`], its refusal (not finite or not > 0) as
-/// [`ModelError::NotPositive`].
-pub(crate) fn positive(field: &'static str, value: f64) -> Result<f64, ModelError> {
+/// [`RobotModelError::NotPositive`].
+pub(crate) fn positive(field: &'static str, value: f64) -> Result<f64, RobotModelError> {
     clarity_server::error::positive(field, value)
-        .map_err(|_| ModelError::NotPositive { field, value })
+        .map_err(|_| RobotModelError::NotPositive { field, value })
 }
 
-pub(crate) fn non_negative(field: &'static str, value: f64) -> Result<f64, ModelError> {
+pub(crate) fn non_negative(field: &'static str, value: f64) -> Result<f64, RobotModelError> {
     if value.is_finite() && value >= 0.0 {
         Ok(value)
     } else {
-        Err(ModelError::Negative { field, value })
+        Err(RobotModelError::Negative { field, value })
     }
 }
 
@@ -97,11 +97,11 @@ pub struct UniformDrift {
 
 impl UniformDrift {
     /// Validates that both components are finite.
-    pub fn new(w: Vector2<f64>) -> Result<Self, ModelError> {
+    pub fn new(w: Vector2<f64>) -> Result<Self, RobotModelError> {
         if w.iter().all(|c| c.is_finite()) {
             Ok(Self { w })
         } else {
-            Err(ModelError::Inconsistent {
+            Err(RobotModelError::Inconsistent {
                 field: "drift",
                 reason: "components must be finite",
             })
@@ -131,7 +131,7 @@ pub struct FieldDrift<F> {
 
 impl<F: Fn(f64, &Vector2<f64>) -> Vector2<f64>> FieldDrift<F> {
     /// `bound` is the declared w̄ (m/s, finite, ≥ 0).
-    pub fn new(field: F, bound: f64) -> Result<Self, ModelError> {
+    pub fn new(field: F, bound: f64) -> Result<Self, RobotModelError> {
         Ok(Self {
             field,
             bound: non_negative("drift.bound", bound)?,
@@ -244,14 +244,14 @@ pub struct SingleIntegrator<D = NoDrift> {
 
 impl SingleIntegrator<NoDrift> {
     /// Without drift; `u_max` in m/s.
-    pub fn new(u_max: f64) -> Result<Self, ModelError> {
+    pub fn new(u_max: f64) -> Result<Self, RobotModelError> {
         Self::with_drift(u_max, NoDrift)
     }
 }
 
 impl<D: Drift> SingleIntegrator<D> {
     /// With a known drift field.
-    pub fn with_drift(u_max: f64, drift: D) -> Result<Self, ModelError> {
+    pub fn with_drift(u_max: f64, drift: D) -> Result<Self, RobotModelError> {
         Ok(Self {
             u_max: positive("u_max", u_max)?,
             drift,
@@ -299,14 +299,14 @@ pub struct DoubleIntegrator<D = NoDrift> {
 
 impl DoubleIntegrator<NoDrift> {
     /// Without drift; `a_max` in m/s², `v_max` in m/s.
-    pub fn new(a_max: f64, v_max: f64) -> Result<Self, ModelError> {
+    pub fn new(a_max: f64, v_max: f64) -> Result<Self, RobotModelError> {
         Self::with_drift(a_max, v_max, NoDrift)
     }
 }
 
 impl<D: Drift> DoubleIntegrator<D> {
     /// With a known drift field.
-    pub fn with_drift(a_max: f64, v_max: f64, drift: D) -> Result<Self, ModelError> {
+    pub fn with_drift(a_max: f64, v_max: f64, drift: D) -> Result<Self, RobotModelError> {
         Ok(Self {
             a_max: positive("a_max", a_max)?,
             v_max: positive("v_max", v_max)?,
@@ -394,7 +394,7 @@ pub struct Unicycle<D = NoDrift> {
 
 impl Unicycle<NoDrift> {
     /// Without drift.
-    pub fn new(v_min: f64, v_max: f64, omega_max: f64) -> Result<Self, ModelError> {
+    pub fn new(v_min: f64, v_max: f64, omega_max: f64) -> Result<Self, RobotModelError> {
         Self::with_drift(v_min, v_max, omega_max, NoDrift)
     }
 }
@@ -406,11 +406,11 @@ impl<D: Drift> Unicycle<D> {
         v_max: f64,
         omega_max: f64,
         drift: D,
-    ) -> Result<Self, ModelError> {
+    ) -> Result<Self, RobotModelError> {
         let v_min = non_negative("v_min", v_min)?;
         let v_max = positive("v_max", v_max)?;
         if v_min > v_max {
-            return Err(ModelError::Inconsistent {
+            return Err(RobotModelError::Inconsistent {
                 field: "v_min",
                 reason: "must not exceed v_max",
             });
@@ -577,18 +577,18 @@ mod tests {
     fn constructors_name_the_bad_field() {
         assert_eq!(
             SingleIntegrator::new(-1.0).unwrap_err(),
-            ModelError::NotPositive {
+            RobotModelError::NotPositive {
                 field: "u_max",
                 value: -1.0
             }
         );
         assert!(matches!(
             DoubleIntegrator::new(1.0, f64::NAN),
-            Err(ModelError::NotPositive { field: "v_max", .. })
+            Err(RobotModelError::NotPositive { field: "v_max", .. })
         ));
         assert!(matches!(
             Unicycle::new(3.0, 2.0, 1.0),
-            Err(ModelError::Inconsistent { field: "v_min", .. })
+            Err(RobotModelError::Inconsistent { field: "v_min", .. })
         ));
         assert!(FieldDrift::new(|_, _: &Vector2<f64>| Vector2::zeros(), -0.1).is_err());
     }

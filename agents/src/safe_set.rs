@@ -612,18 +612,18 @@ impl<Z: SafeSet> SafeSet for Timed<Z> {
 
 /// One no-fly zone of a [`SafeRegion`].
 #[derive(Debug, Clone, PartialEq)]
-pub enum NoFlyZone {
+pub enum ZoneGeometry {
     /// Circular zone.
     Circle(CircularZone),
     /// Polygonal zone.
     Polygon(PolygonZone),
 }
 
-impl SafeSet for NoFlyZone {
+impl SafeSet for ZoneGeometry {
     fn clearance_over(&self, t_lo: f64, t_hi: f64, p: &Vector2<f64>) -> f64 {
         match self {
-            NoFlyZone::Circle(z) => z.clearance_over(t_lo, t_hi, p),
-            NoFlyZone::Polygon(z) => z.clearance_over(t_lo, t_hi, p),
+            ZoneGeometry::Circle(z) => z.clearance_over(t_lo, t_hi, p),
+            ZoneGeometry::Polygon(z) => z.clearance_over(t_lo, t_hi, p),
         }
     }
     fn segment_clearance_over(
@@ -634,8 +634,8 @@ impl SafeSet for NoFlyZone {
         b: &Vector2<f64>,
     ) -> f64 {
         match self {
-            NoFlyZone::Circle(z) => z.segment_clearance_over(t_lo, t_hi, a, b),
-            NoFlyZone::Polygon(z) => z.segment_clearance_over(t_lo, t_hi, a, b),
+            ZoneGeometry::Circle(z) => z.segment_clearance_over(t_lo, t_hi, a, b),
+            ZoneGeometry::Polygon(z) => z.segment_clearance_over(t_lo, t_hi, a, b),
         }
     }
 }
@@ -674,7 +674,7 @@ impl SafeSet for Boundary {
 #[derive(Debug, Clone, PartialEq)]
 pub struct SafeRegion {
     boundary: Boundary,
-    zones: Vec<Timed<NoFlyZone>>,
+    zones: Vec<Timed<ZoneGeometry>>,
 }
 
 impl SafeRegion {
@@ -686,7 +686,7 @@ impl SafeRegion {
         }
     }
     /// Adds a zone that is always active.
-    pub fn with_zone(mut self, zone: NoFlyZone) -> Self {
+    pub fn with_zone(mut self, zone: ZoneGeometry) -> Self {
         self.zones.push(Timed {
             zone,
             window: TimeWindow::ALWAYS,
@@ -694,7 +694,7 @@ impl SafeRegion {
         self
     }
     /// Adds a zone active during `window`.
-    pub fn with_timed_zone(mut self, zone: NoFlyZone, window: TimeWindow) -> Self {
+    pub fn with_timed_zone(mut self, zone: ZoneGeometry, window: TimeWindow) -> Self {
         self.zones.push(Timed { zone, window });
         self
     }
@@ -703,7 +703,7 @@ impl SafeRegion {
         &self.boundary
     }
     /// The zones.
-    pub fn zones(&self) -> &[Timed<NoFlyZone>] {
+    pub fn zones(&self) -> &[Timed<ZoneGeometry>] {
         &self.zones
     }
 }
@@ -762,8 +762,8 @@ mod tests {
                 t < z.window.start()
                     || t > z.window.end()
                     || match &z.zone {
-                        NoFlyZone::Circle(c) => (q - c.center()).norm() > c.radius(),
-                        NoFlyZone::Polygon(p) => !p.contains(q),
+                        ZoneGeometry::Circle(c) => (q - c.center()).norm() > c.radius(),
+                        ZoneGeometry::Polygon(p) => !p.contains(q),
                     }
             })
     }
@@ -814,7 +814,7 @@ mod tests {
 
     #[test]
     fn time_window_zone_only_constrains_inside_its_window() {
-        let zone = NoFlyZone::Circle(CircularZone::new(v(5.0, 5.0), 1.0).unwrap());
+        let zone = ZoneGeometry::Circle(CircularZone::new(v(5.0, 5.0), 1.0).unwrap());
         let region = SafeRegion::new(Boundary::Rectangle(
             Geofence::new(v(0.0, 0.0), v(10.0, 10.0)).unwrap(),
         ))
@@ -939,9 +939,9 @@ mod tests {
         let region = SafeRegion::new(Boundary::Rectangle(
             Geofence::new(v(0.0, -100.0), v(1000.0, 1000.0)).unwrap(),
         ))
-        .with_zone(NoFlyZone::Polygon(PolygonZone::new(square).unwrap()))
+        .with_zone(ZoneGeometry::Polygon(PolygonZone::new(square).unwrap()))
         .with_timed_zone(
-            NoFlyZone::Circle(CircularZone::new(v(150.0, 2.0), 2.0).unwrap()),
+            ZoneGeometry::Circle(CircularZone::new(v(150.0, 2.0), 2.0).unwrap()),
             TimeWindow::new(3.0, 4.0).unwrap(),
         );
         assert!((region.segment_clearance_over(0.0, 5.0, &a, &b) - 4.0).abs() < 1e-12);
@@ -1001,7 +1001,7 @@ mod tests {
         ) {
             let z = CircularZone::new(center, radius).unwrap();
             check_segment_clearance(&z, span, a, b, true)?;
-            check_segment_clearance(&NoFlyZone::Circle(z), span, a, b, true)?;
+            check_segment_clearance(&ZoneGeometry::Circle(z), span, a, b, true)?;
         }
 
         #[test]
@@ -1016,7 +1016,7 @@ mod tests {
                 .map(|k| z.clearance(0.0, &(a + (b - a) * (k as f64 / 256.0))))
                 .fold(f64::INFINITY, f64::min);
             check_segment_clearance(&z, span, a, b, lowest > gap)?;
-            check_segment_clearance(&NoFlyZone::Polygon(z), span, a, b, lowest > gap)?;
+            check_segment_clearance(&ZoneGeometry::Polygon(z), span, a, b, lowest > gap)?;
         }
 
         #[test]
@@ -1027,7 +1027,7 @@ mod tests {
         ) {
             let window = TimeWindow::new(start, start + len).unwrap();
             let circle = Timed {
-                zone: NoFlyZone::Circle(CircularZone::new(center, radius).unwrap()),
+                zone: ZoneGeometry::Circle(CircularZone::new(center, radius).unwrap()),
                 window,
             };
             check_segment_clearance(&circle, span, a, b, true)?;
@@ -1037,10 +1037,10 @@ mod tests {
                 Boundary::Convex(boundary)
             };
             let region = SafeRegion::new(boundary)
-                .with_zone(NoFlyZone::Polygon(PolygonZone::new(verts.clone()).unwrap()))
+                .with_zone(ZoneGeometry::Polygon(PolygonZone::new(verts.clone()).unwrap()))
                 .with_timed_zone(circle.zone.clone(), window);
             let polygon = Timed {
-                zone: NoFlyZone::Polygon(PolygonZone::new(verts).unwrap()),
+                zone: ZoneGeometry::Polygon(PolygonZone::new(verts).unwrap()),
                 window,
             };
             // Exact when the segment misses the polygon, the one part whose bound is not.
@@ -1085,9 +1085,9 @@ mod tests {
             let region = SafeRegion::new(Boundary::Rectangle(
                 Geofence::new(v(-10.0, -10.0), v(10.0, 10.0)).unwrap(),
             ))
-            .with_zone(NoFlyZone::Polygon(PolygonZone::new(verts).unwrap()))
+            .with_zone(ZoneGeometry::Polygon(PolygonZone::new(verts).unwrap()))
             .with_timed_zone(
-                NoFlyZone::Circle(CircularZone::new(v(cx, cy), cr).unwrap()),
+                ZoneGeometry::Circle(CircularZone::new(v(cx, cy), cr).unwrap()),
                 TimeWindow::new(10.0, 20.0).unwrap(),
             );
             let p = v(px, py);

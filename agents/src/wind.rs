@@ -141,15 +141,12 @@ fn cell_reach(grid: &Grid) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use clarity_server::model::grid::Domain;
-    use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+    use clarity_server::thesis::{
+        self, NOISE_STD_M_S, SIGMA_M_S, SPATIAL_LENGTHSCALE_M, TEMPORAL_LENGTHSCALE_S,
+    };
 
     fn thesis() -> (FieldModel, Grid) {
-        let temporal = TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).unwrap();
-        let spatial = SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap();
-        let model = FieldModel::new(temporal, spatial, 0.5, 2).unwrap();
-        let domain = Domain::from_size(12_700.0, 6_300.0).unwrap();
-        (model, Grid::regular(domain, 320.0, 160.0).unwrap())
+        (thesis::field_model(), thesis::grid())
     }
 
     /// The bound is the mean speed plus z standard deviations of the three error terms, each term
@@ -164,9 +161,9 @@ mod tests {
         let q = vec![0.8; n]; // P = 0.25
         env.update(&u, &v, &q).unwrap();
         let h = 0.5 * (317.5f64).hypot(157.5);
-        let spatial = 2.11 * (2.0 * (1.0 - (-h / 1610.0).exp())).sqrt();
-        let temporal = 2.11 * (2.0 * (1.0 - (-30.0 / 10_980.0f64).exp())).sqrt();
-        let want = 5.0 + Z * (0.5 + spatial + temporal);
+        let spatial = SIGMA_M_S * (2.0 * (1.0 - (-h / SPATIAL_LENGTHSCALE_M).exp())).sqrt();
+        let temporal = SIGMA_M_S * (2.0 * (1.0 - (-30.0 / TEMPORAL_LENGTHSCALE_S).exp())).sqrt();
+        let want = 5.0 + Z * (NOISE_STD_M_S + spatial + temporal);
         let b = env.bounds()[0];
         assert!((b - want).abs() < 1e-12, "{b} vs {want}");
         // Less known, a larger bound; a longer horizon, a larger bound.

@@ -10,12 +10,15 @@ use clarity_agents::agent::{Agent, AgentError, SensorReading, Vehicle};
 use clarity_agents::backup::HoverSingle;
 use clarity_agents::coverage::direct::{Deficit, DirectConfig, DirectController};
 use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitHistory};
-use clarity_agents::coverage::{ClarityView, CoverageController, CoverageMaps, FleetView};
+use clarity_agents::coverage::{ClarityView, CoverageController, CoverageMaps, FleetContext};
 use clarity_agents::gatekeeper::{
-    Committed, Decision, Gatekeeper, GatekeeperConfig, NeighbourPlan, RobustMargins,
+    Committed, Decision, Gatekeeper, GatekeeperConfig, RobustMargins,
 };
 use clarity_agents::model::SingleIntegrator;
-use clarity_agents::safe_set::{Boundary, CircularZone, Geofence, NoFlyZone, SafeRegion, SafeSet};
+use clarity_agents::safe_set::{
+    Boundary, CircularZone, Geofence, SafeRegion, SafeSet, ZoneGeometry,
+};
+use clarity_server::mission::plan::Plan;
 use clarity_server::model::clarity::SensingModel;
 use clarity_server::model::grid::{Domain, Grid};
 use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
@@ -107,22 +110,51 @@ fn sensing() -> SensingModel {
     .unwrap()
 }
 
-/// Runs a fleet of `n` agents for `duration` s with the controllers `make` builds; returns the
-/// number of commitments, the distance flown and the smallest clearance reached, or the first
-/// violation.
+/// What a fleet run did.
+#[derive(Debug, Clone, Copy)]
+struct FleetRun {
+    commits: usize,
+    /// Distance flown by all agents (m).
+    flown: f64,
+    /// The smallest clearance from the safe set's boundary any agent reached (m).
+    closest: f64,
+}
+
+/// The first violation a fleet run met.
+#[derive(Debug, thiserror::Error)]
+enum Violation {
+    #[error(transparent)]
+    Agent(#[from] AgentError),
+    #[error("no plan")]
+    NoPlan,
+    #[error("an initialised agent lost its commitment")]
+    LostCommitment,
+    #[error("tracking error {0} exceeds R")]
+    Tracking(f64),
+    #[error("left the safe set at t = {t}: {x} ({clearance})")]
+    LeftSafeSet {
+        t: f64,
+        x: Vector2<f64>,
+        clearance: f64,
+    },
+    #[error("agents {i}, {j} {distance} m apart")]
+    TooClose { i: usize, j: usize, distance: f64 },
+}
+
+/// Runs a fleet of `n` agents for `duration` s with the controllers `make` builds.
 fn fleet_run<C: CoverageController>(
     n: usize,
     duration: f64,
     seed: u64,
     mut make: impl FnMut(&Grid) -> C,
     ergodic_history: bool,
-) -> Result<(usize, f64, f64), String> {
+) -> Result<FleetRun, Violation> {
     let domain = Domain::from_size(2_000.0, 1_500.0).unwrap();
     let grid = Grid::regular(domain, 100.0, 100.0).unwrap();
     let region = SafeRegion::new(Boundary::Rectangle(
         Geofence::new(Vector2::zeros(), Vector2::new(2_000.0, 1_500.0)).unwrap(),
     ))
-    .with_zone(NoFlyZone::Circle(
+    .with_zone(ZoneGeometry::Circle(
         CircularZone::new(Vector2::new(1_000.0, 750.0), 250.0).unwrap(),
     ));
     let s = sensing();
@@ -141,14 +173,12 @@ fn fleet_run<C: CoverageController>(
         Vector2::new(300.0, 1_300.0),
     ];
     let mut agents = Vec::new();
-    let mut plans: Vec<NeighbourPlan> = Vec::new();
+    let mut plans: Vec<Plan> = Vec::new();
     for (i, p) in starts.iter().take(n).enumerate() {
         let gk = Gatekeeper::new(model.clone(), HoverSingle::new(&model).unwrap(), cfg).unwrap();
-        let mut a = Agent::new(gk, make(&grid), ToyVehicle::new(*p, seed + i as u64), 1.0)
-            .map_err(|e| e.to_string())?;
-        a.initialize(0.0, &region, &plans)
-            .map_err(|e| e.to_string())?;
-        plans.push(a.neighbour_plan().ok_or("no plan")?);
+        let mut a = Agent::new(gk, make(&grid), ToyVehicle::new(*p, seed + i as u64), 1.0)?;
+        a.initialize(0.0, &region, &plans)?;
+        plans.push(a.neighbour_plan().ok_or(Violation::NoPlan)?);
         agents.push(a);
     }
     let mut q = vec![s.prior_clarity(); grid.len()];
@@ -161,7 +191,7 @@ fn fleet_run<C: CoverageController>(
     while t < duration {
         // Replan every 5 s, one agent at a time against the others' current commitments.
         for i in 0..agents.len() {
-            let others: Vec<NeighbourPlan> = (0..agents.len())
+            let others: Vec<Plan> = (0..agents.len())
                 .filter(|&j| j != i)
                 .filter_map(|j| agents[j].neighbour_plan())
                 .collect();
@@ -171,15 +201,13 @@ fn fleet_run<C: CoverageController>(
             )
             .unwrap();
             let fleet =
-                FleetView::new(i, agents.len(), ergodic_history.then_some(&history)).unwrap();
-            let step = agents[i]
-                .step(t, maps, fleet, &region, &others)
-                .map_err(|e| e.to_string())?;
+                FleetContext::new(i, agents.len(), ergodic_history.then_some(&history)).unwrap();
+            let step = agents[i].step(t, maps, fleet, &region, &others)?;
             match step.decision {
                 Decision::Committed { .. } => commits += 1,
                 Decision::Held => {}
                 Decision::NoneValid => {
-                    return Err("an initialised agent lost its commitment".into());
+                    return Err(Violation::LostCommitment);
                 }
             }
         }
@@ -191,12 +219,16 @@ fn fleet_run<C: CoverageController>(
                 let v = a.vehicle();
                 flown += (v.x - before).norm();
                 if v.max_error > R_EST + D_BAR / K + 1e-9 {
-                    return Err(format!("tracking error {} exceeds R", v.max_error));
+                    return Err(Violation::Tracking(v.max_error));
                 }
                 let c = region.clearance(v.t, &v.x);
                 closest = f64::min(closest, c);
                 if c < 0.0 {
-                    return Err(format!("left the safe set at t = {}: {} ({c})", v.t, v.x));
+                    return Err(Violation::LeftSafeSet {
+                        t: v.t,
+                        x: v.x,
+                        clearance: c,
+                    });
                 }
                 positions.push(v.x);
             }
@@ -204,7 +236,7 @@ fn fleet_run<C: CoverageController>(
                 for j in 0..i {
                     let d = (positions[i] - positions[j]).norm();
                     if d < D_SEP {
-                        return Err(format!("agents {i}, {j} {d} m apart"));
+                        return Err(Violation::TooClose { i, j, distance: d });
                     }
                 }
             }
@@ -218,7 +250,11 @@ fn fleet_run<C: CoverageController>(
         }
         t += replan;
     }
-    Ok((commits, flown, closest))
+    Ok(FleetRun {
+        commits,
+        flown,
+        closest,
+    })
 }
 
 fn direct(grid: &Grid) -> DirectController {
@@ -254,7 +290,11 @@ fn ergodic(grid: &Grid) -> ErgodicController {
 #[test]
 fn agent_closed_loop_with_direct_control_stays_in_the_safe_set_and_apart() {
     for seed in 0..3 {
-        let (commits, flown, closest) = fleet_run(3, 900.0, seed, direct, false).unwrap();
+        let FleetRun {
+            commits,
+            flown,
+            closest,
+        } = fleet_run(3, 900.0, seed, direct, false).unwrap();
         eprintln!(
             "direct seed {seed}: {commits} commits, {flown:.0} m flown, closest {closest:.1} m"
         );
@@ -271,7 +311,11 @@ fn agent_closed_loop_with_direct_control_stays_in_the_safe_set_and_apart() {
 #[test]
 fn agent_closed_loop_with_ergodic_control_stays_in_the_safe_set_and_apart() {
     for seed in 0..3 {
-        let (commits, flown, closest) = fleet_run(3, 900.0, 10 + seed, ergodic, true).unwrap();
+        let FleetRun {
+            commits,
+            flown,
+            closest,
+        } = fleet_run(3, 900.0, 10 + seed, ergodic, true).unwrap();
         eprintln!(
             "ergodic seed {seed}: {commits} commits, {flown:.0} m flown, closest {closest:.1} m"
         );
@@ -315,12 +359,12 @@ fn agent_refuses_to_step_before_initialize_and_rejects_mismatched_maps() {
     )
     .unwrap();
     assert_eq!(
-        a.step(0.0, maps, FleetView::single(), &region, &[]),
+        a.step(0.0, maps, FleetContext::single(), &region, &[]),
         Err(AgentError::NotInitialized)
     );
     a.initialize(0.0, &region, &[]).unwrap();
     assert!(matches!(
-        a.step(0.0, maps, FleetView::single(), &region, &[]),
+        a.step(0.0, maps, FleetContext::single(), &region, &[]),
         Err(AgentError::Coverage(_))
     ));
     // Outside the geofence there is no valid initial commitment.
@@ -376,7 +420,7 @@ fn a_refused_proposal_leaves_the_vehicle_on_the_previous_trajectory() {
     )
     .unwrap();
     let step = a
-        .propose(0.0, maps, FleetView::single(), &region, &[])
+        .propose(0.0, maps, FleetContext::single(), &region, &[])
         .unwrap();
     assert!(matches!(step.decision, Decision::Committed { .. }));
     let proposal = a.proposal().expect("a pending proposal");
@@ -388,7 +432,7 @@ fn a_refused_proposal_leaves_the_vehicle_on_the_previous_trajectory() {
         "the vehicle must not see an unsettled proposal"
     );
     assert_eq!(
-        a.propose(0.0, maps, FleetView::single(), &region, &[]),
+        a.propose(0.0, maps, FleetContext::single(), &region, &[]),
         Err(AgentError::ProposalPending)
     );
 
@@ -403,7 +447,7 @@ fn a_refused_proposal_leaves_the_vehicle_on_the_previous_trajectory() {
 
     // Accepted: the vehicle follows the new commitment.
     let step = a
-        .propose(5.0, maps, FleetView::single(), &region, &[])
+        .propose(5.0, maps, FleetContext::single(), &region, &[])
         .unwrap();
     assert!(matches!(step.decision, Decision::Committed { .. }));
     let accepted = a.proposal().unwrap();

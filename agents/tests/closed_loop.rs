@@ -14,9 +14,10 @@
 mod common;
 
 use clarity_agents::backup::{HoverSingle, StopDouble};
-use clarity_agents::gatekeeper::{Decision, Gatekeeper, NeighbourPlan, RobustMargins};
+use clarity_agents::gatekeeper::{Decision, Gatekeeper, RobustMargins};
 use clarity_agents::model::{DoubleIntegrator, SingleIntegrator, UniformDrift, clamp_norm, di};
 use clarity_agents::safe_set::{SafeRegion, SafeSet};
+use clarity_server::mission::plan::Plan;
 use common::*;
 use nalgebra::Vector2;
 use proptest::prelude::*;
@@ -42,7 +43,7 @@ fn place_agents<F>(
     mut try_init: F,
 ) -> Option<Vec<Vector2<f64>>>
 where
-    F: FnMut(usize, Vector2<f64>, &[NeighbourPlan]) -> Option<NeighbourPlan>,
+    F: FnMut(usize, Vector2<f64>, &[Plan]) -> Option<Plan>,
 {
     let (lo, hi) = bbox(region);
     let mut plans = Vec::new();
@@ -104,7 +105,7 @@ fn single_integrator_fleet(seed: u64) -> Result<Option<Outcome>, String> {
         let t_plan = step as f64 * DT;
         if step > 0 && step % REPLAN_EVERY == 0 {
             for i in 0..n_agents {
-                let others: Vec<NeighbourPlan> = (0..n_agents)
+                let others: Vec<Plan> = (0..n_agents)
                     .filter(|&j| j != i)
                     .filter_map(|j| gks[j].committed().map(|c| c.neighbour_plan()))
                     .collect();
@@ -203,7 +204,7 @@ fn double_integrator_fleet(seed: u64) -> Result<Option<Outcome>, String> {
         let t_plan = step as f64 * DT;
         if step > 0 && step % REPLAN_EVERY == 0 {
             for i in 0..n_agents {
-                let others: Vec<NeighbourPlan> = (0..n_agents)
+                let others: Vec<Plan> = (0..n_agents)
                     .filter(|&j| j != i)
                     .filter_map(|j| gks[j].committed().map(|c| c.neighbour_plan()))
                     .collect();

@@ -9,9 +9,10 @@ use clarity_agents::coverage::baselines::{
 use clarity_agents::coverage::direct::{Deficit, DirectConfig, DirectController};
 use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitHistory};
 use clarity_agents::coverage::{
-    ClarityView, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView,
+    ClarityView, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetContext,
 };
 use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::thesis::{self, HEIGHT_M, WIDTH_M};
 use common::thesis_sensing;
 use nalgebra::Vector2;
 use proptest::prelude::*;
@@ -20,7 +21,7 @@ use rand::{Rng, SeedableRng};
 use std::f64::consts::PI;
 
 fn thesis_grid() -> Grid {
-    Grid::regular(Domain::from_size(12_700.0, 6_300.0).unwrap(), 320.0, 160.0).unwrap()
+    thesis::grid()
 }
 
 fn direct_config(modes: usize) -> DirectConfig {
@@ -101,7 +102,7 @@ fn sobolev_weights_follow_the_declared_length_unit() {
     assert_eq!(b.weights()[0], 1.0);
     // Default ℓ = L/π with L = 12.7 km, the longer side: ℓ k is the mode index along x, and
     // 12.7/6.3 times it along y. Mode (1, 0): Λ = 2^(-3/2); mode (4, 4), index 24: (1 + 16 + 16 r²)^(-3/2).
-    let r: f64 = 12_700.0 / 6_300.0;
+    let r: f64 = WIDTH_M / HEIGHT_M;
     assert!((b.weights()[1] - 2f64.powf(-1.5)).abs() < 1e-12);
     let want = (1.0 + 16.0 + 16.0 * r * r).powf(-1.5);
     assert!((b.weights()[24] - want).abs() < 1e-12 * want);
@@ -109,7 +110,7 @@ fn sobolev_weights_follow_the_declared_length_unit() {
     assert!(b.weights().windows(2).take(4).all(|w| w[1] < w[0]));
     // ℓ = 1 m is the literal form of math.md §5, k in rad/m: nearly flat on a 12.7 km domain.
     let literal = b.clone().with_sobolev_length(1.0).unwrap();
-    let (kx, ky) = (PI * 4.0 / 12_700.0, PI * 4.0 / 6_300.0);
+    let (kx, ky) = (PI * 4.0 / WIDTH_M, PI * 4.0 / HEIGHT_M);
     let flat = (1.0 + kx * kx + ky * ky).powf(-1.5);
     assert!((literal.weights()[24] - flat).abs() < 1e-15 && flat > 0.999);
     assert!(matches!(
@@ -169,12 +170,12 @@ fn sensing_gradient_matches_finite_differences() {
     let mut rng = StdRng::seed_from_u64(5);
     for _ in 0..50 {
         let r = [
-            rng.random_range(0.0..12_700.0),
-            rng.random_range(0.0..6_300.0),
+            rng.random_range(0.0..WIDTH_M),
+            rng.random_range(0.0..HEIGHT_M),
         ];
         let p = [
-            rng.random_range(0.0..12_700.0),
-            rng.random_range(0.0..6_300.0),
+            rng.random_range(0.0..WIDTH_M),
+            rng.random_range(0.0..HEIGHT_M),
         ];
         let g = s.sensing_gradient(r, p);
         let h = 1e-2;
@@ -325,7 +326,7 @@ fn direct_control_points_towards_a_single_low_clarity_spot() {
         let c = grid.points()[idx[0]];
         for r in starts {
             let r = Vector2::new(r[0], r[1]);
-            let u = ctl.command(0.0, r, &m, &FleetView::single());
+            let u = ctl.command(0.0, r, &m, &FleetContext::single());
             let to = (Vector2::new(c[0], c[1]) - r).normalize();
             assert!((u.norm() - 15.0).abs() < 1e-9, "{u}");
             let cos = u.normalize().dot(&to);
@@ -346,7 +347,7 @@ fn direct_control_falls_back_to_greedy_then_holds_when_nothing_is_left() {
     let m = maps(&grid, &q, &t);
     let (lead, bound) = ctl.lead_with_bound(centre, &m);
     assert!(lead.norm() <= 1e-12 * bound, "{lead} vs {bound}");
-    let u = ctl.command(0.0, centre, &m, &FleetView::single());
+    let u = ctl.command(0.0, centre, &m, &FleetContext::single());
     let to = (Vector2::new(100.0, 100.0) - centre).normalize();
     assert!(
         (u.norm() - 15.0).abs() < 1e-9 && u.normalize().dot(&to) > 1.0 - 1e-12,
@@ -354,7 +355,7 @@ fn direct_control_falls_back_to_greedy_then_holds_when_nothing_is_left() {
     );
     // Target met everywhere: no deficit, L = 0, nothing to fly to.
     let m = maps(&grid, &q, &q);
-    let u = ctl.command(0.0, centre, &m, &FleetView::single());
+    let u = ctl.command(0.0, centre, &m, &FleetContext::single());
     assert_eq!(u, Vector2::zeros());
 }
 
@@ -399,7 +400,7 @@ fn clarity_views_reject_bad_maps_naming_the_field() {
     let h = VisitHistory::new(&CosineBasis::new(&grid, 4).unwrap(), None).unwrap();
     let q = vec![0.5; grid.len()];
     let m = maps(&grid, &q, &q);
-    let fleet = FleetView::new(0, 1, Some(&h)).unwrap();
+    let fleet = FleetContext::new(0, 1, Some(&h)).unwrap();
     assert!(matches!(
         e.check(&m, &fleet),
         Err(CoverageError::Mismatch {
@@ -411,7 +412,7 @@ fn clarity_views_reject_bad_maps_naming_the_field() {
         e.command(0.0, Vector2::new(10.0, 10.0), &m, &fleet),
         Vector2::zeros()
     );
-    assert!(FleetView::new(3, 3, None).is_err());
+    assert!(FleetContext::new(3, 3, None).is_err());
     assert!(matches!(
         DirectController::new(thesis_sensing(), &grid, direct_config(41)),
         Err(CoverageError::Parameter { field: "modes", .. })
@@ -469,7 +470,7 @@ fn ergodic_run(steps: usize, dt: f64, ergodic: bool) -> Vec<(f64, f64)> {
             out.push((t, hist.ergodic_metric(&phi).unwrap()));
             next *= 1.25;
         }
-        let fleet = FleetView::new(0, 1, Some(&hist)).unwrap();
+        let fleet = FleetContext::new(0, 1, Some(&hist)).unwrap();
         let u = if ergodic {
             ctl.command(t, p, &m, &fleet)
         } else {
@@ -553,7 +554,7 @@ fn greedy_flies_to_the_largest_deficit() {
     let m = maps(&grid, &q, &t);
     let mut g = GreedyController::new(grid.domain(), 15.0, 5.0).unwrap();
     let r = Vector2::new(100.0, 100.0);
-    let u = g.command(0.0, r, &m, &FleetView::single());
+    let u = g.command(0.0, r, &m, &FleetContext::single());
     let c = grid.points()[777];
     let to = (Vector2::new(c[0], c[1]) - r).normalize();
     assert!((u.norm() - 15.0).abs() < 1e-9 && u.normalize().dot(&to) > 1.0 - 1e-12);
@@ -577,7 +578,7 @@ fn lawnmower_agents_sweep_their_own_strips() {
         let (lo, hi) = (i as f64 * 400.0, (i + 1) as f64 * 400.0);
         let mut p = c.waypoints()[0];
         let mut visited = vec![false; 20 * 4]; // 100 m cells over the strip
-        let fleet = FleetView::new(i, fleet_size, None).unwrap();
+        let fleet = FleetContext::new(i, fleet_size, None).unwrap();
         for _ in 0..2_500 {
             let u = c.command(0.0, p, &m, &fleet);
             assert!(u.norm() <= 10.0 + 1e-9);
@@ -683,7 +684,7 @@ proptest! {
             let p = Vector2::new(rng.random_range(-w / 3.0..2.0 * w / 3.0), rng.random_range(17.0..17.0 + h));
             hist.record(&[p], 1.0);
         }
-        let fleet = FleetView::new(1, 2, Some(&hist)).unwrap();
+        let fleet = FleetContext::new(1, 2, Some(&hist)).unwrap();
         for k in 0..12 {
             // Inside, on the walls, and outside the domain.
             let p = match k % 4 {
@@ -742,7 +743,7 @@ fn ergodic_control_heads_for_where_the_fleet_has_not_been() {
         assert!(h.coefficients(&mut c));
         // A probability measure: c_0 = φ_0 = 1/h_0.
         assert!((c[0] - phi0).abs() < 1e-15);
-        let fleet = FleetView::new(2, 3, Some(&h)).unwrap();
+        let fleet = FleetContext::new(2, 3, Some(&h)).unwrap();
         let u = ctl.command(0.0, Vector2::new(2_000.0, 1_000.0), &m, &fleet);
         assert!((u.norm() - 15.0).abs() < 1e-9, "{u}");
         assert!(

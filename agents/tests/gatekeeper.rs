@@ -6,10 +6,12 @@ mod common;
 
 use clarity_agents::backup::{HoverSingle, StopDouble};
 use clarity_agents::gatekeeper::{
-    Decision, Gatekeeper, GatekeeperConfig, NeighbourPlan, Rejection, RobustMargins,
+    Decision, Gatekeeper, GatekeeperConfig, Rejection, RobustMargins,
 };
 use clarity_agents::model::{DoubleIntegrator, SingleIntegrator, Unicycle, di, rollout};
 use clarity_agents::safe_set::{Boundary, Geofence, SafeRegion};
+use clarity_server::mission::plan::Plan;
+use clarity_server::thesis::{HEIGHT_M, WIDTH_M};
 use common::*;
 use nalgebra::{Vector2, Vector4};
 use proptest::prelude::*;
@@ -156,7 +158,7 @@ fn a_drone_flying_along_a_wall_at_15_m_s_commits_its_whole_nominal() {
     };
     let mut gk = Gatekeeper::new(m.clone(), HoverSingle::new(&m).unwrap(), cfg).unwrap();
     let region = SafeRegion::new(Boundary::Rectangle(
-        Geofence::new(Vector2::new(0.0, 0.0), Vector2::new(12_700.0, 6_300.0)).unwrap(),
+        Geofence::new(Vector2::new(0.0, 0.0), Vector2::new(WIDTH_M, HEIGHT_M)).unwrap(),
     ));
     let mut along = |_: f64, _: &Vector2<f64>| Vector2::new(15.0, 0.0);
     let x0 = Vector2::new(5_000.0, 10.0);
@@ -201,7 +203,7 @@ fn a_neighbour_in_the_way_cuts_the_plan_and_is_reported() {
     )
     .unwrap();
     // A neighbour hovering 1.5 m ahead: going straight at it must stop short.
-    let nb = NeighbourPlan {
+    let nb = Plan {
         track: clarity_agents::trajectory::PositionTrack::new(
             0.0,
             0.1,
@@ -290,25 +292,30 @@ fn random_validity_cases_exercise_every_decision() {
     );
 }
 
+/// A property's failure, with the case's message.
+fn fail(e: impl std::fmt::Display) -> TestCaseError {
+    TestCaseError::fail(e.to_string())
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 600, ..ProptestConfig::default() })]
 
     #[test]
     fn committed_trajectory_is_always_robustly_valid_single_integrator(seed in any::<u64>()) {
         let mut t = Tally::default();
-        validity_case::<SingleIntegrator>(seed, &mut t).map_err(TestCaseError::fail)?;
+        validity_case::<SingleIntegrator>(seed, &mut t).map_err(fail)?;
     }
 
     #[test]
     fn committed_trajectory_is_always_robustly_valid_double_integrator(seed in any::<u64>()) {
         let mut t = Tally::default();
-        validity_case::<DoubleIntegrator>(seed, &mut t).map_err(TestCaseError::fail)?;
+        validity_case::<DoubleIntegrator>(seed, &mut t).map_err(fail)?;
     }
 
     #[test]
     fn committed_trajectory_is_always_robustly_valid_unicycle(seed in any::<u64>()) {
         let mut t = Tally::default();
-        validity_case::<Unicycle>(seed, &mut t).map_err(TestCaseError::fail)?;
+        validity_case::<Unicycle>(seed, &mut t).map_err(fail)?;
     }
 }
 
@@ -425,7 +432,7 @@ fn reverting_the_first_commitment_ever_leaves_nothing_committed() {
 
 /// Up to three neighbours within a few metres of `p`, slow, on their own grids, started at or before
 /// `t_now`: commitments among them are cut short by separation, close to the arbiter's boundary.
-fn crowd(rng: &mut rand::rngs::StdRng, p: Vector2<f64>, t_now: f64) -> Vec<NeighbourPlan> {
+fn crowd(rng: &mut rand::rngs::StdRng, p: Vector2<f64>, t_now: f64) -> Vec<Plan> {
     use rand::Rng;
     (0..rng.random_range(1..4))
         .map(|_| {
@@ -439,7 +446,7 @@ fn crowd(rng: &mut rand::rngs::StdRng, p: Vector2<f64>, t_now: f64) -> Vec<Neigh
                 center: last,
                 radius: rng.random_range(0.0..0.5),
             };
-            NeighbourPlan {
+            Plan {
                 track: clarity_agents::trajectory::PositionTrack::new(
                     t_now - rng.random_range(0.0..1.0),
                     dt,
@@ -453,11 +460,28 @@ fn crowd(rng: &mut rand::rngs::StdRng, p: Vector2<f64>, t_now: f64) -> Vec<Neigh
         .collect()
 }
 
+/// What the arbiter cases checked.
+#[derive(Debug, Clone, Copy, Default)]
+struct ArbiterChecks {
+    /// Commitments checked against at least one neighbour.
+    checked: usize,
+    /// Those of them that had a longer candidate refused for coming too close to a neighbour (so
+    /// the commitment is near the boundary).
+    cut: usize,
+}
+
+/// The server's arbiter refused a commitment gatekeeper had accepted.
+#[derive(Debug, thiserror::Error)]
+#[error("seed {seed}: arbiter refused against {neighbour}: {conflict}")]
+struct ArbiterRefused {
+    seed: u64,
+    neighbour: usize,
+    conflict: clarity_server::mission::plan::Conflict,
+}
+
 /// One random case for the arbiter: gatekeeper iterations among random neighbours; every commitment
-/// must pass the server's arbiter against every neighbour it was checked against. Returns how many
-/// commitments were checked against at least one neighbour, and how many of those had a longer
-/// candidate refused for coming too close to one (so the commitment is near the boundary).
-fn arbiter_case<M: ScenarioModel>(seed: u64) -> Result<(usize, usize), String> {
+/// must pass the server's arbiter against every neighbour it was checked against.
+fn arbiter_case<M: ScenarioModel>(seed: u64) -> Result<ArbiterChecks, ArbiterRefused> {
     use rand::Rng;
     let mut rng = rng(seed);
     let (model, backup) = M::build();
@@ -474,7 +498,8 @@ fn arbiter_case<M: ScenarioModel>(seed: u64) -> Result<(usize, usize), String> {
     let policy = M::policy(&mut rng, lo, hi, &model);
     let mut gk = Gatekeeper::new(model.clone(), backup, cfg).unwrap();
     let x0 = M::start(&mut rng, p0, &model);
-    let (mut x_hat, mut t, mut checked, mut cut) = (x0, 0.0, 0, 0);
+    let (mut x_hat, mut t) = (x0, 0.0);
+    let mut checks = ArbiterChecks::default();
     for _ in 0..5 {
         let mut pol = |tt: f64, x: &M::State| policy(tt, x);
         let report = gk.step(t, x_hat, &mut pol, &region, &neighbours);
@@ -488,10 +513,14 @@ fn arbiter_case<M: ScenarioModel>(seed: u64) -> Result<(usize, usize), String> {
             for (j, nb) in neighbours.iter().enumerate() {
                 proposal
                     .separation_from(nb, t, cfg.separation)
-                    .map_err(|e| format!("seed {seed}: arbiter refused against {j}: {e}"))?;
+                    .map_err(|conflict| ArbiterRefused {
+                        seed,
+                        neighbour: j,
+                        conflict,
+                    })?;
             }
-            checked += usize::from(!neighbours.is_empty());
-            cut += usize::from(near);
+            checks.checked += usize::from(!neighbours.is_empty());
+            checks.cut += usize::from(near);
         }
         t += 0.5;
         x_hat = match gk.committed() {
@@ -502,7 +531,7 @@ fn arbiter_case<M: ScenarioModel>(seed: u64) -> Result<(usize, usize), String> {
             None => x0,
         };
     }
-    Ok((checked, cut))
+    Ok(checks)
 }
 
 proptest! {
@@ -510,9 +539,9 @@ proptest! {
 
     #[test]
     fn a_commitment_gatekeeper_accepts_is_accepted_by_the_arbiter(seed in any::<u64>()) {
-        arbiter_case::<SingleIntegrator>(seed).map_err(TestCaseError::fail)?;
-        arbiter_case::<DoubleIntegrator>(seed).map_err(TestCaseError::fail)?;
-        arbiter_case::<Unicycle>(seed).map_err(TestCaseError::fail)?;
+        arbiter_case::<SingleIntegrator>(seed).map_err(fail)?;
+        arbiter_case::<DoubleIntegrator>(seed).map_err(fail)?;
+        arbiter_case::<Unicycle>(seed).map_err(fail)?;
     }
 }
 
@@ -521,12 +550,12 @@ proptest! {
 fn arbiter_cases_check_commitments_against_neighbours() {
     let (mut checked, mut cut) = (0, 0);
     for seed in 0..200 {
-        for (c, n) in [
+        for c in [
             arbiter_case::<SingleIntegrator>(seed).unwrap(),
             arbiter_case::<Unicycle>(seed).unwrap(),
         ] {
-            checked += c;
-            cut += n;
+            checked += c.checked;
+            cut += c.cut;
         }
     }
     eprintln!("{checked} commitments checked against neighbours, {cut} cut short by one");

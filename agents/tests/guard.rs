@@ -12,12 +12,12 @@ use clarity_agents::coverage::baselines::{LawnmowerConfig, LawnmowerController};
 use clarity_agents::coverage::direct::{Deficit, DirectConfig, DirectController};
 use clarity_agents::coverage::guard::{Halfplane, closest_command};
 use clarity_agents::coverage::{
-    ClarityView, CoverageController, CoverageMaps, FleetView, SafeCommand,
+    ClarityView, CoverageController, CoverageMaps, FleetContext, SafeCommand,
 };
 use clarity_agents::safe_set::{
-    Boundary, CircularZone, Geofence, NoFlyZone, PolygonZone, SafeRegion, SafeSet,
+    Boundary, CircularZone, Geofence, PolygonZone, SafeRegion, SafeSet, ZoneGeometry,
 };
-use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::thesis::{self, HEIGHT_M, WIDTH_M};
 use common::thesis_sensing;
 use nalgebra::Vector2;
 use proptest::prelude::*;
@@ -115,8 +115,8 @@ proptest! {
             v(ox + 30.0, oy + 30.0), v(ox + 30.0, oy + 150.0), v(ox, oy + 150.0),
         ]).unwrap();
         let region = SafeRegion::new(Boundary::Rectangle(fence))
-            .with_zone(NoFlyZone::Circle(CircularZone::new(v(cx, cy), r).unwrap()))
-            .with_zone(NoFlyZone::Polygon(l_shape));
+            .with_zone(ZoneGeometry::Circle(CircularZone::new(v(cx, cy), r).unwrap()))
+            .with_zone(ZoneGeometry::Polygon(l_shape));
         let p = v(px, py);
         prop_assume!(region.clearance(0.0, &p) >= margin);
         let mut guard = SafeCommand::new(region.clone(), margin, tau).unwrap();
@@ -132,7 +132,7 @@ proptest! {
 
 #[test]
 fn a_command_into_a_wall_slides_along_it() {
-    let fence = Geofence::new(v(0.0, 0.0), v(12_700.0, 6_300.0)).unwrap();
+    let fence = Geofence::new(v(0.0, 0.0), v(WIDTH_M, HEIGHT_M)).unwrap();
     let mut guard =
         SafeCommand::new(SafeRegion::new(Boundary::Rectangle(fence)), 5.0, 5.0).unwrap();
     // 10 m from the west wall, asked to fly north-west: x may shrink by 5 m in the step (1 m/s),
@@ -149,8 +149,8 @@ fn a_command_into_a_wall_slides_along_it() {
 
 #[test]
 fn a_command_into_a_zone_slides_round_it_and_timed_zones_bind_only_when_active() {
-    let fence = Geofence::new(v(0.0, 0.0), v(12_700.0, 6_300.0)).unwrap();
-    let zone = NoFlyZone::Circle(CircularZone::new(v(6_000.0, 3_000.0), 500.0).unwrap());
+    let fence = Geofence::new(v(0.0, 0.0), v(WIDTH_M, HEIGHT_M)).unwrap();
+    let zone = ZoneGeometry::Circle(CircularZone::new(v(6_000.0, 3_000.0), 500.0).unwrap());
     let window = clarity_agents::safe_set::TimeWindow::new(100.0, 200.0).unwrap();
     let region = SafeRegion::new(Boundary::Rectangle(fence)).with_timed_zone(zone, window);
     let mut guard = SafeCommand::new(region, 5.0, 5.0).unwrap();
@@ -168,7 +168,7 @@ fn a_command_into_a_zone_slides_round_it_and_timed_zones_bind_only_when_active()
 /// east: the one-sided direct command does not point out of the domain and heads for the deficit.
 #[test]
 fn next_to_a_wall_over_covered_surroundings_do_not_push_the_drone_out() {
-    let grid = Grid::regular(Domain::from_size(12_700.0, 6_300.0).unwrap(), 320.0, 160.0).unwrap();
+    let grid = thesis::grid();
     let target = vec![0.7; grid.len()];
     let deficit_spot = v(9_000.0, 3_000.0);
     let q: Vec<f64> = grid
@@ -200,7 +200,7 @@ fn next_to_a_wall_over_covered_surroundings_do_not_push_the_drone_out() {
         deficit: Deficit::OneSided,
     };
     let mut one_sided = DirectController::new(thesis_sensing(), &grid, config).unwrap();
-    let u = one_sided.command(0.0, p, &maps, &FleetView::single());
+    let u = one_sided.command(0.0, p, &maps, &FleetContext::single());
     let towards = (deficit_spot - p).normalize();
     assert!(u.x > 0.0, "outward command {u}");
     assert!(
@@ -225,8 +225,8 @@ fn next_to_a_wall_over_covered_surroundings_do_not_push_the_drone_out() {
 /// zone, and the commands it gives keep the margin.
 #[test]
 fn lawnmower_loops_route_around_zones() {
-    let domain = Domain::from_size(12_700.0, 6_300.0).unwrap();
-    let fence = Geofence::new(v(0.0, 0.0), v(12_700.0, 6_300.0)).unwrap();
+    let domain = thesis::domain();
+    let fence = Geofence::new(v(0.0, 0.0), v(WIDTH_M, HEIGHT_M)).unwrap();
     let circle = CircularZone::new(v(6_000.0, 3_000.0), 500.0).unwrap();
     let square = PolygonZone::new(vec![
         v(2_000.0, 2_500.0),
@@ -236,8 +236,8 @@ fn lawnmower_loops_route_around_zones() {
     ])
     .unwrap();
     let region = SafeRegion::new(Boundary::Rectangle(fence))
-        .with_zone(NoFlyZone::Circle(circle))
-        .with_zone(NoFlyZone::Polygon(square.clone()));
+        .with_zone(ZoneGeometry::Circle(circle))
+        .with_zone(ZoneGeometry::Polygon(square.clone()));
     let (margin, tau, u_max) = (4.0, 5.0, 15.0);
     let config = LawnmowerConfig {
         u_max,

@@ -4,26 +4,16 @@
 
 use std::hint::black_box;
 
-use clarity_server::model::estimator::{
-    Estimator, EstimatorConfig, FieldModel, Kriging, Measurement,
-};
-use clarity_server::model::grid::{Domain, Grid};
-use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::estimator::{Estimator, EstimatorConfig, Kriging, Measurement};
+use clarity_server::model::kernel::Matern;
+use clarity_server::thesis::{self, AGENTS, HEIGHT_M, SAMPLE_PERIOD_S, SPEED_M_S, WIDTH_M};
 use criterion::{Criterion, criterion_group, criterion_main};
 use faer::Par;
 
 fn thesis(nu: Matern, kriging: Kriging, par: Par) -> Estimator {
-    let grid = Grid::regular(Domain::from_size(12_700.0, 6_300.0).unwrap(), 320.0, 160.0).unwrap();
-    let model = FieldModel::new(
-        TemporalKernel::new(nu, 2.11, 183.0 * 60.0).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
-        0.5,
-        2,
-    )
-    .unwrap();
     Estimator::new(
-        grid,
-        model,
+        thesis::grid(),
+        thesis::field_model_with(nu),
         EstimatorConfig {
             kriging,
             parallelism: par,
@@ -36,11 +26,13 @@ fn thesis(nu: Matern, kriging: Kriging, par: Par) -> Estimator {
 
 /// Ten drones on fixed straight lines across the domain at 15 m/s, sampled at time t.
 fn batch(t: f64) -> Vec<Measurement> {
-    (0..10)
+    (0..AGENTS)
         .map(|k| {
             let k = k as f64;
-            let x = (500.0 + 1130.0 * k + 15.0 * t * (0.3 + 0.05 * k).cos()).rem_euclid(12_700.0);
-            let y = (300.0 + 570.0 * k + 15.0 * t * (0.3 + 0.05 * k).sin()).rem_euclid(6_300.0);
+            let x =
+                (500.0 + 1130.0 * k + SPEED_M_S * t * (0.3 + 0.05 * k).cos()).rem_euclid(WIDTH_M);
+            let y =
+                (300.0 + 570.0 * k + SPEED_M_S * t * (0.3 + 0.05 * k).sin()).rem_euclid(HEIGHT_M);
             Measurement {
                 position: [x, y],
                 values: vec![(t / 600.0).sin() + 0.01 * k, 0.5],
@@ -84,12 +76,12 @@ fn bench(c: &mut Criterion) {
         // Warm the filter up with 30 min of data, so it is not in its prior state.
         let mut t = 0.0;
         for _ in 0..360 {
-            t += 5.0;
+            t += SAMPLE_PERIOD_S;
             est.assimilate(t, &batch(t)).unwrap();
         }
         g.bench_function("predict 5 s", |b| {
             b.iter(|| {
-                t += 5.0;
+                t += SAMPLE_PERIOD_S;
                 est.predict_to(t).unwrap();
             })
         });
@@ -103,7 +95,7 @@ fn bench(c: &mut Criterion) {
         });
         g.bench_function("full step", |b| {
             b.iter(|| {
-                t += 5.0;
+                t += SAMPLE_PERIOD_S;
                 est.assimilate(t, &batch(t)).unwrap();
                 est.clarity_map_into(&mut clarity).unwrap();
             })

@@ -6,10 +6,12 @@
 use std::time::Instant;
 
 use clarity_server::model::estimator::{
-    Assimilation, Estimator, EstimatorConfig, FieldModel, Kriging, Measurement,
+    Assimilation, Estimator, EstimatorConfig, Kriging, Measurement,
 };
-use clarity_server::model::grid::{Domain, Grid};
-use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::kernel::Matern;
+use clarity_server::thesis::{
+    self, AGENTS, DURATION_S, HEIGHT_M, SAMPLE_PERIOD_S, SPEED_M_S, WIDTH_M,
+};
 
 /// Peak resident memory of this process in bytes (Linux), from /proc/self/status.
 fn peak_rss() -> Option<u64> {
@@ -34,14 +36,8 @@ fn main() {
         .get(2)
         .map_or(Ok(Assimilation::Conservative), |a| a.parse())
         .expect("conservative or white");
-    let grid = Grid::regular(Domain::from_size(12_700.0, 6_300.0).unwrap(), 320.0, 160.0).unwrap();
-    let model = FieldModel::new(
-        TemporalKernel::new(nu, 2.11, 183.0 * 60.0).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
-        0.5,
-        2,
-    )
-    .unwrap();
+    let grid = thesis::grid();
+    let model = thesis::field_model_with(nu);
     let before = peak_rss().unwrap_or(0);
     let mut est = Estimator::new(
         grid,
@@ -56,18 +52,21 @@ fn main() {
     .unwrap();
     let mut clarity = vec![0.0; est.grid().len()];
     let started = Instant::now();
-    let mut batch: Vec<Measurement> = (0..10)
+    let mut batch: Vec<Measurement> = (0..AGENTS)
         .map(|_| Measurement {
             position: [0.0, 0.0],
             values: vec![0.0, 0.0],
         })
         .collect();
-    for step in 1..=1440 {
-        let t = 5.0 * step as f64;
+    let steps = (DURATION_S / SAMPLE_PERIOD_S) as usize;
+    for step in 1..=steps {
+        let t = SAMPLE_PERIOD_S * step as f64;
         for (k, m) in batch.iter_mut().enumerate() {
             let k = k as f64;
-            let x = (500.0 + 1130.0 * k + 15.0 * t * (0.3 + 0.5 * k).cos()).rem_euclid(12_700.0);
-            let y = (300.0 + 570.0 * k + 15.0 * t * (0.3 + 0.5 * k).sin()).rem_euclid(6_300.0);
+            let x =
+                (500.0 + 1130.0 * k + SPEED_M_S * t * (0.3 + 0.5 * k).cos()).rem_euclid(WIDTH_M);
+            let y =
+                (300.0 + 570.0 * k + SPEED_M_S * t * (0.3 + 0.5 * k).sin()).rem_euclid(HEIGHT_M);
             m.position = [x, y];
             m.values = vec![(t / 600.0).sin() + 0.01 * k, 0.5];
         }
@@ -78,10 +77,10 @@ fn main() {
     let mean_clarity = clarity.iter().sum::<f64>() / clarity.len() as f64;
     let peak = peak_rss().unwrap_or(0);
     println!(
-        "{nu:?} {kriging:?} {}: 1440 steps in {wall:.2} s ({:.2} ms/step); final mean clarity {mean_clarity:.3}; \
+        "{nu:?} {kriging:?} {}: {steps} steps in {wall:.2} s ({:.2} ms/step); final mean clarity {mean_clarity:.3}; \
          filter matrices {:.1} MB; peak RSS {:.1} MB (before the filter: {:.1} MB)",
         assimilation.name(),
-        1e3 * wall / 1440.0,
+        1e3 * wall / steps as f64,
         est.dense_bytes() as f64 / 1e6,
         peak as f64 / 1e6,
         before as f64 / 1e6,

@@ -19,17 +19,14 @@ mod batch_gp;
 use std::time::Instant;
 
 use batch_gp::{Kernel, Space, Time};
-use clarity_server::model::estimator::{
-    Assimilation, Estimator, EstimatorConfig, FieldModel, Measurement,
-};
-use clarity_server::model::grid::{Domain, Grid};
-use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::estimator::{Assimilation, Estimator, EstimatorConfig, Measurement};
+use clarity_server::thesis::{self, SAMPLE_PERIOD_S, SPEED_M_S};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 
-const W: f64 = 12_700.0;
-const H: f64 = 6_300.0;
+const W: f64 = thesis::WIDTH_M;
+const H: f64 = thesis::HEIGHT_M;
 
 /// Drone k's position at time t: a straight line at 15 m/s reflected at the domain's edges.
 fn drone(k: usize, drones: usize, t: f64) -> [f64; 2] {
@@ -40,8 +37,8 @@ fn drone(k: usize, drones: usize, t: f64) -> [f64; 2] {
         if m > len { 2.0 * len - m } else { m }
     };
     [
-        fold(start[0] + 15.0 * t * heading.cos(), W),
-        fold(start[1] + 15.0 * t * heading.sin(), H),
+        fold(start[0] + SPEED_M_S * t * heading.cos(), W),
+        fold(start[1] + SPEED_M_S * t * heading.sin(), H),
     ]
 }
 
@@ -55,20 +52,20 @@ fn fly(est: &mut Estimator, obs: &[batch_gp::Obs], drones: usize) {
                 values: o.y.clone(),
             })
             .collect();
-        est.assimilate(5.0 * (s + 1) as f64, &batch).unwrap();
+        est.assimilate(SAMPLE_PERIOD_S * (s + 1) as f64, &batch)
+            .unwrap();
     }
 }
 
 fn main() {
-    let (sigma, ell_t, ell_s, noise) = (2.11, 183.0 * 60.0, 1610.0, 0.5);
-    let grid = Grid::regular(Domain::from_size(W, H).unwrap(), 320.0, 160.0).unwrap();
-    let model = FieldModel::new(
-        TemporalKernel::new(Matern::Half, sigma, ell_t).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, ell_s).unwrap(),
-        noise,
-        2,
-    )
-    .unwrap();
+    let (sigma, ell_t, ell_s, noise) = (
+        thesis::SIGMA_M_S,
+        thesis::TEMPORAL_LENGTHSCALE_S,
+        thesis::SPATIAL_LENGTHSCALE_M,
+        thesis::NOISE_STD_M_S,
+    );
+    let grid = thesis::grid();
+    let model = thesis::field_model();
     let oracle = Kernel {
         time: Time::M12,
         space: Space::M12,
@@ -104,12 +101,12 @@ fn main() {
     // Between grid points (20, 10), (21, 10), (20, 11), (21, 11).
     let hover = [317.5 * 20.9, 157.5 * 10.4];
     for &(flight, drones, minutes) in flights {
-        let steps = minutes * 60 / 5;
+        let steps = (minutes as f64 * 60.0 / SAMPLE_PERIOD_S) as usize;
         let mut rng = StdRng::seed_from_u64(7);
         let points: Vec<(f64, [f64; 2])> = (1..=steps)
             .flat_map(|s| {
                 (0..drones).map(move |k| {
-                    let t = 5.0 * s as f64;
+                    let t = SAMPLE_PERIOD_S * s as f64;
                     (
                         t,
                         if flight == "hover" {
@@ -144,7 +141,7 @@ fn main() {
             );
             continue;
         }
-        let t_end = 5.0 * steps as f64;
+        let t_end = SAMPLE_PERIOD_S * steps as f64;
         let mut rng = StdRng::seed_from_u64(11);
         let off_grid: Vec<[f64; 2]> = (0..400)
             .map(|_| [rng.random_range(0.0..W), rng.random_range(0.0..H)])

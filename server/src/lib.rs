@@ -8,6 +8,9 @@
 //! The layers, each a folder, each using only those above it:
 //!
 //! - [`model`]: the information model: kernels, the grid, clarity and the estimator.
+//! - [`thesis`]: the thesis's numbers (the wind mission of thesis 5.2.5, the dwell case of
+//!   Fig. 5.1) as named constants and the model values built from them; everything that means the
+//!   thesis scenario uses it.
 //! - [`mission`]: what one mission step means (the filter step, the separation arbiter, late
 //!   readings), shared by the HTTP service and the headless runner.
 //! - [`preflight`]: the pre-flight analysis: perceivability, dwell time and a mission's
@@ -27,6 +30,7 @@ pub mod error;
 pub mod mission;
 pub mod model;
 pub mod preflight;
+pub mod thesis;
 
 #[cfg(feature = "http")]
 pub mod http;

@@ -9,6 +9,7 @@ use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, Tempora
 use clarity_server::preflight::dwell::{
     Dwell, EnergyModel, check_target, fleet_bound, held_clarity, hold_limit, total_sensing_rate,
 };
+use clarity_server::thesis::{self, fig_5_1};
 use proptest::prelude::*;
 
 mod common;
@@ -16,7 +17,12 @@ use common::rk4;
 
 fn thesis_ode(q: f64) -> f64 {
     // math.md §1 with C = 1, R = 20, Q = 0.001.
-    (1.0 - q) * (1.0 - q) / 20.0 - 0.001 * q * q
+    let (c, r, q_noise) = (
+        fig_5_1::SENSING_GAIN,
+        fig_5_1::MEASUREMENT_NOISE,
+        fig_5_1::PROCESS_NOISE,
+    );
+    c * c * (1.0 - q) * (1.0 - q) / r - q_noise * q * q
 }
 
 #[test]
@@ -43,7 +49,7 @@ fn thesis_dwell_curve_rises_49_7_percent_from_10_to_20_s_and_2_6_percent_from_16
         );
     }
     // q∞ = k/(k + 1) with k = C/√(QR) (math.md §1).
-    let k = 1.0 / (0.001f64 * 20.0).sqrt();
+    let k = fig_5_1::SENSING_GAIN / (fig_5_1::PROCESS_NOISE * fig_5_1::MEASUREMENT_NOISE).sqrt();
     assert!((d.hold_limit() - k / (k + 1.0)).abs() < 1e-12);
 }
 
@@ -52,7 +58,8 @@ fn thesis_optimal_dwell_is_57_s() {
     let opt = Dwell::thesis().optimum();
     // The thesis reads T* = 57.4 s off its figure; the exact optimum of q/E is 57.33 s.
     assert!((opt.dwell_s - 57.33).abs() < 0.01, "{opt:?}");
-    assert!((opt.energy_j - (36_000.0 + 200.0 * opt.dwell_s)).abs() < 1e-9);
+    let (p0, p1) = (fig_5_1::FIXED_ENERGY_J, fig_5_1::HOVER_POWER_W);
+    assert!((opt.energy_j - (p0 + p1 * opt.dwell_s)).abs() < 1e-9);
     assert!((opt.gain_per_joule - opt.clarity / opt.energy_j).abs() < 1e-18);
 }
 
@@ -78,7 +85,15 @@ fn brute_force(c: f64, r: f64, q: f64, p0: f64, p1: f64, q0: f64, t_max: f64) ->
 #[test]
 fn thesis_dwell_optimum_matches_brute_force_search() {
     let opt = Dwell::thesis().optimum();
-    let (t, best) = brute_force(1.0, 20.0, 0.001, 36_000.0, 200.0, 0.0, 400.0);
+    let (t, best) = brute_force(
+        fig_5_1::SENSING_GAIN,
+        fig_5_1::MEASUREMENT_NOISE,
+        fig_5_1::PROCESS_NOISE,
+        fig_5_1::FIXED_ENERGY_J,
+        fig_5_1::HOVER_POWER_W,
+        fig_5_1::START_CLARITY,
+        400.0,
+    );
     assert!((opt.dwell_s - t).abs() <= 0.2, "{} vs {t}", opt.dwell_s);
     assert!(
         opt.gain_per_joule >= best - 1e-15,
@@ -120,7 +135,7 @@ fn pareto_front_runs_from_the_start_to_saturation() {
     let front = d.pareto_front(None, 101).unwrap();
     assert_eq!(front.len(), 101);
     assert_eq!(front[0].dwell_s, 0.0);
-    assert_eq!(front[0].energy_j, 36_000.0);
+    assert_eq!(front[0].energy_j, fig_5_1::FIXED_ENERGY_J);
     assert_eq!(front[0].clarity, 0.0);
     let last = front.last().unwrap();
     assert!(
@@ -178,10 +193,14 @@ fn invalid_dwell_inputs_are_refused_naming_the_field() {
 
 #[test]
 fn hold_limit_is_the_stationary_kalman_variance() {
-    let m = common::thesis_sensing();
+    let m = thesis::sensing_model();
     // Independent: the stationary variance of ṗ = 2λ(σ² − P) − S₀P² is the positive root of
     // S₀P² + 2λP − 2λσ² = 0.
-    let (lambda, s2, s0) = (1.0 / (183.0 * 60.0), 2.11f64 * 2.11, 1.0 / (5.0 * 0.25));
+    let (lambda, s2, s0) = (
+        1.0 / thesis::TEMPORAL_LENGTHSCALE_S,
+        thesis::SIGMA_M_S * thesis::SIGMA_M_S,
+        1.0 / (thesis::SAMPLE_PERIOD_S * thesis::NOISE_STD_M_S * thesis::NOISE_STD_M_S),
+    );
     let p_inf = (-lambda + (lambda * lambda + 2.0 * lambda * s2 * s0).sqrt()) / s0;
     let q_inf = 1.0 / (1.0 + p_inf);
     assert!((hold_limit(&m).unwrap() - q_inf).abs() < 1e-12);
@@ -195,17 +214,21 @@ fn hold_limit_is_the_stationary_kalman_variance() {
 
 #[test]
 fn targets_at_or_above_the_hold_limit_are_unreachable() {
-    let m = common::thesis_sensing();
-    let grid = Grid::regular(Domain::from_size(12_700.0, 6_300.0).unwrap(), 320.0, 160.0).unwrap();
+    let m = thesis::sensing_model();
+    let grid = thesis::grid();
     let limit = hold_limit(&m).unwrap();
     let above = check_target(&m, &grid, 10, (limit + 1.0) / 2.0).unwrap();
     assert!(above.unreachable() && above.dwell_time_from_prior_s.is_none());
     let at = check_target(&m, &grid, 10, limit).unwrap();
     assert!(at.unreachable());
-    let ok = check_target(&m, &grid, 10, 0.7).unwrap();
+    let target = thesis::TARGET_CLARITY;
+    let ok = check_target(&m, &grid, thesis::AGENTS, target).unwrap();
     assert!(!ok.unreachable());
     let t = ok.dwell_time_from_prior_s.unwrap();
-    assert_eq!(Some(t), m.time_to_target(m.prior_clarity(), 0.7).unwrap());
+    assert_eq!(
+        Some(t),
+        m.time_to_target(m.prior_clarity(), target).unwrap()
+    );
     eprintln!(
         "thesis wind mission: q∞ = {limit:.4}, dwell to 0.7 from the prior {t:.2} s; fleet of 10: \
          Γ = {:.4} /s, mean sensing {:.5} /s, mean clarity ≤ {:.4} (target 0.7 above it: {})",
@@ -214,7 +237,7 @@ fn targets_at_or_above_the_hold_limit_are_unreachable() {
         ok.fleet.mean_clarity_bound,
         ok.above_fleet_bound
     );
-    let three = check_target(&m, &grid, 3, 0.7).unwrap();
+    let three = check_target(&m, &grid, 3, target).unwrap();
     eprintln!(
         "fleet of 3: mean clarity ≤ {:.4} (target 0.7 above it: {})",
         three.fleet.mean_clarity_bound, three.above_fleet_bound
@@ -222,11 +245,12 @@ fn targets_at_or_above_the_hold_limit_are_unreachable() {
     assert!(three.fleet.mean_clarity_bound < ok.fleet.mean_clarity_bound);
     assert!(field_of(check_target(&m, &grid, 10, 1.5).unwrap_err()) == "target_clarity");
     assert!(field_of(fleet_bound(&m, &grid, 0).unwrap_err()) == "agents");
+    // The thesis model with a smoother, shorter temporal kernel.
     let smooth = SensingModel::new(
-        TemporalKernel::new(Matern::ThreeHalves, 2.11, 600.0).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
-        0.5,
-        5.0,
+        TemporalKernel::new(Matern::ThreeHalves, thesis::SIGMA_M_S, 600.0).unwrap(),
+        thesis::spatial_kernel(),
+        thesis::NOISE_STD_M_S,
+        thesis::SAMPLE_PERIOD_S,
     )
     .unwrap();
     assert_eq!(

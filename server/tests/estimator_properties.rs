@@ -9,6 +9,7 @@ use clarity_server::model::estimator::{
 };
 use clarity_server::model::grid::{Domain, Grid};
 use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::thesis::{self, SIGMA_M_S};
 use nalgebra::DMatrix;
 use proptest::prelude::*;
 
@@ -41,10 +42,11 @@ fn batches() -> impl Strategy<Value = Vec<(f64, Vec<UnitMeasurement>)>> {
     )
 }
 
+/// A small, fast field with the thesis's σ.
 fn build(nu: Matern, shape: SpatialShape, ell_s: f64, kriging: Kriging) -> Estimator {
     let grid = Grid::regular(Domain::from_size(1000.0, 700.0).unwrap(), 250.0, 175.0).unwrap();
     let model = FieldModel::new(
-        TemporalKernel::new(nu, 2.11, 90.0).unwrap(),
+        TemporalKernel::new(nu, SIGMA_M_S, 90.0).unwrap(),
         SpatialKernel::new(shape, ell_s).unwrap(),
         0.5,
         2,
@@ -124,7 +126,7 @@ proptest! {
         seq in batches(),
     ) {
         let mut est = build(nu, SpatialShape::Matern12, 300.0, kriging);
-        let prior = clarity(2.11 * 2.11);
+        let prior = clarity(SIGMA_M_S * SIGMA_M_S);
         for q in est.clarity_map() {
             prop_assert!((q - prior).abs() < 1e-15);
         }
@@ -151,7 +153,7 @@ fn prior_clarity_is_one_over_one_plus_sigma_squared() {
         300.0,
         Kriging::Exact,
     );
-    let q = 1.0 / (1.0 + 2.11f64 * 2.11);
+    let q = 1.0 / (1.0 + SIGMA_M_S * SIGMA_M_S);
     assert!(est.clarity_map().iter().all(|c| (c - q).abs() < 1e-15));
     let e = est.estimate_at([10.0, 600.0]).unwrap();
     assert!((e.clarity - q).abs() < 1e-12, "{}", e.clarity);
@@ -311,15 +313,9 @@ fn bad_inputs_are_errors_not_panics() {
 
 #[test]
 fn memory_budget_refuses_large_grids_and_names_grid_and_bytes() {
-    let grid = Grid::regular(Domain::from_size(12_700.0, 6_300.0).unwrap(), 320.0, 160.0).unwrap();
+    let grid = thesis::grid();
     assert_eq!(grid.len(), 1600);
-    let model = FieldModel::new(
-        TemporalKernel::new(Matern::ThreeHalves, 2.11, 183.0 * 60.0).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
-        0.5,
-        2,
-    )
-    .unwrap();
+    let model = thesis::field_model_with(Matern::ThreeHalves);
     let config = EstimatorConfig {
         memory_budget: 50 << 20,
         kriging: Kriging::Local { neighbours: 16 },

@@ -7,23 +7,31 @@ use clarity_server::mission::step::MAX_AGENTS;
 use clarity_server::model::estimator::DEFAULT_MEMORY_BUDGET;
 use clarity_server::preflight::dwell::hold_limit;
 use clarity_server::preflight::feasibility::{FLEET_SIZES, report};
+use clarity_server::thesis::{
+    self, NOISE_STD_M_S, SAMPLE_PERIOD_S, SIGMA_M_S, TARGET_CLARITY, TEMPORAL_LENGTHSCALE_S,
+};
 use serde_json::{Value, json};
 
-/// The thesis wind mission (math.md §9): 12.7 × 6.3 km, 320 × 160 m cells (40 × 40), σ = 2.11 m/s,
-/// ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5 m/s, ΔT = 5 s, target 0.7.
+/// The thesis wind mission (math.md §9, the preset `clarity_server::thesis`): 12.7 × 6.3 km,
+/// 320 × 160 m cells (40 × 40), σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5 m/s,
+/// ΔT = 5 s, target 0.7.
 fn thesis() -> Value {
     json!({
         "name": "thesis",
-        "domain": {"x0_m": 0.0, "y0_m": 0.0, "width_m": 12700.0, "height_m": 6300.0},
-        "grid": {"dx_m": 320.0, "dy_m": 160.0},
-        "model": {
-            "temporal": {"kind": "matern12", "sigma": 2.11, "lengthscale_s": 10980.0},
-            "spatial": {"kind": "matern12", "lengthscale_m": 1610.0},
-            "noise_std": 0.5,
-            "components": 2
+        "domain": {
+            "x0_m": 0.0, "y0_m": 0.0, "width_m": thesis::WIDTH_M, "height_m": thesis::HEIGHT_M
         },
-        "sample_period_s": 5.0,
-        "target": {"default": 0.7, "regions": []},
+        "grid": {"dx_m": thesis::CELL_M[0], "dy_m": thesis::CELL_M[1]},
+        "model": {
+            "temporal": {
+                "kind": "matern12", "sigma": SIGMA_M_S, "lengthscale_s": TEMPORAL_LENGTHSCALE_S
+            },
+            "spatial": {"kind": "matern12", "lengthscale_m": thesis::SPATIAL_LENGTHSCALE_M},
+            "noise_std": NOISE_STD_M_S,
+            "components": thesis::COMPONENTS
+        },
+        "sample_period_s": SAMPLE_PERIOD_S,
+        "target": {"default": TARGET_CLARITY, "regions": []},
         "safety": {"no_fly": [], "separation_m": 50.0, "base": [6350.0, 315.0]},
         "clock": {"mode": "lockstep", "deadline_s": 30.0}
     })
@@ -48,15 +56,18 @@ fn held(sigma: f64, lengthscale_s: f64, s: f64) -> f64 {
 #[test]
 fn the_thesis_target_is_reachable_and_the_report_gives_the_thesis_bounds() {
     let (spec, r) = report_of(&thesis());
-    let s0 = 1.0 / (5.0 * 0.25);
+    let s0 = 1.0 / (SAMPLE_PERIOD_S * NOISE_STD_M_S * NOISE_STD_M_S);
     assert!((r.dwell_sensing_per_s - s0).abs() < 1e-12);
     let limit = r.hold_limit.unwrap();
-    assert!((limit - held(2.11, 10980.0, s0)).abs() < 1e-9, "{limit}");
-    let model = spec.model.sensing(5.0).unwrap();
+    assert!(
+        (limit - held(SIGMA_M_S, TEMPORAL_LENGTHSCALE_S, s0)).abs() < 1e-9,
+        "{limit}"
+    );
+    let model = spec.model.sensing(SAMPLE_PERIOD_S).unwrap();
     assert_eq!(Some(limit), hold_limit(&model).ok());
-    assert!((r.prior_clarity - 1.0 / (1.0 + 2.11 * 2.11)).abs() < 1e-12);
+    assert!((r.prior_clarity - 1.0 / (1.0 + SIGMA_M_S * SIGMA_M_S)).abs() < 1e-12);
     assert_eq!(r.grid_points, 1600);
-    assert!((r.mean_target - 0.7).abs() < 1e-12);
+    assert!((r.mean_target - TARGET_CLARITY).abs() < 1e-12);
     assert!(r.warnings.is_empty(), "{:?}", r.warnings);
 
     assert_eq!(r.targets.len(), 1);
@@ -97,14 +108,19 @@ fn the_fleet_bound_grows_with_the_fleet_and_stays_below_what_dwelling_holds() {
         assert!(f.mean_clarity_bound > last, "{f:?}");
         last = f.mean_clarity_bound;
         // Against the oracle, at the fleet's sensing spread evenly.
-        let oracle = held(2.11, 10980.0, n * r.per_agent_sensing_per_s / m);
+        let oracle = held(
+            SIGMA_M_S,
+            TEMPORAL_LENGTHSCALE_S,
+            n * r.per_agent_sensing_per_s / m,
+        );
         assert!(
             (f.mean_clarity_bound - oracle).abs() < 1e-9,
             "{f:?} vs {oracle}"
         );
         // Γ ≤ M S₀ (each S(r, p) ≤ S₀): never above N drones dwelling at one point, and below q∞
         // while the fleet cannot give every cell a dwelling drone's rate (NΓ ≤ M S₀).
-        assert!(f.mean_clarity_bound <= held(2.11, 10980.0, n * r.dwell_sensing_per_s) + 1e-12);
+        let dwelling = held(SIGMA_M_S, TEMPORAL_LENGTHSCALE_S, n * r.dwell_sensing_per_s);
+        assert!(f.mean_clarity_bound <= dwelling + 1e-12);
         assert!(n * r.per_agent_sensing_per_s <= m * r.dwell_sensing_per_s);
         assert!(f.mean_clarity_bound < limit, "{f:?}");
         assert!((0.0..=1.0).contains(&f.fraction_at_target_bound));
@@ -116,7 +132,9 @@ fn the_fleet_bound_grows_with_the_fleet_and_stays_below_what_dwelling_holds() {
     }
     // Uniform target: the cells at target A satisfy |A| (q̄ − prior) ≤ M (bound − prior).
     for f in &r.fleet {
-        let most = (m * (f.mean_clarity_bound - r.prior_clarity) / (0.7 - r.prior_clarity)).floor();
+        let most = (m * (f.mean_clarity_bound - r.prior_clarity)
+            / (TARGET_CLARITY - r.prior_clarity))
+            .floor();
         assert_eq!(f.fraction_at_target_bound, most.min(m) / m, "{f:?}");
     }
 }
@@ -137,8 +155,9 @@ fn a_target_above_the_hold_limit_is_warned_with_the_drones_it_would_take() {
     // k drones sensing the point at once hold q_ss(k S₀): the least k above 0.99.
     let k = t.drones_at_point_needed.unwrap();
     let s0 = r.dwell_sensing_per_s;
-    assert!(held(2.11, 10980.0, k as f64 * s0) > 0.99);
-    assert!(held(2.11, 10980.0, (k - 1) as f64 * s0) <= 0.99, "{k}");
+    let held_by = |k: u64| held(SIGMA_M_S, TEMPORAL_LENGTHSCALE_S, k as f64 * s0);
+    assert!(held_by(k) > 0.99);
+    assert!(held_by(k - 1) <= 0.99, "{k}");
     let w = r.warning("target.regions[0].target").unwrap();
     assert!(
         w.message.contains("0.990") && w.message.contains(&format!("{limit:.3}")),
@@ -159,7 +178,7 @@ fn a_target_above_the_hold_limit_is_warned_with_the_drones_it_would_take() {
     let grid = spec.grid(DEFAULT_MEMORY_BUDGET).unwrap();
     let map = spec.target_map(&grid);
     let cells = |q: f64| map.iter().filter(|t| **t == q).count();
-    assert_eq!(r.targets[0].cells, cells(0.7));
+    assert_eq!(r.targets[0].cells, cells(TARGET_CLARITY));
     assert_eq!(r.targets[1].cells, cells(0.99));
     assert_eq!(r.targets.iter().map(|t| t.cells).sum::<usize>(), map.len());
     let mean = map.iter().sum::<f64>() / map.len() as f64;

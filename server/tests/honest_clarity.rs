@@ -12,6 +12,7 @@ use clarity_server::model::estimator::{
 };
 use clarity_server::model::grid::{Domain, Grid};
 use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::thesis;
 use common::batch_gp::{self, Kernel, Obs, Space, Time};
 use proptest::prelude::*;
 use rand::rngs::StdRng;
@@ -65,15 +66,15 @@ impl Model {
     }
 }
 
-/// The thesis kernel's shape on the small grid: a residual variance above the noise.
+/// The thesis kernel's shape, σ and σ_m on the small grid: a residual variance above the noise.
 fn rough() -> Model {
     Model {
-        nu: Matern::Half,
-        shape: SpatialShape::Matern12,
-        sigma: 2.11,
+        nu: thesis::TEMPORAL_SMOOTHNESS,
+        shape: thesis::SPATIAL_SHAPE,
+        sigma: thesis::SIGMA_M_S,
         ell_t: 3.0 * 3600.0,
         ell_s: 600.0,
-        noise: 0.5,
+        noise: thesis::NOISE_STD_M_S,
     }
 }
 
@@ -336,7 +337,7 @@ fn any_model() -> impl Strategy<Value = Model> {
         .prop_map(|(nu, shape, ell_t, ell_s, noise)| Model {
             nu,
             shape,
-            sigma: 2.11,
+            sigma: thesis::SIGMA_M_S,
             ell_t,
             ell_s,
             noise,
@@ -366,7 +367,7 @@ proptest! {
 fn a_drone_hovering_off_the_grid_for_30_minutes_never_gets_more_clarity_than_exact() {
     // Between four grid points; the thesis temporal lengthscale.
     let model = Model {
-        ell_t: 183.0 * 60.0,
+        ell_t: thesis::TEMPORAL_LENGTHSCALE_S,
         ..rough()
     };
     let hover = [[300.0 + 37.0, 270.0 + 41.0]];
@@ -471,7 +472,7 @@ fn worst_direction(p: &faer::Mat<f64>, exact: &faer::Mat<f64>) -> f64 {
 #[test]
 fn where_the_conditioning_certificate_holds_the_grid_covariance_dominates_in_every_direction() {
     let model = Model {
-        ell_t: 183.0 * 60.0,
+        ell_t: thesis::TEMPORAL_LENGTHSCALE_S,
         ..rough()
     };
     let config = EstimatorConfig {

@@ -4,6 +4,7 @@
 
 mod http_support;
 
+use clarity_server::thesis::fig_5_1;
 use http_support::Server;
 use serde_json::{Value, json};
 
@@ -205,12 +206,13 @@ fn perceivability_refuses_invalid_problems_naming_the_field() {
         .refused(400, None);
 }
 
+/// The dwell case of thesis Fig. 5.1 (math.md §9), C and q₀ left to their defaults.
 fn thesis_dwell() -> Value {
     json!({
-        "measurement_noise": 20.0,
-        "process_noise": 0.001,
-        "fixed_energy_j": 36000.0,
-        "hover_power_w": 200.0
+        "measurement_noise": fig_5_1::MEASUREMENT_NOISE,
+        "process_noise": fig_5_1::PROCESS_NOISE,
+        "fixed_energy_j": fig_5_1::FIXED_ENERGY_J,
+        "hover_power_w": fig_5_1::HOVER_POWER_W
     })
 }
 
@@ -223,7 +225,8 @@ fn dwell_answers_the_thesis_optimum_and_front() {
     let t = v["optimal_dwell_s"].as_f64().unwrap();
     assert!((t - 57.33).abs() < 0.01, "{v}");
     let q = v["clarity_at_optimum"].as_f64().unwrap();
-    assert!((v["energy_at_optimum_j"].as_f64().unwrap() - (36000.0 + 200.0 * t)).abs() < 1e-6);
+    let energy = fig_5_1::FIXED_ENERGY_J + fig_5_1::HOVER_POWER_W * t;
+    assert!((v["energy_at_optimum_j"].as_f64().unwrap() - energy).abs() < 1e-6);
     assert!(q > 0.0 && q < v["hold_limit"].as_f64().unwrap());
     let front = v["front"].as_array().unwrap();
     assert_eq!(front.len(), 101);

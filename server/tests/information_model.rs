@@ -7,6 +7,7 @@ use clarity_server::model::clarity::{
 use clarity_server::model::kernel::{
     Matern, SpatialKernel, SpatialShape, StateSpace, TemporalKernel,
 };
+use clarity_server::thesis::{self, SIGMA_M_S, TARGET_CLARITY, TEMPORAL_LENGTHSCALE_S, fig_5_1};
 use nalgebra::DMatrix;
 
 mod common;
@@ -15,7 +16,11 @@ use common::rk4_steps as rk4;
 #[test]
 fn point_clarity_closed_form_matches_rk4() {
     for &(c, r, q) in &[
-        (1.0, 20.0, 0.001),
+        (
+            fig_5_1::SENSING_GAIN,
+            fig_5_1::MEASUREMENT_NOISE,
+            fig_5_1::PROCESS_NOISE,
+        ),
         (2.0, 0.5, 0.3),
         (0.3, 1.0, 2.0),
         (1.0, 1.0, 1.0),
@@ -94,7 +99,7 @@ fn riccati_inverse_recovers_the_time_and_refuses_the_unreachable() {
 fn scalar_and_multivariate_clarity() {
     assert_eq!(clarity(0.0), 1.0);
     assert!(
-        (clarity(2.11f64.powi(2)) - 0.1834).abs() < 1e-4,
+        (clarity(SIGMA_M_S.powi(2)) - 0.1834).abs() < 1e-4,
         "math.md §1: σ = 2.11 gives 0.183"
     );
     let cov = DMatrix::from_row_slice(2, 2, &[2.0, 0.5, 0.5, 1.0]);
@@ -107,7 +112,7 @@ fn scalar_and_multivariate_clarity() {
 #[test]
 fn state_space_covariance_equals_the_kernel_for_every_nu() {
     for nu in [Matern::Half, Matern::ThreeHalves, Matern::FiveHalves] {
-        for &(sigma, ell) in &[(1.0, 1.0), (2.11, 183.0 * 60.0), (0.3, 7.0)] {
+        for &(sigma, ell) in &[(1.0, 1.0), (SIGMA_M_S, TEMPORAL_LENGTHSCALE_S), (0.3, 7.0)] {
             let k = TemporalKernel::new(nu, sigma, ell).unwrap();
             let ss = k.state_space();
             // P∞ solves the Lyapunov equation F P + P Fᵀ + L Qc Lᵀ = 0.
@@ -183,9 +188,15 @@ fn process_noise_keeps_every_digit_of_small_entries() {
         (Matern::FiveHalves, 3.0 * 3600.0, 5.0),
         (Matern::ThreeHalves, 3.0 * 3600.0, 5.0),
         (Matern::FiveHalves, 60.0, 5.0),
-        (Matern::Half, 183.0 * 60.0, 5.0),
+        (
+            Matern::Half,
+            TEMPORAL_LENGTHSCALE_S,
+            thesis::SAMPLE_PERIOD_S,
+        ),
     ] {
-        let ss = TemporalKernel::new(nu, 2.11, ell).unwrap().state_space();
+        let ss = TemporalKernel::new(nu, SIGMA_M_S, ell)
+            .unwrap()
+            .state_space();
         let qd = ss.process_noise(dt);
         let reference = process_noise_by_quadrature(&ss, dt);
         for i in 0..ss.order() {
@@ -217,12 +228,11 @@ fn kernel_constructors_name_the_bad_field() {
 
 /// The thesis sensing model with another spatial shape (same ℓ_s).
 fn thesis_sensing_with(shape: SpatialShape) -> SensingModel {
-    let base = common::thesis_sensing();
     SensingModel::new(
-        *base.temporal(),
-        SpatialKernel::new(shape, 1610.0).unwrap(),
-        0.5,
-        5.0,
+        thesis::temporal_kernel(),
+        thesis::spatial_kernel_with(shape),
+        thesis::NOISE_STD_M_S,
+        thesis::SAMPLE_PERIOD_S,
     )
     .unwrap()
 }
@@ -309,7 +319,7 @@ fn weighted_gradient_sum_is_the_sum_of_the_cell_gradients() {
 
 #[test]
 fn decay_has_the_prior_as_fixed_point_and_the_general_form_reduces_to_nu_half() {
-    let m = common::thesis_sensing();
+    let m = thesis::sensing_model();
     let prior = m.prior_clarity();
     assert!(m.decay(prior).unwrap().abs() < 1e-18);
     for &q in &[0.2, 0.5, 0.9] {
@@ -323,16 +333,16 @@ fn decay_has_the_prior_as_fixed_point_and_the_general_form_reduces_to_nu_half() 
 
 #[test]
 fn time_to_target_is_consistent_with_the_dwell_curve_and_unreachable_targets_are_none() {
-    let m = common::thesis_sensing();
+    let m = thesis::sensing_model();
     let limit = m.dwell_limit().unwrap();
-    assert!(limit > 0.7 && limit < 1.0, "dwell limit {limit}");
+    assert!(limit > TARGET_CLARITY && limit < 1.0, "dwell limit {limit}");
     let q0 = m.prior_clarity();
     let t = m
-        .time_to_target(q0, 0.7)
+        .time_to_target(q0, TARGET_CLARITY)
         .unwrap()
-        .expect("0.7 is reachable");
+        .expect("the thesis target 0.7 is reachable");
     let ric = m.riccati(m.dwell_sensing()).unwrap();
-    assert!((ric.solve(q0, t) - 0.7).abs() < 1e-9);
+    assert!((ric.solve(q0, t) - TARGET_CLARITY).abs() < 1e-9);
     // The Riccati form agrees with q̇ = S(1 − q)² − D(q).
     for &q in &[0.2, 0.5, 0.8] {
         let s = m.dwell_sensing();
@@ -349,10 +359,7 @@ fn time_to_target_is_consistent_with_the_dwell_curve_and_unreachable_targets_are
 fn wire_forms_are_validated_on_the_way_in() {
     let ok: TemporalKernel =
         serde_json::from_str(r#"{"kind":"matern32","sigma":2.11,"lengthscale_s":10980}"#).unwrap();
-    assert_eq!(
-        ok,
-        TemporalKernel::new(Matern::ThreeHalves, 2.11, 10980.0).unwrap()
-    );
+    assert_eq!(ok, thesis::temporal_kernel_with(Matern::ThreeHalves));
     let back = serde_json::to_string(&ok).unwrap();
     assert_eq!(serde_json::from_str::<TemporalKernel>(&back).unwrap(), ok);
     let err = serde_json::from_str::<TemporalKernel>(

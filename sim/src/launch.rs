@@ -3,7 +3,8 @@
 //! (tests/) both start missions through here.
 //!
 //! The server is a child process that reports its address and generated admin token on stdout (see
-//! server/docs/api.md). On Linux it is asked to receive SIGTERM if this process dies
+//! server/docs/api.md); it is ready once it answers `/healthz`. Requests go through
+//! [`crate::client::Client`] ([`ServerProcess::admin`]). On Linux it is asked to receive SIGTERM if this process dies
 //! (`PR_SET_PDEATHSIG`), and it does the same for the agents it launches, so no process outlives
 //! the launcher.
 //!
@@ -12,13 +13,8 @@
 //! never mix within a line. Until the server reports its address its lines are held: if it exits
 //! first, they become the error (`cannot listen on ADDR: ...`) instead of being printed twice.
 
-use crate::runner::ControllerKind;
-use crate::scenario::Scenario;
+use crate::client::{Client, ClientError};
 use anyhow::{Context, anyhow, bail};
-use clarity_server::api::{ClockSpec, MissionSpec, MissionView};
-use reqwest::blocking::Client;
-use serde::Serialize;
-use serde::de::DeserializeOwned;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -121,7 +117,7 @@ pub struct ServerProcess {
 
 impl ServerProcess {
     /// Starts `bin` with `args` (`--bind` among them; port 0 for an ephemeral one) and waits until it
-    /// reports its address (a restored database is replayed before that). Its log (stderr) then
+    /// reports its address (a restored database is replayed before that) and answers `/healthz`. Its log (stderr) then
     /// goes to this stderr line by line, or nowhere when `quiet`. If it exits before, the error
     /// says why in its own words (an address in use, a database it cannot open).
     pub fn start(bin: &Path, args: &[String], quiet: bool) -> anyhow::Result<Self> {
@@ -202,12 +198,40 @@ impl ServerProcess {
             s.live = true;
             held
         };
-        Ok(Self {
+        let mut server = Self {
             child,
             url,
             admin_token,
             startup_log,
-        })
+        };
+        server.wait_healthy(Duration::from_secs(30))?;
+        Ok(server)
+    }
+
+    /// Waits until `/healthz` answers "ok" (at once, normally: the server prints its address once
+    /// it listens), or fails if the server exits or `timeout` passes.
+    fn wait_healthy(&mut self, timeout: Duration) -> anyhow::Result<()> {
+        let client = Client::builder(&self.url)
+            .timeout(Duration::from_secs(5))
+            .build()?;
+        let until = Instant::now() + timeout;
+        loop {
+            let last = match client.health() {
+                Ok(h) if h.status == "ok" => return Ok(()),
+                Ok(h) => format!("status {:?}", h.status),
+                Err(e) => e.to_string(),
+            };
+            if let Some(status) = self.child.try_wait()? {
+                bail!("the server exited ({status}) before it answered /healthz: {last}");
+            }
+            if Instant::now() >= until {
+                bail!(
+                    "the server did not answer /healthz within {:.0} s: {last}",
+                    timeout.as_secs_f64()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
     }
 
     /// The server's process id.
@@ -244,9 +268,14 @@ impl ServerProcess {
         Ok(self.child.try_wait()?)
     }
 
-    /// A client holding the admin token.
-    pub fn admin(&self) -> anyhow::Result<AdminClient> {
-        AdminClient::new(&self.url, &self.admin_token)
+    /// A client of this server holding the admin token.
+    pub fn admin(&self) -> Result<Client, ClientError> {
+        Ok(self.client()?.with_token(&self.admin_token))
+    }
+
+    /// A client of this server without a token (reads from loopback need none).
+    pub fn client(&self) -> Result<Client, ClientError> {
+        Client::new(&self.url)
     }
 }
 
@@ -285,132 +314,3 @@ fn terminate(pid: u32) {
 
 #[cfg(not(unix))]
 fn terminate(_pid: u32) {}
-
-/// A blocking client of the mission API holding the admin token.
-pub struct AdminClient {
-    http: Client,
-    url: String,
-    token: String,
-}
-
-impl AdminClient {
-    pub fn new(url: &str, token: &str) -> anyhow::Result<Self> {
-        Ok(Self {
-            http: Client::builder().timeout(Duration::from_secs(60)).build()?,
-            url: url.trim_end_matches('/').to_string(),
-            token: token.to_string(),
-        })
-    }
-
-    /// GET `path` (under the base URL) as JSON.
-    pub fn get<T: DeserializeOwned>(&self, path: &str) -> anyhow::Result<T> {
-        let resp = self
-            .http
-            .get(format!("{}{path}", self.url))
-            .bearer_auth(&self.token)
-            .send()
-            .with_context(|| format!("GET {path}"))?;
-        answer(path, resp)
-    }
-
-    /// POST `body` to `path` and parse the JSON answer.
-    pub fn post<B: Serialize, T: DeserializeOwned>(
-        &self,
-        path: &str,
-        body: &B,
-    ) -> anyhow::Result<T> {
-        let resp = self
-            .http
-            .post(format!("{}{path}", self.url))
-            .bearer_auth(&self.token)
-            .json(body)
-            .send()
-            .with_context(|| format!("POST {path}"))?;
-        answer(path, resp)
-    }
-
-    /// DELETE `path`; the answer's body is ignored.
-    pub fn delete(&self, path: &str) -> anyhow::Result<()> {
-        let resp = self
-            .http
-            .delete(format!("{}{path}", self.url))
-            .bearer_auth(&self.token)
-            .send()
-            .with_context(|| format!("DELETE {path}"))?;
-        if !resp.status().is_success() {
-            bail!(
-                "DELETE {path}: {}: {}",
-                resp.status(),
-                resp.text().unwrap_or_default()
-            );
-        }
-        Ok(())
-    }
-
-    /// Creates the simulated mission of `scenario`.
-    pub fn create_mission(
-        &self,
-        scenario: &Scenario,
-        seed: u64,
-        separation_m: f64,
-        clock: ClockSpec,
-    ) -> anyhow::Result<MissionView> {
-        self.post(
-            "/api/missions",
-            &scenario.mission_spec(seed, separation_m, clock),
-        )
-    }
-
-    /// Creates a mission from a spec.
-    pub fn create(&self, spec: &MissionSpec) -> anyhow::Result<MissionView> {
-        self.post("/api/missions", spec)
-    }
-
-    /// Launches `count` agent processes flying `controller` "from base".
-    pub fn launch_fleet(
-        &self,
-        mission: u64,
-        count: usize,
-        controller: ControllerKind,
-    ) -> anyhow::Result<serde_json::Value> {
-        self.post(
-            &format!("/api/missions/{mission}/fleet"),
-            &serde_json::json!({
-                "count": count,
-                "robot": "single_integrator",
-                "controller": controller.name(),
-                "start": "from_base",
-            }),
-        )
-    }
-
-    /// Polls the mission until it has finished or `timeout` passes.
-    pub fn wait_finished(&self, mission: u64, timeout: Duration) -> anyhow::Result<MissionView> {
-        let until = Instant::now() + timeout;
-        loop {
-            let view: MissionView = self.get(&format!("/api/missions/{mission}"))?;
-            if view.status == clarity_server::api::MissionStatus::Finished {
-                return Ok(view);
-            }
-            if Instant::now() >= until {
-                bail!(
-                    "mission {mission} did not finish within {:.0} s (at step {})",
-                    timeout.as_secs_f64(),
-                    view.step
-                );
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-}
-
-fn answer<T: DeserializeOwned>(path: &str, resp: reqwest::blocking::Response) -> anyhow::Result<T> {
-    let status = resp.status();
-    let body = resp
-        .bytes()
-        .with_context(|| format!("reading the answer of {path}"))?;
-    if !status.is_success() {
-        bail!("{path}: {status}: {}", String::from_utf8_lossy(&body));
-    }
-    serde_json::from_slice(&body).with_context(|| format!("parsing the answer of {path}"))
-}

@@ -16,12 +16,14 @@
 //! - [`preflight`]: the human summaries of the perceivability, dwell and feasibility answers.
 //! - [`record`]: a Rerun `.rrd` recording of a run (maps, drones, plans and series on mission time).
 //! - [`remote`]: one simulated agent of a mission served over HTTP, stepping as the runner does.
+//! - [`client`]: the one blocking client of the server's HTTP API (agents, launcher, tests).
 //! - [`launch`]: starting a server process, a simulated mission on it and its fleet (the demo and the
 //!   end-to-end tests).
 //!
 //! The binaries are thin glue over these: `clarity-sim` (fit-kernel, run, compare, demo,
 //! perceivability, dwell, feasibility, estimate) and `clarity-agent` (one agent process, [`remote`]).
 
+pub mod client;
 pub mod compare;
 pub mod drone;
 pub mod estimate;

@@ -3,6 +3,7 @@
 //! A user's mistake (a missing or wrong file, an option out of range, a busy address) is one
 //! `error: ...` line naming the file, option or address, and exit code 1; never a backtrace.
 
+use clarity_server::api::ControllerKind;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -22,7 +23,7 @@ use clarity_sim::plot::{plot_comparison, plot_pareto_front};
 use clarity_sim::preflight;
 use clarity_sim::record::Recorder;
 use clarity_sim::runner::{
-    self, ControllerKind, FleetConfig, Frame, Observer, RunOptions, RunReport,
+    self, FleetConfig, Frame, Observer, ObserverError, RunOptions, RunReport,
 };
 use clarity_sim::scenario::{DataPlacement, Scenario};
 use clarity_sim::variogram::{
@@ -564,7 +565,7 @@ fn run_one(
         }
         None => None,
     };
-    let mut observer = |f: &Frame<'_>| -> Result<(), String> {
+    let mut observer = |f: &Frame<'_>| -> Result<(), ObserverError> {
         tick(&bar, f);
         match &mut recorder {
             Some(r) => r.observe(f),

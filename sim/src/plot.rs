@@ -8,6 +8,7 @@
 
 use crate::runner::RunReport;
 use clarity_server::preflight::requests::DwellView;
+use plotters::drawing::DrawingAreaErrorKind;
 use plotters::prelude::*;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -25,9 +26,12 @@ pub enum PlotError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("drawing {path}: {message}")]
-    Draw { path: PathBuf, message: String },
+    #[error("drawing {path}: {error}")]
+    Draw { path: PathBuf, error: DrawError },
 }
+
+/// What plotters reports when the SVG backend fails to draw.
+pub type DrawError = DrawingAreaErrorKind<std::io::Error>;
 
 /// Line colours of runs, in order (Tableau 10); a run past the tenth reuses them.
 pub const PALETTE: [RGBColor; 10] = [
@@ -109,9 +113,9 @@ fn plot_lines(
         _ => y.padded(0.05),
     };
     let x_axis = x.padded(0.0);
-    draw(path, axes, runs, x_axis, y_axis, hline).map_err(|message| PlotError::Draw {
+    draw(path, axes, runs, x_axis, y_axis, hline).map_err(|error| PlotError::Draw {
         path: path.to_path_buf(),
-        message,
+        error,
     })
 }
 
@@ -122,26 +126,23 @@ fn draw(
     x_axis: Range<f64>,
     y_axis: Range<f64>,
     hline: Option<(f64, &str)>,
-) -> Result<(), String> {
-    let text = |e: &dyn std::fmt::Display| e.to_string();
+) -> Result<(), DrawError> {
     let root = SVGBackend::new(path, SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| text(&e))?;
+    root.fill(&WHITE)?;
     let (x0, x1) = (x_axis.start, x_axis.end);
     let mut chart = ChartBuilder::on(&root)
         .caption(axes.title, ("sans-serif", 22))
         .margin(16)
         .x_label_area_size(44)
         .y_label_area_size(64)
-        .build_cartesian_2d(x_axis, y_axis)
-        .map_err(|e| text(&e))?;
+        .build_cartesian_2d(x_axis, y_axis)?;
     chart
         .configure_mesh()
         .x_desc(axes.x_label)
         .x_label_formatter(&|m| format!("{m:.0}"))
         .y_desc(axes.y_label)
         .light_line_style(RGBColor(235, 235, 235))
-        .draw()
-        .map_err(|e| text(&e))?;
+        .draw()?;
 
     for (i, (name, points)) in runs.iter().enumerate() {
         let style = PALETTE[i % PALETTE.len()].stroke_width(2);
@@ -151,9 +152,7 @@ fn draw(
             segments.push(Vec::new());
         }
         for (s, segment) in segments.into_iter().enumerate() {
-            let drawn = chart
-                .draw_series(LineSeries::new(segment, style))
-                .map_err(|e| text(&e))?;
+            let drawn = chart.draw_series(LineSeries::new(segment, style))?;
             if s == 0 {
                 drawn
                     .label(name.as_str())
@@ -164,8 +163,7 @@ fn draw(
     if let Some((value, label)) = hline.filter(|h| h.0.is_finite()) {
         let style = REFERENCE.stroke_width(1);
         chart
-            .draw_series(LineSeries::new([(x0, value), (x1, value)], style))
-            .map_err(|e| text(&e))?
+            .draw_series(LineSeries::new([(x0, value), (x1, value)], style))?
             .label(label)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], style));
     }
@@ -175,9 +173,8 @@ fn draw(
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .label_font(("sans-serif", 15))
-        .draw()
-        .map_err(|e| text(&e))?;
-    root.present().map_err(|e| text(&e))
+        .draw()?;
+    root.present()
 }
 
 /// The runs of consecutive finite points.

@@ -4,13 +4,13 @@
 //! (`pip install rerun-sdk==0.36.3` ships the viewer; `rerun rrd verify FILE.rrd` checks one
 //! without a display).
 
-use crate::runner::{Frame, Observer};
+use crate::runner::{Frame, Observer, ObserverError};
 pub use clarity_server::recording::{
     DroneTrace, RecordError, RecordFrame, Recorder, RecorderOptions, SeriesPoint, TIMELINE,
 };
 
 impl Observer for Recorder {
-    fn observe(&mut self, f: &Frame<'_>) -> Result<(), String> {
+    fn observe(&mut self, f: &Frame<'_>) -> Result<(), ObserverError> {
         let drones: Vec<DroneTrace> = f
             .drones
             .iter()
@@ -39,6 +39,6 @@ impl Observer for Recorder {
                 min_separation: r.min_separation,
             },
         })
-        .map_err(|e| e.to_string())
+        .map_err(Into::into)
     }
 }

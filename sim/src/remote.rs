@@ -8,51 +8,35 @@
 //! the runner's and the wire carries f64 exactly, a fleet of these processes produces the headless
 //! run's maps bit for bit.
 //!
-//! Faults: every request is retried with exponential backoff (100 ms doubling to 5 s) on transport
-//! errors, 5xx and 429 answers, for up to [`RemoteConfig::give_up`]; requests are idempotent (proposals and
-//! measurements by (agent, step) and (agent, sequence)), so a repeat after a lost answer is safe. An
-//! agent the server marked lost rejoins; one whose process restarted joins again at the current step
-//! from the position of the plan the server still reserves for it.
+//! Faults: every request goes through the [`Client`] retrying transport errors, 5xx and 429
+//! answers for up to [`RemoteConfig::give_up`] (100 ms doubling to 5 s); requests are idempotent
+//! (proposals and measurements by (agent, step) and (agent, sequence)), so a repeat after a lost
+//! answer is safe. An agent the server marked lost rejoins; one whose process restarted joins again
+//! at the current step from the position of the plan the server still reserves for it.
 
+use crate::client::{Client, ClientError, StatusCode};
 use crate::runner::{
-    self, ControllerKind, FleetAgent, FleetConfig, RunOptions, StepOutcome, fly_step, propose_step,
-    settle_step,
+    self, FleetAgent, FleetConfig, RunOptions, StepOutcome, fly_step, propose_step, settle_step,
 };
 use crate::scenario::Scenario;
 use clarity_agents::coverage::ergodic::VisitHistory;
-use clarity_agents::coverage::{ClarityView, CosineBasis, CoverageMaps, FleetView};
-use clarity_agents::gatekeeper::NeighbourPlan;
+use clarity_agents::coverage::{ClarityView, CosineBasis, CoverageMaps, FleetContext};
+use clarity_server::api::ControllerKind;
 use clarity_server::api::{
-    AgentStatus, AgentView, MeasurementAck, MeasurementBatch, MissionStatus, MissionView, Phase,
-    Proposal, ProposalOutcome, ReadingIn, Rejoined, StepState, Telemetry, TruthUpload,
+    AgentStatus, MeasurementBatch, MissionStatus, Phase, Proposal, ReadingIn, StepState, Telemetry,
+    TruthUpload,
 };
+use clarity_server::mission::plan::Plan;
 use nalgebra::Vector2;
-use reqwest::StatusCode;
-use reqwest::blocking::Client;
-use serde::Serialize;
-use serde::de::DeserializeOwned;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use thiserror::Error;
 
 /// Why the agent stopped before the mission finished.
 #[derive(Debug, Error)]
 pub enum RemoteError {
-    #[error("{method} {path}: no answer for {seconds:.0} s: {last}")]
-    Unreachable {
-        method: &'static str,
-        path: String,
-        seconds: f64,
-        last: String,
-    },
-    #[error("{method} {path}: {status}: {body}")]
-    Refused {
-        method: &'static str,
-        path: String,
-        status: StatusCode,
-        body: String,
-    },
-    #[error("{path}: the answer is not the expected JSON: {reason}")]
-    BadAnswer { path: String, reason: String },
+    /// A request failed: no answer within `give_up`, or a refusal the agent cannot go on from.
+    #[error(transparent)]
+    Api(#[from] ClientError),
     #[error(transparent)]
     Scenario(#[from] crate::scenario::ScenarioError),
     #[error(transparent)]
@@ -91,147 +75,25 @@ pub struct RemoteSummary {
     pub readings: u64,
 }
 
-/// The blocking HTTP client with the agent's token and the retry policy.
-struct Api {
-    http: Client,
-    base: String,
-    token: String,
-    give_up: Duration,
+/// The agent's client: its token, long-poll timeouts and the retry policy.
+fn client(config: &RemoteConfig) -> Result<Client, ClientError> {
+    // Long-polls hold a request up to 25 s (steps) or the lockstep deadline (proposals).
+    Client::builder(&config.server)
+        .token(&config.token)
+        .timeout(Duration::from_secs(120))
+        .connect_timeout(Duration::from_secs(5))
+        .retry_for(config.give_up)
+        .build()
 }
-
-/// An answer that is not a success: its status and body.
-struct Answer {
-    status: StatusCode,
-    body: Vec<u8>,
-}
-
-impl Api {
-    fn new(config: &RemoteConfig) -> Result<Self, RemoteError> {
-        // Long-polls hold a request up to 25 s (steps) or the lockstep deadline (proposals).
-        let http = Client::builder()
-            .timeout(Duration::from_secs(120))
-            .connect_timeout(Duration::from_secs(5))
-            .build()
-            .map_err(|e| RemoteError::Protocol(format!("HTTP client: {e}")))?;
-        Ok(Self {
-            http,
-            base: config.server.trim_end_matches('/').to_string(),
-            token: config.token.clone(),
-            give_up: config.give_up,
-        })
-    }
-
-    /// Sends until an answer that is not a transport error or a 5xx arrives, or `give_up` passes.
-    fn send(
-        &self,
-        method: &'static str,
-        path: &str,
-        body: Option<&[u8]>,
-    ) -> Result<Answer, RemoteError> {
-        let url = format!("{}{path}", self.base);
-        let started = Instant::now();
-        let mut wait = Duration::from_millis(100);
-        loop {
-            let mut req = match method {
-                "GET" => self.http.get(&url),
-                "PUT" => self.http.put(&url),
-                _ => self.http.post(&url),
-            }
-            .bearer_auth(&self.token);
-            if let Some(b) = body {
-                req = req
-                    .header(reqwest::header::CONTENT_TYPE, "application/json")
-                    .body(b.to_vec());
-            }
-            let last = match req.send() {
-                // 5xx and 429 (the server's per-agent rate limit) are waited out like a lost answer.
-                Ok(resp)
-                    if !resp.status().is_server_error()
-                        && resp.status() != StatusCode::TOO_MANY_REQUESTS =>
-                {
-                    let status = resp.status();
-                    let body = resp
-                        .bytes()
-                        .map_err(|e| RemoteError::BadAnswer {
-                            path: path.to_string(),
-                            reason: e.to_string(),
-                        })?
-                        .to_vec();
-                    return Ok(Answer { status, body });
-                }
-                Ok(resp) => format!("{}", resp.status()),
-                Err(e) => e.to_string(),
-            };
-            if started.elapsed() >= self.give_up {
-                return Err(RemoteError::Unreachable {
-                    method,
-                    path: path.to_string(),
-                    seconds: started.elapsed().as_secs_f64(),
-                    last,
-                });
-            }
-            std::thread::sleep(wait);
-            wait = (wait * 2).min(Duration::from_secs(5));
-        }
-    }
-
-    /// A request whose success is JSON `T`; any other 4xx is [`RemoteError::Refused`].
-    fn call<T: DeserializeOwned>(
-        &self,
-        method: &'static str,
-        path: &str,
-        body: Option<&impl Serialize>,
-    ) -> Result<T, RemoteError> {
-        let answer = self.call_raw(method, path, body)?;
-        if !answer.status.is_success() {
-            return Err(refused(method, path, &answer));
-        }
-        parse(path, &answer.body)
-    }
-
-    fn call_raw(
-        &self,
-        method: &'static str,
-        path: &str,
-        body: Option<&impl Serialize>,
-    ) -> Result<Answer, RemoteError> {
-        let bytes = match body {
-            Some(b) => Some(serde_json::to_vec(b).map_err(|e| RemoteError::BadAnswer {
-                path: path.to_string(),
-                reason: e.to_string(),
-            })?),
-            None => None,
-        };
-        self.send(method, path, bytes.as_deref())
-    }
-}
-
-fn refused(method: &'static str, path: &str, answer: &Answer) -> RemoteError {
-    RemoteError::Refused {
-        method,
-        path: path.to_string(),
-        status: answer.status,
-        body: String::from_utf8_lossy(&answer.body).into_owned(),
-    }
-}
-
-fn parse<T: DeserializeOwned>(path: &str, body: &[u8]) -> Result<T, RemoteError> {
-    serde_json::from_slice(body).map_err(|e| RemoteError::BadAnswer {
-        path: path.to_string(),
-        reason: e.to_string(),
-    })
-}
-
-const NO_BODY: Option<&()> = None;
 
 /// Runs the agent until its mission finishes. `log` gets one line per notable event.
 pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSummary, RemoteError> {
-    let api = Api::new(config)?;
-    let m = format!("/api/missions/{}", config.mission);
+    let api = client(config)?;
+    let m = config.mission;
     let me = config.agent;
     let i = me as usize;
 
-    let mission: MissionView = api.call("GET", &m, NO_BODY)?;
+    let mission = api.mission(m)?;
     let (mut scenario, seed) = Scenario::from_mission_spec(&mission.spec)?;
     if let Some(speed) = config.speed {
         scenario.speed = speed;
@@ -240,8 +102,8 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
     let target = mission.spec.target_map(&grid);
     // The world first (drawing a synthetic truth takes a while), then where the mission is now.
     let wind = scenario.wind(scenario.duration, seed)?;
-    let mission: MissionView = api.call("GET", &m, NO_BODY)?;
-    let agents: Vec<AgentView> = api.call("GET", &format!("{m}/agents"), NO_BODY)?;
+    let mission = api.mission(m)?;
+    let agents = api.agents(m)?;
     let view = agents.get(i).ok_or_else(|| {
         RemoteError::Protocol(format!("mission {} has no agent {me}", mission.id))
     })?;
@@ -256,7 +118,7 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
             return Ok(RemoteSummary::default());
         }
         AgentStatus::Lost => {
-            let r: Rejoined = api.call("POST", &format!("{m}/agents/{me}/rejoin"), NO_BODY)?;
+            let r = api.rejoin(m, me)?;
             log(&format!("rejoined; taking part from step {}", r.first_step));
             first_step = r.first_step;
         }
@@ -272,7 +134,11 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
             step: Some(join),
             readings: Vec::new(),
         };
-        let _ = api.call_raw("POST", &format!("{m}/measurements"), Some(&empty))?;
+        // Its answer does not matter, only that the server got it.
+        match api.post_measurements(m, &empty) {
+            Ok(_) | Err(ClientError::Refused(_) | ClientError::BadAnswer { .. }) => {}
+            Err(e) => return Err(e.into()),
+        }
     }
     let dt = scenario.sample_period;
     let t_join = join as f64 * dt;
@@ -327,7 +193,7 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
     let (mut truth_u, mut truth_v) = (vec![0.0; grid.len()], vec![0.0; grid.len()]);
     let mut k = join;
     loop {
-        let state = match wait_for_step(&api, &m, k)? {
+        let state = match wait_for_step(&api, m, k)? {
             Step::Ready(state) => state,
             Step::Finished => break,
             Step::Behind { latest } => {
@@ -351,7 +217,7 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
         if k != join && state.statuses.get(i) == Some(&AgentStatus::Lost) {
             // Marked lost while it went on (it stalled past a deadline or the timed clock's
             // silence): rejoin, and join again from where the drone is.
-            let r: Rejoined = api.call("POST", &format!("{m}/agents/{me}/rejoin"), NO_BODY)?;
+            let r = api.rejoin(m, me)?;
             join = r.first_step.max(k);
             log(&format!(
                 "marked lost; rejoined, taking part from step {join}"
@@ -384,7 +250,7 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
             let mut maps = vec![truth_u.clone(), truth_v.clone()];
             // The components the drones measure (`runner::fly_step`): the east wind alone for one.
             maps.truncate(scenario.model.components);
-            post_truth(&api, &m, k, maps)?;
+            post_truth(&api, m, k, maps)?;
         }
         if last_step.is_some_and(|last| k >= last) {
             break;
@@ -401,48 +267,48 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
                 .map_err(|e| RemoteError::Protocol(format!("step {k}: {e}")))?;
         }
         runner::plan_in_wind(&mut agent, envelope.as_ref(), &grid, &options.fleet)
-            .map_err(RemoteError::Protocol)?;
+            .map_err(|e| RemoteError::Protocol(e.to_string()))?;
         let maps = CoverageMaps::new(
             ClarityView::new("clarity", &grid, &state.clarity).map_err(runner::RunError::from)?,
             ClarityView::new("target clarity", &grid, &target).map_err(runner::RunError::from)?,
         )
         .map_err(runner::RunError::from)?;
-        let others: Vec<NeighbourPlan> = state
+        let others: Vec<Plan> = state
             .plans
             .iter()
             .enumerate()
             .filter(|(j, _)| *j != i)
             .filter_map(|(_, p)| p.clone())
             .collect();
-        let fleet = FleetView::new(i, n, use_history.then_some(&history))
+        let fleet = FleetContext::new(i, n, use_history.then_some(&history))
             .map_err(runner::RunError::from)?;
         let joining = k == join;
         let plan = propose_step(&mut agent, joining, t, maps, fleet, &region, &others)
             .map_err(|source| runner::RunError::Agent { agent: i, source })?;
         let proposed = plan.is_some();
-        let path = format!("{m}/agents/{me}/proposals");
-        let answer = api.call_raw("POST", &path, Some(&Proposal { step: k, plan }))?;
-        let accepted = match answer.status {
-            s if s.is_success() => parse::<ProposalOutcome>(&path, &answer.body)?.accepted,
+        let (accepted, closed) = match api.propose(m, me, &Proposal { step: k, plan }) {
+            Ok(outcome) => (outcome.accepted, false),
             // The step's proposals closed without this one (a timed clock moved on, or a deadline
             // passed): not accepted, so the agent keeps what the server already holds for it.
-            StatusCode::CONFLICT => {
+            Err(ClientError::Refused(r)) if r.status == StatusCode::CONFLICT => {
                 log(&format!(
                     "step {k}: proposal not taken ({}); keeping the previous plan",
-                    String::from_utf8_lossy(&answer.body)
+                    r.text
                 ));
-                false
+                (false, true)
             }
-            _ => return Err(refused("POST", &path, &answer)),
+            Err(e) => return Err(e.into()),
         };
-        if joining && !accepted && answer.status == StatusCode::CONFLICT {
+        if joining && closed {
             // Too late to join at step k: join at the next one, from the same place.
             join = k + 1;
             agent = build(start, join)?;
             k += 1;
             continue;
         }
-        match settle_step(&mut agent, joining, proposed, accepted).map_err(RemoteError::Protocol)? {
+        match settle_step(&mut agent, joining, proposed, accepted)
+            .map_err(|e| RemoteError::Protocol(e.to_string()))?
+        {
             StepOutcome::Joined => {}
             StepOutcome::Committed => summary.commits += 1,
             StepOutcome::Held => summary.holds += 1,
@@ -459,9 +325,9 @@ pub fn run(config: &RemoteConfig, log: &mut dyn FnMut(&str)) -> Result<RemoteSum
             None,
             scenario.model.components,
         )
-        .map_err(RemoteError::Protocol)?;
-        summary.readings += report(&api, &m, me, k + 1, reading, log)? as u64;
-        heartbeat(&api, &m, me, &agent, t_next, config.controller, &summary)?;
+        .map_err(|e| RemoteError::Protocol(e.to_string()))?;
+        summary.readings += report(&api, m, me, k + 1, reading, log)? as u64;
+        heartbeat(&api, m, me, &agent, t_next, config.controller, &summary)?;
         summary.steps += 1;
         k += 1;
     }
@@ -480,15 +346,13 @@ enum Step {
 }
 
 /// Step k's state, long-polling.
-fn wait_for_step(api: &Api, m: &str, k: u64) -> Result<Step, RemoteError> {
-    let path = format!("{m}/steps/{k}");
+fn wait_for_step(api: &Client, m: u64, k: u64) -> Result<Step, RemoteError> {
     loop {
-        let answer = api.call_raw("GET", &path, NO_BODY)?;
-        match answer.status {
-            StatusCode::OK => return parse(&path, &answer.body).map(Step::Ready),
-            StatusCode::NO_CONTENT => continue,
-            StatusCode::GONE => {
-                let mission: MissionView = api.call("GET", m, NO_BODY)?;
+        match api.step(m, k) {
+            Ok(Some(state)) => return Ok(Step::Ready(state)),
+            Ok(None) => continue,
+            Err(ClientError::Refused(r)) if r.status == StatusCode::GONE => {
+                let mission = api.mission(m)?;
                 if mission.status == MissionStatus::Finished {
                     return Ok(Step::Finished);
                 }
@@ -497,30 +361,31 @@ fn wait_for_step(api: &Api, m: &str, k: u64) -> Result<Step, RemoteError> {
                         latest: mission.step,
                     });
                 }
-                return Err(refused("GET", &path, &answer));
+                return Err(ClientError::Refused(r).into());
             }
-            _ => return Err(refused("GET", &path, &answer)),
+            Err(e) => return Err(e.into()),
         }
     }
 }
 
 /// Posts the true field on the grid at t_k, one map per component (this agent was asked to,
 /// `truth_wanted`).
-fn post_truth(api: &Api, m: &str, k: u64, components: Vec<Vec<f64>>) -> Result<(), RemoteError> {
+fn post_truth(api: &Client, m: u64, k: u64, components: Vec<Vec<f64>>) -> Result<(), RemoteError> {
     let upload = TruthUpload {
         step: k,
         components,
     };
-    let answer = api.call_raw("PUT", &format!("{m}/truth"), Some(&upload))?;
-    // A mission that finished at this step no longer takes truths (409), nor does a step the server
-    // no longer keeps (410, this process fell behind): nothing is lost, the maps do not use them.
-    if answer.status.is_success()
-        || answer.status == StatusCode::CONFLICT
-        || answer.status == StatusCode::GONE
-    {
-        Ok(())
-    } else {
-        Err(refused("PUT", &format!("{m}/truth"), &answer))
+    match api.put_truth(m, &upload) {
+        // A mission that finished at this step no longer takes truths (409), nor does a step the
+        // server no longer keeps (410, this process fell behind): nothing is lost, the maps do not
+        // use them.
+        Ok(()) => Ok(()),
+        Err(ClientError::Refused(r))
+            if r.status == StatusCode::CONFLICT || r.status == StatusCode::GONE =>
+        {
+            Ok(())
+        }
+        Err(e) => Err(e.into()),
     }
 }
 
@@ -528,14 +393,13 @@ fn post_truth(api: &Api, m: &str, k: u64, components: Vec<Vec<f64>>) -> Result<(
 /// holds with other content (a restarted process re-flew the step from another state) is dropped,
 /// the server's copy stands; so is one a timed clock closed its step before (422 "too late").
 fn report(
-    api: &Api,
-    m: &str,
+    api: &Client,
+    m: u64,
     me: u32,
     step: u64,
     reading: Option<clarity_server::mission::step::Reading>,
     log: &mut dyn FnMut(&str),
 ) -> Result<bool, RemoteError> {
-    let path = format!("{m}/measurements");
     let readings: Vec<ReadingIn> = reading
         .into_iter()
         .map(|r| ReadingIn {
@@ -551,38 +415,38 @@ fn report(
         step: Some(step),
         readings,
     };
-    let answer = api.call_raw("POST", &path, Some(&batch))?;
-    if answer.status.is_success() {
-        let ack: MeasurementAck = parse(&path, &answer.body)?;
-        return Ok(ack.accepted + ack.duplicates > 0);
-    }
+    let r = match api.post_measurements(m, &batch) {
+        Ok(ack) => return Ok(ack.accepted + ack.duplicates > 0),
+        Err(ClientError::Refused(r)) => r,
+        Err(e) => return Err(e.into()),
+    };
     // Only these two refusals drop the reading; any other (a reading the mission cannot take,
     // such as the wrong number of values) is the server's error, reported as it is.
-    let too_late = String::from_utf8_lossy(&answer.body).contains("(too late)");
-    let dropped = match answer.status {
+    let too_late = r.text.contains("(too late)");
+    let dropped = match r.status {
         StatusCode::CONFLICT => "the server holds another reading of this step",
         StatusCode::UNPROCESSABLE_ENTITY if too_late => "the step closed before it arrived",
-        _ => return Err(refused("POST", &path, &answer)),
+        _ => return Err(ClientError::Refused(r).into()),
     };
     if batch.readings.is_empty() {
-        return Err(refused("POST", &path, &answer));
+        return Err(ClientError::Refused(r).into());
     }
     log(&format!(
         "step {step}: reading dropped, {dropped}: {}",
-        String::from_utf8_lossy(&answer.body)
+        r.text
     ));
     batch.readings.clear();
-    let answer = api.call_raw("POST", &path, Some(&batch))?;
-    if answer.status.is_success() || answer.status == StatusCode::CONFLICT {
-        return Ok(false);
+    match api.post_measurements(m, &batch) {
+        Ok(_) => Ok(false),
+        Err(ClientError::Refused(r)) if r.status == StatusCode::CONFLICT => Ok(false),
+        Err(e) => Err(e.into()),
     }
-    Err(refused("POST", &path, &answer))
 }
 
 /// The agent's telemetry for the dashboard and the fleet table.
 fn heartbeat(
-    api: &Api,
-    m: &str,
+    api: &Client,
+    m: u64,
     me: u32,
     agent: &FleetAgent,
     t: f64,
@@ -607,12 +471,10 @@ fn heartbeat(
         holds: summary.holds + summary.refused,
         switch_time_s: agent.gatekeeper().committed().map(|c| c.switch_at()),
     };
-    let path = format!("{m}/agents/{me}/heartbeat");
-    let answer = api.call_raw("POST", &path, Some(&telemetry))?;
-    // A heartbeat refused because the mission just finished is not an error of the agent.
-    if answer.status.is_success() || answer.status == StatusCode::CONFLICT {
-        Ok(())
-    } else {
-        Err(refused("POST", &path, &answer))
+    match api.heartbeat(m, me, &telemetry) {
+        // A heartbeat refused because the mission just finished is not an error of the agent.
+        Ok(()) => Ok(()),
+        Err(ClientError::Refused(r)) if r.status == StatusCode::CONFLICT => Ok(()),
+        Err(e) => Err(e.into()),
     }
 }

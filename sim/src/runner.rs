@@ -7,28 +7,28 @@
 //! measure; the step's readings are assimilated in one canonical batch. Deterministic for a seed:
 //! nothing depends on thread timing.
 
-use crate::drone::{DroneConfig, SimDrone};
-use crate::scenario::{Scenario, ScenarioError, Zone};
+use crate::drone::{DroneConfig, DroneError, SimDrone};
+use crate::scenario::{Scenario, ScenarioError};
 use crate::wind::WindField;
 use clarity_agents::agent::{Agent, AgentError, Vehicle};
-use clarity_agents::backup::HoverSingle;
+use clarity_agents::backup::{BackupError, HoverSingle};
 use clarity_agents::coverage::baselines::{
     GreedyController, LawnmowerConfig, LawnmowerController, RandomWaypoints,
 };
 use clarity_agents::coverage::direct::{Deficit, DirectConfig, DirectController};
 use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitHistory};
 use clarity_agents::coverage::{
-    ClarityView, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView,
+    ClarityView, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetContext,
     SafeCommand,
 };
-use clarity_agents::gatekeeper::{
-    Decision, Gatekeeper, GatekeeperConfig, NeighbourPlan, RobustMargins,
-};
-use clarity_agents::model::SingleIntegrator;
+use clarity_agents::gatekeeper::{Decision, Gatekeeper, GatekeeperConfig, RobustMargins};
+use clarity_agents::model::{RobotModelError, SingleIntegrator};
 use clarity_agents::safe_set::{
-    Boundary, CircularZone, Geofence, NoFlyZone, PolygonZone, SafeRegion,
+    Boundary, CircularZone, Geofence, PolygonZone, SafeRegion, ZoneGeometry,
 };
 use clarity_agents::wind::WindEnvelope;
+use clarity_server::api::{ControllerKind, NoFlyZone};
+use clarity_server::mission::plan::Plan;
 use clarity_server::mission::step::{
     Arbiter, ClarityStats, Reading, filter_step, mean_squared_error,
 };
@@ -37,7 +37,6 @@ use clarity_server::model::grid::Grid;
 use nalgebra::Vector2;
 use rayon::prelude::*;
 use serde::Serialize;
-use std::str::FromStr;
 use std::time::{Duration, Instant};
 use thiserror::Error;
 
@@ -54,51 +53,44 @@ pub enum RunError {
     Agent { agent: usize, source: AgentError },
     #[error("{0}")]
     Setup(String),
+    /// The planning model for the wind around agent `agent` could not be built ([`plan_in_wind`]).
+    #[error("agent {agent}: {error}")]
+    Plan { agent: usize, error: PlanError },
+    /// Agent `agent`'s initial commitment was refused ([`settle_step`]).
+    #[error("agent {agent}: {error}")]
+    Join { agent: usize, error: JoinRefused },
+    #[error(transparent)]
+    Fly(#[from] FlyError),
+    /// The observer stopped the run.
     #[error("observer: {0}")]
-    Observer(String),
+    Observer(ObserverError),
 }
 
-/// The coverage controllers a fleet can fly.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ControllerKind {
-    Direct,
-    Ergodic,
-    Lawnmower,
-    Greedy,
-    Random,
+/// A name that is none of the [`ControllerKind`]s.
+/// Why [`plan_in_wind`] could not give an agent the planning model for the wind around it.
+#[derive(Debug, Error)]
+pub enum PlanError {
+    #[error("planning model: {0}")]
+    Model(RobotModelError),
+    #[error("backup: {0}")]
+    Backup(BackupError),
 }
 
-impl ControllerKind {
-    pub const ALL: [ControllerKind; 5] = [
-        ControllerKind::Direct,
-        ControllerKind::Ergodic,
-        ControllerKind::Lawnmower,
-        ControllerKind::Greedy,
-        ControllerKind::Random,
-    ];
-    pub fn name(self) -> &'static str {
-        match self {
-            ControllerKind::Direct => "direct",
-            ControllerKind::Ergodic => "ergodic",
-            ControllerKind::Lawnmower => "lawnmower",
-            ControllerKind::Greedy => "greedy",
-            ControllerKind::Random => "random",
-        }
-    }
+/// [`settle_step`]: the arbiter refused an agent's initial commitment.
+#[derive(Debug, Error)]
+#[error("its initial commitment conflicts with another agent's plan")]
+pub struct JoinRefused;
+
+/// [`fly_step`]: drone `agent` could not fly to the step's end.
+#[derive(Debug, Error)]
+#[error("drone {agent}: {error}")]
+pub struct FlyError {
+    pub agent: u32,
+    pub error: DroneError,
 }
 
-impl FromStr for ControllerKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL
-            .into_iter()
-            .find(|k| k.name() == s)
-            .ok_or_else(|| {
-                format!("unknown controller {s:?} (direct, ergodic, lawnmower, greedy, random)")
-            })
-    }
-}
+/// Why an observer stopped a run: whatever its own error is.
+pub type ObserverError = Box<dyn std::error::Error + Send + Sync>;
 
 /// Any of the controllers, behind one type so a fleet is one `Vec`.
 #[derive(Debug, Clone)]
@@ -126,7 +118,11 @@ impl CoverageController for AnyController {
     fn u_max(&self) -> f64 {
         each!(self, c => c.u_max())
     }
-    fn check(&self, maps: &CoverageMaps<'_>, fleet: &FleetView<'_>) -> Result<(), CoverageError> {
+    fn check(
+        &self,
+        maps: &CoverageMaps<'_>,
+        fleet: &FleetContext<'_>,
+    ) -> Result<(), CoverageError> {
         each!(self, c => c.check(maps, fleet))
     }
     fn command(
@@ -134,7 +130,7 @@ impl CoverageController for AnyController {
         t: f64,
         position: Vector2<f64>,
         maps: &CoverageMaps<'_>,
-        fleet: &FleetView<'_>,
+        fleet: &FleetContext<'_>,
     ) -> Vector2<f64> {
         each!(self, c => c.command(t, position, maps, fleet))
     }
@@ -284,19 +280,24 @@ pub struct Frame<'a> {
     pub mean: [&'a [f64]; 2],
     pub truth: [&'a [f64]; 2],
     pub drones: &'a [DroneFrame],
-    pub zones: &'a [crate::scenario::Zone],
+    pub zones: &'a [clarity_server::api::NoFlyZone],
     /// Wall time since the run started.
     pub elapsed: Duration,
 }
 
-/// Receives every frame of a run.
+/// Receives every frame of a run; an error stops the run ([`RunError::Observer`]).
 pub trait Observer {
-    fn observe(&mut self, frame: &Frame<'_>) -> Result<(), String>;
+    fn observe(&mut self, frame: &Frame<'_>) -> Result<(), ObserverError>;
 }
 
-impl<F: FnMut(&Frame<'_>) -> Result<(), String>> Observer for F {
-    fn observe(&mut self, frame: &Frame<'_>) -> Result<(), String> {
-        self(frame)
+/// A closure is an observer, with any error that boxes into an [`ObserverError`].
+impl<F, E> Observer for F
+where
+    F: FnMut(&Frame<'_>) -> Result<(), E>,
+    E: Into<ObserverError>,
+{
+    fn observe(&mut self, frame: &Frame<'_>) -> Result<(), ObserverError> {
+        self(frame).map_err(Into::into)
     }
 }
 
@@ -367,11 +368,11 @@ pub fn safe_region(scenario: &Scenario) -> Result<SafeRegion, RunError> {
     let v = |p: &[f64; 2]| Vector2::new(p[0], p[1]);
     for (i, z) in scenario.zones.iter().enumerate() {
         let zone = match z {
-            Zone::Circle { center, radius_m } => {
-                CircularZone::new(v(center), *radius_m).map(NoFlyZone::Circle)
+            NoFlyZone::Circle { center, radius_m } => {
+                CircularZone::new(v(center), *radius_m).map(ZoneGeometry::Circle)
             }
-            Zone::Polygon { vertices } => {
-                PolygonZone::new(vertices.iter().map(v).collect()).map(NoFlyZone::Polygon)
+            NoFlyZone::Polygon { vertices } => {
+                PolygonZone::new(vertices.iter().map(v).collect()).map(ZoneGeometry::Polygon)
             }
         }
         .map_err(|e| RunError::Setup(format!("no-fly zone {i}: {e}")))?;
@@ -550,7 +551,7 @@ pub fn plan_in_wind(
     envelope: Option<&WindEnvelope>,
     grid: &Grid,
     fleet: &FleetConfig,
-) -> Result<f64, String> {
+) -> Result<f64, PlanError> {
     let drone = *agent.vehicle().config();
     let reach = drone.planning_speed * fleet.horizon + drone.tube_radius();
     let wind = envelope.map_or(f64::INFINITY, |e| {
@@ -558,8 +559,8 @@ pub fn plan_in_wind(
     });
     let speed = drone.planning_speed_in(wind);
     if speed != agent.gatekeeper().model().u_max() {
-        let model = SingleIntegrator::new(speed).map_err(|e| format!("planning model: {e}"))?;
-        let backup = HoverSingle::new(&model).map_err(|e| format!("backup: {e}"))?;
+        let model = SingleIntegrator::new(speed).map_err(PlanError::Model)?;
+        let backup = HoverSingle::new(&model).map_err(PlanError::Backup)?;
         agent.set_planning_model(model, backup);
     }
     Ok(speed)
@@ -575,10 +576,10 @@ pub fn propose_step(
     joining: bool,
     t: f64,
     maps: CoverageMaps<'_>,
-    fleet: FleetView<'_>,
+    fleet: FleetContext<'_>,
     region: &SafeRegion,
-    others: &[NeighbourPlan],
-) -> Result<Option<NeighbourPlan>, AgentError> {
+    others: &[Plan],
+) -> Result<Option<Plan>, AgentError> {
     if joining {
         agent.initialize(t, region, others)?;
         return Ok(agent.neighbour_plan());
@@ -598,12 +599,12 @@ pub fn settle_step(
     joining: bool,
     proposed: bool,
     accepted: bool,
-) -> Result<StepOutcome, String> {
+) -> Result<StepOutcome, JoinRefused> {
     if joining {
         return if accepted {
             Ok(StepOutcome::Joined)
         } else {
-            Err("its initial commitment conflicts with another agent's plan".into())
+            Err(JoinRefused)
         };
     }
     agent.settle(proposed && accepted);
@@ -627,10 +628,10 @@ pub fn fly_step(
     wind: &dyn WindField,
     on_grid: Option<&Grid>,
     components: usize,
-) -> Result<Option<Reading>, String> {
+) -> Result<Option<Reading>, FlyError> {
     vehicle
         .advance_to(t_next, wind)
-        .map_err(|e| format!("drone {agent}: {e}"))?;
+        .map_err(|error| FlyError { agent, error })?;
     let Some(reading) = vehicle.read_sensor() else {
         return Ok(None);
     };
@@ -722,15 +723,16 @@ pub fn run(
     );
     let mut series = Vec::with_capacity(steps + 1);
     let mut frames: Vec<DroneFrame> = Vec::with_capacity(n);
-    let mut totals = (0u64, 0u64, 0u64);
-    let mut counts = vec![(0u64, 0u64); n];
-    let (mut filter_total, mut agents_total, mut world_total) = (0.0, 0.0, 0.0);
+    let mut totals = Decisions::<u64>::default();
+    let mut counts = vec![DroneDecisions::default(); n];
+    let mut parts_total = PartsMs::default();
 
     let mut envelope = wind_envelope(&scenario.model, &grid, fleet_cfg)?;
     let mut slowest = f64::INFINITY;
-    let mut step_counts = (0u32, 0u32, 0u32);
+    let mut step_counts = Decisions::<u32>::default();
     let mut steps_refused = 0u64;
-    let mut timings = (0.0, 0.0, 0.0, 0.0);
+    // The last step's parts; at step k the filter's part also counts the maps at t_k.
+    let mut timings = StepTimings::default();
     for k in 0..=steps {
         let t = k as f64 * dt;
         // Maps and metrics at t_k (after the step's assimilation).
@@ -744,7 +746,7 @@ pub fn run(
                 .map_err(|e| RunError::Setup(format!("wind envelope: {e}")))?;
         }
         let map_ms = filter_start.elapsed().as_secs_f64() * 1e3;
-        timings.0 += map_ms;
+        timings.filter_ms += map_ms;
         wind.truth_map(t, &grid, &mut tu, &mut tv);
         let stats =
             ClarityStats::of(&q, &target).ok_or_else(|| RunError::Setup("empty grid".into()))?;
@@ -769,18 +771,18 @@ pub fn run(
             rmse_v: rv,
             rmse: ru.hypot(rv),
             rmse_speed: rmse(&speed(&mu, &mv), &speed(&tu, &tv)),
-            commits: step_counts.0,
-            holds: step_counts.1,
-            refused: step_counts.2,
+            commits: step_counts.commits,
+            holds: step_counts.holds,
+            refused: step_counts.refused,
             min_separation: min_sep,
-            filter_ms: timings.0,
-            agents_ms: timings.1,
-            world_ms: timings.2,
-            step_ms: timings.3 + map_ms,
+            filter_ms: timings.filter_ms,
+            agents_ms: timings.agents_ms,
+            world_ms: timings.world_ms,
+            step_ms: timings.step_ms + map_ms,
         };
-        filter_total += timings.0;
-        agents_total += timings.1;
-        world_total += timings.2;
+        parts_total.filter_ms += timings.filter_ms;
+        parts_total.agents_ms += timings.agents_ms;
+        parts_total.world_ms += timings.world_ms;
         frames.clear();
         for (a, c) in agents.iter().zip(&counts) {
             frames.push(drone_frame(a, c));
@@ -811,23 +813,23 @@ pub fn run(
             ClarityView::new("clarity", &grid, &q)?,
             ClarityView::new("target clarity", &grid, &target)?,
         )?;
-        let snapshot: Vec<Option<NeighbourPlan>> = arbiter.plans().cloned().collect();
+        let snapshot: Vec<Option<Plan>> = arbiter.plans().cloned().collect();
         let history_ref = use_history.then_some(&history);
         let joining = k == 0;
         let wind_now = envelope.as_ref();
-        let proposals: Vec<Result<(Option<NeighbourPlan>, f64), RunError>> = agents
+        let proposals: Vec<Result<(Option<Plan>, f64), RunError>> = agents
             .par_iter_mut()
             .enumerate()
             .map(|(i, agent)| {
-                let others: Vec<NeighbourPlan> = snapshot
+                let others: Vec<Plan> = snapshot
                     .iter()
                     .enumerate()
                     .filter(|(j, _)| *j != i)
                     .filter_map(|(_, p)| p.clone())
                     .collect();
-                let fleet = FleetView::new(i, n, history_ref)?;
+                let fleet = FleetContext::new(i, n, history_ref)?;
                 let speed = plan_in_wind(agent, wind_now, &grid, fleet_cfg)
-                    .map_err(|e| RunError::Setup(format!("agent {i}: {e}")))?;
+                    .map_err(|error| RunError::Plan { agent: i, error })?;
                 let plan = propose_step(agent, joining, t, maps, fleet, &region, &others)
                     .map_err(|source| RunError::Agent { agent: i, source })?;
                 Ok((plan, speed))
@@ -835,33 +837,33 @@ pub fn run(
             .collect();
         // Arbitration in agent order: a commit is accepted only if it keeps separation from every
         // other agent's current commitment.
-        step_counts = (0, 0, 0);
+        step_counts = Decisions::default();
         for (i, proposal) in proposals.into_iter().enumerate() {
             let (plan, speed) = proposal?;
             slowest = slowest.min(speed);
             let proposed = plan.is_some();
             let accepted = plan.is_some_and(|p| arbiter.propose(i, p, t).is_ok());
             let outcome = settle_step(&mut agents[i], joining, proposed, accepted)
-                .map_err(|e| RunError::Setup(format!("agent {i}: {e}")))?;
+                .map_err(|error| RunError::Join { agent: i, error })?;
             match outcome {
                 StepOutcome::Joined => {}
                 StepOutcome::Committed => {
-                    step_counts.0 += 1;
-                    counts[i].0 += 1;
+                    step_counts.commits += 1;
+                    counts[i].commits += 1;
                 }
                 StepOutcome::Held => {
-                    step_counts.1 += 1;
-                    counts[i].1 += 1;
+                    step_counts.holds += 1;
+                    counts[i].holds += 1;
                 }
                 StepOutcome::Refused => {
-                    step_counts.2 += 1;
-                    counts[i].1 += 1;
+                    step_counts.refused += 1;
+                    counts[i].holds += 1;
                 }
             }
         }
-        totals.0 += step_counts.0 as u64;
-        totals.1 += step_counts.1 as u64;
-        totals.2 += step_counts.2 as u64;
+        totals.commits += step_counts.commits as u64;
+        totals.holds += step_counts.holds as u64;
+        totals.refused += step_counts.refused as u64;
         let agents_ms = step_start.elapsed().as_secs_f64() * 1e3;
 
         // World: every drone flies to t_{k+1} through the true wind and measures.
@@ -869,7 +871,7 @@ pub fn run(
         let t_next = (k + 1) as f64 * dt;
         let wind_ref: &dyn WindField = wind.as_ref();
         let on_grid = fleet_cfg.readings_on_grid.then_some(&grid);
-        let flown: Vec<Result<Option<Reading>, String>> = agents
+        let flown: Vec<Result<Option<Reading>, FlyError>> = agents
             .par_iter_mut()
             .enumerate()
             .map(|(i, a)| {
@@ -886,7 +888,7 @@ pub fn run(
             .collect();
         let mut batch = Vec::with_capacity(n);
         for reading in flown {
-            batch.extend(reading.map_err(RunError::Setup)?);
+            batch.extend(reading?);
         }
         // The ergodic history records the step's reading positions in agent order, as the
         // server's `visits` gives them to agent processes.
@@ -906,20 +908,15 @@ pub fn run(
             steps_refused += 1;
         }
         let filter_ms = filter_start.elapsed().as_secs_f64() * 1e3;
-        timings = (
+        timings = StepTimings {
             filter_ms,
             agents_ms,
             world_ms,
-            step_start.elapsed().as_secs_f64() * 1e3,
-        );
+            step_ms: step_start.elapsed().as_secs_f64() * 1e3,
+        };
     }
 
-    let mut summary = summarise(
-        &series,
-        totals,
-        started.elapsed(),
-        (filter_total, agents_total, world_total),
-    );
+    let mut summary = summarise(&series, totals, started.elapsed(), parts_total);
     summary.steps_refused = steps_refused;
     summary.min_planning_speed = slowest;
     for a in &agents {
@@ -950,7 +947,42 @@ pub fn run(
     })
 }
 
-fn drone_frame(a: &FleetAgent, counts: &(u64, u64)) -> DroneFrame {
+/// Wall time (ms) of one step's parts, as [`StepRecord`] reports them.
+#[derive(Debug, Clone, Copy, Default)]
+struct StepTimings {
+    filter_ms: f64,
+    agents_ms: f64,
+    world_ms: f64,
+    /// The whole step.
+    step_ms: f64,
+}
+
+/// Wall time (ms) of the parts of every step so far, as [`Summary`] reports them (in s).
+#[derive(Debug, Clone, Copy, Default)]
+struct PartsMs {
+    filter_ms: f64,
+    agents_ms: f64,
+    world_ms: f64,
+}
+
+/// gatekeeper decisions of the fleet: commits the arbiter accepted, holds, commits it refused (in a
+/// step as `u32`, over the run as `u64`).
+#[derive(Debug, Clone, Copy, Default)]
+struct Decisions<N> {
+    commits: N,
+    holds: N,
+    refused: N,
+}
+
+/// One drone's decisions so far, as [`DroneFrame`] shows them: a commit the arbiter refused
+/// counts as a hold (the drone keeps its previous commitment).
+#[derive(Debug, Clone, Copy, Default)]
+struct DroneDecisions {
+    commits: u64,
+    holds: u64,
+}
+
+fn drone_frame(a: &FleetAgent, counts: &DroneDecisions) -> DroneFrame {
     let v = a.vehicle();
     let p = v.position();
     let vel = v.ground_velocity();
@@ -982,16 +1014,16 @@ fn drone_frame(a: &FleetAgent, counts: &(u64, u64)) -> DroneFrame {
             .iter()
             .map(|p| [p.x, p.y])
             .collect(),
-        commits: counts.0,
-        holds: counts.1,
+        commits: counts.commits,
+        holds: counts.holds,
     }
 }
 
 fn summarise(
     series: &[StepRecord],
-    totals: (u64, u64, u64),
+    totals: Decisions<u64>,
     wall: Duration,
-    parts_ms: (f64, f64, f64),
+    parts: PartsMs,
 ) -> Summary {
     let time_avg = |f: fn(&StepRecord) -> f64| -> f64 {
         if series.len() < 2 {
@@ -1023,9 +1055,9 @@ fn summarise(
         mean_clarity_120min: at(120.0),
         final_mean_clarity: last.map_or(f64::NAN, |r| r.mean_clarity),
         final_rmse: last.map_or(f64::NAN, |r| r.rmse),
-        commits: totals.0,
-        holds: totals.1,
-        refused: totals.2,
+        commits: totals.commits,
+        holds: totals.holds,
+        refused: totals.refused,
         steps_refused: 0,
         saturated_steps: 0,
         max_tracking_error: 0.0,
@@ -1035,9 +1067,9 @@ fn summarise(
             .map(|r| r.min_separation)
             .fold(f64::INFINITY, f64::min),
         wall_s: wall.as_secs_f64(),
-        filter_s: parts_ms.0 / 1e3,
-        agents_s: parts_ms.1 / 1e3,
-        world_s: parts_ms.2 / 1e3,
+        filter_s: parts.filter_ms / 1e3,
+        agents_s: parts.agents_ms / 1e3,
+        world_s: parts.world_ms / 1e3,
     }
 }
 

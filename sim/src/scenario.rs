@@ -3,7 +3,8 @@
 //!
 //! - `thesis`: the mission of thesis Ch. 5.2.5 (12.7 × 6.3 km, 320 × 160 m grid, Matérn-1/2 ×
 //!   Matérn-1/2 with σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5 m/s, ΔT = 5 s, 15 m/s
-//!   drones, 2 h, target clarity 0.7). Its truth is drawn exactly from that GP, so the model is right.
+//!   drones, 2 h, target clarity 0.7: the server's preset [`clarity_server::thesis`]). Its truth is
+//!   drawn exactly from that GP, so the model is right.
 //! - `demo`: the same geometry flown through the real January 1996 blizzard, laid onto the domain by
 //!   [`DEMO_PLACEMENT`], with the kernel fitted to the data by variogram (thesis appendix) and one
 //!   no-fly zone.
@@ -13,11 +14,13 @@ use crate::variogram::{EmpiricalVariogram, KernelFit, fit_all, preferred};
 use crate::wind::{GriddedWind, WindDataset, WindError, WindField, blizzard_1996_path};
 use clarity_server::ModelError;
 use clarity_server::api::{
-    ClockSpec, GridSpacing, MissionSpec, Placement, SafetySpec, SimulationSource, TargetSpec,
+    ClockSpec, GridSpacing, MissionSpec, NoFlyZone, Placement, SafetySpec, SimulationSource,
+    TargetSpec,
 };
 use clarity_server::model::estimator::{Assimilation, FieldModel};
 use clarity_server::model::grid::{Domain, Grid};
-use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::kernel::{SpatialKernel, TemporalKernel};
+use clarity_server::thesis;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
@@ -297,9 +300,6 @@ pub enum Truth {
     },
 }
 
-/// A no-fly zone (m): the server's wire type, so a mission's zones reach the agents unchanged.
-pub use clarity_server::api::NoFlyZone as Zone;
-
 /// Everything that defines a mission apart from the controller and the seed.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Scenario {
@@ -317,7 +317,7 @@ pub struct Scenario {
     pub speed: f64,
     /// Uniform target clarity.
     pub target: f64,
-    pub zones: Vec<Zone>,
+    pub zones: Vec<NoFlyZone>,
     pub truth: Truth,
     /// How the kernel was obtained, for reports ("thesis", or the variogram fit and its residual).
     pub kernel_source: String,
@@ -325,12 +325,10 @@ pub struct Scenario {
     pub assimilation: Assimilation,
 }
 
-/// The thesis mission's field model (σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5 m/s).
+/// The thesis mission's field model (σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5 m/s):
+/// the server's preset, [`thesis::field_model`].
 pub fn thesis_model() -> FieldModel {
-    // Constants known to be valid; the constructors only refuse non-positive values.
-    let temporal = TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).expect("valid constant");
-    let spatial = SpatialKernel::new(SpatialShape::Matern12, 1610.0).expect("valid constant");
-    FieldModel::new(temporal, spatial, 0.5, 2).expect("valid constant")
+    thesis::field_model()
 }
 
 impl Scenario {
@@ -343,18 +341,19 @@ impl Scenario {
         }
     }
 
-    /// The thesis mission with a synthetic truth drawn from its own model.
+    /// The thesis mission with a synthetic truth drawn from its own model; every number but the
+    /// truth's lattice is the server's preset ([`clarity_server::thesis`]).
     pub fn thesis() -> Self {
         Self {
             name: "thesis".into(),
-            domain: Domain::from_size(12_700.0, 6_300.0).expect("valid constant"),
-            cell: [320.0, 160.0],
-            model: thesis_model(),
-            sample_period: 5.0,
-            duration: 7_200.0,
-            agents: 10,
-            speed: 15.0,
-            target: 0.7,
+            domain: thesis::domain(),
+            cell: thesis::CELL_M,
+            model: thesis::field_model(),
+            sample_period: thesis::SAMPLE_PERIOD_S,
+            duration: thesis::DURATION_S,
+            agents: thesis::AGENTS,
+            speed: thesis::SPEED_M_S,
+            target: thesis::TARGET_CLARITY,
             zones: Vec::new(),
             truth: Truth::Synthetic {
                 spacing: 150.0,
@@ -395,7 +394,7 @@ impl Scenario {
             path: path.to_path_buf(),
             placement,
         };
-        s.zones = vec![Zone::Circle {
+        s.zones = vec![NoFlyZone::Circle {
             center: [8_500.0, 3_800.0],
             radius_m: 600.0,
         }];

@@ -80,7 +80,7 @@ fn a_file_of_another_extent_gets_the_largest_placement_that_fits_and_says_so() {
     // The domain (12.7 × 6.3 km) spans the data's whole width (20 km); the mission plays the data
     // from its first step to its last (6 h in 2 h).
     assert!(
-        (p.spatial_scale - 20_000.0 / 12_700.0).abs() < 1e-6,
+        (p.spatial_scale - 20_000.0 / clarity_server::thesis::WIDTH_M).abs() < 1e-6,
         "{p:?}"
     );
     assert_eq!(p.start_s, 0.0);

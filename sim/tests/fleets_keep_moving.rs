@@ -5,11 +5,13 @@
 //! knows the wind: no saturated step, every drone within its tube). A short run of each; the 2 h
 //! figures are in sim/docs/runner.md.
 
+use clarity_server::api::ControllerKind;
 use clarity_server::model::estimator::FieldModel;
 use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
-use clarity_sim::runner::{ControllerKind, Frame, RunOptions, run};
+use clarity_sim::runner::{Frame, RunOptions, run};
 use clarity_sim::scenario::{DEMO_PLACEMENT, Scenario};
 use clarity_sim::wind::blizzard_1996_path;
+use std::convert::Infallible;
 
 /// A smooth model of the blizzard file, on which fleets used to hold: temporal Matérn-1/2,
 /// σ = 3.85 m/s, ℓ_t = 340 min; spatial Matérn-3/2, ℓ_s = 4.77 km.
@@ -52,7 +54,7 @@ fn holds(scenario: &Scenario, controller: ControllerKind, agents: usize, duratio
     let mut streak = vec![0u64; agents];
     let mut longest = 0;
     let mut steps = 0;
-    let mut observe = |f: &Frame<'_>| -> Result<(), String> {
+    let mut observe = |f: &Frame<'_>| -> Result<(), Infallible> {
         if f.step > 0 {
             steps += agents as u64;
         }

@@ -1,10 +1,9 @@
 //! The comparison plots: well-formed SVG with one line and one legend entry per run, robust to
 //! empty and non-finite input.
 
+use clarity_server::api::ControllerKind;
 use clarity_sim::plot::{PlotError, plot_comparison, plot_series, run_label};
-use clarity_sim::runner::{
-    ControllerKind, FinalMaps, FleetConfig, RunOptions, RunReport, StepRecord, Summary,
-};
+use clarity_sim::runner::{FinalMaps, FleetConfig, RunOptions, RunReport, StepRecord, Summary};
 use clarity_sim::scenario::Scenario;
 use std::path::PathBuf;
 

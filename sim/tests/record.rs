@@ -5,12 +5,13 @@
 //! `pip install rerun-sdk==0.36.3 && rerun rrd verify FILE.rrd` checks a recording (and `rerun
 //! FILE.rrd` shows it); the tests do not require that CLI.
 
+use clarity_server::api::ControllerKind;
+use clarity_server::api::NoFlyZone;
 use clarity_server::model::grid::{Domain, Grid};
+use clarity_server::thesis;
 use clarity_sim::record::{Recorder, RecorderOptions, TIMELINE};
-use clarity_sim::runner::{
-    ControllerKind, DroneFrame, FleetConfig, Frame, Observer, RunOptions, StepRecord, run,
-};
-use clarity_sim::scenario::{Scenario, Truth, Zone};
+use clarity_sim::runner::{DroneFrame, FleetConfig, Frame, Observer, RunOptions, StepRecord, run};
+use clarity_sim::scenario::{Scenario, Truth};
 use rerun::external::re_log_encoding::DecoderApp;
 use rerun::log::{Chunk, LogMsg};
 use std::collections::{BTreeMap, BTreeSet};
@@ -31,7 +32,7 @@ struct World {
     mean: [Vec<f64>; 2],
     truth: [Vec<f64>; 2],
     drones: Vec<DroneFrame>,
-    zones: Vec<Zone>,
+    zones: Vec<NoFlyZone>,
     record: StepRecord,
 }
 
@@ -46,7 +47,7 @@ impl World {
             mean: [vec![0.0; n], vec![0.0; n]],
             truth: [vec![0.0; n], vec![0.0; n]],
             drones: Vec::new(),
-            zones: vec![Zone::Circle {
+            zones: vec![NoFlyZone::Circle {
                 center: [0.5 * width, 0.5 * height],
                 radius_m: 0.1 * width,
             }],
@@ -250,7 +251,8 @@ fn an_irregular_grid_is_refused() {
 #[test]
 fn recording_costs_a_few_milliseconds_per_frame_on_a_40_by_40_grid() {
     let path = scratch("timing.rrd");
-    let mut world = World::new(12_700.0, 6_300.0, 320.0, 160.0, 4);
+    let [dx, dy] = thesis::CELL_M;
+    let mut world = World::new(thesis::WIDTH_M, thesis::HEIGHT_M, dx, dy, 4);
     assert_eq!(world.grid.len(), 1600);
     let mut recorder = Recorder::create(&path, "clarity_sim_test").unwrap();
     let frames = 240;
@@ -286,7 +288,7 @@ fn a_real_mission_records_every_step() {
         spacing: 400.0,
         dt: 60.0,
     };
-    scenario.zones = vec![Zone::Circle {
+    scenario.zones = vec![NoFlyZone::Circle {
         center: [3_000.0, 1_500.0],
         radius_m: 300.0,
     }];

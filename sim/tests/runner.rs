@@ -3,17 +3,21 @@
 
 use clarity_agents::safe_set::SafeSet;
 use clarity_server::api::ClockSpec;
+use clarity_server::api::ControllerKind;
+use clarity_server::api::NoFlyZone;
 use clarity_server::model::estimator::Assimilation;
 use clarity_server::model::grid::Domain;
-use clarity_sim::runner::{ControllerKind, Frame, RunOptions, RunReport, run, safe_region};
-use clarity_sim::scenario::{Scenario, Zone};
+use clarity_server::thesis::SIGMA_M_S;
+use clarity_sim::runner::{Frame, RunOptions, RunReport, run, safe_region};
+use clarity_sim::scenario::Scenario;
 use nalgebra::Vector2;
+use std::convert::Infallible;
 
 fn small() -> Scenario {
     let mut s = Scenario::thesis();
     s.domain = Domain::from_size(4_000.0, 3_000.0).unwrap();
     s.cell = [250.0, 250.0];
-    s.zones = vec![Zone::Circle {
+    s.zones = vec![NoFlyZone::Circle {
         center: [2_000.0, 1_600.0],
         radius_m: 400.0,
     }];
@@ -35,24 +39,22 @@ fn checked_run(s: &Scenario, o: &RunOptions) -> RunReport {
     let region = safe_region(s).unwrap();
     let sep = o.fleet.separation;
     let mut frames = 0;
-    let mut check = |f: &Frame<'_>| -> Result<(), String> {
+    let mut check = |f: &Frame<'_>| -> anyhow::Result<()> {
         frames += 1;
         for (i, d) in f.drones.iter().enumerate() {
             let p = Vector2::new(d.position[0], d.position[1]);
             let c = region.clearance(f.record.t, &p);
             if c < 0.0 {
-                return Err(format!(
-                    "drone {i} outside the safe set at t = {}: {p}",
-                    f.record.t
-                ));
+                anyhow::bail!("drone {i} outside the safe set at t = {}: {p}", f.record.t);
             }
             assert!((0.0..=1.0).contains(&d.battery));
         }
         if f.record.min_separation < sep {
-            return Err(format!(
+            anyhow::bail!(
                 "drones {} m apart at t = {}",
-                f.record.min_separation, f.record.t
-            ));
+                f.record.min_separation,
+                f.record.t
+            );
         }
         assert!(f.clarity.iter().all(|q| (0.0..=1.0).contains(q)));
         Ok(())
@@ -109,7 +111,7 @@ fn every_controller_flies_safely_and_gathers_information() {
             r.summary.min_separation
         );
         // The prior clarity is 1/(1 + σ²) everywhere.
-        assert!((first.mean_clarity - 1.0 / (1.0 + 2.11f64.powi(2))).abs() < 1e-9);
+        assert!((first.mean_clarity - 1.0 / (1.0 + SIGMA_M_S.powi(2))).abs() < 1e-9);
         assert!(
             last.mean_clarity > first.mean_clarity + 0.1,
             "{}",
@@ -125,7 +127,7 @@ fn a_run_writes_its_series_report_and_maps() {
     let s = small();
     let mut o = options(ControllerKind::Ergodic, 2, 3);
     o.duration = 100.0;
-    let r = run(&s, &o, &mut |_: &Frame<'_>| Ok(())).unwrap();
+    let r = run(&s, &o, &mut |_: &Frame<'_>| Ok::<(), Infallible>(())).unwrap();
     let dir = std::env::temp_dir().join(format!("clarity-runner-test-{}", std::process::id()));
     r.write(&dir).unwrap();
     let csv = std::fs::read_to_string(dir.join("series.csv")).unwrap();
@@ -151,10 +153,10 @@ fn a_run_writes_its_series_report_and_maps() {
 fn bad_options_are_refused() {
     let s = small();
     let mut o = options(ControllerKind::Direct, 0, 1);
-    assert!(run(&s, &o, &mut |_: &Frame<'_>| Ok(())).is_err());
+    assert!(run(&s, &o, &mut |_: &Frame<'_>| Ok::<(), Infallible>(())).is_err());
     o.agents = 2;
     o.duration = 7.0; // not a whole number of 5 s steps
-    assert!(run(&s, &o, &mut |_: &Frame<'_>| Ok(())).is_err());
+    assert!(run(&s, &o, &mut |_: &Frame<'_>| Ok::<(), Infallible>(())).is_err());
     assert!(Scenario::preset("nope").is_err());
     assert!("nope".parse::<ControllerKind>().is_err());
 }
@@ -179,7 +181,7 @@ fn the_runner_assimilates_as_its_scenario_says() {
     let report = |a: Assimilation| {
         let mut s = small();
         s.assimilation = a;
-        let r = run(&s, &short, &mut |_: &Frame<'_>| Ok::<(), String>(())).unwrap();
+        let r = run(&s, &short, &mut |_: &Frame<'_>| Ok::<(), Infallible>(())).unwrap();
         assert_eq!(r.scenario.assimilation, a);
         assert_eq!(r.summary.steps_refused, 0);
         r.summary.final_mean_clarity

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use clarity_server::model::grid::Domain;
+use clarity_server::thesis;
 use clarity_sim::wind::{GriddedWind, WindDataset, WindError, WindField, blizzard_1996_path};
 use netcdf3::{DataSet, FileWriter, Version};
 
@@ -212,7 +212,7 @@ fn placement_lays_a_stretch_of_the_storm_onto_the_thesis_mission() {
         0.5 * (d.x[0] + d.x[d.x.len() - 1]),
         0.5 * (d.y[0] + d.y[d.y.len() - 1]),
     ];
-    let domain = Domain::from_size(12_700.0, 6_300.0).unwrap();
+    let domain = thesis::domain();
     let w = GriddedWind::centred(
         d.clone(),
         centre,

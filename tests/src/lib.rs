@@ -1,13 +1,17 @@
 //! `clarity-tests`: end-to-end tests of Clarity across processes and the browser. The tests live in
 //! `tests/tests/`; this library holds what they share: real servers on an ephemeral loopback port
-//! and small simulated scenarios that run in seconds.
+//! (`clarity_sim::launch::ServerProcess`, spoken to through `clarity_sim::client::Client`) and small
+//! simulated scenarios that run in seconds.
 //!
 //! The binaries (`clarity-server`, `clarity-agent`) are the workspace's own, found next to the test
 //! executable: `cargo test --workspace` builds them.
 
+use clarity_server::api::NoFlyZone;
+use clarity_server::api::{AgentCredentials, MissionSpec, MissionView, RegisterAgent};
 use clarity_server::model::grid::Domain;
+use clarity_sim::client::Client;
 use clarity_sim::launch::{ServerProcess, sibling_binary};
-use clarity_sim::scenario::{Scenario, Zone};
+use clarity_sim::scenario::Scenario;
 use std::process::{Child, Command, Stdio};
 
 /// A `clarity-server` on 127.0.0.1 with an ephemeral port. Its log goes to this stderr when
@@ -23,36 +27,16 @@ pub fn start_server_with(args: &[&str]) -> anyhow::Result<ServerProcess> {
     ServerProcess::start(&sibling_binary("clarity-server")?, &args, quiet)
 }
 
-/// Creates a mission from `spec` on the server at `server_url` with the admin token; its view.
-pub fn create_mission(
-    http: &reqwest::blocking::Client,
-    server_url: &str,
-    admin: &str,
-    spec: &serde_json::Value,
-) -> anyhow::Result<clarity_server::api::MissionView> {
-    Ok(http
-        .post(format!("{server_url}/api/missions"))
-        .bearer_auth(admin)
-        .json(spec)
-        .send()?
-        .error_for_status()?
-        .json()?)
+/// Creates a mission from `spec` (JSON, as [`small_mission_spec`] builds it) with `admin` (a
+/// client holding the admin token); its view.
+pub fn create_mission(admin: &Client, spec: &serde_json::Value) -> anyhow::Result<MissionView> {
+    let spec: MissionSpec = serde_json::from_value(spec.clone())?;
+    Ok(admin.create(&spec)?)
 }
 
-/// Registers an agent in the mission at `mission_url` (`…/api/missions/{id}`) with the admin
-/// token; its credentials.
-pub fn register_agent(
-    http: &reqwest::blocking::Client,
-    mission_url: &str,
-    admin: &str,
-) -> anyhow::Result<clarity_server::api::AgentCredentials> {
-    Ok(http
-        .post(format!("{mission_url}/agents"))
-        .bearer_auth(admin)
-        .json(&serde_json::json!({}))
-        .send()?
-        .error_for_status()?
-        .json()?)
+/// Registers an agent (no name) in mission `id` with `admin`; its credentials.
+pub fn register_agent(admin: &Client, id: u64) -> anyhow::Result<AgentCredentials> {
+    Ok(admin.register(id, &RegisterAgent::default())?)
 }
 
 /// The thesis mission shrunk to 4 × 3 km on a 250 m grid (16 × 12 cells) for `duration` s, with the
@@ -64,7 +48,7 @@ pub fn small_scenario(duration: f64, zone: bool) -> anyhow::Result<Scenario> {
     s.cell = [250.0, 250.0];
     s.duration = duration;
     s.zones = if zone {
-        vec![Zone::Circle {
+        vec![NoFlyZone::Circle {
             center: [2_000.0, 1_600.0],
             radius_m: 400.0,
         }]

@@ -3,10 +3,10 @@
 //! gave it: a mission of three components cannot take the simulated drone's two wind values, and
 //! the agent stops with the server's 422 instead of logging "reading dropped" step after step.
 
-use clarity_server::api::{AgentCredentials, AgentView, HistoryPoint, MissionView};
+use clarity_server::api::MissionView;
+use clarity_sim::client::Client;
 use clarity_sim::launch::sibling_binary;
-use clarity_tests::{small_mission_spec, start_server_with};
-use reqwest::blocking::Client;
+use clarity_tests::{create_mission, register_agent, small_mission_spec, start_server_with};
 use serde_json::json;
 use std::io::Read;
 use std::process::{Command, ExitStatus, Stdio};
@@ -29,24 +29,12 @@ fn spec(components: usize) -> serde_json::Value {
 /// Creates the mission, registers one agent and runs `clarity-agent` for it until it stops (at
 /// most 90 s): the mission, its exit status and its log.
 fn fly(
-    http: &Client,
-    url: &str,
+    admin: &Client,
     components: usize,
 ) -> anyhow::Result<(MissionView, Option<ExitStatus>, String)> {
-    let m: MissionView = http
-        .post(format!("{url}/api/missions"))
-        .bearer_auth(ADMIN)
-        .json(&spec(components))
-        .send()?
-        .error_for_status()?
-        .json()?;
-    let c: AgentCredentials = http
-        .post(format!("{url}/api/missions/{}/agents", m.id))
-        .bearer_auth(ADMIN)
-        .json(&json!({}))
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let url = admin.base();
+    let m = create_mission(admin, &spec(components))?;
+    let c = register_agent(admin, m.id)?;
     let mut agent = Command::new(sibling_binary("clarity-agent")?)
         .args(["--server", url, "--mission", &m.id.to_string()])
         .args(["--agent", &c.agent.to_string(), "--fleet-size", "1"])
@@ -77,17 +65,16 @@ fn fly(
 #[test]
 fn the_agent_flies_a_one_component_mission_to_the_end() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
-    let (m, status, log) = fly(&http, &server.url, 1)?;
+    let admin = server.admin()?;
+    let (m, status, log) = fly(&admin, 1)?;
     let status = status.ok_or_else(|| anyhow::anyhow!("the agent did not stop: {log}"))?;
     assert!(status.success(), "{log}");
     assert!(!log.contains("reading dropped"), "{log}");
-    let base = format!("{}/api/missions/{}", server.url, m.id);
-    let agents: Vec<AgentView> = http.get(format!("{base}/agents")).send()?.json()?;
+    let agents = admin.agents(m.id)?;
     // 20 steps of 5 s, one reading each, none refused.
     assert_eq!((agents[0].readings, agents[0].readings_refused), (20, 0));
     // The truth it posted has the mission's one component: every step after the first is scored.
-    let history: Vec<HistoryPoint> = http.get(format!("{base}/history")).send()?.json()?;
+    let history = admin.history(m.id)?;
     let last = history
         .last()
         .ok_or_else(|| anyhow::anyhow!("no history"))?;
@@ -98,8 +85,7 @@ fn the_agent_flies_a_one_component_mission_to_the_end() -> anyhow::Result<()> {
 #[test]
 fn the_agent_reports_the_servers_refusal_of_its_reading_as_it_is() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
-    let (_, status, log) = fly(&http, &server.url, 3)?;
+    let (_, status, log) = fly(&server.admin()?, 3)?;
     assert!(!log.contains("reading dropped"), "{log}");
     let status = status.ok_or_else(|| anyhow::anyhow!("the agent did not stop: {log}"))?;
     assert!(!status.success(), "{log}");

@@ -6,11 +6,10 @@
 //! Before: no such route (404); the batteries and counters of past steps were only in the SSE
 //! events a page happened to receive.
 
-use clarity_server::api::{FleetSeriesStep, StepState};
+use clarity_server::api::{MeasurementBatch, Proposal, ReadingIn, Telemetry};
+use clarity_sim::client::{ClientError, Method, StatusCode};
 use clarity_tests::{create_mission, register_agent, small_mission_spec, start_server_with};
-use reqwest::blocking::Client;
-use serde_json::{Value, json};
-use std::time::Duration;
+use serde_json::json;
 
 const ADMIN: &str = "agent-series-admin";
 /// Steps the test flies.
@@ -28,11 +27,27 @@ fn position(j: u64) -> [f64; 2] {
     [1000.0 + 10.0 * j as f64, 1000.0]
 }
 
+/// Agent 0's batch of one reading.
+fn batch(step: Option<u64>, sequence: u64, time: f64, position: [f64; 2]) -> MeasurementBatch {
+    MeasurementBatch {
+        agent: 0,
+        step,
+        readings: vec![ReadingIn {
+            agent: None,
+            sequence,
+            time,
+            position,
+            values: vec![0.5],
+        }],
+    }
+}
+
 #[test]
 fn the_fleet_series_has_every_agents_battery_state_and_counters_at_each_archived_step()
 -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
+    let admin = server.admin()?;
+    let reader = admin.without_token();
     let mut spec = small_mission_spec(
         "agent series",
         1,
@@ -41,62 +56,59 @@ fn the_fleet_series_has_every_agents_battery_state_and_counters_at_each_archived
     );
     spec["grid"] = json!({"dx_m": 500.0, "dy_m": 500.0});
     spec["safety"]["separation_m"] = json!(10.0);
-    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
-    let url = format!("{}/api/missions/{}", server.url, m.id);
+    let id = create_mission(&admin, &spec)?.id;
     // Registered after step 0 was ready: step 0 has no agent.
-    let c = register_agent(&http, &url, ADMIN)?;
+    let c = register_agent(&admin, id)?;
+    let agent = admin.with_token(&c.token);
+    let ready = |k: u64| {
+        reader
+            .step(id, k)?
+            .ok_or_else(|| anyhow::anyhow!("step {k} was not ready within the long poll"))
+    };
     for k in 0..STEPS {
-        let s: StepState = http
-            .get(format!("{url}/steps/{k}"))
-            .send()?
-            .error_for_status()?
-            .json()?;
+        let s = ready(k)?;
         assert_eq!(s.step, k);
-        http.post(format!("{url}/agents/0/proposals"))
-            .bearer_auth(&c.token)
-            .json(&json!({"step": k, "plan": null}))
-            .send()?
-            .error_for_status()?;
+        agent.propose(
+            id,
+            0,
+            &Proposal {
+                step: k,
+                plan: None,
+            },
+        )?;
         let j = k + 1;
         let t = 5.0 * j as f64;
         // The heartbeat first: step j closes with the reading, and has this battery.
-        http.post(format!("{url}/agents/0/heartbeat"))
-            .bearer_auth(&c.token)
-            .json(&json!({
-                "time_s": t, "position": position(j), "velocity": [2.0, 0.0],
-                "battery": battery(j), "controller": "scripted", "commits": 0, "holds": k + 1,
-            }))
-            .send()?
-            .error_for_status()?;
+        agent.heartbeat(
+            id,
+            0,
+            &Telemetry {
+                time_s: t,
+                position: position(j),
+                velocity: [2.0, 0.0],
+                battery: battery(j),
+                nominal: Vec::new(),
+                controller: "scripted".into(),
+                commits: 0,
+                holds: k + 1,
+                switch_time_s: None,
+            },
+        )?;
         if j == REFUSED_AT {
-            let r = http
-                .post(format!("{url}/measurements"))
-                .bearer_auth(&c.token)
-                .json(&json!({"agent": 0, "readings": [
-                    {"sequence": 999, "time": f64::MAX, "position": position(j), "values": [0.5]}]}))
-                .send()?;
-            assert_eq!(r.status().as_u16(), 422, "{}", r.text()?);
+            let r = agent.post_measurements(id, &batch(None, 999, f64::MAX, position(j)));
+            assert_eq!(
+                r.as_ref().err().and_then(ClientError::status),
+                Some(StatusCode::UNPROCESSABLE_ENTITY),
+                "{r:?}"
+            );
         }
-        http.post(format!("{url}/measurements"))
-            .bearer_auth(&c.token)
-            .json(&json!({"agent": 0, "step": j, "readings": [
-                {"sequence": j, "time": t, "position": position(j), "values": [0.5]}]}))
-            .send()?
-            .error_for_status()?;
+        agent.post_measurements(id, &batch(Some(j), j, t, position(j)))?;
     }
-    let last: StepState = http
-        .get(format!("{url}/steps/{STEPS}"))
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let last = ready(STEPS)?;
     assert_eq!(last.step, STEPS);
 
     // Every archived step, in order; the agent at each with what it had at that step.
-    let series: Vec<FleetSeriesStep> = http
-        .get(format!("{url}/agents/series"))
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let series = reader.agent_series(id, None, None)?;
     let steps: Vec<u64> = series.iter().map(|s| s.step).collect();
     assert_eq!(steps, (0..=STEPS).collect::<Vec<_>>());
     assert!(series[0].agents.is_empty(), "{:?}", series[0]);
@@ -122,32 +134,24 @@ fn the_fleet_series_has_every_agents_battery_state_and_counters_at_each_archived
     }
 
     // Bounds.
-    let some: Vec<FleetSeriesStep> = http
-        .get(format!("{url}/agents/series?from=2&to=3"))
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let some = reader.agent_series(id, Some(2), Some(3))?;
     assert_eq!(some.iter().map(|s| s.step).collect::<Vec<_>>(), vec![2, 3]);
     assert_eq!(some[..], series[2..=3]);
-    let tail: Vec<FleetSeriesStep> = http
-        .get(format!("{url}/agents/series?from={STEPS}"))
-        .send()?
-        .error_for_status()?
-        .json()?;
+    let tail = reader.agent_series(id, Some(STEPS), None)?;
     assert_eq!(tail[..], series[STEPS as usize..]);
 
     // The CSV: a header and one row per (step, agent).
-    let r = http.get(format!("{url}/agents/series.csv")).send()?;
-    assert_eq!(r.status().as_u16(), 200);
+    let url = format!("/api/missions/{id}");
+    let r = reader.raw(Method::GET, &format!("{url}/agents/series.csv"), None, None)?;
+    assert_eq!(r.status.as_u16(), 200);
     assert!(
-        r.headers()
-            .get("content-type")
-            .and_then(|v| v.to_str().ok())
+        r.header("content-type")
             .is_some_and(|v| v.starts_with("text/csv")),
         "{:?}",
-        r.headers()
+        r.headers
     );
-    let csv = r.text()?;
+    assert_eq!(r.text(), reader.agent_series_csv(id, None, None)?);
+    let csv = r.text();
     let mut lines = csv.lines();
     assert_eq!(
         lines.next(),
@@ -176,11 +180,7 @@ fn the_fleet_series_has_every_agents_battery_state_and_counters_at_each_archived
         assert_eq!(row[6..10], rest, "{row:?}");
         assert_eq!(row[10..], [refused.to_string(), "0".into()], "{row:?}");
     }
-    let csv_some = http
-        .get(format!("{url}/agents/series.csv?from=2&to=3"))
-        .send()?
-        .error_for_status()?
-        .text()?;
+    let csv_some = reader.agent_series_csv(id, Some(2), Some(3))?;
     assert_eq!(csv_some.lines().count(), 1 + 2, "{csv_some}");
 
     // Bad bounds: 400 naming the parameter, on both routes.
@@ -192,23 +192,30 @@ fn the_fleet_series_has_every_agents_battery_state_and_counters_at_each_archived
             ("from=1.5", "from"),
             ("until=3", "until"),
         ] {
-            let r = http.get(format!("{url}/{route}?{query}")).send()?;
-            let status = r.status().as_u16();
-            let body: Value = r.json()?;
-            assert_eq!(status, 400, "{route}?{query}: {body}");
-            let named =
-                body["field"] == name || body["error"].as_str().is_some_and(|e| e.contains(name));
-            assert!(named, "{route}?{query} does not name {name}: {body}");
+            let e = reader
+                .get_bytes(&format!("{url}/{route}?{query}"))
+                .expect_err("a bad bound is refused");
+            assert_eq!(
+                e.status(),
+                Some(StatusCode::BAD_REQUEST),
+                "{route}?{query}: {e}"
+            );
+            let body = e.error_body().expect("the JSON error body");
+            let named = body.field.as_deref() == Some(name) || body.error.contains(name);
+            assert!(named, "{route}?{query} does not name {name}: {e}");
         }
     }
-    let r: Value = http
-        .get(format!("{url}/agents/series?from=5&to=2"))
-        .send()?
-        .json()?;
-    assert_eq!(r["field"], "from", "{r}");
-    let r = http
-        .get(format!("{}/api/missions/999999/agents/series", server.url))
-        .send()?;
-    assert_eq!(r.status().as_u16(), 404);
+    let e = reader
+        .agent_series(id, Some(5), Some(2))
+        .expect_err("from > to is refused");
+    assert_eq!(
+        e.error_body().and_then(|b| b.field.as_deref()),
+        Some("from"),
+        "{e}"
+    );
+    let e = reader
+        .agent_series(999_999, None, None)
+        .expect_err("no such mission");
+    assert_eq!(e.status(), Some(StatusCode::NOT_FOUND), "{e}");
     Ok(())
 }

@@ -6,9 +6,9 @@
 //! - Long polls (`GET .../steps/{k}`) are bounded per client: 8 per valid token, 32 per address
 //!   without one; past that 429 at once, while the client's other requests go on.
 
-use clarity_server::api::{AgentCredentials, MissionView};
-use clarity_tests::{small_mission_spec, start_server_with};
-use reqwest::blocking::Client;
+use clarity_server::api::{AgentCredentials, MeasurementBatch, ReadingIn};
+use clarity_sim::client::{Client, ClientError, Method};
+use clarity_tests::{create_mission, register_agent, small_mission_spec, start_server_with};
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
@@ -23,24 +23,10 @@ fn spec() -> Value {
     )
 }
 
-fn setup(http: &Client, url: &str) -> anyhow::Result<(u64, Vec<AgentCredentials>)> {
-    let m: MissionView = http
-        .post(format!("{url}/api/missions"))
-        .bearer_auth(ADMIN)
-        .json(&spec())
-        .send()?
-        .error_for_status()?
-        .json()?;
+fn setup(admin: &Client) -> anyhow::Result<(u64, Vec<AgentCredentials>)> {
+    let m = create_mission(admin, &spec())?;
     let agents = (0..2)
-        .map(|_| -> anyhow::Result<AgentCredentials> {
-            Ok(http
-                .post(format!("{url}/api/missions/{}/agents", m.id))
-                .bearer_auth(ADMIN)
-                .json(&json!({}))
-                .send()?
-                .error_for_status()?
-                .json()?)
-        })
+        .map(|_| register_agent(admin, m.id))
         .collect::<anyhow::Result<_>>()?;
     Ok((m.id, agents))
 }
@@ -48,8 +34,9 @@ fn setup(http: &Client, url: &str) -> anyhow::Result<(u64, Vec<AgentCredentials>
 #[test]
 fn agent_routes_check_the_token_before_they_read_the_body() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
-    let (id, agents) = setup(&http, &server.url)?;
+    let admin = server.admin()?;
+    let reader = admin.without_token();
+    let (id, agents) = setup(&admin)?;
     let garbage = vec![b'x'; 15 << 20];
     let routes = [
         format!("/api/missions/{id}/measurements"),
@@ -60,33 +47,28 @@ fn agent_routes_check_the_token_before_they_read_the_body() -> anyhow::Result<()
     for path in &routes {
         let put = path.ends_with("/truth");
         for (token, status) in [(None, 401), (Some("not-a-token"), 403)] {
-            let mut req = if put {
-                http.put(format!("{}{path}", server.url))
-            } else {
-                http.post(format!("{}{path}", server.url))
-            }
-            .header("content-type", "application/json")
-            .body(garbage.clone());
-            if let Some(t) = token {
-                req = req.bearer_auth(t);
-            }
+            let method = if put { Method::PUT } else { Method::POST };
+            let client = match token {
+                Some(t) => reader.with_token(t),
+                None => reader.clone(),
+            };
             let t = Instant::now();
-            let r = req.send()?;
+            let r = client.raw(method, path, Some(&garbage), Some("application/json"))?;
             let took = t.elapsed();
-            let got = r.status().as_u16();
+            let got = r.status.as_u16();
             let body: Value = r.json().unwrap_or(Value::Null);
             assert_eq!(got, status, "{path} with token {token:?}: {body}");
             println!("{path} token {token:?}: {got} in {took:?}");
         }
     }
     // Agent 1's token on agent 0's route: 403 before the body, not naming the token's owner.
-    let r = http
-        .post(format!("{}{}", server.url, routes[1]))
-        .bearer_auth(&agents[1].token)
-        .header("content-type", "application/json")
-        .body(garbage)
-        .send()?;
-    let status = r.status().as_u16();
+    let r = reader.with_token(&agents[1].token).raw(
+        Method::POST,
+        &routes[1],
+        Some(&garbage),
+        Some("application/json"),
+    )?;
+    let status = r.status.as_u16();
     let body: Value = r.json()?;
     assert_eq!(status, 403, "{body}");
     let error = body["error"].as_str().unwrap_or_default();
@@ -104,13 +86,14 @@ fn long_polls(url: &str, id: u64, token: Option<&str>, n: usize) -> anyhow::Resu
         .map(|_| {
             let (url, token) = (url.to_string(), token.map(str::to_string));
             std::thread::spawn(move || -> anyhow::Result<u16> {
-                let http = Client::builder().timeout(Duration::from_secs(3)).build()?;
-                let mut req = http.get(format!("{url}/api/missions/{id}/steps/5"));
-                if let Some(t) = token {
-                    req = req.bearer_auth(t);
+                let mut client = Client::builder(&url).timeout(Duration::from_secs(3));
+                if let Some(t) = &token {
+                    client = client.token(t);
                 }
-                Ok(match req.send() {
-                    Ok(r) => r.status().as_u16(),
+                Ok(match client.build()?.step(id, 5) {
+                    Ok(Some(_)) => 200,
+                    Ok(None) => 204,
+                    Err(ClientError::Refused(r)) => r.status.as_u16(),
                     Err(e) if e.is_timeout() => 0,
                     Err(e) => return Err(e.into()),
                 })
@@ -126,8 +109,8 @@ fn long_polls(url: &str, id: u64, token: Option<&str>, n: usize) -> anyhow::Resu
 #[test]
 fn long_polls_are_bounded_per_client() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
-    let (id, agents) = setup(&http, &server.url)?;
+    let admin = server.admin()?;
+    let (id, agents) = setup(&admin)?;
 
     // Without a token, from loopback: 32 wait, the rest are refused at once.
     let statuses = long_polls(&server.url, id, None, 40)?;
@@ -140,13 +123,23 @@ fn long_polls_are_bounded_per_client() -> anyhow::Result<()> {
     let token = agents[0].token.clone();
     let polls = std::thread::spawn(move || long_polls(&url, id, Some(&token), 10));
     std::thread::sleep(Duration::from_millis(1_000));
-    let r = http
-        .post(format!("{}/api/missions/{id}/measurements", server.url))
-        .bearer_auth(&agents[0].token)
-        .json(&json!({"agent": 0, "readings": [
-            {"sequence": 0, "time": 1.0, "position": [100.0, 100.0], "values": [0.5]}]}))
-        .send()?;
-    assert_eq!(r.status().as_u16(), 200);
+    let batch = MeasurementBatch {
+        agent: 0,
+        step: None,
+        readings: vec![ReadingIn {
+            agent: None,
+            sequence: 0,
+            time: 1.0,
+            position: [100.0, 100.0],
+            values: vec![0.5],
+        }],
+    };
+    let r = admin.with_token(&agents[0].token).send_json(
+        Method::POST,
+        &format!("/api/missions/{id}/measurements"),
+        Some(&batch),
+    )?;
+    assert_eq!(r.status.as_u16(), 200, "{}", r.text());
     let statuses = polls
         .join()
         .map_err(|_| anyhow::anyhow!("a client panicked"))??;

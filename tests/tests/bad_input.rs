@@ -9,10 +9,11 @@
 //! simulated, with one agent; C, finished after its one step; and E, deleted (its agent's token is
 //! the "expired" one).
 
-use clarity_server::api::{AgentCredentials, MapView, MissionView};
+use clarity_server::api::{
+    MeasurementBatch, MissionSpec, MissionStatus, Proposal, RegisterAgent, TruthUpload,
+};
+use clarity_sim::client::{Client, MapKind, Method};
 use clarity_tests::start_server;
-use reqwest::Method;
-use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
@@ -276,80 +277,37 @@ fn verdict(case: &Case, status: u16, body: &[u8]) -> Result<(), String> {
 }
 
 struct Api {
-    http: Client,
-    url: String,
-    admin: String,
+    /// Without a token: the reads, and every case with its own authorization.
+    reader: Client,
+    admin: Client,
 }
 
 impl Api {
     fn send(&self, case: &Case) -> Result<(u16, Vec<u8>), String> {
-        let mut req = self
-            .http
-            .request(case.method.clone(), format!("{}{}", self.url, case.path));
-        match &case.auth {
-            Auth::None => {}
-            Auth::Bearer(t) => req = req.bearer_auth(t),
-            Auth::Header(h) => req = req.header("authorization", h),
-        }
-        if let Some(b) = &case.body {
-            req = req
-                .header("content-type", "application/json")
-                .body(b.clone());
-        }
-        let resp = req.send().map_err(|e| format!("no answer: {e}"))?;
-        let status = resp.status().as_u16();
-        let body = resp.bytes().map_err(|e| format!("no body: {e}"))?.to_vec();
-        Ok((status, body))
+        let client = match &case.auth {
+            Auth::None => self.reader.clone(),
+            Auth::Bearer(t) => self.reader.with_token(t),
+            Auth::Header(h) => self.reader.with_authorization(h),
+        };
+        let content_type = case.body.as_ref().map(|_| "application/json");
+        let answer = client
+            .raw(
+                case.method.clone(),
+                &case.path,
+                case.body.as_deref(),
+                content_type,
+            )
+            .map_err(|e| format!("no answer: {e}"))?;
+        Ok((answer.status.as_u16(), answer.body))
     }
 
     fn get(&self, path: &str) -> anyhow::Result<Vec<u8>> {
-        let resp = self.http.get(format!("{}{path}", self.url)).send()?;
-        let status = resp.status();
-        let body = resp.bytes()?.to_vec();
-        anyhow::ensure!(
-            status.is_success(),
-            "GET {path}: {status}: {}",
-            String::from_utf8_lossy(&body)
-        );
-        Ok(body)
-    }
-
-    fn post(&self, token: &str, path: &str, body: &Value) -> anyhow::Result<Value> {
-        let resp = self
-            .http
-            .post(format!("{}{path}", self.url))
-            .bearer_auth(token)
-            .json(body)
-            .send()?;
-        let status = resp.status();
-        let text = resp.text()?;
-        anyhow::ensure!(status.is_success(), "POST {path}: {status}: {text}");
-        Ok(if text.is_empty() {
-            Value::Null
-        } else {
-            serde_json::from_str(&text)?
-        })
-    }
-
-    fn put(&self, token: &str, path: &str, body: &Value) -> anyhow::Result<()> {
-        let resp = self
-            .http
-            .put(format!("{}{path}", self.url))
-            .bearer_auth(token)
-            .json(body)
-            .send()?;
-        let status = resp.status();
-        anyhow::ensure!(
-            status.is_success(),
-            "PUT {path}: {status}: {}",
-            resp.text()?
-        );
-        Ok(())
+        Ok(self.reader.get_bytes(path)?)
     }
 
     fn healthy(&self) -> anyhow::Result<()> {
-        let v: Value = serde_json::from_slice(&self.get("/healthz")?)?;
-        anyhow::ensure!(v["status"] == "ok", "healthz: {v}");
+        let h = self.reader.health()?;
+        anyhow::ensure!(h.status == "ok", "healthz: {h:?}");
         Ok(())
     }
 
@@ -519,18 +477,21 @@ struct World {
 
 /// Drives a lockstep mission's agents (all holding) through steps `from..to` by hand.
 fn drive(api: &Api, id: u64, tokens: &[String], from: u64, to: u64) -> anyhow::Result<()> {
+    let agents: Vec<Client> = tokens.iter().map(|t| api.reader.with_token(t)).collect();
     for k in from..to {
-        let _ = api.get(&format!("/api/missions/{id}/steps/{k}"))?;
+        let _ = api.reader.step(id, k)?;
         std::thread::scope(|s| -> anyhow::Result<()> {
-            let handles: Vec<_> = tokens
-                .iter()
-                .enumerate()
-                .map(|(i, t)| {
+            let handles: Vec<_> = (0u32..)
+                .zip(&agents)
+                .map(|(i, agent)| {
                     s.spawn(move || {
-                        api.post(
-                            t,
-                            &format!("/api/missions/{id}/agents/{i}/proposals"),
-                            &json!({"step": k, "plan": null}),
+                        agent.propose(
+                            id,
+                            i,
+                            &Proposal {
+                                step: k,
+                                plan: None,
+                            },
                         )
                     })
                 })
@@ -541,38 +502,35 @@ fn drive(api: &Api, id: u64, tokens: &[String], from: u64, to: u64) -> anyhow::R
             }
             Ok(())
         })?;
-        for (i, t) in tokens.iter().enumerate() {
-            api.post(
-                t,
-                &format!("/api/missions/{id}/measurements"),
-                &json!({"agent": i, "step": k + 1, "readings": [reading(i as u32, k + 1)]}),
+        for (i, agent) in (0u32..).zip(&agents) {
+            agent.post_measurements(
+                id,
+                &MeasurementBatch {
+                    agent: i,
+                    step: Some(k + 1),
+                    readings: vec![serde_json::from_value(reading(i, k + 1))?],
+                },
             )?;
         }
     }
-    let _ = api.get(&format!("/api/missions/{id}/steps/{to}"))?;
+    let _ = api.reader.step(id, to)?;
     Ok(())
 }
 
 fn register(api: &Api, id: u64) -> anyhow::Result<String> {
-    let c: AgentCredentials = serde_json::from_value(api.post(
-        &api.admin,
-        &format!("/api/missions/{id}/agents"),
-        &json!({}),
-    )?)?;
-    Ok(c.token)
+    Ok(api.admin.register(id, &RegisterAgent::default())?.token)
 }
 
 fn create(api: &Api, spec: &Value) -> anyhow::Result<u64> {
-    let m: MissionView = serde_json::from_value(api.post(&api.admin, "/api/missions", spec)?)?;
-    Ok(m.id)
+    let spec: MissionSpec = serde_json::from_value(spec.clone())?;
+    Ok(api.admin.create(&spec)?.id)
 }
 
 fn setup(api: &Api) -> anyhow::Result<World> {
     let a = create(api, &spec())?;
     let a_tok = [register(api, a)?, register(api, a)?];
     drive(api, a, &a_tok, 0, STEPS)?;
-    let clarity: MapView =
-        serde_json::from_slice(&api.get(&format!("/api/missions/{a}/maps/clarity"))?)?;
+    let clarity = api.reader.map(a, MapKind::Clarity, None)?;
     anyhow::ensure!(
         clarity.step == STEPS,
         "mission A is at step {}",
@@ -586,10 +544,12 @@ fn setup(api: &Api) -> anyhow::Result<World> {
                 .collect()
         })
         .collect();
-    api.put(
-        &a_tok[0],
-        &format!("/api/missions/{a}/truth"),
-        &json!({"step": STEPS, "components": truth}),
+    api.reader.with_token(&a_tok[0]).put_truth(
+        a,
+        &TruthUpload {
+            step: STEPS,
+            components: truth,
+        },
     )?;
 
     let mut b_spec = spec();
@@ -604,20 +564,17 @@ fn setup(api: &Api) -> anyhow::Result<World> {
     let c = create(api, &c_spec)?;
     let c_tok = register(api, c)?;
     drive(api, c, std::slice::from_ref(&c_tok), 0, 1)?;
-    let view: MissionView = serde_json::from_slice(&api.get(&format!("/api/missions/{c}"))?)?;
+    let view = api.reader.mission(c)?;
     anyhow::ensure!(
-        view.status == clarity_server::api::MissionStatus::Finished,
+        view.status == MissionStatus::Finished,
         "mission C did not finish: {view:?}"
     );
 
     let e = create(api, &spec())?;
     let e_tok = register(api, e)?;
-    let resp = api
-        .http
-        .delete(format!("{}/api/missions/{e}", api.url))
-        .bearer_auth(&api.admin)
-        .send()?;
-    anyhow::ensure!(resp.status().is_success(), "deleting E: {}", resp.status());
+    api.admin
+        .delete_mission(e)
+        .map_err(|err| anyhow::anyhow!("deleting E: {err}"))?;
     Ok(World {
         a,
         b,
@@ -2254,19 +2211,19 @@ fn short(v: &Value) -> String {
 #[test]
 fn malformed_requests_are_refused_and_change_nothing() -> anyhow::Result<()> {
     let server = start_server()?;
+    // A fresh connection for every request: after a 413 the server closes the connection without
+    // reading the rest of the body, and a pooled connection would be dead.
+    let reader = Client::builder(&server.url)
+        .timeout(Duration::from_secs(20))
+        .fresh_connections()
+        .build()?;
     let api = Api {
-        // A fresh connection for every request: after a 413 the server closes the connection
-        // without reading the rest of the body, and a pooled connection would be dead.
-        http: Client::builder()
-            .timeout(Duration::from_secs(20))
-            .pool_max_idle_per_host(0)
-            .build()?,
-        url: server.url.clone(),
-        admin: server.admin_token.clone(),
+        admin: reader.with_token(&server.admin_token),
+        reader,
     };
     let w = setup(&api)?;
     let missions = [w.a, w.b, w.c];
-    let batches = corpus(&w, &api.admin);
+    let batches = corpus(&w, &server.admin_token);
     let strict = batches;
     let total: usize = strict.iter().map(|(_, c)| c.len()).sum();
     println!("bad-input corpus: {total} malformed requests");

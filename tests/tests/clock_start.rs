@@ -2,9 +2,7 @@
 //! stays at step 0 (before, an accelerated mission had passed step 17 before anyone launched), and
 //! once an agent registers its steps come at the clock's pace.
 
-use clarity_server::api::MissionView;
-use clarity_tests::{create_mission, small_mission_spec, start_server_with};
-use reqwest::blocking::Client;
+use clarity_tests::{create_mission, register_agent, small_mission_spec, start_server_with};
 use serde_json::json;
 use std::time::{Duration, Instant};
 
@@ -13,7 +11,7 @@ const ADMIN: &str = "clock-start-admin";
 #[test]
 fn a_timed_clock_stands_until_the_first_agent_registers() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
+    let admin = server.admin()?;
     // ΔT 5 s at ×10: a step every half second of wall time once the clock runs.
     let spec = small_mission_spec(
         "clock start",
@@ -21,27 +19,16 @@ fn a_timed_clock_stands_until_the_first_agent_registers() -> anyhow::Result<()> 
         json!({"mode": "accelerated", "factor": 10.0}),
         600.0,
     );
-    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
-    let view = |http: &Client| -> anyhow::Result<MissionView> {
-        Ok(http
-            .get(format!("{}/api/missions/{}", server.url, m.id))
-            .send()?
-            .error_for_status()?
-            .json()?)
-    };
+    let m = create_mission(&admin, &spec)?;
     // Four steps' worth of wall time with nobody flying: still step 0.
     std::thread::sleep(Duration::from_secs(2));
-    assert_eq!(view(&http)?.step, 0, "the clock ran without agents");
+    assert_eq!(admin.mission(m.id)?.step, 0, "the clock ran without agents");
 
-    http.post(format!("{}/api/missions/{}/agents", server.url, m.id))
-        .bearer_auth(ADMIN)
-        .json(&json!({}))
-        .send()?
-        .error_for_status()?;
+    register_agent(&admin, m.id)?;
     let registered = Instant::now();
     let until = registered + Duration::from_secs(20);
     let step = loop {
-        let step = view(&http)?.step;
+        let step = admin.mission(m.id)?.step;
         if step >= 3 || Instant::now() > until {
             break step;
         }

@@ -3,9 +3,8 @@
 //! together: the memory budget (`--memory-budget`), the mission count (64) and the agents of a
 //! mission (256, through concurrent fleet launches).
 
-use clarity_server::api::{AgentView, MissionView};
-use clarity_tests::start_server_with;
-use reqwest::blocking::Client;
+use clarity_sim::client::{Client, ClientError, Method, RawAnswer};
+use clarity_tests::{create_mission, start_server_with};
 use serde_json::{Value, json};
 use std::sync::{Arc, Barrier};
 use std::time::Duration;
@@ -33,22 +32,25 @@ fn spec(cols: u32, rows: u32) -> Value {
     })
 }
 
-/// `n` copies of `request` sent from `n` threads released at once; their statuses.
+/// `n` copies of `request` sent from `n` threads released at once, each with a client of its own
+/// holding the admin token; their statuses.
 fn at_once(
+    url: &str,
     n: usize,
-    request: impl Fn(&Client) -> reqwest::Result<reqwest::blocking::Response> + Send + Sync + 'static,
+    request: impl Fn(&Client) -> Result<RawAnswer, ClientError> + Send + Sync + 'static,
 ) -> anyhow::Result<Vec<u16>> {
     let barrier = Arc::new(Barrier::new(n));
     let request = Arc::new(request);
     let threads: Vec<_> = (0..n)
         .map(|_| {
-            let (barrier, request) = (barrier.clone(), request.clone());
+            let (barrier, request, url) = (barrier.clone(), request.clone(), url.to_string());
             std::thread::spawn(move || -> anyhow::Result<u16> {
-                let http = Client::builder()
+                let client = Client::builder(&url)
+                    .token(ADMIN)
                     .timeout(Duration::from_secs(120))
                     .build()?;
                 barrier.wait();
-                Ok(request(&http)?.status().as_u16())
+                Ok(request(&client)?.status.as_u16())
             })
         })
         .collect();
@@ -73,49 +75,32 @@ fn concurrent_creates_never_pass_the_memory_budget() -> anyhow::Result<()> {
         "--memory-budget",
         "60000000",
     ])?;
-    let url = format!("{}/api/missions", server.url);
-    let statuses = at_once(4, move |http| {
-        http.post(&url)
-            .bearer_auth(ADMIN)
-            .json(&spec(40, 30))
-            .send()
+    let statuses = at_once(&server.url, 4, move |c| {
+        c.send_json(Method::POST, "/api/missions", Some(&spec(40, 30)))
     })?;
     assert_eq!(count(&statuses, 201), 1, "{statuses:?}");
     assert_eq!(count(&statuses, 422), 3, "{statuses:?}");
-    let http = Client::new();
-    let list: Vec<MissionView> = http
-        .get(format!("{}/api/missions", server.url))
-        .send()?
-        .json()?;
+    let admin = server.admin()?;
+    let list = admin.without_token().missions()?;
     assert_eq!(list.len(), 1);
     // Deleting it gives its bytes back.
-    let r = http
-        .delete(format!("{}/api/missions/{}", server.url, list[0].id))
-        .bearer_auth(ADMIN)
-        .send()?;
-    assert_eq!(r.status().as_u16(), 204);
-    let r = http
-        .post(format!("{}/api/missions", server.url))
-        .bearer_auth(ADMIN)
-        .json(&spec(40, 30))
-        .send()?;
-    assert_eq!(r.status().as_u16(), 201);
+    let path = format!("/api/missions/{}", list[0].id);
+    let r = admin.raw(Method::DELETE, &path, None, None)?;
+    assert_eq!(r.status.as_u16(), 204, "{}", r.text());
+    let r = admin.send_json(Method::POST, "/api/missions", Some(&spec(40, 30)))?;
+    assert_eq!(r.status.as_u16(), 201, "{}", r.text());
     Ok(())
 }
 
 #[test]
 fn concurrent_creates_never_pass_the_mission_limit() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let url = format!("{}/api/missions", server.url);
-    let statuses = at_once(100, move |http| {
-        http.post(&url).bearer_auth(ADMIN).json(&spec(8, 6)).send()
+    let statuses = at_once(&server.url, 100, move |c| {
+        c.send_json(Method::POST, "/api/missions", Some(&spec(8, 6)))
     })?;
     assert_eq!(count(&statuses, 201), 64, "{statuses:?}");
     assert_eq!(count(&statuses, 409), 36, "{statuses:?}");
-    let list: Vec<MissionView> = Client::new()
-        .get(format!("{}/api/missions", server.url))
-        .send()?
-        .json()?;
+    let list = server.client()?.missions()?;
     assert_eq!(list.len(), 64);
     Ok(())
 }
@@ -131,26 +116,17 @@ fn concurrent_fleet_launches_never_pass_the_agent_limit() -> anyhow::Result<()> 
         "--agent-bin",
         "/bin/true",
     ])?;
-    let http = Client::new();
-    let m: MissionView = http
-        .post(format!("{}/api/missions", server.url))
-        .bearer_auth(ADMIN)
-        .json(&spec(8, 6))
-        .send()?
-        .error_for_status()?
-        .json()?;
-    let url = format!("{}/api/missions/{}/fleet", server.url, m.id);
+    let admin = server.admin()?;
+    let m = create_mission(&admin, &spec(8, 6))?;
+    let path = format!("/api/missions/{}/fleet", m.id);
     let fleet = json!({"count": 64, "robot": "single_integrator", "controller": "direct",
                        "start": "from_base"});
-    let statuses = at_once(5, move |http| {
-        http.post(&url).bearer_auth(ADMIN).json(&fleet).send()
+    let statuses = at_once(&server.url, 5, move |c| {
+        c.send_json(Method::POST, &path, Some(&fleet))
     })?;
     assert_eq!(count(&statuses, 201), 4, "{statuses:?}");
     assert_eq!(count(&statuses, 422), 1, "{statuses:?}");
-    let agents: Vec<AgentView> = http
-        .get(format!("{}/api/missions/{}/agents", server.url, m.id))
-        .send()?
-        .json()?;
+    let agents = admin.without_token().agents(m.id)?;
     assert_eq!(agents.len(), 256);
     Ok(())
 }

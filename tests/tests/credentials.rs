@@ -8,9 +8,9 @@
 //!   1's and is limited like it.
 //! - A refusal never says which agent owns the token presented.
 
-use clarity_server::api::{AgentCredentials, MissionView};
-use clarity_tests::{small_mission_spec, start_server_with};
-use reqwest::blocking::Client;
+use clarity_server::api::{AgentCredentials, MeasurementBatch};
+use clarity_sim::client::{Client, ClientError, Method, StatusCode};
+use clarity_tests::{create_mission, register_agent, small_mission_spec, start_server_with};
 use serde_json::{Value, json};
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -28,25 +28,12 @@ fn spec() -> Value {
     )
 }
 
-fn mission(http: &Client, url: &str) -> anyhow::Result<u64> {
-    let m: MissionView = http
-        .post(format!("{url}/api/missions"))
-        .bearer_auth(ADMIN)
-        .json(&spec())
-        .send()?
-        .error_for_status()?
-        .json()?;
-    Ok(m.id)
+fn mission(admin: &Client) -> anyhow::Result<u64> {
+    Ok(create_mission(admin, &spec())?.id)
 }
 
-fn agent(http: &Client, url: &str, id: u64) -> anyhow::Result<AgentCredentials> {
-    Ok(http
-        .post(format!("{url}/api/missions/{id}/agents"))
-        .bearer_auth(ADMIN)
-        .json(&json!({}))
-        .send()?
-        .error_for_status()?
-        .json()?)
+fn agent(admin: &Client, id: u64) -> anyhow::Result<AgentCredentials> {
+    register_agent(admin, id)
 }
 
 /// One raw HTTP/1.1 request; the status code of the answer.
@@ -87,17 +74,17 @@ fn launched_agents_get_their_token_in_the_environment_not_on_the_command_line() 
         "--agent-bin",
         &bin_arg,
     ])?;
-    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
-    let id = mission(&http, &server.url)?;
-    let r = http
-        .post(format!("{}/api/missions/{id}/fleet", server.url))
-        .bearer_auth(ADMIN)
-        .json(
+    let admin = server.admin()?;
+    let id = mission(&admin)?;
+    let r = admin.send_json(
+        Method::POST,
+        &format!("/api/missions/{id}/fleet"),
+        Some(
             &json!({"count": 2, "robot": "single_integrator", "controller": "direct",
-                      "start": "from_base"}),
-        )
-        .send()?;
-    assert_eq!(r.status().as_u16(), 201, "{}", r.text()?);
+                     "start": "from_base"}),
+        ),
+    )?;
+    assert_eq!(r.status.as_u16(), 201, "{}", r.text());
     // Both processes wrote their files.
     let until = Instant::now() + Duration::from_secs(10);
     // Each file is named for the process that wrote it; sorting by that name pairs a
@@ -150,14 +137,13 @@ fn launched_agents_get_their_token_in_the_environment_not_on_the_command_line() 
                 words.get(at + 1)?.parse().ok()
             })
             .ok_or_else(|| anyhow::anyhow!("token {i}: no --agent"))?;
-        let r = http
-            .post(format!(
-                "{}/api/missions/{id}/agents/{agent}/rejoin",
-                server.url
-            ))
-            .bearer_auth(t)
-            .send()?;
-        assert_eq!(r.status().as_u16(), 200, "agent {agent}: {}", r.text()?);
+        let r = admin.with_token(t).raw(
+            Method::POST,
+            &format!("/api/missions/{id}/agents/{agent}/rejoin"),
+            None,
+            None,
+        )?;
+        assert_eq!(r.status.as_u16(), 200, "agent {agent}: {}", r.text());
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
@@ -166,8 +152,7 @@ fn launched_agents_get_their_token_in_the_environment_not_on_the_command_line() 
 #[test]
 fn loopback_reads_without_a_token_must_name_this_server() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::new();
-    let id = mission(&http, &server.url)?;
+    let id = mission(&server.admin()?)?;
     let port = server.url.rsplit(':').next().unwrap_or("0").to_string();
     let get = |host: &str| {
         raw(
@@ -206,10 +191,10 @@ fn the_rate_limit_applies_to_the_decoded_mission_id() -> anyhow::Result<()> {
         "--agent-burst",
         "5",
     ])?;
-    let http = Client::new();
-    let id = mission(&http, &server.url)?;
+    let admin = server.admin()?;
+    let id = mission(&admin)?;
     assert_eq!(id, 1);
-    let c = agent(&http, &server.url, id)?;
+    let c = agent(&admin, id)?;
     let mut statuses = Vec::new();
     for _ in 0..8 {
         statuses.push(raw(
@@ -229,23 +214,26 @@ fn the_rate_limit_applies_to_the_decoded_mission_id() -> anyhow::Result<()> {
 #[test]
 fn a_refusal_never_names_the_owner_of_the_token() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::new();
-    let id = mission(&http, &server.url)?;
-    let _zero = agent(&http, &server.url, id)?;
-    let one = agent(&http, &server.url, id)?;
-    let answers = [
-        http.post(format!("{}/api/missions/{id}/measurements", server.url))
-            .bearer_auth(&one.token)
-            .json(&json!({"agent": 0, "readings": []}))
-            .send()?,
-        http.post(format!("{}/api/missions/{id}/agents/0/rejoin", server.url))
-            .bearer_auth(&one.token)
-            .send()?,
+    let admin = server.admin()?;
+    let id = mission(&admin)?;
+    let _zero = agent(&admin, id)?;
+    let one = admin.with_token(&agent(&admin, id)?.token);
+    let empty = MeasurementBatch {
+        agent: 0,
+        step: None,
+        readings: Vec::new(),
+    };
+    let answers: [ClientError; 2] = [
+        one.post_measurements(id, &empty)
+            .expect_err("another agent's measurements"),
+        one.rejoin(id, 0).expect_err("another agent's rejoin"),
     ];
-    for r in answers {
-        assert_eq!(r.status().as_u16(), 403);
-        let body: Value = r.json()?;
-        let error = body["error"].as_str().unwrap_or_default();
+    for e in answers {
+        assert_eq!(e.status(), Some(StatusCode::FORBIDDEN), "{e}");
+        let body = e
+            .error_body()
+            .ok_or_else(|| anyhow::anyhow!("not the JSON error body: {e}"))?;
+        let error = body.error.as_str();
         assert!(
             !error.contains("agent 1") && !error.contains("agent 1's"),
             "{error}"

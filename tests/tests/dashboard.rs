@@ -10,11 +10,11 @@
 //! Screenshots and the performance figures go to `target/dashboard-artifacts/`.
 
 use clarity_server::api::{
-    AgentCredentials, ClockSpec, FleetSeriesStep, FleetView, GridInfo, MapView, MissionStatus,
-    MissionView, ProcessState,
+    ClockSpec, FleetSeriesStep, GridInfo, MissionStatus, ProcessState, TruthUpload,
 };
 use clarity_server::model::estimator::Assimilation;
-use clarity_tests::{small_scenario, start_server};
+use clarity_sim::client::{Client, MapKind, Method, StatusCode};
+use clarity_tests::{register_agent, small_scenario, start_server};
 use headless_chrome::browser::tab::point::Point;
 use headless_chrome::protocol::cdp::types::Event;
 use headless_chrome::protocol::cdp::{
@@ -459,11 +459,11 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
         "the form stays open on a refusal: {note}"
     );
     dash.screenshot("1-form-refused")?;
-    let list: Vec<MissionView> = admin.get("/api/missions")?;
+    let list = admin.missions()?;
     assert!(list.is_empty(), "a refused mission was created");
 
     // The scenario's zone instead.
-    let clarity_sim::scenario::Zone::Circle { center, radius_m } = &scenario.zones[0] else {
+    let clarity_server::api::NoFlyZone::Circle { center, radius_m } = &scenario.zones[0] else {
         anyhow::bail!("small_scenario's zone is a circle");
     };
     dash.eval(&format!(
@@ -495,7 +495,7 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
         warned["box"].as_str().unwrap_or_default().contains("q∞"),
         "{warned}"
     );
-    let list: Vec<MissionView> = admin.get("/api/missions")?;
+    let list = admin.missions()?;
     assert_eq!(list.len(), 1, "the mission with a warning was created");
     dash.screenshot("1b-form-feasibility-warning")?;
     dash.click("#setup-discard")?;
@@ -506,7 +506,7 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
            && !document.querySelector('.field-warning')
            && !document.getElementById('setup-submit').hidden",
     )?;
-    let list: Vec<MissionView> = admin.get("/api/missions")?;
+    let list = admin.missions()?;
     assert!(list.is_empty(), "the warned mission was not deleted");
     dash.set(&[("f-target", scenario.target.to_string())])?;
     dash.click("#setup-submit")?;
@@ -539,7 +539,7 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
         "{shown}"
     );
     assert_eq!(shown["warned"], true, "{shown}");
-    let view: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    let view = admin.mission(id)?;
     assert!(view.feasibility.warnings.is_empty(), "{view:?}");
     assert_eq!(view.spec.assimilation, Assimilation::White);
     assert_eq!(view.steps_refused, 0);
@@ -627,10 +627,10 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
         10,
         "return document.getElementById('mission-status').textContent === 'paused'",
     )?;
-    let paused: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    let paused = admin.mission(id)?;
     assert_eq!(paused.status, MissionStatus::Paused);
     std::thread::sleep(Duration::from_millis(1_500));
-    let still: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    let still = admin.mission(id)?;
     assert!(
         still.step <= paused.step + 1,
         "the clock went on while paused"
@@ -784,7 +784,7 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
         30,
         "return document.getElementById('action-message').textContent.startsWith('Stopped')",
     )?;
-    let fleet: FleetView = admin.get(&format!("/api/missions/{id}/fleet"))?;
+    let fleet = admin.fleet(id)?;
     assert!(
         fleet
             .processes
@@ -849,7 +849,7 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
     let mission =
         admin.create_mission(&scenario, 3, 50.0, ClockSpec::Accelerated { factor: 30.0 })?;
     let id = mission.id;
-    let map: MapView = admin.get(&format!("/api/missions/{id}/maps/clarity"))?;
+    let map = admin.map(id, MapKind::Clarity, None)?;
     let life = 5.0 * steps as f64;
     let script = Script {
         drones: 4,
@@ -909,20 +909,19 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
              return d.mode === 'replay' && d.serverSteps && d.shown && d.shown.step === {k} && d.shown.mapStep === {k}"
         ),
     )?;
-    let then: Value = admin.get(&format!("/api/missions/{id}/trajectories?step={k}"))?;
-    let want: Vec<(u64, f64, f64)> = then["agents"]
-        .as_array()
-        .ok_or_else(|| anyhow::anyhow!("no agents in {then}"))?
+    let then = admin.trajectories(id, Some(k))?;
+    let want: Vec<(u64, f64, f64)> = then
+        .agents
         .iter()
         .filter_map(|a| {
-            let p = a["position"].as_array()?;
-            Some((a["agent"].as_u64()?, p[0].as_f64()?, p[1].as_f64()?))
+            let p = a.position?;
+            Some((u64::from(a.agent), p[0], p[1]))
         })
         .collect();
     assert_eq!(
         want.len(),
         4,
-        "the archive has every drone at step {k}: {then}"
+        "the archive has every drone at step {k}: {then:?}"
     );
     let markers = dash.wait_for(
         "every drone is drawn where the archive has it at the replayed step",
@@ -986,13 +985,8 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
     )?;
     // What the server had of each drone at that step (its archive): the scripted fleet may
     // fall behind the 6 steps/s clock on loaded cores, so its formula is not the reference.
-    let archived: Vec<FleetSeriesStep> = admin.get(&format!(
-        "/api/missions/{id}/agents/series?from={seen}&to={seen}"
-    ))?;
-    let latest: Vec<FleetSeriesStep> = admin.get(&format!(
-        "/api/missions/{id}/agents/series?from={}",
-        seen + 15
-    ))?;
+    let archived = admin.agent_series(id, Some(seen), Some(seen))?;
+    let latest = admin.agent_series(id, Some(seen + 15), None)?;
     let battery_of = |steps: &[FleetSeriesStep], a: u32| {
         steps
             .first()
@@ -1197,7 +1191,7 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
         5,
         "return document.getElementById('confirm').hidden",
     )?;
-    let launched: FleetView = admin.get(&format!("/api/missions/{id}/fleet"))?;
+    let launched = admin.fleet(id)?;
     assert!(launched.processes.is_empty(), "Esc launched: {launched:?}");
 
     // Narrow windows keep a usable map: a tablet's 800 px and a phone's 390 px.
@@ -1241,7 +1235,7 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
            && d.plansDrawn === 0
            && d.alerts.some((t) => t.includes('finished')) ? d.alerts : null",
     )?;
-    let view: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    let view = admin.mission(id)?;
     assert_eq!(view.status, MissionStatus::Finished, "{finished}");
     dash.screenshot("3-finished")?;
     // Alerts go with their × or with Esc.
@@ -1350,34 +1344,24 @@ impl ScriptedFleet {
             battery_life_s,
             silent,
         } = script;
-        let http = reqwest::blocking::Client::builder()
+        let admin = Client::builder(url)
             .timeout(Duration::from_secs(30))
+            .token(admin_token)
             .build()?;
-        let base = format!("{url}/api/missions/{id}");
-        let admin_token = admin_token.to_string();
-        let mut tokens = Vec::new();
+        let base = format!("/api/missions/{id}");
+        let mut agents = Vec::new();
         for _ in 0..drones {
-            let c: AgentCredentials = http
-                .post(format!("{base}/agents"))
-                .bearer_auth(&admin_token)
-                .json(&json!({}))
-                .send()?
-                .error_for_status()?
-                .json()?;
-            tokens.push(c.token);
+            agents.push(admin.with_token(&register_agent(&admin, id)?.token));
         }
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let flag = stop.clone();
         let driver = std::thread::spawn(move || -> anyhow::Result<u64> {
-            let post =
-                |path: &str, token: &str, body: &Value| -> anyhow::Result<reqwest::StatusCode> {
-                    let r = http
-                        .post(format!("{base}{path}"))
-                        .bearer_auth(token)
-                        .json(body)
-                        .send()?;
-                    Ok(r.status())
-                };
+            // Any answer will do (a late or refused proposal keeps the previous plan): the status.
+            let post = |path: &str, agent: &Client, body: &Value| -> anyhow::Result<StatusCode> {
+                Ok(agent
+                    .send_json(Method::POST, &format!("{base}{path}"), Some(body))?
+                    .status)
+            };
             // Drone i circles a centre of its own (5 × 2 of them, 800 m × 1500 m apart) at 15 m/s.
             let centre = |i: u32| {
                 [
@@ -1403,7 +1387,7 @@ impl ScriptedFleet {
             let mut done = 0u64;
             let mut last: Option<u64> = None;
             while !flag.load(std::sync::atomic::Ordering::Relaxed) {
-                let view: MissionView = http.get(&base).send()?.json()?;
+                let view = admin.mission(id)?;
                 if view.status == MissionStatus::Finished {
                     break;
                 }
@@ -1426,17 +1410,18 @@ impl ScriptedFleet {
                 let components: Vec<Vec<f64>> = (0..2)
                     .map(|c| truth.iter().map(|w| w[c]).collect())
                     .collect();
-                let r = http
-                    .put(format!("{base}/truth"))
-                    .bearer_auth(&admin_token)
-                    .json(&json!({"step": k, "components": components}))
-                    .send()?;
-                anyhow::ensure!(
-                    r.status().is_success() || r.status().as_u16() == 410,
-                    "truth: {}",
-                    r.status()
-                );
-                for (i, token) in (0u32..).zip(&tokens) {
+                match admin.put_truth(
+                    id,
+                    &TruthUpload {
+                        step: k,
+                        components,
+                    },
+                ) {
+                    Ok(()) => {}
+                    Err(e) if e.status() == Some(StatusCode::GONE) => {}
+                    Err(e) => anyhow::bail!("truth: {e}"),
+                }
+                for (i, agent) in (0u32..).zip(&agents) {
                     if silent.is_some_and(|(d, from)| d == i && k >= from) {
                         continue;
                     }
@@ -1450,13 +1435,13 @@ impl ScriptedFleet {
                         "tube_radius": 5.0,
                     }});
                     // Late or refused proposals only mean the drone keeps its previous plan.
-                    let _ = post(&format!("/agents/{i}/proposals"), token, &proposal)?;
+                    let _ = post(&format!("/agents/{i}/proposals"), agent, &proposal)?;
                     let t1 = t + dt;
                     let p = at(i, t1);
                     let reading = json!({"agent": i, "step": k + 1, "readings": [
                         {"sequence": k + 1, "time": t1, "position": p, "values": wind(p, t1)}
                     ]});
-                    let _ = post("/measurements", token, &reading)?;
+                    let _ = post("/measurements", agent, &reading)?;
                     let a = omega * t1 + f64::from(i);
                     let telemetry = json!({
                         "time_s": t1, "position": p,
@@ -1465,7 +1450,7 @@ impl ScriptedFleet {
                         "nominal": nominal, "controller": "scripted",
                         "commits": k + 1, "holds": 0, "switch_time_s": t + 6.0 * dt,
                     });
-                    let _ = post(&format!("/agents/{i}/heartbeat"), token, &telemetry)?;
+                    let _ = post(&format!("/agents/{i}/heartbeat"), agent, &telemetry)?;
                 }
                 done += 1;
             }
@@ -1506,7 +1491,7 @@ fn page_keeps_up(run: Duration, name: &str) -> anyhow::Result<()> {
     let factor = 30.0;
     let mission = admin.create_mission(&scenario, 3, 50.0, ClockSpec::Accelerated { factor })?;
     let id = mission.id;
-    let map: MapView = admin.get(&format!("/api/missions/{id}/maps/clarity"))?;
+    let map = admin.map(id, MapKind::Clarity, None)?;
     let dims = [map.grid.nx, map.grid.ny];
     assert_eq!(dims, [40, 40]);
     let script = Script {
@@ -1559,9 +1544,7 @@ fn page_keeps_up(run: Duration, name: &str) -> anyhow::Result<()> {
     let wall = t0.elapsed().as_secs_f64();
     let d1 = dash.debug()?;
     // The server's latest step now: the page must reach it, however fast this machine steps.
-    let server_step = admin
-        .get::<MissionView>(&format!("/api/missions/{id}"))?
-        .step;
+    let server_step = admin.mission(id)?.step;
     let caught_up = dash.wait_for(
         "the page reaches the server's latest step",
         30,

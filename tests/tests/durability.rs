@@ -11,15 +11,15 @@
 //! (before, they started again from zero at every restart).
 
 use clarity_server::api::{
-    AgentCredentials, AgentStatus, AgentView, ClockSpec, MapView, MissionStatus, MissionView,
+    AgentStatus, ClockSpec, MeasurementAck, MeasurementBatch, MissionStatus, Proposal, ReadingIn,
 };
-use clarity_sim::launch::{AdminClient, ServerProcess};
+use clarity_sim::client::{Client, ClientError, MapKind, StatusCode};
+use clarity_sim::launch::ServerProcess;
 use clarity_tests::{
     create_mission, register_agent, small_mission_spec, small_scenario, spawn_agent,
     start_server_with,
 };
-use reqwest::blocking::Client;
-use serde_json::{Value, json};
+use serde_json::json;
 use std::path::Path;
 use std::process::Child;
 use std::time::{Duration, Instant};
@@ -45,20 +45,12 @@ impl Lcg {
 
 /// A mission with two agent processes of its own: not launched by the server (its fleet dies with
 /// it) but started here, so they outlive every kill and reconnect by themselves.
-fn launch(
-    admin: &AdminClient,
-    url: &str,
-    steps: u64,
-    agents: &mut Vec<Child>,
-) -> anyhow::Result<u64> {
+fn launch(admin: &Client, url: &str, steps: u64, agents: &mut Vec<Child>) -> anyhow::Result<u64> {
     let scenario = small_scenario(steps as f64 * 5.0, false)?;
     let clock = ClockSpec::Lockstep { deadline_s: 30.0 };
     let m = admin.create_mission(&scenario, 11, 50.0, clock)?;
     for _ in 0..2 {
-        let c: AgentCredentials = admin.post(
-            &format!("/api/missions/{}/agents", m.id),
-            &serde_json::json!({}),
-        )?;
+        let c = register_agent(admin, m.id)?;
         agents.push(spawn_agent(
             url,
             m.id,
@@ -89,7 +81,7 @@ fn kill_and_restart(kills: usize) -> anyhow::Result<()> {
     let db = dir.0.join("missions.sqlite");
     let mut server = start(&db, "127.0.0.1:0")?;
     let bind = server.url.trim_start_matches("http://").to_string();
-    let mut admin = AdminClient::new(&server.url, ADMIN)?;
+    let mut admin = server.admin()?;
     let steps = 400;
     let url = server.url.clone();
     let mut agents = Vec::new();
@@ -99,22 +91,16 @@ fn kill_and_restart(kills: usize) -> anyhow::Result<()> {
     while done < kills {
         std::thread::sleep(Duration::from_millis(50 + rng.below(350)));
         // The maps just before the kill.
-        let before: MapView = admin.get(&format!("/api/missions/{mission}/maps/clarity"))?;
+        let before = admin.map(mission, MapKind::Clarity, None)?;
         // The same step's mean (the mission may have moved on since).
-        let before_u: MapView = admin.get(&format!(
-            "/api/missions/{mission}/maps/mean?component=0&step={}",
-            before.step
-        ))?;
+        let before_u = admin.map(mission, MapKind::Mean(0), Some(before.step))?;
         server.kill()?;
         done += 1;
         server = start(&db, &bind)?;
-        admin = AdminClient::new(&server.url, ADMIN)?;
+        admin = server.admin()?;
         let k = before.step;
-        let after: MapView =
-            admin.get(&format!("/api/missions/{mission}/maps/clarity?step={k}"))?;
-        let after_u: MapView = admin.get(&format!(
-            "/api/missions/{mission}/maps/mean?component=0&step={k}"
-        ))?;
+        let after = admin.map(mission, MapKind::Clarity, Some(k))?;
+        let after_u = admin.map(mission, MapKind::Mean(0), Some(k))?;
         assert_eq!(
             after.step, k,
             "kill {done}: step {k} is not served after the restart"
@@ -131,7 +117,7 @@ fn kill_and_restart(kills: usize) -> anyhow::Result<()> {
             "kill {done}: mean at step {k}"
         );
         compared += 1;
-        let view: MissionView = admin.get(&format!("/api/missions/{mission}"))?;
+        let view = admin.mission(mission)?;
         if view.status == MissionStatus::Finished {
             check_readings(&admin, mission, steps)?;
             checked_missions += 1;
@@ -154,10 +140,10 @@ fn kill_and_restart(kills: usize) -> anyhow::Result<()> {
 }
 
 /// Every agent flew every step: its readings are exactly sequences 1..=steps.
-fn check_readings(admin: &AdminClient, mission: u64, steps: u64) -> anyhow::Result<()> {
+fn check_readings(admin: &Client, mission: u64, steps: u64) -> anyhow::Result<()> {
     let until = Instant::now() + Duration::from_secs(30);
     loop {
-        let agents: Vec<AgentView> = admin.get(&format!("/api/missions/{mission}/agents"))?;
+        let agents = admin.agents(mission)?;
         if agents.iter().all(|a| a.status == AgentStatus::Finished) {
             for a in &agents {
                 assert_eq!(
@@ -201,7 +187,6 @@ fn refusal_counts_survive_a_kill() -> anyhow::Result<()> {
     let db = dir.0.join("missions.sqlite");
     let mut server = start(&db, "127.0.0.1:0")?;
     let bind = server.url.trim_start_matches("http://").to_string();
-    let http = Client::builder().timeout(Duration::from_secs(60)).build()?;
     let mut spec = small_mission_spec(
         "refusal counts",
         1,
@@ -210,82 +195,81 @@ fn refusal_counts_survive_a_kill() -> anyhow::Result<()> {
     );
     spec["grid"] = json!({"dx_m": 500.0, "dy_m": 500.0});
     spec["safety"]["separation_m"] = json!(10.0);
-    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
-    let c = register_agent(
-        &http,
-        &format!("{}/api/missions/{}", server.url, m.id),
-        ADMIN,
-    )?;
-    let url = |server: &ServerProcess| format!("{}/api/missions/{}", server.url, m.id);
-    let post = |server: &ServerProcess, step: Option<u64>, readings: Value| {
-        http.post(format!("{}/measurements", url(server)))
-            .bearer_auth(&c.token)
-            .json(&json!({"agent": 0, "step": step, "readings": readings}))
-            .send()
+    let admin = server.admin()?;
+    let m = create_mission(&admin, &spec)?;
+    let c = register_agent(&admin, m.id)?;
+    // The restarted server has the same address: the clients go on with it.
+    let reader = admin.without_token();
+    let agent = admin.with_token(&c.token);
+    let post = |step: Option<u64>, readings: Vec<ReadingIn>| {
+        agent.post_measurements(
+            m.id,
+            &MeasurementBatch {
+                agent: 0,
+                step,
+                readings,
+            },
+        )
     };
-    let reading = |sequence: u64, time: f64, x: f64| json!({"sequence": sequence, "time": time, "position": [x, 1000.0], "values": [0.5]});
-    let counts = |server: &ServerProcess| -> anyhow::Result<(u64, u64)> {
-        let agents: Vec<AgentView> = http
-            .get(format!("{}/agents", url(server)))
-            .send()?
-            .error_for_status()?
-            .json()?;
+    let status = |r: Result<MeasurementAck, ClientError>| r.err().and_then(|e| e.status());
+    let reading = |sequence: u64, time: f64, x: f64| ReadingIn {
+        agent: None,
+        sequence,
+        time,
+        position: [x, 1000.0],
+        values: vec![0.5],
+    };
+    let counts = || -> anyhow::Result<(u64, u64)> {
+        let agents = reader.agents(m.id)?;
         Ok((agents[0].readings_refused, agents[0].readings_late))
     };
     for k in 0..2u64 {
-        let s: MissionView = http.get(url(&server)).send()?.error_for_status()?.json()?;
+        let s = reader.mission(m.id)?;
         anyhow::ensure!(s.step == k, "step {} ready, expected {k}", s.step);
-        http.post(format!("{}/agents/0/proposals", url(&server)))
-            .bearer_auth(&c.token)
-            .json(&json!({"step": k, "plan": null}))
-            .send()?
-            .error_for_status()?;
+        agent.propose(
+            m.id,
+            0,
+            &Proposal {
+                step: k,
+                plan: None,
+            },
+        )?;
         let t = 5.0 * k as f64;
         // Too late: at the horizon (mission time 0 until step 8 closes). Then outside the domain.
-        let late = json!([reading(100 + k, 0.0, 1000.0), reading(200 + k, 0.0, 1000.0)]);
-        assert_eq!(post(&server, None, late)?.status().as_u16(), 422);
-        let outside = json!([reading(300 + k, t + 1.0, -5.0)]);
-        assert_eq!(post(&server, None, outside)?.status().as_u16(), 422);
+        let late = vec![reading(100 + k, 0.0, 1000.0), reading(200 + k, 0.0, 1000.0)];
+        assert_eq!(
+            status(post(None, late)),
+            Some(StatusCode::UNPROCESSABLE_ENTITY)
+        );
+        let outside = vec![reading(300 + k, t + 1.0, -5.0)];
+        assert_eq!(
+            status(post(None, outside)),
+            Some(StatusCode::UNPROCESSABLE_ENTITY)
+        );
         if k == 1 {
             // Late but after the horizon: accepted, assimilated at its own time (2.5 s) with step 2.
-            let late = json!([reading(400, 2.5, 1500.0)]);
-            post(&server, None, late)?.error_for_status()?;
+            post(None, vec![reading(400, 2.5, 1500.0)])?;
         }
         // The step's one reading closes it.
-        post(
-            &server,
-            Some(k + 1),
-            json!([reading(k + 1, t + 5.0, 1000.0)]),
-        )?
-        .error_for_status()?;
-        let s: Value = http
-            .get(format!("{}/steps/{}", url(&server), k + 1))
-            .send()?
-            .error_for_status()?
-            .json()?;
-        assert_eq!(s["step"], k + 1);
+        post(Some(k + 1), vec![reading(k + 1, t + 5.0, 1000.0)])?;
+        let s = reader
+            .step(m.id, k + 1)?
+            .ok_or_else(|| anyhow::anyhow!("step {} was not ready", k + 1))?;
+        assert_eq!(s.step, k + 1);
     }
-    let before = counts(&server)?;
+    let before = counts()?;
     assert_eq!(before, (6, 4), "3 readings refused a step, 2 of them late");
-    let map = |server: &ServerProcess| -> anyhow::Result<Vec<u64>> {
-        let m: MapView = http
-            .get(format!("{}/maps/clarity?step=2", url(server)))
-            .send()?
-            .error_for_status()?
-            .json()?;
-        Ok(m.values.iter().map(|x| x.to_bits()).collect())
+    let map = || -> anyhow::Result<Vec<u64>> {
+        let map = reader.map(m.id, MapKind::Clarity, Some(2))?;
+        Ok(map.values.iter().map(|x| x.to_bits()).collect())
     };
-    let clarity = map(&server)?;
+    let clarity = map()?;
     server.kill()?;
     server = start(&db, &bind)?;
     // The replay re-filters the late reading the same way.
-    assert_eq!(map(&server)?, clarity, "step 2's clarity after the restart");
-    assert_eq!(
-        counts(&server)?,
-        before,
-        "the refusal counts after the restart"
-    );
-    let metrics = http.get(format!("{}/metrics", server.url)).send()?.text()?;
+    assert_eq!(map()?, clarity, "step 2's clarity after the restart");
+    assert_eq!(counts()?, before, "the refusal counts after the restart");
+    let metrics = reader.metrics()?;
     let line = format!(
         "clarity_readings_refused_total{{mission=\"{}\",agent=\"0\"}} 6",
         m.id

@@ -2,11 +2,12 @@
 //! `clarity-agent` processes, against the headless runner that is the reference.
 
 use clarity_server::api::{
-    AgentCredentials, AgentStatus, AgentView, ClockSpec, FleetView, MapView, MissionStatus,
-    MissionView, ProcessState,
+    AgentStatus, AgentView, ClockSpec, ControllerKind, FleetRequest, FleetStart, MeasurementBatch,
+    MissionStatus, ProcessState, Proposal, ReadingIn, RobotKind,
 };
-use clarity_sim::runner::{ControllerKind, FleetConfig, Frame, RunOptions, run};
-use clarity_tests::{small_scenario, spawn_agent, start_server};
+use clarity_sim::client::{Client, MapKind};
+use clarity_sim::runner::{FleetConfig, Frame, RunOptions, run};
+use clarity_tests::{register_agent, small_scenario, spawn_agent, start_server};
 use std::time::{Duration, Instant};
 
 const LOCKSTEP: ClockSpec = ClockSpec::Lockstep { deadline_s: 30.0 };
@@ -31,11 +32,7 @@ fn a_fleet_of_processes_reproduces_the_headless_run() -> anyhow::Result<()> {
         let separation = FleetConfig::default().separation;
         let mission = admin.create_mission(&scenario, seed, separation, LOCKSTEP)?;
         let id = mission.id;
-        let launched: FleetView = admin.post(
-            &format!("/api/missions/{id}/fleet"),
-            &serde_json::json!({"count": 3, "robot": "single_integrator",
-                                "controller": controller.name(), "start": "from_base"}),
-        )?;
+        let launched = admin.launch_fleet(id, 3, controller)?;
         assert_eq!(launched.processes.len(), 3);
         let done = admin.wait_finished(id, Duration::from_secs(120))?;
         assert_eq!(done.step, 120, "{controller:?}: {:?}", done.error);
@@ -50,10 +47,10 @@ fn a_fleet_of_processes_reproduces_the_headless_run() -> anyhow::Result<()> {
         let headless = run(&scenario, &options, &mut |_: &Frame<'_>| {
             Ok::<(), String>(())
         })?;
-        let clarity: MapView = admin.get(&format!("/api/missions/{id}/maps/clarity"))?;
-        let mean_u: MapView = admin.get(&format!("/api/missions/{id}/maps/mean?component=0"))?;
-        let mean_v: MapView = admin.get(&format!("/api/missions/{id}/maps/mean?component=1"))?;
-        let truth_u: MapView = admin.get(&format!("/api/missions/{id}/maps/truth?component=0"))?;
+        let clarity = admin.map(id, MapKind::Clarity, None)?;
+        let mean_u = admin.map(id, MapKind::Mean(0), None)?;
+        let mean_v = admin.map(id, MapKind::Mean(1), None)?;
+        let truth_u = admin.map(id, MapKind::Truth(0), None)?;
         assert_eq!(clarity.step, 120);
         let d = [
             max_abs_diff(&clarity.values, &headless.maps.clarity),
@@ -78,7 +75,7 @@ fn a_fleet_of_processes_reproduces_the_headless_run() -> anyhow::Result<()> {
         // Every process exited cleanly once the mission finished.
         let until = Instant::now() + Duration::from_secs(20);
         loop {
-            let fleet: FleetView = admin.get(&format!("/api/missions/{id}/fleet"))?;
+            let fleet = admin.fleet(id)?;
             if fleet
                 .processes
                 .iter()
@@ -98,8 +95,8 @@ fn a_fleet_of_processes_reproduces_the_headless_run() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn agents(admin: &clarity_sim::launch::AdminClient, id: u64) -> anyhow::Result<Vec<AgentView>> {
-    admin.get(&format!("/api/missions/{id}/agents"))
+fn agents(admin: &Client, id: u64) -> anyhow::Result<Vec<AgentView>> {
+    Ok(admin.agents(id)?)
 }
 
 fn wait_until(
@@ -127,11 +124,7 @@ fn a_killed_agent_is_lost_then_rejoins_and_the_mission_finishes() -> anyhow::Res
     let id = mission.id;
     let mut creds = Vec::new();
     for _ in 0..2 {
-        let c: AgentCredentials = admin.post(
-            &format!("/api/missions/{id}/agents"),
-            &serde_json::json!({}),
-        )?;
-        creds.push(c);
+        creds.push(register_agent(&admin, id)?);
     }
     let mut first = Vec::new();
     for c in &creds {
@@ -144,7 +137,7 @@ fn a_killed_agent_is_lost_then_rejoins_and_the_mission_finishes() -> anyhow::Res
         )?);
     }
     wait_until("step 40", Duration::from_secs(60), || {
-        let m: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+        let m = admin.mission(id)?;
         Ok(m.step >= 40)
     })?;
     first[1].kill()?;
@@ -152,11 +145,11 @@ fn a_killed_agent_is_lost_then_rejoins_and_the_mission_finishes() -> anyhow::Res
     wait_until("agent 1 is lost", Duration::from_secs(30), || {
         Ok(agents(&admin, id)?[1].status == AgentStatus::Lost)
     })?;
-    let lost_at: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    let lost_at = admin.mission(id)?;
     let readings_before = agents(&admin, id)?[1].readings;
     // The mission went on with agent 0 alone.
     wait_until("the mission goes on", Duration::from_secs(30), || {
-        let m: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+        let m = admin.mission(id)?;
         Ok(m.step >= lost_at.step + 5 || m.status == MissionStatus::Finished)
     })?;
     let mut second = spawn_agent(
@@ -200,11 +193,7 @@ fn an_agent_left_behind_by_a_timed_clock_catches_up() -> anyhow::Result<()> {
     let clock = ClockSpec::Accelerated { factor: 40.0 };
     let mission = admin.create_mission(&scenario, 4, 50.0, clock)?;
     let id = mission.id;
-    let fleet: FleetView = admin.post(
-        &format!("/api/missions/{id}/fleet"),
-        &serde_json::json!({"count": 1, "robot": "single_integrator", "controller": "direct",
-                            "start": "from_base"}),
-    )?;
+    let fleet = admin.launch_fleet(id, 1, ControllerKind::Direct)?;
     let pid = fleet.processes[0]
         .pid
         .ok_or_else(|| anyhow::anyhow!("no pid"))?;
@@ -219,22 +208,22 @@ fn an_agent_left_behind_by_a_timed_clock_catches_up() -> anyhow::Result<()> {
             .status()
     };
     assert!(signal("-STOP")?.success());
-    let stopped: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    let stopped = admin.mission(id)?;
     // More than the 16 kept steps go by, and the server's 10 s of silence mark the agent lost.
     wait_until("the agent is marked lost", Duration::from_secs(30), || {
         Ok(agents(&admin, id)?[0].status == AgentStatus::Lost)
     })?;
-    let m: MissionView = admin.get(&format!("/api/missions/{id}"))?;
+    let m = admin.mission(id)?;
     assert!(m.step >= stopped.step + 30, "{} → {}", stopped.step, m.step);
     let readings_stopped = agents(&admin, id)?[0].readings;
     assert!(signal("-CONT")?.success());
     let done = admin.wait_finished(id, Duration::from_secs(60))?;
     assert_eq!(done.step, 240, "{:?}", done.error);
     wait_until("the agent exits", Duration::from_secs(30), || {
-        let f: FleetView = admin.get(&format!("/api/missions/{id}/fleet"))?;
+        let f = admin.fleet(id)?;
         Ok(f.processes[0].state == ProcessState::Exited)
     })?;
-    let f: FleetView = admin.get(&format!("/api/missions/{id}/fleet"))?;
+    let f = admin.fleet(id)?;
     assert_eq!(f.processes[0].code, Some(0), "{:?}", f.processes[0]);
     let end = agents(&admin, id)?;
     assert!(
@@ -257,10 +246,14 @@ fn drones_on_a_collision_course_keep_their_separation() -> anyhow::Result<()> {
     let separation = 120.0;
     let mission = admin.create_mission(&scenario, 5, separation, LOCKSTEP)?;
     let id = mission.id;
-    let _: FleetView = admin.post(
-        &format!("/api/missions/{id}/fleet"),
-        &serde_json::json!({"count": 2, "robot": "single_integrator", "controller": "lawnmower",
-                            "start": {"positions": [[2000.0, 2850.0], [2000.0, 150.0]]}}),
+    admin.launch(
+        id,
+        &FleetRequest {
+            count: 2,
+            robot: RobotKind::SingleIntegrator,
+            controller: ControllerKind::Lawnmower,
+            start: FleetStart::Positions(vec![[2000.0, 2850.0], [2000.0, 150.0]]),
+        },
     )?;
     let done = admin.wait_finished(id, Duration::from_secs(120))?;
     assert_eq!(done.step, 60, "{:?}", done.error);
@@ -315,14 +308,21 @@ fn batch(
     agent: u32,
     step: Option<u64>,
     readings: &[(u64, f64, [f64; 2], [f64; 2])],
-) -> serde_json::Value {
-    serde_json::json!({
-        "agent": agent,
-        "step": step,
-        "readings": readings.iter().map(|(seq, t, p, v)| serde_json::json!({
-            "sequence": seq, "time": t, "position": p, "values": v
-        })).collect::<Vec<_>>(),
-    })
+) -> MeasurementBatch {
+    MeasurementBatch {
+        agent,
+        step,
+        readings: readings
+            .iter()
+            .map(|(seq, t, p, v)| ReadingIn {
+                agent: None,
+                sequence: *seq,
+                time: *t,
+                position: *p,
+                values: v.to_vec(),
+            })
+            .collect(),
+    }
 }
 
 /// Measurements posted twice, split, reordered, or again long after their step was assimilated
@@ -335,49 +335,34 @@ fn duplicate_and_reordered_batches_change_nothing() -> anyhow::Result<()> {
     let scenario = small_scenario(50.0, false)?;
     let dt = scenario.sample_period;
     let steps = 10;
-    let http = reqwest::blocking::Client::new();
     let mut missions = Vec::new();
     for _ in 0..2 {
         let m = admin.create_mission(&scenario, 1, 50.0, LOCKSTEP)?;
         let mut creds = Vec::new();
         for _ in 0..2 {
-            let c: AgentCredentials = admin.post(
-                &format!("/api/missions/{}/agents", m.id),
-                &serde_json::json!({}),
-            )?;
-            creds.push(c);
+            let c = register_agent(&admin, m.id)?;
+            creds.push((c.agent, admin.with_token(&c.token)));
         }
         missions.push((m.id, creds));
     }
-    let post = |id: u64,
-                token: &str,
-                path: &str,
-                body: &serde_json::Value|
-     -> anyhow::Result<serde_json::Value> {
-        let resp = http
-            .post(format!("{}/api/missions/{id}{path}", server.url))
-            .bearer_auth(token)
-            .json(body)
-            .send()?;
-        let status = resp.status();
-        let text = resp.text()?;
-        anyhow::ensure!(status.is_success(), "{path}: {status}: {text}");
-        Ok(serde_json::from_str(&text)?)
-    };
     for k in 0..steps {
         for (mi, (id, creds)) in missions.iter().enumerate() {
-            let _: serde_json::Value = admin.get(&format!("/api/missions/{id}/steps/{k}"))?;
+            admin
+                .step(*id, k)?
+                .ok_or_else(|| anyhow::anyhow!("step {k} was not ready within the long poll"))?;
             // Both agents hold (no plan); a proposal waits for the other, so propose concurrently.
             std::thread::scope(|s| -> anyhow::Result<()> {
                 let handles: Vec<_> = creds
                     .iter()
-                    .map(|c| {
+                    .map(|(agent, c)| {
                         s.spawn(|| {
-                            post(
+                            c.propose(
                                 *id,
-                                &c.token,
-                                &format!("/agents/{}/proposals", c.agent),
-                                &serde_json::json!({"step": k, "plan": null}),
+                                *agent,
+                                &Proposal {
+                                    step: k,
+                                    plan: None,
+                                },
                             )
                         })
                     })
@@ -389,42 +374,34 @@ fn duplicate_and_reordered_batches_change_nothing() -> anyhow::Result<()> {
                 Ok(())
             })?;
             let (r0, r1) = (readings_of(0, k, dt), readings_of(1, k, dt));
-            let (t0, t1) = (&creds[0].token, &creds[1].token);
+            let (a0, a1) = (&creds[0].1, &creds[1].1);
             if mi == 0 {
-                post(*id, t0, "/measurements", &batch(0, Some(k + 1), &r0))?;
-                post(*id, t1, "/measurements", &batch(1, Some(k + 1), &r1))?;
+                a0.post_measurements(*id, &batch(0, Some(k + 1), &r0))?;
+                a1.post_measurements(*id, &batch(1, Some(k + 1), &r1))?;
             } else {
                 // Agent 1 first, its later reading before its earlier one, in two batches; agent 0
                 // twice; and a batch of step 1 again, long assimilated.
-                post(*id, t1, "/measurements", &batch(1, None, &r1[1..]))?;
-                let ack = post(*id, t1, "/measurements", &batch(1, None, &r1[1..]))?;
-                assert_eq!(ack["duplicates"], 1, "{ack}");
-                post(*id, t0, "/measurements", &batch(0, None, &r0))?;
-                let ack = post(*id, t0, "/measurements", &batch(0, None, &r0))?;
-                assert_eq!(
-                    (ack["accepted"].as_u64(), ack["duplicates"].as_u64()),
-                    (Some(0), Some(1))
-                );
+                a1.post_measurements(*id, &batch(1, None, &r1[1..]))?;
+                let ack = a1.post_measurements(*id, &batch(1, None, &r1[1..]))?;
+                assert_eq!(ack.duplicates, 1, "{ack:?}");
+                a0.post_measurements(*id, &batch(0, None, &r0))?;
+                let ack = a0.post_measurements(*id, &batch(0, None, &r0))?;
+                assert_eq!((ack.accepted, ack.duplicates), (0, 1));
                 if k > 2 {
-                    let old = post(
-                        *id,
-                        t0,
-                        "/measurements",
-                        &batch(0, None, &readings_of(0, 1, dt)),
-                    )?;
-                    assert_eq!(old["duplicates"], 1, "{old}");
+                    let old = a0.post_measurements(*id, &batch(0, None, &readings_of(0, 1, dt)))?;
+                    assert_eq!(old.duplicates, 1, "{old:?}");
                 }
-                post(*id, t0, "/measurements", &batch(0, Some(k + 1), &[]))?;
-                post(*id, t1, "/measurements", &batch(1, Some(k + 1), &r1[..1]))?;
+                a0.post_measurements(*id, &batch(0, Some(k + 1), &[]))?;
+                a1.post_measurements(*id, &batch(1, Some(k + 1), &r1[..1]))?;
             }
         }
     }
     let mut maps = Vec::new();
     for (id, _) in &missions {
         admin.wait_finished(*id, Duration::from_secs(30))?;
-        let c: MapView = admin.get(&format!("/api/missions/{id}/maps/clarity"))?;
-        let u: MapView = admin.get(&format!("/api/missions/{id}/maps/mean?component=0"))?;
-        let v: MapView = admin.get(&format!("/api/missions/{id}/maps/mean?component=1"))?;
+        let c = admin.map(*id, MapKind::Clarity, None)?;
+        let u = admin.map(*id, MapKind::Mean(0), None)?;
+        let v = admin.map(*id, MapKind::Mean(1), None)?;
         assert_eq!(c.step, steps);
         maps.push((c.values, u.values, v.values));
     }

@@ -6,9 +6,9 @@
 //! (`GET .../agents`: `readings_refused`, `readings_late`; `/metrics`) and shown in the dashboard's
 //! fleet table.
 
-use clarity_server::api::{AgentView, MissionView, StepState};
+use clarity_server::api::{MeasurementBatch, ReadingIn};
+use clarity_sim::client::{ClientError, Method};
 use clarity_tests::{create_mission, register_agent, small_mission_spec, start_server_with};
-use reqwest::blocking::Client;
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
@@ -18,7 +18,8 @@ const ADMIN: &str = "late-readings-admin";
 fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused()
 -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
+    let admin = server.admin()?;
+    let reader = admin.without_token();
     // ΔT 5 s at ×5: a step every second of wall time, open 0.5 s more for late readings.
     let spec = small_mission_spec(
         "late readings",
@@ -26,32 +27,34 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
         json!({"mode": "accelerated", "factor": 5.0}),
         600.0,
     );
-    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
+    let m = create_mission(&admin, &spec)?;
     // The clock starts when the first agent registers.
     let t0 = Instant::now();
-    let c = register_agent(
-        &http,
-        &format!("{}/api/missions/{}", server.url, m.id),
-        ADMIN,
-    )?;
-    let post = |seq: u64, time: f64| -> anyhow::Result<(u16, Value)> {
-        let r = http
-            .post(format!("{}/api/missions/{}/measurements", server.url, m.id))
-            .bearer_auth(&c.token)
-            .json(&json!({"agent": 0, "readings": [
-                {"sequence": seq, "time": time, "position": [1000.0, 1000.0], "values": [0.5]}]}))
-            .send()?;
-        let s = r.status().as_u16();
-        Ok((s, r.json().unwrap_or(Value::Null)))
+    let c = register_agent(&admin, m.id)?;
+    let agent = admin.with_token(&c.token);
+    let path = format!("/api/missions/{}/measurements", m.id);
+    let post = |seq: u64, time: f64| -> Result<(u16, Value), ClientError> {
+        let batch = MeasurementBatch {
+            agent: 0,
+            step: None,
+            readings: vec![ReadingIn {
+                agent: None,
+                sequence: seq,
+                time,
+                position: [1000.0, 1000.0],
+                values: vec![0.5],
+            }],
+        };
+        let r = agent.send_json(Method::POST, &path, Some(&batch))?;
+        Ok((r.status.as_u16(), r.json().unwrap_or(Value::Null)))
     };
     // Step 1 is due 1 s after the registration; 150 ms later a reading of it arrives.
     std::thread::sleep(Duration::from_millis(1_150).saturating_sub(t0.elapsed()));
     let (s, v) = post(0, 4.9)?;
     assert_eq!(s, 200, "a reading within the lag was refused: {v}");
-    let step1: StepState = http
-        .get(format!("{}/api/missions/{}/steps/1", server.url, m.id))
-        .send()?
-        .json()?;
+    let step1 = reader
+        .step(m.id, 1)?
+        .ok_or_else(|| anyhow::anyhow!("step 1 is not ready"))?;
     assert_eq!(
         step1.visits,
         vec![[1000.0, 1000.0]],
@@ -61,10 +64,7 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
     let wait_for_step = |k: u64| -> anyhow::Result<()> {
         let until = Instant::now() + Duration::from_secs(30);
         loop {
-            let v: MissionView = http
-                .get(format!("{}/api/missions/{}", server.url, m.id))
-                .send()?
-                .json()?;
+            let v = reader.mission(m.id)?;
             if v.step >= k {
                 return Ok(());
             }
@@ -77,17 +77,13 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
     wait_for_step(3)?;
     let (s, v) = post(1, 4.95)?;
     assert_eq!(s, 200, "a reading two steps late was refused: {v}");
-    let ready: MissionView = http
-        .get(format!("{}/api/missions/{}", server.url, m.id))
-        .send()?
-        .json()?;
+    let ready = reader.mission(m.id)?;
     let after = ready.step + 1;
     wait_for_step(after + 1)?;
     let visited = (after..=after + 1).any(|k| {
-        http.get(format!("{}/api/missions/{}/steps/{k}", server.url, m.id))
-            .send()
-            .and_then(|r| r.json::<StepState>())
-            .is_ok_and(|st| st.visits.contains(&[1000.0, 1000.0]))
+        reader
+            .step(m.id, k)
+            .is_ok_and(|st| st.is_some_and(|st| st.visits.contains(&[1000.0, 1000.0])))
     });
     assert!(visited, "the late reading was not assimilated");
 
@@ -103,16 +99,13 @@ fn a_reading_within_the_lag_is_assimilated_and_a_later_one_is_counted_as_refused
     // And a batch refused for another reason: counted, not late.
     let (s, v) = post(2, f64::MAX)?;
     assert_eq!(s, 422, "{v}");
-    let agents: Vec<AgentView> = http
-        .get(format!("{}/api/missions/{}/agents", server.url, m.id))
-        .send()?
-        .json()?;
+    let agents = reader.agents(m.id)?;
     assert_eq!(agents[0].readings, 2);
     assert_eq!(
         (agents[0].readings_refused, agents[0].readings_late),
         (2, 1)
     );
-    let metrics = http.get(format!("{}/metrics", server.url)).send()?.text()?;
+    let metrics = reader.metrics()?;
     assert!(
         metrics.contains(&format!(
             "clarity_readings_refused_total{{mission=\"{}\",agent=\"0\"}} 2",

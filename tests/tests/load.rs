@@ -7,12 +7,9 @@
 //! agent, and the server's measurement counter is the sum. It prints the throughput (readings/s,
 //! steps/s, queries/s) and the query latency (p50, p99, max).
 
-use clarity_server::api::{
-    AgentCredentials, AgentStatus, AgentView, ClockSpec, MissionStatus, MissionView, Phase,
-    StepState,
-};
-use clarity_tests::{small_scenario, spawn_agent, start_server};
-use reqwest::blocking::Client;
+use clarity_server::api::{AgentStatus, AgentView, ClockSpec, MissionStatus, MissionView, Phase};
+use clarity_sim::client::{Client, MapKind, Method};
+use clarity_tests::{register_agent, small_scenario, spawn_agent, start_server};
 use std::process::Child;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -43,14 +40,17 @@ fn percentile(sorted: &[u32], q: f64) -> f64 {
 
 fn reader(url: String, id: u64, me: usize, cells: usize, stop: Arc<AtomicBool>) -> ReaderLog {
     let mut log = ReaderLog::default();
-    let http = match Client::builder().timeout(Duration::from_secs(30)).build() {
+    let http = match Client::builder(&url)
+        .timeout(Duration::from_secs(30))
+        .build()
+    {
         Ok(c) => c,
         Err(e) => {
             log.errors.push(format!("client: {e}"));
             return log;
         }
     };
-    let m = format!("{url}/api/missions/{id}");
+    let m = format!("/api/missions/{id}");
     let mut i = me;
     while !stop.load(Ordering::Relaxed) {
         let kind = i % 4;
@@ -72,10 +72,9 @@ fn reader(url: String, id: u64, me: usize, cells: usize, stop: Arc<AtomicBool>) 
             ),
         };
         let t = Instant::now();
-        let answer = http.get(&path).send().and_then(|r| {
-            let status = r.status();
-            r.bytes().map(|b| (status, b))
-        });
+        let answer = http
+            .raw(Method::GET, &path, None, None)
+            .map(|r| (r.status, r.body));
         let elapsed = t.elapsed();
         match answer {
             Ok((status, body)) if status.is_success() => {
@@ -145,11 +144,7 @@ fn ten_agents_in_lockstep_and_fifty_readers_lose_nothing() -> anyhow::Result<()>
     let id = mission.id;
     let mut creds = Vec::new();
     for _ in 0..AGENTS {
-        let c: AgentCredentials = admin.post(
-            &format!("/api/missions/{id}/agents"),
-            &serde_json::json!({}),
-        )?;
-        creds.push(c);
+        creds.push(register_agent(&admin, id)?);
     }
     let mut fleet = Fleet(Vec::new());
     for c in &creds {
@@ -161,12 +156,8 @@ fn ten_agents_in_lockstep_and_fifty_readers_lose_nothing() -> anyhow::Result<()>
             &["--fleet-size", &AGENTS.to_string()],
         )?);
     }
-    let m = format!("/api/missions/{id}");
-    let view =
-        |admin: &clarity_sim::launch::AdminClient| -> anyhow::Result<MissionView> { admin.get(&m) };
-    let agents = |admin: &clarity_sim::launch::AdminClient| -> anyhow::Result<Vec<AgentView>> {
-        admin.get(&format!("{m}/agents"))
-    };
+    let view = |admin: &Client| -> anyhow::Result<MissionView> { Ok(admin.mission(id)?) };
+    let agents = |admin: &Client| -> anyhow::Result<Vec<AgentView>> { Ok(admin.agents(id)?) };
     let readings = |a: &[AgentView]| a.iter().map(|v| v.readings).sum::<u64>();
 
     // Every process has built its world and the fleet is stepping.
@@ -178,10 +169,7 @@ fn ten_agents_in_lockstep_and_fifty_readers_lose_nothing() -> anyhow::Result<()>
         anyhow::ensure!(Instant::now() < until, "the fleet did not start stepping");
         std::thread::sleep(Duration::from_millis(50));
     }
-    let cells = {
-        let c: clarity_server::api::MapView = admin.get(&format!("{m}/maps/clarity"))?;
-        c.values.len()
-    };
+    let cells = admin.map(id, MapKind::Clarity, None)?.values.len();
 
     // The load: 50 readers for `seconds`, the fleet stepping all along.
     let start_view = view(&admin)?;
@@ -216,7 +204,7 @@ fn ten_agents_in_lockstep_and_fifty_readers_lose_nothing() -> anyhow::Result<()>
     let load_s = started.elapsed().as_secs_f64();
 
     // Freeze the mission and let every agent finish what it was doing: then the counts are final.
-    let _: MissionView = admin.post(&format!("{m}/pause"), &serde_json::json!({}))?;
+    admin.pause(id)?;
     let paused_at = Instant::now();
     let mut last: Option<Vec<(u64, f64)>> = None;
     let mut stable_since = Instant::now();
@@ -242,15 +230,13 @@ fn ten_agents_in_lockstep_and_fifty_readers_lose_nothing() -> anyhow::Result<()>
         std::thread::sleep(Duration::from_millis(100));
     };
     let end = view(&admin)?;
-    let metrics = String::from_utf8(
-        reqwest::blocking::get(format!("{}/metrics", server.url))?
-            .bytes()?
-            .to_vec(),
-    )?;
-    let history: Vec<serde_json::Value> = admin.get(&format!("{m}/history"))?;
+    let metrics = server.client()?.metrics()?;
+    let history = admin.history(id)?;
     let mut kept = Vec::new();
     for k in end.step.saturating_sub(15).max(1)..=end.step {
-        let s: StepState = admin.get(&format!("{m}/steps/{k}"))?;
+        let s = admin
+            .step(id, k)?
+            .ok_or_else(|| anyhow::anyhow!("step {k} was not ready within the long poll"))?;
         kept.push((k, s.visits.len()));
     }
     for (i, c) in fleet.0.iter_mut().enumerate() {

@@ -4,10 +4,9 @@
 //! per-step limits (tests/tests/step_limits.rs).
 
 use clarity_server::api::AgentCredentials;
-use clarity_tests::{create_mission, small_mission_spec, start_server_with};
-use reqwest::blocking::Client;
+use clarity_sim::client::Method;
+use clarity_tests::{create_mission, register_agent, small_mission_spec, start_server_with};
 use serde_json::{Value, json};
-use std::time::Duration;
 
 const ADMIN: &str = "memory-bounds-admin";
 
@@ -21,7 +20,7 @@ fn plan(spot: [f64; 2], n: usize) -> Value {
 #[test]
 fn plans_are_bounded_per_plan_and_per_mission() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::builder().timeout(Duration::from_secs(60)).build()?;
+    let admin = server.admin()?;
     // Accelerated ×1 with 60 s steps: every proposal below is decided on arrival in step 0.
     let mut spec = small_mission_spec(
         "memory bounds",
@@ -31,29 +30,18 @@ fn plans_are_bounded_per_plan_and_per_mission() -> anyhow::Result<()> {
     );
     spec["sample_period_s"] = json!(60.0);
     spec["safety"]["separation_m"] = json!(10.0);
-    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
+    let m = create_mission(&admin, &spec)?;
     let agents: Vec<AgentCredentials> = (0..11)
-        .map(|_| -> anyhow::Result<AgentCredentials> {
-            Ok(http
-                .post(format!("{}/api/missions/{}/agents", server.url, m.id))
-                .bearer_auth(ADMIN)
-                .json(&json!({}))
-                .send()?
-                .error_for_status()?
-                .json()?)
-        })
+        .map(|_| register_agent(&admin, m.id))
         .collect::<anyhow::Result<_>>()?;
+    // Any answer, with its exact status and body.
     let propose = |a: usize, p: Value| -> anyhow::Result<(u16, Value)> {
-        let r = http
-            .post(format!(
-                "{}/api/missions/{}/agents/{a}/proposals",
-                server.url, m.id
-            ))
-            .bearer_auth(&agents[a].token)
-            .json(&json!({"step": 0, "plan": p}))
-            .send()?;
-        let s = r.status().as_u16();
-        Ok((s, r.json().unwrap_or(Value::Null)))
+        let r = admin.with_token(&agents[a].token).send_json(
+            Method::POST,
+            &format!("/api/missions/{}/agents/{a}/proposals", m.id),
+            Some(&json!({"step": 0, "plan": p})),
+        )?;
+        Ok((r.status.as_u16(), r.json().unwrap_or(Value::Null)))
     };
     let spot = |a: usize| [200.0 + 300.0 * a as f64, 1500.0];
     let (s, v) = propose(0, plan(spot(0), 10_001))?;

@@ -5,8 +5,8 @@
 //! `cargo install --path server --root DIR` and `--path sim` build the same binaries; that check
 //! is too slow for the suite and is described in README.md ("Building and installing").
 
+use clarity_sim::client::Method;
 use clarity_sim::launch::{ServerProcess, sibling_binary};
-use reqwest::blocking::Client;
 use std::path::Path;
 
 #[test]
@@ -29,31 +29,22 @@ fn a_copied_server_binary_in_an_empty_folder_serves_the_built_in_dashboard() -> 
         server.startup_log
     );
     let web = Path::new(env!("CARGO_MANIFEST_DIR")).join("../web");
-    let http = Client::new();
+    let reader = server.client()?;
     for (path, file, kind) in [
         ("/", "index.html", "text/html"),
         ("/js/main.js", "js/main.js", "javascript"),
         ("/style.css", "style.css", "text/css"),
     ] {
-        let r = http.get(format!("{}{path}", server.url)).send()?;
-        assert_eq!(r.status().as_u16(), 200, "{path}");
-        let content_type = r
-            .headers()
-            .get("content-type")
-            .and_then(|v| v.to_str().ok())
-            .unwrap_or_default()
-            .to_string();
+        let r = reader.raw(Method::GET, path, None, None)?;
+        assert_eq!(r.status.as_u16(), 200, "{path}");
+        let content_type = r.header("content-type").unwrap_or_default();
         assert!(content_type.contains(kind), "{path}: {content_type}");
-        assert_eq!(
-            r.bytes()?.as_ref(),
-            std::fs::read(web.join(file))?,
-            "{path}"
-        );
+        assert_eq!(r.body, std::fs::read(web.join(file))?, "{path}");
     }
     // The built-in copy keeps the folder's rule: no dotfiles, nothing outside.
     for path in ["/.git/config", "/%2e%2e/Cargo.toml", "/../Cargo.toml"] {
-        let r = http.get(format!("{}{path}", server.url)).send()?;
-        assert_eq!(r.status().as_u16(), 404, "{path}");
+        let r = reader.raw(Method::GET, path, None, None)?;
+        assert_eq!(r.status.as_u16(), 404, "{path}");
     }
     server.stop(std::time::Duration::from_secs(10))?;
     std::fs::remove_dir_all(&dir)?;

@@ -5,10 +5,9 @@
 //! slowed at all, reads are not limited, and the flooding agent is served again once its bucket
 //! has refilled.
 
-use clarity_server::api::{AgentCredentials, AgentView, MissionView};
-use clarity_tests::start_server_with;
-use reqwest::StatusCode;
-use reqwest::blocking::{Client, RequestBuilder, Response};
+use clarity_server::api::{MeasurementBatch, Proposal, ReadingIn, Telemetry, TruthUpload};
+use clarity_sim::client::{Client, ClientError, StatusCode};
+use clarity_tests::{create_mission, register_agent, start_server_with};
 use serde_json::{Value, json};
 use std::time::Duration;
 
@@ -34,73 +33,71 @@ fn spec() -> Value {
     })
 }
 
-struct Api {
-    http: Client,
-    url: String,
-    admin: String,
-}
-
-impl Api {
-    fn req(&self, method: reqwest::Method, path: &str, token: &str) -> RequestBuilder {
-        self.http
-            .request(method, format!("{}{path}", self.url))
-            .bearer_auth(token)
-    }
-
-    fn get(&self, path: &str) -> anyhow::Result<Vec<u8>> {
-        let resp = self.http.get(format!("{}{path}", self.url)).send()?;
-        anyhow::ensure!(resp.status().is_success(), "GET {path}: {}", resp.status());
-        Ok(resp.bytes()?.to_vec())
-    }
-
-    /// What a request could change, as the server answers it.
-    fn state(&self, id: u64) -> anyhow::Result<Vec<Vec<u8>>> {
-        [
-            format!("/api/missions/{id}"),
-            format!("/api/missions/{id}/agents"),
-            format!("/api/missions/{id}/maps/clarity"),
-            format!("/api/missions/{id}/history"),
-            "/metrics".to_string(),
-        ]
-        .iter()
-        .map(|p| self.get(p))
-        .collect()
-    }
+/// What a request could change, as the server answers it.
+fn state(reader: &Client, id: u64) -> anyhow::Result<Vec<Vec<u8>>> {
+    [
+        format!("/api/missions/{id}"),
+        format!("/api/missions/{id}/agents"),
+        format!("/api/missions/{id}/maps/clarity"),
+        format!("/api/missions/{id}/history"),
+        "/metrics".to_string(),
+    ]
+    .iter()
+    .map(|p| Ok(reader.get_bytes(p)?))
+    .collect()
 }
 
 /// Agent `agent`'s reading number `seq` of step 1 (times in (0, 5] s).
-fn measurement(agent: u32, seq: u64) -> Value {
-    json!({"agent": agent, "readings": [{"sequence": seq, "time": 0.01 * (seq + 1) as f64,
-           "position": [1000.0 + seq as f64, 1000.0], "values": [0.5, -0.5]}]})
+fn measurement(agent: u32, seq: u64) -> MeasurementBatch {
+    MeasurementBatch {
+        agent,
+        step: None,
+        readings: vec![ReadingIn {
+            agent: None,
+            sequence: seq,
+            time: 0.01 * (seq + 1) as f64,
+            position: [1000.0 + seq as f64, 1000.0],
+            values: vec![0.5, -0.5],
+        }],
+    }
 }
 
-fn telemetry(battery: f64) -> Value {
-    json!({"time_s": 0.0, "position": [1000.0, 1000.0], "velocity": [0.0, 0.0],
-           "battery": battery, "controller": "direct", "commits": 0, "holds": 0})
+fn telemetry(battery: f64) -> Telemetry {
+    Telemetry {
+        time_s: 0.0,
+        position: [1000.0, 1000.0],
+        velocity: [0.0, 0.0],
+        battery,
+        nominal: Vec::new(),
+        controller: "direct".into(),
+        commits: 0,
+        holds: 0,
+        switch_time_s: None,
+    }
 }
 
 /// A 429 as documented: `Retry-After` in whole seconds and the JSON error body.
-fn refused(resp: Response) -> anyhow::Result<u64> {
+fn refused<T: std::fmt::Debug>(answer: Result<T, ClientError>) -> anyhow::Result<u64> {
+    let r = match answer {
+        Err(ClientError::Refused(r)) => r,
+        Err(e) => return Err(e.into()),
+        Ok(v) => anyhow::bail!("expected 429, got a success: {v:?}"),
+    };
     anyhow::ensure!(
-        resp.status() == StatusCode::TOO_MANY_REQUESTS,
+        r.status == StatusCode::TOO_MANY_REQUESTS,
         "expected 429, got {}",
-        resp.status()
+        r.status
     );
-    let retry: u64 = resp
-        .headers()
-        .get("retry-after")
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse().ok())
+    let retry = r
+        .retry_after
         .ok_or_else(|| anyhow::anyhow!("no Retry-After in whole seconds"))?;
     anyhow::ensure!(retry >= 1, "Retry-After {retry}");
-    let body: Value = resp.json()?;
-    anyhow::ensure!(
-        body["error"]
-            .as_str()
-            .is_some_and(|e| e.contains("rate limit")),
-        "{body}"
-    );
-    anyhow::ensure!(body["field"].is_null(), "{body}");
+    let body = r
+        .body
+        .as_ref()
+        .ok_or_else(|| anyhow::anyhow!("not the JSON error body: {}", r.text))?;
+    anyhow::ensure!(body.error.contains("rate limit"), "{}", r.text);
+    anyhow::ensure!(body.field.is_none(), "{}", r.text);
     Ok(retry)
 }
 
@@ -115,49 +112,28 @@ fn a_flooding_agent_is_refused_with_429_and_changes_nothing_while_others_go_on()
         "--agent-burst",
         &BURST.to_string(),
     ])?;
-    let api = Api {
-        http: Client::builder().timeout(Duration::from_secs(30)).build()?,
-        url: server.url.clone(),
-        admin: server.admin_token.clone(),
-    };
-    let post = reqwest::Method::POST;
-    let m: MissionView = api
-        .req(post.clone(), "/api/missions", &api.admin)
-        .json(&spec())
-        .send()?
-        .error_for_status()?
-        .json()?;
-    let id = m.id;
-    let mut tokens = Vec::new();
+    let admin = server.admin()?;
+    let reader = admin.without_token();
+    let id = create_mission(&admin, &spec())?.id;
+    let mut agents = Vec::new();
     for _ in 0..2 {
-        let c: AgentCredentials = api
-            .req(
-                post.clone(),
-                &format!("/api/missions/{id}/agents"),
-                &api.admin,
-            )
-            .json(&json!({}))
-            .send()?
-            .error_for_status()?
-            .json()?;
-        tokens.push(c.token);
+        agents.push(admin.with_token(&register_agent(&admin, id)?.token));
     }
-    let mpath = format!("/api/missions/{id}/measurements");
 
     // Agent 0 floods with new readings: its burst is taken, then 429.
     let mut accepted = 0u64;
     let mut seq = 0;
     let retry = loop {
         anyhow::ensure!(seq < 50, "no 429 after {seq} requests");
-        let resp = api
-            .req(post.clone(), &mpath, &tokens[0])
-            .json(&measurement(0, seq))
-            .send()?;
+        let answer = agents[0].post_measurements(id, &measurement(0, seq));
         seq += 1;
-        if resp.status() == StatusCode::TOO_MANY_REQUESTS {
-            break refused(resp)?;
+        if answer
+            .as_ref()
+            .is_err_and(|e| e.status() == Some(StatusCode::TOO_MANY_REQUESTS))
+        {
+            break refused(answer)?;
         }
-        anyhow::ensure!(resp.status().is_success(), "{}", resp.status());
+        answer?;
         accepted += 1;
     };
     // The burst, and at most one more refilled while it was spent.
@@ -167,72 +143,78 @@ fn a_flooding_agent_is_refused_with_429_and_changes_nothing_while_others_go_on()
     );
 
     // While it is limited, every kind of agent request is refused and nothing changes.
-    let before = api.state(id)?;
-    let a0 = format!("/api/missions/{id}/agents/0");
-    let attempts: Vec<(reqwest::Method, String, Value)> = vec![
-        (post.clone(), mpath.clone(), measurement(0, 1000)),
-        (post.clone(), format!("{a0}/heartbeat"), telemetry(0.5)),
+    let before = state(&reader, id)?;
+    let a0 = &agents[0];
+    type Attempt<'a> = Box<dyn Fn() -> Result<(), ClientError> + 'a>;
+    let attempts: Vec<(&str, Attempt)> = vec![
         (
-            post.clone(),
-            format!("{a0}/proposals"),
-            json!({"step": 0, "plan": null}),
+            "POST measurements",
+            Box::new(|| a0.post_measurements(id, &measurement(0, 1000)).map(drop)),
         ),
-        (post.clone(), format!("{a0}/rejoin"), json!({})),
         (
-            reqwest::Method::PUT,
-            format!("/api/missions/{id}/truth"),
-            json!({"step": 0, "components": [vec![0.0; 192], vec![0.0; 192]]}),
+            "POST heartbeat",
+            Box::new(|| a0.heartbeat(id, 0, &telemetry(0.5))),
+        ),
+        (
+            "POST proposals",
+            Box::new(|| {
+                a0.propose(
+                    id,
+                    0,
+                    &Proposal {
+                        step: 0,
+                        plan: None,
+                    },
+                )
+                .map(drop)
+            }),
+        ),
+        ("POST rejoin", Box::new(|| a0.rejoin(id, 0).map(drop))),
+        (
+            "PUT truth",
+            Box::new(|| {
+                a0.put_truth(
+                    id,
+                    &TruthUpload {
+                        step: 0,
+                        components: vec![vec![0.0; 192], vec![0.0; 192]],
+                    },
+                )
+            }),
         ),
     ];
-    for (method, path, body) in &attempts {
+    for (what, attempt) in &attempts {
         for _ in 0..3 {
-            let resp = api
-                .req(method.clone(), path, &tokens[0])
-                .json(body)
-                .send()?;
-            refused(resp).map_err(|e| anyhow::anyhow!("{method} {path}: {e}"))?;
+            refused(attempt()).map_err(|e| anyhow::anyhow!("{what}: {e}"))?;
         }
     }
     // Reads are not limited.
-    api.get(&format!("/api/missions/{id}/steps/0"))?;
-    let after = api.state(id)?;
+    let _ = reader.step(id, 0)?;
+    let after = state(&reader, id)?;
     anyhow::ensure!(before == after, "a 429 changed the mission's state");
 
     // Agent 1 is not slowed by agent 0's flood: its whole burst goes through.
     for s in 0..BURST as u64 {
-        let resp = api
-            .req(post.clone(), &mpath, &tokens[1])
-            .json(&measurement(1, s))
-            .send()?;
-        anyhow::ensure!(resp.status().is_success(), "agent 1: {}", resp.status());
+        agents[1]
+            .post_measurements(id, &measurement(1, s))
+            .map_err(|e| anyhow::anyhow!("agent 1: {e}"))?;
     }
-    let resp = api
-        .req(post.clone(), &mpath, &tokens[0])
-        .json(&measurement(0, 1001))
-        .send()?;
-    refused(resp)?;
+    refused(agents[0].post_measurements(id, &measurement(0, 1001)))?;
 
     // After Retry-After, agent 0 is served again.
     std::thread::sleep(Duration::from_secs(retry));
-    let resp = api
-        .req(post.clone(), &mpath, &tokens[0])
-        .json(&measurement(0, seq))
-        .send()?;
-    anyhow::ensure!(
-        resp.status().is_success(),
-        "after Retry-After: {}",
-        resp.status()
-    );
+    agents[0]
+        .post_measurements(id, &measurement(0, seq))
+        .map_err(|e| anyhow::anyhow!("after Retry-After: {e}"))?;
     accepted += 1;
 
     // Exactly the answered readings were kept.
-    let agents: Vec<AgentView> =
-        serde_json::from_slice(&api.get(&format!("/api/missions/{id}/agents"))?)?;
+    let views = reader.agents(id)?;
     anyhow::ensure!(
-        agents[0].readings == accepted,
+        views[0].readings == accepted,
         "agent 0 has {} readings, {accepted} answered",
-        agents[0].readings
+        views[0].readings
     );
-    anyhow::ensure!(agents[1].readings == BURST as u64);
+    anyhow::ensure!(views[1].readings == BURST as u64);
     Ok(())
 }

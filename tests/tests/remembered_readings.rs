@@ -10,11 +10,10 @@
 //! fails at step 99), so a mission at the per-step maximum grew without bound.
 
 use anyhow::Context;
-use clarity_server::api::{AgentCredentials, MeasurementAck, StepState};
-use clarity_tests::{create_mission, small_mission_spec, start_server_with};
-use reqwest::blocking::Client;
+use clarity_server::api::{MeasurementAck, MeasurementBatch, Proposal, ReadingIn};
+use clarity_sim::client::{Client, ClientError, StatusCode};
+use clarity_tests::{create_mission, register_agent, small_mission_spec, start_server_with};
 use serde_json::{Value, json};
-use std::time::Duration;
 
 const ADMIN: &str = "remembered-readings-admin";
 /// The documented window: readings remembered whole, whatever their age, before old steps are
@@ -30,29 +29,41 @@ const PER_STEP: u64 = 100;
 const SPARSE: u64 = 2;
 
 /// Agent 0's readings of step `k` (times in (t_{k-1}, t_k], ΔT = 5 s), with `value`.
-fn contiguous(k: u64, value: f64) -> Vec<Value> {
+fn contiguous(k: u64, value: f64) -> Vec<ReadingIn> {
     (0..PER_STEP)
-        .map(|i| {
-            json!({"sequence": k * PER_STEP + i, "time": 5.0 * k as f64 - 0.04 * i as f64,
-                   "position": [1000.0 + 10.0 * i as f64, 1000.0], "values": [value]})
+        .map(|i| ReadingIn {
+            agent: None,
+            sequence: k * PER_STEP + i,
+            time: 5.0 * k as f64 - 0.04 * i as f64,
+            position: [1000.0 + 10.0 * i as f64, 1000.0],
+            values: vec![value],
         })
         .collect()
 }
 
 /// Agent 1's readings of step `k`, their sequences far apart (one interval each).
-fn sparse(k: u64) -> Vec<Value> {
+fn sparse(k: u64) -> Vec<ReadingIn> {
     (0..SPARSE)
-        .map(|j| {
-            json!({"sequence": 1000 * k + 500 * j, "time": 5.0 * k as f64 - j as f64,
-                   "position": [2000.0, 1500.0], "values": [0.25]})
+        .map(|j| ReadingIn {
+            agent: None,
+            sequence: 1000 * k + 500 * j,
+            time: 5.0 * k as f64 - j as f64,
+            position: [2000.0, 1500.0],
+            values: vec![0.25],
         })
         .collect()
+}
+
+/// The status of a refusal (`None` for a success).
+fn status(answer: &Result<MeasurementAck, ClientError>) -> Option<StatusCode> {
+    answer.as_ref().err().and_then(ClientError::status)
 }
 
 #[test]
 fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
-    let http = Client::builder().timeout(Duration::from_secs(60)).build()?;
+    let admin = server.admin()?;
+    let reader = admin.without_token();
     let mut spec = small_mission_spec(
         "remembered readings",
         1,
@@ -61,27 +72,23 @@ fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> an
     );
     spec["grid"] = json!({"dx_m": 500.0, "dy_m": 500.0});
     spec["safety"]["separation_m"] = json!(10.0);
-    let m = create_mission(&http, &server.url, ADMIN, &spec)?;
-    let url = format!("{}/api/missions/{}", server.url, m.id);
-    let agents: Vec<AgentCredentials> = (0..2)
-        .map(|_| -> anyhow::Result<AgentCredentials> {
-            Ok(http
-                .post(format!("{url}/agents"))
-                .bearer_auth(ADMIN)
-                .json(&json!({}))
-                .send()?
-                .error_for_status()?
-                .json()?)
-        })
+    let id = create_mission(&admin, &spec)?.id;
+    let agents: Vec<Client> = (0..2)
+        .map(|_| Ok(admin.with_token(&register_agent(&admin, id)?.token)))
         .collect::<anyhow::Result<_>>()?;
-    let post = |agent: usize, step: Option<u64>, readings: Vec<Value>| {
-        http.post(format!("{url}/measurements"))
-            .bearer_auth(&agents[agent].token)
-            .json(&json!({"agent": agent, "step": step, "readings": readings}))
-            .send()
+    let post = |agent: u32, step: Option<u64>, readings: Vec<ReadingIn>| {
+        agents[agent as usize].post_measurements(
+            id,
+            &MeasurementBatch {
+                agent,
+                step,
+                readings,
+            },
+        )
     };
     let remembered = || -> anyhow::Result<(u64, u64)> {
-        let v: Value = http.get(&url).send()?.error_for_status()?.json()?;
+        // As JSON: the view must have the counts (a typed view would default them to 0).
+        let v: Value = reader.get(&format!("/api/missions/{id}"))?;
         let readings = v["remembered_readings"]
             .as_u64()
             .with_context(|| format!("the mission's view has no remembered_readings: {v}"))?;
@@ -96,11 +103,9 @@ fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> an
     let bound = (WINDOW, 1 + INTERVALS);
     let mut most = (0, 0);
     for k in 0..STEPS {
-        let s: StepState = http
-            .get(format!("{url}/steps/{k}"))
-            .send()?
-            .error_for_status()?
-            .json()?;
+        let s = reader
+            .step(id, k)?
+            .ok_or_else(|| anyhow::anyhow!("step {k} was not ready within the long poll"))?;
         assert_eq!(s.step, k);
         let (r, i) = remembered()?;
         assert!(
@@ -110,15 +115,18 @@ fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> an
         most = (most.0.max(r), most.1.max(i));
         // Lockstep: both proposals wait for each other.
         std::thread::scope(|scope| -> anyhow::Result<()> {
-            let proposals: Vec<_> = (0..2)
-                .map(|a| {
-                    let (http, url, token) = (&http, &url, &agents[a].token);
+            let proposals: Vec<_> = (0u32..)
+                .zip(&agents)
+                .map(|(a, agent)| {
                     scope.spawn(move || -> anyhow::Result<()> {
-                        http.post(format!("{url}/agents/{a}/proposals"))
-                            .bearer_auth(token)
-                            .json(&json!({"step": k, "plan": null}))
-                            .send()?
-                            .error_for_status()?;
+                        agent.propose(
+                            id,
+                            a,
+                            &Proposal {
+                                step: k,
+                                plan: None,
+                            },
+                        )?;
                         Ok(())
                     })
                 })
@@ -129,15 +137,13 @@ fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> an
             }
             Ok(())
         })?;
-        let ack: MeasurementAck = post(0, Some(k + 1), contiguous(k + 1, 0.5))?
-            .error_for_status()?
-            .json()?;
+        let ack = post(0, Some(k + 1), contiguous(k + 1, 0.5))?;
         assert_eq!(ack.accepted as u64, PER_STEP);
-        post(1, Some(k + 1), sparse(k + 1))?.error_for_status()?;
+        post(1, Some(k + 1), sparse(k + 1))?;
         if k == 50 {
             // Nothing forgotten yet: a resend of step 1 with other content is a 409.
-            let r = post(0, None, contiguous(1, 0.75))?;
-            assert_eq!(r.status().as_u16(), 409, "{}", r.text()?);
+            let r = post(0, None, contiguous(1, 0.75));
+            assert_eq!(status(&r), Some(StatusCode::CONFLICT), "{r:?}");
         }
     }
     let total = STEPS * (PER_STEP + SPARSE);
@@ -152,31 +158,34 @@ fn remembered_readings_stay_bounded_and_old_resends_are_still_duplicates() -> an
     );
 
     // A resend of step 1's readings, long assimilated: duplicates, for both agents.
-    let ack: MeasurementAck = post(0, None, contiguous(1, 0.5))?
-        .error_for_status()?
-        .json()?;
+    let ack = post(0, None, contiguous(1, 0.5))?;
     assert_eq!((ack.accepted, ack.duplicates as u64), (0, PER_STEP));
-    let ack: MeasurementAck = post(1, None, sparse(1))?.error_for_status()?.json()?;
+    let ack = post(1, None, sparse(1))?;
     assert_eq!((ack.accepted, ack.duplicates as u64), (0, SPARSE));
 
     // Remembered whole: the same content is a duplicate, other content a 409.
     let recent = STEPS - 3;
-    let ack: MeasurementAck = post(0, None, contiguous(recent, 0.5))?
-        .error_for_status()?
-        .json()?;
+    let ack = post(0, None, contiguous(recent, 0.5))?;
     assert_eq!(ack.duplicates as u64, PER_STEP);
-    let r = post(0, None, contiguous(recent, 0.75))?;
-    let status = r.status().as_u16();
-    let body: Value = r.json()?;
-    assert_eq!(status, 409, "{body}");
-    assert_eq!(body["field"], "readings[0].sequence", "{body}");
+    let r = post(0, None, contiguous(recent, 0.75));
+    assert_eq!(status(&r), Some(StatusCode::CONFLICT), "{r:?}");
+    let field = r
+        .as_ref()
+        .err()
+        .and_then(|e| e.error_body()?.field.as_deref());
+    assert_eq!(field, Some("readings[0].sequence"), "{r:?}");
 
     // An old sequence with a new time is another reading reusing the sequence: 409, not taken.
     let t = 5.0 * STEPS as f64 + 1.0;
-    let reuse =
-        json!({"sequence": PER_STEP, "time": t, "position": [1000.0, 1000.0], "values": [0.5]});
-    let r = post(0, None, vec![reuse])?;
-    assert_eq!(r.status().as_u16(), 409, "{}", r.text()?);
+    let reuse = ReadingIn {
+        agent: None,
+        sequence: PER_STEP,
+        time: t,
+        position: [1000.0, 1000.0],
+        values: vec![0.5],
+    };
+    let r = post(0, None, vec![reuse]);
+    assert_eq!(status(&r), Some(StatusCode::CONFLICT), "{r:?}");
     let (r, i) = remembered()?;
     assert!(r <= bound.0 && i <= bound.1, "{r} readings, {i} intervals");
     Ok(())

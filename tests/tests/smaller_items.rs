@@ -9,9 +9,10 @@
 //! - `--web` serves only regular files inside the folder: no dotfiles, no symbolic links.
 //! - A server bound to `[::]` sees `::ffff:127.0.0.1` as loopback.
 
-use clarity_server::api::{AgentCredentials, MissionView};
+use clarity_server::api::{AgentCredentials, MissionView, RegisterAgent};
+use clarity_sim::client::{Client, Method, RawAnswer, StatusCode};
 use clarity_tests::start_server_with;
-use reqwest::blocking::Client;
+use serde::Serialize;
 use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 
@@ -37,39 +38,40 @@ fn spec(cols: u32, rows: u32) -> Value {
     })
 }
 
+/// An answer's status and body: JSON, else its text.
+fn answer(r: RawAnswer) -> (u16, Value) {
+    let status = r.status.as_u16();
+    (status, r.json().unwrap_or_else(|_| Value::String(r.text())))
+}
+
+/// Every request with its exact status: a client holding the admin token.
 struct Api {
-    http: Client,
-    url: String,
+    admin: Client,
 }
 
 impl Api {
-    fn send(&self, req: reqwest::blocking::RequestBuilder) -> anyhow::Result<(u16, Value)> {
-        let r = req.send()?;
-        let status = r.status().as_u16();
-        let text = r.text()?;
-        Ok((
-            status,
-            serde_json::from_str(&text).unwrap_or(Value::String(text)),
-        ))
+    fn send(
+        &self,
+        client: &Client,
+        method: Method,
+        path: &str,
+        body: Option<&impl Serialize>,
+    ) -> anyhow::Result<(u16, Value)> {
+        Ok(answer(client.send_json(method, path, body)?))
     }
 
     fn mission(&self, spec: &Value) -> anyhow::Result<MissionView> {
-        let (s, v) = self.send(
-            self.http
-                .post(format!("{}/api/missions", self.url))
-                .bearer_auth(ADMIN)
-                .json(spec),
-        )?;
+        let (s, v) = self.send(&self.admin, Method::POST, "/api/missions", Some(spec))?;
         anyhow::ensure!(s == 201, "{s} {v}");
         Ok(serde_json::from_value(v)?)
     }
 
     fn agent(&self, id: u64) -> anyhow::Result<AgentCredentials> {
         let (s, v) = self.send(
-            self.http
-                .post(format!("{}/api/missions/{id}/agents", self.url))
-                .bearer_auth(ADMIN)
-                .json(&json!({})),
+            &self.admin,
+            Method::POST,
+            &format!("/api/missions/{id}/agents"),
+            Some(&RegisterAgent::default()),
         )?;
         anyhow::ensure!(s == 201, "{s} {v}");
         Ok(serde_json::from_value(v)?)
@@ -87,20 +89,16 @@ fn plan(positions: &[[f64; 2]]) -> Value {
 fn plans_are_checked_against_the_domain_and_the_no_fly_zones() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
     let api = Api {
-        http: Client::builder().timeout(Duration::from_secs(30)).build()?,
-        url: server.url.clone(),
+        admin: server.admin()?,
     };
     let m = api.mission(&spec(16, 12))?;
-    let c = api.agent(m.id)?;
+    let agent = api.admin.with_token(&api.agent(m.id)?.token);
     let propose = |p: Value| {
         api.send(
-            api.http
-                .post(format!(
-                    "{}/api/missions/{}/agents/0/proposals",
-                    api.url, m.id
-                ))
-                .bearer_auth(&c.token)
-                .json(&json!({"step": 0, "plan": p})),
+            &agent,
+            Method::POST,
+            &format!("/api/missions/{}/agents/0/proposals", m.id),
+            Some(&json!({"step": 0, "plan": p})),
         )
     };
     // Through the zone at (2000, 1500) r 300, both ends outside it.
@@ -132,18 +130,18 @@ fn plans_are_checked_against_the_domain_and_the_no_fly_zones() -> anyhow::Result
 fn truths_are_not_overwritten_and_a_non_finite_rmse_has_one_form() -> anyhow::Result<()> {
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--admin-token", ADMIN])?;
     let api = Api {
-        http: Client::builder().timeout(Duration::from_secs(30)).build()?,
-        url: server.url.clone(),
+        admin: server.admin()?,
     };
+    let reader = api.admin.without_token();
     let m = api.mission(&spec(16, 12))?;
-    let c = api.agent(m.id)?;
+    let agent = api.admin.with_token(&api.agent(m.id)?.token);
     let truth = |v: f64| json!({"step": 0, "components": [vec![v; 192], vec![v; 192]]});
     let put = |body: Value| {
         api.send(
-            api.http
-                .put(format!("{}/api/missions/{}/truth", api.url, m.id))
-                .bearer_auth(&c.token)
-                .json(&body),
+            &agent,
+            Method::PUT,
+            &format!("/api/missions/{}/truth", m.id),
+            Some(&body),
         )
     };
     // Finite, but its squared error is not: the RMSE is +inf.
@@ -152,35 +150,22 @@ fn truths_are_not_overwritten_and_a_non_finite_rmse_has_one_form() -> anyhow::Re
     let (s, v) = put(truth(0.5))?;
     assert_eq!(s, 409, "{v}");
     assert_eq!(v["field"], "components", "{v}");
-    let history: Vec<Value> = api
-        .http
-        .get(format!("{}/api/missions/{}/history", api.url, m.id))
-        .send()?
-        .json()?;
+    // As JSON: the RMSE is there, as null.
+    let history: Vec<Value> = reader.get(&format!("/api/missions/{}/history", m.id))?;
     assert_eq!(history[0]["rmse"], Value::Null, "{:?}", history[0]);
-    let csv = api
-        .http
-        .get(format!("{}/api/missions/{}/series.csv", api.url, m.id))
-        .send()?
-        .text()?;
+    let csv = reader.series_csv(m.id)?;
     let row = csv.lines().nth(1).unwrap_or_default();
     assert!(row.ends_with(','), "the RMSE cell is empty: {row:?}");
     assert!(!csv.contains("inf") && !csv.contains("NaN"), "{csv}");
 
     // A step no mission reaches is gone at once.
     let t = Instant::now();
-    let (s, v) = api.send(api.http.get(format!(
-        "{}/api/missions/{}/steps/18446744073709551615",
-        api.url, m.id
-    )))?;
-    assert_eq!(s, 410, "{v}");
+    let e = reader.step(m.id, u64::MAX).expect_err("gone");
+    assert_eq!(e.status(), Some(StatusCode::GONE), "{e}");
     assert!(t.elapsed() < Duration::from_secs(2));
     // So is one past the mission's last (600 s of 5 s steps).
-    let (s, v) = api.send(
-        api.http
-            .get(format!("{}/api/missions/{}/steps/121", api.url, m.id)),
-    )?;
-    assert_eq!(s, 410, "{v}");
+    let e = reader.step(m.id, 121).expect_err("gone");
+    assert_eq!(e.status(), Some(StatusCode::GONE), "{e}");
     Ok(())
 }
 
@@ -204,11 +189,9 @@ fn a_mission_that_no_longer_fits_the_budget_at_restart_is_skipped_and_the_rest_s
             budget,
         ])
     };
-    let http = Client::builder().timeout(Duration::from_secs(30)).build()?;
     let mut server = start("100000000")?;
     let api = Api {
-        http: http.clone(),
-        url: server.url.clone(),
+        admin: server.admin()?,
     };
     // 192 points (3 × 0.3 MB of covariance) and 1 200 points (3 × 11.5 MB).
     let small = api.mission(&spec(16, 12))?;
@@ -216,19 +199,13 @@ fn a_mission_that_no_longer_fits_the_budget_at_restart_is_skipped_and_the_rest_s
     server.stop(Duration::from_secs(10))?;
 
     let mut server = start("2000000")?;
-    let list: Vec<MissionView> = http
-        .get(format!("{}/api/missions", server.url))
-        .send()?
-        .json()?;
+    let list = server.client()?.missions()?;
     let ids: Vec<u64> = list.iter().map(|m| m.id).collect();
     assert_eq!(ids, vec![small.id], "the big mission is skipped");
     server.stop(Duration::from_secs(10))?;
     // Still in the file: with the budget back, it is restored.
     let mut server = start("100000000")?;
-    let list: Vec<MissionView> = http
-        .get(format!("{}/api/missions", server.url))
-        .send()?
-        .json()?;
+    let list = server.client()?.missions()?;
     let ids: Vec<u64> = list.iter().map(|m| m.id).collect();
     assert_eq!(ids, vec![small.id, big.id]);
     server.stop(Duration::from_secs(10))?;
@@ -256,10 +233,10 @@ fn the_dashboard_folder_serves_only_its_regular_files() -> anyhow::Result<()> {
     std::os::unix::fs::symlink(std::env::temp_dir(), dir.join("tmp"))?;
     let web = dir.display().to_string();
     let server = start_server_with(&["--bind", "127.0.0.1:0", "--web", &web])?;
-    let http = Client::new();
+    let reader = server.client()?;
     let get = |path: &str| -> anyhow::Result<(u16, String)> {
-        let r = http.get(format!("{}{path}", server.url)).send()?;
-        Ok((r.status().as_u16(), r.text()?))
+        let r = reader.raw(Method::GET, path, None, None)?;
+        Ok((r.status.as_u16(), r.text()))
     };
     assert_eq!(get("/")?.0, 200);
     assert_eq!(get("/index.html")?.0, 200);
@@ -294,9 +271,12 @@ fn a_server_bound_to_every_ipv6_address_sees_mapped_ipv4_loopback_as_loopback() 
     let server = start_server_with(&["--bind", "[::]:0", "--admin-token", ADMIN])?;
     let port = server.url.rsplit(':').next().unwrap_or("0").to_string();
     // An IPv4 client of a dual-stack socket: the server sees ::ffff:127.0.0.1.
-    let r = Client::new()
-        .get(format!("http://127.0.0.1:{port}/api/missions"))
-        .send()?;
-    assert_eq!(r.status().as_u16(), 200, "{}", r.text()?);
+    let r = Client::new(&format!("http://127.0.0.1:{port}"))?.raw(
+        Method::GET,
+        "/api/missions",
+        None,
+        None,
+    )?;
+    assert_eq!(r.status.as_u16(), 200, "{}", r.text());
     Ok(())
 }

@@ -10,9 +10,11 @@
 //!   server starts anyway, quarantines the entries (moved to the `quarantine` table with their
 //!   reason), skips the unreadable mission, and serves the rest as before.
 
-use clarity_server::api::{AgentCredentials, AgentView, MissionView};
-use clarity_tests::start_server_with;
-use reqwest::blocking::{Client, Response};
+use clarity_server::api::{
+    AgentCredentials, ErrorBody, MeasurementAck, MeasurementBatch, MissionView, ReadingIn,
+};
+use clarity_sim::client::{Client, ClientError, StatusCode};
+use clarity_tests::{create_mission, register_agent, start_server_with};
 use serde_json::{Value, json};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -40,68 +42,73 @@ fn spec(clock: Value) -> Value {
     })
 }
 
+/// The server's clients: `admin` with the admin token.
 struct Api {
-    http: Client,
-    url: String,
+    admin: Client,
 }
 
 impl Api {
     fn new(url: &str) -> anyhow::Result<Self> {
         Ok(Self {
-            http: Client::builder().timeout(Duration::from_secs(60)).build()?,
-            url: url.to_string(),
+            admin: Client::new(url)?.with_token(ADMIN),
         })
     }
 
-    fn post(&self, path: &str, token: &str, body: &Value) -> anyhow::Result<Response> {
-        Ok(self
-            .http
-            .post(format!("{}{path}", self.url))
-            .bearer_auth(token)
-            .json(body)
-            .send()?)
-    }
-
-    fn get<T: serde::de::DeserializeOwned>(&self, path: &str) -> anyhow::Result<T> {
-        let r = self
-            .http
-            .get(format!("{}{path}", self.url))
-            .bearer_auth(ADMIN)
-            .send()?;
-        anyhow::ensure!(r.status().is_success(), "GET {path}: {}", r.status());
-        Ok(r.json()?)
+    fn post(
+        &self,
+        id: u64,
+        token: &str,
+        batch: &MeasurementBatch,
+    ) -> Result<MeasurementAck, ClientError> {
+        self.admin.with_token(token).post_measurements(id, batch)
     }
 
     fn mission(&self, clock: Value) -> anyhow::Result<MissionView> {
-        let r = self.post("/api/missions", ADMIN, &spec(clock))?;
-        anyhow::ensure!(r.status().is_success(), "create: {}", r.status());
-        Ok(r.json()?)
+        create_mission(&self.admin, &spec(clock))
     }
 
     fn agent(&self, id: u64) -> anyhow::Result<AgentCredentials> {
-        let r = self.post(&format!("/api/missions/{id}/agents"), ADMIN, &json!({}))?;
-        anyhow::ensure!(r.status().is_success(), "register: {}", r.status());
-        Ok(r.json()?)
+        register_agent(&self.admin, id)
     }
 }
 
 /// `n` readings of `agent` from sequence `first`, all at mission time 4 s (inside step 1).
-fn batch(agent: u32, first: u64, n: usize) -> Value {
-    let readings: Vec<Value> = (0..n as u64)
+fn batch(agent: u32, first: u64, n: usize) -> MeasurementBatch {
+    let readings = (0..n as u64)
         .map(|i| {
             let s = first + i;
-            json!({"sequence": s, "time": 4.0,
-                   "position": [10.0 + (s % 397) as f64 * 10.0, 10.0 + (s / 397 % 297) as f64 * 10.0],
-                   "values": [0.25]})
+            ReadingIn {
+                agent: None,
+                sequence: s,
+                time: 4.0,
+                position: [
+                    10.0 + (s % 397) as f64 * 10.0,
+                    10.0 + (s / 397 % 297) as f64 * 10.0,
+                ],
+                values: vec![0.25],
+            }
         })
         .collect();
-    json!({"agent": agent, "readings": readings})
+    MeasurementBatch {
+        agent,
+        step: None,
+        readings,
+    }
 }
 
 /// The refusal's status and its JSON body.
-fn refusal(r: Response) -> anyhow::Result<(u16, Value)> {
-    let status = r.status().as_u16();
-    Ok((status, r.json()?))
+fn refusal(r: Result<MeasurementAck, ClientError>) -> anyhow::Result<(u16, ErrorBody)> {
+    match r {
+        Err(ClientError::Refused(r)) => {
+            let body = r
+                .body
+                .clone()
+                .ok_or_else(|| anyhow::anyhow!("{}: not the JSON error body", r))?;
+            Ok((r.status.as_u16(), body))
+        }
+        Err(e) => Err(e.into()),
+        Ok(ack) => anyhow::bail!("accepted: {ack:?}"),
+    }
 }
 
 #[test]
@@ -115,13 +122,12 @@ fn readings_past_the_per_step_limits_are_refused_naming_the_limit_and_the_rest_a
     let agents: Vec<AgentCredentials> = (0..11)
         .map(|_| api.agent(id))
         .collect::<anyhow::Result<_>>()?;
-    let path = format!("/api/missions/{id}/measurements");
 
     // One request of the documented maximum batch, all at one time: more than a step may take.
-    let (status, body) = refusal(api.post(&path, &agents[0].token, &batch(0, 0, 10_000))?)?;
-    assert_eq!(status, 413, "{body}");
-    assert_eq!(body["field"], "readings", "{body}");
-    let error = body["error"].as_str().unwrap_or_default();
+    let (status, body) = refusal(api.post(id, &agents[0].token, &batch(0, 0, 10_000)))?;
+    assert_eq!(status, 413, "{body:?}");
+    assert_eq!(body.field.as_deref(), Some("readings"), "{body:?}");
+    let error = body.error.as_str();
     assert!(
         error.contains(&PER_AGENT.to_string()) && error.contains("per agent per step"),
         "{error}"
@@ -129,35 +135,28 @@ fn readings_past_the_per_step_limits_are_refused_naming_the_limit_and_the_rest_a
 
     // Up to the agent's limit in two requests, then one more is refused with 429.
     for (first, n) in [(0, 600), (600, 400)] {
-        let r = api.post(&path, &agents[0].token, &batch(0, first, n))?;
-        anyhow::ensure!(r.status().is_success(), "{}: {}", r.status(), r.text()?);
+        api.post(id, &agents[0].token, &batch(0, first, n))?;
     }
-    let (status, body) = refusal(api.post(&path, &agents[0].token, &batch(0, 1_000, 1))?)?;
-    assert_eq!(status, 429, "{body}");
-    assert_eq!(body["field"], "readings", "{body}");
-    assert!(
-        body["error"]
-            .as_str()
-            .is_some_and(|e| e.contains("per agent per step")),
-        "{body}"
-    );
+    let (status, body) = refusal(api.post(id, &agents[0].token, &batch(0, 1_000, 1)))?;
+    assert_eq!(status, 429, "{body:?}");
+    assert_eq!(body.field.as_deref(), Some("readings"), "{body:?}");
+    assert!(body.error.contains("per agent per step"), "{body:?}");
 
     // Nine more agents fill the mission's limit; the eleventh is refused naming the mission's.
     for (a, c) in agents.iter().enumerate().take(10).skip(1) {
-        let r = api.post(&path, &c.token, &batch(a as u32, 0, PER_AGENT))?;
-        anyhow::ensure!(r.status().is_success(), "agent {a}: {}", r.status());
+        api.post(id, &c.token, &batch(a as u32, 0, PER_AGENT))
+            .map_err(|e| anyhow::anyhow!("agent {a}: {e}"))?;
     }
-    let (status, body) = refusal(api.post(&path, &agents[10].token, &batch(10, 0, 1))?)?;
-    assert_eq!(status, 429, "{body}");
+    let (status, body) = refusal(api.post(id, &agents[10].token, &batch(10, 0, 1)))?;
+    assert_eq!(status, 429, "{body:?}");
     assert!(
-        body["error"]
-            .as_str()
-            .is_some_and(|e| e.contains(&format!("limit of {PER_MISSION} readings per step"))),
-        "{body}"
+        body.error
+            .contains(&format!("limit of {PER_MISSION} readings per step")),
+        "{body:?}"
     );
 
     // The refusals changed nothing: exactly the accepted readings are counted.
-    let views: Vec<AgentView> = api.get(&format!("/api/missions/{id}/agents"))?;
+    let views = api.admin.agents(id)?;
     let counts: Vec<u64> = views.iter().map(|v| v.readings).collect();
     let mut expected = vec![PER_AGENT as u64; 10];
     expected.push(0);
@@ -168,24 +167,20 @@ fn readings_past_the_per_step_limits_are_refused_naming_the_limit_and_the_rest_a
     let until = created + Duration::from_secs(60);
     loop {
         let t = Instant::now();
-        let _: Value = api.get(&format!("/api/missions/{id}/point?x=2000&y=1500"))?;
+        let _ = api.admin.point(id, 2000.0, 1500.0, None)?;
         assert!(
             t.elapsed() < Duration::from_secs(5),
             "a point query took {:?}",
             t.elapsed()
         );
-        let v: MissionView = api.get(&format!("/api/missions/{id}"))?;
+        let v = api.admin.mission(id)?;
         if v.step >= 1 {
             break;
         }
         anyhow::ensure!(Instant::now() < until, "step 1 was not assimilated in 60 s");
         std::thread::sleep(Duration::from_millis(200));
     }
-    let metrics: String = api
-        .http
-        .get(format!("{}/metrics", server.url))
-        .send()?
-        .text()?;
+    let metrics = api.admin.without_token().metrics()?;
     assert!(
         metrics.contains(&format!(
             "clarity_measurements_total{{mission=\"{id}\"}} {PER_MISSION}"
@@ -240,17 +235,9 @@ fn a_restore_quarantines_entries_it_cannot_apply_and_skips_missions_it_cannot_re
     let api = Api::new(&server.url)?;
     let m = api.mission(lockstep.clone())?;
     let c = api.agent(m.id)?;
-    let r = api.post(
-        &format!("/api/missions/{}/measurements", m.id),
-        &c.token,
-        &batch(0, 0, 5),
-    )?;
-    anyhow::ensure!(r.status().is_success(), "{}", r.status());
-    let before: String = api
-        .http
-        .get(format!("{}/api/missions/{}/maps/clarity", server.url, m.id))
-        .send()?
-        .text()?;
+    api.post(m.id, &c.token, &batch(0, 0, 5))?;
+    let clarity = format!("/api/missions/{}/maps/clarity", m.id);
+    let before = api.admin.without_token().get_bytes(&clarity)?;
     server.stop(Duration::from_secs(10))?;
 
     // What an older server journaled: 20,000 readings in one step, and an entry that does not
@@ -296,35 +283,22 @@ fn a_restore_quarantines_entries_it_cannot_apply_and_skips_missions_it_cannot_re
         started.elapsed()
     );
     let api = Api::new(&server.url)?;
-    let v: MissionView = api.get(&format!("/api/missions/{}", m.id))?;
+    let v = api.admin.mission(m.id)?;
     assert_eq!(v.error, None);
-    let views: Vec<AgentView> = api.get(&format!("/api/missions/{}/agents", m.id))?;
+    let views = api.admin.agents(m.id)?;
     assert_eq!(
         views[0].readings, 5,
         "the quarantined readings are not counted"
     );
-    let after: String = api
-        .http
-        .get(format!("{}/api/missions/{}/maps/clarity", server.url, m.id))
-        .send()?
-        .text()?;
+    let after = api.admin.without_token().get_bytes(&clarity)?;
     assert_eq!(after, before, "the maps are those before the restart");
-    let skipped = api
-        .http
-        .get(format!("{}/api/missions/{}", server.url, m.id + 1))
-        .bearer_auth(ADMIN)
-        .send()?;
-    assert_eq!(skipped.status().as_u16(), 404);
+    let skipped = api.admin.mission(m.id + 1).expect_err("skipped");
+    assert_eq!(skipped.status(), Some(StatusCode::NOT_FOUND), "{skipped}");
     // A new mission does not take the skipped one's id.
     let fresh = api.mission(lockstep)?;
     assert!(fresh.id > m.id + 1, "new mission {}", fresh.id);
     // The agent goes on where it was.
-    let r = api.post(
-        &format!("/api/missions/{}/measurements", m.id),
-        &c.token,
-        &batch(0, 5, 5),
-    )?;
-    anyhow::ensure!(r.status().is_success(), "{}", r.status());
+    api.post(m.id, &c.token, &batch(0, 5, 5))?;
     server.stop(Duration::from_secs(10))?;
 
     let conn = rusqlite::Connection::open(&db)?;

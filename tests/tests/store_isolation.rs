@@ -10,8 +10,8 @@
 //! on the same database it is running as before.
 
 use clarity_server::api::{AgentCredentials, MissionStatus, MissionView, Phase};
-use clarity_tests::start_server_with;
-use reqwest::blocking::Client;
+use clarity_sim::client::{Client, Method};
+use clarity_tests::{create_mission, register_agent, start_server_with};
 use serde_json::{Value, json};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -37,14 +37,10 @@ fn spec(clock: Value) -> Value {
     })
 }
 
-fn post(http: &Client, url: &str, token: &str, body: &Value) -> anyhow::Result<(u16, String)> {
-    let r = http.post(url).bearer_auth(token).json(body).send()?;
-    Ok((r.status().as_u16(), r.text()?))
-}
-
-fn created<T: serde::de::DeserializeOwned>(answer: (u16, String)) -> anyhow::Result<T> {
-    anyhow::ensure!(answer.0 < 300, "{} {}", answer.0, answer.1);
-    Ok(serde_json::from_str(&answer.1)?)
+/// Any answer to `POST body` with `client`'s token: its exact status and text.
+fn post(client: &Client, path: &str, body: &Value) -> anyhow::Result<(u16, String)> {
+    let r = client.send_json(Method::POST, path, Some(body))?;
+    Ok((r.status.as_u16(), r.text()))
 }
 
 fn readings(agent: u32, n: u64) -> Value {
@@ -75,20 +71,13 @@ fn deleting_a_mission_mid_step_never_finishes_another_and_memory_and_file_agree(
         &db_arg,
     ];
     let mut server = start_server_with(&args)?;
-    let url = server.url.clone();
-    let http = Client::builder().timeout(Duration::from_secs(60)).build()?;
-    let missions = format!("{url}/api/missions");
+    let admin = server.admin()?;
+    let reader = admin.without_token();
+    let missions = "/api/missions";
     let lockstep = json!({"mode": "lockstep", "deadline_s": 600.0});
-    let one: MissionView = created(post(&http, &missions, ADMIN, &spec(lockstep))?)?;
+    let one: MissionView = create_mission(&admin, &spec(lockstep))?;
     let writers: Vec<AgentCredentials> = (0..4)
-        .map(|_| {
-            created(post(
-                &http,
-                &format!("{missions}/{}/agents", one.id),
-                ADMIN,
-                &json!({}),
-            )?)
-        })
+        .map(|_| register_agent(&admin, one.id))
         .collect::<anyhow::Result<_>>()?;
 
     // Mission 1's writers: the same reading again and again, each a journaled duplicate.
@@ -96,16 +85,16 @@ fn deleting_a_mission_mid_step_never_finishes_another_and_memory_and_file_agree(
     let threads: Vec<_> = writers
         .iter()
         .map(|c| {
-            let (http, stop) = (http.clone(), stop.clone());
+            let stop = stop.clone();
             let path = format!("{missions}/{}/measurements", one.id);
-            let (agent, token) = (c.agent, c.token.clone());
+            let (agent, client) = (c.agent, admin.with_token(&c.token));
             std::thread::spawn(move || -> Vec<String> {
                 let body = json!({"agent": agent, "readings": [
                     {"sequence": 0, "time": 1.0, "position": [100.0, 100.0], "values": [0.5]}]});
                 let mut failures = Vec::new();
                 let until = Instant::now() + Duration::from_secs(120);
                 while !stop.load(Ordering::Relaxed) && Instant::now() < until {
-                    match post(&http, &path, &token, &body) {
+                    match post(&client, &path, &body) {
                         Ok((200, _)) => {}
                         Ok((s, text)) => failures.push(format!("{s} {text}")),
                         Err(e) => failures.push(e.to_string()),
@@ -118,26 +107,20 @@ fn deleting_a_mission_mid_step_never_finishes_another_and_memory_and_file_agree(
 
     for round in 0..3 {
         let accelerated = json!({"mode": "accelerated", "factor": 1.0});
-        let two: MissionView = created(post(&http, &missions, ADMIN, &spec(accelerated))?)?;
+        let two = create_mission(&admin, &spec(accelerated))?;
         let born = Instant::now();
         for a in 0..10u32 {
-            let c: AgentCredentials = created(post(
-                &http,
-                &format!("{missions}/{}/agents", two.id),
-                ADMIN,
-                &json!({}),
-            )?)?;
+            let c = register_agent(&admin, two.id)?;
             let (s, text) = post(
-                &http,
+                &admin.with_token(&c.token),
                 &format!("{missions}/{}/measurements", two.id),
-                &c.token,
                 &readings(a, 1_000),
             )?;
             anyhow::ensure!(s == 200, "round {round}: {s} {text}");
         }
         // Step 1 closes 5 s after creation; delete mission 2 while the filter runs it.
         loop {
-            let v: MissionView = http.get(format!("{missions}/{}", two.id)).send()?.json()?;
+            let v = reader.mission(two.id)?;
             if v.step == 0 && v.phase == Phase::Assimilating {
                 break;
             }
@@ -149,11 +132,13 @@ fn deleting_a_mission_mid_step_never_finishes_another_and_memory_and_file_agree(
             );
             std::thread::sleep(Duration::from_millis(20));
         }
-        let r = http
-            .delete(format!("{missions}/{}", two.id))
-            .bearer_auth(ADMIN)
-            .send()?;
-        anyhow::ensure!(r.status().as_u16() == 204, "delete: {}", r.status());
+        let r = admin.raw(
+            Method::DELETE,
+            &format!("{missions}/{}", two.id),
+            None,
+            None,
+        )?;
+        anyhow::ensure!(r.status.as_u16() == 204, "delete: {}", r.status);
         // The step's filter work ends (about 1.6 s) and its driver publishes it.
         std::thread::sleep(Duration::from_secs(3));
     }
@@ -162,7 +147,7 @@ fn deleting_a_mission_mid_step_never_finishes_another_and_memory_and_file_agree(
     for t in threads {
         failures.extend(t.join().map_err(|_| anyhow::anyhow!("a writer panicked"))?);
     }
-    let v: MissionView = http.get(format!("{missions}/{}", one.id)).send()?.json()?;
+    let v = reader.mission(one.id)?;
     assert!(
         failures.is_empty(),
         "mission 1's writers were refused {} times, first: {:?}",
@@ -175,10 +160,7 @@ fn deleting_a_mission_mid_step_never_finishes_another_and_memory_and_file_agree(
     // Memory and file agree: restarted on the same database, mission 1 is running as it was.
     server.stop(Duration::from_secs(10))?;
     let mut server = start_server_with(&args)?;
-    let list: Vec<MissionView> = http
-        .get(format!("{}/api/missions", server.url))
-        .send()?
-        .json()?;
+    let list = server.client()?.missions()?;
     let ids: Vec<u64> = list.iter().map(|m| m.id).collect();
     assert_eq!(ids, vec![one.id], "only mission 1 is stored");
     assert_eq!(

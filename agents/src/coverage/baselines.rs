@@ -10,9 +10,10 @@
 //!   time is known without replaying the stream.
 
 use super::{
-    CoverageController, CoverageError, CoverageMaps, FleetView, SafeCommand, go_to, point, positive,
+    CoverageController, CoverageError, CoverageMaps, FleetContext, SafeCommand, go_to, point,
+    positive,
 };
-use crate::safe_set::{NoFlyZone, SafeRegion, SafeSet};
+use crate::safe_set::{SafeRegion, SafeSet, ZoneGeometry};
 use clarity_server::model::grid::Domain;
 use nalgebra::Vector2;
 
@@ -43,7 +44,11 @@ impl CoverageController for GreedyController {
     fn u_max(&self) -> f64 {
         self.u_max
     }
-    fn check(&self, _maps: &CoverageMaps<'_>, _fleet: &FleetView<'_>) -> Result<(), CoverageError> {
+    fn check(
+        &self,
+        _maps: &CoverageMaps<'_>,
+        _fleet: &FleetContext<'_>,
+    ) -> Result<(), CoverageError> {
         Ok(())
     }
     fn command(
@@ -51,7 +56,7 @@ impl CoverageController for GreedyController {
         t: f64,
         p: Vector2<f64>,
         maps: &CoverageMaps<'_>,
-        _fleet: &FleetView<'_>,
+        _fleet: &FleetContext<'_>,
     ) -> Vector2<f64> {
         match super::largest_deficit(maps) {
             Some(i) => {
@@ -99,7 +104,7 @@ impl LawnmowerController {
         positive("u_max", config.u_max)?;
         positive("lane_spacing", config.lane_spacing)?;
         positive("lookahead", config.lookahead)?;
-        FleetView::new(agent_index, fleet_size, None)?;
+        FleetContext::new(agent_index, fleet_size, None)?;
         let guard = SafeCommand::domain(domain, config.boundary_time)?;
         let [x0, y0] = domain.origin();
         let [w, h] = domain.size();
@@ -215,7 +220,11 @@ impl CoverageController for LawnmowerController {
     fn u_max(&self) -> f64 {
         self.config.u_max
     }
-    fn check(&self, _maps: &CoverageMaps<'_>, _fleet: &FleetView<'_>) -> Result<(), CoverageError> {
+    fn check(
+        &self,
+        _maps: &CoverageMaps<'_>,
+        _fleet: &FleetContext<'_>,
+    ) -> Result<(), CoverageError> {
         Ok(())
     }
     fn command(
@@ -223,7 +232,7 @@ impl CoverageController for LawnmowerController {
         t: f64,
         p: Vector2<f64>,
         _maps: &CoverageMaps<'_>,
-        _fleet: &FleetView<'_>,
+        _fleet: &FleetContext<'_>,
     ) -> Vector2<f64> {
         if !p.iter().all(|c| c.is_finite()) {
             return Vector2::zeros();
@@ -237,10 +246,10 @@ impl CoverageController for LawnmowerController {
 }
 
 /// A circle that holds the zone: the zone's own, or the polygon's vertices about their mean.
-fn bounding_circle(zone: &NoFlyZone) -> (Vector2<f64>, f64) {
+fn bounding_circle(zone: &ZoneGeometry) -> (Vector2<f64>, f64) {
     match zone {
-        NoFlyZone::Circle(c) => (c.center(), c.radius()),
-        NoFlyZone::Polygon(p) => {
+        ZoneGeometry::Circle(c) => (c.center(), c.radius()),
+        ZoneGeometry::Polygon(p) => {
             let vs = p.vertices();
             let c = vs.iter().sum::<Vector2<f64>>() / vs.len() as f64;
             let r = vs.iter().map(|v| (v - c).norm()).fold(0.0, f64::max);
@@ -374,7 +383,11 @@ impl CoverageController for RandomWaypoints {
     fn u_max(&self) -> f64 {
         self.u_max
     }
-    fn check(&self, _maps: &CoverageMaps<'_>, _fleet: &FleetView<'_>) -> Result<(), CoverageError> {
+    fn check(
+        &self,
+        _maps: &CoverageMaps<'_>,
+        _fleet: &FleetContext<'_>,
+    ) -> Result<(), CoverageError> {
         Ok(())
     }
     fn command(
@@ -382,7 +395,7 @@ impl CoverageController for RandomWaypoints {
         t: f64,
         p: Vector2<f64>,
         _maps: &CoverageMaps<'_>,
-        fleet: &FleetView<'_>,
+        fleet: &FleetContext<'_>,
     ) -> Vector2<f64> {
         if !(t.is_finite() && p.iter().all(|c| c.is_finite())) {
             return Vector2::zeros();

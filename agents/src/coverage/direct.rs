@@ -26,7 +26,7 @@
 //! Every command keeps gatekeeper's margin from walls and zones ([`super::SafeCommand`]).
 
 use super::{
-    CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView, SafeCommand,
+    CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetContext, SafeCommand,
     largest_deficit, point, positive, safe_or_greedy,
 };
 use clarity_server::model::clarity::SensingModel;
@@ -256,7 +256,11 @@ impl CoverageController for DirectController {
         self.config.u_max
     }
 
-    fn check(&self, maps: &CoverageMaps<'_>, _fleet: &FleetView<'_>) -> Result<(), CoverageError> {
+    fn check(
+        &self,
+        maps: &CoverageMaps<'_>,
+        _fleet: &FleetContext<'_>,
+    ) -> Result<(), CoverageError> {
         if self.basis.fits(maps.grid()) {
             Ok(())
         } else {
@@ -269,7 +273,7 @@ impl CoverageController for DirectController {
         t: f64,
         p: Vector2<f64>,
         maps: &CoverageMaps<'_>,
-        fleet: &FleetView<'_>,
+        fleet: &FleetContext<'_>,
     ) -> Vector2<f64> {
         if !p.iter().all(|c| c.is_finite()) || self.check(maps, fleet).is_err() {
             return Vector2::zeros();

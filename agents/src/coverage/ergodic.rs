@@ -14,7 +14,7 @@
 //! is stronger; with no deficit anywhere it holds.
 
 use super::{
-    CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetView, SafeCommand,
+    CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetContext, SafeCommand,
     largest_deficit, point, positive,
 };
 use clarity_server::model::clarity::SensingModel;
@@ -273,7 +273,7 @@ impl ErgodicController {
         &mut self,
         p: Vector2<f64>,
         maps: &CoverageMaps<'_>,
-        fleet: &FleetView<'_>,
+        fleet: &FleetContext<'_>,
     ) -> Vector2<f64> {
         self.prepare(maps);
         let have = fleet
@@ -300,7 +300,11 @@ impl CoverageController for ErgodicController {
         self.config.u_max
     }
 
-    fn check(&self, maps: &CoverageMaps<'_>, fleet: &FleetView<'_>) -> Result<(), CoverageError> {
+    fn check(
+        &self,
+        maps: &CoverageMaps<'_>,
+        fleet: &FleetContext<'_>,
+    ) -> Result<(), CoverageError> {
         if !self.basis.fits(maps.grid()) {
             return Err(CoverageError::Mismatch { field: "maps grid" });
         }
@@ -320,7 +324,7 @@ impl CoverageController for ErgodicController {
         t: f64,
         p: Vector2<f64>,
         maps: &CoverageMaps<'_>,
-        fleet: &FleetView<'_>,
+        fleet: &FleetContext<'_>,
     ) -> Vector2<f64> {
         if !p.iter().all(|c| c.is_finite()) || self.check(maps, fleet).is_err() {
             return Vector2::zeros();

@@ -23,7 +23,7 @@
 //! the least common slack that makes them feasible: the command violates the margin least.
 
 use crate::model::clamp_norm;
-use crate::safe_set::{Boundary, NoFlyZone, SafeRegion, nearest_on_segment};
+use crate::safe_set::{Boundary, SafeRegion, ZoneGeometry, nearest_on_segment};
 use nalgebra::Vector2;
 
 use super::{CoverageError, positive};
@@ -137,14 +137,14 @@ impl SafeCommand {
                 continue;
             }
             match &zone.zone {
-                NoFlyZone::Circle(c) => {
+                ZoneGeometry::Circle(c) => {
                     let d = p - c.center();
                     let dist = d.norm();
                     if dist > 0.0 && dist - c.radius() < reach {
                         push(-d / dist, dist - c.radius());
                     }
                 }
-                NoFlyZone::Polygon(poly) => {
+                ZoneGeometry::Polygon(poly) => {
                     // Inside the zone no step is safe; gatekeeper refuses it, nothing to slide on.
                     if poly.contains(&p) {
                         continue;

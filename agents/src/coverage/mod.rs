@@ -194,13 +194,13 @@ pub(crate) fn same_grid(a: &Grid, b: &Grid) -> bool {
 
 /// What the fleet shares with every agent's controller.
 #[derive(Debug, Clone, Copy)]
-pub struct FleetView<'a> {
+pub struct FleetContext<'a> {
     agent_index: usize,
     fleet_size: usize,
     history: Option<&'a ergodic::VisitHistory>,
 }
 
-impl<'a> FleetView<'a> {
+impl<'a> FleetContext<'a> {
     /// Agent `agent_index` of `fleet_size` (≥ 1), with the shared visit history if the fleet keeps one.
     pub fn new(
         agent_index: usize,
@@ -250,7 +250,8 @@ pub trait CoverageController {
     /// The command bound (m/s).
     fn u_max(&self) -> f64;
     /// Whether this controller can serve these maps and fleet data (same grid as it was built for).
-    fn check(&self, maps: &CoverageMaps<'_>, fleet: &FleetView<'_>) -> Result<(), CoverageError>;
+    fn check(&self, maps: &CoverageMaps<'_>, fleet: &FleetContext<'_>)
+    -> Result<(), CoverageError>;
     /// The command at (t, position). Total: finite, ‖u‖ ≤ u_max for every input; zero (hold) when
     /// the inputs are unusable (non-finite position, maps that fail [`CoverageController::check`]).
     fn command(
@@ -258,7 +259,7 @@ pub trait CoverageController {
         t: f64,
         position: Vector2<f64>,
         maps: &CoverageMaps<'_>,
-        fleet: &FleetView<'_>,
+        fleet: &FleetContext<'_>,
     ) -> Vector2<f64>;
 }
 

@@ -2,7 +2,7 @@
 //! single integrator's input, and the reference of a simple inner loop for the other models
 //! (math.md §5: the controller's output is the velocity (or heading) reference of an inner loop).
 
-use super::{CoverageController, CoverageError, CoverageMaps, FleetView, positive};
+use super::{CoverageController, CoverageError, CoverageMaps, FleetContext, positive};
 use crate::gatekeeper::NominalPolicy;
 use crate::model::{DoubleIntegrator, Drift, RobotModel, SingleIntegrator, Unicycle, di};
 use nalgebra::{Vector2, Vector3, Vector4};
@@ -47,7 +47,7 @@ pub struct CoveragePolicy<'a, M, C: ?Sized> {
     model: &'a M,
     controller: &'a mut C,
     maps: CoverageMaps<'a>,
-    fleet: FleetView<'a>,
+    fleet: FleetContext<'a>,
     gain: f64,
 }
 
@@ -57,7 +57,7 @@ impl<'a, M: VelocityTracking, C: CoverageController + ?Sized> CoveragePolicy<'a,
         model: &'a M,
         controller: &'a mut C,
         maps: CoverageMaps<'a>,
-        fleet: FleetView<'a>,
+        fleet: FleetContext<'a>,
         gain: f64,
     ) -> Result<Self, CoverageError> {
         controller.check(&maps, &fleet)?;

@@ -7,31 +7,26 @@
 
 use clarity_agents::backup::{BackupController, HoverSingle, LoiterCircle, StopDouble, Turn};
 use clarity_agents::gatekeeper::{
-    Committed, Decision, Gatekeeper, GatekeeperConfig, NeighbourPlan, RobustMargins,
+    Committed, Decision, Gatekeeper, GatekeeperConfig, RobustMargins,
 };
 use clarity_agents::model::{
     DoubleIntegrator, RobotModel, SingleIntegrator, Unicycle, clamp_norm, di,
 };
 use clarity_agents::safe_set::{
-    Boundary, CircularZone, ConvexRegion, Geofence, NoFlyZone, PolygonZone, SafeRegion, SafeSet,
-    TimeWindow,
+    Boundary, CircularZone, ConvexRegion, Geofence, PolygonZone, SafeRegion, SafeSet, TimeWindow,
+    ZoneGeometry,
 };
 use clarity_agents::trajectory::{Disc, PositionTrack};
+use clarity_server::mission::plan::Plan;
 use nalgebra::{Vector2, Vector3, Vector4};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::f64::consts::TAU;
 
-/// The thesis wind model (Ch. 5.2.5): σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5, ΔT = 5 s.
+/// The thesis wind model (Ch. 5.2.5): σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5, ΔT = 5 s
+/// (the server's preset, `clarity_server::thesis`).
 pub fn thesis_sensing() -> clarity_server::model::clarity::SensingModel {
-    use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
-    clarity_server::model::clarity::SensingModel::new(
-        TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
-        0.5,
-        5.0,
-    )
-    .unwrap()
+    clarity_server::thesis::sensing_model()
 }
 
 pub type Policy<M> = Box<dyn Fn(f64, &<M as RobotModel>::State) -> <M as RobotModel>::Input>;
@@ -94,7 +89,7 @@ pub fn random_region(rng: &mut StdRng) -> SafeRegion {
     for _ in 0..rng.random_range(0..6) {
         let c = point_in(rng, lo, hi);
         let zone = if rng.random_bool(0.5) {
-            NoFlyZone::Circle(CircularZone::new(c, rng.random_range(0.5..3.5)).unwrap())
+            ZoneGeometry::Circle(CircularZone::new(c, rng.random_range(0.5..3.5)).unwrap())
         } else {
             let n = rng.random_range(3..8);
             let verts = (0..n)
@@ -103,7 +98,7 @@ pub fn random_region(rng: &mut StdRng) -> SafeRegion {
                     c + Vector2::new(a.cos(), a.sin()) * rng.random_range(0.5..3.5)
                 })
                 .collect();
-            NoFlyZone::Polygon(PolygonZone::new(verts).unwrap())
+            ZoneGeometry::Polygon(PolygonZone::new(verts).unwrap())
         };
         region = if rng.random_bool(0.3) {
             let a = rng.random_range(0.0..10.0);
@@ -118,7 +113,7 @@ pub fn random_region(rng: &mut StdRng) -> SafeRegion {
 
 /// Random other agents' committed trajectories near the region: straight lines ending in a rest
 /// disc, on their own time grids, all started at or before `t_now`.
-pub fn random_neighbours(rng: &mut StdRng, region: &SafeRegion, t_now: f64) -> Vec<NeighbourPlan> {
+pub fn random_neighbours(rng: &mut StdRng, region: &SafeRegion, t_now: f64) -> Vec<Plan> {
     let (lo, hi) = bbox(region);
     (0..rng.random_range(0..4))
         .map(|_| {
@@ -136,7 +131,7 @@ pub fn random_neighbours(rng: &mut StdRng, region: &SafeRegion, t_now: f64) -> V
                 radius: rest.radius.max((rest.center - last).norm()),
                 ..rest
             };
-            NeighbourPlan {
+            Plan {
                 track: PositionTrack::new(t_now - rng.random_range(0.0..1.0), dt, positions, rest)
                     .unwrap(),
                 tube_radius: rng.random_range(0.0..0.3),
@@ -161,7 +156,7 @@ pub const TOL: f64 = 1e-9;
 pub fn oracle_violation<S: Copy>(
     committed: &Committed<S>,
     region: &SafeRegion,
-    neighbours: &[NeighbourPlan],
+    neighbours: &[Plan],
     margins: RobustMargins,
     separation: f64,
 ) -> Option<String> {
@@ -380,10 +375,30 @@ impl Tally {
     }
 }
 
+/// What a [`validity_case`] found wrong with a decision.
+#[derive(Debug, thiserror::Error)]
+pub enum Invalid {
+    #[error("committed but nothing stored")]
+    NothingStored,
+    #[error("(3.59) committed trajectory does not start at the estimate")]
+    StartsElsewhere,
+    #[error("length {got} != {expected}")]
+    Length { got: usize, expected: usize },
+    #[error("sample {0} is not the rollout")]
+    NotTheRollout(usize),
+    /// The oracle's finding ([`oracle_violation`]).
+    #[error("seed {seed}: {violation}")]
+    Oracle { seed: u64, violation: String },
+    #[error("held but the committed trajectory changed")]
+    HeldButChanged,
+    #[error("NoneValid with a committed trajectory")]
+    NoneValidButCommitted,
+}
+
 /// One random validity case: region, neighbours, start, policy; several gatekeeper iterations with the
 /// estimate drawn within r of the committed reference. Every committed trajectory must pass the oracle
 /// and be, sample for sample, the nominal rollout followed by the backup rollout (Def. 3.10).
-pub fn validity_case<M: ScenarioModel>(seed: u64, tally: &mut Tally) -> Result<(), String> {
+pub fn validity_case<M: ScenarioModel>(seed: u64, tally: &mut Tally) -> Result<(), Invalid> {
     let mut rng = rng(seed);
     let (model, backup) = M::build();
     let margins = RobustMargins::new(0.2, 0.1).unwrap();
@@ -406,16 +421,19 @@ pub fn validity_case<M: ScenarioModel>(seed: u64, tally: &mut Tally) -> Result<(
         tally.add(&decision, cfg.horizon);
         match decision {
             Decision::Committed { switch_time } => {
-                let c = gk.committed().ok_or("committed but nothing stored")?;
+                let c = gk.committed().ok_or(Invalid::NothingStored)?;
                 let tr = c.trajectory();
                 if tr.states()[0] != x_hat || tr.t0() != t {
-                    return Err("(3.59) committed trajectory does not start at the estimate".into());
+                    return Err(Invalid::StartsElsewhere);
                 }
                 // Def. 3.10 structure, recomputed independently.
                 let n_s = (switch_time / cfg.dt).round() as usize;
                 let n_b = (cfg.backup_horizon / cfg.dt).round() as usize;
                 if tr.states().len() != n_s + n_b + 1 {
-                    return Err(format!("length {} != {}", tr.states().len(), n_s + n_b + 1));
+                    return Err(Invalid::Length {
+                        got: tr.states().len(),
+                        expected: n_s + n_b + 1,
+                    });
                 }
                 let mut x = x_hat;
                 for k in 0..(n_s + n_b) {
@@ -427,22 +445,22 @@ pub fn validity_case<M: ScenarioModel>(seed: u64, tally: &mut Tally) -> Result<(
                     };
                     x = model.step(tk, &x, u, cfg.dt);
                     if tr.states()[k + 1] != x {
-                        return Err(format!("sample {} is not the rollout", k + 1));
+                        return Err(Invalid::NotTheRollout(k + 1));
                     }
                 }
                 if let Some(v) = oracle_violation(c, &region, &neighbours, margins, cfg.separation)
                 {
-                    return Err(format!("seed {seed}: {v}"));
+                    return Err(Invalid::Oracle { seed, violation: v });
                 }
             }
             Decision::Held => {
                 if gk.committed().cloned() != before {
-                    return Err("held but the committed trajectory changed".into());
+                    return Err(Invalid::HeldButChanged);
                 }
             }
             Decision::NoneValid => {
                 if gk.committed().is_some() {
-                    return Err("NoneValid with a committed trajectory".into());
+                    return Err(Invalid::NoneValidButCommitted);
                 }
             }
         }

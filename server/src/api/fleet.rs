@@ -14,10 +14,10 @@ pub enum RobotKind {
     SingleIntegrator,
 }
 
-/// The coverage controller of a launched agent.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+/// The coverage controllers a fleet can fly (a launched agent's, the headless runner's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
-pub enum ControllerName {
+pub enum ControllerKind {
     Direct,
     Ergodic,
     Lawnmower,
@@ -25,15 +25,41 @@ pub enum ControllerName {
     Random,
 }
 
-impl ControllerName {
-    pub fn as_str(self) -> &'static str {
+impl ControllerKind {
+    pub const ALL: [ControllerKind; 5] = [
+        ControllerKind::Direct,
+        ControllerKind::Ergodic,
+        ControllerKind::Lawnmower,
+        ControllerKind::Greedy,
+        ControllerKind::Random,
+    ];
+
+    /// The name on the wire and on the command line.
+    pub fn name(self) -> &'static str {
         match self {
-            ControllerName::Direct => "direct",
-            ControllerName::Ergodic => "ergodic",
-            ControllerName::Lawnmower => "lawnmower",
-            ControllerName::Greedy => "greedy",
-            ControllerName::Random => "random",
+            ControllerKind::Direct => "direct",
+            ControllerKind::Ergodic => "ergodic",
+            ControllerKind::Lawnmower => "lawnmower",
+            ControllerKind::Greedy => "greedy",
+            ControllerKind::Random => "random",
         }
+    }
+}
+
+/// A name that is none of [`ControllerKind::ALL`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("unknown controller {name:?} (direct, ergodic, lawnmower, greedy, random)")]
+pub struct UnknownController {
+    pub name: String,
+}
+
+impl std::str::FromStr for ControllerKind {
+    type Err = UnknownController;
+    fn from_str(s: &str) -> Result<Self, UnknownController> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| UnknownController { name: s.into() })
     }
 }
 
@@ -51,7 +77,7 @@ pub enum FleetStart {
 pub struct FleetRequest {
     pub count: u32,
     pub robot: RobotKind,
-    pub controller: ControllerName,
+    pub controller: ControllerKind,
     pub start: FleetStart,
 }
 

@@ -21,7 +21,7 @@ use tokio::process::{Child, Command};
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
-use crate::api::{ControllerName, FleetProcess, ProcessState};
+use crate::api::{ControllerKind, FleetProcess, ProcessState};
 
 /// Time between SIGTERM and SIGKILL.
 pub const GRACE: Duration = Duration::from_secs(5);
@@ -57,7 +57,7 @@ pub struct Launch {
     pub mission: u64,
     pub agent: u32,
     pub token: String,
-    pub controller: ControllerName,
+    pub controller: ControllerKind,
     pub start: Option<[f64; 2]>,
     /// Agents in the mission once the whole fleet is registered (controllers split work by it).
     pub fleet_size: usize,
@@ -74,7 +74,7 @@ impl Launch {
             "--agent".into(),
             self.agent.to_string(),
             "--controller".into(),
-            self.controller.as_str().into(),
+            self.controller.name().into(),
             "--fleet-size".into(),
             self.fleet_size.to_string(),
         ];

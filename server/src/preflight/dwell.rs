@@ -28,6 +28,7 @@ use rayon::prelude::*;
 use crate::error::{ModelError, Result, finite, in_range, positive};
 use crate::model::clarity::{PointClarity, Riccati, SensingModel};
 use crate::model::grid::Grid;
+use crate::thesis::fig_5_1;
 
 /// E(T) = p₀ + p₁ T: the energy (J) of a sortie that dwells T seconds (thesis 5.1.3.1).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -45,11 +46,11 @@ impl EnergyModel {
         })
     }
 
-    /// The thesis's Fig. 5.1 model: p₀ = 36 kJ, p₁ = 0.2 kW.
+    /// The thesis's Fig. 5.1 model: p₀ = 36 kJ, p₁ = 0.2 kW ([`fig_5_1`]).
     pub fn thesis() -> Self {
         EnergyModel {
-            fixed_j: 36_000.0,
-            power_w: 200.0,
+            fixed_j: fig_5_1::FIXED_ENERGY_J,
+            power_w: fig_5_1::HOVER_POWER_W,
         }
     }
 
@@ -148,11 +149,18 @@ impl Dwell {
         Dwell::new(dynamics, energy, start_clarity)
     }
 
-    /// The thesis's Fig. 5.1 case: C = 1, R = 20, Q = 0.001, p₀ = 36 kJ, p₁ = 0.2 kW, q₀ = 0.
+    /// The thesis's Fig. 5.1 case: C = 1, R = 20, Q = 0.001, p₀ = 36 kJ, p₁ = 0.2 kW, q₀ = 0
+    /// ([`fig_5_1`]).
     pub fn thesis() -> Self {
         // Fixed valid constants: the constructor cannot fail on them.
-        Dwell::for_measurement(1.0, 20.0, 0.001, EnergyModel::thesis(), 0.0)
-            .unwrap_or_else(|e| unreachable!("the thesis constants are valid: {e}"))
+        Dwell::for_measurement(
+            fig_5_1::SENSING_GAIN,
+            fig_5_1::MEASUREMENT_NOISE,
+            fig_5_1::PROCESS_NOISE,
+            EnergyModel::thesis(),
+            fig_5_1::START_CLARITY,
+        )
+        .unwrap_or_else(|e| unreachable!("the thesis constants are valid: {e}"))
     }
 
     pub fn energy(&self) -> &EnergyModel {

@@ -17,6 +17,7 @@ use crate::preflight::perceivability::{
     Axis, Control, Drift, GridSpec, PerceivabilityError, PerceivabilityProblem, ProblemSpec,
     Region, Robot, Scheme, Sensing, SolverOptions, Start, fig_5_3,
 };
+use crate::thesis::fig_5_1;
 
 /// The most memory one perceivability solve may take (bytes): V, the dynamics and the snapshots.
 pub const MAX_MEMORY_BYTES: u64 = 256 << 20;
@@ -267,17 +268,19 @@ impl PerceivabilityRequest {
             n: a.n,
         };
         let s = fig_5_3::start(model);
+        // R, Q, T and q* as the solver's preset has them.
+        let spec = fig_5_3::spec(model, g, SolverOptions::default());
         PerceivabilityRequest {
             robot,
-            drift: Drift::THESIS.into(),
+            drift: spec.drift.into(),
             region: RegionWire::Rectangle {
                 min_m: fig_5_3::SQUARE_MIN,
                 max_m: fig_5_3::SQUARE_MAX,
             },
-            measurement_noise: 1.0,
-            process_noise: 0.001,
-            horizon_s: 10.0,
-            target_clarity: 0.7,
+            measurement_noise: spec.sensing.measurement_noise,
+            process_noise: spec.sensing.process_noise,
+            horizon_s: spec.horizon_s,
+            target_clarity: spec.target_clarity,
             grid: GridWire {
                 x: axis(g.x),
                 y: axis(g.y),
@@ -445,17 +448,16 @@ pub fn solve_perceivability(
 }
 
 impl DwellRequest {
-    /// The thesis's Fig. 5.1 case (math.md §9): C = 1, R = 20, Q = 0.001, p₀ = 36 kJ, p₁ = 0.2 kW,
-    /// q₀ = 0.
+    /// The thesis's Fig. 5.1 case (math.md §9, [`fig_5_1`]): C = 1, R = 20, Q = 0.001, p₀ = 36 kJ,
+    /// p₁ = 0.2 kW, q₀ = 0.
     pub fn thesis() -> Self {
-        let e = EnergyModel::thesis();
         DwellRequest {
-            sensing_gain: 1.0,
-            measurement_noise: 20.0,
-            process_noise: 0.001,
-            fixed_energy_j: e.fixed_j(),
-            hover_power_w: e.power_w(),
-            start_clarity: 0.0,
+            sensing_gain: fig_5_1::SENSING_GAIN,
+            measurement_noise: fig_5_1::MEASUREMENT_NOISE,
+            process_noise: fig_5_1::PROCESS_NOISE,
+            fixed_energy_j: fig_5_1::FIXED_ENERGY_J,
+            hover_power_w: fig_5_1::HOVER_POWER_W,
+            start_clarity: fig_5_1::START_CLARITY,
             front_points: None,
             front_max_dwell_s: None,
         }

@@ -3,22 +3,6 @@
 
 pub mod batch_gp;
 
-use clarity_server::model::clarity::SensingModel;
-use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
-
-/// The thesis wind mission's sensing model (math.md §9): σ = 2.11 m/s, ℓ_t = 183 min,
-/// ℓ_s = 1.61 km, σ_m = 0.5 m/s, ΔT = 5 s, Matérn-1/2 × Matérn-1/2.
-#[allow(dead_code)]
-pub fn thesis_sensing() -> SensingModel {
-    SensingModel::new(
-        TemporalKernel::new(Matern::Half, 2.11, 183.0 * 60.0).unwrap(),
-        SpatialKernel::new(SpatialShape::Matern12, 1610.0).unwrap(),
-        0.5,
-        5.0,
-    )
-    .unwrap()
-}
-
 /// Classical RK4 of y' = f(y) from y0 over [0, t] in `steps` steps: the oracle, independent of the
 /// closed forms it checks.
 #[allow(dead_code)]

@@ -1,5 +1,7 @@
 //! Shared by the `http_*` tests: the real `clarity-server` binary on 127.0.0.1 with an ephemeral
-//! port, a blocking client, and scripted agents.
+//! port, a blocking client, and scripted agents. The server crate's one launcher of a server
+//! process (it cannot use `clarity_sim::launch`, which depends on this crate): started, it has
+//! reported its address and admin token and answers `/healthz`; dropped, it is stopped.
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
@@ -78,7 +80,8 @@ impl Answer {
 }
 
 impl Server {
-    /// Starts the server with `args`, reading the address and admin token lines.
+    /// Starts the server with `args`, reading the address and admin token lines, and waits until
+    /// it answers `/healthz`.
     pub fn start(args: &[&str]) -> Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_clarity-server"))
             .args(["--bind", "127.0.0.1:0"])
@@ -112,11 +115,34 @@ impl Server {
             .timeout(Duration::from_secs(60))
             .build()
             .unwrap();
-        Server {
+        let mut server = Server {
             child,
             base,
             admin,
             client,
+        };
+        server.wait_healthy();
+        server
+    }
+
+    /// Waits up to 30 s for `/healthz` to answer 200 (at once, normally: the server prints its
+    /// address once it listens); panics if the server exits first.
+    fn wait_healthy(&mut self) {
+        let until = std::time::Instant::now() + Duration::from_secs(30);
+        loop {
+            let last = match self.client.get(self.url("/healthz")).send() {
+                Ok(r) if r.status() == StatusCode::OK => return,
+                Ok(r) => r.status().to_string(),
+                Err(e) => e.to_string(),
+            };
+            if let Ok(Some(status)) = self.child.try_wait() {
+                panic!("the server exited ({status}) before it answered /healthz: {last}");
+            }
+            assert!(
+                std::time::Instant::now() < until,
+                "the server did not answer /healthz within 30 s: {last}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
         }
     }
 

@@ -8,8 +8,8 @@
 use std::io::Write;
 
 use clap::{CommandFactory, FromArgMatches, Parser};
+use clarity_server::api::ControllerKind;
 use clarity_sim::remote::{RemoteConfig, run};
-use clarity_sim::runner::ControllerKind;
 use std::time::Duration;
 
 #[derive(Parser, Debug)]
