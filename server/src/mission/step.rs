@@ -109,9 +109,10 @@ pub struct Arbiter {
     separation: f64,
 }
 
-/// Why the arbiter refused a commitment.
+/// Why the arbiter refused a commitment (a request the state machine refuses is a
+/// [`crate::mission::refusal::Refusal`]).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum Refusal {
+pub enum CommitRefused {
     #[error("agent {agent} is not in this mission of {agents} agents")]
     UnknownAgent { agent: usize, agents: usize },
     #[error("conflicts with agent {other}'s committed plan: {conflict}")]
@@ -159,15 +160,15 @@ impl Arbiter {
     /// separation from every other agent's current plan (the same test gatekeeper applied against
     /// them, so an agent that planned against the current plans is accepted). A refused plan changes
     /// nothing: the agent's previous commitment stays reserved.
-    pub fn propose(&mut self, agent: usize, plan: Plan, t: f64) -> Result<(), Refusal> {
+    pub fn propose(&mut self, agent: usize, plan: Plan, t: f64) -> Result<(), CommitRefused> {
         let agents = self.plans.len();
         if agent >= agents {
-            return Err(Refusal::UnknownAgent { agent, agents });
+            return Err(CommitRefused::UnknownAgent { agent, agents });
         }
         for (other, p) in self.plans.iter().enumerate() {
             if let (true, Some(p)) = (other != agent, p) {
                 plan.separation_from(p, t, self.separation)
-                    .map_err(|conflict| Refusal::Conflict { other, conflict })?;
+                    .map_err(|conflict| CommitRefused::Conflict { other, conflict })?;
             }
         }
         self.plans[agent] = Some(plan);

@@ -63,7 +63,7 @@ use std::f64::consts::PI;
 
 use rayon::prelude::*;
 
-use crate::error::ModelError;
+use crate::error::{ModelError, finite, positive};
 use crate::model::clarity::PointClarity;
 
 /// Default memory budget of one solve (1 GiB).
@@ -143,16 +143,8 @@ impl PerceivabilityError {
 
 pub type Result<T, E = PerceivabilityError> = std::result::Result<T, E>;
 
-fn finite(field: &'static str, v: f64) -> Result<f64> {
-    Ok(crate::error::finite(field, v)?)
-}
-
-fn positive(field: &'static str, v: f64) -> Result<f64> {
-    Ok(crate::error::positive(field, v)?)
-}
-
-fn unit(field: &'static str, v: f64) -> Result<f64> {
-    Ok(crate::error::in_range(field, v, 0.0, 1.0, "[0, 1]")?)
+fn unit(field: &'static str, v: f64) -> crate::error::Result<f64> {
+    crate::error::in_range(field, v, 0.0, 1.0, "[0, 1]")
 }
 
 /// The robot's kinematics (thesis 5.1.3.3), both in the drift field w(x).
@@ -962,7 +954,7 @@ impl PerceivabilityProblem {
             Scheme::Upwind => Vec::new(),
             Scheme::SemiLagrangian => self.feet(&lines, dt),
         };
-        let kernel = Kernel {
+        let scheme_step = SchemeStep {
             l,
             lines: &lines,
             flows: &flows,
@@ -977,7 +969,7 @@ impl PerceivabilityProblem {
                 let q = l.q(j);
                 *g = q / (1.0 + q_noise * q * tau);
             }
-            kernel.step(&v, &mut next, &ghost, dt, o.scheme, o.parallel);
+            scheme_step.step(&v, &mut next, &ghost, dt, o.scheme, o.parallel);
             std::mem::swap(&mut v, &mut next);
             if start.is_some() && (k + 1) % snap_every == 0 {
                 keep(&v, &mut snapshots);
@@ -1265,8 +1257,9 @@ impl PerceivabilityProblem {
     }
 }
 
-/// One time step of the scheme over the whole grid (module doc).
-struct Kernel<'a> {
+/// One time step of the scheme over the whole grid (module doc): the lattice, its node lines and
+/// the precomputed flows and feet the step reads.
+struct SchemeStep<'a> {
     l: Lattice,
     lines: &'a [Line],
     /// Per coverage class and clarity node: where the clarity flow carries it in Δτ.
@@ -1331,7 +1324,7 @@ struct Scratch {
     slopes: Vec<f64>,
 }
 
-impl Kernel<'_> {
+impl SchemeStep<'_> {
     fn step(
         &self,
         old: &[f64],
