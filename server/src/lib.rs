@@ -18,6 +18,9 @@
 //! - [`api`]: the wire types of the HTTP API (plain serde data with OpenAPI schemas), so that an
 //!   agent speaks exactly the shapes the server does.
 //! - [`error`]: the one error type; every variant names the field that was wrong.
+//! - [`process`]: starting a `clarity-server` process and reading its address and admin token;
+//!   the one launcher of the workspace (the server's HTTP tests, the sim's demo, the end-to-end
+//!   tests).
 //! - `recording` (feature `recording`, on with `http`): Rerun recordings of a mission's steps.
 //! - `http` (feature `http`, default on): the HTTP service (server/docs/api.md); the
 //!   `clarity-server` binary serves it.
@@ -30,6 +33,7 @@ pub mod error;
 pub mod mission;
 pub mod model;
 pub mod preflight;
+pub mod process;
 pub mod thesis;
 
 #[cfg(feature = "http")]

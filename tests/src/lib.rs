@@ -1,7 +1,8 @@
 //! `clarity-tests`: end-to-end tests of Clarity across processes and the browser. The tests live in
 //! `tests/tests/`; this library holds what they share: real servers on an ephemeral loopback port
-//! (`clarity_sim::launch::ServerProcess`, spoken to through `clarity_sim::client::Client`) and small
-//! simulated scenarios that run in seconds.
+//! (`clarity_sim::launch::ServerProcess`: the server crate's one launcher,
+//! `clarity_server::process::ServerProcess`, with clients of it, `clarity_sim::client::Client`)
+//! and small simulated scenarios that run in seconds.
 //!
 //! The binaries (`clarity-server`, `clarity-agent`) are the workspace's own, found next to the test
 //! executable: `cargo test --workspace` builds them.
@@ -24,7 +25,11 @@ pub fn start_server() -> anyhow::Result<ServerProcess> {
 pub fn start_server_with(args: &[&str]) -> anyhow::Result<ServerProcess> {
     let quiet = std::env::var_os("CLARITY_TEST_LOG").is_none();
     let args: Vec<String> = args.iter().map(|a| a.to_string()).collect();
-    ServerProcess::start(&sibling_binary("clarity-server")?, &args, quiet)
+    Ok(ServerProcess::start(
+        &sibling_binary("clarity-server")?,
+        &args,
+        quiet,
+    )?)
 }
 
 /// Creates a mission from `spec` (JSON, as [`small_mission_spec`] builds it) with `admin` (a

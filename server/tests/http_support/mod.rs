@@ -1,14 +1,14 @@
 //! Shared by the `http_*` tests: the real `clarity-server` binary on 127.0.0.1 with an ephemeral
-//! port, a blocking client, and scripted agents. The server crate's one launcher of a server
-//! process (it cannot use `clarity_sim::launch`, which depends on this crate): started, it has
-//! reported its address and admin token and answers `/healthz`; dropped, it is stopped.
+//! port, a blocking client, and scripted agents. The server is started by
+//! [`clarity_server::process::ServerProcess`], the workspace's one launcher of a server process
+//! (the sim's demo and the end-to-end tests use it too, through `clarity_sim::launch`): started, it
+//! has reported its address and admin token and answers `/healthz`; dropped, it is stopped
+//! (SIGTERM, so that it removes its temporary database; SIGKILL after 10 s).
 #![allow(dead_code)]
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
 use std::time::Duration;
 
+use clarity_server::process::ServerProcess;
 use reqwest::StatusCode;
 use reqwest::blocking::{Client, Response};
 use serde::de::DeserializeOwned;
@@ -16,33 +16,10 @@ use serde_json::{Value, json};
 
 /// A running server, stopped on drop.
 pub struct Server {
-    child: Child,
+    process: ServerProcess,
     pub base: String,
     pub admin: String,
     pub client: Client,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        stop(&mut self.child);
-    }
-}
-
-/// SIGTERM, so that the server removes its temporary database; SIGKILL after 10 s.
-pub fn stop(child: &mut Child) {
-    // SAFETY: kill(2) on our own child's pid.
-    unsafe {
-        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
-    }
-    let until = std::time::Instant::now() + Duration::from_secs(10);
-    while std::time::Instant::now() < until {
-        if let Ok(Some(_)) = child.try_wait() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
 }
 
 /// The answer of a request: status and JSON body (`Null` if empty or not JSON).
@@ -80,69 +57,27 @@ impl Answer {
 }
 
 impl Server {
-    /// Starts the server with `args`, reading the address and admin token lines, and waits until
-    /// it answers `/healthz`.
+    /// Starts the server with `args` (after `--bind 127.0.0.1:0`); it has reported its address
+    /// and admin token and answers `/healthz`. Its log goes to this stderr.
     pub fn start(args: &[&str]) -> Server {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_clarity-server"))
-            .args(["--bind", "127.0.0.1:0"])
-            .args(args)
-            .env_remove("CLARITY_ADMIN_TOKEN")
-            .stdout(Stdio::piped())
-            .spawn()
-            .expect("start clarity-server");
-        let stdout = child.stdout.take().unwrap();
-        let (tx, rx) = mpsc::channel();
-        std::thread::spawn(move || {
-            // Keeps draining stdout so the server never blocks on it.
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                let _ = tx.send(line);
-            }
-        });
-        let next = || {
-            rx.recv_timeout(Duration::from_secs(30))
-                .expect("a start line from the server")
-        };
-        let base = next()
-            .strip_prefix("listening on ")
-            .expect("address line")
-            .to_string();
-        let admin = next()
-            .strip_prefix("admin token: ")
-            .expect("admin token line")
-            .to_string();
+        let args: Vec<String> = ["--bind", "127.0.0.1:0"]
+            .iter()
+            .chain(args)
+            .map(|a| a.to_string())
+            .collect();
+        // A `&str` here, a `PathBuf` in the `http_load` example (which shadows `env!`).
+        let bin = env!("CARGO_BIN_EXE_clarity-server");
+        let process = ServerProcess::start(bin.as_ref(), &args, false)
+            .unwrap_or_else(|e| panic!("start clarity-server: {e}"));
         let client = Client::builder()
             .timeout(Duration::from_secs(60))
             .build()
             .unwrap();
-        let mut server = Server {
-            child,
-            base,
-            admin,
+        Server {
+            base: process.url.clone(),
+            admin: process.admin_token.clone(),
             client,
-        };
-        server.wait_healthy();
-        server
-    }
-
-    /// Waits up to 30 s for `/healthz` to answer 200 (at once, normally: the server prints its
-    /// address once it listens); panics if the server exits first.
-    fn wait_healthy(&mut self) {
-        let until = std::time::Instant::now() + Duration::from_secs(30);
-        loop {
-            let last = match self.client.get(self.url("/healthz")).send() {
-                Ok(r) if r.status() == StatusCode::OK => return,
-                Ok(r) => r.status().to_string(),
-                Err(e) => e.to_string(),
-            };
-            if let Ok(Some(status)) = self.child.try_wait() {
-                panic!("the server exited ({status}) before it answered /healthz: {last}");
-            }
-            assert!(
-                std::time::Instant::now() < until,
-                "the server did not answer /healthz within 30 s: {last}"
-            );
-            std::thread::sleep(Duration::from_millis(50));
+            process,
         }
     }
 
@@ -151,7 +86,7 @@ impl Server {
     }
 
     pub fn pid(&self) -> u32 {
-        self.child.id()
+        self.process.pid()
     }
 
     pub fn get(&self, path: &str) -> Answer {
