@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::{Notify, broadcast, oneshot, watch};
 
 use crate::api::{MissionSpec, StepEvent};
+use crate::error::ModelError;
 use crate::mission::lag::{FILTER_COPIES, FixedLag};
 use crate::model::estimator::{DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig};
 
@@ -113,12 +114,36 @@ pub struct RestoreReport {
     pub quarantined: Vec<(u64, i64, String)>,
 }
 
-/// Waits for a store reply from blocking code.
-fn blocking(written: oneshot::Receiver<Result<(), StoreError>>) -> Result<(), String> {
-    match written.blocking_recv() {
-        Ok(r) => r.map_err(|e| e.to_string()),
-        Err(_) => Err("the store stopped".to_string()),
+/// Why the store did not commit what it was sent.
+#[derive(Debug, thiserror::Error)]
+enum Unstored {
+    /// The store answered with its error.
+    #[error("the store failed: {0}")]
+    Failed(#[source] StoreError),
+    /// The store's writer is gone: no answer will come.
+    #[error("the store stopped")]
+    Stopped,
+}
+
+impl Unstored {
+    /// The store's reply (or its absence) as a result.
+    fn of(reply: Result<Result<(), StoreError>, oneshot::error::RecvError>) -> Result<(), Self> {
+        reply.map_err(|_| Self::Stopped)?.map_err(Self::Failed)
     }
+
+    /// The store's own error (without "the store failed: ", as a quarantine not stored has
+    /// always been logged), or that it stopped.
+    fn cause(&self) -> &dyn std::fmt::Display {
+        match self {
+            Self::Failed(e) => e,
+            Self::Stopped => self,
+        }
+    }
+}
+
+/// Waits for a store reply from blocking code.
+fn blocking(written: oneshot::Receiver<Result<(), StoreError>>) -> Result<(), Unstored> {
+    Unstored::of(written.blocking_recv())
 }
 
 /// The whole service's state.
@@ -197,10 +222,10 @@ impl App {
         for m in stored {
             let id = m.id;
             self.next_id.fetch_max(id + 1, Ordering::Relaxed);
-            let built = m
-                .spec
-                .map_err(|e| e.to_string())
-                .and_then(|spec| self.reserve_restored(id, spec));
+            let built = m.spec.map_err(|e| e.to_string()).and_then(|spec| {
+                self.reserve_restored(id, spec)
+                    .map_err(|refused| refused.message)
+            });
             let handle = match built {
                 Ok(h) => h,
                 Err(reason) => {
@@ -217,10 +242,11 @@ impl App {
                 // and the journal says so with the `finish` that follows.
                 let mut failed: Option<String> = None;
                 for entry in m.journal {
-                    let checked = entry
-                        .change
-                        .map_err(|e| e.to_string())
-                        .and_then(|c| core.check_replay(&c).map(|()| c));
+                    let checked = entry.change.map_err(|e| e.to_string()).and_then(|c| {
+                        core.check_replay(&c)
+                            .map(|()| c)
+                            .map_err(|refusal| refusal.message)
+                    });
                     let change = match checked {
                         Ok(c) => c,
                         Err(reason) => {
@@ -229,7 +255,7 @@ impl App {
                             if let Err(e) =
                                 blocking(self.store.quarantine(id, entry.seq, reason.clone()))
                             {
-                                tracing::error!(mission = id, seq = entry.seq, error = %e,
+                                tracing::error!(mission = id, seq = entry.seq, error = %e.cause(),
                                     "the quarantine was not stored; the next restore meets the entry again");
                             }
                             report.quarantined.push((id, entry.seq, reason));
@@ -248,7 +274,7 @@ impl App {
                         let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                             run_step(&handle.estimator, &handle.lag, job)
                         }))
-                        .unwrap_or_else(|_| Err("the filter step panicked".to_string()));
+                        .unwrap_or(Err(StepError::Panicked));
                         match ran {
                             Ok(maps) => {
                                 log_refusal(id, &maps);
@@ -280,14 +306,10 @@ impl App {
     }
 
     /// A stored mission rebuilt and registered, if it still fits the server's limits.
-    fn reserve_restored(&self, id: u64, spec: MissionSpec) -> Result<Arc<MissionHandle>, String> {
-        let grid = spec
-            .grid(self.config.mission_budget)
-            .map_err(|e| e.message)?;
-        let reservation = self
-            .reserve(mission_bytes(&grid, &spec))
-            .map_err(|e| e.message)?;
-        let handle = self.build(id, spec).map_err(|e| e.message)?;
+    fn reserve_restored(&self, id: u64, spec: MissionSpec) -> ApiResult<Arc<MissionHandle>> {
+        let grid = spec.grid(self.config.mission_budget)?;
+        let reservation = self.reserve(mission_bytes(&grid, &spec))?;
+        let handle = self.build(id, spec)?;
         self.missions
             .write()
             .unwrap_or_else(|e| e.into_inner())
@@ -386,7 +408,8 @@ impl App {
         };
         let est = Estimator::new(grid.clone(), spec.model, config, 0.0)
             .map_err(|e| ApiError::invalid("grid", e.to_string()))?;
-        let maps = maps_of(&est, 0, 0.0, Vec::new(), 0.0).map_err(ApiError::internal)?;
+        let maps = maps_of(&est, 0, 0.0, Vec::new(), 0.0)
+            .map_err(|e| ApiError::internal(e.to_string()))?;
         // O(M²), beside the filter's O(M³) Cholesky: on the blocking pool with it.
         let feasibility = crate::preflight::feasibility::report(&spec, &grid)?;
         let now = Instant::now();
@@ -538,7 +561,7 @@ impl MissionHandle {
         core.journal.clear();
         core.apply(
             Change::Finish {
-                error: Some(failure.clone()),
+                error: Some(failure.to_string()),
             },
             Instant::now(),
         );
@@ -547,21 +570,16 @@ impl MissionHandle {
             tracing::error!(mission = self.id, error = %e,
                 "the mission's stop was not stored either: a restart restores it as it was before the failed entries");
         }
-        Err(ApiError::unavailable(failure))
+        Err(ApiError::unavailable(failure.to_string()))
     }
 
     /// Appends `entries` and waits until the store has committed them (blocking).
-    fn written(&self, entries: Vec<Change>) -> Result<(), String> {
+    fn written(&self, entries: Vec<Change>) -> Result<(), Unstored> {
         let written = self.store.append(self.id, entries);
-        let result = match tokio::runtime::Handle::try_current() {
+        Unstored::of(match tokio::runtime::Handle::try_current() {
             Ok(_) => tokio::task::block_in_place(|| written.blocking_recv()),
             Err(_) => written.blocking_recv(),
-        };
-        match result {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(e)) => Err(format!("the store failed: {e}")),
-            Err(_) => Err("the store stopped".to_string()),
-        }
+        })
     }
 
     /// Wakes the driver and every waiter.
@@ -618,6 +636,28 @@ fn mission_bytes(grid: &crate::model::grid::Grid, spec: &MissionSpec) -> u64 {
     u64::try_from(crate::mission::lag::filter_bytes(states)).unwrap_or(u64::MAX)
 }
 
+/// Why a step gave no maps at all: the mission stops with it ([`step_failure`]).
+#[derive(Debug, thiserror::Error)]
+pub enum StepError {
+    /// The estimator could not give a map.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// A variance that is not finite and positive: no valid filter state gives it.
+    #[error(
+        "the filter's variance at grid point {point} is {value}: its covariance is not positive definite"
+    )]
+    NotPositiveDefinite { point: usize, value: f64 },
+    /// A mean that is not finite: no valid filter state gives it.
+    #[error("the filter's mean of component {component} is not finite")]
+    MeanNotFinite { component: usize },
+    /// A lock of the filter was poisoned by a panic in an earlier step.
+    #[error("the estimator was poisoned by an earlier failure")]
+    Poisoned,
+    /// The step panicked (a restore catches it; the driver's blocking task reports its own).
+    #[error("the filter step panicked")]
+    Panicked,
+}
+
 /// The filter's maps after a step. Maps that no valid filter state gives (a variance that is not
 /// finite and positive, a mean that is not finite) are an error, never published: a covariance that
 /// stopped being positive definite must not show as clarity 1.
@@ -627,25 +667,23 @@ fn maps_of(
     time_s: f64,
     visits: Vec<[f64; 2]>,
     seconds: f64,
-) -> Result<StepMaps, String> {
+) -> Result<StepMaps, StepError> {
     let n = est.grid().len();
     let mut clarity = vec![0.0; n];
     let mut variance = vec![0.0; n];
-    est.clarity_map_into(&mut clarity)
-        .map_err(|e| e.to_string())?;
-    est.variance_map_into(&mut variance)
-        .map_err(|e| e.to_string())?;
+    est.clarity_map_into(&mut clarity)?;
+    est.variance_map_into(&mut variance)?;
     let mean = (0..est.model().components)
-        .map(|c| est.mean_map(c).map_err(|e| e.to_string()))
+        .map(|c| est.mean_map(c))
         .collect::<Result<Vec<_>, _>>()?;
     if let Some(i) = variance.iter().position(|v| !v.is_finite() || *v <= 0.0) {
-        return Err(format!(
-            "the filter's variance at grid point {i} is {}: its covariance is not positive definite",
-            variance[i]
-        ));
+        return Err(StepError::NotPositiveDefinite {
+            point: i,
+            value: variance[i],
+        });
     }
     if let Some(c) = mean.iter().position(|m| m.iter().any(|v| !v.is_finite())) {
-        return Err(format!("the filter's mean of component {c} is not finite"));
+        return Err(StepError::MeanNotFinite { component: c });
     }
     Ok(StepMaps {
         step,
@@ -672,7 +710,7 @@ fn log_refusal(mission: u64, maps: &StepMaps) {
 }
 
 /// The error a mission finishes with when the filter could not run a step at all, logged.
-fn step_failure(mission: u64, step: u64, error: &str) -> String {
+fn step_failure(mission: u64, step: u64, error: &dyn std::fmt::Display) -> String {
     tracing::error!(mission, step, %error, "the filter step failed; the mission stops");
     format!("the filter failed at step {step}: {error}")
 }
@@ -689,11 +727,10 @@ pub fn run_step(
     estimator: &Mutex<Estimator>,
     lag: &Mutex<FixedLag>,
     job: StepJob,
-) -> Result<StepMaps, String> {
+) -> Result<StepMaps, StepError> {
     let started = Instant::now();
-    let poisoned = "the estimator was poisoned by an earlier failure";
-    let mut lag = lag.lock().map_err(|_| poisoned.to_string())?;
-    let mut est = estimator.lock().map_err(|_| poisoned.to_string())?;
+    let mut lag = lag.lock().map_err(|_| StepError::Poisoned)?;
+    let mut est = estimator.lock().map_err(|_| StepError::Poisoned)?;
     // Where the agents measured, assimilated or not, in the canonical order (the ergodic history
     // of every agent records them, as the headless runner's does).
     let mut batch = job.batch;
@@ -756,7 +793,7 @@ async fn drive(handle: Arc<MissionHandle>) {
                         error: Some(step_failure(handle.id, step, &e)),
                     },
                     Err(e) => Change::Finish {
-                        error: Some(step_failure(handle.id, step, &e.to_string())),
+                        error: Some(step_failure(handle.id, step, &e)),
                     },
                 };
                 let effect = handle.change(change);
@@ -768,11 +805,7 @@ async fn drive(handle: Arc<MissionHandle>) {
 
 /// Waits until the store has committed (503 if it failed: the request may be repeated).
 async fn durable(written: oneshot::Receiver<Result<(), StoreError>>) -> ApiResult<()> {
-    match written.await {
-        Ok(Ok(())) => Ok(()),
-        Ok(Err(e)) => Err(ApiError::unavailable(format!("the store failed: {e}"))),
-        Err(_) => Err(ApiError::unavailable("the store stopped")),
-    }
+    Unstored::of(written.await).map_err(|e| ApiError::unavailable(e.to_string()))
 }
 
 #[cfg(test)]

@@ -46,8 +46,8 @@ use std::time::{Duration, Instant};
 use crate::api::{
     AgentBrief, AgentStatus, AgentSummary, AgentView, ClockSpec, CommitBrief, FeasibilityReport,
     GridInfo, HistoryPoint, MeasurementAck, MeasurementBatch, MissionSpec, MissionStatus,
-    MissionView, Phase, ProposalOutcome, StatsView, StepEvent, StepRefusal, StepState, Telemetry,
-    TruthUpload,
+    MissionView, Phase, ProposalOutcome, ReadingIn, StatsView, StepEvent, StepRefusal, StepState,
+    Telemetry, TruthUpload,
 };
 use crate::mission::plan::Plan;
 use crate::mission::step::{Arbiter, ClarityStats, Reading};
@@ -586,6 +586,31 @@ fn same_reading(a: &Reading, b: &Reading) -> bool {
             .all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
+/// `r`, the `i`th reading of a batch of `agent`, as the agent's own: a batch speaks for one agent
+/// only, so a reading that names another is refused.
+fn reading_of(agent: u32, i: usize, r: &ReadingIn) -> Checked<Reading> {
+    if let Some(a) = r.agent
+        && a != agent
+    {
+        return Err(Refusal::invalid(
+            reading_field(i, "agent"),
+            format!("reading of agent {a} in a batch of agent {agent}"),
+        ));
+    }
+    Ok(Reading {
+        agent,
+        sequence: r.sequence,
+        time: r.time,
+        position: r.position,
+        values: r.values.clone(),
+    })
+}
+
+/// The field `name` of a batch's `i`th reading, as a refusal names it (its JSON path).
+fn reading_field(i: usize, name: &str) -> String {
+    format!("readings[{i}].{name}")
+}
+
 impl MissionCore {
     /// A new mission waiting for its step-0 maps (phase `Assimilating`). `spec` is validated,
     /// `grid` is `spec.grid(..)` and `feasibility` is `feasibility::report(&spec, &grid)`.
@@ -879,10 +904,38 @@ impl MissionCore {
 
     /// Validates a batch; returns its new readings (in batch order) and the number of duplicates.
     pub fn check_readings(&self, batch: &MeasurementBatch) -> Checked<(Vec<Reading>, u32)> {
+        self.check_batch(batch)?;
+        let agent = batch.agent;
+        let latest = self.latest_reading_time();
+        let mut fresh: Vec<Reading> = Vec::new();
+        let mut in_batch: HashMap<u64, usize> = HashMap::new();
+        let mut duplicates = 0;
+        for (i, r) in batch.readings.iter().enumerate() {
+            let reading = reading_of(agent, i, r)?;
+            // A duplicate is a duplicate whatever the state: retries must stay idempotent.
+            let earlier = self
+                .known
+                .get(&(agent, r.sequence))
+                .or_else(|| in_batch.get(&r.sequence).map(|&j| &fresh[j]));
+            if self.check_resend(i, &reading, earlier)? || self.check_forgotten(i, &reading)? {
+                duplicates += 1;
+                continue;
+            }
+            self.check_values(i, &reading)?;
+            self.check_time(i, reading.time, latest)?;
+            in_batch.insert(r.sequence, fresh.len());
+            fresh.push(reading);
+        }
+        self.check_pending(agent, fresh.len())?;
+        Ok((fresh, duplicates))
+    }
+
+    /// What refuses a batch whole, before any of its readings is looked at: a finished mission or
+    /// agent, too many readings, or a step that is not being measured yet.
+    fn check_batch(&self, batch: &MeasurementBatch) -> Checked<()> {
         self.not_finished()?;
         let agent = batch.agent;
-        let record = self.agent(agent)?;
-        if record.status == AgentStatus::Finished {
+        if self.agent(agent)?.status == AgentStatus::Finished {
             return Err(Refusal::conflict(format!("agent {agent} has finished")));
         }
         if batch.readings.len() > crate::api::MAX_BATCH {
@@ -902,110 +955,113 @@ impl MissionCore {
                 ),
             ));
         }
-        let components = self.spec.model.components;
-        let domain = self.grid.domain();
-        let latest = self.closed_time + self.dt() + MAX_FUTURE_S.min(0.5 * self.dt());
-        let mut fresh: Vec<Reading> = Vec::new();
-        let mut in_batch: HashMap<u64, usize> = HashMap::new();
-        let mut duplicates = 0;
-        for (i, r) in batch.readings.iter().enumerate() {
-            let f = |name: &str| format!("readings[{i}].{name}");
-            if let Some(a) = r.agent
-                && a != agent
-            {
-                return Err(Refusal::invalid(
-                    f("agent"),
-                    format!("reading of agent {a} in a batch of agent {agent}"),
-                ));
-            }
-            let reading = Reading {
-                agent,
-                sequence: r.sequence,
-                time: r.time,
-                position: r.position,
-                values: r.values.clone(),
-            };
-            // A duplicate is a duplicate whatever the state: retries must stay idempotent.
-            let earlier = self
-                .known
-                .get(&(agent, r.sequence))
-                .or_else(|| in_batch.get(&r.sequence).map(|&j| &fresh[j]));
-            if let Some(known) = earlier {
-                if same_reading(known, &reading) {
-                    duplicates += 1;
-                    continue;
-                }
-                return Err(Refusal::conflict(format!(
-                    "reading ({agent}, {}) was already received with different content",
-                    r.sequence
-                ))
-                .with_field(f("sequence")));
-            }
-            // A reading older than the remembered steps is known by its sequence only. Its time
-            // was at or before `forgotten_until`, so a resend of it is a duplicate (its content is
-            // no longer compared), and a reading with its sequence and a later time is another
-            // reading reusing the sequence (409). Where merging made the set hold sequences never
-            // accepted (an agent numbering sparsely, in more than MAX_SEQUENCE_INTERVALS runs), a
-            // reading of one at or before `forgotten_until` lies before the horizon (remembered
-            // steps reach further back) and would be refused as too late anyway: answering
-            // "duplicate" loses nothing.
-            if self
-                .forgotten
-                .get(agent as usize)
-                .is_some_and(|s| s.contains(r.sequence))
-            {
-                if r.time <= self.forgotten_until {
-                    duplicates += 1;
-                    continue;
-                }
-                return Err(Refusal::conflict(format!(
-                    "sequence {} of agent {agent} was already taken by a reading at or before {} s",
-                    r.sequence, self.forgotten_until
-                ))
-                .with_field(f("sequence")));
-            }
-            if !r.time.is_finite() {
-                return Err(Refusal::invalid(f("time"), "must be finite"));
-            }
-            domain
-                .check("position", r.position)
-                .map_err(|e| Refusal::invalid(f("position"), e.to_string()))?;
-            if r.values.len() != components {
-                return Err(Refusal::invalid(
-                    f("values"),
-                    format!("expected {components} values, got {}", r.values.len()),
-                ));
-            }
-            if let Some(j) = r.values.iter().position(|v| !v.is_finite()) {
-                return Err(Refusal::invalid(
-                    format!("readings[{i}].values[{j}]"),
-                    "must be finite",
-                ));
-            }
-            if r.time <= self.horizon {
-                return Err(Refusal::invalid(
-                    f("time"),
-                    format!(
-                        "time {} s is not after {} s, the oldest step time the filter can still \
-                         go back to {TOO_LATE}",
-                        r.time, self.horizon
-                    ),
-                ));
-            }
-            if r.time > latest {
-                return Err(Refusal::invalid(
-                    f("time"),
-                    format!(
-                        "time {} s is in the future (latest accepted now: {latest} s)",
-                        r.time
-                    ),
-                ));
-            }
-            in_batch.insert(r.sequence, fresh.len());
-            fresh.push(reading);
+        Ok(())
+    }
+
+    /// The latest time a reading may have now: the next step time, plus the little an agent's
+    /// clock may run ahead ([`MAX_FUTURE_S`], at most half a step).
+    fn latest_reading_time(&self) -> f64 {
+        self.closed_time + self.dt() + MAX_FUTURE_S.min(0.5 * self.dt())
+    }
+
+    /// Whether `reading` (the `i`th of its batch) resends `earlier`, the reading remembered whole
+    /// under its sequence: the same content is a duplicate, other content a conflict (409), so a
+    /// retry stays idempotent and a sequence is never reused.
+    fn check_resend(
+        &self,
+        i: usize,
+        reading: &Reading,
+        earlier: Option<&Reading>,
+    ) -> Checked<bool> {
+        let Some(known) = earlier else {
+            return Ok(false);
+        };
+        if same_reading(known, reading) {
+            return Ok(true);
         }
-        self.check_pending(agent, fresh.len())?;
-        Ok((fresh, duplicates))
+        Err(Refusal::conflict(format!(
+            "reading ({}, {}) was already received with different content",
+            reading.agent, reading.sequence
+        ))
+        .with_field(reading_field(i, "sequence")))
+    }
+
+    /// Whether `reading` (the `i`th of its batch) resends one of the agent's readings whose
+    /// content is forgotten, known by its sequence only.
+    ///
+    /// Its time was at or before `forgotten_until`, so a resend of it is a duplicate (its content
+    /// is no longer compared), and a reading with its sequence and a later time is another reading
+    /// reusing the sequence (409). Where merging made the set hold sequences never accepted (an
+    /// agent numbering sparsely, in more than MAX_SEQUENCE_INTERVALS runs), a reading of one at or
+    /// before `forgotten_until` lies before the horizon (remembered steps reach further back) and
+    /// would be refused as too late anyway: answering "duplicate" loses nothing.
+    fn check_forgotten(&self, i: usize, reading: &Reading) -> Checked<bool> {
+        let agent = reading.agent;
+        if !self
+            .forgotten
+            .get(agent as usize)
+            .is_some_and(|s| s.contains(reading.sequence))
+        {
+            return Ok(false);
+        }
+        if reading.time <= self.forgotten_until {
+            return Ok(true);
+        }
+        Err(Refusal::conflict(format!(
+            "sequence {} of agent {agent} was already taken by a reading at or before {} s",
+            reading.sequence, self.forgotten_until
+        ))
+        .with_field(reading_field(i, "sequence")))
+    }
+
+    /// What makes `reading` (the `i`th of its batch) a measurement at all: a finite time, a
+    /// position in the domain, one finite value per component. Checked after the resend checks,
+    /// so a duplicate is answered as one whatever the mission's state.
+    fn check_values(&self, i: usize, reading: &Reading) -> Checked<()> {
+        if !reading.time.is_finite() {
+            return Err(Refusal::invalid(reading_field(i, "time"), "must be finite"));
+        }
+        self.grid
+            .domain()
+            .check("position", reading.position)
+            .map_err(|e| Refusal::invalid(reading_field(i, "position"), e.to_string()))?;
+        let components = self.spec.model.components;
+        if reading.values.len() != components {
+            return Err(Refusal::invalid(
+                reading_field(i, "values"),
+                format!("expected {components} values, got {}", reading.values.len()),
+            ));
+        }
+        if let Some(j) = reading.values.iter().position(|v| !v.is_finite()) {
+            return Err(Refusal::invalid(
+                format!("readings[{i}].values[{j}]"),
+                "must be finite",
+            ));
+        }
+        Ok(())
+    }
+
+    /// Whether the filter can still take a reading of `time` (the `i`th of its batch): after the
+    /// horizon, the oldest step it can go back to (older is refused as [`TOO_LATE`], which the
+    /// runtime counts as late), and no later than `latest` ([`Self::latest_reading_time`]).
+    fn check_time(&self, i: usize, time: f64, latest: f64) -> Checked<()> {
+        if time <= self.horizon {
+            return Err(Refusal::invalid(
+                reading_field(i, "time"),
+                format!(
+                    "time {time} s is not after {} s, the oldest step time the filter can still \
+                     go back to {TOO_LATE}",
+                    self.horizon
+                ),
+            ));
+        }
+        if time > latest {
+            return Err(Refusal::invalid(
+                reading_field(i, "time"),
+                format!("time {time} s is in the future (latest accepted now: {latest} s)"),
+            ));
+        }
+        Ok(())
     }
 
     /// Whether `agent` may add `fresh` readings to the pending ones: 413 when no step could ever
@@ -1053,21 +1109,23 @@ impl MissionCore {
 
     /// Whether a journaled change can be replayed: the limits a live request is checked against
     /// (an older server may have journaled readings past them, whose update could not be run).
-    pub fn check_replay(&self, change: &Change) -> Result<(), String> {
+    pub fn check_replay(&self, change: &Change) -> Checked<()> {
         match change {
             Change::Readings {
                 agent, readings, ..
             } => {
                 if *agent as usize >= self.agents.len() {
-                    return Err(format!("readings of agent {agent}, who is not registered"));
+                    return Err(Refusal::not_found(format!(
+                        "readings of agent {agent}, who is not registered"
+                    )));
                 }
                 if readings.iter().any(|r| r.agent != *agent) {
-                    return Err(format!(
-                        "readings of another agent in agent {agent}'s batch"
+                    return Err(Refusal::invalid(
+                        "readings",
+                        format!("readings of another agent in agent {agent}'s batch"),
                     ));
                 }
                 self.check_pending(*agent, readings.len())
-                    .map_err(|e| e.message)
             }
             _ => Ok(()),
         }
@@ -1141,6 +1199,18 @@ impl MissionCore {
     /// position and its rest disc's centre inside the domain (the geofence), and no segment of the
     /// reference (nor the rest centre) inside a no-fly zone. 422 naming the position and the reason.
     pub fn check_plan(&self, agent: u32, plan: &Plan) -> Checked<()> {
+        self.check_plan_size(agent, plan)?;
+        let rest = plan.track.rest().center;
+        let rest = [rest.x, rest.y];
+        let points: Vec<[f64; 2]> = plan.track.positions().iter().map(|q| [q.x, q.y]).collect();
+        self.check_geofence(&points, rest)?;
+        self.check_no_fly(&points, rest)
+    }
+
+    /// Every kept step's snapshot copies the committed plans, so one plan and all of them
+    /// together are bounded: 422 past [`MAX_PLAN_POSITIONS`], 413 past
+    /// [`MAX_MISSION_PLAN_POSITIONS`] with the other agents' plans.
+    fn check_plan_size(&self, agent: u32, plan: &Plan) -> Checked<()> {
         let positions = plan.track.positions();
         if positions.len() > MAX_PLAN_POSITIONS {
             return Err(Refusal::invalid(
@@ -1175,9 +1245,13 @@ impl MissionCore {
             )
             .with_field("plan.track.positions"));
         }
+        Ok(())
+    }
+
+    /// The plan's reference positions and its rest centre stay inside the domain: the geofence
+    /// no agent may be sent past.
+    fn check_geofence(&self, points: &[[f64; 2]], rest: [f64; 2]) -> Checked<()> {
         let domain = self.grid.domain();
-        let rest = plan.track.rest().center;
-        let points: Vec<[f64; 2]> = positions.iter().map(|q| [q.x, q.y]).collect();
         for (i, p) in points.iter().enumerate() {
             if !domain.contains(*p) {
                 return Err(Refusal::invalid(
@@ -1189,17 +1263,23 @@ impl MissionCore {
                 ));
             }
         }
-        if !domain.contains([rest.x, rest.y]) {
+        if !domain.contains(rest) {
             return Err(Refusal::invalid(
                 "plan.track.rest.center",
                 format!(
                     "({}, {}) is outside the mission's domain (the geofence)",
-                    rest.x, rest.y
+                    rest[0], rest[1]
                 ),
             ));
         }
+        Ok(())
+    }
+
+    /// No segment of the reference (nor a lone position, nor the rest centre) meets a no-fly
+    /// zone: checked zone by zone, so the first zone met is the one named.
+    fn check_no_fly(&self, points: &[[f64; 2]], rest: [f64; 2]) -> Checked<()> {
         for (z, zone) in self.spec.safety.no_fly.iter().enumerate() {
-            if zone.contains([rest.x, rest.y]) {
+            if zone.contains(rest) {
                 return Err(Refusal::invalid(
                     "plan.track.rest.center",
                     format!("the rest position is inside no-fly zone {z}"),
@@ -1314,38 +1394,10 @@ impl MissionCore {
         }
         match change {
             Change::RegisterAgent { name, token_hash } => {
-                // A timed mission's clock starts with its first agent: steps nobody flies are empty.
-                if self.agents.is_empty() && self.step == 0 {
-                    self.origin = now;
-                }
-                let first_step = self.joining_step();
-                let index = self.arbiter.add_agent() as u32;
-                self.agents.push(AgentRecord {
-                    name,
-                    token_hash,
-                    status: AgentStatus::Active,
-                    first_step,
-                    telemetry: None,
-                    trail: VecDeque::with_capacity(TRAIL),
-                    readings: 0,
-                    commits: 0,
-                    refusals: 0,
-                    holds: 0,
-                    readings_refused: 0,
-                    readings_late: 0,
-                    refused_journaled: (0, 0),
-                    last_contact: now,
-                });
-                Effect::Registered {
-                    agent: index,
-                    first_step,
-                }
+                self.apply_register(name, token_hash, now)
             }
             Change::Heartbeat { agent, telemetry } => {
-                if let Some(a) = self.agents.get_mut(agent as usize) {
-                    a.telemetry = Some(telemetry);
-                    a.last_contact = now;
-                }
+                self.apply_heartbeat(agent, telemetry, now);
                 Effect::Nothing
             }
             Change::Touch { agent } => {
@@ -1357,178 +1409,269 @@ impl MissionCore {
                 step,
                 readings,
                 duplicates,
-            } => {
-                self.metrics.duplicates += u64::from(duplicates);
-                let accepted = readings.len() as u32;
-                if let Some(a) = self.agents.get_mut(agent as usize) {
-                    a.last_contact = now;
-                    a.readings += readings.len() as u64;
-                    for r in &readings {
-                        if a.trail.len() == TRAIL {
-                            a.trail.pop_front();
-                        }
-                        a.trail.push_back(r.position);
-                    }
-                }
-                self.metrics.measurements += readings.len() as u64;
-                if self.pending_per_agent.len() <= agent as usize {
-                    self.pending_per_agent.resize(agent as usize + 1, 0);
-                }
-                self.pending_per_agent[agent as usize] += readings.len();
-                for r in readings {
-                    self.known.insert((r.agent, r.sequence), r.clone());
-                    self.pending.push(r);
-                }
-                if step == Some(self.step + 1) && self.phase != Phase::Assimilating {
-                    self.reported.insert(agent);
-                }
-                Effect::Ack(MeasurementAck {
-                    accepted,
-                    duplicates,
-                })
-            }
-            Change::Propose { agent, step, plan } => {
-                if let Some(a) = self.agents.get_mut(agent as usize) {
-                    a.last_contact = now;
-                }
-                if self.lockstep_deadline().is_some() {
-                    if self.deadline.is_none() {
-                        self.deadline = self.lockstep_deadline().and_then(|d| now.checked_add(d));
-                    }
-                    self.proposals.insert(agent, plan);
-                    Effect::Proposed(None)
-                } else {
-                    // Timed clocks: decided on arrival, from the later of t_k and the plan's start.
-                    let t = plan
-                        .as_ref()
-                        .map_or(0.0, |p| p.track.t0())
-                        .max(self.time_of(step));
-                    let outcome = self.decide(agent, step, plan, t);
-                    self.last_commits.push(CommitBrief {
-                        agent,
-                        accepted: outcome.accepted,
-                    });
-                    Effect::Proposed(Some(outcome))
-                }
-            }
+            } => self.apply_readings(agent, step, readings, duplicates, now),
+            Change::Propose { agent, step, plan } => self.apply_propose(agent, step, plan, now),
             Change::Arbitrate => {
-                let proposals = std::mem::take(&mut self.proposals);
-                let step = self.step;
-                self.last_commits.clear();
-                let t = self.time_of(step);
-                for (agent, plan) in proposals {
-                    let outcome = self.decide(agent, step, plan, t);
-                    self.last_commits.push(CommitBrief {
-                        agent,
-                        accepted: outcome.accepted,
-                    });
-                }
-                self.phase = Phase::Measuring;
-                self.deadline = self.lockstep_deadline().and_then(|d| now.checked_add(d));
+                self.apply_arbitrate(now);
                 Effect::Nothing
             }
             Change::MarkLost { agents } => {
-                for i in agents {
-                    if let Some(a) = self.agents.get_mut(i as usize)
-                        && a.status == AgentStatus::Active
-                    {
-                        a.status = AgentStatus::Lost;
-                    }
-                }
+                self.apply_mark_lost(&agents);
                 Effect::Nothing
             }
-            Change::Rejoin { agent } => {
-                let first = self.joining_step();
-                match self.agents.get_mut(agent as usize) {
-                    Some(a) if a.status == AgentStatus::Lost => {
-                        a.status = AgentStatus::Active;
-                        a.first_step = first;
-                        a.last_contact = now;
-                        Effect::Rejoined(first)
-                    }
-                    Some(a) => {
-                        a.last_contact = now;
-                        Effect::Rejoined(a.first_step.max(self.step))
-                    }
-                    None => Effect::Nothing,
-                }
-            }
-            Change::CloseStep { refused } => {
-                for c in refused {
-                    if let Some(a) = self.agents.get_mut(c.agent as usize) {
-                        a.readings_refused = c.refused;
-                        a.readings_late = c.late;
-                        a.refused_journaled = (c.refused, c.late);
-                    }
-                }
-                let step = self.step + 1;
-                let time_s = self.time_of(step);
-                let (batch, rest): (Vec<Reading>, Vec<Reading>) = std::mem::take(&mut self.pending)
-                    .into_iter()
-                    .partition(|r| r.time <= time_s);
-                self.remember(time_s, &batch);
-                self.pending = rest;
-                self.pending_per_agent.iter_mut().for_each(|n| *n = 0);
-                for r in &self.pending {
-                    if let Some(n) = self.pending_per_agent.get_mut(r.agent as usize) {
-                        *n += 1;
-                    }
-                }
-                self.closed_time = time_s;
-                self.horizon = self.time_of(crate::mission::lag::horizon_step(step));
-                self.phase = Phase::Assimilating;
-                self.reported.clear();
-                self.deadline = None;
-                Effect::Job(StepJob {
-                    step,
-                    time_s,
-                    batch,
-                })
-            }
-            Change::StepReady(maps) => self.step_ready(maps, now),
+            Change::Rejoin { agent } => self.apply_rejoin(agent, now),
+            Change::CloseStep { refused } => Effect::Job(self.apply_close_step(&refused)),
+            Change::StepReady(maps) => self.apply_step_ready(maps),
             Change::Assimilated { .. } => Effect::Nothing,
             Change::Truth { step, components } => {
-                let rmse = self.snapshots.iter().find(|s| s.step == step).map(|s| {
-                    s.mean
-                        .iter()
-                        .zip(&components)
-                        .map(|(m, t)| crate::mission::step::mean_squared_error(m, t))
-                        .sum::<f64>()
-                        .sqrt()
-                });
-                if let Ok(i) = self.history.binary_search_by_key(&step, |h| h.step) {
-                    self.history[i].rmse = rmse;
-                }
-                self.archive.put_truth(step, &components);
-                self.truths.insert(step, Arc::new(components));
+                self.apply_truth(step, components);
                 Effect::Nothing
             }
             Change::Pause => {
-                if self.status == MissionStatus::Running {
-                    self.status = MissionStatus::Paused;
-                    self.paused_at = Some(now);
-                }
+                self.apply_pause(now);
                 Effect::Nothing
             }
             Change::Resume => {
-                if self.status == MissionStatus::Paused {
-                    self.status = MissionStatus::Running;
-                    if let Some(p) = self.paused_at.take() {
-                        self.origin += now.saturating_duration_since(p);
-                    }
-                    if self.deadline.is_some() {
-                        self.deadline = self.lockstep_deadline().and_then(|d| now.checked_add(d));
-                    }
-                    for a in &mut self.agents {
-                        a.last_contact = now;
-                    }
-                }
+                self.apply_resume(now);
                 Effect::Nothing
             }
             Change::Finish { error } => {
                 self.finish(error);
                 Effect::Nothing
             }
+        }
+    }
+
+    /// A new agent, taking part from the step it can still join. A timed mission's clock starts
+    /// with its first agent: steps nobody flies are empty.
+    fn apply_register(&mut self, name: Option<String>, token_hash: String, now: Instant) -> Effect {
+        if self.agents.is_empty() && self.step == 0 {
+            self.origin = now;
+        }
+        let first_step = self.joining_step();
+        let index = self.arbiter.add_agent() as u32;
+        self.agents.push(AgentRecord {
+            name,
+            token_hash,
+            status: AgentStatus::Active,
+            first_step,
+            telemetry: None,
+            trail: VecDeque::with_capacity(TRAIL),
+            readings: 0,
+            commits: 0,
+            refusals: 0,
+            holds: 0,
+            readings_refused: 0,
+            readings_late: 0,
+            refused_journaled: (0, 0),
+            last_contact: now,
+        });
+        Effect::Registered {
+            agent: index,
+            first_step,
+        }
+    }
+
+    /// Telemetry is kept as the latest only: it is shown, never journaled.
+    fn apply_heartbeat(&mut self, agent: u32, telemetry: Telemetry, now: Instant) {
+        if let Some(a) = self.agents.get_mut(agent as usize) {
+            a.telemetry = Some(telemetry);
+            a.last_contact = now;
+        }
+    }
+
+    /// New readings wait for their step to close; they are remembered at once, so a resend
+    /// before the close is already a duplicate. A batch for the step being measured counts as
+    /// the agent's report for the lockstep barrier.
+    fn apply_readings(
+        &mut self,
+        agent: u32,
+        step: Option<u64>,
+        readings: Vec<Reading>,
+        duplicates: u32,
+        now: Instant,
+    ) -> Effect {
+        self.metrics.duplicates += u64::from(duplicates);
+        let accepted = readings.len() as u32;
+        if let Some(a) = self.agents.get_mut(agent as usize) {
+            a.last_contact = now;
+            a.readings += readings.len() as u64;
+            for r in &readings {
+                if a.trail.len() == TRAIL {
+                    a.trail.pop_front();
+                }
+                a.trail.push_back(r.position);
+            }
+        }
+        self.metrics.measurements += readings.len() as u64;
+        if self.pending_per_agent.len() <= agent as usize {
+            self.pending_per_agent.resize(agent as usize + 1, 0);
+        }
+        self.pending_per_agent[agent as usize] += readings.len();
+        for r in readings {
+            self.known.insert((r.agent, r.sequence), r.clone());
+            self.pending.push(r);
+        }
+        if step == Some(self.step + 1) && self.phase != Phase::Assimilating {
+            self.reported.insert(agent);
+        }
+        Effect::Ack(MeasurementAck {
+            accepted,
+            duplicates,
+        })
+    }
+
+    /// Lockstep: the proposal waits for the barrier (the first one starts its deadline). Timed
+    /// clocks: it is decided on arrival, from the later of t_k and the plan's start.
+    fn apply_propose(&mut self, agent: u32, step: u64, plan: Option<Plan>, now: Instant) -> Effect {
+        if let Some(a) = self.agents.get_mut(agent as usize) {
+            a.last_contact = now;
+        }
+        if self.lockstep_deadline().is_some() {
+            if self.deadline.is_none() {
+                self.deadline = self.lockstep_deadline().and_then(|d| now.checked_add(d));
+            }
+            self.proposals.insert(agent, plan);
+            return Effect::Proposed(None);
+        }
+        let t = plan
+            .as_ref()
+            .map_or(0.0, |p| p.track.t0())
+            .max(self.time_of(step));
+        let outcome = self.decide(agent, step, plan, t);
+        self.last_commits.push(CommitBrief {
+            agent,
+            accepted: outcome.accepted,
+        });
+        Effect::Proposed(Some(outcome))
+    }
+
+    /// Lockstep: every waiting proposal is decided at t_k in agent-index order (the order makes
+    /// the arbitration deterministic), and the measuring phase's deadline starts.
+    fn apply_arbitrate(&mut self, now: Instant) {
+        let proposals = std::mem::take(&mut self.proposals);
+        let step = self.step;
+        self.last_commits.clear();
+        let t = self.time_of(step);
+        for (agent, plan) in proposals {
+            let outcome = self.decide(agent, step, plan, t);
+            self.last_commits.push(CommitBrief {
+                agent,
+                accepted: outcome.accepted,
+            });
+        }
+        self.phase = Phase::Measuring;
+        self.deadline = self.lockstep_deadline().and_then(|d| now.checked_add(d));
+    }
+
+    /// Only an active agent becomes lost: a finished one stays finished.
+    fn apply_mark_lost(&mut self, agents: &[u32]) {
+        for &i in agents {
+            if let Some(a) = self.agents.get_mut(i as usize)
+                && a.status == AgentStatus::Active
+            {
+                a.status = AgentStatus::Lost;
+            }
+        }
+    }
+
+    /// A lost agent takes part again from the step it can still join; rejoining when not lost
+    /// changes nothing but the contact, and answers the step the agent already takes part from.
+    fn apply_rejoin(&mut self, agent: u32, now: Instant) -> Effect {
+        let first = self.joining_step();
+        match self.agents.get_mut(agent as usize) {
+            Some(a) if a.status == AgentStatus::Lost => {
+                a.status = AgentStatus::Active;
+                a.first_step = first;
+                a.last_contact = now;
+                Effect::Rejoined(first)
+            }
+            Some(a) => {
+                a.last_contact = now;
+                Effect::Rejoined(a.first_step.max(self.step))
+            }
+            None => Effect::Nothing,
+        }
+    }
+
+    /// Takes the pending readings up to the next step time for the runtime to assimilate; later
+    /// ones (clocks run a little ahead) wait for the step after. Restores the refusal counts the
+    /// close carries, which is how a replay gets them back.
+    fn apply_close_step(&mut self, refused: &[RefusedCount]) -> StepJob {
+        for c in refused {
+            if let Some(a) = self.agents.get_mut(c.agent as usize) {
+                a.readings_refused = c.refused;
+                a.readings_late = c.late;
+                a.refused_journaled = (c.refused, c.late);
+            }
+        }
+        let step = self.step + 1;
+        let time_s = self.time_of(step);
+        let (batch, rest): (Vec<Reading>, Vec<Reading>) = std::mem::take(&mut self.pending)
+            .into_iter()
+            .partition(|r| r.time <= time_s);
+        self.remember(time_s, &batch);
+        self.pending = rest;
+        self.pending_per_agent.iter_mut().for_each(|n| *n = 0);
+        for r in &self.pending {
+            if let Some(n) = self.pending_per_agent.get_mut(r.agent as usize) {
+                *n += 1;
+            }
+        }
+        self.closed_time = time_s;
+        self.horizon = self.time_of(crate::mission::lag::horizon_step(step));
+        self.phase = Phase::Assimilating;
+        self.reported.clear();
+        self.deadline = None;
+        StepJob {
+            step,
+            time_s,
+            batch,
+        }
+    }
+
+    /// The truth of a step, kept as long as its snapshot; the step's history point gets its
+    /// error if the snapshot is still kept (a truth is compared with the mean it was posted for).
+    fn apply_truth(&mut self, step: u64, components: Vec<Vec<f64>>) {
+        let rmse = self.snapshots.iter().find(|s| s.step == step).map(|s| {
+            s.mean
+                .iter()
+                .zip(&components)
+                .map(|(m, t)| crate::mission::step::mean_squared_error(m, t))
+                .sum::<f64>()
+                .sqrt()
+        });
+        if let Ok(i) = self.history.binary_search_by_key(&step, |h| h.step) {
+            self.history[i].rmse = rmse;
+        }
+        self.archive.put_truth(step, &components);
+        self.truths.insert(step, Arc::new(components));
+    }
+
+    /// Only a running mission pauses; the instant is kept so the timed clock skips the pause.
+    fn apply_pause(&mut self, now: Instant) {
+        if self.status == MissionStatus::Running {
+            self.status = MissionStatus::Paused;
+            self.paused_at = Some(now);
+        }
+    }
+
+    /// The clock goes on as if the pause never was: the timed origin moves by its length, a
+    /// lockstep deadline running restarts whole, and no agent is lost for the silence the pause
+    /// imposed.
+    fn apply_resume(&mut self, now: Instant) {
+        if self.status != MissionStatus::Paused {
+            return;
+        }
+        self.status = MissionStatus::Running;
+        if let Some(p) = self.paused_at.take() {
+            self.origin += now.saturating_duration_since(p);
+        }
+        if self.deadline.is_some() {
+            self.deadline = self.lockstep_deadline().and_then(|d| now.checked_add(d));
+        }
+        for a in &mut self.agents {
+            a.last_contact = now;
         }
     }
 
@@ -1615,13 +1758,56 @@ impl MissionCore {
         outcome
     }
 
-    fn step_ready(&mut self, maps: StepMaps, _now: Instant) -> Effect {
+    /// Publishes a step's maps as the immutable snapshot every query reads and opens the step's
+    /// proposals; the mission finishes with its last step.
+    fn apply_step_ready(&mut self, maps: StepMaps) -> Effect {
         let stats = ClarityStats::of(&maps.clarity, &self.target).unwrap_or(ClarityStats {
             mean: f64::NAN,
             p5: f64::NAN,
             min: f64::NAN,
             fraction_at_target: f64::NAN,
         });
+        let commits = std::mem::take(&mut self.last_commits);
+        self.count_step(&maps);
+        let snapshot = Arc::new(self.snapshot_of(maps, stats, commits.clone()));
+        self.archive_step(&snapshot);
+        self.make_ready(snapshot.clone());
+        self.push_history(&snapshot, stats);
+        let event = self.step_event(&snapshot, stats, commits);
+        if let Some(n) = self.spec.steps()
+            && self.step >= n
+        {
+            self.finish(None);
+        }
+        Effect::Ready(snapshot, event)
+    }
+
+    /// The step's share of `/metrics` and of the view's refusals (step 0, the prior, ran no
+    /// filter step and is not timed).
+    fn count_step(&mut self, maps: &StepMaps) {
+        self.metrics.steps += u64::from(maps.step > 0);
+        if maps.step > 0 {
+            self.metrics.observe(maps.seconds);
+        }
+        self.metrics.assimilated += maps.visits.len() as u64;
+        if let Some(message) = &maps.refused {
+            self.metrics.steps_refused += 1;
+            self.metrics.last_refusal = Some(StepRefusal {
+                step: maps.step,
+                message: message.clone(),
+            });
+        }
+    }
+
+    /// The snapshot of a step: its maps with the fleet as it stands when they are published (the
+    /// committed plans, the statuses) and the decisions that led to it. A simulated mission asks
+    /// its first active agent for the step's truth.
+    fn snapshot_of(
+        &self,
+        maps: StepMaps,
+        stats: ClarityStats,
+        commits: Vec<CommitBrief>,
+    ) -> StepSnapshot {
         let statuses: Vec<AgentStatus> = self.agents.iter().map(|a| a.status).collect();
         let truth_wanted = self
             .spec
@@ -1629,20 +1815,7 @@ impl MissionCore {
             .then(|| statuses.iter().position(|s| *s == AgentStatus::Active))
             .flatten()
             .map(|i| i as u32);
-        let commits = std::mem::take(&mut self.last_commits);
-        self.metrics.steps += u64::from(maps.step > 0);
-        if maps.step > 0 {
-            self.metrics.observe(maps.seconds);
-        }
-        self.metrics.assimilated += maps.visits.len() as u64;
-        if let Some(message) = maps.refused {
-            self.metrics.steps_refused += 1;
-            self.metrics.last_refusal = Some(StepRefusal {
-                step: maps.step,
-                message,
-            });
-        }
-        let snapshot = Arc::new(StepSnapshot {
+        StepSnapshot {
             step: maps.step,
             time_s: maps.time_s,
             clarity: maps.clarity,
@@ -1653,8 +1826,13 @@ impl MissionCore {
             visits: maps.visits,
             statuses,
             truth_wanted,
-            commits: commits.clone(),
-        });
+            commits,
+        }
+    }
+
+    /// Every step goes into the archive (thinned, as f32) for replay, long after its snapshot is
+    /// no longer kept.
+    fn archive_step(&mut self, snapshot: &StepSnapshot) {
         let archived = self
             .agents
             .iter()
@@ -1688,11 +1866,17 @@ impl MissionCore {
             &snapshot.mean,
             archived,
         );
+    }
+
+    /// The step becomes the latest ready one and its proposals open. Only the last
+    /// [`KEPT_STEPS`] snapshots are kept, and with them their truths and the decided proposals an
+    /// agent may still ask for again.
+    fn make_ready(&mut self, snapshot: Arc<StepSnapshot>) {
         self.step = snapshot.step;
         self.phase = Phase::Proposing;
         self.proposals.clear();
         self.deadline = None;
-        self.snapshots.push_back(snapshot.clone());
+        self.snapshots.push_back(snapshot);
         while self.snapshots.len() > KEPT_STEPS {
             self.snapshots.pop_front();
         }
@@ -1700,6 +1884,10 @@ impl MissionCore {
         self.truths.retain(|k, _| *k >= oldest);
         self.outcomes
             .retain(|k, _| *k + KEPT_STEPS as u64 >= self.step);
+    }
+
+    /// One history point a step, kept past the snapshots (thinned past [`MAX_HISTORY`]).
+    fn push_history(&mut self, snapshot: &StepSnapshot, stats: ClarityStats) {
         self.history.push(HistoryPoint {
             step: snapshot.step,
             time_s: snapshot.time_s,
@@ -1712,10 +1900,20 @@ impl MissionCore {
         if self.history.len() > MAX_HISTORY {
             thin(&mut self.history, KEPT_STEPS);
         }
-        let event = StepEvent {
+    }
+
+    /// What the event stream says of a ready step: small enough to send to every subscriber (the
+    /// maps stay in the snapshot).
+    fn step_event(
+        &self,
+        snapshot: &StepSnapshot,
+        stats: ClarityStats,
+        commits: Vec<CommitBrief>,
+    ) -> StepEvent {
+        StepEvent {
             step: snapshot.step,
             time_s: snapshot.time_s,
-            stats: self.stats_view(&snapshot, stats, snapshot.clarity.len()),
+            stats: self.stats_view(snapshot, stats, snapshot.clarity.len()),
             agents: self
                 .agents
                 .iter()
@@ -1730,13 +1928,7 @@ impl MissionCore {
                 })
                 .collect(),
             commits,
-        };
-        if let Some(n) = self.spec.steps()
-            && self.step >= n
-        {
-            self.finish(None);
         }
-        Effect::Ready(snapshot, event)
     }
 
     pub fn stats_view(&self, s: &StepSnapshot, stats: ClarityStats, cells: usize) -> StatsView {
@@ -1871,7 +2063,6 @@ impl MissionCore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::api::ReadingIn;
     use crate::api::tests_support::example_spec;
     use proptest::prelude::*;
 
@@ -2202,6 +2393,40 @@ mod tests {
         assert!(steps.windows(2).all(|w| w[0] < w[1]));
         assert_eq!(steps[0], 0);
         assert!(steps.ends_with(&(135..=150).collect::<Vec<u64>>()));
+    }
+
+    /// The reasons a replay quarantines readings with (stored verbatim in the database).
+    #[test]
+    fn a_replay_refuses_readings_past_the_live_limits_with_their_reasons() {
+        let mut core = core(10);
+        register(&mut core);
+        let readings = |agent: u32, n: usize| Change::Readings {
+            agent,
+            step: None,
+            readings: (0..n as u64)
+                .map(|q| Reading {
+                    agent: 0,
+                    sequence: q,
+                    time: 1.0,
+                    position: [120.0, 130.0],
+                    values: vec![1.0, -1.0],
+                })
+                .collect(),
+            duplicates: 0,
+        };
+        assert_eq!(core.check_replay(&readings(0, 3)), Ok(()));
+        let e = core.check_replay(&readings(1, 0)).unwrap_err();
+        assert_eq!(e.kind, RefusalKind::NotFound);
+        assert_eq!(e.message, "readings of agent 1, who is not registered");
+        register(&mut core);
+        let e = core.check_replay(&readings(1, 1)).unwrap_err();
+        assert_eq!(e.kind, RefusalKind::Invalid);
+        assert_eq!(e.message, "readings of another agent in agent 1's batch");
+        let e = core
+            .check_replay(&readings(0, MAX_PENDING_PER_AGENT + 1))
+            .unwrap_err();
+        assert_eq!(e.kind, RefusalKind::TooLarge);
+        assert_eq!(e.to_string(), e.message);
     }
 
     /// A journal written before the step close carried refusal counts reads as it did, and a close
