@@ -385,6 +385,34 @@ struct BatchCorrelations<'a> {
     cbb: &'a DMatrix<f64>,
 }
 
+/// One batch's readings as an update sees them.
+#[derive(Clone, Copy)]
+struct Readings<'a> {
+    batch: &'a [Measurement],
+    /// Each reading's kriging weights.
+    weights: &'a [Weights],
+    /// The readings' columns ρ(G, r_b), one after another, with exact kriging off the nodes.
+    rho: Option<&'a [f64]>,
+    /// Exact assimilation: every reading is on a node.
+    on_nodes: bool,
+    /// h̃ = H A, the field read-out of the accumulated transform.
+    h_tilde: &'a [f64],
+}
+
+/// How a batch's residuals are conditioned on the clones (conservative assimilation; empty
+/// otherwise).
+struct BatchConditioning {
+    /// Each reading's time-weighted residual correlation with every clone.
+    rc: Vec<Vec<f64>>,
+    /// Each reading's clones and regression coefficients.
+    cond: Vec<Vec<(usize, f64)>>,
+    /// The innovations' covariance V_η and the readings' residual correlations with each other.
+    innovations: Option<(DMatrix<f64>, DMatrix<f64>)>,
+}
+
+/// A new clone as a column of L_new over [z; η] (sparse: (row, coefficient)), with the clone.
+type CloneColumn = (Vec<(usize, f64)>, ResidualClone);
+
 /// The clones and their joint posterior with the grid state.
 #[derive(Default, Clone)]
 struct ClonePool {
@@ -765,14 +793,88 @@ impl Estimator {
     /// node of that index. On error nothing of the covariance, mean or clones has changed.
     fn update(&mut self, batch: &[Measurement], node_of: Option<&[usize]>) -> Result<()> {
         let m = batch.len();
-        let nk = self.nk;
-        let big_n = self.grid.len();
         let n = self.e_tilde.nrows();
-        let nodes = n / nk;
-        let s2 = self.model.temporal.variance();
         let par = self.config.parallelism;
 
         let mut scratch = std::mem::take(&mut self.scratch);
+        self.reading_weights(batch, node_of, &mut scratch);
+        // h̃ = H A: the field read-out of the accumulated transform (H = e₀ᵀ for every Matérn).
+        let h_tilde: Vec<f64> = (0..self.nk).map(|c| self.a[(0, c)]).collect();
+        let readings = Readings {
+            batch,
+            weights: &scratch.weights[..m],
+            rho: (!scratch.rho.is_empty()).then_some(&scratch.rho[..]),
+            on_nodes: node_of.is_some(),
+            h_tilde: &h_tilde,
+        };
+
+        let BatchConditioning {
+            rc,
+            cond,
+            innovations,
+        } = self.condition_batch(&readings);
+        let v_eta = innovations.as_ref().map(|(v, _)| v);
+        let uz = self.clone_reading_covariance(&readings, &cond);
+
+        self.explained_times_readout(&readings, &mut scratch.u, &mut scratch.z);
+        self.subtract_clone_share(&cond, &mut scratch.u);
+        self.prior_minus_explained(&readings, &mut scratch.u, &mut scratch.rho_col);
+
+        let chol = self.innovation_factor(&readings, &cond, &uz, v_eta, &scratch.u)?;
+        let innov = self.innovation(&readings, &cond);
+        let x = chol.solve(&innov);
+
+        self.update_factor(&chol, &scratch.u, &mut scratch.z);
+        if let Err(e) = self.check_posterior_variance(&h_tilde, &scratch.z) {
+            self.scratch = scratch;
+            return Err(e);
+        }
+        self.add_to_diagonal(&scratch.z);
+
+        // Mean: μ += U S⁻¹ (y − H_y μ).
+        let nc = self.model.components;
+        let xm = MatRef::from_column_major_slice(x.as_slice(), m, nc);
+        let u = MatRef::from_column_major_slice(&scratch.u, n, m);
+        matmul(self.mean.as_mut(), Accum::Add, u, xm, 1.0, par);
+        self.log_readings(&readings, &cond);
+        if let Some((v_eta, cbb)) = &innovations {
+            let context = BatchCorrelations {
+                cond: &cond,
+                rc: &rc,
+                cbb,
+                rho: readings.rho,
+            };
+            self.roll_clones(
+                batch,
+                readings.weights,
+                &context,
+                &uz,
+                v_eta,
+                &chol,
+                &x,
+                &scratch.z,
+            );
+        }
+        self.pending.extend_from_slice(&scratch.z);
+        self.pending_cols += m;
+        if self.pending_cols >= PENDING_RANK {
+            self.flush();
+        }
+
+        self.scratch = scratch;
+        Ok(())
+    }
+
+    /// The kriging weights of each reading into `scratch.weights` (e_i for a reading on node i of
+    /// the exact assimilation, else per the config, math.md §3), and with exact kriging off the
+    /// nodes each reading's column ρ(G, r_b) into `scratch.rho` (left empty otherwise).
+    fn reading_weights(
+        &self,
+        batch: &[Measurement],
+        node_of: Option<&[usize]>,
+        scratch: &mut Scratch,
+    ) {
+        let m = batch.len();
         scratch.weights.resize_with(m, Weights::default);
         match node_of {
             Some(index) => {
@@ -787,7 +889,6 @@ impl Estimator {
                 &mut scratch.neighbours,
             ),
         }
-        let weights = &scratch.weights[..m];
         let pts = self.grid.points();
         scratch.rho.clear();
         if self.chol_r.is_some() && node_of.is_none() {
@@ -798,13 +899,21 @@ impl Estimator {
                     .extend(pts.iter().map(|p| self.model.spatial.correlation(*p, r)));
             }
         }
-        let rho_gr = (!scratch.rho.is_empty()).then_some(&scratch.rho[..]);
+    }
 
-        // h̃ = H A: the field read-out of the accumulated transform (H = e₀ᵀ for every Matérn).
-        let h_tilde: Vec<f64> = (0..nk).map(|c| self.a[(0, c)]).collect();
-
-        // Conservative: each reading's residual is written e_b = a_b z_j + η_b, with z_j the
-        // residual of the nearest earlier reading kept as state (server/docs/estimator.md).
+    /// Conservative: each reading's residual is written e_b = a_b z_j + η_b, with z_j the
+    /// residual of the nearest earlier reading kept as state (server/docs/estimator.md). Computes
+    /// each reading's residual correlations with the clones, the clones it is regressed on and
+    /// the innovations' covariance; the other assimilations condition on nothing.
+    fn condition_batch(&self, readings: &Readings<'_>) -> BatchConditioning {
+        let Readings {
+            batch,
+            weights,
+            rho: rho_gr,
+            ..
+        } = *readings;
+        let m = batch.len();
+        let big_n = self.grid.len();
         let conservative = self.config.assimilation == Assimilation::Conservative;
         let rc: Vec<Vec<f64>> = if conservative {
             batch
@@ -829,25 +938,49 @@ impl Estimator {
         };
         let innovations =
             conservative.then(|| self.innovation_covariance(batch, weights, &cond, &rc, rho_gr));
-        let v_eta = innovations.as_ref().map(|(v, _)| v);
+        BatchConditioning {
+            rc,
+            cond,
+            innovations,
+        }
+    }
+
+    /// U_z = Cov(z, y), K × m: the clones' covariance with each reading, through the grid
+    /// (P̃_gz read out by w_b ⊗ h̃) and through the clones the reading is regressed on.
+    fn clone_reading_covariance(
+        &self,
+        readings: &Readings<'_>,
+        cond: &[Vec<(usize, f64)>],
+    ) -> DMatrix<f64> {
+        let (nk, n) = (self.nk, self.e_tilde.nrows());
+        let weights = readings.weights;
         let kc = self.clones.members.len();
-        // U_z = Cov(z, y), K × m.
-        let uz = DMatrix::<f64>::from_fn(kc, m, |k, b| {
+        DMatrix::<f64>::from_fn(kc, weights.len(), |k, b| {
             let col = &self.clones.cross[k * n..(k + 1) * n];
-            let mut v = field_at(&weights[b], &h_tilde, col, nk);
+            let mut v = field_at(&weights[b], readings.h_tilde, col, nk);
             for &(j, a) in &cond[b] {
                 v += a * self.clones.cov[(k, j)];
             }
             v
-        });
+        })
+    }
 
-        // M = Ẽ Z with Z = W ⊗ h̃ᵀ (n × m), into scratch.u.
-        scratch.u.clear();
-        scratch.u.resize(n * m, 0.0);
+    /// M = (Ẽ + Q Qᵀ) Z with Z = W ⊗ h̃ᵀ (n × m), into `u`: the explained covariance of the
+    /// state with each reading before the transform by A. Sparse kriging rows gather columns of
+    /// Ẽ; dense ones take one product through `z`.
+    fn explained_times_readout(&self, readings: &Readings<'_>, u: &mut Vec<f64>, z: &mut Vec<f64>) {
+        let (weights, h_tilde) = (readings.weights, readings.h_tilde);
+        let m = weights.len();
+        let nk = self.nk;
+        let n = self.e_tilde.nrows();
+        let par = self.config.parallelism;
+        // M = Ẽ Z with Z = W ⊗ h̃ᵀ (n × m).
+        u.clear();
+        u.resize(n * m, 0.0);
         let sparse = weights.iter().all(|w| w.entries.len() <= SPARSE_ROW_LIMIT);
         if sparse {
             for (j, w) in weights.iter().enumerate() {
-                let out = &mut scratch.u[j * n..(j + 1) * n];
+                let out = &mut u[j * n..(j + 1) * n];
                 for &(i, wi) in &w.entries {
                     for (c, hc) in h_tilde.iter().enumerate() {
                         let coef = wi * hc;
@@ -859,17 +992,17 @@ impl Estimator {
                 }
             }
         } else {
-            scratch.z.clear();
-            scratch.z.resize(n * m, 0.0);
+            z.clear();
+            z.resize(n * m, 0.0);
             for (j, w) in weights.iter().enumerate() {
                 for &(i, wi) in &w.entries {
                     for (c, hc) in h_tilde.iter().enumerate() {
-                        scratch.z[j * n + i * nk + c] = wi * hc;
+                        z[j * n + i * nk + c] = wi * hc;
                     }
                 }
             }
-            let z = MatRef::from_column_major_slice(&scratch.z, n, m);
-            let out = MatMut::from_column_major_slice_mut(&mut scratch.u, n, m);
+            let z = MatRef::from_column_major_slice(z, n, m);
+            let out = MatMut::from_column_major_slice_mut(u, n, m);
             matmul(out, Accum::Replace, self.e_tilde.as_ref(), z, 1.0, par);
         }
         // The pending part: M += Q (Qᵀ Z).
@@ -878,60 +1011,95 @@ impl Estimator {
             let q = MatRef::from_column_major_slice(&self.pending, n, r);
             let qtz = Mat::<f64>::from_fn(r, m, |c, j| {
                 let col = q.col(c).try_as_col_major().expect("contiguous");
-                field_at(&weights[j], &h_tilde, col.as_slice(), nk)
+                field_at(&weights[j], h_tilde, col.as_slice(), nk)
             });
-            let out = MatMut::from_column_major_slice_mut(&mut scratch.u, n, m);
+            let out = MatMut::from_column_major_slice_mut(u, n, m);
             matmul(out, Accum::Add, q, qtz.as_ref(), 1.0, par);
         }
+    }
 
-        // The clones' share of U: P_gz a_b = (I⊗A) P̃_gz a_b, subtracted from M before the transform.
+    /// The clones' share of U: P_gz a_b = (I⊗A) P̃_gz a_b, subtracted from M before the transform.
+    fn subtract_clone_share(&self, cond: &[Vec<(usize, f64)>], u: &mut [f64]) {
+        let n = self.e_tilde.nrows();
         for (b, c) in cond.iter().enumerate() {
             for &(j, a) in c {
                 let src = &self.clones.cross[j * n..(j + 1) * n];
-                for (o, x) in scratch.u[b * n..(b + 1) * n].iter_mut().zip(src) {
+                for (o, x) in u[b * n..(b + 1) * n].iter_mut().zip(src) {
                     *o -= a * x;
                 }
             }
         }
+    }
 
-        // U = P Hᵀ = (R Wᵀ) ⊗ (P∞ Hᵀ) − (I⊗A) M. Exact kriging has R w_r = ρ(G, r); local
-        // weights need the product with R itself, which on a regular grid is a table look-up.
-        {
-            let mut u = MatMut::from_column_major_slice_mut(&mut scratch.u, n, m);
-            apply_blockwise(&self.a, u.rb_mut(), nk);
-            let p_inf_h: Vec<f64> = (0..nk).map(|c| self.ss.p_inf[(c, 0)]).collect();
-            for j in 0..m {
-                let col = u
-                    .rb_mut()
-                    .col_mut(j)
-                    .try_as_col_major_mut()
-                    .expect("contiguous");
-                let col = col.as_slice_mut();
-                let w = &weights[j];
-                let prior = &mut scratch.rho_col;
-                prior.resize(nodes, 0.0);
-                match (&self.exact, rho_gr) {
-                    (Some(ex), _) => {
-                        let r = ex.positions[w.entries[0].0];
-                        for (p, x) in prior.iter_mut().zip(&ex.positions) {
-                            *p = self.model.spatial.correlation(*x, r);
-                        }
+    /// U = P Hᵀ = (R Wᵀ) ⊗ (P∞ Hᵀ) − (I⊗A) M, in place of M in `u` (server/docs/estimator.md,
+    /// "How a step is computed"). Exact kriging has R w_r = ρ(G, r); local weights need the
+    /// product with R itself, which on a regular grid is a table look-up. `prior` is the buffer
+    /// for one column of R Wᵀ.
+    fn prior_minus_explained(&self, readings: &Readings<'_>, u: &mut [f64], prior: &mut Vec<f64>) {
+        let (weights, rho_gr) = (readings.weights, readings.rho);
+        let m = weights.len();
+        let nk = self.nk;
+        let big_n = self.grid.len();
+        let n = self.e_tilde.nrows();
+        let nodes = n / nk;
+        let pts = self.grid.points();
+        let mut u = MatMut::from_column_major_slice_mut(u, n, m);
+        apply_blockwise(&self.a, u.rb_mut(), nk);
+        let p_inf_h: Vec<f64> = (0..nk).map(|c| self.ss.p_inf[(c, 0)]).collect();
+        for j in 0..m {
+            let col = u
+                .rb_mut()
+                .col_mut(j)
+                .try_as_col_major_mut()
+                .expect("contiguous");
+            let col = col.as_slice_mut();
+            let w = &weights[j];
+            prior.resize(nodes, 0.0);
+            match (&self.exact, rho_gr) {
+                (Some(ex), _) => {
+                    let r = ex.positions[w.entries[0].0];
+                    for (p, x) in prior.iter_mut().zip(&ex.positions) {
+                        *p = self.model.spatial.correlation(*x, r);
                     }
-                    (None, Some(rho_gr)) if self.is_exact(w) => {
-                        prior.copy_from_slice(&rho_gr[j * big_n..(j + 1) * big_n])
-                    }
-                    _ => self.grid_corr.times_weights(pts, w, prior),
                 }
-                for (i, rho) in prior.iter().enumerate() {
-                    for c in 0..nk {
-                        col[i * nk + c] = rho * p_inf_h[c] - col[i * nk + c];
-                    }
+                (None, Some(rho_gr)) if self.is_exact(w) => {
+                    prior.copy_from_slice(&rho_gr[j * big_n..(j + 1) * big_n])
+                }
+                _ => self.grid_corr.times_weights(pts, w, prior),
+            }
+            for (i, rho) in prior.iter().enumerate() {
+                for c in 0..nk {
+                    col[i * nk + c] = rho * p_inf_h[c] - col[i * nk + c];
                 }
             }
         }
+    }
 
+    /// The Cholesky factor L of the innovation covariance S = H_y U + V (m × m), with
+    /// V = σ_m² I + σ² Cov(residuals) (math.md §3, thesis 5.37c): the innovations' covariance
+    /// `v_eta` when conservative, none on the nodes of the exact assimilation, else the full
+    /// covariance of the kriging residuals. S is symmetrised; one not positive definite refuses
+    /// the step.
+    fn innovation_factor(
+        &self,
+        readings: &Readings<'_>,
+        cond: &[Vec<(usize, f64)>],
+        uz: &DMatrix<f64>,
+        v_eta: Option<&DMatrix<f64>>,
+        u: &[f64],
+    ) -> Result<nalgebra::Cholesky<f64, nalgebra::Dyn>> {
+        let Readings {
+            batch,
+            weights,
+            rho: rho_gr,
+            on_nodes,
+            ..
+        } = *readings;
+        let m = batch.len();
+        let (nk, n, big_n) = (self.nk, self.e_tilde.nrows(), self.grid.len());
+        let s2 = self.model.temporal.variance();
         // S = H_y U + V (m × m), with V = σ_m² I + σ² Cov(residuals) (math.md §3, thesis 5.37c).
-        let u = MatRef::from_column_major_slice(&scratch.u, n, m);
+        let u = MatRef::from_column_major_slice(u, n, m);
         let mut s = DMatrix::<f64>::zeros(m, m);
         for k in 0..m {
             for j in 0..m {
@@ -951,7 +1119,7 @@ impl Estimator {
             for j in 0..=k {
                 let mut v = match v_eta {
                     // Exact: every reading is on a node, so nothing is left to a residual.
-                    _ if node_of.is_some() => 0.0,
+                    _ if on_nodes => 0.0,
                     Some(v_eta) => v_eta[(k, j)],
                     None => {
                         s2 * self.residual_correlation(
@@ -970,13 +1138,17 @@ impl Estimator {
                 s[(j, k)] = sym;
             }
         }
-        let chol = s.cholesky().ok_or(ModelError::NotPositiveDefinite {
+        s.cholesky().ok_or(ModelError::NotPositiveDefinite {
             what: "innovation covariance",
-        })?;
+        })
+    }
 
-        // Mean: μ += U S⁻¹ (y − H_y μ).
-        let nc = self.model.components;
-        let mut innov = DMatrix::<f64>::zeros(m, nc);
+    /// The innovation y − H_y μ (m × components): each reading less its prediction from the
+    /// grid mean and the means of the clones it is regressed on (math.md §3).
+    fn innovation(&self, readings: &Readings<'_>, cond: &[Vec<(usize, f64)>]) -> DMatrix<f64> {
+        let (batch, weights) = (readings.batch, readings.weights);
+        let (nk, nc) = (self.nk, self.model.components);
+        let mut innov = DMatrix::<f64>::zeros(batch.len(), nc);
         for (k, meas) in batch.iter().enumerate() {
             for c in 0..nc {
                 let mut pred: f64 = weights[k]
@@ -990,14 +1162,25 @@ impl Estimator {
                 innov[(k, c)] = meas.values[c] - pred;
             }
         }
-        let x = chol.solve(&innov);
+        innov
+    }
 
-        // G = (I⊗A⁻¹) U L⁻ᵀ, S = L Lᵀ: the update is Ẽ += G Gᵀ, a symmetric rank-m term.
-        scratch.z.clear();
-        scratch.z.extend_from_slice(&scratch.u);
-        let mut g = MatMut::from_column_major_slice_mut(&mut scratch.z, n, m);
-        apply_blockwise(&self.a_inv, g.rb_mut(), nk);
+    /// G = (I⊗A⁻¹) U L⁻ᵀ, S = L Lᵀ, into `g`: the update is Ẽ += G Gᵀ, a symmetric rank-m term
+    /// (server/docs/estimator.md, "How a step is computed").
+    fn update_factor(
+        &self,
+        chol: &nalgebra::Cholesky<f64, nalgebra::Dyn>,
+        u: &[f64],
+        g: &mut Vec<f64>,
+    ) {
+        let nk = self.nk;
+        let n = self.e_tilde.nrows();
         let l = chol.l();
+        let m = l.nrows();
+        g.clear();
+        g.extend_from_slice(u);
+        let mut g = MatMut::from_column_major_slice_mut(g, n, m);
+        apply_blockwise(&self.a_inv, g.rb_mut(), nk);
         // Right-multiply by L⁻ᵀ: solve G Lᵀ = Ũ column by column (forward substitution over j).
         for j in 0..m {
             for k in 0..j {
@@ -1011,13 +1194,19 @@ impl Estimator {
             let mut col = g.rb_mut().col_mut(j);
             col *= faer::Scale(d);
         }
+    }
 
-        // A covariance that would stop being positive semi-definite is refused before anything
-        // changes: the filter keeps its last good state and never reports a variance below zero.
+    /// A covariance that would stop being positive semi-definite is refused before anything
+    /// changes: the filter keeps its last good state and never reports a variance below zero
+    /// (server/docs/estimator.md, "A failed covariance is an error"). Checks every grid point's
+    /// variance after the update Ẽ += G Gᵀ against [`NEGATIVE_VARIANCE_TOLERANCE`].
+    fn check_posterior_variance(&self, h_tilde: &[f64], g: &[f64]) -> Result<()> {
+        let nk = self.nk;
+        let n = self.e_tilde.nrows();
+        let s2 = self.model.temporal.variance();
         let tolerance = NEGATIVE_VARIANCE_TOLERANCE * s2;
-        for i in 0..big_n {
-            let added: f64 = scratch
-                .z
+        for i in 0..self.grid.len() {
+            let added: f64 = g
                 .chunks_exact(n)
                 .map(|col| {
                     let d: f64 = (0..nk).map(|c| h_tilde[c] * col[i * nk + c]).sum();
@@ -1026,15 +1215,20 @@ impl Estimator {
                 .sum();
             let variance = s2 - self.grid_explained(i) - added;
             if variance.is_nan() || variance < -tolerance {
-                self.scratch = scratch;
                 return Err(ModelError::NotPositiveDefinite {
                     what: "posterior covariance",
                 });
             }
         }
+        Ok(())
+    }
 
+    /// Adds G Gᵀ's n_k × n_k diagonal blocks to the kept blocks of Ẽ + Q Qᵀ, node by node.
+    fn add_to_diagonal(&mut self, g: &[f64]) {
+        let nk = self.nk;
+        let n = self.e_tilde.nrows();
         for (i, block) in self.diagonal.chunks_exact_mut(nk * nk).enumerate() {
-            for col in scratch.z.chunks_exact(n) {
+            for col in g.chunks_exact(n) {
                 let g = &col[i * nk..(i + 1) * nk];
                 for d in 0..nk {
                     for c in 0..nk {
@@ -1043,15 +1237,16 @@ impl Estimator {
                 }
             }
         }
+    }
 
-        // Mean: μ += U S⁻¹ (y − H_y μ).
-        let xm = MatRef::from_column_major_slice(x.as_slice(), m, nc);
-        let u = MatRef::from_column_major_slice(&scratch.u, n, m);
-        matmul(self.mean.as_mut(), Accum::Add, u, xm, 1.0, par);
+    /// Appends the batch's readings, with the logged clones each was regressed on, to the
+    /// conditioning log when one is kept ([`Estimator::record_conditioning`]).
+    fn log_readings(&mut self, readings: &Readings<'_>, cond: &[Vec<(usize, f64)>]) {
+        let big_n = self.grid.len();
         if let Some(log) = &mut self.log {
             let batch_index = log.batches;
             log.batches += 1;
-            for (b, meas) in batch.iter().enumerate() {
+            for (b, meas) in readings.batch.iter().enumerate() {
                 let parents = cond[b]
                     .iter()
                     .filter_map(|&(j, a)| Some((self.clones.members[j].logged?, a)))
@@ -1060,29 +1255,12 @@ impl Estimator {
                     batch: batch_index,
                     time: self.time,
                     position: meas.position,
-                    weights: weights[b].clone(),
-                    rho: column(rho_gr, b, big_n).to_vec(),
+                    weights: readings.weights[b].clone(),
+                    rho: column(readings.rho, b, big_n).to_vec(),
                     parents,
                 });
             }
         }
-        if let Some((v_eta, cbb)) = &innovations {
-            let context = BatchCorrelations {
-                cond: &cond,
-                rc: &rc,
-                cbb,
-                rho: rho_gr,
-            };
-            self.roll_clones(batch, weights, &context, &uz, v_eta, &chol, &x, &scratch.z);
-        }
-        self.pending.extend_from_slice(&scratch.z);
-        self.pending_cols += m;
-        if self.pending_cols >= PENDING_RANK {
-            self.flush();
-        }
-
-        self.scratch = scratch;
-        Ok(())
     }
 
     /// Exact assimilation: the node index of each reading's position, adding the positions not
@@ -1326,12 +1504,53 @@ impl Estimator {
     ) {
         let m = batch.len();
         let k = self.clones.members.len();
-        let n = self.e_tilde.nrows();
-        let nc = self.model.components;
+        let (columns, origin) = self.new_clone_columns(batch, weights, context);
+        // The new clones' prior correlations: readings with readings (same time), readings with
+        // old clones (computed this step), old with old (kept).
+        let kn = columns.len();
+        let corr = DMatrix::from_fn(kn, kn, |c, cp| match (origin[c], origin[cp]) {
+            (Ok(b), Ok(bp)) => context.cbb[(b, bp)],
+            (Ok(b), Err(j)) | (Err(j), Ok(b)) => context.rc[b][j],
+            (Err(j), Err(jp)) => self.clones.corr[(j, jp)],
+        });
+        // Qᵀ L_new (m × kn), with Q = [U_z; V_η].
+        let ql = DMatrix::from_fn(m, kn, |b, c| {
+            columns[c]
+                .0
+                .iter()
+                .map(|&(r, coef)| coef * if r < k { uz[(r, b)] } else { v_eta[(r - k, b)] })
+                .sum()
+        });
+        let mut y = ql.clone();
+        chol.l().solve_lower_triangular_mut(&mut y);
+        let cov = self.rolled_clone_covariance(&columns, v_eta, &y);
+        let mean = self.rolled_clone_mean(&columns, &ql, x);
+        let cross = self.rolled_clone_cross(&columns, &y, g);
+        self.clones = ClonePool {
+            members: columns.into_iter().map(|(_, c)| c).collect(),
+            cross,
+            cov,
+            corr,
+            mean,
+        };
+    }
+
+    /// The columns of L_new over [z (k); η (m)] for the new clone set, with where each new clone
+    /// comes from: the reading b (`Ok(b)`), or the old clone j (`Err(j)`). The batch's readings
+    /// whose residual is not zero come first, then the older clones, newest first, at most
+    /// [`MAX_CLONES`] in all.
+    fn new_clone_columns(
+        &self,
+        batch: &[Measurement],
+        weights: &[Weights],
+        context: &BatchCorrelations<'_>,
+    ) -> (Vec<CloneColumn>, Vec<std::result::Result<usize, usize>>) {
+        let m = batch.len();
+        let k = self.clones.members.len();
         let cond = context.cond;
         // Columns of L_new over [z (k); η (m)], with where each new clone comes from: the
         // reading b, or the old clone j.
-        let mut columns: Vec<(Vec<(usize, f64)>, ResidualClone)> = Vec::new();
+        let mut columns: Vec<CloneColumn> = Vec::new();
         let mut origin: Vec<std::result::Result<usize, usize>> = Vec::new();
         for b in 0..m {
             let self_corr = context.cbb[(b, b)];
@@ -1361,24 +1580,19 @@ impl Estimator {
             columns.push((vec![(j, 1.0)], self.clones.members[j].clone()));
             origin.push(Err(j));
         }
-        // The new clones' prior correlations: readings with readings (same time), readings with
-        // old clones (computed this step), old with old (kept).
+        (columns, origin)
+    }
+
+    /// Cov(z_new) = L_newᵀ blockdiag(P_zz, V_η) L_new − Yᵀ Y (kn × kn), symmetrised: the new
+    /// clones' posterior covariance (`y` is Y = L⁻¹ Qᵀ L_new).
+    fn rolled_clone_covariance(
+        &self,
+        columns: &[CloneColumn],
+        v_eta: &DMatrix<f64>,
+        y: &DMatrix<f64>,
+    ) -> DMatrix<f64> {
+        let k = self.clones.members.len();
         let kn = columns.len();
-        let corr = DMatrix::from_fn(kn, kn, |c, cp| match (origin[c], origin[cp]) {
-            (Ok(b), Ok(bp)) => context.cbb[(b, bp)],
-            (Ok(b), Err(j)) | (Err(j), Ok(b)) => context.rc[b][j],
-            (Err(j), Err(jp)) => self.clones.corr[(j, jp)],
-        });
-        // Qᵀ L_new (m × kn), with Q = [U_z; V_η].
-        let ql = DMatrix::from_fn(m, kn, |b, c| {
-            columns[c]
-                .0
-                .iter()
-                .map(|&(r, coef)| coef * if r < k { uz[(r, b)] } else { v_eta[(r - k, b)] })
-                .sum()
-        });
-        let mut y = ql.clone();
-        chol.l().solve_lower_triangular_mut(&mut y);
         // Prior part L_newᵀ blockdiag(P_zz, V_η) L_new.
         let prior = |r: usize, rp: usize| -> f64 {
             match (r < k, rp < k) {
@@ -1396,10 +1610,23 @@ impl Estimator {
                 .sum();
             p - y.column(c).dot(&y.column(cp))
         });
-        let cov = (&cov + cov.transpose()) * 0.5;
+        (&cov + cov.transpose()) * 0.5
+    }
+
+    /// The new clones' posterior mean (kn × components): the prior L_newᵀ [μ_z; 0] plus the
+    /// gain (Qᵀ L_new)ᵀ S⁻¹ (y − ŷ), with `ql` = Qᵀ L_new and `x` = S⁻¹ (y − ŷ).
+    fn rolled_clone_mean(
+        &self,
+        columns: &[CloneColumn],
+        ql: &DMatrix<f64>,
+        x: &DMatrix<f64>,
+    ) -> DMatrix<f64> {
+        let k = self.clones.members.len();
+        let kn = columns.len();
+        let nc = self.model.components;
         // S⁻¹ (y − ŷ) is `x`; the mean gains (Qᵀ L_new)ᵀ x.
         let gain = ql.transpose() * x;
-        let mean = DMatrix::from_fn(kn, nc, |c, comp| {
+        DMatrix::from_fn(kn, nc, |c, comp| {
             let prior: f64 = columns[c]
                 .0
                 .iter()
@@ -1407,7 +1634,15 @@ impl Estimator {
                 .map(|&(r, a)| a * self.clones.mean[(r, comp)])
                 .sum();
             prior + gain[(c, comp)]
-        });
+        })
+    }
+
+    /// P̃_g,new = P̃_gz L_z − G Y (n × kn, column-major): the new clones' cross-covariance with
+    /// the grid state, in the transformed basis so that prediction leaves it alone.
+    fn rolled_clone_cross(&self, columns: &[CloneColumn], y: &DMatrix<f64>, g: &[f64]) -> Vec<f64> {
+        let k = self.clones.members.len();
+        let n = self.e_tilde.nrows();
+        let (m, kn) = (y.nrows(), columns.len());
         let mut cross = vec![0.0; n * kn];
         for (c, (col, _)) in columns.iter().enumerate() {
             let out = &mut cross[c * n..(c + 1) * n];
@@ -1429,13 +1664,7 @@ impl Estimator {
             -1.0,
             self.config.parallelism,
         );
-        self.clones = ClonePool {
-            members: columns.into_iter().map(|(_, c)| c).collect(),
-            cross,
-            cov,
-            corr,
-            mean,
-        };
+        cross
     }
 
     /// Ẽ += Q Qᵀ for the pending updates: one pass over the N² matrix.
