@@ -117,13 +117,20 @@ impl Assimilation {
     }
 }
 
+/// A name that is none of [`Assimilation::ALL`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("unknown assimilation '{name}' (exact, conservative or white)")]
+pub struct UnknownAssimilation {
+    pub name: String,
+}
+
 impl std::str::FromStr for Assimilation {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
+    type Err = UnknownAssimilation;
+    fn from_str(s: &str) -> std::result::Result<Self, UnknownAssimilation> {
         Assimilation::ALL
             .into_iter()
             .find(|a| a.name() == s)
-            .ok_or_else(|| format!("unknown assimilation '{s}' (exact, conservative or white)"))
+            .ok_or_else(|| UnknownAssimilation { name: s.into() })
     }
 }
 
