@@ -677,6 +677,21 @@ pub fn run(
     observer: &mut dyn Observer,
 ) -> Result<RunReport, RunError> {
     let started = Instant::now();
+    let steps = mission_steps(scenario, options)?;
+    let mut run = HeadlessRun::new(scenario, options, steps, started)?;
+    for k in 0..=steps {
+        run.observe(k, observer)?;
+        if k == steps {
+            break;
+        }
+        run.step(k)?;
+    }
+    run.finish()
+}
+
+/// The mission's number of steps ΔT, after checking what [`run`] needs of the options: a duration
+/// of a positive whole number of steps, and at least one agent.
+fn mission_steps(scenario: &Scenario, options: &RunOptions) -> Result<usize, RunError> {
     let dt = scenario.sample_period;
     let steps_f = options.duration / dt;
     if !(options.duration > 0.0 && (steps_f - steps_f.round()).abs() < 1e-9) {
@@ -686,82 +701,207 @@ pub fn run(
         )));
     }
     let steps = steps_f.round() as usize;
-    let n = options.agents;
-    if n == 0 {
+    if options.agents == 0 {
         return Err(RunError::Setup("agents must be >= 1".into()));
     }
-    let fleet_cfg = &options.fleet;
-    let grid = scenario.grid()?;
-    let wind = scenario.wind(options.duration, options.seed)?;
-    let region = safe_region(scenario)?;
-    let mut estimator = Estimator::new(
-        grid.clone(),
-        scenario.model,
-        EstimatorConfig::for_model(&scenario.model, scenario.assimilation),
-        0.0,
-    )?;
+    Ok(steps)
+}
 
-    // Every agent joins at step 0: its proposal there is its initial commitment.
-    let mut agents: Vec<FleetAgent> = start_positions(scenario, n)
-        .into_iter()
-        .enumerate()
-        .map(|(i, p)| build_agent(scenario, &grid, options, i, p, 0.0))
-        .collect::<Result<_, _>>()?;
-    let mut arbiter = Arbiter::new(n, fleet_cfg.separation)?;
+/// The maps on the grid (row-major, x fastest) at the latest step: the estimate's clarity `q`,
+/// variance and mean u, v, and the true u, v. Refilled in place at every step; the last step's
+/// become the run's [`FinalMaps`].
+struct GridMaps {
+    q: Vec<f64>,
+    var: Vec<f64>,
+    mu: Vec<f64>,
+    mv: Vec<f64>,
+    tu: Vec<f64>,
+    tv: Vec<f64>,
+}
 
-    let basis = CosineBasis::new(&grid, resolved_modes(fleet_cfg.modes, &grid))?;
-    let mut history = VisitHistory::new(&basis, Some(fleet_cfg.forgetting))?;
-    let use_history = options.controller == ControllerKind::Ergodic;
-    let target = vec![scenario.target; grid.len()];
-    let cells = grid.len();
-    let (mut q, mut var) = (vec![0.0; cells], vec![0.0; cells]);
-    let (mut mu, mut mv, mut tu, mut tv) = (
-        vec![0.0; cells],
-        vec![0.0; cells],
-        vec![0.0; cells],
-        vec![0.0; cells],
-    );
-    let mut series = Vec::with_capacity(steps + 1);
-    let mut frames: Vec<DroneFrame> = Vec::with_capacity(n);
-    let mut totals = Decisions::<u64>::default();
-    let mut counts = vec![DroneDecisions::default(); n];
-    let mut parts_total = PartsMs::default();
+impl GridMaps {
+    /// Zero maps of `cells` nodes.
+    fn zeros(cells: usize) -> Self {
+        Self {
+            q: vec![0.0; cells],
+            var: vec![0.0; cells],
+            mu: vec![0.0; cells],
+            mv: vec![0.0; cells],
+            tu: vec![0.0; cells],
+            tv: vec![0.0; cells],
+        }
+    }
+}
 
-    let mut envelope = wind_envelope(&scenario.model, &grid, fleet_cfg)?;
-    let mut slowest = f64::INFINITY;
-    let mut step_counts = Decisions::<u32>::default();
-    let mut steps_refused = 0u64;
-    // The last step's parts; at step k the filter's part also counts the maps at t_k.
-    let mut timings = StepTimings::default();
-    for k in 0..=steps {
-        let t = k as f64 * dt;
-        // Maps and metrics at t_k (after the step's assimilation).
+/// Agent i's proposal at a step (`None`: it holds) with the planning speed it was given (m/s), or
+/// why it could not propose; in agent order.
+type Proposals = Vec<Result<(Option<Plan>, f64), RunError>>;
+
+/// A headless run in progress: the true world, the server's side (estimator, arbiter), the fleet,
+/// and what the run has recorded so far. [`run`] observes it and steps it, one step at a time.
+struct HeadlessRun<'a> {
+    scenario: &'a Scenario,
+    options: &'a RunOptions,
+    /// When the run started (wall time).
+    started: Instant,
+    steps: usize,
+    /// The step ΔT (s) and the number of agents.
+    dt: f64,
+    n: usize,
+    grid: Grid,
+    wind: Box<dyn WindField>,
+    region: SafeRegion,
+    estimator: Estimator,
+    agents: Vec<FleetAgent>,
+    arbiter: Arbiter,
+    /// The ergodic visit history; recorded and given to the controllers only with `use_history`
+    /// (the ergodic controller).
+    history: VisitHistory,
+    use_history: bool,
+    target: Vec<f64>,
+    maps: GridMaps,
+    envelope: Option<WindEnvelope>,
+    series: Vec<StepRecord>,
+    frames: Vec<DroneFrame>,
+    totals: Decisions<u64>,
+    counts: Vec<DroneDecisions>,
+    parts_total: PartsMs,
+    /// The lowest planning speed any agent was given so far (m/s).
+    slowest: f64,
+    /// The last step's decisions and parts; at step k the filter's part also counts the maps at
+    /// t_k.
+    step_counts: Decisions<u32>,
+    timings: StepTimings,
+    steps_refused: u64,
+}
+
+impl<'a> HeadlessRun<'a> {
+    /// Sets the run up at t = 0, in this order: the grid, the true wind, the safe set, the
+    /// estimator, the fleet at its start positions (every agent joins at step 0: its proposal
+    /// there is its initial commitment), the arbiter, the visit history and the wind envelope.
+    fn new(
+        scenario: &'a Scenario,
+        options: &'a RunOptions,
+        steps: usize,
+        started: Instant,
+    ) -> Result<Self, RunError> {
+        let n = options.agents;
+        let fleet_cfg = &options.fleet;
+        let grid = scenario.grid()?;
+        let wind = scenario.wind(options.duration, options.seed)?;
+        let region = safe_region(scenario)?;
+        let estimator = Estimator::new(
+            grid.clone(),
+            scenario.model,
+            EstimatorConfig::for_model(&scenario.model, scenario.assimilation),
+            0.0,
+        )?;
+        let agents: Vec<FleetAgent> = start_positions(scenario, n)
+            .into_iter()
+            .enumerate()
+            .map(|(i, p)| build_agent(scenario, &grid, options, i, p, 0.0))
+            .collect::<Result<_, _>>()?;
+        let arbiter = Arbiter::new(n, fleet_cfg.separation)?;
+        let basis = CosineBasis::new(&grid, resolved_modes(fleet_cfg.modes, &grid))?;
+        let history = VisitHistory::new(&basis, Some(fleet_cfg.forgetting))?;
+        let cells = grid.len();
+        let envelope = wind_envelope(&scenario.model, &grid, fleet_cfg)?;
+        Ok(Self {
+            scenario,
+            options,
+            started,
+            steps,
+            dt: scenario.sample_period,
+            n,
+            use_history: options.controller == ControllerKind::Ergodic,
+            target: vec![scenario.target; cells],
+            maps: GridMaps::zeros(cells),
+            grid,
+            wind,
+            region,
+            estimator,
+            agents,
+            arbiter,
+            history,
+            envelope,
+            series: Vec::with_capacity(steps + 1),
+            frames: Vec::with_capacity(n),
+            totals: Decisions::default(),
+            counts: vec![DroneDecisions::default(); n],
+            parts_total: PartsMs::default(),
+            slowest: f64::INFINITY,
+            step_counts: Decisions::default(),
+            timings: StepTimings::default(),
+            steps_refused: 0,
+        })
+    }
+
+    /// The state at t_k (after the step's assimilation): reads the maps, appends the step's
+    /// [`StepRecord`] to the series, adds the last step's parts to the totals and shows the
+    /// observer the frame.
+    fn observe(&mut self, k: usize, observer: &mut dyn Observer) -> Result<(), RunError> {
+        let t = k as f64 * self.dt;
+        let map_ms = self.read_maps(t)?;
+        let record = self.step_record(t, map_ms)?;
+        self.parts_total.filter_ms += self.timings.filter_ms;
+        self.parts_total.agents_ms += self.timings.agents_ms;
+        self.parts_total.world_ms += self.timings.world_ms;
+        self.frames.clear();
+        for (a, c) in self.agents.iter().zip(&self.counts) {
+            self.frames.push(drone_frame(a, c));
+        }
+        self.series.push(record);
+        let m = &self.maps;
+        observer
+            .observe(&Frame {
+                step: k,
+                steps: self.steps,
+                record: &self.series[k],
+                grid: &self.grid,
+                clarity: &m.q,
+                variance: &m.var,
+                mean: [&m.mu, &m.mv],
+                truth: [&m.tu, &m.tv],
+                drones: &self.frames,
+                zones: &self.scenario.zones,
+                elapsed: self.started.elapsed(),
+            })
+            .map_err(RunError::Observer)
+    }
+
+    /// Fills the maps at `t`: the estimate's clarity, variance and mean, the wind envelope's
+    /// update from them, then the truth. Returns the wall time (ms) of the estimate's part, which
+    /// also counts in the last step's filter part.
+    fn read_maps(&mut self, t: f64) -> Result<f64, RunError> {
+        let m = &mut self.maps;
         let filter_start = Instant::now();
-        estimator.clarity_map_into(&mut q)?;
-        estimator.variance_map_into(&mut var)?;
-        estimator.mean_map_into(0, &mut mu)?;
-        estimator.mean_map_into(1, &mut mv)?;
-        if let Some(e) = envelope.as_mut() {
-            e.update(&mu, &mv, &q)
+        self.estimator.clarity_map_into(&mut m.q)?;
+        self.estimator.variance_map_into(&mut m.var)?;
+        self.estimator.mean_map_into(0, &mut m.mu)?;
+        self.estimator.mean_map_into(1, &mut m.mv)?;
+        if let Some(e) = self.envelope.as_mut() {
+            e.update(&m.mu, &m.mv, &m.q)
                 .map_err(|e| RunError::Setup(format!("wind envelope: {e}")))?;
         }
         let map_ms = filter_start.elapsed().as_secs_f64() * 1e3;
-        timings.filter_ms += map_ms;
-        wind.truth_map(t, &grid, &mut tu, &mut tv);
-        let stats =
-            ClarityStats::of(&q, &target).ok_or_else(|| RunError::Setup("empty grid".into()))?;
+        self.timings.filter_ms += map_ms;
+        self.wind.truth_map(t, &self.grid, &mut m.tu, &mut m.tv);
+        Ok(map_ms)
+    }
+
+    /// The record at `t` from the maps just read: the clarity statistics, the estimate's errors
+    /// against the truth, the drones' smallest separation, and the last step's decisions and
+    /// timings (its whole step plus `map_ms`, the maps' part).
+    fn step_record(&self, t: f64, map_ms: f64) -> Result<StepRecord, RunError> {
+        let m = &self.maps;
+        let stats = ClarityStats::of(&m.q, &self.target)
+            .ok_or_else(|| RunError::Setup("empty grid".into()))?;
         let speed = |a: &[f64], b: &[f64]| -> Vec<f64> {
             a.iter().zip(b).map(|(x, y)| x.hypot(*y)).collect()
         };
-        let positions: Vec<Vector2<f64>> = agents.iter().map(|a| a.vehicle().position()).collect();
-        let mut min_sep = f64::INFINITY;
-        for i in 0..n {
-            for j in 0..i {
-                min_sep = min_sep.min((positions[i] - positions[j]).norm());
-            }
-        }
-        let (ru, rv) = (rmse(&mu, &tu), rmse(&mv, &tv));
-        let record = StepRecord {
+        let min_sep = self.min_separation();
+        let (ru, rv) = (rmse(&m.mu, &m.tu), rmse(&m.mv, &m.tv));
+        Ok(StepRecord {
             t,
             mean_clarity: stats.mean,
             p5_clarity: stats.p5,
@@ -770,54 +910,78 @@ pub fn run(
             rmse_u: ru,
             rmse_v: rv,
             rmse: ru.hypot(rv),
-            rmse_speed: rmse(&speed(&mu, &mv), &speed(&tu, &tv)),
-            commits: step_counts.commits,
-            holds: step_counts.holds,
-            refused: step_counts.refused,
+            rmse_speed: rmse(&speed(&m.mu, &m.mv), &speed(&m.tu, &m.tv)),
+            commits: self.step_counts.commits,
+            holds: self.step_counts.holds,
+            refused: self.step_counts.refused,
             min_separation: min_sep,
-            filter_ms: timings.filter_ms,
-            agents_ms: timings.agents_ms,
-            world_ms: timings.world_ms,
-            step_ms: timings.step_ms + map_ms,
-        };
-        parts_total.filter_ms += timings.filter_ms;
-        parts_total.agents_ms += timings.agents_ms;
-        parts_total.world_ms += timings.world_ms;
-        frames.clear();
-        for (a, c) in agents.iter().zip(&counts) {
-            frames.push(drone_frame(a, c));
-        }
-        series.push(record);
-        observer
-            .observe(&Frame {
-                step: k,
-                steps,
-                record: &series[k],
-                grid: &grid,
-                clarity: &q,
-                variance: &var,
-                mean: [&mu, &mv],
-                truth: [&tu, &tv],
-                drones: &frames,
-                zones: &scenario.zones,
-                elapsed: started.elapsed(),
-            })
-            .map_err(RunError::Observer)?;
-        if k == steps {
-            break;
-        }
+            filter_ms: self.timings.filter_ms,
+            agents_ms: self.timings.agents_ms,
+            world_ms: self.timings.world_ms,
+            step_ms: self.timings.step_ms + map_ms,
+        })
+    }
 
-        // Agents: propose in parallel against a snapshot of the others' commitments.
-        let step_start = Instant::now();
-        let maps = CoverageMaps::new(
-            ClarityView::new("clarity", &grid, &q)?,
-            ClarityView::new("target clarity", &grid, &target)?,
-        )?;
-        let snapshot: Vec<Option<Plan>> = arbiter.plans().cloned().collect();
-        let history_ref = use_history.then_some(&history);
+    /// The smallest distance between two drones now (m; ∞ for one drone).
+    fn min_separation(&self) -> f64 {
+        let positions: Vec<Vector2<f64>> =
+            self.agents.iter().map(|a| a.vehicle().position()).collect();
+        let mut min_sep = f64::INFINITY;
+        for i in 0..self.n {
+            for j in 0..i {
+                min_sep = min_sep.min((positions[i] - positions[j]).norm());
+            }
+        }
+        min_sep
+    }
+
+    /// Step k, from t_k to t_{k+1}, timing each part: the agents propose and the arbiter settles
+    /// ([`Self::propose_all`], [`Self::arbitrate`]), the drones fly and measure ([`Self::fly`]),
+    /// then the server's filter step assimilates the step's readings.
+    fn step(&mut self, k: usize) -> Result<(), RunError> {
+        let t = k as f64 * self.dt;
         let joining = k == 0;
-        let wind_now = envelope.as_ref();
-        let proposals: Vec<Result<(Option<Plan>, f64), RunError>> = agents
+        let step_start = Instant::now();
+        let proposals = self.propose_all(t, joining)?;
+        self.arbitrate(t, joining, proposals)?;
+        let agents_ms = step_start.elapsed().as_secs_f64() * 1e3;
+
+        let world_start = Instant::now();
+        let t_next = (k + 1) as f64 * self.dt;
+        let mut batch = self.fly(k, t_next)?;
+        let world_ms = world_start.elapsed().as_secs_f64() * 1e3;
+
+        let filter_start = Instant::now();
+        // The server's filter step: an update the filter refuses changes nothing in it, and the
+        // step goes on from the last good state.
+        if filter_step(&mut self.estimator, &mut batch, t_next).is_some() {
+            self.steps_refused += 1;
+        }
+        let filter_ms = filter_start.elapsed().as_secs_f64() * 1e3;
+        self.timings = StepTimings {
+            filter_ms,
+            agents_ms,
+            world_ms,
+            step_ms: step_start.elapsed().as_secs_f64() * 1e3,
+        };
+        Ok(())
+    }
+
+    /// Every agent's proposal at `t` (its initial commitment when `joining`) on the clarity map
+    /// q(t), with the planning speed the wind around it leaves: in parallel (rayon), each against a
+    /// snapshot of the others' current commitments, so no agent sees another's new proposal.
+    fn propose_all(&mut self, t: f64, joining: bool) -> Result<Proposals, RunError> {
+        let grid = &self.grid;
+        let maps = CoverageMaps::new(
+            ClarityView::new("clarity", grid, &self.maps.q)?,
+            ClarityView::new("target clarity", grid, &self.target)?,
+        )?;
+        let snapshot: Vec<Option<Plan>> = self.arbiter.plans().cloned().collect();
+        let history_ref = self.use_history.then_some(&self.history);
+        let wind_now = self.envelope.as_ref();
+        let (n, region, fleet_cfg) = (self.n, &self.region, &self.options.fleet);
+        Ok(self
+            .agents
             .par_iter_mut()
             .enumerate()
             .map(|(i, agent)| {
@@ -828,50 +992,58 @@ pub fn run(
                     .filter_map(|(_, p)| p.clone())
                     .collect();
                 let fleet = FleetContext::new(i, n, history_ref)?;
-                let speed = plan_in_wind(agent, wind_now, &grid, fleet_cfg)
+                let speed = plan_in_wind(agent, wind_now, grid, fleet_cfg)
                     .map_err(|error| RunError::Plan { agent: i, error })?;
-                let plan = propose_step(agent, joining, t, maps, fleet, &region, &others)
+                let plan = propose_step(agent, joining, t, maps, fleet, region, &others)
                     .map_err(|source| RunError::Agent { agent: i, source })?;
                 Ok((plan, speed))
             })
-            .collect();
-        // Arbitration in agent order: a commit is accepted only if it keeps separation from every
-        // other agent's current commitment.
-        step_counts = Decisions::default();
+            .collect())
+    }
+
+    /// Arbitration in agent order: a commit is accepted only if it keeps separation from every
+    /// other agent's current commitment. Settles every agent on its answer, and counts the
+    /// decisions for the step, the drone and the run.
+    fn arbitrate(&mut self, t: f64, joining: bool, proposals: Proposals) -> Result<(), RunError> {
+        self.step_counts = Decisions::default();
         for (i, proposal) in proposals.into_iter().enumerate() {
             let (plan, speed) = proposal?;
-            slowest = slowest.min(speed);
+            self.slowest = self.slowest.min(speed);
             let proposed = plan.is_some();
-            let accepted = plan.is_some_and(|p| arbiter.propose(i, p, t).is_ok());
-            let outcome = settle_step(&mut agents[i], joining, proposed, accepted)
+            let accepted = plan.is_some_and(|p| self.arbiter.propose(i, p, t).is_ok());
+            let outcome = settle_step(&mut self.agents[i], joining, proposed, accepted)
                 .map_err(|error| RunError::Join { agent: i, error })?;
             match outcome {
                 StepOutcome::Joined => {}
                 StepOutcome::Committed => {
-                    step_counts.commits += 1;
-                    counts[i].commits += 1;
+                    self.step_counts.commits += 1;
+                    self.counts[i].commits += 1;
                 }
                 StepOutcome::Held => {
-                    step_counts.holds += 1;
-                    counts[i].holds += 1;
+                    self.step_counts.holds += 1;
+                    self.counts[i].holds += 1;
                 }
                 StepOutcome::Refused => {
-                    step_counts.refused += 1;
-                    counts[i].holds += 1;
+                    self.step_counts.refused += 1;
+                    self.counts[i].holds += 1;
                 }
             }
         }
-        totals.commits += step_counts.commits as u64;
-        totals.holds += step_counts.holds as u64;
-        totals.refused += step_counts.refused as u64;
-        let agents_ms = step_start.elapsed().as_secs_f64() * 1e3;
+        self.totals.commits += self.step_counts.commits as u64;
+        self.totals.holds += self.step_counts.holds as u64;
+        self.totals.refused += self.step_counts.refused as u64;
+        Ok(())
+    }
 
-        // World: every drone flies to t_{k+1} through the true wind and measures.
-        let world_start = Instant::now();
-        let t_next = (k + 1) as f64 * dt;
-        let wind_ref: &dyn WindField = wind.as_ref();
-        let on_grid = fleet_cfg.readings_on_grid.then_some(&grid);
-        let flown: Vec<Result<Option<Reading>, FlyError>> = agents
+    /// The world's part of step k: every drone flies to `t_next` through the true wind and
+    /// measures (in parallel). Returns the step's readings in agent order, which the ergodic
+    /// history also records in that order, as the server's `visits` gives them to agent processes.
+    fn fly(&mut self, k: usize, t_next: f64) -> Result<Vec<Reading>, RunError> {
+        let wind_ref: &dyn WindField = self.wind.as_ref();
+        let on_grid = self.options.fleet.readings_on_grid.then_some(&self.grid);
+        let components = self.scenario.model.components;
+        let flown: Vec<Result<Option<Reading>, FlyError>> = self
+            .agents
             .par_iter_mut()
             .enumerate()
             .map(|(i, a)| {
@@ -882,69 +1054,65 @@ pub fn run(
                     t_next,
                     wind_ref,
                     on_grid,
-                    scenario.model.components,
+                    components,
                 )
             })
             .collect();
-        let mut batch = Vec::with_capacity(n);
+        let mut batch = Vec::with_capacity(self.n);
         for reading in flown {
             batch.extend(reading?);
         }
-        // The ergodic history records the step's reading positions in agent order, as the
-        // server's `visits` gives them to agent processes.
-        if use_history && !batch.is_empty() {
+        if self.use_history && !batch.is_empty() {
             let measured: Vec<Vector2<f64>> = batch
                 .iter()
                 .map(|r| Vector2::new(r.position[0], r.position[1]))
                 .collect();
-            history.record(&measured, dt);
+            self.history.record(&measured, self.dt);
         }
-        let world_ms = world_start.elapsed().as_secs_f64() * 1e3;
+        Ok(batch)
+    }
 
-        let filter_start = Instant::now();
-        // The server's filter step: an update the filter refuses changes nothing in it, and the
-        // step goes on from the last good state.
-        if filter_step(&mut estimator, &mut batch, t_next).is_some() {
-            steps_refused += 1;
+    /// The run's report: the series' [`Summary`] completed with the counts only the run has (steps
+    /// the filter refused, the lowest planning speed, the drones' saturated steps and largest
+    /// tracking error), and the final maps.
+    fn finish(self) -> Result<RunReport, RunError> {
+        let mut summary = summarise(
+            &self.series,
+            self.totals,
+            self.started.elapsed(),
+            self.parts_total,
+        );
+        summary.steps_refused = self.steps_refused;
+        summary.min_planning_speed = self.slowest;
+        for a in &self.agents {
+            let v = a.vehicle();
+            summary.saturated_steps += v.saturated_steps();
+            summary.max_tracking_error = summary.max_tracking_error.max(v.max_tracking_error());
         }
-        let filter_ms = filter_start.elapsed().as_secs_f64() * 1e3;
-        timings = StepTimings {
-            filter_ms,
-            agents_ms,
-            world_ms,
-            step_ms: step_start.elapsed().as_secs_f64() * 1e3,
+        let shape = self
+            .grid
+            .regular_shape()
+            .ok_or_else(|| RunError::Setup("grid is not regular".into()))?;
+        let m = self.maps;
+        let maps = FinalMaps {
+            origin: self.scenario.domain.origin(),
+            shape: [shape.nx, shape.ny],
+            cell: [shape.dx, shape.dy],
+            clarity: m.q,
+            variance: m.var,
+            mean_u: m.mu,
+            mean_v: m.mv,
+            truth_u: m.tu,
+            truth_v: m.tv,
         };
+        Ok(RunReport {
+            scenario: self.scenario.clone(),
+            options: self.options.clone(),
+            summary,
+            series: self.series,
+            maps,
+        })
     }
-
-    let mut summary = summarise(&series, totals, started.elapsed(), parts_total);
-    summary.steps_refused = steps_refused;
-    summary.min_planning_speed = slowest;
-    for a in &agents {
-        let v = a.vehicle();
-        summary.saturated_steps += v.saturated_steps();
-        summary.max_tracking_error = summary.max_tracking_error.max(v.max_tracking_error());
-    }
-    let shape = grid
-        .regular_shape()
-        .ok_or_else(|| RunError::Setup("grid is not regular".into()))?;
-    let maps = FinalMaps {
-        origin: scenario.domain.origin(),
-        shape: [shape.nx, shape.ny],
-        cell: [shape.dx, shape.dy],
-        clarity: q,
-        variance: var,
-        mean_u: mu,
-        mean_v: mv,
-        truth_u: tu,
-        truth_v: tv,
-    };
-    Ok(RunReport {
-        scenario: scenario.clone(),
-        options: options.clone(),
-        summary,
-        series,
-        maps,
-    })
 }
 
 /// Wall time (ms) of one step's parts, as [`StepRecord`] reports them.
