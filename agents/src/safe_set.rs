@@ -15,6 +15,7 @@
 //! segment meets gets the disc bound, which is ≤ 0 then): a 75 m step along a wall 10 m away has
 //! segment clearance 10 m, where the disc bound gives −27.5 m.
 
+use clarity_server::mission::plan::segment_distance;
 use nalgebra::Vector2;
 use thiserror::Error;
 
@@ -272,26 +273,6 @@ impl SafeSet for CircularZone {
     }
 }
 
-/// The point of the segment [a, b] nearest `p`.
-pub(crate) fn nearest_on_segment(
-    p: &Vector2<f64>,
-    a: &Vector2<f64>,
-    b: &Vector2<f64>,
-) -> Vector2<f64> {
-    let ab = b - a;
-    let l2 = ab.norm_squared();
-    let s = if l2 > 0.0 {
-        ((p - a).dot(&ab) / l2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    a + ab * s
-}
-
-/// Distance from `p` to the segment [a, b].
-fn segment_distance(p: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
-    (p - nearest_on_segment(p, a, b)).norm()
-}
 
 /// Distance between two segments that do not meet: the smallest of the four endpoint-to-segment
 /// distances (the nearest pair of points of two disjoint segments includes an endpoint of one).

@@ -954,7 +954,7 @@ impl<'a> HeadlessRun<'a> {
         let filter_start = Instant::now();
         // The server's filter step: an update the filter refuses changes nothing in it, and the
         // step goes on from the last good state.
-        if filter_step(&mut self.estimator, &mut batch, t_next).is_some() {
+        if !filter_step(&mut self.estimator, &mut batch, t_next).is_empty() {
             self.steps_refused += 1;
         }
         let filter_ms = filter_start.elapsed().as_secs_f64() * 1e3;

@@ -14,6 +14,7 @@ use super::{
     positive,
 };
 use crate::safe_set::{SafeRegion, SafeSet, ZoneGeometry};
+use clarity_server::mission::plan::segment_parameter;
 use clarity_server::model::grid::Domain;
 use nalgebra::Vector2;
 
@@ -201,15 +202,10 @@ impl LawnmowerController {
         for i in 0..n {
             let (a, b) = (self.loop_points[i], self.loop_points[(i + 1) % n]);
             let ab = b - a;
-            let len2 = ab.norm_squared();
-            let t = if len2 > 0.0 {
-                ((p - a).dot(&ab) / len2).clamp(0.0, 1.0)
-            } else {
-                0.0
-            };
+            let t = segment_parameter(&p, &a, &b);
             let d = (a + ab * t - p).norm_squared();
             if d < best.0 {
-                best = (d, self.cumulative[i] + t * len2.sqrt());
+                best = (d, self.cumulative[i] + t * ab.norm_squared().sqrt());
             }
         }
         best.1

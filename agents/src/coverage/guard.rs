@@ -23,7 +23,8 @@
 //! the least common slack that makes them feasible: the command violates the margin least.
 
 use crate::model::clamp_norm;
-use crate::safe_set::{Boundary, SafeRegion, ZoneGeometry, nearest_on_segment};
+use crate::safe_set::{Boundary, SafeRegion, ZoneGeometry};
+use clarity_server::mission::plan::nearest_on_segment;
 use nalgebra::Vector2;
 
 use super::{CoverageError, positive};

@@ -18,6 +18,7 @@ use tokio::sync::{Notify, broadcast, oneshot, watch};
 use crate::api::{MissionSpec, StepEvent};
 use crate::error::ModelError;
 use crate::mission::lag::{FILTER_COPIES, FixedLag};
+use crate::mission::step::refusal_message;
 use crate::model::estimator::{DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig};
 
 use super::error::{ApiError, ApiResult};
@@ -693,13 +694,13 @@ fn maps_of(
         mean,
         visits,
         seconds,
-        refused: None,
+        refused: Vec::new(),
     })
 }
 
 /// Logs a step whose update the filter refused.
 fn log_refusal(mission: u64, maps: &StepMaps) {
-    if let Some(error) = &maps.refused {
+    if let Some(error) = refusal_message(&maps.refused) {
         tracing::warn!(
             mission,
             step = maps.step,
@@ -850,12 +851,12 @@ mod tests {
         };
         let first = vec![reading(0, 5.0, [130.0, 170.0])];
         let one = run_step(&est, &est_lag, job(1, first.clone())).unwrap();
-        assert_eq!(one.refused, None);
+        assert_eq!(one.refused, []);
         run_step(&twin, &twin_lag, job(1, first)).unwrap();
 
         let outside = [-5.0, 330.0];
         let refused = run_step(&est, &est_lag, job(2, vec![reading(1, 7.0, outside)])).unwrap();
-        let message = refused.refused.clone().expect("the update was refused");
+        let message = refusal_message(&refused.refused).expect("the update was refused");
         assert!(message.contains("outside the domain"), "{message}");
         let empty = run_step(&twin, &twin_lag, job(2, Vec::new())).unwrap();
         assert_eq!(bits(&refused.clarity), bits(&empty.clarity));
@@ -879,7 +880,7 @@ mod tests {
             job(3, vec![reading(2, 15.0, [420.0, 330.0])]),
         )
         .unwrap();
-        assert_eq!(three.refused, None);
+        assert_eq!(three.refused, []);
         let mut near = Vec::new();
         grid.nearest([420.0, 330.0], 1, &mut near);
         assert!(three.clarity[near[0]] > refused.clarity[near[0]]);

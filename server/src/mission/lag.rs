@@ -14,7 +14,7 @@
 
 use std::collections::VecDeque;
 
-use crate::mission::step::{Reading, filter_step};
+use crate::mission::step::{Reading, StepRefused, filter_step};
 use crate::model::estimator::Estimator;
 
 /// Steps between two kept copies of the filter.
@@ -54,8 +54,9 @@ struct Passed {
 /// What one step did.
 #[derive(Debug, Default, PartialEq)]
 pub struct Stepped {
-    /// Why (part of) an update was refused; the filter then went on from its last good state.
-    pub refused: Option<String>,
+    /// Why (part of) an update was refused, in order; the filter then went on from its last good
+    /// state.
+    pub refused: Vec<StepRefused>,
     /// The readings of earlier steps that were assimilated at their own times.
     pub late: usize,
 }
@@ -112,16 +113,13 @@ impl FixedLag {
             placed = before - late.len();
             // What the replay could not place (none, when the core's horizon held) is dropped.
             if !late.is_empty() {
-                refusals.push(format!(
-                    "{} readings at or before {} s, the oldest time the filter can go back to, were dropped",
-                    late.len(),
-                    self.kept.front().map_or(f64::NAN, |k| k.time)
-                ));
+                refusals.push(StepRefused::TooLate {
+                    count: late.len(),
+                    oldest_s: self.kept.front().map_or(f64::NAN, |k| k.time),
+                });
             }
         }
-        if let Some(e) = filter_step(live, &mut current, time) {
-            refusals.push(e);
-        }
+        refusals.extend(filter_step(live, &mut current, time));
         self.passed.push_back(Passed {
             step,
             time,
@@ -131,7 +129,7 @@ impl FixedLag {
             self.keep(live, step, time);
         }
         Stepped {
-            refused: (!refusals.is_empty()).then(|| refusals.join("; ")),
+            refused: refusals,
             late: placed,
         }
     }
@@ -144,7 +142,7 @@ impl FixedLag {
         live: &mut Estimator,
         from: usize,
         late: &mut Vec<Reading>,
-        refusals: &mut Vec<String>,
+        refusals: &mut Vec<StepRefused>,
     ) {
         let start = &self.kept[from];
         let (start_step, mut previous) = (start.step, start.time);
@@ -157,9 +155,15 @@ impl FixedLag {
             p.readings.extend(mine);
             // The step's readings as first assimilated, or with late ones added: either way the
             // same function on the same state gives the same numbers.
-            if let Some(e) = filter_step(live, &mut p.readings, p.time) {
-                refusals.push(format!("replaying step {}: {e}", p.step));
-            }
+            let step = p.step;
+            refusals.extend(
+                filter_step(live, &mut p.readings, p.time)
+                    .into_iter()
+                    .map(|cause| StepRefused::Replay {
+                        step,
+                        cause: Box::new(cause),
+                    }),
+            );
             previous = p.time;
             if let Some(k) = self.kept.iter_mut().find(|k| k.step == p.step) {
                 k.filter.clone_from(live);
@@ -251,7 +255,7 @@ mod tests {
                 }
             }
             let s = lag.step(&mut live, k, 5.0 * k as f64, batch);
-            assert_eq!(s.refused, None, "step {k}");
+            assert_eq!(s.refused, [], "step {k}");
             late += s.late;
         }
         (live, late)
@@ -296,6 +300,6 @@ mod tests {
         }
         // A reading at or before the horizon cannot be placed: it is dropped and said so.
         let s = lag.step(&mut live, 31, 155.0, vec![reading(1, 1)]);
-        assert!(s.refused.is_some_and(|e| e.contains("dropped")));
+        assert!(matches!(s.refused[..], [StepRefused::TooLate { .. }]));
     }
 }

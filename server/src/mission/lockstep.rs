@@ -50,7 +50,7 @@ use crate::api::{
     Telemetry, TruthUpload,
 };
 use crate::mission::plan::Plan;
-use crate::mission::step::{Arbiter, ClarityStats, Reading};
+use crate::mission::step::{Arbiter, ClarityStats, Reading, StepRefused, refusal_message};
 use crate::model::grid::Grid;
 
 use super::archive::{ARCHIVE_BUDGET, AgentCounts, Archive, ArchivedAgent};
@@ -157,8 +157,9 @@ pub struct StepMaps {
     pub visits: Vec<[f64; 2]>,
     /// Wall time of the filter work (s).
     pub seconds: f64,
-    /// The filter refused the step's update (its error): the maps are the last good state's.
-    pub refused: Option<String>,
+    /// Why the filter refused (part of) the step's update, in order: the maps are the last good
+    /// state's.
+    pub refused: Vec<StepRefused>,
 }
 
 /// Everything known about a ready step; immutable once published.
@@ -509,15 +510,8 @@ fn crosses(zone: &crate::api::NoFlyZone, a: [f64; 2], b: [f64; 2]) -> bool {
     use crate::api::NoFlyZone;
     match zone {
         NoFlyZone::Circle { center, radius_m } => {
-            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-            let len2 = dx * dx + dy * dy;
-            let s = if len2 > 0.0 {
-                (((center[0] - a[0]) * dx + (center[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
-            } else {
-                0.0
-            };
-            let (px, py) = (a[0] + s * dx, a[1] + s * dy);
-            (px - center[0]).hypot(py - center[1]) <= *radius_m
+            let v = |p: [f64; 2]| nalgebra::Vector2::new(p[0], p[1]);
+            crate::mission::plan::segment_distance(&v(*center), &v(a), &v(b)) <= *radius_m
         }
         NoFlyZone::Polygon { vertices } => {
             if zone.contains(a) || zone.contains(b) {
@@ -1790,11 +1784,11 @@ impl MissionCore {
             self.metrics.observe(maps.seconds);
         }
         self.metrics.assimilated += maps.visits.len() as u64;
-        if let Some(message) = &maps.refused {
+        if let Some(message) = refusal_message(&maps.refused) {
             self.metrics.steps_refused += 1;
             self.metrics.last_refusal = Some(StepRefusal {
                 step: maps.step,
-                message: message.clone(),
+                message,
             });
         }
     }
@@ -2090,7 +2084,7 @@ mod tests {
             mean: vec![vec![0.0; n]; core.spec.model.components],
             visits: Vec::new(),
             seconds: 0.0,
-            refused: None,
+            refused: Vec::new(),
         }
     }
 

@@ -43,16 +43,28 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result, finite, in_range, positive};
 
-/// Distance from `p` to the segment [a, b].
-fn segment_distance(p: Vector2<f64>, a: Vector2<f64>, b: Vector2<f64>) -> f64 {
+/// Where on the segment [a, b] the point nearest `p` lies, as s ∈ [0, 1] with the point
+/// a + s (b − a) (0 when the segment is a point). The one point-to-segment projection of the
+/// workspace: the arbiter's gaps, the agents' safe sets and paths and the lockstep's zone check
+/// use it.
+pub fn segment_parameter(p: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
     let ab = b - a;
     let l2 = ab.norm_squared();
-    let s = if l2 > 0.0 {
+    if l2 > 0.0 {
         ((p - a).dot(&ab) / l2).clamp(0.0, 1.0)
     } else {
         0.0
-    };
-    (p - (a + ab * s)).norm()
+    }
+}
+
+/// The point of the segment [a, b] nearest `p` ([`segment_parameter`]).
+pub fn nearest_on_segment(p: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> Vector2<f64> {
+    a + (b - a) * segment_parameter(p, a, b)
+}
+
+/// Distance from `p` to the segment [a, b].
+pub fn segment_distance(p: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
+    (p - nearest_on_segment(p, a, b)).norm()
 }
 
 /// `value < needed`, with NaN counting as short: a check that cannot be evaluated fails.
@@ -406,13 +418,13 @@ impl PositionTrack {
             }
             let (p0, p1) = (self.position(t)?, self.position(next)?);
             let (d0, d1) = (other(t) - p0, other(next) - p1);
-            worst = worst.min(segment_distance(Vector2::zeros(), d0, d1));
+            worst = worst.min(segment_distance(&Vector2::zeros(), &d0, &d1));
             t = next;
         }
         if t_hi >= t_end {
             let rest = self.rest_covering(self.positions[self.positions.len() - 1]);
             let from = t_lo.max(t_end);
-            let d = segment_distance(rest.center, other(from), other(t_hi)) - rest.radius;
+            let d = segment_distance(&rest.center, &other(from), &other(t_hi)) - rest.radius;
             worst = worst.min(d);
         }
         Some(worst)

@@ -82,22 +82,50 @@ pub fn assimilate_batch(estimator: &mut Estimator, batch: &mut [Reading]) -> Res
     Ok(())
 }
 
+/// Why (part of) a filter step was refused; the filter went on from its last good state.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StepRefused {
+    /// The update at one of the step's times; its readings and the later ones were dropped.
+    #[error("assimilating the step's readings: {0}")]
+    Assimilation(ModelError),
+    /// The prediction to the step time.
+    #[error("predicting to the step time: {0}")]
+    Prediction(ModelError),
+    /// A refusal while step `step` was replayed for late readings ([`crate::mission::lag`]).
+    #[error("replaying step {step}: {cause}")]
+    Replay { step: u64, cause: Box<StepRefused> },
+    /// Late readings older than the oldest kept copy of the filter.
+    #[error(
+        "{count} readings at or before {oldest_s} s, the oldest time the filter can go back to, were dropped"
+    )]
+    TooLate { count: usize, oldest_s: f64 },
+}
+
+/// The refusals of one step as one line, in the order they happened.
+pub fn refusal_message(refusals: &[StepRefused]) -> Option<String> {
+    (!refusals.is_empty()).then(|| {
+        refusals
+            .iter()
+            .map(ToString::to_string)
+            .collect::<Vec<_>>()
+            .join("; ")
+    })
+}
+
 /// One step of the filter, the one the server's missions and the headless runner both take:
 /// `readings` in canonical order, one batch update per distinct time ([`assimilate_batch`]), then
 /// the prediction to the step `time`. An update the filter refuses (a covariance no longer positive
 /// definite, the exact assimilation's state over its memory budget) changes nothing in it: the
 /// readings from the refused time on are dropped, the filter is still predicted to `time`, and the
-/// reason comes back.
-pub fn filter_step(filter: &mut Estimator, readings: &mut [Reading], time: f64) -> Option<String> {
-    let mut refused = assimilate_batch(filter, readings)
-        .err()
-        .map(|e| format!("assimilating the step's readings: {e}"));
+/// reasons come back (none when the whole step was taken).
+#[must_use = "a refused update must be counted or logged"]
+pub fn filter_step(filter: &mut Estimator, readings: &mut [Reading], time: f64) -> Vec<StepRefused> {
+    let mut refused = Vec::new();
+    if let Err(e) = assimilate_batch(filter, readings) {
+        refused.push(StepRefused::Assimilation(e));
+    }
     if let Err(e) = filter.predict_to(time) {
-        let e = format!("predicting to the step time: {e}");
-        refused = Some(match refused {
-            Some(r) => format!("{r}; {e}"),
-            None => e,
-        });
+        refused.push(StepRefused::Prediction(e));
     }
     refused
 }
