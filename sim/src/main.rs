@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
-use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
+use clap::{Args, CommandFactory, FromArgMatches, Parser, Subcommand};
 use clarity_server::api::{ClockSpec, ErrorBody, MissionSpec};
 use clarity_server::model::estimator::{Assimilation, DEFAULT_MEMORY_BUDGET, FieldModel};
 use clarity_server::preflight::feasibility;
@@ -168,184 +168,216 @@ impl MissionArgs {
 #[derive(Subcommand)]
 enum Command {
     /// Run one mission headless: estimator, fleet and world in one process.
-    Run {
-        #[command(flatten)]
-        mission: MissionArgs,
-        /// Number of drones; default: the scenario's (10).
-        #[arg(long)]
-        agents: Option<usize>,
-        /// direct, ergodic, lawnmower, greedy or random.
-        #[arg(long, default_value = "direct")]
-        controller: ControllerKind,
-        /// Write series.csv, report.json and maps.json here.
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Write the run as a Rerun recording (open with `rerun FILE.rrd`).
-        #[arg(long)]
-        record: Option<PathBuf>,
-    },
+    Run(RunArgs),
     /// Fly every controller with 3 and 10 drones on the demo and the thesis scenarios; print the
     /// Markdown table and write plots of mean clarity and RMSE against time.
-    Compare {
-        /// Scenarios to compare on.
-        #[arg(long, value_delimiter = ',', default_value = "demo,thesis")]
-        scenarios: Vec<String>,
-        /// Fleet sizes to fly, comma-separated.
-        #[arg(long, value_delimiter = ',', default_value = "3,10")]
-        agents: Vec<usize>,
-        /// Controllers to fly, comma-separated.
-        #[arg(
-            long,
-            value_delimiter = ',',
-            default_value = "direct,ergodic,lawnmower,greedy,random"
-        )]
-        controllers: Vec<ControllerKind>,
-        /// Mission length (s) of every run, a whole number of 5 s steps; default: each
-        /// scenario's (2 h).
-        #[arg(long, value_name = "SECONDS")]
-        duration: Option<f64>,
-        /// The seed of every run, as `run --seed`.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Move each reading to the nearest grid node, as `run --readings-on-grid`.
-        #[arg(long)]
-        readings_on_grid: bool,
-        /// The filter's assimilation for every run, as `run --assimilation`.
-        #[arg(long, default_value = "conservative", value_name = "NAME")]
-        assimilation: clarity_server::model::estimator::Assimilation,
-        /// Where the table (comparison.md), plots and each run's report go.
-        #[arg(long, default_value = "compare-out")]
-        out: PathBuf,
-        /// No progress bars (the tables and plot paths are still printed).
-        #[arg(long)]
-        quiet: bool,
-    },
+    Compare(CompareArgs),
     /// The whole system on this machine: starts `clarity-server`, creates the scenario's mission,
     /// launches the fleet of `clarity-agent` processes and prints the dashboard's address and the
     /// admin token. Ctrl-C stops the server and every agent.
-    Demo {
-        /// Preset: demo (the 1996 blizzard) or thesis (synthetic GP truth).
-        #[arg(long, default_value = "demo")]
-        scenario: String,
-        /// The server's address, HOST:PORT (port 0: any free one).
-        #[arg(long, default_value = "127.0.0.1:8080", value_name = "ADDR")]
-        bind: SocketAddr,
-        /// Number of drones (agent processes).
-        #[arg(long, default_value_t = 10)]
-        agents: usize,
-        /// direct, ergodic, lawnmower, greedy or random.
-        #[arg(long, default_value = "direct")]
-        controller: ControllerKind,
-        /// Mission seconds per wall second.
-        #[arg(long, default_value_t = 30.0, conflicts_with = "lockstep")]
-        speedup: f64,
-        /// Step as fast as the fleet computes (lockstep clock) instead of a timed one.
-        #[arg(long)]
-        lockstep: bool,
-        /// The mission's seed (its synthetic truth and sensor noise).
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// The server binary; default: `clarity-server` next to this one.
-        #[arg(long)]
-        server_bin: Option<PathBuf>,
-        /// Stop when the mission finishes and print its wall time (a benchmark of the whole system).
-        #[arg(long)]
-        until_finished: bool,
-        /// The mission's assimilation (its spec's `assimilation`), as `run --assimilation`.
-        #[arg(long, default_value = "conservative", value_name = "NAME")]
-        assimilation: clarity_server::model::estimator::Assimilation,
-    },
+    Demo(DemoArgs),
     /// Perceivability (thesis 5.1.2): solve the HJB of thesis (5.20) for a request (the JSON body of
     /// `POST /api/analysis/perceivability`) and print the (q*, T) domain and the optimal closed loop
     /// from its start. Without a request: the thesis case of Fig. 5.3.
-    Perceivability {
-        /// The request as JSON: a file, or `-` for stdin.
-        request: Option<PathBuf>,
-        /// Without a request: the robot of the Fig. 5.3 case.
-        #[arg(long, value_enum, default_value = "single-integrator")]
-        robot: ThesisRobot,
-        /// Without a request: grid nodes per metre in x₁ and x₂ (default 8, the boat 4).
-        #[arg(long)]
-        nodes_per_m: Option<f64>,
-        /// Without a request: the Dubins boat's heading nodes.
-        #[arg(long, default_value_t = 24)]
-        headings: usize,
-        /// Print the request instead of solving it (a template to edit).
-        #[arg(long)]
-        print_request: bool,
-        /// Print the API's exact JSON answer (or error body) instead of the summary.
-        #[arg(long)]
-        json: bool,
-    },
+    Perceivability(PerceivabilityArgs),
     /// The energy-aware dwell time (thesis 5.1.3.1) for a request (the JSON body of
     /// `POST /api/analysis/dwell`): the dwell time that maximises clarity per energy and the
     /// clarity-energy Pareto front. Without a request: the thesis's Fig. 5.1 case.
-    Dwell {
-        /// The request as JSON: a file, or `-` for stdin.
-        request: Option<PathBuf>,
-        /// Also draw the Pareto front (clarity against energy) as an SVG here.
-        #[arg(long)]
-        plot: Option<PathBuf>,
-        /// Print the request instead of answering it (a template to edit).
-        #[arg(long)]
-        print_request: bool,
-        /// Print the API's exact JSON answer (or error body) instead of the summary.
-        #[arg(long)]
-        json: bool,
-    },
+    Dwell(DwellArgs),
     /// The feasibility report a mission gets when it is created (math.md §4): each target against
     /// the clarity one dwelling drone can hold, the fleet's mean-clarity bound and the warnings.
-    Feasibility {
-        /// A mission spec as JSON (the body of `POST /api/missions`): a file, or `-` for stdin.
-        spec: Option<PathBuf>,
-        /// Without a spec: the mission of this preset (thesis or demo).
-        #[arg(long, default_value = "thesis")]
-        scenario: String,
-        /// Print the report's exact JSON (the mission view's `feasibility`) instead of the summary.
-        #[arg(long)]
-        json: bool,
-    },
+    Feasibility(FeasibilityArgs),
     /// Offline estimate: run the server's filter over a CSV of readings for a mission spec and write
     /// the posterior (mean, variance, clarity per grid node, x fastest) at the last reading's time
     /// as JSON, to score the filter against other GP code (sim/docs/runner.md, "Offline estimate").
-    Estimate {
-        /// A mission spec as JSON (the body of `POST /api/missions`).
-        #[arg(long)]
-        spec: PathBuf,
-        /// Readings as CSV: header `t,x,y,value` (one component) or `t,x,y,value0,value1,…`;
-        /// mission time (s) from 0, metres in the spec's frame, rows in non-decreasing time.
-        #[arg(long)]
-        readings: PathBuf,
-        /// Where to write the posterior JSON.
-        #[arg(long)]
-        out: PathBuf,
-        /// How off-grid readings are assimilated; default: the spec's `assimilation`
-        /// (`conservative` when the spec does not say).
-        #[arg(long, value_name = "exact|conservative|white")]
-        method: Option<Assimilation>,
-    },
+    Estimate(EstimateArgs),
     /// Fit σ, ℓ_t, ℓ_s of every temporal × spatial kernel pair to a CF netCDF wind file by its
     /// empirical semi-variogram, and say which pair fits best.
-    FitKernel {
-        /// A CF-convention netCDF-3 wind file.
-        file: PathBuf,
-        /// Largest time lag, hours (default: a third of the file's time span).
-        #[arg(long)]
-        max_lag_hours: Option<f64>,
-        /// Largest distance, km (default: a third of the file's smaller extent).
-        #[arg(long)]
-        max_lag_km: Option<f64>,
-        /// Random sample pairs.
-        #[arg(long, default_value_t = 2_000_000)]
-        pairs: usize,
-        /// Seed of the sample pairs.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Also print the lengthscales on a mission that lays the data down with these factors
-        /// (data metres per mission metre, data seconds per mission second).
-        #[arg(long, num_args = 2, value_names = ["SPATIAL", "TIME"])]
-        placement: Option<Vec<f64>>,
-    },
+    FitKernel(FitKernelArgs),
+}
+
+/// The options of `clarity-sim run`.
+#[derive(Args)]
+struct RunArgs {
+    #[command(flatten)]
+    mission: MissionArgs,
+    /// Number of drones; default: the scenario's (10).
+    #[arg(long)]
+    agents: Option<usize>,
+    /// direct, ergodic, lawnmower, greedy or random.
+    #[arg(long, default_value = "direct")]
+    controller: ControllerKind,
+    /// Write series.csv, report.json and maps.json here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Write the run as a Rerun recording (open with `rerun FILE.rrd`).
+    #[arg(long)]
+    record: Option<PathBuf>,
+}
+
+/// The options of `clarity-sim compare`.
+#[derive(Args)]
+struct CompareArgs {
+    /// Scenarios to compare on.
+    #[arg(long, value_delimiter = ',', default_value = "demo,thesis")]
+    scenarios: Vec<String>,
+    /// Fleet sizes to fly, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "3,10")]
+    agents: Vec<usize>,
+    /// Controllers to fly, comma-separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "direct,ergodic,lawnmower,greedy,random"
+    )]
+    controllers: Vec<ControllerKind>,
+    /// Mission length (s) of every run, a whole number of 5 s steps; default: each
+    /// scenario's (2 h).
+    #[arg(long, value_name = "SECONDS")]
+    duration: Option<f64>,
+    /// The seed of every run, as `run --seed`.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Move each reading to the nearest grid node, as `run --readings-on-grid`.
+    #[arg(long)]
+    readings_on_grid: bool,
+    /// The filter's assimilation for every run, as `run --assimilation`.
+    #[arg(long, default_value = "conservative", value_name = "NAME")]
+    assimilation: clarity_server::model::estimator::Assimilation,
+    /// Where the table (comparison.md), plots and each run's report go.
+    #[arg(long, default_value = "compare-out")]
+    out: PathBuf,
+    /// No progress bars (the tables and plot paths are still printed).
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// The options of `clarity-sim demo`.
+#[derive(Args)]
+struct DemoArgs {
+    /// Preset: demo (the 1996 blizzard) or thesis (synthetic GP truth).
+    #[arg(long, default_value = "demo")]
+    scenario: String,
+    /// The server's address, HOST:PORT (port 0: any free one).
+    #[arg(long, default_value = "127.0.0.1:8080", value_name = "ADDR")]
+    bind: SocketAddr,
+    /// Number of drones (agent processes).
+    #[arg(long, default_value_t = 10)]
+    agents: usize,
+    /// direct, ergodic, lawnmower, greedy or random.
+    #[arg(long, default_value = "direct")]
+    controller: ControllerKind,
+    /// Mission seconds per wall second.
+    #[arg(long, default_value_t = 30.0, conflicts_with = "lockstep")]
+    speedup: f64,
+    /// Step as fast as the fleet computes (lockstep clock) instead of a timed one.
+    #[arg(long)]
+    lockstep: bool,
+    /// The mission's seed (its synthetic truth and sensor noise).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// The server binary; default: `clarity-server` next to this one.
+    #[arg(long)]
+    server_bin: Option<PathBuf>,
+    /// Stop when the mission finishes and print its wall time (a benchmark of the whole system).
+    #[arg(long)]
+    until_finished: bool,
+    /// The mission's assimilation (its spec's `assimilation`), as `run --assimilation`.
+    #[arg(long, default_value = "conservative", value_name = "NAME")]
+    assimilation: clarity_server::model::estimator::Assimilation,
+}
+
+/// The options of `clarity-sim perceivability`.
+#[derive(Args)]
+struct PerceivabilityArgs {
+    /// The request as JSON: a file, or `-` for stdin.
+    request: Option<PathBuf>,
+    /// Without a request: the robot of the Fig. 5.3 case.
+    #[arg(long, value_enum, default_value = "single-integrator")]
+    robot: ThesisRobot,
+    /// Without a request: grid nodes per metre in x₁ and x₂ (default 8, the boat 4).
+    #[arg(long)]
+    nodes_per_m: Option<f64>,
+    /// Without a request: the Dubins boat's heading nodes.
+    #[arg(long, default_value_t = 24)]
+    headings: usize,
+    /// Print the request instead of solving it (a template to edit).
+    #[arg(long)]
+    print_request: bool,
+    /// Print the API's exact JSON answer (or error body) instead of the summary.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The options of `clarity-sim dwell`.
+#[derive(Args)]
+struct DwellArgs {
+    /// The request as JSON: a file, or `-` for stdin.
+    request: Option<PathBuf>,
+    /// Also draw the Pareto front (clarity against energy) as an SVG here.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Print the request instead of answering it (a template to edit).
+    #[arg(long)]
+    print_request: bool,
+    /// Print the API's exact JSON answer (or error body) instead of the summary.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The options of `clarity-sim feasibility`.
+#[derive(Args)]
+struct FeasibilityArgs {
+    /// A mission spec as JSON (the body of `POST /api/missions`): a file, or `-` for stdin.
+    spec: Option<PathBuf>,
+    /// Without a spec: the mission of this preset (thesis or demo).
+    #[arg(long, default_value = "thesis")]
+    scenario: String,
+    /// Print the report's exact JSON (the mission view's `feasibility`) instead of the summary.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The options of `clarity-sim estimate`.
+#[derive(Args)]
+struct EstimateArgs {
+    /// A mission spec as JSON (the body of `POST /api/missions`).
+    #[arg(long)]
+    spec: PathBuf,
+    /// Readings as CSV: header `t,x,y,value` (one component) or `t,x,y,value0,value1,…`;
+    /// mission time (s) from 0, metres in the spec's frame, rows in non-decreasing time.
+    #[arg(long)]
+    readings: PathBuf,
+    /// Where to write the posterior JSON.
+    #[arg(long)]
+    out: PathBuf,
+    /// How off-grid readings are assimilated; default: the spec's `assimilation`
+    /// (`conservative` when the spec does not say).
+    #[arg(long, value_name = "exact|conservative|white")]
+    method: Option<Assimilation>,
+}
+
+/// The options of `clarity-sim fit-kernel`.
+#[derive(Args)]
+struct FitKernelArgs {
+    /// A CF-convention netCDF-3 wind file.
+    file: PathBuf,
+    /// Largest time lag, hours (default: a third of the file's time span).
+    #[arg(long)]
+    max_lag_hours: Option<f64>,
+    /// Largest distance, km (default: a third of the file's smaller extent).
+    #[arg(long)]
+    max_lag_km: Option<f64>,
+    /// Random sample pairs.
+    #[arg(long, default_value_t = 2_000_000)]
+    pairs: usize,
+    /// Seed of the sample pairs.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Also print the lengthscales on a mission that lays the data down with these factors
+    /// (data metres per mission metre, data seconds per mission second).
+    #[arg(long, num_args = 2, value_names = ["SPATIAL", "TIME"])]
+    placement: Option<Vec<f64>>,
 }
 
 /// The robots of the thesis's Fig. 5.3 case.
@@ -607,19 +639,21 @@ fn print_summary(r: &RunReport) {
     );
 }
 
-#[allow(clippy::too_many_arguments)]
-fn demo(
-    scenario: &str,
-    bind: SocketAddr,
-    agents: usize,
-    controller: ControllerKind,
-    speedup: f64,
-    lockstep: bool,
-    seed: u64,
-    server_bin: Option<PathBuf>,
-    until_finished: bool,
-    assimilation: clarity_server::model::estimator::Assimilation,
-) -> anyhow::Result<()> {
+/// `demo`: the server, the mission and the fleet on this machine until Ctrl-C (or the mission's end
+/// with `--until-finished`).
+fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    let DemoArgs {
+        scenario,
+        bind,
+        agents,
+        controller,
+        speedup,
+        lockstep,
+        seed,
+        server_bin,
+        until_finished,
+        assimilation,
+    } = args;
     if !(speedup.is_finite() && speedup > 0.0) {
         anyhow::bail!("--speedup must be a positive number, got {speedup}");
     }
@@ -630,7 +664,7 @@ fn demo(
     };
     clarity_sim::launch::sibling_binary("clarity-agent")?;
     eprintln!("preparing the {scenario} scenario ...");
-    let mut scenario = Scenario::preset(scenario)?;
+    let mut scenario = Scenario::preset(&scenario)?;
     scenario.assimilation = assimilation;
     let (stop_tx, stop_rx) = std::sync::mpsc::channel::<()>();
     ctrlc::set_handler(move || {
@@ -738,190 +772,155 @@ fn main() -> ExitCode {
 
 fn command(command: Command) -> anyhow::Result<()> {
     match command {
-        Command::Estimate {
-            spec,
-            readings,
-            out,
-            method,
-        } => estimate(&spec, &readings, &out, method),
-        Command::Perceivability {
-            request,
-            robot,
-            nodes_per_m,
-            headings,
-            print_request,
-            json,
-        } => perceivability(request, robot, nodes_per_m, headings, print_request, json),
-        Command::Dwell {
-            request,
-            plot,
-            print_request,
-            json,
-        } => dwell(request, plot, print_request, json),
-        Command::Feasibility {
-            spec,
-            scenario,
-            json,
-        } => feasibility(spec, &scenario, json),
-        Command::Demo {
-            scenario,
-            bind,
-            agents,
-            controller,
-            speedup,
-            lockstep,
-            seed,
-            server_bin,
-            until_finished,
-            assimilation,
-        } => demo(
-            &scenario,
-            bind,
-            agents,
-            controller,
-            speedup,
-            lockstep,
-            seed,
-            server_bin,
-            until_finished,
-            assimilation,
+        Command::Run(args) => run(args),
+        Command::Compare(args) => compare(args),
+        Command::Demo(args) => demo(args),
+        Command::Estimate(a) => estimate(&a.spec, &a.readings, &a.out, a.method),
+        Command::Perceivability(a) => perceivability(
+            a.request,
+            a.robot,
+            a.nodes_per_m,
+            a.headings,
+            a.print_request,
+            a.json,
         ),
-        Command::Run {
-            mission,
-            agents,
-            controller,
-            out,
-            record,
-        } => {
-            let scenario = mission.scenario()?;
-            let options = RunOptions {
-                agents: agents.unwrap_or(scenario.agents),
-                controller,
-                duration: mission.duration.unwrap_or(scenario.duration),
-                seed: mission.seed,
-                fleet: FleetConfig {
-                    readings_on_grid: mission.readings_on_grid,
-                    ..Default::default()
-                },
-            };
-            anyhow::ensure!(options.agents >= 1, "--agents must be at least 1");
-            // Before the run, so that a folder that cannot be made does not waste it.
-            if let Some(dir) = &out {
-                std::fs::create_dir_all(dir)
-                    .with_context(|| format!("creating the output folder {}", dir.display()))?;
-            }
-            let m = &scenario.model;
-            eprintln!(
-                "scenario {}: {}, σ = {:.2} m/s, ℓ_t = {:.1} min, ℓ_s = {:.2} km (kernel from {})",
-                scenario.name,
-                KernelPair::of(&m.temporal, &m.spatial),
-                m.temporal.sigma(),
-                m.temporal.lengthscale() / 60.0,
-                m.spatial.lengthscale() / 1000.0,
-                scenario.kernel_source
-            );
-            let report = run_one(
-                &scenario,
-                &options,
-                record.as_ref(),
-                controller.name(),
-                mission.quiet,
-            )?;
-            print_summary(&report);
-            if let Some(dir) = out {
+        Command::Dwell(a) => dwell(a.request, a.plot, a.print_request, a.json),
+        Command::Feasibility(a) => feasibility(a.spec, &a.scenario, a.json),
+        Command::FitKernel(a) => fit_kernel(
+            &a.file,
+            a.max_lag_hours,
+            a.max_lag_km,
+            a.pairs,
+            a.seed,
+            a.placement.as_deref(),
+        ),
+    }
+}
+
+/// `run`: one headless mission, its summary, and the files asked for.
+fn run(args: RunArgs) -> anyhow::Result<()> {
+    let RunArgs {
+        mission,
+        agents,
+        controller,
+        out,
+        record,
+    } = args;
+    let scenario = mission.scenario()?;
+    let options = RunOptions {
+        agents: agents.unwrap_or(scenario.agents),
+        controller,
+        duration: mission.duration.unwrap_or(scenario.duration),
+        seed: mission.seed,
+        fleet: FleetConfig {
+            readings_on_grid: mission.readings_on_grid,
+            ..Default::default()
+        },
+    };
+    anyhow::ensure!(options.agents >= 1, "--agents must be at least 1");
+    // Before the run, so that a folder that cannot be made does not waste it.
+    if let Some(dir) = &out {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating the output folder {}", dir.display()))?;
+    }
+    let m = &scenario.model;
+    eprintln!(
+        "scenario {}: {}, σ = {:.2} m/s, ℓ_t = {:.1} min, ℓ_s = {:.2} km (kernel from {})",
+        scenario.name,
+        KernelPair::of(&m.temporal, &m.spatial),
+        m.temporal.sigma(),
+        m.temporal.lengthscale() / 60.0,
+        m.spatial.lengthscale() / 1000.0,
+        scenario.kernel_source
+    );
+    let report = run_one(
+        &scenario,
+        &options,
+        record.as_ref(),
+        controller.name(),
+        mission.quiet,
+    )?;
+    print_summary(&report);
+    if let Some(dir) = out {
+        report
+            .write(&dir)
+            .with_context(|| format!("writing {}", dir.display()))?;
+        println!("wrote {}", dir.display());
+    }
+    if let Some(p) = record {
+        println!(
+            "recorded {} (open with `rerun {}`)",
+            p.display(),
+            p.display()
+        );
+    }
+    Ok(())
+}
+
+/// `compare`: every controller and fleet size on each scenario, a Markdown table and plots per
+/// scenario, and each run's report.
+fn compare(args: CompareArgs) -> anyhow::Result<()> {
+    let CompareArgs {
+        scenarios,
+        agents,
+        controllers,
+        duration,
+        seed,
+        readings_on_grid,
+        assimilation,
+        out,
+        quiet,
+    } = args;
+    let duration = checked_duration(duration)?;
+    anyhow::ensure!(
+        !agents.is_empty() && agents.iter().all(|n| *n >= 1),
+        "--agents must list fleet sizes of at least 1, got {agents:?}"
+    );
+    std::fs::create_dir_all(&out)
+        .with_context(|| format!("creating the output folder {}", out.display()))?;
+    let mut markdown = String::new();
+    for name in &scenarios {
+        let mut scenario = Scenario::preset(name)?;
+        scenario.assimilation = assimilation;
+        let mut reports = Vec::new();
+        for &n in &agents {
+            for &c in &controllers {
+                let options = RunOptions {
+                    agents: n,
+                    controller: c,
+                    duration: duration.unwrap_or(scenario.duration),
+                    seed,
+                    fleet: FleetConfig {
+                        readings_on_grid,
+                        ..Default::default()
+                    },
+                };
+                let label = format!("{name} {} x{n}", c.name());
+                let report = run_one(&scenario, &options, None, &label, quiet)?;
+                let dir = out.join(format!("{name}_{}_{n}", c.name()));
                 report
                     .write(&dir)
                     .with_context(|| format!("writing {}", dir.display()))?;
-                println!("wrote {}", dir.display());
+                reports.push(report);
             }
-            if let Some(p) = record {
-                println!(
-                    "recorded {} (open with `rerun {}`)",
-                    p.display(),
-                    p.display()
-                );
-            }
-            Ok(())
         }
-        Command::Compare {
-            scenarios,
-            agents,
-            controllers,
-            duration,
-            seed,
-            readings_on_grid,
-            assimilation,
-            out,
-            quiet,
-        } => {
-            let duration = checked_duration(duration)?;
-            anyhow::ensure!(
-                !agents.is_empty() && agents.iter().all(|n| *n >= 1),
-                "--agents must list fleet sizes of at least 1, got {agents:?}"
-            );
-            std::fs::create_dir_all(&out)
-                .with_context(|| format!("creating the output folder {}", out.display()))?;
-            let mut markdown = String::new();
-            for name in &scenarios {
-                let mut scenario = Scenario::preset(name)?;
-                scenario.assimilation = assimilation;
-                let mut reports = Vec::new();
-                for &n in &agents {
-                    for &c in &controllers {
-                        let options = RunOptions {
-                            agents: n,
-                            controller: c,
-                            duration: duration.unwrap_or(scenario.duration),
-                            seed,
-                            fleet: FleetConfig {
-                                readings_on_grid,
-                                ..Default::default()
-                            },
-                        };
-                        let label = format!("{name} {} x{n}", c.name());
-                        let report = run_one(&scenario, &options, None, &label, quiet)?;
-                        let dir = out.join(format!("{name}_{}_{n}", c.name()));
-                        report
-                            .write(&dir)
-                            .with_context(|| format!("writing {}", dir.display()))?;
-                        reports.push(report);
-                    }
-                }
-                let refs: Vec<&RunReport> = reports.iter().collect();
-                let table = markdown_table(&refs);
-                let section = format!(
-                    "## {name} (kernel: {}, {}; {} assimilation)\n\n{table}\n",
-                    KernelPair::of(&scenario.model.temporal, &scenario.model.spatial),
-                    scenario.kernel_source,
-                    scenario.assimilation.name()
-                );
-                println!("{section}");
-                markdown.push_str(&section);
-                for p in plot_comparison(&out, name, &refs)? {
-                    println!("plot: {}", p.display());
-                }
-            }
-            let table = out.join("comparison.md");
-            std::fs::write(&table, markdown)
-                .with_context(|| format!("writing {}", table.display()))?;
-            Ok(())
+        let refs: Vec<&RunReport> = reports.iter().collect();
+        let table = markdown_table(&refs);
+        let section = format!(
+            "## {name} (kernel: {}, {}; {} assimilation)\n\n{table}\n",
+            KernelPair::of(&scenario.model.temporal, &scenario.model.spatial),
+            scenario.kernel_source,
+            scenario.assimilation.name()
+        );
+        println!("{section}");
+        markdown.push_str(&section);
+        for p in plot_comparison(&out, name, &refs)? {
+            println!("plot: {}", p.display());
         }
-        Command::FitKernel {
-            file,
-            max_lag_hours,
-            max_lag_km,
-            pairs,
-            seed,
-            placement,
-        } => fit_kernel(
-            &file,
-            max_lag_hours,
-            max_lag_km,
-            pairs,
-            seed,
-            placement.as_deref(),
-        ),
     }
+    let table = out.join("comparison.md");
+    std::fs::write(&table, markdown).with_context(|| format!("writing {}", table.display()))?;
+    Ok(())
 }
 
 /// `fit-kernel`: the table of every pair's fit, the best, and the pair a mission built from the
@@ -1078,7 +1077,8 @@ mod tests {
         let m = cmd
             .try_get_matches_from(["clarity-sim", "run", "--duration", "-5"])
             .unwrap();
-        let Command::Run { mission, .. } = Cli::from_arg_matches(&m).unwrap().command else {
+        let Command::Run(RunArgs { mission, .. }) = Cli::from_arg_matches(&m).unwrap().command
+        else {
             panic!("not run");
         };
         assert_eq!(mission.duration, Some(-5.0));
