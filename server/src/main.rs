@@ -15,7 +15,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{CommandFactory, FromArgMatches, Parser};
 use clarity_server::http::auth::new_token;
-use clarity_server::http::runtime::AGENT_RATE;
+use clarity_server::http::runtime::{AGENT_RATE, RestoreReport};
 use clarity_server::http::serve::{Timeouts, UnpackedDashboard, connection_limit, serve};
 use clarity_server::http::store::Store;
 use clarity_server::http::{App, ServerConfig, router};
@@ -163,6 +163,137 @@ impl Termination {
     }
 }
 
+impl Args {
+    /// The connection timeouts, once every number option is checked.
+    fn timeouts(&self) -> anyhow::Result<Timeouts> {
+        anyhow::ensure!(
+            self.agent_rate.is_finite() && self.agent_rate >= 0.0,
+            "--agent-rate must be a number >= 0, got {}",
+            self.agent_rate
+        );
+        anyhow::ensure!(
+            self.agent_burst.is_finite() && self.agent_burst >= 1.0,
+            "--agent-burst must be a number >= 1, got {}",
+            self.agent_burst
+        );
+        for (name, v) in [
+            ("--header-timeout", self.header_timeout),
+            ("--body-timeout", self.body_timeout),
+            ("--write-timeout", self.write_timeout),
+        ] {
+            anyhow::ensure!(
+                v.is_finite() && v > 0.0 && v <= 86_400.0,
+                "{name} must be a number of seconds in (0, 86400], got {v}"
+            );
+        }
+        anyhow::ensure!(
+            self.max_connections >= 1,
+            "--max-connections must be at least 1"
+        );
+        Ok(Timeouts {
+            header: Duration::from_secs_f64(self.header_timeout),
+            body: Duration::from_secs_f64(self.body_timeout),
+            write_stall: Duration::from_secs_f64(self.write_timeout),
+        })
+    }
+}
+
+/// The dashboard's folder: `--web DIR`, or the built-in one unpacked into a temporary folder that
+/// is removed when the returned guard drops.
+fn dashboard(web: Option<PathBuf>) -> anyhow::Result<(PathBuf, Option<UnpackedDashboard>)> {
+    Ok(match web {
+        Some(dir) => {
+            anyhow::ensure!(dir.is_dir(), "--web {}: no such folder", dir.display());
+            if !dir.join("index.html").is_file() {
+                note(&format!(
+                    "warning: no dashboard at {}/index.html (--web DIR)",
+                    dir.display()
+                ));
+            }
+            note(&format!("dashboard: {} (--web)", dir.display()));
+            (dir, None)
+        }
+        None => {
+            let tmp = std::env::temp_dir();
+            let unpacked = UnpackedDashboard::new_in(&tmp).with_context(|| {
+                format!(
+                    "unpacking the built-in dashboard into {} (or serve web/ with --web DIR)",
+                    tmp.display()
+                )
+            })?;
+            note(&format!(
+                "dashboard: built in ({} files, unpacked in {}; --web DIR serves a folder instead)",
+                unpacked.files(),
+                unpacked.dir().display()
+            ));
+            (unpacked.dir().to_path_buf(), Some(unpacked))
+        }
+    })
+}
+
+/// The `clarity-agent` binary fleets launch: `--agent-bin`, or the one next to this binary (a
+/// missing one is a warning: only fleet launches need it).
+fn agent_binary(agent_bin: Option<PathBuf>) -> anyhow::Result<PathBuf> {
+    let agent_bin = match agent_bin {
+        Some(p) => p,
+        None => std::env::current_exe()
+            .context("locating this binary (to find clarity-agent next to it; or --agent-bin)")?
+            .with_file_name("clarity-agent"),
+    };
+    if !agent_bin.is_file() {
+        note(&format!(
+            "warning: no agent binary at {} (--agent-bin PATH): fleet launches will fail",
+            agent_bin.display()
+        ));
+    }
+    Ok(agent_bin)
+}
+
+/// A fresh database path in the temporary folder, for a server started without `--db`.
+fn temporary_database() -> PathBuf {
+    std::env::temp_dir().join(format!(
+        "clarity-{}-{}.sqlite",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos())
+    ))
+}
+
+/// What the restore from the database did, on stderr.
+fn note_restore(report: &RestoreReport) {
+    if report.restored > 0 {
+        note(&format!(
+            "restored {} mission(s) from the database",
+            report.restored
+        ));
+    }
+    for (id, reason) in &report.skipped {
+        note(&format!(
+            "warning: mission {id} not restored (it stays in the database): {reason}"
+        ));
+    }
+    for (id, seq, reason) in &report.quarantined {
+        note(&format!(
+            "warning: mission {id}: journal entry {seq} quarantined: {reason}"
+        ));
+    }
+}
+
+/// The two start lines on stdout: the bound address, and the admin token when it was generated.
+/// Tests and launchers read the address (the port may be ephemeral) from the first, printed once
+/// the restore is done (requests before it wait in the listener's backlog). A reader that stops
+/// reading (a closed pipe) must not stop the server: errors are ignored.
+fn announce(local: SocketAddr, generated_token: Option<&str>) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "listening on http://{local}");
+    if let Some(token) = generated_token {
+        let _ = writeln!(out, "admin token: {token}");
+    }
+    let _ = out.flush();
+}
+
 fn main() -> ExitCode {
     let matches = negative_numbers_are_values(Args::command()).get_matches();
     let args = match Args::from_arg_matches(&matches) {
@@ -192,35 +323,7 @@ fn main() -> ExitCode {
 
 async fn run(args: Args) -> anyhow::Result<()> {
     let mut termination = Termination::listen();
-    anyhow::ensure!(
-        args.agent_rate.is_finite() && args.agent_rate >= 0.0,
-        "--agent-rate must be a number >= 0, got {}",
-        args.agent_rate
-    );
-    anyhow::ensure!(
-        args.agent_burst.is_finite() && args.agent_burst >= 1.0,
-        "--agent-burst must be a number >= 1, got {}",
-        args.agent_burst
-    );
-    for (name, v) in [
-        ("--header-timeout", args.header_timeout),
-        ("--body-timeout", args.body_timeout),
-        ("--write-timeout", args.write_timeout),
-    ] {
-        anyhow::ensure!(
-            v.is_finite() && v > 0.0 && v <= 86_400.0,
-            "{name} must be a number of seconds in (0, 86400], got {v}"
-        );
-    }
-    anyhow::ensure!(
-        args.max_connections >= 1,
-        "--max-connections must be at least 1"
-    );
-    let timeouts = Timeouts {
-        header: Duration::from_secs_f64(args.header_timeout),
-        body: Duration::from_secs_f64(args.body_timeout),
-        write_stall: Duration::from_secs_f64(args.write_timeout),
-    };
+    let timeouts = args.timeouts()?;
     let max_connections = connection_limit(args.max_connections);
     // The log (refused filter steps, failures) on stderr, beside the notes; stdout keeps the two
     // start lines launchers read.
@@ -239,46 +342,8 @@ async fn run(args: Args) -> anyhow::Result<()> {
         None => (new_token(), true),
     };
     // Declared before the app: removed after it, on every way out.
-    let (web_dir, _unpacked) = match args.web {
-        Some(dir) => {
-            anyhow::ensure!(dir.is_dir(), "--web {}: no such folder", dir.display());
-            if !dir.join("index.html").is_file() {
-                note(&format!(
-                    "warning: no dashboard at {}/index.html (--web DIR)",
-                    dir.display()
-                ));
-            }
-            note(&format!("dashboard: {} (--web)", dir.display()));
-            (dir, None)
-        }
-        None => {
-            let tmp = std::env::temp_dir();
-            let unpacked = UnpackedDashboard::new_in(&tmp).with_context(|| {
-                format!(
-                    "unpacking the built-in dashboard into {} (or serve web/ with --web DIR)",
-                    tmp.display()
-                )
-            })?;
-            note(&format!(
-                "dashboard: built in ({} files, unpacked in {}; --web DIR serves a folder instead)",
-                unpacked.files(),
-                unpacked.dir().display()
-            ));
-            (unpacked.dir().to_path_buf(), Some(unpacked))
-        }
-    };
-    let agent_bin = match args.agent_bin {
-        Some(p) => p,
-        None => std::env::current_exe()
-            .context("locating this binary (to find clarity-agent next to it; or --agent-bin)")?
-            .with_file_name("clarity-agent"),
-    };
-    if !agent_bin.is_file() {
-        note(&format!(
-            "warning: no agent binary at {} (--agent-bin PATH): fleet launches will fail",
-            agent_bin.display()
-        ));
-    }
+    let (web_dir, _unpacked) = dashboard(args.web)?;
+    let agent_bin = agent_binary(args.agent_bin)?;
     // Agents are told an address they can reach: loopback when bound to every interface.
     let public_addr = if local.ip().is_unspecified() {
         SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), local.port())
@@ -294,50 +359,15 @@ async fn run(args: Args) -> anyhow::Result<()> {
     config.agent_rate = args.agent_rate;
     config.agent_burst = args.agent_burst;
     let temporary = args.db.is_none();
-    let db = match args.db {
-        Some(p) => p,
-        None => std::env::temp_dir().join(format!(
-            "clarity-{}-{}.sqlite",
-            std::process::id(),
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_nanos())
-        )),
-    };
+    let db = args.db.unwrap_or_else(temporary_database);
     // Declared before the store and the app: dropped after them, on every way out of main.
     let _temporary = temporary.then(|| TempDb(db.clone()));
     let (store, stored) = Store::open(&db)?;
     note(&format!("database: {}", db.display()));
     let app = App::new(config, store);
     let report = tokio::task::block_in_place(|| app.restore(stored));
-    if report.restored > 0 {
-        note(&format!(
-            "restored {} mission(s) from the database",
-            report.restored
-        ));
-    }
-    for (id, reason) in &report.skipped {
-        note(&format!(
-            "warning: mission {id} not restored (it stays in the database): {reason}"
-        ));
-    }
-    for (id, seq, reason) in &report.quarantined {
-        note(&format!(
-            "warning: mission {id}: journal entry {seq} quarantined: {reason}"
-        ));
-    }
-    // Tests and launchers read the bound address (the port may be ephemeral) from this line,
-    // printed once the restore is done (requests before it wait in the listener's backlog). A
-    // reader that stops reading (a closed pipe) must not stop the server: errors are ignored.
-    {
-        use std::io::Write;
-        let mut out = std::io::stdout().lock();
-        let _ = writeln!(out, "listening on http://{local}");
-        if generated {
-            let _ = writeln!(out, "admin token: {}", app.config.admin_token);
-        }
-        let _ = out.flush();
-    }
+    note_restore(&report);
+    announce(local, generated.then_some(app.config.admin_token.as_str()));
     note(&format!(
         "connections: at most {max_connections}; header/idle timeout {} s, body {} s, write stall {} s",
         args.header_timeout, args.body_timeout, args.write_timeout
