@@ -110,164 +110,155 @@ async fn metrics(State(app): State<Arc<App>>) -> impl IntoResponse {
     )
 }
 
-/// One agent's refused readings: (agent, refused, of them late).
-type RefusedRow = (usize, u64, u64);
+/// One mission's share of `/metrics`, read under its lock once.
+struct MissionSample {
+    id: u64,
+    metrics: crate::mission::lockstep::MissionMetrics,
+    /// Agents active, lost, finished.
+    agents: [usize; 3],
+    pending: usize,
+    refused: Vec<AgentRefusals>,
+}
 
-fn metrics_text(app: &App) -> String {
-    let mut out = String::new();
-    let missions: Vec<_> = app
-        .missions()
-        .iter()
-        .map(|m| {
-            let c = m.core();
-            (m.id, c.metrics.clone(), c.agent_counts(), c.pending())
-        })
-        .collect();
-    let refused: Vec<(u64, Vec<RefusedRow>)> = app
-        .missions()
-        .iter()
-        .map(|m| {
-            let c = m.core();
-            let rows = c
-                .agents
-                .iter()
-                .enumerate()
-                .map(|(i, a)| (i, a.readings_refused, a.readings_late))
-                .collect();
-            (m.id, rows)
-        })
-        .collect();
-    let mut family = |name: &str, kind: &str, help: &str, rows: &mut dyn FnMut(&mut String)| {
-        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
-        rows(&mut out);
-    };
-    family(
+/// One agent's readings refused over the mission, and of them those that came late.
+struct AgentRefusals {
+    refused: u64,
+    late: u64,
+}
+
+/// The per-mission counters and gauges of `/metrics`: name, type, help, value.
+type MissionFamily = (
+    &'static str,
+    &'static str,
+    &'static str,
+    fn(&MissionSample) -> u64,
+);
+
+const MISSION_FAMILIES: [MissionFamily; 5] = [
+    (
         "clarity_steps_total",
         "counter",
         "Steps closed (refused ones included).",
-        &mut |o| {
-            for (id, m, _, _) in &missions {
-                let _ = writeln!(o, "clarity_steps_total{{mission=\"{id}\"}} {}", m.steps);
-            }
-        },
-    );
-    family(
+        |m| m.metrics.steps,
+    ),
+    (
         "clarity_steps_refused_total",
         "counter",
         "Steps whose update the filter refused (closed on the last good state).",
-        &mut |o| {
-            for (id, m, _, _) in &missions {
-                let _ = writeln!(
-                    o,
-                    "clarity_steps_refused_total{{mission=\"{id}\"}} {}",
-                    m.steps_refused
-                );
-            }
-        },
-    );
-    family(
+        |m| m.metrics.steps_refused,
+    ),
+    (
         "clarity_measurements_total",
         "counter",
         "Readings accepted (duplicates not counted).",
-        &mut |o| {
-            for (id, m, _, _) in &missions {
-                let _ = writeln!(
-                    o,
-                    "clarity_measurements_total{{mission=\"{id}\"}} {}",
-                    m.measurements
-                );
-            }
-        },
-    );
-    family(
+        |m| m.metrics.measurements,
+    ),
+    (
         "clarity_duplicate_measurements_total",
         "counter",
         "Readings received again with the same content (ignored).",
-        &mut |o| {
-            for (id, m, _, _) in &missions {
-                let _ = writeln!(
-                    o,
-                    "clarity_duplicate_measurements_total{{mission=\"{id}\"}} {}",
-                    m.duplicates
-                );
-            }
-        },
-    );
-    family(
+        |m| m.metrics.duplicates,
+    ),
+    (
         "clarity_pending_measurements",
         "gauge",
         "Readings accepted and not yet assimilated.",
-        &mut |o| {
-            for (id, _, _, pending) in &missions {
-                let _ = writeln!(
-                    o,
-                    "clarity_pending_measurements{{mission=\"{id}\"}} {pending}"
-                );
+        |m| m.pending as u64,
+    ),
+];
+
+/// The per-agent counters of `/metrics`: name, help, value.
+type AgentFamily = (&'static str, &'static str, fn(&AgentRefusals) -> u64);
+
+const AGENT_FAMILIES: [AgentFamily; 2] = [
+    (
+        "clarity_readings_refused_total",
+        "Readings refused, per agent (over the mission).",
+        |r| r.refused,
+    ),
+    (
+        "clarity_readings_late_total",
+        "Readings refused because their step had closed, per agent (over the mission).",
+        |r| r.late,
+    ),
+];
+
+fn metrics_text(app: &App) -> String {
+    let missions: Vec<MissionSample> = app
+        .missions()
+        .iter()
+        .map(|m| {
+            let c = m.core();
+            MissionSample {
+                id: m.id,
+                metrics: c.metrics.clone(),
+                agents: c.agent_counts(),
+                pending: c.pending(),
+                refused: c
+                    .agents
+                    .iter()
+                    .map(|a| AgentRefusals {
+                        refused: a.readings_refused,
+                        late: a.readings_late,
+                    })
+                    .collect(),
             }
-        },
-    );
+        })
+        .collect();
+    let mut out = String::new();
+    let family = |out: &mut String, name: &str, kind: &str, help: &str| {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
+    };
+    for (name, kind, help, value) in MISSION_FAMILIES {
+        family(&mut out, name, kind, help);
+        for m in &missions {
+            let _ = writeln!(out, "{name}{{mission=\"{}\"}} {}", m.id, value(m));
+        }
+    }
     family(
+        &mut out,
         "clarity_assimilation_seconds",
         "histogram",
         "Wall time of one step of the filter (assimilation, prediction, maps).",
-        &mut |o| {
-            for (id, m, _, _) in &missions {
-                for (le, count) in crate::mission::lockstep::BUCKETS.iter().zip(m.buckets) {
-                    let _ = writeln!(
-                        o,
-                        "clarity_assimilation_seconds_bucket{{mission=\"{id}\",le=\"{le}\"}} {count}"
-                    );
-                }
+    );
+    for MissionSample { id, metrics: m, .. } in &missions {
+        for (le, count) in crate::mission::lockstep::BUCKETS.iter().zip(m.buckets) {
+            let _ = writeln!(
+                out,
+                "clarity_assimilation_seconds_bucket{{mission=\"{id}\",le=\"{le}\"}} {count}"
+            );
+        }
+        let _ = writeln!(
+            out,
+            "clarity_assimilation_seconds_bucket{{mission=\"{id}\",le=\"+Inf\"}} {}\n\
+             clarity_assimilation_seconds_sum{{mission=\"{id}\"}} {}\n\
+             clarity_assimilation_seconds_count{{mission=\"{id}\"}} {}",
+            m.seconds_count, m.seconds_sum, m.seconds_count
+        );
+    }
+    for (name, help, value) in AGENT_FAMILIES {
+        family(&mut out, name, "counter", help);
+        for m in &missions {
+            for (agent, r) in m.refused.iter().enumerate() {
                 let _ = writeln!(
-                    o,
-                    "clarity_assimilation_seconds_bucket{{mission=\"{id}\",le=\"+Inf\"}} {}\n\
-                     clarity_assimilation_seconds_sum{{mission=\"{id}\"}} {}\n\
-                     clarity_assimilation_seconds_count{{mission=\"{id}\"}} {}",
-                    m.seconds_count, m.seconds_sum, m.seconds_count
-                );
-            }
-        },
-    );
-    family(
-        "clarity_readings_refused_total",
-        "counter",
-        "Readings refused, per agent (over the mission).",
-        &mut |o| {
-            for (id, refused) in &refused {
-                for (agent, n, _) in refused {
-                    let _ = writeln!(
-                        o,
-                        "clarity_readings_refused_total{{mission=\"{id}\",agent=\"{agent}\"}} {n}"
-                    );
-                }
-            }
-        },
-    );
-    family(
-        "clarity_readings_late_total",
-        "counter",
-        "Readings refused because their step had closed, per agent (over the mission).",
-        &mut |o| {
-            for (id, refused) in &refused {
-                for (agent, _, n) in refused {
-                    let _ = writeln!(
-                        o,
-                        "clarity_readings_late_total{{mission=\"{id}\",agent=\"{agent}\"}} {n}"
-                    );
-                }
-            }
-        },
-    );
-    family("clarity_agents", "gauge", "Agents by state.", &mut |o| {
-        for (id, _, counts, _) in &missions {
-            for (state, n) in ["active", "lost", "finished"].iter().zip(counts) {
-                let _ = writeln!(
-                    o,
-                    "clarity_agents{{mission=\"{id}\",state=\"{state}\"}} {n}"
+                    out,
+                    "{name}{{mission=\"{}\",agent=\"{agent}\"}} {}",
+                    m.id,
+                    value(r)
                 );
             }
         }
-    });
+    }
+    family(&mut out, "clarity_agents", "gauge", "Agents by state.");
+    for m in &missions {
+        for (state, n) in ["active", "lost", "finished"].iter().zip(m.agents) {
+            let _ = writeln!(
+                out,
+                "clarity_agents{{mission=\"{}\",state=\"{state}\"}} {n}",
+                m.id
+            );
+        }
+    }
     out
 }
 
