@@ -102,41 +102,58 @@ fn param(field: &'static str, reason: &'static str, value: f64) -> MpcError {
     }
 }
 
-impl MpcSafetyFilter {
-    /// Builds the QP structure for `region` (fixed for the filter's life).
-    pub fn new(
-        model: DoubleIntegrator<NoDrift>,
-        region: &ConvexRegion,
-        config: MpcConfig,
-    ) -> Result<Self, MpcError> {
-        let n = config.steps;
-        if n < 2 {
-            return Err(param("steps", "must be >= 2", n as f64));
+impl MpcConfig {
+    /// Every parameter in range, or the first one that is not.
+    fn check(&self) -> Result<(), MpcError> {
+        if self.steps < 2 {
+            return Err(param("steps", "must be >= 2", self.steps as f64));
         }
-        if !(config.dt.is_finite() && config.dt > 0.0) {
-            return Err(param("dt", "must be finite and > 0", config.dt));
+        if !(self.dt.is_finite() && self.dt > 0.0) {
+            return Err(param("dt", "must be finite and > 0", self.dt));
         }
         for (field, w) in [
-            ("position_weight", config.position_weight),
-            ("velocity_weight", config.velocity_weight),
-            ("input_weight", config.input_weight),
+            ("position_weight", self.position_weight),
+            ("velocity_weight", self.velocity_weight),
+            ("input_weight", self.input_weight),
         ] {
             if !(w.is_finite() && w > 0.0) {
                 return Err(param(field, "must be finite and > 0", w));
             }
         }
-        let dt = config.dt;
-        let nx = 4 * (n + 1);
-        let nz = nx + 2 * n;
-        let xi = |i: usize, c: usize| 4 * i + c;
-        let ui = |i: usize, c: usize| nx + 2 * i + c;
+        Ok(())
+    }
+}
 
-        // Cost ½ zᵀ P z + qᵀ z with P = 2W (upper triangle; diagonal here).
+/// Where the QP's variables sit in z = (x₀ … x_N, u₀ … u_{N−1}), x = (p, v) ∈ R⁴, u ∈ R².
+#[derive(Debug, Clone, Copy)]
+struct Layout {
+    /// Steps N.
+    n: usize,
+}
+
+impl Layout {
+    fn nx(self) -> usize {
+        4 * (self.n + 1)
+    }
+    fn nz(self) -> usize {
+        self.nx() + 2 * self.n
+    }
+    /// Component c of state i.
+    fn x(self, i: usize, c: usize) -> usize {
+        4 * i + c
+    }
+    /// Component c of input i.
+    fn u(self, i: usize, c: usize) -> usize {
+        self.nx() + 2 * i + c
+    }
+
+    /// Cost ½ zᵀ P z + qᵀ z with P = 2W (upper triangle; diagonal here).
+    fn cost(self, config: &MpcConfig) -> CscMatrix<f64> {
         let mut pi = Vec::new();
         let mut pv = Vec::new();
-        for i in 0..=n {
+        for i in 0..=self.n {
             for c in 0..4 {
-                pi.push(xi(i, c));
+                pi.push(self.x(i, c));
                 pv.push(
                     2.0 * if c < 2 {
                         config.position_weight
@@ -146,104 +163,149 @@ impl MpcSafetyFilter {
                 );
             }
         }
-        for i in 0..n {
+        for i in 0..self.n {
             for c in 0..2 {
-                pi.push(ui(i, c));
+                pi.push(self.u(i, c));
                 pv.push(2.0 * config.input_weight);
             }
         }
-        let p_mat = CscMatrix::new_from_triplets(nz, nz, pi.clone(), pi, pv);
+        CscMatrix::new_from_triplets(self.nz(), self.nz(), pi.clone(), pi, pv)
+    }
+}
 
-        // Constraints A z + s = b, s ∈ K.
-        let (mut ar, mut ac, mut av) = (Vec::new(), Vec::new(), Vec::new());
-        let mut b = Vec::new();
-        let mut row = 0usize;
-        let mut push = |r: usize, c: usize, v: f64| {
-            ar.push(r);
-            ac.push(c);
-            av.push(v);
-        };
-        // Zero cone: x₀ = x̂ (rows 0..4, rewritten every iteration).
+/// The constraints A z + s = b, s ∈ K, assembled row by row as triplets of A and entries of b.
+#[derive(Default)]
+struct Rows {
+    ar: Vec<usize>,
+    ac: Vec<usize>,
+    av: Vec<f64>,
+    b: Vec<f64>,
+}
+
+impl Rows {
+    fn len(&self) -> usize {
+        self.b.len()
+    }
+
+    /// An entry of A in the row being written.
+    fn entry(&mut self, column: usize, value: f64) {
+        self.ar.push(self.b.len());
+        self.ac.push(column);
+        self.av.push(value);
+    }
+
+    /// Ends the row being written with its b.
+    fn end_row(&mut self, b: f64) {
+        self.b.push(b);
+    }
+
+    /// Zero cone: x₀ = x̂ (rows 0..4, rewritten every iteration); the dynamics
+    /// x_{i+1} − A xᵢ − B uᵢ = 0, exact ZOH for v̇ = a, ṗ = v; the terminal x_N = x_{N−1}.
+    fn initial_and_dynamics(&mut self, l: Layout, dt: f64) {
         for c in 0..4 {
-            push(row, xi(0, c), 1.0);
-            b.push(0.0);
-            row += 1;
+            self.entry(l.x(0, c), 1.0);
+            self.end_row(0.0);
         }
-        // Zero cone: dynamics x_{i+1} − A xᵢ − B uᵢ = 0, exact ZOH for v̇ = a, ṗ = v.
-        for i in 0..n {
+        for i in 0..l.n {
             for c in 0..2 {
                 // position: p⁺ − p − dt v − ½dt² a = 0
-                push(row, xi(i + 1, c), 1.0);
-                push(row, xi(i, c), -1.0);
-                push(row, xi(i, c + 2), -dt);
-                push(row, ui(i, c), -0.5 * dt * dt);
-                b.push(0.0);
-                row += 1;
+                self.entry(l.x(i + 1, c), 1.0);
+                self.entry(l.x(i, c), -1.0);
+                self.entry(l.x(i, c + 2), -dt);
+                self.entry(l.u(i, c), -0.5 * dt * dt);
+                self.end_row(0.0);
             }
             for c in 0..2 {
                 // velocity: v⁺ − v − dt a = 0
-                push(row, xi(i + 1, c + 2), 1.0);
-                push(row, xi(i, c + 2), -1.0);
-                push(row, ui(i, c), -dt);
-                b.push(0.0);
-                row += 1;
+                self.entry(l.x(i + 1, c + 2), 1.0);
+                self.entry(l.x(i, c + 2), -1.0);
+                self.entry(l.u(i, c), -dt);
+                self.end_row(0.0);
             }
         }
-        // Zero cone: terminal x_N = x_{N−1}.
         for c in 0..4 {
-            push(row, xi(n, c), 1.0);
-            push(row, xi(n - 1, c), -1.0);
-            b.push(0.0);
-            row += 1;
+            self.entry(l.x(l.n, c), 1.0);
+            self.entry(l.x(l.n - 1, c), -1.0);
+            self.end_row(0.0);
         }
-        let zero_rows = row;
-        // Nonnegative cone: nⱼ·pᵢ ≤ bⱼ − margin.
+    }
+
+    /// Nonnegative cone: nⱼ·pᵢ ≤ bⱼ − margin for every half-plane of the corridor, the tube
+    /// margin for i < N and the backup margin at N.
+    fn corridor(&mut self, l: Layout, region: &ConvexRegion, margins: RobustMargins) {
         let halfplanes: Vec<_> = region.halfplanes().collect();
-        for i in 1..=n {
-            let margin = if i == n {
-                config.margins.backup()
+        for i in 1..=l.n {
+            let margin = if i == l.n {
+                margins.backup()
             } else {
-                config.margins.tube()
+                margins.tube()
             };
             for (nrm, off) in &halfplanes {
-                push(row, xi(i, 0), nrm.x);
-                push(row, xi(i, 1), nrm.y);
-                b.push(off - margin);
-                row += 1;
+                self.entry(l.x(i, 0), nrm.x);
+                self.entry(l.x(i, 1), nrm.y);
+                self.end_row(off - margin);
             }
         }
-        let nonneg_rows = row - zero_rows;
-        // Second-order cones: (a_max, uᵢ) and (v_max, vᵢ): s = (a_max, uᵢ) = b − A z.
+    }
+
+    /// Second-order cones (a_max, uᵢ) and (v_max, vᵢ): s = (a_max, uᵢ) = b − A z; their cones.
+    fn norm_bounds(
+        &mut self,
+        l: Layout,
+        model: &DoubleIntegrator<NoDrift>,
+    ) -> Vec<SupportedConeT<f64>> {
+        let mut cones = Vec::new();
+        for i in 0..l.n {
+            self.end_row(model.a_max());
+            for c in 0..2 {
+                self.entry(l.u(i, c), -1.0);
+                self.end_row(0.0);
+            }
+            cones.push(SecondOrderConeT(3));
+        }
+        for i in 1..=l.n {
+            self.end_row(model.v_max());
+            for c in 0..2 {
+                self.entry(l.x(i, c + 2), -1.0);
+                self.end_row(0.0);
+            }
+            cones.push(SecondOrderConeT(3));
+        }
+        cones
+    }
+
+    /// A (rows × `columns`) and b.
+    fn finish(self, columns: usize) -> (CscMatrix<f64>, Vec<f64>) {
+        let a = CscMatrix::new_from_triplets(self.b.len(), columns, self.ar, self.ac, self.av);
+        (a, self.b)
+    }
+}
+
+impl MpcSafetyFilter {
+    /// Builds the QP structure for `region` (fixed for the filter's life).
+    pub fn new(
+        model: DoubleIntegrator<NoDrift>,
+        region: &ConvexRegion,
+        config: MpcConfig,
+    ) -> Result<Self, MpcError> {
+        config.check()?;
+        let layout = Layout { n: config.steps };
+        let mut rows = Rows::default();
+        rows.initial_and_dynamics(layout, config.dt);
+        let zero_rows = rows.len();
+        rows.corridor(layout, region, config.margins);
+        let nonneg_rows = rows.len() - zero_rows;
         let mut cones: Vec<SupportedConeT<f64>> =
             vec![ZeroConeT(zero_rows), NonnegativeConeT(nonneg_rows)];
-        for i in 0..n {
-            b.push(model.a_max());
-            row += 1;
-            for c in 0..2 {
-                push(row, ui(i, c), -1.0);
-                b.push(0.0);
-                row += 1;
-            }
-            cones.push(SecondOrderConeT(3));
-        }
-        for i in 1..=n {
-            b.push(model.v_max());
-            row += 1;
-            for c in 0..2 {
-                push(row, xi(i, c + 2), -1.0);
-                b.push(0.0);
-                row += 1;
-            }
-            cones.push(SecondOrderConeT(3));
-        }
-        let a_mat = CscMatrix::new_from_triplets(row, nz, ar, ac, av);
+        cones.extend(rows.norm_bounds(layout, &model));
+        let (a_mat, b) = rows.finish(layout.nz());
         let settings: DefaultSettings<f64> = DefaultSettingsBuilder::default()
             .verbose(false)
             .presolve_enable(false)
             .build()
             .map_err(|e| MpcError::Solver(e.to_string()))?;
-        let q = vec![0.0; nz];
-        let solver = DefaultSolver::new(&p_mat, &q, &a_mat, &b, &cones, settings)
+        let q = vec![0.0; layout.nz()];
+        let solver = DefaultSolver::new(&layout.cost(&config), &q, &a_mat, &b, &cones, settings)
             .map_err(|e| MpcError::Solver(e.to_string()))?;
         Ok(Self {
             model,
@@ -251,8 +313,8 @@ impl MpcSafetyFilter {
             solver,
             q,
             b,
-            nominal: Vec::with_capacity(n + 1),
-            nominal_u: Vec::with_capacity(n),
+            nominal: Vec::with_capacity(config.steps + 1),
+            nominal_u: Vec::with_capacity(config.steps),
         })
     }
 
@@ -294,15 +356,15 @@ impl MpcSafetyFilter {
             self.config.velocity_weight,
             self.config.velocity_weight,
         ];
+        let layout = Layout { n };
         for (i, xr) in self.nominal.iter().enumerate() {
             for c in 0..4 {
-                self.q[4 * i + c] = -2.0 * w[c] * xr[c];
+                self.q[layout.x(i, c)] = -2.0 * w[c] * xr[c];
             }
         }
-        let nx = 4 * (n + 1);
         for (i, ur) in self.nominal_u.iter().enumerate() {
             for c in 0..2 {
-                self.q[nx + 2 * i + c] = -2.0 * self.config.input_weight * ur[c];
+                self.q[layout.u(i, c)] = -2.0 * self.config.input_weight * ur[c];
             }
         }
         // Only the x₀ = x̂ rows of b change.
@@ -321,8 +383,11 @@ impl MpcSafetyFilter {
         }
         self.solver.solve();
         let status = self.solver.solution.status;
-        let input = matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved)
-            .then(|| Vector2::new(self.solver.solution.x[nx], self.solver.solution.x[nx + 1]));
+        let input =
+            matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved).then(|| {
+                let x = &self.solver.solution.x;
+                Vector2::new(x[layout.u(0, 0)], x[layout.u(0, 1)])
+            });
         MpcOutcome {
             status,
             input,
@@ -342,7 +407,10 @@ impl MpcSafetyFilter {
 
     /// The planned inputs of the last solve (u₀..u_{N−1}).
     pub fn planned_inputs(&self) -> impl Iterator<Item = Vector2<f64>> + '_ {
-        let nx = 4 * (self.config.steps + 1);
+        let nx = Layout {
+            n: self.config.steps,
+        }
+        .nx();
         self.solver.solution.x[nx..]
             .chunks_exact(2)
             .map(|c| Vector2::new(c[0], c[1]))
