@@ -296,6 +296,18 @@ impl MissionSpec {
     pub fn validate(&self) -> Result<Domain, FieldError> {
         text("name", &self.name, 200, false)?;
         let domain = Domain::try_from(self.domain).map_err(|e| FieldError::model("domain", &e))?;
+        self.check_geo()?;
+        self.check_grid_and_model()?;
+        self.check_targets(&domain)?;
+        self.check_safety(&domain)?;
+        self.check_source()?;
+        self.check_clock()?;
+        self.check_duration()?;
+        Ok(domain)
+    }
+
+    /// `geo`: a latitude and longitude on the globe.
+    fn check_geo(&self) -> Result<(), FieldError> {
         if let Some(g) = &self.geo {
             finite("geo.lat_deg", g.lat_deg)?;
             finite("geo.lon_deg", g.lon_deg)?;
@@ -306,6 +318,12 @@ impl MissionSpec {
                 return Err(FieldError::new("geo.lon_deg", "must be in [-180, 180]"));
             }
         }
+        Ok(())
+    }
+
+    /// `grid`, `model` and `sample_period_s`: positive spacings, a valid field model of at most
+    /// [`MAX_COMPONENTS`] components, a step of at most a day, and a sensing model they make.
+    fn check_grid_and_model(&self) -> Result<(), FieldError> {
         positive("grid.dx_m", self.grid.dx_m)?;
         positive("grid.dy_m", self.grid.dy_m)?;
         if self.model.components == 0 {
@@ -330,6 +348,11 @@ impl MissionSpec {
         self.model
             .sensing(self.sample_period_s)
             .map_err(|e| FieldError::model("model", &e))?;
+        Ok(())
+    }
+
+    /// `target`: clarities in [0, 1], at most 1000 regions, each overlapping the domain.
+    fn check_targets(&self, domain: &Domain) -> Result<(), FieldError> {
         unit("target.default", self.target.default)?;
         if self.target.regions.len() > 1000 {
             return Err(FieldError::new("target.regions", "at most 1000 regions"));
@@ -354,6 +377,12 @@ impl MissionSpec {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// `safety`: at most 1000 no-fly zones inside the domain, a separation ≥ 0, a base in the
+    /// domain and outside every zone.
+    fn check_safety(&self, domain: &Domain) -> Result<(), FieldError> {
         let s = &self.safety;
         if s.no_fly.len() > 1000 {
             return Err(FieldError::new("safety.no_fly", "at most 1000 zones"));
@@ -361,7 +390,7 @@ impl MissionSpec {
         for (i, z) in s.no_fly.iter().enumerate() {
             match z {
                 NoFlyZone::Circle { center, radius_m } => {
-                    inside(&format!("safety.no_fly[{i}].center"), &domain, *center)?;
+                    inside(&format!("safety.no_fly[{i}].center"), domain, *center)?;
                     positive(&format!("safety.no_fly[{i}].radius_m"), *radius_m)?;
                 }
                 NoFlyZone::Polygon { vertices } => {
@@ -370,7 +399,7 @@ impl MissionSpec {
                         return Err(FieldError::new(field, "needs 3 to 10000 vertices"));
                     }
                     for (j, v) in vertices.iter().enumerate() {
-                        inside(&format!("{field}[{j}]"), &domain, *v)?;
+                        inside(&format!("{field}[{j}]"), domain, *v)?;
                     }
                 }
             }
@@ -379,13 +408,18 @@ impl MissionSpec {
         if s.separation_m < 0.0 {
             return Err(FieldError::new("safety.separation_m", "must be >= 0"));
         }
-        inside("safety.base", &domain, s.base)?;
+        inside("safety.base", domain, s.base)?;
         if let Some(i) = s.no_fly.iter().position(|z| z.contains(s.base)) {
             return Err(FieldError::new(
                 "safety.base",
                 format!("lies in no-fly zone {i}"),
             ));
         }
+        Ok(())
+    }
+
+    /// `source`: the scenario's name and its data placement.
+    fn check_source(&self) -> Result<(), FieldError> {
         if let Some(src) = &self.source {
             text("source.scenario", &src.scenario, 4096, false)?;
             if let Some(p) = &src.placement {
@@ -396,6 +430,11 @@ impl MissionSpec {
                 unit("source.placement.centre_fraction[1]", p.centre_fraction[1])?;
             }
         }
+        Ok(())
+    }
+
+    /// `clock`: a deadline of at most [`MAX_DEADLINE_S`], or a factor whose steps last ≥ 1 ms.
+    fn check_clock(&self) -> Result<(), FieldError> {
         match self.clock {
             ClockSpec::Lockstep { deadline_s } => {
                 positive("clock.deadline_s", deadline_s)?;
@@ -417,6 +456,11 @@ impl MissionSpec {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// `duration_s`: a positive whole number of steps, at most [`MAX_STEPS`].
+    fn check_duration(&self) -> Result<(), FieldError> {
         if let Some(d) = self.duration_s {
             positive("duration_s", d)?;
             let steps = d / self.sample_period_s;
@@ -433,7 +477,7 @@ impl MissionSpec {
                 return Err(FieldError::new("duration_s", "more than 1e8 steps"));
             }
         }
-        Ok(domain)
+        Ok(())
     }
 
     /// The number of steps of the mission, if it has a duration (validated spec).

@@ -21,6 +21,7 @@ use crate::api::{
     FeasibilityReport, FeasibilityWarning, FieldError, FleetRow, MissionSpec, TargetCheck,
 };
 use crate::mission::step::MAX_AGENTS;
+use crate::model::clarity::SensingModel;
 use crate::model::grid::Grid;
 use crate::preflight::dwell::{
     fleet_bound_of_rate, held_clarity, sensing_to_hold, total_sensing_rate,
@@ -38,6 +39,11 @@ fn region_of(spec: &MissionSpec, p: [f64; 2]) -> Option<usize> {
             && p[1] >= r.y0_m
             && p[1] <= r.y0_m + r.height_m
     })
+}
+
+/// The target of a cell in `region` (`None`: the default).
+fn target_of(spec: &MissionSpec, region: Option<usize>) -> f64 {
+    region.map_or(spec.target.default, |i| spec.target.regions[i].target)
 }
 
 /// A count from a non-negative real, `None` if it does not fit.
@@ -65,50 +71,30 @@ fn least(k0: u64, holds: impl Fn(u64) -> bool) -> u64 {
     k
 }
 
-/// The report for a validated `spec` on its grid (`spec.grid(..)`). O(M²) in the M grid points
-/// (Γ), over rayon.
-pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, FieldError> {
-    let model = spec
-        .model
-        .sensing(spec.sample_period_s)
-        .map_err(|e| FieldError::model("model", &e))?;
-    let points = grid.points();
-    let m = points.len();
-    if m == 0 {
-        return Err(FieldError::new("grid", "has no points"));
-    }
-    let regions: Vec<Option<usize>> = points.iter().map(|p| region_of(spec, *p)).collect();
-    let target_of =
-        |r: Option<usize>| r.map_or(spec.target.default, |i| spec.target.regions[i].target);
-    let mean_target = regions.iter().map(|r| target_of(*r)).sum::<f64>() / m as f64;
-    let prior = model.prior_clarity();
-    let s0 = model.dwell_sensing();
-    let gamma = total_sensing_rate(&model, points);
-    let mut out = FeasibilityReport {
-        prior_clarity: prior,
-        dwell_sensing_per_s: s0,
-        hold_limit: None,
-        grid_points: m,
-        mean_target,
-        per_agent_sensing_per_s: gamma,
-        targets: Vec::new(),
-        fleet: Vec::new(),
-        min_agents: None,
-        warnings: Vec::new(),
-    };
-    let Some(limit) = model.dwell_limit() else {
-        out.warnings.push(FeasibilityWarning {
-            field: "model.temporal.kind".into(),
-            message: "targets not checked: the hold limit q∞ and the fleet bound have a closed \
-                      form for a Matérn-1/2 temporal kernel only (server/docs/math.md §4)"
-                .into(),
-        });
-        return Ok(out);
-    };
-    out.hold_limit = Some(limit);
-    let invalid = |e: crate::error::ModelError| FieldError::model("target", &e);
+/// Where the targets fall on the grid: each cell centre's region (`None`: the default target),
+/// the mean target, and Γ, one drone's sensing summed over the grid.
+struct GridTargets {
+    regions: Vec<Option<usize>>,
+    mean_target: f64,
+    gamma: f64,
+}
 
-    // One check per target, default first.
+/// The error of a target the sensing model cannot check.
+fn invalid(e: crate::error::ModelError) -> FieldError {
+    FieldError::model("target", &e)
+}
+
+/// One check per target, default first: its cells, its dwell time from the prior, the drones
+/// sensing a point at once that hold it, and a warning for a target no drone alone reaches (or a
+/// region with no cell).
+fn check_targets(
+    spec: &MissionSpec,
+    model: &SensingModel,
+    grid: &GridTargets,
+    limit: f64,
+    out: &mut FeasibilityReport,
+) -> Result<(), FieldError> {
+    let (regions, prior, s0) = (&grid.regions, out.prior_clarity, out.dwell_sensing_per_s);
     let named = std::iter::once(("target.default".to_string(), spec.target.default, None)).chain(
         spec.target
             .regions
@@ -119,14 +105,14 @@ pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, Fiel
     for (field, target, region) in named {
         let cells = regions.iter().filter(|r| **r == region).count();
         let dwell_time = model.time_to_target(prior, target).map_err(invalid)?;
-        let need = sensing_to_hold(&model, target).map_err(invalid)?;
+        let need = sensing_to_hold(model, target).map_err(invalid)?;
         // Reaching q̄ in finite time needs a held clarity above it: k S₀ > S(q̄).
         let drones = if target <= prior {
             Some(0)
         } else {
             count((need / s0).floor() + 1.0).map(|k0| {
                 least(k0, |k| {
-                    k > 0 && held_clarity(&model, k as f64 * s0).is_ok_and(|q| q > target)
+                    k > 0 && held_clarity(model, k as f64 * s0).is_ok_and(|q| q > target)
                 })
             })
         };
@@ -162,11 +148,25 @@ pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, Fiel
         });
     }
 
+    Ok(())
+}
+
+/// The fleet rows (N = 1..=10 and the least N that holds the mean target, if more), the least N,
+/// and a warning when no fleet of up to [`MAX_AGENTS`] holds the mean target.
+fn fleet_rows(
+    spec: &MissionSpec,
+    model: &SensingModel,
+    grid: &GridTargets,
+    out: &mut FeasibilityReport,
+) -> Result<(), FieldError> {
+    let (prior, gamma, mean_target) = (out.prior_clarity, grid.gamma, grid.mean_target);
+    let m = grid.regions.len();
     // Mean clarity ≤ B and every cell ≥ the prior: the cells at target A satisfy
     // Σ_A max(q̄_i − prior, 0) ≤ M (B − prior); the cheapest cells first give the largest A.
-    let mut excess: Vec<f64> = regions
+    let mut excess: Vec<f64> = grid
+        .regions
         .iter()
-        .map(|r| (target_of(*r) - prior).max(0.0))
+        .map(|r| (target_of(spec, *r) - prior).max(0.0))
         .collect();
     excess.sort_by(f64::total_cmp);
     let prefix: Vec<f64> = excess
@@ -177,12 +177,12 @@ pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, Fiel
         })
         .collect();
     let bound =
-        |n: u64| fleet_bound_of_rate(&model, gamma, m, n as usize).map(|b| b.mean_clarity_bound);
+        |n: u64| fleet_bound_of_rate(model, gamma, m, n as usize).map(|b| b.mean_clarity_bound);
     let holds = |n: u64| n > 0 && bound(n).is_ok_and(|b| b >= mean_target);
     out.min_agents = if mean_target <= prior {
         Some(0)
     } else {
-        let need = sensing_to_hold(&model, mean_target).map_err(invalid)?;
+        let need = sensing_to_hold(model, mean_target).map_err(invalid)?;
         count((need * m as f64 / gamma).ceil()).map(|n0| least(n0, holds))
     };
     let extra = out
@@ -211,5 +211,54 @@ pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, Fiel
             ),
         });
     }
+    Ok(())
+}
+
+/// The report for a validated `spec` on its grid (`spec.grid(..)`). O(M²) in the M grid points
+/// (Γ), over rayon.
+pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, FieldError> {
+    let model = spec
+        .model
+        .sensing(spec.sample_period_s)
+        .map_err(|e| FieldError::model("model", &e))?;
+    let points = grid.points();
+    let m = points.len();
+    if m == 0 {
+        return Err(FieldError::new("grid", "has no points"));
+    }
+    let regions: Vec<Option<usize>> = points.iter().map(|p| region_of(spec, *p)).collect();
+    let mean_target = regions.iter().map(|r| target_of(spec, *r)).sum::<f64>() / m as f64;
+    let prior = model.prior_clarity();
+    let s0 = model.dwell_sensing();
+    let gamma = total_sensing_rate(&model, points);
+    let mut out = FeasibilityReport {
+        prior_clarity: prior,
+        dwell_sensing_per_s: s0,
+        hold_limit: None,
+        grid_points: m,
+        mean_target,
+        per_agent_sensing_per_s: gamma,
+        targets: Vec::new(),
+        fleet: Vec::new(),
+        min_agents: None,
+        warnings: Vec::new(),
+    };
+    let Some(limit) = model.dwell_limit() else {
+        out.warnings.push(FeasibilityWarning {
+            field: "model.temporal.kind".into(),
+            message: "targets not checked: the hold limit q∞ and the fleet bound have a closed \
+                      form for a Matérn-1/2 temporal kernel only (server/docs/math.md §4)"
+                .into(),
+        });
+        return Ok(out);
+    };
+    out.hold_limit = Some(limit);
+    let grid = GridTargets {
+        regions,
+        mean_target,
+        gamma,
+    };
+    check_targets(spec, &model, &grid, limit, &mut out)?;
+    fleet_rows(spec, &model, &grid, &mut out)?;
     Ok(out)
 }
