@@ -235,75 +235,85 @@ impl App {
                     continue;
                 }
             };
-            {
-                let now = Instant::now();
-                let mut core = handle.core();
-                let mut running: Option<StepMaps> = None;
-                // A step the filter could not run at all: the driver finished the mission on it,
-                // and the journal says so with the `finish` that follows.
-                let mut failed: Option<String> = None;
-                for entry in m.journal {
-                    let checked = entry.change.map_err(|e| e.to_string()).and_then(|c| {
-                        core.check_replay(&c)
-                            .map(|()| c)
-                            .map_err(|refusal| refusal.message)
-                    });
-                    let change = match checked {
-                        Ok(c) => c,
-                        Err(reason) => {
-                            tracing::warn!(mission = id, seq = entry.seq, %reason,
-                                "journal entry quarantined; the replay goes on without it");
-                            if let Err(e) =
-                                blocking(self.store.quarantine(id, entry.seq, reason.clone()))
-                            {
-                                tracing::error!(mission = id, seq = entry.seq, error = %e.cause(),
-                                    "the quarantine was not stored; the next restore meets the entry again");
-                            }
-                            report.quarantined.push((id, entry.seq, reason));
-                            continue;
-                        }
-                    };
-                    if let Change::Assimilated { step } = change {
-                        if let Some(maps) = running.take().filter(|s| s.step == step) {
-                            core.apply(Change::StepReady(maps), now);
-                        }
-                        continue;
-                    }
-                    if let Effect::Job(job) = core.apply(change, now) {
-                        // A refused update replays as refused (same readings, same filter).
-                        let step = job.step;
-                        let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                            run_step(&handle.estimator, &handle.lag, job)
-                        }))
-                        .unwrap_or(Err(StepError::Panicked));
-                        match ran {
-                            Ok(maps) => {
-                                log_refusal(id, &maps);
-                                running = Some(maps);
-                            }
-                            Err(e) => failed = Some(step_failure(id, step, &e)),
-                        }
-                    }
-                }
-                // What was replayed is stored already.
-                core.journal.clear();
-                // A step the server was assimilating when it stopped: publish it now (its marker
-                // goes to the store with the driver's first flush).
-                if let Some(maps) = running {
-                    core.apply(Change::StepReady(maps), now);
-                }
-                // A failed step whose `finish` the server did not live to store.
-                if let Some(error) = failed
-                    && core.status != crate::api::MissionStatus::Finished
-                {
-                    core.apply(Change::Finish { error: Some(error) }, now);
-                }
-                core.restarted(now);
-            }
+            self.replay_journal(&handle, m.journal, &mut report);
             report.restored += 1;
             tokio::spawn(drive(handle));
         }
         report
+    }
+
+    /// Replays a restored mission's journal into its core: every entry that still checks is
+    /// applied (the steps it ran are run again, a refused update refused again), the others are
+    /// quarantined in the store and in `report`; the step in flight when the server stopped is
+    /// published and a failed step's missing `finish` applied.
+    fn replay_journal(
+        &self,
+        handle: &MissionHandle,
+        journal: Vec<super::store::Entry>,
+        report: &mut RestoreReport,
+    ) {
+        let id = handle.id;
+        let now = Instant::now();
+        let mut core = handle.core();
+        let mut running: Option<StepMaps> = None;
+        // A step the filter could not run at all: the driver finished the mission on it,
+        // and the journal says so with the `finish` that follows.
+        let mut failed: Option<String> = None;
+        for entry in journal {
+            let checked = entry.change.map_err(|e| e.to_string()).and_then(|c| {
+                core.check_replay(&c)
+                    .map(|()| c)
+                    .map_err(|refusal| refusal.message)
+            });
+            let change = match checked {
+                Ok(c) => c,
+                Err(reason) => {
+                    tracing::warn!(mission = id, seq = entry.seq, %reason,
+                        "journal entry quarantined; the replay goes on without it");
+                    if let Err(e) = blocking(self.store.quarantine(id, entry.seq, reason.clone())) {
+                        tracing::error!(mission = id, seq = entry.seq, error = %e.cause(),
+                            "the quarantine was not stored; the next restore meets the entry again");
+                    }
+                    report.quarantined.push((id, entry.seq, reason));
+                    continue;
+                }
+            };
+            if let Change::Assimilated { step } = change {
+                if let Some(maps) = running.take().filter(|s| s.step == step) {
+                    core.apply(Change::StepReady(maps), now);
+                }
+                continue;
+            }
+            if let Effect::Job(job) = core.apply(change, now) {
+                // A refused update replays as refused (same readings, same filter).
+                let step = job.step;
+                let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    run_step(&handle.estimator, &handle.lag, job)
+                }))
+                .unwrap_or(Err(StepError::Panicked));
+                match ran {
+                    Ok(maps) => {
+                        log_refusal(id, &maps);
+                        running = Some(maps);
+                    }
+                    Err(e) => failed = Some(step_failure(id, step, &e)),
+                }
+            }
+        }
+        // What was replayed is stored already.
+        core.journal.clear();
+        // A step the server was assimilating when it stopped: publish it now (its marker
+        // goes to the store with the driver's first flush).
+        if let Some(maps) = running {
+            core.apply(Change::StepReady(maps), now);
+        }
+        // A failed step whose `finish` the server did not live to store.
+        if let Some(error) = failed
+            && core.status != crate::api::MissionStatus::Finished
+        {
+            core.apply(Change::Finish { error: Some(error) }, now);
+        }
+        core.restarted(now);
     }
 
     /// A stored mission rebuilt and registered, if it still fits the server's limits.
