@@ -273,7 +273,6 @@ impl SafeSet for CircularZone {
     }
 }
 
-
 /// Distance between two segments that do not meet: the smallest of the four endpoint-to-segment
 /// distances (the nearest pair of points of two disjoint segments includes an endpoint of one).
 fn disjoint_segments_distance(

@@ -119,7 +119,11 @@ pub fn refusal_message(refusals: &[StepRefused]) -> Option<String> {
 /// readings from the refused time on are dropped, the filter is still predicted to `time`, and the
 /// reasons come back (none when the whole step was taken).
 #[must_use = "a refused update must be counted or logged"]
-pub fn filter_step(filter: &mut Estimator, readings: &mut [Reading], time: f64) -> Vec<StepRefused> {
+pub fn filter_step(
+    filter: &mut Estimator,
+    readings: &mut [Reading],
+    time: f64,
+) -> Vec<StepRefused> {
     let mut refused = Vec::new();
     if let Err(e) = assimilate_batch(filter, readings) {
         refused.push(StepRefused::Assimilation(e));
