@@ -151,24 +151,22 @@ pub fn header(components: usize) -> Vec<String> {
     names
 }
 
-/// Parses a readings CSV for `components` field components: the header, then one reading per
-/// line, in non-decreasing time. Fields are trimmed; blank lines are skipped.
-pub fn parse_readings(text: &str, components: usize) -> Result<Vec<ReadingRow>, CsvError> {
-    let names = header(components);
+/// Column k (from 0) of the header `names`, as an error names it.
+fn column(names: &[String], k: usize) -> Option<Column> {
+    Some(Column {
+        number: k + 1,
+        name: names[k].clone(),
+    })
+}
+
+/// The header line (line `line`) names exactly `names`, else the first column that differs.
+fn check_header(
+    line: usize,
+    head: &str,
+    names: &[String],
+    components: usize,
+) -> Result<(), CsvError> {
     let expected = names.join(",");
-    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .map(|(i, l)| (i + 1, l))
-        .filter(|(_, l)| !l.trim().is_empty());
-    let Some((line, head)) = lines.next() else {
-        return Err(CsvError {
-            line: 1,
-            column: None,
-            kind: CsvErrorKind::Empty { expected },
-        });
-    };
     let got: Vec<&str> = head.split(',').map(str::trim).collect();
     if got != names {
         // The first column that differs: a wrong name, a missing column or an extra one.
@@ -196,54 +194,76 @@ pub fn parse_readings(text: &str, components: usize) -> Result<Vec<ReadingRow>, 
             },
         });
     }
-    let column = |k: usize| {
-        Some(Column {
-            number: k + 1,
-            name: names[k].clone(),
-        })
+    Ok(())
+}
+
+/// One data line's fields as finite numbers, one per column of `names`.
+fn parse_fields(line: usize, text: &str, names: &[String]) -> Result<Vec<f64>, CsvError> {
+    let fields: Vec<&str> = text.split(',').map(str::trim).collect();
+    if fields.len() != names.len() {
+        return Err(CsvError {
+            line,
+            column: None,
+            kind: CsvErrorKind::FieldCount {
+                expected: names.len(),
+                got: fields.len(),
+                header: names.join(","),
+            },
+        });
+    }
+    let mut numbers = Vec::with_capacity(fields.len());
+    for (k, field) in fields.iter().enumerate() {
+        let kind = match field.parse::<f64>() {
+            Ok(v) if v.is_finite() => {
+                numbers.push(v);
+                continue;
+            }
+            Ok(_) => CsvErrorKind::NotFinite {
+                text: field.to_string(),
+            },
+            Err(_) if field.is_empty() => CsvErrorKind::EmptyField,
+            Err(_) => CsvErrorKind::NotANumber {
+                text: field.to_string(),
+            },
+        };
+        return Err(CsvError {
+            line,
+            column: column(names, k),
+            kind,
+        });
+    }
+    Ok(numbers)
+}
+
+/// Parses a readings CSV for `components` field components: the header, then one reading per
+/// line, in non-decreasing time. Fields are trimmed; blank lines are skipped.
+pub fn parse_readings(text: &str, components: usize) -> Result<Vec<ReadingRow>, CsvError> {
+    let names = header(components);
+    let expected = names.join(",");
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .map(|(i, l)| (i + 1, l))
+        .filter(|(_, l)| !l.trim().is_empty());
+    let Some((line, head)) = lines.next() else {
+        return Err(CsvError {
+            line: 1,
+            column: None,
+            kind: CsvErrorKind::Empty { expected },
+        });
     };
+    check_header(line, head, &names, components)?;
     let mut rows: Vec<ReadingRow> = Vec::new();
     for (line, text) in lines {
-        let fields: Vec<&str> = text.split(',').map(str::trim).collect();
-        if fields.len() != names.len() {
-            return Err(CsvError {
-                line,
-                column: None,
-                kind: CsvErrorKind::FieldCount {
-                    expected: names.len(),
-                    got: fields.len(),
-                    header: expected,
-                },
-            });
-        }
-        let mut numbers = Vec::with_capacity(fields.len());
-        for (k, field) in fields.iter().enumerate() {
-            let kind = match field.parse::<f64>() {
-                Ok(v) if v.is_finite() => {
-                    numbers.push(v);
-                    continue;
-                }
-                Ok(_) => CsvErrorKind::NotFinite {
-                    text: field.to_string(),
-                },
-                Err(_) if field.is_empty() => CsvErrorKind::EmptyField,
-                Err(_) => CsvErrorKind::NotANumber {
-                    text: field.to_string(),
-                },
-            };
-            return Err(CsvError {
-                line,
-                column: column(k),
-                kind,
-            });
-        }
+        let numbers = parse_fields(line, text, &names)?;
         let time = numbers[0];
         if let Some(prev) = rows.last()
             && time < prev.time
         {
             return Err(CsvError {
                 line,
-                column: column(0),
+                column: column(&names, 0),
                 kind: CsvErrorKind::TimeBackwards {
                     time,
                     previous: prev.time,
@@ -289,16 +309,12 @@ pub fn estimate(
 /// update. A refused reading names its line, and the column of the coordinate that is off.
 pub fn assimilate_rows(est: &mut Estimator, rows: &[ReadingRow]) -> Result<(), CsvError> {
     let names = header(est.model().components);
-    let column = |k: usize| Column {
-        number: k + 1,
-        name: names[k].clone(),
-    };
     if let Some(first) = rows.first()
         && first.time < est.time()
     {
         return Err(CsvError {
             line: first.line,
-            column: Some(column(0)),
+            column: column(&names, 0),
             kind: if est.time() == 0.0 {
                 CsvErrorKind::BeforeStart { time: first.time }
             } else {
@@ -319,7 +335,7 @@ pub fn assimilate_rows(est: &mut Estimator, rows: &[ReadingRow]) -> Result<(), C
                 .check("measurement.position", row.position)
                 .map_err(|e| CsvError {
                     line: row.line,
-                    column: Some(column(off_axis(&domain, row.position))),
+                    column: column(&names, off_axis(&domain, row.position)),
                     kind: CsvErrorKind::Refused(Box::new(e)),
                 })?;
             batch.push(Measurement {

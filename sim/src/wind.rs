@@ -115,40 +115,13 @@ impl WindDataset {
         // The header, owned, so the reader stays free to read variables.
         let (ds, _) = open().map_err(read_err)?.close();
         let mut reader = open().map_err(read_err)?;
-        let find = |standard: &str, names: &[&str]| -> Option<String> {
-            ds.get_vars()
-                .iter()
-                .find(|v| v.get_attr_as_string("standard_name").as_deref() == Some(standard))
-                .map(|v| v.name().to_string())
-                .or_else(|| names.iter().find(|n| ds.has_var(n)).map(|n| n.to_string()))
-        };
-        let u_name = find("eastward_wind", U_NAMES).ok_or(WindError::Missing {
-            what: "eastward wind variable",
-            looked_for: "standard_name eastward_wind, or u/U/uwnd/u10/ua",
-        })?;
-        let v_name = find("northward_wind", V_NAMES).ok_or(WindError::Missing {
-            what: "northward wind variable",
-            looked_for: "standard_name northward_wind, or v/V/vwnd/v10/va",
-        })?;
-        let var = ds.get_var(&u_name).expect("found above");
-        let dims = var.dim_names();
-        if dims.len() != 3 {
-            return Err(WindError::Dimensions { var: u_name, dims });
-        }
+        let WindVariables {
+            u_name,
+            v_name,
+            dims,
+            geographic,
+        } = wind_variables(&ds)?;
         let (t_dim, y_dim, x_dim) = (dims[0].clone(), dims[1].clone(), dims[2].clone());
-        let geographic = match (y_dim.as_str(), x_dim.as_str()) {
-            ("lat" | "latitude", "lon" | "longitude") => true,
-            ("y", "x") => false,
-            _ => return Err(WindError::Dimensions { var: u_name, dims }),
-        };
-        if ds.get_var(&v_name).map(|v| v.dim_names()) != Some(dims.clone()) {
-            let dims = ds
-                .get_var(&v_name)
-                .map(|v| v.dim_names())
-                .unwrap_or_default();
-            return Err(WindError::Dimensions { var: v_name, dims });
-        }
-
         let times_raw = coordinate(&mut reader, &t_dim).map_err(read_err)?;
         let t_units = ds
             .get_var(&t_dim)
@@ -170,37 +143,7 @@ impl WindDataset {
                 });
             }
         }
-        let (x, y): (Vec<f64>, Vec<f64>) = if geographic {
-            // Equirectangular about the centre latitude: keeps the grid separable in x and y.
-            let lat0 = 0.5 * (y_raw[0] + y_raw[y_raw.len() - 1]);
-            let k = EARTH_RADIUS_M * std::f64::consts::PI / 180.0;
-            let kx = k * lat0.to_radians().cos();
-            (
-                x_raw.iter().map(|l| l * kx).collect(),
-                y_raw.iter().map(|l| l * k).collect(),
-            )
-        } else {
-            let unit = |name: &str| {
-                let units = ds
-                    .get_var(name)
-                    .and_then(|v| v.get_attr_as_string("units"))
-                    .unwrap_or_else(|| "m".into());
-                match units.as_str() {
-                    "m" | "metre" | "meter" | "metres" | "meters" => Ok(1.0),
-                    "km" | "kilometre" | "kilometer" => Ok(1000.0),
-                    _ => Err(WindError::Units {
-                        var: name.to_string(),
-                        units,
-                        expected: "m or km",
-                    }),
-                }
-            };
-            let (sx, sy) = (unit(&x_dim)?, unit(&y_dim)?);
-            (
-                x_raw.iter().map(|v| v * sx).collect(),
-                y_raw.iter().map(|v| v * sy).collect(),
-            )
-        };
+        let (x, y) = planar_axes(&ds, [&x_dim, &y_dim], &x_raw, &y_raw, geographic)?;
         let u = wind_values(&mut reader, &u_name).map_err(|e| e.into_wind(path))?;
         let v = wind_values(&mut reader, &v_name).map_err(|e| e.into_wind(path))?;
         let expected = times.len() * y.len() * x.len();
@@ -322,6 +265,102 @@ fn check_signature(path: &Path) -> Result<(), WindError> {
             String::from_utf8_lossy(&other[..other.len().min(4)])
         ))),
     }
+}
+
+/// The wind variables of a file's header and their (time, y, x) dimensions.
+struct WindVariables {
+    u_name: String,
+    v_name: String,
+    dims: Vec<String>,
+    /// Latitude and longitude (else metres or kilometres).
+    geographic: bool,
+}
+
+/// Finds the eastward and northward wind (by standard name, else by a usual name) and checks
+/// that both have the same three dimensions, (time, lat, lon) or (time, y, x).
+fn wind_variables(ds: &netcdf3::DataSet) -> Result<WindVariables, WindError> {
+    let find = |standard: &str, names: &[&str]| -> Option<String> {
+        ds.get_vars()
+            .iter()
+            .find(|v| v.get_attr_as_string("standard_name").as_deref() == Some(standard))
+            .map(|v| v.name().to_string())
+            .or_else(|| names.iter().find(|n| ds.has_var(n)).map(|n| n.to_string()))
+    };
+    let u_name = find("eastward_wind", U_NAMES).ok_or(WindError::Missing {
+        what: "eastward wind variable",
+        looked_for: "standard_name eastward_wind, or u/U/uwnd/u10/ua",
+    })?;
+    let v_name = find("northward_wind", V_NAMES).ok_or(WindError::Missing {
+        what: "northward wind variable",
+        looked_for: "standard_name northward_wind, or v/V/vwnd/v10/va",
+    })?;
+    let dims = ds
+        .get_var(&u_name)
+        .map(|v| v.dim_names())
+        .unwrap_or_default();
+    if dims.len() != 3 {
+        return Err(WindError::Dimensions { var: u_name, dims });
+    }
+    let geographic = match (dims[1].as_str(), dims[2].as_str()) {
+        ("lat" | "latitude", "lon" | "longitude") => true,
+        ("y", "x") => false,
+        _ => return Err(WindError::Dimensions { var: u_name, dims }),
+    };
+    if ds.get_var(&v_name).map(|v| v.dim_names()) != Some(dims.clone()) {
+        let dims = ds
+            .get_var(&v_name)
+            .map(|v| v.dim_names())
+            .unwrap_or_default();
+        return Err(WindError::Dimensions { var: v_name, dims });
+    }
+    Ok(WindVariables {
+        u_name,
+        v_name,
+        dims,
+        geographic,
+    })
+}
+
+/// The x and y axes in metres: longitude and latitude projected equirectangularly about the centre
+/// latitude (so that the grid stays separable in x and y), or planar axes in m or km.
+fn planar_axes(
+    ds: &netcdf3::DataSet,
+    [x_dim, y_dim]: [&str; 2],
+    x_raw: &[f64],
+    y_raw: &[f64],
+    geographic: bool,
+) -> Result<(Vec<f64>, Vec<f64>), WindError> {
+    Ok(if geographic {
+        // Equirectangular about the centre latitude: keeps the grid separable in x and y.
+        let lat0 = 0.5 * (y_raw[0] + y_raw[y_raw.len() - 1]);
+        let k = EARTH_RADIUS_M * std::f64::consts::PI / 180.0;
+        let kx = k * lat0.to_radians().cos();
+        (
+            x_raw.iter().map(|l| l * kx).collect(),
+            y_raw.iter().map(|l| l * k).collect(),
+        )
+    } else {
+        let unit = |name: &str| {
+            let units = ds
+                .get_var(name)
+                .and_then(|v| v.get_attr_as_string("units"))
+                .unwrap_or_else(|| "m".into());
+            match units.as_str() {
+                "m" | "metre" | "meter" | "metres" | "meters" => Ok(1.0),
+                "km" | "kilometre" | "kilometer" => Ok(1000.0),
+                _ => Err(WindError::Units {
+                    var: name.to_string(),
+                    units,
+                    expected: "m or km",
+                }),
+            }
+        };
+        let (sx, sy) = (unit(x_dim)?, unit(y_dim)?);
+        (
+            x_raw.iter().map(|v| v * sx).collect(),
+            y_raw.iter().map(|v| v * sy).collect(),
+        )
+    })
 }
 
 /// A netCDF-3 reader's error as a sentence (its own `Display` is its `Debug`: a dump of the bytes
