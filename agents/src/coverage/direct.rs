@@ -26,8 +26,8 @@
 //! Every command keeps gatekeeper's margin from walls and zones ([`super::SafeCommand`]).
 
 use super::{
-    CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetContext, SafeCommand,
-    largest_deficit, point, positive, safe_or_greedy,
+    CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetContext, MapsChanged,
+    PreparedMaps, SafeCommand, largest_deficit, point, positive, safe_or_greedy,
 };
 use clarity_server::model::clarity::SensingModel;
 use clarity_server::model::grid::Grid;
@@ -70,10 +70,8 @@ pub struct DirectController {
     config: DirectConfig,
     guard: SafeCommand,
     points: Vec<[f64; 2]>,
-    // Cache of the maps it was prepared for, and what depends on them alone.
-    cached_q: Vec<f64>,
-    cached_target: Vec<f64>,
-    prepared: bool,
+    /// The maps it was prepared for; the fields below depend on them alone.
+    prepared: PreparedMaps,
     /// ΔA (1 − q_c)² W_c per cell.
     cell_weight: Vec<f64>,
     /// Λ_l (q̄_l − q_l).
@@ -103,9 +101,7 @@ impl DirectController {
             sensing,
             guard,
             points: grid.points().to_vec(),
-            cached_q: Vec::with_capacity(n),
-            cached_target: Vec::with_capacity(n),
-            prepared: false,
+            prepared: PreparedMaps::default(),
             cell_weight: vec![0.0; n],
             deficit: vec![0.0; k2],
             q_coef: vec![0.0; k2],
@@ -140,12 +136,11 @@ impl DirectController {
     fn prepare(&mut self, maps: &CoverageMaps<'_>) {
         let q = maps.clarity().values();
         let qb = maps.target().values();
-        let same_target = self.prepared && self.cached_target == qb;
-        if same_target && self.cached_q == q {
+        let changed = self.prepared.changed(maps);
+        if changed == MapsChanged::Neither {
             return;
         }
-        self.cached_q.clear();
-        self.cached_q.extend_from_slice(q);
+        let same_target = changed == MapsChanged::ClarityOnly;
         match self.config.deficit {
             Deficit::Signed => {
                 self.basis.project(q, &mut self.q_coef, &mut self.scratch);
@@ -168,10 +163,6 @@ impl DirectController {
                 self.q_coef.iter_mut().for_each(|c| *c = 0.0);
             }
         }
-        if !same_target {
-            self.cached_target.clear();
-            self.cached_target.extend_from_slice(qb);
-        }
         for (l, d) in self.deficit.iter_mut().enumerate() {
             *d = self.basis.weights()[l] * (self.target_coef[l] - self.q_coef[l]);
         }
@@ -182,7 +173,7 @@ impl DirectController {
             *cw = da * (1.0 - qc) * (1.0 - qc) * w;
         }
         self.greedy_goal = largest_deficit(maps).map(|i| point(self.points[i]));
-        self.prepared = true;
+        self.prepared.record(maps);
     }
 
     /// The Sobolev cost J = Σ_l Λ_l d_l² of these maps (5.46), d the configured deficit.

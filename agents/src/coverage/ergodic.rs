@@ -14,8 +14,8 @@
 //! is stronger; with no deficit anywhere it holds.
 
 use super::{
-    CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetContext, SafeCommand,
-    largest_deficit, point, positive,
+    CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetContext, MapsChanged,
+    PreparedMaps, SafeCommand, largest_deficit, point, positive,
 };
 use clarity_server::model::clarity::SensingModel;
 use clarity_server::model::grid::Grid;
@@ -132,9 +132,8 @@ pub struct ErgodicController {
     config: ErgodicConfig,
     guard: SafeCommand,
     points: Vec<[f64; 2]>,
-    cached_q: Vec<f64>,
-    cached_target: Vec<f64>,
-    prepared: bool,
+    /// The maps it was prepared for; the fields below depend on them alone.
+    prepared: PreparedMaps,
     tsd: Vec<f64>,
     phi: Vec<f64>,
     coef: Vec<f64>,
@@ -167,9 +166,7 @@ impl ErgodicController {
             sensing,
             guard,
             points: grid.points().to_vec(),
-            cached_q: Vec::with_capacity(n),
-            cached_target: Vec::with_capacity(n),
-            prepared: false,
+            prepared: PreparedMaps::default(),
             tsd: vec![0.0; n],
             phi: vec![0.0; k2],
             coef: vec![0.0; k2],
@@ -201,13 +198,9 @@ impl ErgodicController {
     fn prepare(&mut self, maps: &CoverageMaps<'_>) {
         let q = maps.clarity().values();
         let qb = maps.target().values();
-        if self.prepared && self.cached_q == q && self.cached_target == qb {
+        if self.prepared.changed(maps) == MapsChanged::Neither {
             return;
         }
-        self.cached_q.clear();
-        self.cached_q.extend_from_slice(q);
-        self.cached_target.clear();
-        self.cached_target.extend_from_slice(qb);
         // (5.49), with unreachable cells marked NaN until the largest finite time is known.
         let mut t_max: f64 = 0.0;
         for ((s, a), b) in self.tsd.iter_mut().zip(q).zip(qb) {
@@ -252,7 +245,7 @@ impl ErgodicController {
         self.basis.project(&density, &mut self.phi, &mut scratch);
         self.scratch = density;
         self.greedy_goal = largest_deficit(maps).map(|i| point(self.points[i]));
-        self.prepared = true;
+        self.prepared.record(maps);
     }
 
     /// The normalised TSD of these maps (one mass per cell, summing to 1).

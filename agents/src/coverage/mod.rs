@@ -188,6 +188,49 @@ impl<'a> CoverageMaps<'a> {
     }
 }
 
+/// What changed in the maps since a controller last prepared for them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum MapsChanged {
+    /// Neither map: the prepared work still holds.
+    Neither,
+    /// The clarity map only: work that depends on the target alone still holds.
+    ClarityOnly,
+    /// The target map (or nothing was prepared yet): everything is redone.
+    Target,
+}
+
+/// The clarity and target maps a controller last prepared for, so that a command on the same
+/// maps (every agent of a step, every nominal rollout step) skips the per-map work.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct PreparedMaps {
+    clarity: Vec<f64>,
+    target: Vec<f64>,
+    prepared: bool,
+}
+
+impl PreparedMaps {
+    /// What changed between the maps last [`PreparedMaps::record`]ed and `maps` (compared
+    /// value by value, so a NaN always counts as changed).
+    pub(crate) fn changed(&self, maps: &CoverageMaps<'_>) -> MapsChanged {
+        if !(self.prepared && self.target == maps.target().values()) {
+            MapsChanged::Target
+        } else if self.clarity == maps.clarity().values() {
+            MapsChanged::Neither
+        } else {
+            MapsChanged::ClarityOnly
+        }
+    }
+
+    /// The controller has prepared for `maps`.
+    pub(crate) fn record(&mut self, maps: &CoverageMaps<'_>) {
+        self.clarity.clear();
+        self.clarity.extend_from_slice(maps.clarity().values());
+        self.target.clear();
+        self.target.extend_from_slice(maps.target().values());
+        self.prepared = true;
+    }
+}
+
 pub(crate) fn same_grid(a: &Grid, b: &Grid) -> bool {
     std::ptr::eq(a, b) || (a.domain() == b.domain() && a.regular_shape() == b.regular_shape())
 }
