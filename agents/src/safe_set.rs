@@ -151,6 +151,18 @@ fn finite2(p: &Vector2<f64>, field: &'static str) -> Result<(), SafeSetError> {
     }
 }
 
+/// The count of a polygon's `vertices`, once there are at least 3 and each is finite (`what`
+/// names them in the error).
+fn polygon_vertices(vertices: &[Vector2<f64>], what: &'static str) -> Result<usize, SafeSetError> {
+    if vertices.len() < 3 {
+        return Err(SafeSetError::TooFewVertices(vertices.len()));
+    }
+    for v in vertices {
+        finite2(v, what)?;
+    }
+    Ok(vertices.len())
+}
+
 /// Axis-aligned rectangle the agents must stay inside (m).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Geofence {
@@ -319,13 +331,7 @@ pub struct PolygonZone {
 impl PolygonZone {
     /// Validates ≥ 3 finite vertices, non-zero area and no self-intersection (O(n²), at construction).
     pub fn new(vertices: Vec<Vector2<f64>>) -> Result<Self, SafeSetError> {
-        let n = vertices.len();
-        if n < 3 {
-            return Err(SafeSetError::TooFewVertices(n));
-        }
-        for v in &vertices {
-            finite2(v, "polygon vertex")?;
-        }
+        let n = polygon_vertices(&vertices, "polygon vertex")?;
         let area2: f64 = (0..n)
             .map(|i| cross(&vertices[i], &vertices[(i + 1) % n]))
             .sum();
@@ -422,13 +428,7 @@ pub struct ConvexRegion {
 impl ConvexRegion {
     /// Strictly convex, counter-clockwise vertices.
     pub fn new(vertices: Vec<Vector2<f64>>) -> Result<Self, SafeSetError> {
-        let n = vertices.len();
-        if n < 3 {
-            return Err(SafeSetError::TooFewVertices(n));
-        }
-        for v in &vertices {
-            finite2(v, "region vertex")?;
-        }
+        let n = polygon_vertices(&vertices, "region vertex")?;
         for i in 0..n {
             let e1 = vertices[(i + 1) % n] - vertices[i];
             let e2 = vertices[(i + 2) % n] - vertices[(i + 1) % n];
