@@ -89,7 +89,7 @@ pub struct TemporalKernelSpec {
 }
 
 impl TryFrom<TemporalKernelSpec> for TemporalKernel {
-    type Error = crate::ModelError;
+    type Error = crate::error::ModelError;
     fn try_from(s: TemporalKernelSpec) -> Result<Self> {
         TemporalKernel::new(s.kind, s.sigma, s.lengthscale_s)
     }
@@ -297,7 +297,7 @@ pub struct SpatialKernelSpec {
 }
 
 impl TryFrom<SpatialKernelSpec> for SpatialKernel {
-    type Error = crate::ModelError;
+    type Error = crate::error::ModelError;
     fn try_from(s: SpatialKernelSpec) -> Result<Self> {
         SpatialKernel::new(s.kind, s.lengthscale_m)
     }
