@@ -2273,7 +2273,9 @@ impl GridCorrelation {
         }
     }
 
-    #[inline]
+    // Always: one table read in the innermost loop of the residual correlations, which rustc
+    // stopped inlining when the runner around it changed (2 % of a mission's CPU).
+    #[inline(always)]
     fn get(&self, pts: &[[f64; 2]], i: usize, a: usize) -> f64 {
         match &self.regular {
             Some(t) => {
