@@ -965,6 +965,13 @@ fn fit_kernel(
         max_t / 3600.0,
         max_s / 1000.0
     );
+    let fits = fit_all(&v);
+    print_fits(&fits, placement);
+    print_choice(file, &data, &fits)
+}
+
+/// The table of every pair's fit, with the lengthscales on the mission when a placement is given.
+fn print_fits(fits: &[clarity_sim::variogram::KernelFit], placement: Option<&[f64]>) {
     println!(
         "| temporal | spatial | σ (m/s) | ℓ_t | ℓ_s | residual |{}",
         if placement.is_some() {
@@ -977,8 +984,7 @@ fn fit_kernel(
         "|---|---|---|---|---|---|{}",
         if placement.is_some() { "---|---|" } else { "" }
     );
-    let fits = fit_all(&v);
-    for f in &fits {
+    for f in fits {
         let mission = placement.map_or(String::new(), |p| {
             format!(
                 " {:.1} min | {:.2} km |",
@@ -996,7 +1002,15 @@ fn fit_kernel(
             f.residual,
         );
     }
-    let Some((chosen, why)) = preferred(&fits) else {
+}
+
+/// The best pair, the one a mission built from the file flies, and why.
+fn print_choice(
+    file: &Path,
+    data: &WindDataset,
+    fits: &[clarity_sim::variogram::KernelFit],
+) -> anyhow::Result<()> {
+    let Some((chosen, why)) = preferred(fits) else {
         anyhow::bail!("no kernel pair could be fitted to {}", file.display());
     };
     let best = &fits[0];
@@ -1027,7 +1041,7 @@ fn fit_kernel(
     }
     // Scenarios fit with their own sample (scenario::fit_dataset): close residuals may rank
     // otherwise than in this table.
-    if let Some(own) = clarity_sim::scenario::fit_dataset(&data)
+    if let Some(own) = clarity_sim::scenario::fit_dataset(data)
         && own.name() != chosen.name()
     {
         println!(
