@@ -84,7 +84,8 @@ fn main() {
     };
     let flights: &[(&str, usize, usize)] = match std::env::args().nth(2).as_deref() {
         Some("mission") => &[("lines", 10, 120)],
-        Some(other) => panic!("unknown flight set {other:?} (mission)"),
+        Some("trail") => &[("trail", 10, 20), ("trail", 3, 60)],
+        Some(other) => panic!("unknown flight set {other:?} (mission, trail)"),
         None => &[("lines", 10, 20), ("lines", 3, 60), ("hover", 1, 30)],
     };
     if certificate {
@@ -109,10 +110,12 @@ fn main() {
                     let t = SAMPLE_PERIOD_S * s as f64;
                     (
                         t,
-                        if flight == "hover" {
-                            hover
-                        } else {
-                            drone(k, drones, t)
+                        match flight {
+                            "hover" => hover,
+                            // Each drone on the first one's line, 30 s ahead of the one before it: every place
+                            // is read again by each of them, 30 s apart.
+                            "trail" => drone(0, drones, t + 30.0 * k as f64),
+                            _ => drone(k, drones, t),
                         },
                     )
                 })
