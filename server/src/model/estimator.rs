@@ -204,6 +204,19 @@ pub struct PointEstimate {
     pub clarity: f64,
 }
 
+/// Bytes of dense covariance a filter over `points` grid points needs before any reading: the
+/// (N n_k)² of Ẽ, and R's Cholesky factor or the exact mode's N² on top. The memory budget is
+/// checked against this.
+pub fn covariance_bytes(points: usize, model: &FieldModel, config: &EstimatorConfig) -> u128 {
+    let big_n = points as u128;
+    let n = big_n * model.temporal.order() as u128;
+    let mut bytes = n * n * 8;
+    if config.kriging == Kriging::Exact || config.assimilation == Assimilation::Exact {
+        bytes += big_n * big_n * 8;
+    }
+    bytes
+}
+
 /// A kriging weight row w_r, sparse: (grid index, weight).
 #[derive(Debug, Clone, Default)]
 struct Weights {
@@ -552,11 +565,7 @@ impl Estimator {
         }
         let big_n = grid.len();
         let nk = model.temporal.order();
-        let n = big_n as u128 * nk as u128;
-        let mut bytes = n * n * 8;
-        if config.kriging == Kriging::Exact || config.assimilation == Assimilation::Exact {
-            bytes += big_n as u128 * big_n as u128 * 8;
-        }
+        let bytes = covariance_bytes(big_n, &model, &config);
         if bytes > config.memory_budget as u128 {
             return Err(ModelError::OverMemoryBudget {
                 points: big_n as u128,
@@ -565,7 +574,7 @@ impl Estimator {
                 budget: config.memory_budget,
             });
         }
-        let n = n as usize;
+        let n = big_n * nk;
         let chol_r = match config.kriging {
             Kriging::Exact => Some(Arc::new(correlation_cholesky(&grid, &model.spatial)?)),
             Kriging::Local { .. } => None,

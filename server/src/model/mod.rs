@@ -6,6 +6,8 @@
 //!   (math.md §1, §4).
 //! - [`estimator`]: the spatiotemporal GP as a Kalman filter in the field basis (math.md §3), built
 //!   from a kernel and a grid.
+//! - [`tiles`]: the same filter over a large regular grid, cut into tiles with halos whose memory
+//!   grows with the area.
 //!
 //! Nothing here knows of missions, agents or the wire: the mission layer and the agents call it.
 
@@ -13,3 +15,4 @@ pub mod clarity;
 pub mod estimator;
 pub mod grid;
 pub mod kernel;
+pub mod tiles;
