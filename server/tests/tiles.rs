@@ -325,3 +325,28 @@ fn the_memory_budget_counts_every_tile_and_bad_input_changes_nothing() {
         Err(ModelError::NotApplicable { .. })
     ));
 }
+
+#[test]
+fn a_copy_steps_like_the_original() {
+    // The server's fixed-lag buffer keeps copies of a filter and replays readings into them.
+    let obs = flight(3, 20);
+    let layout = TileLayout::new([7, 5], ELL_S).unwrap();
+    let mut original = fly_tiled(Assimilation::Conservative, layout, &obs[..10]);
+    let mut copy = original.clone();
+    for (t, batch) in &obs[10..] {
+        original.assimilate(*t, batch).unwrap();
+        copy.assimilate(*t, batch).unwrap();
+    }
+    assert_eq!(
+        copy.variance_map().unwrap(),
+        original.variance_map().unwrap()
+    );
+    assert_eq!(copy.time(), original.time());
+    assert_ne!(
+        copy.variance_map().unwrap(),
+        fly_tiled(Assimilation::Conservative, layout, &obs[..10])
+            .variance_map()
+            .unwrap(),
+        "the readings after the copy changed the map"
+    );
+}

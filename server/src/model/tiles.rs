@@ -86,6 +86,7 @@ fn clamp_into(domain: &Domain, p: [f64; 2]) -> [f64; 2] {
 }
 
 /// One tile: its filter over the window, and where its interior sits in the window and the grid.
+#[derive(Clone)]
 struct Tile {
     filter: Estimator,
     window: CellRange,
@@ -103,7 +104,9 @@ impl Tile {
     }
 }
 
-/// The filter of a mission whose grid is cut into tiles with halos.
+/// The filter of a mission whose grid is cut into tiles with halos. A clone copies every tile, as
+/// the server's fixed-lag buffer copies a dense filter.
+#[derive(Clone)]
 pub struct TiledEstimator {
     grid: Grid,
     shape: RegularGrid,
