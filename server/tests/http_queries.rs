@@ -384,3 +384,54 @@ fn health_and_metrics() {
     assert_eq!(index.status(), 200);
     assert!(index.text().unwrap().contains("Clarity"));
 }
+
+#[test]
+fn a_window_and_a_stride_return_part_of_a_map_and_say_which() {
+    let server = Server::start(&[]);
+    let id = server.mission(&spec(20.0));
+    let a = server.agent(id);
+    step(&a, 0, &[(0, 5.0, [150.0, 150.0], [1.0, -1.0])]);
+    let m = |p: &str| format!("/api/missions/{id}/maps/clarity{p}");
+    let full = floats(&server.get(&m("")).ok()["values"]); // 10 × 8, x fastest
+
+    let window = server.get(&m("?i0=2&j0=1&ni=5&nj=4")).ok();
+    assert_eq!(
+        window["grid"],
+        json!({"x0_m": 200.0, "y0_m": 100.0, "nx": 5, "ny": 4, "dx_m": 100.0, "dy_m": 100.0})
+    );
+    let w = floats(&window["values"]);
+    assert_eq!(w.len(), 20);
+    for b in 0..4 {
+        for a in 0..5 {
+            assert_eq!(w[b * 5 + a], full[(b + 1) * 10 + a + 2]);
+        }
+    }
+
+    // Every other node: centres at 50, 250, … m, described as cells of 200 m from x0 = −50 m.
+    let coarse = server.get(&m("?stride=2")).ok();
+    assert_eq!(
+        coarse["grid"],
+        json!({"x0_m": -50.0, "y0_m": -50.0, "nx": 5, "ny": 4, "dx_m": 200.0, "dy_m": 200.0})
+    );
+    let c = floats(&coarse["values"]);
+    for b in 0..4 {
+        for a in 0..5 {
+            assert_eq!(c[b * 5 + a], full[2 * b * 10 + 2 * a]);
+        }
+    }
+    // A stride that does not divide the window keeps its last partial cell: 1, 4, 7 of 1..9.
+    let odd = server.get(&m("?i0=1&ni=8&nj=1&stride=3")).ok();
+    assert_eq!(odd["grid"]["nx"], 3);
+    assert_eq!(floats(&odd["values"]), vec![full[1], full[4], full[7]]);
+
+    let raw = server.get_raw(&m("?format=f32&i0=2&j0=1&ni=5&nj=4"));
+    assert_eq!(raw.headers()["x-grid-nx"], "5");
+    assert_eq!(raw.headers()["x-grid-x0"], "200");
+    assert_eq!(raw.bytes().unwrap().len(), 80);
+
+    server.get(&m("?stride=0")).refused(422, Some("stride"));
+    server.get(&m("?i0=10")).refused(422, Some("i0"));
+    server.get(&m("?j0=2&nj=7")).refused(422, Some("nj"));
+    server.get(&m("?ni=0")).refused(422, Some("ni"));
+    server.get(&m("?i0=-1")).refused(400, None);
+}

@@ -56,6 +56,83 @@ pub struct MapQuery {
     /// A past step (replay); default the latest.
     #[serde(default)]
     pub step: Option<u64>,
+    /// First grid column of a window (default 0).
+    #[serde(default)]
+    pub i0: usize,
+    /// First grid row of a window (default 0).
+    #[serde(default)]
+    pub j0: usize,
+    /// Columns in the window (default: to the grid's edge).
+    #[serde(default)]
+    pub ni: Option<usize>,
+    /// Rows in the window (default: to the grid's edge).
+    #[serde(default)]
+    pub nj: Option<usize>,
+    /// Every `stride`-th column and row of the window, from its first (default 1): a decimated
+    /// view of a large grid. The answer's grid describes the nodes returned.
+    #[serde(default)]
+    pub stride: Option<usize>,
+}
+
+/// One axis of a window: (first node, nodes returned), or the error naming the parameter.
+fn window_axis(
+    n: usize,
+    first: (&'static str, usize),
+    count: (&'static str, Option<usize>),
+    stride: usize,
+) -> ApiResult<(usize, usize)> {
+    let (first_name, start) = first;
+    if start >= n {
+        return Err(ApiError::invalid(
+            first_name,
+            format!("the grid has {n} nodes along this axis (0..{n}), got {start}"),
+        ));
+    }
+    let len = count.1.unwrap_or(n - start);
+    if len == 0 || start + len > n {
+        return Err(ApiError::invalid(
+            count.0,
+            format!(
+                "a window from node {start} holds 1..={} nodes, got {len}",
+                n - start
+            ),
+        ));
+    }
+    Ok((start, len.div_ceil(stride)))
+}
+
+/// The part of a map a query asks for: the window (`i0`, `j0`, `ni`, `nj`, in grid nodes) and every
+/// `stride`-th node of it, with the regular grid whose cell centres are the nodes returned.
+fn select_window<'a>(
+    grid: GridInfo,
+    values: &'a [f64],
+    q: &MapQuery,
+) -> ApiResult<(GridInfo, std::borrow::Cow<'a, [f64]>)> {
+    let stride = q.stride.unwrap_or(1);
+    if stride == 0 {
+        return Err(ApiError::invalid("stride", "stride must be at least 1"));
+    }
+    let (i0, nx) = window_axis(grid.nx, ("i0", q.i0), ("ni", q.ni), stride)?;
+    let (j0, ny) = window_axis(grid.ny, ("j0", q.j0), ("nj", q.nj), stride)?;
+    if (i0, j0, nx, ny, stride) == (0, 0, grid.nx, grid.ny, 1) {
+        return Ok((grid, values.into()));
+    }
+    let picked = (0..ny)
+        .flat_map(|b| (0..nx).map(move |a| (j0 + b * stride) * grid.nx + i0 + a * stride))
+        .map(|k| values[k])
+        .collect();
+    // Centres at x0 + (i0 + stride·a + 1/2) dx, written as x0' + (a + 1/2) dx' with dx' = stride·dx.
+    let origin =
+        |x0: f64, start: usize, d: f64| x0 + (start as f64 + 0.5) * d - 0.5 * stride as f64 * d;
+    let sub = GridInfo {
+        x0_m: origin(grid.x0_m, i0, grid.dx_m),
+        y0_m: origin(grid.y0_m, j0, grid.dy_m),
+        nx,
+        ny,
+        dx_m: stride as f64 * grid.dx_m,
+        dy_m: stride as f64 * grid.dy_m,
+    };
+    Ok((sub, picked))
 }
 
 fn map_response(
@@ -63,9 +140,10 @@ fn map_response(
     step: u64,
     time_s: f64,
     values: &[f64],
-    format: MapFormat,
-) -> Response {
-    match format {
+    q: &MapQuery,
+) -> ApiResult<Response> {
+    let (grid, values) = select_window(grid, values, q)?;
+    Ok(match q.format {
         MapFormat::Json => Json(MapView {
             grid,
             step,
@@ -75,7 +153,7 @@ fn map_response(
         .into_response(),
         MapFormat::F32 => {
             let mut bytes = Vec::with_capacity(values.len() * 4);
-            for v in values {
+            for v in values.iter() {
                 bytes.extend_from_slice(&(*v as f32).to_le_bytes());
             }
             let mut headers = HeaderMap::new();
@@ -98,7 +176,7 @@ fn map_response(
             put("x-time-s", time_s.to_string());
             (headers, bytes).into_response()
         }
-    }
+    })
 }
 
 fn component(c: usize, n: usize) -> ApiResult<()> {
@@ -173,13 +251,7 @@ fn layer_map(app: &App, id: u64, layer: Layer, q: &MapQuery) -> ApiResult<Respon
             Layer::Truth => (&t[c][..]).into(),
             Layer::Error => s.mean[c].iter().zip(&t[c]).map(|(m, t)| m - t).collect(),
         };
-        return Ok(map_response(
-            core.grid_info,
-            s.step,
-            s.time_s,
-            &values,
-            q.format,
-        ));
+        return map_response(core.grid_info, s.step, s.time_s, &values, q);
     }
     let k = q.step.unwrap_or(core.step);
     let a = core.archive.at(k).ok_or_else(|| {
@@ -205,13 +277,7 @@ fn layer_map(app: &App, id: u64, layer: Layer, q: &MapQuery) -> ApiResult<Respon
                 .collect()
         }
     };
-    Ok(map_response(
-        core.grid_info,
-        a.step,
-        a.time_s,
-        &values,
-        q.format,
-    ))
+    map_response(core.grid_info, a.step, a.time_s, &values, q)
 }
 
 /// The clarity map at the latest step (or `?step=k`).
