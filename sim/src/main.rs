@@ -207,7 +207,7 @@ struct RunArgs {
     /// direct, ergodic, lawnmower, greedy or random.
     #[arg(long, default_value = "direct")]
     controller: ControllerKind,
-    /// Write series.csv, report.json and maps.json here.
+    /// Write series.csv, report.json, maps.json, readings.csv and spec.json here.
     #[arg(long)]
     out: Option<PathBuf>,
     /// Write the run as a Rerun recording (open with `rerun FILE.rrd`).

@@ -27,7 +27,7 @@ use clarity_agents::safe_set::{
     Boundary, CircularZone, Geofence, PolygonZone, SafeRegion, ZoneGeometry,
 };
 use clarity_agents::wind::WindEnvelope;
-use clarity_server::api::{ControllerKind, NoFlyZone};
+use clarity_server::api::{ClockSpec, ControllerKind, NoFlyZone};
 use clarity_server::mission::plan::Plan;
 use clarity_server::mission::step::{
     Arbiter, ClarityStats, Reading, filter_step, mean_squared_error,
@@ -355,6 +355,10 @@ pub struct RunReport {
     pub series: Vec<StepRecord>,
     #[serde(skip)]
     pub maps: FinalMaps,
+    /// Every reading the filter was given, in order: what `clarity-sim estimate` and other GP
+    /// code can be scored on (`readings.csv`).
+    #[serde(skip)]
+    pub readings: Vec<Reading>,
 }
 
 /// An agent of the simulated fleet.
@@ -773,6 +777,7 @@ struct HeadlessRun<'a> {
     step_counts: Decisions<u32>,
     timings: StepTimings,
     steps_refused: u64,
+    readings: Vec<Reading>,
 }
 
 impl<'a> HeadlessRun<'a> {
@@ -833,6 +838,7 @@ impl<'a> HeadlessRun<'a> {
             step_counts: Decisions::default(),
             timings: StepTimings::default(),
             steps_refused: 0,
+            readings: Vec::with_capacity(steps * n),
         })
     }
 
@@ -957,6 +963,7 @@ impl<'a> HeadlessRun<'a> {
         if !filter_step(&mut self.estimator, &mut batch, t_next).is_empty() {
             self.steps_refused += 1;
         }
+        self.readings.append(&mut batch);
         let filter_ms = filter_start.elapsed().as_secs_f64() * 1e3;
         self.timings = StepTimings {
             filter_ms,
@@ -1111,6 +1118,7 @@ impl<'a> HeadlessRun<'a> {
             summary,
             series: self.series,
             maps,
+            readings: self.readings,
         })
     }
 }
@@ -1242,8 +1250,10 @@ fn summarise(
 }
 
 impl RunReport {
-    /// Writes `series.csv`, `report.json` (scenario, options, summary, series) and `maps.json`
-    /// (final clarity, variance, estimate and truth) into `dir`, creating it.
+    /// Writes `series.csv`, `report.json` (scenario, options, summary, series), `maps.json`
+    /// (final clarity, variance, estimate and truth), `readings.csv` (every reading, the header
+    /// `t,x,y,value0,value1,…` that `clarity-sim estimate` reads) and `spec.json` (the run as a
+    /// mission spec, for the same command) into `dir`, creating it.
     pub fn write(&self, dir: &std::path::Path) -> std::io::Result<()> {
         std::fs::create_dir_all(dir)?;
         let mut csv = String::from(StepRecord::CSV_HEADER);
@@ -1255,8 +1265,35 @@ impl RunReport {
         std::fs::write(dir.join("series.csv"), csv)?;
         std::fs::write(dir.join("report.json"), to_json(self)?)?;
         std::fs::write(dir.join("maps.json"), to_json(&self.maps)?)?;
+        std::fs::write(dir.join("readings.csv"), readings_csv(&self.readings))?;
+        let spec = self.scenario.mission_spec(
+            self.options.seed,
+            self.options.fleet.separation,
+            ClockSpec::Lockstep { deadline_s: 30.0 },
+        );
+        std::fs::write(dir.join("spec.json"), to_json(&spec)?)?;
         Ok(())
     }
+}
+
+/// Readings as CSV: `t,x,y,value0,value1,…` (`value` for one component), mission time in s and
+/// metres, in the order given; values in full precision (Rust's shortest round-trip form).
+fn readings_csv(readings: &[Reading]) -> String {
+    let components = readings.first().map_or(1, |r| r.values.len());
+    let mut csv = String::from("t,x,y");
+    match components {
+        1 => csv.push_str(",value"),
+        n => (0..n).for_each(|c| csv.push_str(&format!(",value{c}"))),
+    }
+    csv.push('\n');
+    for r in readings {
+        csv.push_str(&format!("{},{},{}", r.time, r.position[0], r.position[1]));
+        for v in &r.values {
+            csv.push_str(&format!(",{v}"));
+        }
+        csv.push('\n');
+    }
+    csv
 }
 
 /// Pretty JSON; non-finite numbers (an ∞ separation for one drone) become `null`, as serde_json does.

@@ -151,3 +151,56 @@ fn run_writes_series_maps_and_a_recording_and_compare_writes_table_and_plots() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_run_writes_its_readings_and_spec_and_estimate_reproduces_its_map_from_them() {
+    // What a run wrote is enough to score its filter with any GP code: the same filter over
+    // `readings.csv` for `spec.json` gives the run's final variance and mean maps.
+    let dir = std::env::temp_dir().join(format!("clarity-cli-readings-{}", std::process::id()));
+    let out = dir.join("run");
+    sim(&[
+        "run",
+        "--scenario",
+        "thesis",
+        "--agents",
+        "3",
+        "--duration",
+        "60",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let csv = std::fs::read_to_string(out.join("readings.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("t,x,y,value0,value1"));
+    // 3 drones × 12 steps, one reading each a step.
+    assert_eq!(lines.count(), 36);
+    let posterior = dir.join("posterior.json");
+    sim(&[
+        "estimate",
+        "--spec",
+        out.join("spec.json").to_str().unwrap(),
+        "--readings",
+        out.join("readings.csv").to_str().unwrap(),
+        "--out",
+        posterior.to_str().unwrap(),
+    ]);
+    let read = |p: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let (post, maps) = (read(&posterior), read(&out.join("maps.json")));
+    assert_eq!(post["time_s"], 60.0);
+    assert_eq!(post["method"], "conservative");
+    let close = |a: &serde_json::Value, b: &serde_json::Value| {
+        let (a, b) = (a.as_array().unwrap(), b.as_array().unwrap());
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+            assert!((x - y).abs() <= 1e-12 * (1.0 + y.abs()), "{x} vs {y}");
+        }
+    };
+    close(&post["variance"], &maps["variance"]);
+    close(&post["mean"][0], &maps["mean_u"]);
+    close(&post["mean"][1], &maps["mean_v"]);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -304,6 +304,7 @@ fn report(controller: ControllerKind, agents: usize, rate: f64) -> RunReport {
             truth_u: vec![0.0],
             truth_v: vec![0.0],
         },
+        readings: Vec::new(),
         scenario,
     }
 }
