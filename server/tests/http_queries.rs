@@ -433,5 +433,8 @@ fn a_window_and_a_stride_return_part_of_a_map_and_say_which() {
     server.get(&m("?i0=10")).refused(422, Some("i0"));
     server.get(&m("?j0=2&nj=7")).refused(422, Some("nj"));
     server.get(&m("?ni=0")).refused(422, Some("ni"));
+    server
+        .get(&m(&format!("?i0=1&ni={}", usize::MAX)))
+        .refused(422, Some("ni"));
     server.get(&m("?i0=-1")).refused(400, None);
 }

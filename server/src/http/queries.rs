@@ -89,7 +89,8 @@ fn window_axis(
         ));
     }
     let len = count.1.unwrap_or(n - start);
-    if len == 0 || start + len > n {
+    // `len > n - start`, not `start + len > n`: a query's count can be as large as usize holds.
+    if len == 0 || len > n - start {
         return Err(ApiError::invalid(
             count.0,
             format!(
