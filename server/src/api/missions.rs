@@ -519,10 +519,41 @@ impl MissionSpec {
                      {bytes:.2e} bytes of covariance, over the memory budget of {budget} bytes"
                 )
             };
-            return Err(FieldError::new("grid", message));
+            return Err(FieldError::new(
+                "grid",
+                format!("{message}; {}", self.what_fits(budget, points, states)),
+            ));
         }
         Grid::regular(domain, self.grid.dx_m, self.grid.dy_m)
             .map_err(|e| FieldError::model("grid", &e))
+    }
+
+    /// What a refused grid's budget does hold: at most P points of `states` temporal states, and
+    /// the spacing, coarser by one factor on both axes and rounded up to the metre, that brings
+    /// this domain within it.
+    fn what_fits(&self, budget: u64, points: f64, states: usize) -> String {
+        let copies = crate::mission::lag::FILTER_COPIES as f64;
+        let most = ((budget as f64 / (8.0 * copies)).sqrt() / states as f64).floor();
+        if most < 1.0 {
+            return format!("this budget holds no grid with {states} temporal states");
+        }
+        let scale = (points / most).sqrt();
+        // The cell counts at the scaled spacing can each round up by one: grow the scale until
+        // they fit.
+        let [w, h] = [self.domain.width_m, self.domain.height_m];
+        let cells = |len: f64, step: f64| ((len / step) * (1.0 - 1e-12)).ceil().max(1.0);
+        let mut spacing = [0.0; 2];
+        for k in 0..64 {
+            let s = scale * (1.0 + 0.01 * k as f64);
+            spacing = [(self.grid.dx_m * s).ceil(), (self.grid.dy_m * s).ceil()];
+            if cells(w, spacing[0]) * cells(h, spacing[1]) <= most {
+                break;
+            }
+        }
+        format!(
+            "this budget holds at most {most:.0} points: a spacing of {} × {} m or coarser over this domain",
+            spacing[0], spacing[1]
+        )
     }
 
     /// The target clarity of every cell of `grid`.

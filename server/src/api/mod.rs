@@ -393,6 +393,19 @@ mod tests {
         let e = spec.grid(1 << 30).unwrap_err();
         assert_eq!(e.field, "grid");
         assert!(e.message.contains("bytes"), "{}", e.message);
+        // It says what the budget holds, and that spacing does fit.
+        let (_, fits) = e.message.split_once("a spacing of ").expect(&e.message);
+        let (dx, rest) = fits.split_once(" × ").unwrap();
+        let dy = rest.split_once(" m").unwrap().0;
+        spec.grid.dx_m = dx.parse().unwrap();
+        spec.grid.dy_m = dy.parse().unwrap();
+        let grid = spec
+            .grid(1 << 30)
+            .expect("the spacing the refusal names fits");
+        // And it is not much coarser than it has to be: 10 % finer does not fit.
+        spec.grid.dx_m *= 0.9;
+        spec.grid.dy_m *= 0.9;
+        assert!(spec.grid(1 << 30).is_err(), "{} points fit", grid.len());
     }
 
     #[test]
