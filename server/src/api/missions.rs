@@ -4,9 +4,9 @@
 use crate::error::ModelError;
 use crate::model::estimator::Assimilation;
 use crate::model::estimator::FieldModel;
-use crate::model::grid::Domain;
 use crate::model::grid::DomainSpec;
 use crate::model::grid::Grid;
+use crate::model::grid::{Domain, cell_count};
 use serde::Deserialize;
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -492,9 +492,7 @@ impl MissionSpec {
     pub fn grid(&self, budget: u64) -> Result<Grid, FieldError> {
         let domain = Domain::try_from(self.domain).map_err(|e| FieldError::model("domain", &e))?;
         let [w, h] = domain.size();
-        // The cell counts of `Grid::regular`.
-        let cells = |len: f64, step: f64| ((len / step) * (1.0 - 1e-12)).ceil().max(1.0);
-        let points = cells(w, self.grid.dx_m) * cells(h, self.grid.dy_m);
+        let points = cell_count(w, self.grid.dx_m) * cell_count(h, self.grid.dy_m);
         let states = self.model.temporal.order();
         let n = points * states as f64;
         let copies = crate::mission::lag::FILTER_COPIES;
@@ -541,12 +539,11 @@ impl MissionSpec {
         // The cell counts at the scaled spacing can each round up by one: grow the scale until
         // they fit.
         let [w, h] = [self.domain.width_m, self.domain.height_m];
-        let cells = |len: f64, step: f64| ((len / step) * (1.0 - 1e-12)).ceil().max(1.0);
         let mut spacing = [0.0; 2];
         for k in 0..64 {
             let s = scale * (1.0 + 0.01 * k as f64);
             spacing = [(self.grid.dx_m * s).ceil(), (self.grid.dy_m * s).ceil()];
-            if cells(w, spacing[0]) * cells(h, spacing[1]) <= most {
+            if cell_count(w, spacing[0]) * cell_count(h, spacing[1]) <= most {
                 break;
             }
         }

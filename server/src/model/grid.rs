@@ -112,6 +112,13 @@ pub struct Grid {
     regular: Option<RegularGrid>,
 }
 
+/// Cells of [`Grid::regular`] along an axis of length `len` at spacing at most `step`: ⌈len/step⌉,
+/// at least 1, with a length that is a whole number of steps up to rounding not rounded up to one
+/// more. (As f64, so that a refused grid too large for usize can still be counted.)
+pub fn cell_count(len: f64, step: f64) -> f64 {
+    ((len / step) * (1.0 - 1e-12)).ceil().max(1.0)
+}
+
 impl Grid {
     /// Cell centres of the coarsest regular grid over `domain` with spacing at most (dx, dy):
     /// nx = ⌈width/dx⌉ cells of width/nx each, likewise in y. The 12.7 × 6.3 km thesis domain at
@@ -120,8 +127,7 @@ impl Grid {
         let dx = positive("grid.dx_m", dx)?;
         let dy = positive("grid.dy_m", dy)?;
         let [w, h] = domain.size();
-        let cells = |len: f64, step: f64| ((len / step) * (1.0 - 1e-12)).ceil().max(1.0);
-        let (fx, fy) = (cells(w, dx), cells(h, dy));
+        let (fx, fy) = (cell_count(w, dx), cell_count(h, dy));
         // A grid this large could never be estimated; refuse before allocating it.
         if fx * fy > 1e8 {
             return Err(ModelError::OutOfRange {
