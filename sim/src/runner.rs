@@ -1265,7 +1265,10 @@ impl RunReport {
         std::fs::write(dir.join("series.csv"), csv)?;
         std::fs::write(dir.join("report.json"), to_json(self)?)?;
         std::fs::write(dir.join("maps.json"), to_json(&self.maps)?)?;
-        std::fs::write(dir.join("readings.csv"), readings_csv(&self.readings))?;
+        std::fs::write(
+            dir.join("readings.csv"),
+            readings_csv(self.scenario.model.components, &self.readings),
+        )?;
         let spec = self.scenario.mission_spec(
             self.options.seed,
             self.options.fleet.separation,
@@ -1276,15 +1279,10 @@ impl RunReport {
     }
 }
 
-/// Readings as CSV: `t,x,y,value0,value1,…` (`value` for one component), mission time in s and
-/// metres, in the order given; values in full precision (Rust's shortest round-trip form).
-fn readings_csv(readings: &[Reading]) -> String {
-    let components = readings.first().map_or(1, |r| r.values.len());
-    let mut csv = String::from("t,x,y");
-    match components {
-        1 => csv.push_str(",value"),
-        n => (0..n).for_each(|c| csv.push_str(&format!(",value{c}"))),
-    }
+/// Readings as CSV under the header `estimate` reads ([`crate::estimate::header`]), mission time
+/// in s and metres, in the order given; values in full precision (Rust's shortest round-trip form).
+fn readings_csv(components: usize, readings: &[Reading]) -> String {
+    let mut csv = crate::estimate::header(components).join(",");
     csv.push('\n');
     for r in readings {
         csv.push_str(&format!("{},{},{}", r.time, r.position[0], r.position[1]));
