@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result, finite, positive};
 use crate::model::clarity::{SensingModel, clarity};
-use crate::model::grid::Grid;
+use crate::model::grid::{Domain, Grid};
 use crate::model::kernel::{SpatialKernel, StateSpace, TemporalKernel};
 
 /// The field model of a mission: kernels, measurement noise and the number of field components.
@@ -215,6 +215,36 @@ pub fn covariance_bytes(points: usize, model: &FieldModel, config: &EstimatorCon
         bytes += big_n * big_n * 8;
     }
     bytes
+}
+
+/// A filter at `filter_time` can step to `t`: finite and not before it.
+pub(crate) fn check_time(t: f64, filter_time: f64) -> Result<()> {
+    finite("time", t)?;
+    if t < filter_time {
+        return Err(ModelError::InThePast {
+            time: t,
+            filter_time,
+        });
+    }
+    Ok(())
+}
+
+/// Every measurement of a batch lies in `domain` and has `components` finite values.
+pub(crate) fn check_batch(domain: &Domain, components: usize, batch: &[Measurement]) -> Result<()> {
+    for m in batch {
+        domain.check("measurement.position", m.position)?;
+        if m.values.len() != components {
+            return Err(ModelError::WrongLength {
+                field: "measurement.values",
+                expected: components,
+                got: m.values.len(),
+            });
+        }
+        for v in &m.values {
+            finite("measurement.values", *v)?;
+        }
+    }
+    Ok(())
 }
 
 /// A kriging weight row w_r, sparse: (grid index, weight).
@@ -657,13 +687,7 @@ impl Estimator {
     /// Advances the filter to time `t` ≥ its time (math.md §3 predict, in O(N n_k) for the mean and
     /// O(1) for the covariance).
     pub fn predict_to(&mut self, t: f64) -> Result<()> {
-        finite("time", t)?;
-        if t < self.time {
-            return Err(ModelError::InThePast {
-                time: t,
-                filter_time: self.time,
-            });
-        }
+        check_time(t, self.time)?;
         self.advance(t);
         self.fold_if_ill_conditioned();
         Ok(())
@@ -758,28 +782,8 @@ impl Estimator {
     /// filter is first predicted to `t`; measurements older than the filter time are refused. A
     /// refused batch changes nothing.
     pub fn assimilate(&mut self, t: f64, batch: &[Measurement]) -> Result<()> {
-        finite("time", t)?;
-        if t < self.time {
-            return Err(ModelError::InThePast {
-                time: t,
-                filter_time: self.time,
-            });
-        }
-        for m in batch {
-            self.grid
-                .domain()
-                .check("measurement.position", m.position)?;
-            if m.values.len() != self.model.components {
-                return Err(ModelError::WrongLength {
-                    field: "measurement.values",
-                    expected: self.model.components,
-                    got: m.values.len(),
-                });
-            }
-            for v in &m.values {
-                finite("measurement.values", *v)?;
-            }
-        }
+        check_time(t, self.time)?;
+        check_batch(self.grid.domain(), self.model.components, batch)?;
         if batch.is_empty() {
             return self.predict_to(t);
         }

@@ -14,7 +14,8 @@ use rayon::prelude::*;
 
 use crate::error::{ModelError, Result, finite, positive};
 use crate::model::estimator::{
-    Estimator, EstimatorConfig, FieldModel, Measurement, PointEstimate, covariance_bytes,
+    Estimator, EstimatorConfig, FieldModel, Measurement, PointEstimate, check_batch, check_time,
+    covariance_bytes,
 };
 use crate::model::grid::{Domain, Grid, RegularGrid};
 
@@ -190,7 +191,7 @@ impl TiledEstimator {
 
     /// Advances every tile to time `t` ≥ the filter time.
     pub fn predict_to(&mut self, t: f64) -> Result<()> {
-        self.check_time(t)?;
+        check_time(t, self.time)?;
         self.tiles
             .par_iter_mut()
             .try_for_each(|tile| tile.filter.predict_to(t))?;
@@ -204,23 +205,9 @@ impl TiledEstimator {
     /// state, predicted to `t`, while the others keep theirs: a tile that misses readings only
     /// reports more variance. The first such refusal is returned.
     pub fn assimilate(&mut self, t: f64, batch: &[Measurement]) -> Result<()> {
-        self.check_time(t)?;
+        check_time(t, self.time)?;
         let components = self.tiles[0].filter.model().components;
-        for m in batch {
-            self.grid
-                .domain()
-                .check("measurement.position", m.position)?;
-            if m.values.len() != components {
-                return Err(ModelError::WrongLength {
-                    field: "measurement.values",
-                    expected: components,
-                    got: m.values.len(),
-                });
-            }
-            for v in &m.values {
-                finite("measurement.values", *v)?;
-            }
-        }
+        check_batch(self.grid.domain(), components, batch)?;
         let cells: Vec<[f64; 2]> = batch
             .iter()
             .map(|m| self.cell_coordinates(m.position))
@@ -286,17 +273,6 @@ impl TiledEstimator {
     fn cell_coordinates(&self, p: [f64; 2]) -> [f64; 2] {
         let [x0, y0] = self.grid.domain().origin();
         [(p[0] - x0) / self.shape.dx, (p[1] - y0) / self.shape.dy]
-    }
-
-    fn check_time(&self, t: f64) -> Result<()> {
-        finite("time", t)?;
-        if t < self.time {
-            return Err(ModelError::InThePast {
-                time: t,
-                filter_time: self.time,
-            });
-        }
-        Ok(())
     }
 
     /// Fills `out` (one value per grid point) from each tile's map of its window, interior nodes only.
