@@ -82,11 +82,21 @@ fn main() {
         ],
         None => vec![Assimilation::White, Assimilation::Conservative],
     };
-    let flights: &[(&str, usize, usize)] = match std::env::args().nth(2).as_deref() {
-        Some("mission") => &[("lines", 10, 120)],
-        Some("trail") => &[("trail", 10, 20), ("trail", 3, 60)],
+    // (flight, drones, minutes, the trail's gap between drones in s)
+    let flights: &[(&str, usize, usize, f64)] = match std::env::args().nth(2).as_deref() {
+        Some("mission") => &[("lines", 10, 120, 0.0)],
+        Some("trail") => &[
+            ("trail", 10, 20, 30.0),
+            ("trail", 10, 20, 120.0),
+            ("trail", 10, 20, 300.0),
+            ("trail", 3, 60, 30.0),
+        ],
         Some(other) => panic!("unknown flight set {other:?} (mission, trail)"),
-        None => &[("lines", 10, 20), ("lines", 3, 60), ("hover", 1, 30)],
+        None => &[
+            ("lines", 10, 20, 0.0),
+            ("lines", 3, 60, 0.0),
+            ("hover", 1, 30, 0.0),
+        ],
     };
     if certificate {
         println!(
@@ -101,7 +111,11 @@ fn main() {
     }
     // Between grid points (20, 10), (21, 10), (20, 11), (21, 11).
     let hover = [317.5 * 20.9, 157.5 * 10.4];
-    for &(flight, drones, minutes) in flights {
+    for &(shape, drones, minutes, gap) in flights {
+        let flight = match shape {
+            "trail" => format!("trail {gap:.0} s"),
+            other => other.to_string(),
+        };
         let steps = (minutes as f64 * 60.0 / SAMPLE_PERIOD_S) as usize;
         let mut rng = StdRng::seed_from_u64(7);
         let points: Vec<(f64, [f64; 2])> = (1..=steps)
@@ -110,11 +124,11 @@ fn main() {
                     let t = SAMPLE_PERIOD_S * s as f64;
                     (
                         t,
-                        match flight {
+                        match shape {
                             "hover" => hover,
-                            // Each drone on the first one's line, 30 s ahead of the one before it: every place
-                            // is read again by each of them, 30 s apart.
-                            "trail" => drone(0, drones, t + 30.0 * k as f64),
+                            // Each drone on the first one's line, `gap` s ahead of the one before it: every
+                            // place is read again by each of them, `gap` s apart.
+                            _ if gap > 0.0 => drone(0, drones, t + gap * k as f64),
                             _ => drone(k, drones, t),
                         },
                     )

@@ -89,6 +89,10 @@ enum Flight {
     Hover,
     /// Back and forth over the same short segment: revisits of the same few positions.
     Revisit,
+    /// Every drone on the first one's straight line, this many steps behind the one ahead of it:
+    /// each place is read again by every drone, after the clone pool has dropped the reading
+    /// before (server/docs/estimator.md, "Places read again after their clones are gone").
+    Trail(usize),
 }
 
 fn trajectories(flight: Flight, drones: usize, steps: usize, seed: u64) -> Vec<Vec<[f64; 2]>> {
@@ -105,6 +109,19 @@ fn trajectories(flight: Flight, drones: usize, steps: usize, seed: u64) -> Vec<V
         })
         .collect();
     let speed = 75.0; // 15 m/s over 5 s
+    if let Flight::Trail(gap) = flight {
+        let (p, v) = state[0];
+        return (0..steps)
+            .map(|k| {
+                (0..drones)
+                    .map(|d| {
+                        let s = speed * (k + gap * d) as f64;
+                        [fold(p[0] + s * v[0], W), fold(p[1] + s * v[1], H)]
+                    })
+                    .collect()
+            })
+            .collect();
+    }
     (0..steps)
         .map(|k| {
             state
@@ -115,6 +132,7 @@ fn trajectories(flight: Flight, drones: usize, steps: usize, seed: u64) -> Vec<V
                         fold(p[1] + speed * k as f64 * v[1], H),
                     ],
                     Flight::Hover => *p,
+                    Flight::Trail(_) => unreachable!("flown above"),
                     Flight::Revisit => {
                         let s = [0.0, 40.0, 80.0, 40.0][k % 4];
                         [fold(p[0] + s * v[0], W), fold(p[1] + s * v[1], H)]
@@ -319,6 +337,7 @@ fn any_flight() -> impl Strategy<Value = Flight> {
         Just(Flight::Waypoints),
         Just(Flight::Hover),
         Just(Flight::Revisit),
+        (8usize..16).prop_map(Flight::Trail),
     ]
 }
 
@@ -361,6 +380,19 @@ proptest! {
             return Err(TestCaseError::fail(format!("{model:?} {flight:?} {drones} drones {steps} steps: {e}")));
         }
     }
+}
+
+#[test]
+fn drones_in_trail_past_the_clone_pool_never_get_more_clarity_than_exact() {
+    // Six drones 15 steps apart: the 32 clones hold about five steps of six drones' readings, so
+    // each drone reaches a place after the clone of the reading ahead of it there is gone. Without
+    // the revisits' inflation the default was 36 % below exact on such a flight (estimator.md).
+    let model = rough();
+    let flights = trajectories(Flight::Trail(15), 6, 80, 5);
+    let queries = query_points(6, 40);
+    assert_not_over_confident(&model, Assimilation::Conservative, &flights, &queries).unwrap();
+    // The flight is one that over-confidence shows on: the white update falls below exact.
+    assert!(assert_not_over_confident(&model, Assimilation::White, &flights, &queries).is_err());
 }
 
 #[test]

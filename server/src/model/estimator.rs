@@ -27,6 +27,7 @@ use crate::error::{ModelError, Result, finite, positive};
 use crate::model::clarity::{SensingModel, clarity};
 use crate::model::grid::{Domain, Grid};
 use crate::model::kernel::{SpatialKernel, StateSpace, TemporalKernel};
+use crate::model::revisits::{self, Revisits, coefficient_reach};
 
 /// The field model of a mission: kernels, measurement noise and the number of field components.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -341,10 +342,13 @@ pub struct Estimator {
 #[derive(Debug, Clone)]
 struct ResidualClone {
     position: [f64; 2],
-    weights: Weights,
+    /// Shared with the revisits once the clone is dropped.
+    weights: Arc<Weights>,
     time: f64,
     /// Prior residual correlation c(r_j, r_j) (the residual variance over σ²).
     self_corr: f64,
+    /// Var η_j/σ²: the prior variance of its innovation, before inflation.
+    innovation: f64,
     /// ρ(G, r_j) with exact kriging (empty otherwise): the clone's correlations with every node,
     /// kept so that a residual correlation with it costs a dot product instead of N kernel calls.
     rho: Vec<f64>,
@@ -370,6 +374,8 @@ struct LoggedReading {
     rho: Vec<f64>,
     /// (index in the log, regression coefficient a_bj).
     parents: Vec<(usize, f64)>,
+    /// The inflation κ_b of its innovation variance.
+    kappa: f64,
 }
 
 /// What [`Estimator::conditioning_certificate`] found (server/docs/estimator.md, "When the
@@ -378,14 +384,15 @@ struct LoggedReading {
 pub struct ConditioningCertificate {
     /// Readings checked.
     pub readings: usize,
-    /// The inflation κ of the innovation variances the filter used.
+    /// The base inflation κ of the innovation variances ([`innovation_inflation`]); a reading that
+    /// repeats dropped ones had a larger κ_b, which the certificate uses.
     pub kappa: f64,
     /// ν: the largest eigenvalue of D^{-1/2} S_× D^{-1/2} (power iteration: a lower estimate).
     pub nu: f64,
     /// The Gershgorin bound on ν: the largest absolute row sum.
     pub row_sum: f64,
-    /// Whether (κ − 1) I − D^{-1/2} S_× D^{-1/2} has a Cholesky factor (so ν < κ − 1 and the
-    /// filter's reported covariance dominates the exact posterior's on these readings).
+    /// Whether diag(κ_b − 1) − D^{-1/2} S_× D^{-1/2} has a Cholesky factor (so the filter's
+    /// reported covariance dominates the exact posterior's on these readings).
     pub certified: bool,
 }
 
@@ -433,6 +440,8 @@ struct BatchCorrelations<'a> {
     rc: &'a [Vec<f64>],
     /// The readings' residual correlations with each other.
     cbb: &'a DMatrix<f64>,
+    /// Each reading's inflation κ_b.
+    kappas: &'a [f64],
 }
 
 /// One batch's readings as an update sees them.
@@ -458,6 +467,8 @@ struct BatchConditioning {
     cond: Vec<Vec<(usize, f64)>>,
     /// The innovations' covariance V_η and the readings' residual correlations with each other.
     innovations: Option<(DMatrix<f64>, DMatrix<f64>)>,
+    /// Each reading's inflation κ_b of its innovation variance.
+    kappas: Vec<f64>,
 }
 
 /// A new clone as a column of L_new over [z; η] (sparse: (row, coefficient)), with the clone.
@@ -476,6 +487,8 @@ struct ClonePool {
     corr: DMatrix<f64>,
     /// Posterior mean of each clone, K × components.
     mean: DMatrix<f64>,
+    /// The readings whose clones were dropped (conservative assimilation only).
+    revisits: Option<Revisits<Arc<Weights>>>,
 }
 
 /// Buffers reused across updates so that a step allocates (almost) nothing.
@@ -634,7 +647,7 @@ impl Estimator {
             }
             _ => None,
         };
-        Ok(Estimator {
+        let mut estimator = Estimator {
             state_scale: (0..nk).map(|c| ss.p_inf[(c, c)].sqrt()).collect(),
             ss,
             nk,
@@ -655,7 +668,12 @@ impl Estimator {
             grid,
             model,
             config,
-        })
+        };
+        if config.assimilation == Assimilation::Conservative {
+            let reach = estimator.coefficient_reach();
+            estimator.clones.revisits = Some(Revisits::new(reach));
+        }
+        Ok(estimator)
     }
 
     pub fn grid(&self) -> &Grid {
@@ -832,6 +850,7 @@ impl Estimator {
             rc,
             cond,
             innovations,
+            kappas,
         } = self.condition_batch(&readings);
         let v_eta = innovations.as_ref().map(|(v, _)| v);
         let uz = self.clone_reading_covariance(&readings, &cond);
@@ -856,13 +875,14 @@ impl Estimator {
         let xm = MatRef::from_column_major_slice(x.as_slice(), m, nc);
         let u = MatRef::from_column_major_slice(&scratch.u, n, m);
         matmul(self.mean.as_mut(), Accum::Add, u, xm, 1.0, par);
-        self.log_readings(&readings, &cond);
+        self.log_readings(&readings, &cond, &kappas);
         if let Some((v_eta, cbb)) = &innovations {
             let context = BatchCorrelations {
                 cond: &cond,
                 rc: &rc,
                 cbb,
                 rho: readings.rho,
+                kappas: &kappas,
             };
             self.roll_clones(
                 batch,
@@ -956,12 +976,20 @@ impl Estimator {
         } else {
             vec![Vec::new(); m]
         };
-        let innovations =
-            conservative.then(|| self.innovation_covariance(batch, weights, &cond, &rc, rho_gr));
+        let mut kappas = Vec::new();
+        let innovations = conservative.then(|| {
+            let (mut v, cbb) = self.innovation_covariance(batch, weights, &cond, &rc, rho_gr);
+            kappas = self.inflations(readings, &cond, &v);
+            for (b, kappa) in kappas.iter().enumerate() {
+                v[(b, b)] *= kappa;
+            }
+            (v, cbb)
+        });
         BatchConditioning {
             rc,
             cond,
             innovations,
+            kappas,
         }
     }
 
@@ -1261,7 +1289,12 @@ impl Estimator {
 
     /// Appends the batch's readings, with the logged clones each was regressed on, to the
     /// conditioning log when one is kept ([`Estimator::record_conditioning`]).
-    fn log_readings(&mut self, readings: &Readings<'_>, cond: &[Vec<(usize, f64)>]) {
+    fn log_readings(
+        &mut self,
+        readings: &Readings<'_>,
+        cond: &[Vec<(usize, f64)>],
+        kappas: &[f64],
+    ) {
         let big_n = self.grid.len();
         if let Some(log) = &mut self.log {
             let batch_index = log.batches;
@@ -1278,6 +1311,7 @@ impl Estimator {
                     weights: readings.weights[b].clone(),
                     rho: column(readings.rho, b, big_n).to_vec(),
                     parents,
+                    kappa: kappas[b],
                 });
             }
         }
@@ -1451,14 +1485,135 @@ impl Estimator {
             .collect()
     }
 
+    /// κ_b for each reading of a batch: [`innovation_inflation`], raised by [`revisits::inflation`]
+    /// for the readings whose clones are gone that it repeats (server/docs/estimator.md, "Places
+    /// read again after their clones are gone"). `v_eta` is the batch's innovation covariance
+    /// before inflation.
+    ///
+    /// A remembered reading p counts by ρ², ρ = Cov(η_b, e_p)/√(Var η_b · Var η_p): the part of
+    /// its residual that b's own conditioning leaves in b's innovation. Readings farther than b's
+    /// nearest conditioning clone are screened by it (for ν = 1/2 the residual at a place is
+    /// Markov in time).
+    fn inflations(
+        &self,
+        readings: &Readings<'_>,
+        cond: &[Vec<(usize, f64)>],
+        v_eta: &DMatrix<f64>,
+    ) -> Vec<f64> {
+        let kappa = innovation_inflation(&self.model.spatial);
+        let (batch, weights) = (readings.batch, readings.weights);
+        let Some(revisits) = &self.clones.revisits else {
+            return vec![kappa; batch.len()];
+        };
+        let s2 = self.model.temporal.variance();
+        let big_n = self.grid.len();
+        (0..batch.len())
+            .map(|b| {
+                let r = batch[b].position;
+                let var_b = v_eta[(b, b)] / s2;
+                if var_b <= CLONE_MIN_CORRELATION {
+                    return kappa;
+                }
+                let screened = cond[b]
+                    .iter()
+                    .map(|&(j, _)| {
+                        crate::model::kernel::distance(self.clones.members[j].position, r)
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                let rho_b = column(readings.rho, b, big_n);
+                let n = revisits.repetitions(r, screened, |p| {
+                    let at_p = (p.position, &*p.weights);
+                    let mut cov = self.time_correlation(self.time - p.time)
+                        * self.residual_correlation((r, &weights[b]), at_p, (rho_b, &[]));
+                    for &(j, a) in &cond[b] {
+                        let c = &self.clones.members[j];
+                        cov -= a
+                            * self.time_correlation(c.time - p.time)
+                            * self.residual_correlation(
+                                (c.position, &c.weights),
+                                at_p,
+                                (&c.rho, &[]),
+                            );
+                    }
+                    (cov / (var_b * p.innovation).sqrt()).clamp(-1.0, 1.0)
+                });
+                revisits::inflation(kappa, n)
+            })
+            .collect()
+    }
+
+    /// How far apart two readings' residuals can still be correlated ([`coefficient_reach`]),
+    /// sampled over a few places and directions around the grid point nearest the domain's
+    /// centre, out to two grid spacings.
+    fn coefficient_reach(&self) -> f64 {
+        let pts = self.grid.points();
+        let domain = self.grid.domain();
+        let ([x0, y0], [w, h]) = (domain.origin(), domain.size());
+        let mut near = Vec::new();
+        self.grid
+            .nearest([x0 + 0.5 * w, y0 + 0.5 * h], 1, &mut near);
+        let Some(&centre) = near.first() else {
+            return coefficient_reach(Vec::new());
+        };
+        let p0 = pts[centre];
+        self.grid.nearest(p0, 2, &mut near);
+        let Some(&next) = near.get(1) else {
+            return coefficient_reach(Vec::new());
+        };
+        let spacing = crate::model::kernel::distance(p0, pts[next]);
+        let bases = [[0.5, 0.5], [0.2, 0.35], [0.05, 0.1]]
+            .map(|[fx, fy]| [p0[0] + fx * spacing, p0[1] + fy * spacing]);
+        let steps = [
+            1.0 / 32.0,
+            1.0 / 16.0,
+            1.0 / 8.0,
+            0.25,
+            0.375,
+            0.5,
+            0.75,
+            1.0,
+            1.5,
+            2.0,
+        ];
+        let mut pairs: Vec<([f64; 2], [f64; 2], f64)> = Vec::new();
+        for base in bases {
+            for k in 0..8 {
+                let angle = std::f64::consts::PI * k as f64 / 8.0;
+                for step in steps {
+                    let d = step * spacing;
+                    let q = [base[0] + d * angle.cos(), base[1] + d * angle.sin()];
+                    if domain.contains(base) && domain.contains(q) {
+                        pairs.push((base, q, d));
+                    }
+                }
+            }
+        }
+        let positions: Vec<[f64; 2]> = pairs.iter().flat_map(|&(b, q, _)| [b, q]).collect();
+        let mut weights = vec![Weights::default(); positions.len()];
+        self.kriging_weights(positions.iter().copied(), &mut weights, &mut near);
+        let samples = pairs
+            .iter()
+            .zip(weights.chunks_exact(2))
+            .filter_map(|(&(b, q, d), w)| {
+                let c = |x: ([f64; 2], &Weights), y: ([f64; 2], &Weights)| {
+                    self.residual_correlation(x, y, (&[], &[]))
+                };
+                let (cb, cq) = (c((b, &w[0]), (b, &w[0])), c((q, &w[1]), (q, &w[1])));
+                (cb > CLONE_MIN_CORRELATION && cq > CLONE_MIN_CORRELATION)
+                    .then(|| (d, c((b, &w[0]), (q, &w[1])) / (cb * cq).sqrt()))
+            })
+            .collect();
+        coefficient_reach(samples)
+    }
+
     /// k_T(τ)/σ²: the temporal correlation.
     fn time_correlation(&self, tau: f64) -> f64 {
         let t = &self.model.temporal;
         t.covariance(tau) / t.variance()
     }
 
-    /// Prior covariance of the innovations η_b = e_b − Σ_j a_bj z_j of one batch (m × m), with
-    /// each variance multiplied by [`innovation_inflation`], and the readings' residual
+    /// Prior covariance of the innovations η_b = e_b − Σ_j a_bj z_j of one batch (m × m), before
+    /// each variance is multiplied by its κ_b ([`Estimator::inflations`]), and the readings' residual
     /// correlations c(r_b, r_b') (m × m) that it starts from.
     fn innovation_covariance(
         &self,
@@ -1500,7 +1655,7 @@ impl Estimator {
             s2 * v
         });
         for b in 0..m {
-            v[(b, b)] = innovation_inflation(&self.model.spatial) * v[(b, b)].max(0.0);
+            v[(b, b)] = v[(b, b)].max(0.0);
         }
         (v, cbb)
     }
@@ -1524,7 +1679,7 @@ impl Estimator {
     ) {
         let m = batch.len();
         let k = self.clones.members.len();
-        let (columns, origin) = self.new_clone_columns(batch, weights, context);
+        let (columns, origin) = self.new_clone_columns(batch, weights, context, v_eta);
         // The new clones' prior correlations: readings with readings (same time), readings with
         // old clones (computed this step), old with old (kept).
         let kn = columns.len();
@@ -1546,12 +1701,41 @@ impl Estimator {
         let cov = self.rolled_clone_covariance(&columns, v_eta, &y);
         let mean = self.rolled_clone_mean(&columns, &ql, x);
         let cross = self.rolled_clone_cross(&columns, &y, g);
+        let mut revisits = self.clones.revisits.take();
+        if let Some(revisits) = &mut revisits {
+            // The readings and older clones that did not make the new set.
+            let mut kept = vec![false; k + m];
+            for o in &origin {
+                kept[match *o {
+                    Ok(b) => k + b,
+                    Err(j) => j,
+                }] = true;
+            }
+            for (j, c) in self.clones.members.iter().enumerate() {
+                if !kept[j] {
+                    revisits.record(c.position, c.time, c.innovation, c.weights.clone());
+                }
+            }
+            let s2 = self.model.temporal.variance();
+            for (b, meas) in batch.iter().enumerate() {
+                if !kept[k + b] && context.cbb[(b, b)] > CLONE_MIN_CORRELATION {
+                    let innovation = v_eta[(b, b)] / (context.kappas[b] * s2);
+                    revisits.record(
+                        meas.position,
+                        self.time,
+                        innovation,
+                        Arc::new(weights[b].clone()),
+                    );
+                }
+            }
+        }
         self.clones = ClonePool {
             members: columns.into_iter().map(|(_, c)| c).collect(),
             cross,
             cov,
             corr,
             mean,
+            revisits,
         };
     }
 
@@ -1564,6 +1748,7 @@ impl Estimator {
         batch: &[Measurement],
         weights: &[Weights],
         context: &BatchCorrelations<'_>,
+        v_eta: &DMatrix<f64>,
     ) -> (Vec<CloneColumn>, Vec<std::result::Result<usize, usize>>) {
         let m = batch.len();
         let k = self.clones.members.len();
@@ -1583,9 +1768,11 @@ impl Estimator {
                 col,
                 ResidualClone {
                     position: batch[b].position,
-                    weights: weights[b].clone(),
+                    weights: Arc::new(weights[b].clone()),
                     time: self.time,
                     self_corr,
+                    innovation: v_eta[(b, b)]
+                        / (context.kappas[b] * self.model.temporal.variance()),
                     rho: column(context.rho, b, self.grid.len()).to_vec(),
                     logged: self.log.as_ref().map(|l| l.readings.len() - m + b),
                 },
@@ -2145,10 +2332,10 @@ impl Estimator {
             }
             x = y.into_iter().map(|v| v / norm).collect();
         }
-        // The certificate: (κ − 1) I − S̃ ≻ 0, by a Cholesky factorisation.
+        // The certificate: diag(κ_b − 1) − S̃ ≻ 0, by a Cholesky factorisation.
         for b in 0..m {
             for c in 0..m {
-                s[(b, c)] = if b == c { kappa - 1.0 } else { 0.0 } - s[(b, c)];
+                s[(b, c)] = if b == c { readings[b].kappa - 1.0 } else { 0.0 } - s[(b, c)];
             }
         }
         let certified = m == 0 || s.llt(Side::Lower).is_ok();

@@ -6,6 +6,8 @@
 //!   (math.md §1, §4).
 //! - [`estimator`]: the spatiotemporal GP as a Kalman filter in the field basis (math.md §3), built
 //!   from a kernel and a grid.
+//! - `revisits`: the conservative filter's memory of readings whose residual clones it dropped, so
+//!   that a place read again pays for the repetition (server/docs/estimator.md).
 //! - [`tiles`]: the same filter over a large regular grid, cut into tiles with halos whose memory
 //!   grows with the area.
 //!
@@ -15,4 +17,5 @@ pub mod clarity;
 pub mod estimator;
 pub mod grid;
 pub mod kernel;
+mod revisits;
 pub mod tiles;
