@@ -1507,6 +1507,7 @@ impl Estimator {
         };
         let s2 = self.model.temporal.variance();
         let big_n = self.grid.len();
+        let reach = revisits.reach();
         (0..batch.len())
             .map(|b| {
                 let r = batch[b].position;
@@ -1527,6 +1528,10 @@ impl Estimator {
                         * self.residual_correlation((r, &weights[b]), at_p, (rho_b, &[]));
                     for &(j, a) in &cond[b] {
                         let c = &self.clones.members[j];
+                        if crate::model::kernel::distance(c.position, p.position) >= reach {
+                            // Their residuals are uncorrelated to within the reach's threshold.
+                            continue;
+                        }
                         cov -= a
                             * self.time_correlation(c.time - p.time)
                             * self.residual_correlation(

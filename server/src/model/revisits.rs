@@ -9,6 +9,7 @@
 //! inflated by [`inflation`] for the earlier readings it repeats.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use crate::model::kernel::distance;
 
@@ -66,15 +67,19 @@ pub(crate) struct Remembered<W> {
     pub(crate) weights: W,
 }
 
+/// The remembered readings a new one's correlation is computed with; farther ones count in full.
+pub(crate) const EXACT_CANDIDATES: usize = 8;
+
 /// The readings whose clones were dropped, in buckets of the reach so that a look-up reads
-/// 3 × 3 buckets.
+/// 3 × 3 buckets. The buckets are shared between copies (the fixed-lag buffer refreshes one
+/// every few steps) and copied on write, one bucket at a time.
 #[derive(Debug, Clone)]
 pub(crate) struct Revisits<W> {
     reach: f64,
-    buckets: HashMap<(i64, i64), Vec<Remembered<W>>>,
+    buckets: HashMap<(i64, i64), Arc<Vec<Remembered<W>>>>,
 }
 
-impl<W> Revisits<W> {
+impl<W: Clone> Revisits<W> {
     /// `reach`: the distance from which two readings' residuals are no longer correlated enough
     /// to count ([`coefficient_reach`]).
     pub(crate) fn new(reach: f64) -> Self {
@@ -82,6 +87,11 @@ impl<W> Revisits<W> {
             reach,
             buckets: HashMap::new(),
         }
+    }
+
+    /// The distance from which two readings' residuals no longer count as correlated.
+    pub(crate) fn reach(&self) -> f64 {
+        self.reach
     }
 
     fn key(&self, r: [f64; 2]) -> (i64, i64) {
@@ -95,7 +105,7 @@ impl<W> Revisits<W> {
     pub(crate) fn record(&mut self, position: [f64; 2], time: f64, innovation: f64, weights: W) {
         if self.reach > 0.0 && innovation > 0.0 {
             let key = self.key(position);
-            self.buckets.entry(key).or_default().push(Remembered {
+            Arc::make_mut(self.buckets.entry(key).or_default()).push(Remembered {
                 position,
                 time,
                 innovation,
@@ -106,7 +116,9 @@ impl<W> Revisits<W> {
 
     /// n for a new reading at `r`: Σ ρ_p² over the remembered readings p within the reach and
     /// closer than `screened_from`, with `rho` the correlation of the new reading's innovation
-    /// with each (clamped to [−1, 1]).
+    /// with each (clamped to [−1, 1]). `rho` is asked of the [`EXACT_CANDIDATES`] nearest only;
+    /// each farther one counts as a full repetition (ρ² ≤ 1), so that a place read very often
+    /// costs a bounded look-up and is never undercounted.
     pub(crate) fn repetitions(
         &self,
         r: [f64; 2],
@@ -118,26 +130,39 @@ impl<W> Revisits<W> {
             return 0.0;
         }
         let (i, j) = self.key(r);
-        let mut n = 0.0;
+        let mut near: Vec<(f64, &Remembered<W>)> = Vec::new();
         for di in -1..=1 {
             for dj in -1..=1 {
-                for p in self.buckets.get(&(i + di, j + dj)).into_iter().flatten() {
-                    if distance(p.position, r) < reach {
-                        let c = rho(p).clamp(-1.0, 1.0);
-                        if c.is_finite() {
-                            n += c * c;
-                        }
+                for p in self
+                    .buckets
+                    .get(&(i + di, j + dj))
+                    .into_iter()
+                    .flat_map(|b| b.iter())
+                {
+                    let d = distance(p.position, r);
+                    if d < reach {
+                        near.push((d, p));
                     }
                 }
             }
         }
-        n
+        let exact = near.len().min(EXACT_CANDIDATES);
+        if near.len() > exact {
+            near.select_nth_unstable_by(exact, |a, b| a.0.total_cmp(&b.0));
+        }
+        let counted: f64 = near[..exact]
+            .iter()
+            .map(|(_, p)| rho(p).clamp(-1.0, 1.0))
+            .filter(|c| c.is_finite())
+            .map(|c| c * c)
+            .sum();
+        counted + (near.len() - exact) as f64
     }
 
     /// Readings remembered.
     #[cfg(test)]
     fn len(&self) -> usize {
-        self.buckets.values().map(Vec::len).sum()
+        self.buckets.values().map(|b| b.len()).sum()
     }
 }
 
@@ -197,5 +222,32 @@ mod tests {
         // Across a bucket border, within reach; nothing beyond it.
         assert_eq!(v.repetitions([1000.0, 900.5], f64::INFINITY, |_| 1.0), 1.0);
         assert_eq!(v.repetitions([3000.0, 3000.0], f64::INFINITY, |_| 1.0), 0.0);
+    }
+
+    #[test]
+    fn past_the_nearest_candidates_each_reading_counts_in_full() {
+        let mut v = Revisits::new(100.0);
+        for k in 0..EXACT_CANDIDATES + 3 {
+            v.record([1000.0 + k as f64, 1000.0], 0.0, 0.1, k);
+        }
+        let mut asked = Vec::new();
+        let n = v.repetitions([1000.0, 1000.0], f64::INFINITY, |p| {
+            asked.push(p.weights);
+            0.5
+        });
+        asked.sort();
+        // The nearest are asked; the three farthest count as 1 each.
+        assert_eq!(asked, (0..EXACT_CANDIDATES).collect::<Vec<_>>());
+        assert!(
+            (n - (0.25 * EXACT_CANDIDATES as f64 + 3.0)).abs() < 1e-12,
+            "{n}"
+        );
+        // A copy shares the buckets until one of them is written.
+        let mut copy = v.clone();
+        copy.record([1000.0, 1000.0], 0.0, 0.1, 99);
+        assert_eq!(
+            (v.len(), copy.len()),
+            (EXACT_CANDIDATES + 3, EXACT_CANDIDATES + 4)
+        );
     }
 }
