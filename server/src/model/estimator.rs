@@ -596,6 +596,18 @@ fn copy_mat(to: &mut Mat<f64>, from: &Mat<f64>) {
 impl Estimator {
     /// A filter at time `t0` in its prior state.
     pub fn new(grid: Grid, model: FieldModel, config: EstimatorConfig, t0: f64) -> Result<Self> {
+        Self::with_reach(grid, model, config, t0, None)
+    }
+
+    /// [`Estimator::new`], with the revisits' reach (`Estimator::coefficient_reach`) given when it
+    /// is known from another filter on a grid of the same spacing, as the tiles' are.
+    pub(crate) fn with_reach(
+        grid: Grid,
+        model: FieldModel,
+        config: EstimatorConfig,
+        t0: f64,
+        reach: Option<f64>,
+    ) -> Result<Self> {
         model.validate()?;
         finite("t0", t0)?;
         if let Kriging::Local { neighbours } = config.kriging
@@ -670,7 +682,7 @@ impl Estimator {
             config,
         };
         if config.assimilation == Assimilation::Conservative {
-            let reach = estimator.coefficient_reach();
+            let reach = reach.unwrap_or_else(|| estimator.coefficient_reach());
             estimator.clones.revisits = Some(Revisits::new(reach));
         }
         Ok(estimator)
@@ -678,6 +690,11 @@ impl Estimator {
 
     pub fn grid(&self) -> &Grid {
         &self.grid
+    }
+
+    /// The revisits' reach (conservative assimilation only).
+    pub(crate) fn revisit_reach(&self) -> Option<f64> {
+        self.clones.revisits.as_ref().map(Revisits::reach)
     }
 
     pub fn model(&self) -> &FieldModel {

@@ -146,10 +146,19 @@ impl TiledEstimator {
                 budget: config.memory_budget,
             });
         }
+        // Every window has the grid's spacing, so the revisits' reach of the largest holds for all.
+        let reach = match ranges.iter().max_by_key(|(w, _)| w.len()) {
+            Some(&(largest, _)) => {
+                Estimator::new(window_grid(&grid, shape, largest)?, model, config, t0)?
+                    .revisit_reach()
+            }
+            None => None,
+        };
         let tiles = ranges
             .into_par_iter()
             .map(|(window, interior)| {
-                let filter = Estimator::new(window_grid(&grid, shape, window)?, model, config, t0)?;
+                let window_grid = window_grid(&grid, shape, window)?;
+                let filter = Estimator::with_reach(window_grid, model, config, t0, reach)?;
                 Ok(Tile {
                     filter,
                     window,
