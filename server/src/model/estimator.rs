@@ -440,8 +440,8 @@ struct BatchCorrelations<'a> {
     rc: &'a [Vec<f64>],
     /// The readings' residual correlations with each other.
     cbb: &'a DMatrix<f64>,
-    /// Each reading's inflation κ_b.
-    kappas: &'a [f64],
+    /// Each reading's Var η_b/σ², before inflation.
+    innovation: &'a [f64],
 }
 
 /// One batch's readings as an update sees them.
@@ -469,6 +469,8 @@ struct BatchConditioning {
     innovations: Option<(DMatrix<f64>, DMatrix<f64>)>,
     /// Each reading's inflation κ_b of its innovation variance.
     kappas: Vec<f64>,
+    /// Each reading's Var η_b/σ², before inflation.
+    innovation: Vec<f64>,
 }
 
 /// A new clone as a column of L_new over [z; η] (sparse: (row, coefficient)), with the clone.
@@ -868,6 +870,7 @@ impl Estimator {
             cond,
             innovations,
             kappas,
+            innovation,
         } = self.condition_batch(&readings);
         let v_eta = innovations.as_ref().map(|(v, _)| v);
         let uz = self.clone_reading_covariance(&readings, &cond);
@@ -899,7 +902,7 @@ impl Estimator {
                 rc: &rc,
                 cbb,
                 rho: readings.rho,
-                kappas: &kappas,
+                innovation: &innovation,
             };
             self.roll_clones(
                 batch,
@@ -993,10 +996,12 @@ impl Estimator {
         } else {
             vec![Vec::new(); m]
         };
-        let mut kappas = Vec::new();
+        let (mut kappas, mut innovation) = (Vec::new(), Vec::new());
         let innovations = conservative.then(|| {
             let (mut v, cbb) = self.innovation_covariance(batch, weights, &cond, &rc, rho_gr);
-            kappas = self.inflations(readings, &cond, &v);
+            let s2 = self.model.temporal.variance();
+            innovation = (0..m).map(|b| v[(b, b)] / s2).collect();
+            kappas = self.inflations(readings, &cond, &innovation);
             for (b, kappa) in kappas.iter().enumerate() {
                 v[(b, b)] *= kappa;
             }
@@ -1007,6 +1012,7 @@ impl Estimator {
             cond,
             innovations,
             kappas,
+            innovation,
         }
     }
 
@@ -1504,8 +1510,8 @@ impl Estimator {
 
     /// κ_b for each reading of a batch: [`innovation_inflation`], raised by [`revisits::inflation`]
     /// for the readings whose clones are gone that it repeats (server/docs/estimator.md, "Places
-    /// read again after their clones are gone"). `v_eta` is the batch's innovation covariance
-    /// before inflation.
+    /// read again after their clones are gone"). `innovation`: each reading's Var η_b/σ² before
+    /// inflation.
     ///
     /// A remembered reading p counts by ρ², ρ = Cov(η_b, e_p)/√(Var η_b · Var η_p): the part of
     /// its residual that b's own conditioning leaves in b's innovation. Readings farther than b's
@@ -1515,20 +1521,19 @@ impl Estimator {
         &self,
         readings: &Readings<'_>,
         cond: &[Vec<(usize, f64)>],
-        v_eta: &DMatrix<f64>,
+        innovation: &[f64],
     ) -> Vec<f64> {
         let kappa = innovation_inflation(&self.model.spatial);
         let (batch, weights) = (readings.batch, readings.weights);
         let Some(revisits) = &self.clones.revisits else {
             return vec![kappa; batch.len()];
         };
-        let s2 = self.model.temporal.variance();
         let big_n = self.grid.len();
         let reach = revisits.reach();
         (0..batch.len())
             .map(|b| {
                 let r = batch[b].position;
-                let var_b = v_eta[(b, b)] / s2;
+                let var_b = innovation[b];
                 if var_b <= CLONE_MIN_CORRELATION {
                     return kappa;
                 }
@@ -1701,7 +1706,7 @@ impl Estimator {
     ) {
         let m = batch.len();
         let k = self.clones.members.len();
-        let (columns, origin) = self.new_clone_columns(batch, weights, context, v_eta);
+        let (columns, origin) = self.new_clone_columns(batch, weights, context);
         // The new clones' prior correlations: readings with readings (same time), readings with
         // old clones (computed this step), old with old (kept).
         let kn = columns.len();
@@ -1738,14 +1743,12 @@ impl Estimator {
                     revisits.record(c.position, c.time, c.innovation, c.weights.clone());
                 }
             }
-            let s2 = self.model.temporal.variance();
             for (b, meas) in batch.iter().enumerate() {
                 if !kept[k + b] && context.cbb[(b, b)] > CLONE_MIN_CORRELATION {
-                    let innovation = v_eta[(b, b)] / (context.kappas[b] * s2);
                     revisits.record(
                         meas.position,
                         self.time,
-                        innovation,
+                        context.innovation[b],
                         Arc::new(weights[b].clone()),
                     );
                 }
@@ -1770,7 +1773,6 @@ impl Estimator {
         batch: &[Measurement],
         weights: &[Weights],
         context: &BatchCorrelations<'_>,
-        v_eta: &DMatrix<f64>,
     ) -> (Vec<CloneColumn>, Vec<std::result::Result<usize, usize>>) {
         let m = batch.len();
         let k = self.clones.members.len();
@@ -1793,8 +1795,7 @@ impl Estimator {
                     weights: Arc::new(weights[b].clone()),
                     time: self.time,
                     self_corr,
-                    innovation: v_eta[(b, b)]
-                        / (context.kappas[b] * self.model.temporal.variance()),
+                    innovation: context.innovation[b],
                     rho: column(context.rho, b, self.grid.len()).to_vec(),
                     logged: self.log.as_ref().map(|l| l.readings.len() - m + b),
                 },

@@ -20,27 +20,22 @@ const NEGLIGIBLE_COEFFICIENT: f64 = 0.05;
 /// From sampled (distance m, residual correlation coefficient) pairs: the distance from which
 /// every sample is negligible, so that readings farther apart never count as repetitions (the
 /// largest distance sampled if none is).
-pub(crate) fn coefficient_reach(samples: Vec<(f64, f64)>) -> f64 {
-    let far = samples
+pub(crate) fn coefficient_reach(mut samples: Vec<(f64, f64)>) -> f64 {
+    samples.retain(|(d, _)| d.is_finite());
+    samples.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // A NaN coefficient counts as correlated.
+    let Some(last) = samples
         .iter()
-        .filter(|(d, _)| d.is_finite())
-        .map(|&(d, _)| d)
-        .fold(0.0, f64::max);
-    samples
+        .rposition(|(_, c)| c.is_nan() || c.abs() >= NEGLIGIBLE_COEFFICIENT)
+    else {
+        return 0.0;
+    };
+    let d = samples[last].0;
+    samples[last..]
         .iter()
-        .filter(|(d, c)| d.is_finite() && (c.is_nan() || c.abs() >= NEGLIGIBLE_COEFFICIENT))
-        .map(|&(d, _)| d)
-        .fold(None, |acc: Option<f64>, d| {
-            Some(acc.map_or(d, |a| a.max(d)))
-        })
-        .map_or(0.0, |last| {
-            // The next sampled distance beyond the last one that is not negligible.
-            samples
-                .iter()
-                .map(|&(d, _)| d)
-                .filter(|&d| d > last)
-                .fold(far, f64::min)
-        })
+        .map(|s| s.0)
+        .find(|&x| x > d)
+        .unwrap_or(d)
 }
 
 /// κ_b for a reading that repeats n earlier readings whose clones are gone: κ while n is small,
