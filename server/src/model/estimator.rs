@@ -286,6 +286,10 @@ const NEGATIVE_VARIANCE_TOLERANCE: f64 = 1e-9;
 /// carries nothing to condition on.
 const CLONE_MIN_CORRELATION: f64 = 1e-12;
 
+/// Revisits: a conditioning clone whose regression coefficient is below this is left out of a
+/// reading's innovation correlation with a remembered reading.
+const NEGLIGIBLE_REGRESSION: f64 = 0.05;
+
 /// Conservative assimilation: how many of the nearest clones a reading's residual is conditioned on.
 const CONDITIONING_SET: usize = 4;
 
@@ -1550,8 +1554,12 @@ impl Estimator {
                         * self.residual_correlation((r, &weights[b]), at_p, (rho_b, &[]));
                     for &(j, a) in &cond[b] {
                         let c = &self.clones.members[j];
-                        if crate::model::kernel::distance(c.position, p.position) >= reach {
-                            // Their residuals are uncorrelated to within the reach's threshold.
+                        if a.abs() < NEGLIGIBLE_REGRESSION
+                            || crate::model::kernel::distance(c.position, p.position) >= reach
+                        {
+                            // A term of a few percent at most: the clone explains little of the
+                            // reading, or their residuals are uncorrelated to within the reach's
+                            // threshold.
                             continue;
                         }
                         cov -= a
