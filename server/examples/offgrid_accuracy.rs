@@ -6,9 +6,11 @@
 //!
 //! `cargo run --release -p clarity-server --example offgrid_accuracy [METHOD] [mission]`: `mission`
 //! flies the whole 2 h thesis mission (10 drones, 14 400 readings; the dense oracle then needs
-//! about 5 GB and some minutes) instead of the three short flights.
+//! about 5 GB and some minutes) instead of the three short flights; `trail` flies drones one
+//! behind the other on one line, 30, 120 or 300 s apart (server/docs/estimator.md, "Places read
+//! again after their clones are gone").
 //!
-//! `... offgrid_accuracy certificate [mission]`: instead of comparing, checks on the same flights
+//! `... offgrid_accuracy certificate [mission|trail]`: instead of comparing, checks on the same flights
 //! whether the conservative assimilation's model of the residuals dominates the truth
 //! ([`Estimator::conditioning_certificate`]; server/docs/estimator.md, "When the default is
 //! provably conservative"). For the whole mission it needs about 3.5 GB and some minutes.

@@ -386,7 +386,8 @@ proptest! {
 fn drones_in_trail_past_the_clone_pool_never_get_more_clarity_than_exact() {
     // Six drones 15 steps apart: the 32 clones hold about five steps of six drones' readings, so
     // each drone reaches a place after the clone of the reading ahead of it there is gone. Without
-    // the revisits' inflation the default was 36 % below exact on such a flight (estimator.md).
+    // the revisits the default fell 3.8 % below exact here (36 % on the thesis grid's ten-drone
+    // trail, estimator.md).
     let model = rough();
     let flights = trajectories(Flight::Trail(15), 6, 80, 5);
     let queries = query_points(6, 40);
