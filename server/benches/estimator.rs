@@ -10,6 +10,9 @@ use clarity_server::thesis::{self, AGENTS, HEIGHT_M, SAMPLE_PERIOD_S, SPEED_M_S,
 use criterion::{Criterion, criterion_group, criterion_main};
 use faer::Par;
 
+/// The mission time the full step cycles over after the warm-up (s).
+const CYCLE_S: f64 = 600.0;
+
 fn thesis(nu: Matern, kriging: Kriging, par: Par) -> Estimator {
     Estimator::new(
         thesis::grid(),
@@ -72,36 +75,58 @@ fn bench(c: &mut Criterion) {
     for (name, nu, kriging, par) in configs {
         let mut g = c.benchmark_group(name);
         g.sample_size(20);
-        let mut est = thesis(nu, kriging, par);
-        // Warm the filter up with 30 min of data, so it is not in its prior state.
-        let mut t = 0.0;
+        let mut warm = thesis(nu, kriging, par);
+        // Warm the filter up with 30 min of data, so it is not in its prior state. Each function
+        // starts from this state, so that none measures what an earlier one left behind (the
+        // same batch assimilated thousands of times, or hours of prediction).
+        let mut t_warm = 0.0;
         for _ in 0..360 {
-            t += SAMPLE_PERIOD_S;
-            est.assimilate(t, &batch(t)).unwrap();
+            t_warm += SAMPLE_PERIOD_S;
+            warm.assimilate(t_warm, &batch(t_warm)).unwrap();
         }
+        let (mut est, mut t) = (warm.clone(), t_warm);
         g.bench_function("predict 5 s", |b| {
             b.iter(|| {
                 t += SAMPLE_PERIOD_S;
                 est.predict_to(t).unwrap();
             })
         });
-        let mut clarity = vec![0.0; est.grid().len()];
+        let mut clarity = vec![0.0; warm.grid().len()];
         g.bench_function("clarity map", |b| {
-            b.iter(|| est.clarity_map_into(black_box(&mut clarity)).unwrap())
+            b.iter(|| warm.clarity_map_into(black_box(&mut clarity)).unwrap())
         });
+        // One batch at one time, assimilated again and again: restarted as often as the full step.
+        let (mut est, t) = (warm.clone(), t_warm + SAMPLE_PERIOD_S);
+        let mut repeats = 0.0;
         g.bench_function("assimilate 10", |b| {
             let m = batch(t);
-            b.iter(|| est.assimilate(t, black_box(&m)).unwrap())
+            b.iter(|| {
+                repeats += SAMPLE_PERIOD_S;
+                if repeats > CYCLE_S {
+                    est.clone_from(&warm);
+                    repeats = 0.0;
+                }
+                est.assimilate(t, black_box(&m)).unwrap()
+            })
         });
+        // The steps of minutes 30-40, over and over: the filter's cost grows with the readings it
+        // remembers (the revisits), so a bench that ran on for as long as criterion chose would
+        // measure a later mission time on a faster machine. The restart copies into kept buffers
+        // (0.7-1.1 ms once every 120 steps).
+        let (mut est, mut t) = (warm.clone(), t_warm);
         g.bench_function("full step", |b| {
             b.iter(|| {
+                if t >= t_warm + CYCLE_S {
+                    est.clone_from(&warm);
+                    t = t_warm;
+                }
                 t += SAMPLE_PERIOD_S;
                 est.assimilate(t, &batch(t)).unwrap();
                 est.clarity_map_into(&mut clarity).unwrap();
             })
         });
         // The server's fixed-lag buffer refreshes a kept copy every 4 steps (server/src/mission/lag.rs).
-        let mut copy = est.clone();
+        let mut copy = warm.clone();
         g.bench_function("refresh a kept copy", |b| {
             b.iter(|| copy.clone_from(black_box(&est)))
         });

@@ -262,7 +262,7 @@ const FOLD_CONDITION: f64 = 1e3;
 const JITTER_PER_POINT: f64 = 1e-10;
 
 /// Columns of pending rank-m updates collected before they are added to Ẽ in one pass.
-const PENDING_RANK: usize = 40;
+const PENDING_RANK: usize = 80;
 
 /// Conservative assimilation: the variance of each reading's innovation η (its kriging residual
 /// less what the residuals of the nearest earlier readings predict) is multiplied by this, to
@@ -2478,25 +2478,37 @@ struct RegularTable {
     ny: usize,
     /// ρ at offset (di, dj): table[dj nx + di].
     table: Vec<f64>,
+    /// The table's rows mirrored about di = 0: ρ at offset (k − (nx − 1), dj) at
+    /// mirrored[dj (2nx − 1) + k], so that the correlations of one grid row with a point are one
+    /// contiguous slice (a vectorised loop in [`GridCorrelation::times_weights`]).
+    mirrored: Vec<f64>,
     /// (ix, iy) of each grid index, to avoid divisions in the hot loops.
     coords: Vec<(usize, usize)>,
 }
 
 impl GridCorrelation {
     fn new(grid: &Grid, spatial: &SpatialKernel) -> Self {
-        let regular = grid.regular_shape().map(|g| RegularTable {
-            nx: g.nx,
-            ny: g.ny,
-            table: (0..g.ny)
+        let regular = grid.regular_shape().map(|g| {
+            let table: Vec<f64> = (0..g.ny)
                 .flat_map(|dj| {
                     (0..g.nx).map(move |di| {
                         spatial.correlation_at((di as f64 * g.dx).hypot(dj as f64 * g.dy))
                     })
                 })
-                .collect(),
-            coords: (0..g.ny)
-                .flat_map(|j| (0..g.nx).map(move |i| (i, j)))
-                .collect(),
+                .collect();
+            let mirrored = table
+                .chunks_exact(g.nx)
+                .flat_map(|row| (0..2 * g.nx - 1).map(|k| row[k.abs_diff(g.nx - 1)]))
+                .collect();
+            RegularTable {
+                nx: g.nx,
+                ny: g.ny,
+                table,
+                mirrored,
+                coords: (0..g.ny)
+                    .flat_map(|j| (0..g.nx).map(move |i| (i, j)))
+                    .collect(),
+            }
         });
         GridCorrelation {
             regular,
@@ -2523,13 +2535,14 @@ impl GridCorrelation {
         out.fill(0.0);
         match &self.regular {
             Some(t) => {
+                let width = 2 * t.nx - 1;
                 for &(a, wa) in &w.entries {
                     let (ax, ay) = t.coords[a];
-                    for iy in 0..t.ny {
-                        let row = &t.table[iy.abs_diff(ay) * t.nx..][..t.nx];
-                        let dst = &mut out[iy * t.nx..][..t.nx];
-                        for (ix, d) in dst.iter_mut().enumerate() {
-                            *d += wa * row[ix.abs_diff(ax)];
+                    for (iy, dst) in out.chunks_exact_mut(t.nx).enumerate() {
+                        // ρ(i, a) for the row's i = (ix, iy): offset ix − ax, at k = ix − ax + nx − 1.
+                        let row = &t.mirrored[iy.abs_diff(ay) * width + (t.nx - 1 - ax)..][..t.nx];
+                        for (d, r) in dst.iter_mut().zip(row) {
+                            *d += wa * r;
                         }
                     }
                 }
