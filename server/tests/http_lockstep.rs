@@ -10,15 +10,17 @@ use std::time::{Duration, Instant};
 
 use clarity_server::mission::step::{Reading, assimilate_batch};
 use clarity_server::model::estimator::{Assimilation, Estimator, EstimatorConfig, FieldModel};
+use clarity_server::model::filter::Filter;
 use clarity_server::model::grid::{Domain, Grid};
 use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+use clarity_server::model::tiles::TileLayout;
 use http_support::{AgentClient, Server, floats, line_plan, spec};
 use serde_json::{Value, json};
 
 const DT: f64 = 5.0;
 
 /// The estimator of `http_support::spec`, in process.
-fn reference_estimator() -> Estimator {
+fn reference_estimator() -> Filter {
     let model = FieldModel::new(
         TemporalKernel::new(Matern::Half, 2.0, 600.0).unwrap(),
         SpatialKernel::new(SpatialShape::Matern12, 300.0).unwrap(),
@@ -27,7 +29,9 @@ fn reference_estimator() -> Estimator {
     )
     .unwrap();
     let grid = Grid::regular(Domain::new(0.0, 0.0, 1000.0, 800.0).unwrap(), 100.0, 100.0).unwrap();
-    Estimator::new(grid, model, EstimatorConfig::default(), 0.0).unwrap()
+    Estimator::new(grid, model, EstimatorConfig::default(), 0.0)
+        .unwrap()
+        .into()
 }
 
 /// Agent `i`'s reading at step `k` (time t_k), deterministic and inside the domain.
@@ -76,8 +80,33 @@ fn fly(agent: AgentClient, steps: u64) -> Vec<Value> {
 
 #[test]
 fn the_clarity_map_after_lockstep_steps_equals_the_in_process_runner_bit_for_bit() {
+    lockstep_maps_equal(spec(20.0), reference_estimator());
+}
+
+#[test]
+fn a_tiled_mission_serves_the_maps_of_its_tiled_filter_bit_for_bit() {
+    // 10 × 8 nodes in tiles of 4 × 3 with a 150 m halo: 3 × 3 tiles, the last ones narrower.
+    let mut tiled = spec(20.0);
+    tiled["tiles"] = json!({"nodes_x": 4, "nodes_y": 3, "halo_m": 150.0});
+    let dense = reference_estimator();
+    let layout = TileLayout::new([4, 3], 150.0).unwrap();
+    let reference = Filter::new(
+        dense.grid().clone(),
+        *dense.model(),
+        EstimatorConfig::default(),
+        0.0,
+        Some(layout),
+    )
+    .unwrap();
+    assert!(matches!(reference, Filter::Tiled(ref t) if t.tile_count() == 9));
+    lockstep_maps_equal(tiled, reference);
+}
+
+/// Three scripted agents fly six lockstep steps of a mission of `spec`; every step's clarity, and
+/// the served maps after them, equal those of `est` fed the same readings as the headless runner.
+fn lockstep_maps_equal(spec: Value, mut est: Filter) {
     let server = Server::start(&[]);
-    let id = server.mission(&spec(20.0));
+    let id = server.mission(&spec);
     let agents: Vec<AgentClient> = (0..3).map(|_| server.agent(id)).collect();
     let steps = 6;
     let handles: Vec<_> = agents
@@ -88,7 +117,6 @@ fn the_clarity_map_after_lockstep_steps_equals_the_in_process_runner_bit_for_bit
     let states: Vec<Vec<Value>> = handles.into_iter().map(|h| h.join().unwrap()).collect();
 
     // The runner's loop: predict to t_{k+1}, then the step's readings in one canonical batch.
-    let mut est = reference_estimator();
     for k in 0..steps {
         let t = (k + 1) as f64 * DT;
         let mut batch: Vec<Reading> = (0..3u32)
@@ -104,12 +132,17 @@ fn the_clarity_map_after_lockstep_steps_equals_the_in_process_runner_bit_for_bit
         }
         let visits: Vec<[f64; 2]> = serde_json::from_value(s["visits"].clone()).unwrap();
         assert_eq!(visits, batch.iter().map(|r| r.position).collect::<Vec<_>>());
-        assert_eq!(floats(&s["clarity"]), est.clarity_map(), "step {}", k + 1);
+        assert_eq!(
+            floats(&s["clarity"]),
+            est.clarity_map().unwrap(),
+            "step {}",
+            k + 1
+        );
     }
     let map = server.get(&format!("/api/missions/{id}/maps/clarity")).ok();
     assert_eq!(map["step"], steps);
     let served = floats(&map["values"]);
-    let expected = est.clarity_map();
+    let expected = est.clarity_map().unwrap();
     assert!(
         served
             .iter()
@@ -154,7 +187,7 @@ fn readings_inside_a_step_are_assimilated_at_their_times_then_predicted_to_the_s
     let mut batch: Vec<Reading> = readings.iter().map(|r| as_reading(0, *r)).collect();
     assimilate_batch(&mut est, &mut batch).unwrap();
     est.predict_to(DT).unwrap();
-    assert_eq!(floats(&s["clarity"]), est.clarity_map());
+    assert_eq!(floats(&s["clarity"]), est.clarity_map().unwrap());
 }
 
 #[test]
@@ -264,7 +297,7 @@ fn duplicate_and_out_of_order_batches_change_nothing() {
         .collect();
     assimilate_batch(&mut est, &mut batch).unwrap();
     est.predict_to(DT).unwrap();
-    assert_eq!(floats(&s1["clarity"]), est.clarity_map());
+    assert_eq!(floats(&s1["clarity"]), est.clarity_map().unwrap());
     // After the step, duplicates are still duplicates; a new reading of the closed step is late
     // but within the horizon (server/src/mission/lag.rs): accepted for the next step, which assimilates
     // it at its own time; one at the horizon (time 0) is too late.
@@ -275,7 +308,7 @@ fn duplicate_and_out_of_order_batches_change_nothing() {
     a.measure(None, &[(21, 0.0, [1.0, 1.0], [0.0, 0.0])])
         .refused(422, Some("readings[0].time"));
     let map = server.get(&format!("/api/missions/{id}/maps/clarity")).ok();
-    assert_eq!(floats(&map["values"]), est.clarity_map());
+    assert_eq!(floats(&map["values"]), est.clarity_map().unwrap());
 }
 
 #[test]
@@ -456,7 +489,7 @@ fn an_exact_mission_over_its_memory_budget_refuses_steps_and_goes_on_from_its_la
             memory_budget: budget,
             ..EstimatorConfig::default()
         };
-        Estimator::new(est.grid().clone(), *est.model(), config, 0.0).unwrap()
+        Filter::from(Estimator::new(est.grid().clone(), *est.model(), config, 0.0).unwrap())
     };
     // Off-grid positions, a new one each step (cell centres are at 50 + 100 i).
     let position = |k: u64| {
@@ -490,7 +523,7 @@ fn an_exact_mission_over_its_memory_budget_refuses_steps_and_goes_on_from_its_la
         let mut batch = vec![as_reading(0, (k, t, p, values))];
         let refused = assimilate_batch(&mut reference, &mut batch).is_err();
         reference.predict_to(t).unwrap();
-        let expected = reference.clarity_map();
+        let expected = reference.clarity_map().unwrap();
         assert!(
             clarity
                 .iter()

@@ -2,10 +2,11 @@
 
 use clarity_server::mission::step::{Reading, assimilate_batch};
 use clarity_server::model::estimator::{Estimator, EstimatorConfig, FieldModel, Measurement};
+use clarity_server::model::filter::Filter;
 use clarity_server::model::grid::{Domain, Grid};
 use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
-fn estimator() -> Estimator {
+fn estimator() -> Filter {
     let model = FieldModel::new(
         TemporalKernel::new(Matern::Half, 2.0, 600.0).unwrap(),
         SpatialKernel::new(SpatialShape::Matern12, 300.0).unwrap(),
@@ -14,7 +15,9 @@ fn estimator() -> Estimator {
     )
     .unwrap();
     let grid = Grid::regular(Domain::from_size(1_000.0, 800.0).unwrap(), 100.0, 100.0).unwrap();
-    Estimator::new(grid, model, EstimatorConfig::default(), 0.0).unwrap()
+    Estimator::new(grid, model, EstimatorConfig::default(), 0.0)
+        .unwrap()
+        .into()
 }
 
 fn readings() -> Vec<Reading> {
@@ -45,7 +48,7 @@ fn arrival_order_does_not_change_a_bit_and_each_time_is_one_update() {
     shuffled.reverse();
     shuffled.swap(1, 5);
     assimilate_batch(&mut b, &mut shuffled).unwrap();
-    assert_eq!(a.clarity_map(), b.clarity_map());
+    assert_eq!(a.clarity_map().unwrap(), b.clarity_map().unwrap());
     assert_eq!(a.mean_map(0).unwrap(), b.mean_map(0).unwrap());
 
     // The reference: per distinct time, one update with the readings in (agent, sequence) order.
@@ -62,7 +65,7 @@ fn arrival_order_does_not_change_a_bit_and_each_time_is_one_update() {
     };
     c.assimilate(5.0, &take(5.0)).unwrap();
     c.assimilate(10.0, &take(10.0)).unwrap();
-    assert_eq!(a.clarity_map(), c.clarity_map());
+    assert_eq!(a.clarity_map().unwrap(), c.clarity_map().unwrap());
     assert_eq!(a.mean_map(1).unwrap(), c.mean_map(1).unwrap());
     assert_eq!(a.time(), 10.0);
 }
@@ -70,10 +73,10 @@ fn arrival_order_does_not_change_a_bit_and_each_time_is_one_update() {
 #[test]
 fn a_non_finite_time_is_refused_before_anything_changes() {
     let mut a = estimator();
-    let before = a.clarity_map();
+    let before = a.clarity_map().unwrap();
     let mut batch = readings();
     batch[4].time = f64::NAN;
     assert!(assimilate_batch(&mut a, &mut batch).is_err());
-    assert_eq!(a.clarity_map(), before);
+    assert_eq!(a.clarity_map().unwrap(), before);
     assert_eq!(a.time(), 0.0);
 }

@@ -14,8 +14,9 @@ use std::fmt;
 use clarity_server::ModelError;
 use clarity_server::api::{FieldError, GridInfo, MissionSpec};
 use clarity_server::model::estimator::{
-    Assimilation, DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig, Measurement,
+    Assimilation, DEFAULT_MEMORY_BUDGET, EstimatorConfig, Measurement,
 };
+use clarity_server::model::filter::Filter;
 use clarity_server::model::grid::Domain;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -300,14 +301,24 @@ pub fn estimate(
     let grid = spec.grid(DEFAULT_MEMORY_BUDGET)?;
     let rows = parse_readings(csv, spec.model.components)?;
     let config = EstimatorConfig::for_model(&spec.model, method);
-    let mut est = Estimator::new(grid, spec.model, config, 0.0).map_err(EstimateError::Filter)?;
+    // The spec's tiles, as its mission ran; the exact GP is one filter over every position.
+    let tiles = match method {
+        Assimilation::Exact => None,
+        _ => spec
+            .tiles
+            .map(|t| t.layout())
+            .transpose()
+            .map_err(EstimateError::Filter)?,
+    };
+    let mut est =
+        Filter::new(grid, spec.model, config, 0.0, tiles).map_err(EstimateError::Filter)?;
     assimilate_rows(&mut est, &rows)?;
     posterior_of(&est, method)
 }
 
 /// Assimilates `rows` (in non-decreasing time) batch by batch: each group of equal times in one
 /// update. A refused reading names its line, and the column of the coordinate that is off.
-pub fn assimilate_rows(est: &mut Estimator, rows: &[ReadingRow]) -> Result<(), CsvError> {
+pub fn assimilate_rows(est: &mut Filter, rows: &[ReadingRow]) -> Result<(), CsvError> {
     let names = header(est.model().components);
     if let Some(first) = rows.first()
         && first.time < est.time()
@@ -361,7 +372,7 @@ fn off_axis(domain: &Domain, p: [f64; 2]) -> usize {
 }
 
 /// The posterior of `est` now, as written by `clarity-sim estimate`.
-pub fn posterior_of(est: &Estimator, method: Assimilation) -> Result<Posterior, EstimateError> {
+pub fn posterior_of(est: &Filter, method: Assimilation) -> Result<Posterior, EstimateError> {
     let grid = est.grid();
     let grid_info = GridInfo::of(grid).ok_or(EstimateError::IrregularGrid)?;
     let mean = (0..est.model().components)
@@ -373,8 +384,8 @@ pub fn posterior_of(est: &Estimator, method: Assimilation) -> Result<Posterior, 
         method,
         grid: grid_info,
         mean,
-        variance: est.variance_map(),
-        clarity: est.clarity_map(),
+        variance: est.variance_map().map_err(EstimateError::Filter)?,
+        clarity: est.clarity_map().map_err(EstimateError::Filter)?,
     })
 }
 

@@ -32,7 +32,8 @@ use clarity_server::mission::plan::Plan;
 use clarity_server::mission::step::{
     Arbiter, ClarityStats, Reading, filter_step, mean_squared_error,
 };
-use clarity_server::model::estimator::{Estimator, EstimatorConfig, FieldModel};
+use clarity_server::model::estimator::{EstimatorConfig, FieldModel};
+use clarity_server::model::filter::Filter;
 use clarity_server::model::grid::Grid;
 use nalgebra::Vector2;
 use rayon::prelude::*;
@@ -755,7 +756,7 @@ struct HeadlessRun<'a> {
     grid: Grid,
     wind: Box<dyn WindField>,
     region: SafeRegion,
-    estimator: Estimator,
+    estimator: Filter,
     agents: Vec<FleetAgent>,
     arbiter: Arbiter,
     /// The ergodic visit history; recorded and given to the controllers only with `use_history`
@@ -795,11 +796,13 @@ impl<'a> HeadlessRun<'a> {
         let grid = scenario.grid()?;
         let wind = scenario.wind(options.duration, options.seed)?;
         let region = safe_region(scenario)?;
-        let estimator = Estimator::new(
+        let tiles = scenario.tiles.map(|t| t.layout()).transpose()?;
+        let estimator = Filter::new(
             grid.clone(),
             scenario.model,
             EstimatorConfig::for_model(&scenario.model, scenario.assimilation),
             0.0,
+            tiles,
         )?;
         let agents: Vec<FleetAgent> = start_positions(scenario, n)
             .into_iter()

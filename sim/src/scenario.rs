@@ -15,7 +15,7 @@ use crate::wind::{GriddedWind, WindDataset, WindError, WindField, blizzard_1996_
 use clarity_server::ModelError;
 use clarity_server::api::{
     ClockSpec, GridSpacing, MissionSpec, NoFlyZone, Placement, SafetySpec, SimulationSource,
-    TargetSpec,
+    TargetSpec, TilesSpec,
 };
 use clarity_server::model::estimator::{Assimilation, FieldModel};
 use clarity_server::model::grid::{Domain, Grid};
@@ -323,6 +323,8 @@ pub struct Scenario {
     pub kernel_source: String,
     /// How the filter assimilates readings off the grid (the mission spec's `assimilation`).
     pub assimilation: Assimilation,
+    /// The filter's tiles (the mission spec's `tiles`); none: one dense filter.
+    pub tiles: Option<TilesSpec>,
 }
 
 /// The thesis mission's field model (σ = 2.11 m/s, ℓ_t = 183 min, ℓ_s = 1.61 km, σ_m = 0.5 m/s):
@@ -361,6 +363,7 @@ impl Scenario {
             },
             kernel_source: "thesis Ch. 5.2.5".into(),
             assimilation: Assimilation::default(),
+            tiles: None,
         }
     }
 
@@ -555,6 +558,7 @@ impl Scenario {
             clock,
             duration_s: Some(self.duration),
             assimilation: self.assimilation,
+            tiles: self.tiles,
         }
     }
 
@@ -596,6 +600,7 @@ impl Scenario {
         s.zones = spec.safety.no_fly.clone();
         s.kernel_source = "the mission's".into();
         s.assimilation = spec.assimilation;
+        s.tiles = spec.tiles;
         Ok((s, source.seed))
     }
 }

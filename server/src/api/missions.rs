@@ -2,11 +2,12 @@
 //! source), its validation, and the mission's view and status.
 
 use crate::error::ModelError;
-use crate::model::estimator::Assimilation;
 use crate::model::estimator::FieldModel;
+use crate::model::estimator::{Assimilation, EstimatorConfig};
 use crate::model::grid::DomainSpec;
 use crate::model::grid::Grid;
-use crate::model::grid::{Domain, cell_count};
+use crate::model::grid::{Domain, RegularGrid, cell_count};
+use crate::model::tiles::{TileLayout, tile_extent, tiled_covariance_bytes};
 use serde::Deserialize;
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -30,6 +31,36 @@ pub struct GeoReference {
 pub struct GridSpacing {
     pub dx_m: f64,
     pub dy_m: f64,
+}
+
+/// Most points of a tiled grid: [`Grid::regular`]'s.
+const MAX_TILED_POINTS: f64 = 1e8;
+
+/// Bytes of one map value at one grid point (a map of f64): the maps of a step are the clarity, the
+/// variance and one mean per component.
+const MAP_BYTES_PER_POINT: u128 = 8;
+
+/// The grid cut into tiles with halos, each its own dense filter, for a domain too large for one
+/// (server/docs/estimator.md, "Large domains"): memory grows with the area instead of its square,
+/// and the map stays at least as uncertain as the dense filter's.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TilesSpec {
+    /// Grid nodes of a tile's interior along x.
+    pub nodes_x: usize,
+    /// Grid nodes of a tile's interior along y.
+    pub nodes_y: usize,
+    /// How far around its interior a tile still takes readings (m). One spatial length scale
+    /// keeps the map within 0.1 % of the dense filter on average; memory per area is least with
+    /// interiors two halos wide.
+    pub halo_m: f64,
+}
+
+impl TilesSpec {
+    /// The estimator's layout of these tiles.
+    pub fn layout(&self) -> Result<TileLayout, ModelError> {
+        TileLayout::new([self.nodes_x, self.nodes_y], self.halo_m)
+    }
 }
 
 /// A rectangle of the domain with its own target clarity.
@@ -289,6 +320,9 @@ pub struct MissionSpec {
     #[serde(default)]
     #[schema(default = "conservative")]
     pub assimilation: Assimilation,
+    /// Cut the grid into tiles (large domains); none: one dense filter over the whole grid.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tiles: Option<TilesSpec>,
 }
 
 impl MissionSpec {
@@ -303,6 +337,7 @@ impl MissionSpec {
         self.check_source()?;
         self.check_clock()?;
         self.check_duration()?;
+        self.check_tiles()?;
         Ok(domain)
     }
 
@@ -480,6 +515,21 @@ impl MissionSpec {
         Ok(())
     }
 
+    /// `tiles`: a valid layout, and an assimilation that can be tiled.
+    fn check_tiles(&self) -> Result<(), FieldError> {
+        if let Some(tiles) = &self.tiles {
+            tiles.layout().map_err(|e| FieldError::model("tiles", &e))?;
+            if self.assimilation == Assimilation::Exact {
+                return Err(FieldError::new(
+                    "tiles",
+                    "the exact assimilation keeps every measured position in one filter: it \
+                     cannot be tiled (use conservative or white)",
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// The number of steps of the mission, if it has a duration (validated spec).
     pub fn steps(&self) -> Option<u64> {
         self.duration_s
@@ -492,38 +542,97 @@ impl MissionSpec {
     pub fn grid(&self, budget: u64) -> Result<Grid, FieldError> {
         let domain = Domain::try_from(self.domain).map_err(|e| FieldError::model("domain", &e))?;
         let [w, h] = domain.size();
-        let points = cell_count(w, self.grid.dx_m) * cell_count(h, self.grid.dy_m);
+        let cells = [cell_count(w, self.grid.dx_m), cell_count(h, self.grid.dy_m)];
+        match &self.tiles {
+            None => self.check_dense_budget(cells, budget)?,
+            // Over Grid::regular's most points the grid is refused below, unallocated.
+            Some(tiles) if cells[0] * cells[1] <= MAX_TILED_POINTS => {
+                let shape = RegularGrid {
+                    nx: cells[0] as usize,
+                    ny: cells[1] as usize,
+                    dx: w / cells[0],
+                    dy: h / cells[1],
+                };
+                self.check_tiled_budget(shape, tiles, budget)?
+            }
+            Some(_) => {}
+        }
+        Grid::regular(domain, self.grid.dx_m, self.grid.dy_m)
+            .map_err(|e| FieldError::model("grid", &e))
+    }
+
+    /// One dense filter over `cells` (nx, ny): its copies' n × n covariances within `budget`.
+    fn check_dense_budget(&self, [nx, ny]: [f64; 2], budget: u64) -> Result<(), FieldError> {
+        let points = nx * ny;
         let states = self.model.temporal.order();
         let n = points * states as f64;
         let copies = crate::mission::lag::FILTER_COPIES;
         let bytes = n * n * 8.0 * copies as f64;
-        if bytes > budget as f64 {
-            // Exact in u128 while 8 c n² fits it; past that (n ≥ 2^61) to three digits.
-            let message = if n < 2f64.powi(61) {
-                let n = n as u128;
-                let e = ModelError::OverMemoryBudget {
-                    points: points as u128,
-                    states,
-                    bytes_needed: crate::mission::lag::filter_bytes(n),
-                    budget,
-                };
-                format!(
-                    "{e} (the filter and the {} copies kept for late readings)",
-                    copies - 1
-                )
-            } else {
-                format!(
-                    "a grid of {points:.2e} points with {states} temporal states each needs \
-                     {bytes:.2e} bytes of covariance, over the memory budget of {budget} bytes"
-                )
-            };
-            return Err(FieldError::new(
-                "grid",
-                format!("{message}; {}", self.what_fits(budget, points, states)),
-            ));
+        if bytes <= budget as f64 {
+            return Ok(());
         }
-        Grid::regular(domain, self.grid.dx_m, self.grid.dy_m)
-            .map_err(|e| FieldError::model("grid", &e))
+        // Exact in u128 while 8 c n² fits it; past that (n ≥ 2^61) to three digits.
+        let message = if n < 2f64.powi(61) {
+            let n = n as u128;
+            let e = ModelError::OverMemoryBudget {
+                points: points as u128,
+                states,
+                bytes_needed: crate::mission::lag::filter_bytes(n),
+                budget,
+            };
+            format!(
+                "{e} (the filter and the {} copies kept for late readings)",
+                copies - 1
+            )
+        } else {
+            format!(
+                "a grid of {points:.2e} points with {states} temporal states each needs \
+                 {bytes:.2e} bytes of covariance, over the memory budget of {budget} bytes"
+            )
+        };
+        Err(FieldError::new(
+            "grid",
+            format!(
+                "{message}; {}, or cut the grid into tiles (`tiles`), whose memory grows with \
+                 the area",
+                self.what_fits(budget, points, states)
+            ),
+        ))
+    }
+
+    /// Tiles over a regular grid of `shape`: every copy's tile covariances, and one set of maps
+    /// ([`MAP_BYTES_PER_POINT`] a point), within `budget`.
+    fn check_tiled_budget(
+        &self,
+        shape: RegularGrid,
+        tiles: &TilesSpec,
+        budget: u64,
+    ) -> Result<(), FieldError> {
+        let layout = tiles.layout().map_err(|e| FieldError::model("tiles", &e))?;
+        let config = EstimatorConfig::for_model(&self.model, self.assimilation);
+        let copies = u128::from(crate::mission::lag::FILTER_COPIES);
+        let points = (shape.nx * shape.ny) as u128;
+        let maps = points * MAP_BYTES_PER_POINT * (2 + self.model.components as u128);
+        let bytes = copies * tiled_covariance_bytes(shape, layout, &self.model, &config) + maps;
+        if bytes <= u128::from(budget) {
+            return Ok(());
+        }
+        let (count, [wx, wy]) = tile_extent(shape, layout);
+        // (t + 2h)⁴ / t² per area is least at t = 2h.
+        let best = |d: f64| ((2.0 * tiles.halo_m / d).ceil() as usize).max(1);
+        Err(FieldError::new(
+            "grid",
+            format!(
+                "{count} tiles of up to {wx} × {wy} nodes (interior and halo) with {} temporal \
+                 states need {bytes} bytes (the filter and the {} copies kept for late readings, \
+                 and the maps), over the memory budget of {budget} bytes; interiors of {} × {} \
+                 nodes need least for this halo, a narrower halo or a coarser grid less",
+                self.model.temporal.order(),
+                copies - 1,
+                best(shape.dx),
+                best(shape.dy),
+            ),
+        ))
     }
 
     /// What a refused grid's budget does hold: at most P points of `states` temporal states, and

@@ -187,6 +187,7 @@ pub(crate) mod tests_support {
             clock: ClockSpec::Lockstep { deadline_s: 5.0 },
             duration_s: Some(100.0),
             assimilation: Assimilation::default(),
+            tiles: None,
         }
     }
 
@@ -406,6 +407,48 @@ mod tests {
         spec.grid.dx_m *= 0.9;
         spec.grid.dy_m *= 0.9;
         assert!(spec.grid(1 << 30).is_err(), "{} points fit", grid.len());
+    }
+
+    #[test]
+    fn a_domain_too_large_for_one_filter_fits_in_tiles_that_the_budget_counts() {
+        // 100 × 100 km at 250 m: 160 000 points.
+        let mut spec = example_spec();
+        spec.domain.width_m = 1e5;
+        spec.domain.height_m = 1e5;
+        spec.grid.dx_m = 250.0;
+        spec.grid.dy_m = 250.0;
+        spec.safety.no_fly.clear();
+        spec.target.regions.clear();
+        spec.validate().unwrap();
+        let dense = spec.grid(16 << 30).unwrap_err();
+        assert!(dense.message.contains("tiles"), "{}", dense.message);
+        spec.tiles = Some(TilesSpec {
+            nodes_x: 14,
+            nodes_y: 14,
+            halo_m: 1610.0,
+        });
+        spec.validate().unwrap();
+        let grid = spec.grid(16 << 30).expect("tiles fit 16 GiB");
+        assert_eq!(grid.len(), 160_000);
+        // 2 GiB holds neither; the refusal says which interiors need least for this halo.
+        let e = spec.grid(2 << 30).unwrap_err();
+        assert_eq!(e.field, "grid");
+        assert!(
+            e.message.contains("841 tiles of up to 28 × 28 nodes")
+                && e.message.contains("interiors of 13 × 13 nodes need least"),
+            "{}",
+            e.message
+        );
+        // The exact assimilation is one filter over every position: not tiled.
+        spec.assimilation = Assimilation::Exact;
+        assert_eq!(spec.validate().unwrap_err().field, "tiles");
+        spec.assimilation = Assimilation::Conservative;
+        spec.tiles = Some(TilesSpec {
+            nodes_x: 0,
+            nodes_y: 14,
+            halo_m: 1610.0,
+        });
+        assert_eq!(spec.validate().unwrap_err().field, "tiles.nodes");
     }
 
     #[test]

@@ -19,7 +19,8 @@ use crate::api::{MissionSpec, StepEvent};
 use crate::error::ModelError;
 use crate::mission::lag::{FILTER_COPIES, FixedLag};
 use crate::mission::step::refusal_message;
-use crate::model::estimator::{DEFAULT_MEMORY_BUDGET, Estimator, EstimatorConfig};
+use crate::model::estimator::{DEFAULT_MEMORY_BUDGET, EstimatorConfig};
+use crate::model::filter::Filter;
 
 use super::error::{ApiError, ApiResult};
 use super::fleet::Fleet;
@@ -168,7 +169,7 @@ pub struct App {
 pub struct MissionHandle {
     pub id: u64,
     core: Mutex<MissionCore>,
-    pub estimator: Arc<Mutex<Estimator>>,
+    pub estimator: Arc<Mutex<Filter>>,
     /// Kept copies of the filter for late readings; taken only by the step job, before the
     /// estimator.
     lag: Arc<Mutex<FixedLag>>,
@@ -417,7 +418,12 @@ impl App {
             memory_budget: self.config.mission_budget / FILTER_COPIES,
             ..EstimatorConfig::for_model(&spec.model, spec.assimilation)
         };
-        let est = Estimator::new(grid.clone(), spec.model, config, 0.0)
+        let tiles = spec
+            .tiles
+            .map(|t| t.layout())
+            .transpose()
+            .map_err(|e| ApiError::invalid("tiles", e.to_string()))?;
+        let est = Filter::new(grid.clone(), spec.model, config, 0.0, tiles)
             .map_err(|e| ApiError::invalid("grid", e.to_string()))?;
         let maps = maps_of(&est, 0, 0.0, Vec::new(), 0.0)
             .map_err(|e| ApiError::internal(e.to_string()))?;
@@ -673,7 +679,7 @@ pub enum StepError {
 /// finite and positive, a mean that is not finite) are an error, never published: a covariance that
 /// stopped being positive definite must not show as clarity 1.
 fn maps_of(
-    est: &Estimator,
+    est: &Filter,
     step: u64,
     time_s: f64,
     visits: Vec<[f64; 2]>,
@@ -735,7 +741,7 @@ fn step_failure(mission: u64, step: u64, error: &dyn std::fmt::Display) -> Strin
 /// `refused` set, so the step closes on the last good state and the mission goes on. `Err` only
 /// when no valid maps can be given at all (see [`maps_of`]).
 pub fn run_step(
-    estimator: &Mutex<Estimator>,
+    estimator: &Mutex<Filter>,
     lag: &Mutex<FixedLag>,
     job: StepJob,
 ) -> Result<StepMaps, StepError> {
@@ -849,10 +855,10 @@ mod tests {
         let grid = spec.grid(1 << 30).unwrap();
         let filter = || {
             let config = EstimatorConfig::for_model(&spec.model, spec.assimilation);
-            Mutex::new(Estimator::new(grid.clone(), spec.model, config, 0.0).unwrap())
+            Mutex::new(Filter::new(grid.clone(), spec.model, config, 0.0, None).unwrap())
         };
         let (est, twin) = (filter(), filter());
-        let lag = |e: &Mutex<Estimator>| Mutex::new(FixedLag::new(&e.lock().unwrap(), 0));
+        let lag = |e: &Mutex<Filter>| Mutex::new(FixedLag::new(&e.lock().unwrap(), 0));
         let (est_lag, twin_lag) = (lag(&est), lag(&twin));
         let job = |step: u64, batch: Vec<Reading>| StepJob {
             step,

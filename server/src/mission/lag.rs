@@ -15,7 +15,7 @@
 use std::collections::VecDeque;
 
 use crate::mission::step::{Reading, StepRefused, filter_step};
-use crate::model::estimator::Estimator;
+use crate::model::filter::Filter;
 
 /// Steps between two kept copies of the filter.
 pub const CHECKPOINT_PERIOD: u64 = 4;
@@ -40,7 +40,7 @@ pub fn horizon_step(k: u64) -> u64 {
 struct Kept {
     step: u64,
     time: f64,
-    filter: Estimator,
+    filter: Filter,
 }
 
 /// A step the filter went through since the oldest copy: its time and its readings, in the
@@ -69,7 +69,7 @@ pub struct FixedLag {
 
 impl FixedLag {
     /// The buffer of a filter at `step` (its time is the filter's).
-    pub fn new(filter: &Estimator, step: u64) -> Self {
+    pub fn new(filter: &Filter, step: u64) -> Self {
         Self {
             kept: VecDeque::from([Kept {
                 step,
@@ -94,7 +94,7 @@ impl FixedLag {
     /// times by the replay described in the module docs.
     pub fn step(
         &mut self,
-        live: &mut Estimator,
+        live: &mut Filter,
         step: u64,
         time: f64,
         readings: Vec<Reading>,
@@ -139,7 +139,7 @@ impl FixedLag {
     /// refreshed on the way.
     fn replay(
         &mut self,
-        live: &mut Estimator,
+        live: &mut Filter,
         from: usize,
         late: &mut Vec<Reading>,
         refusals: &mut Vec<StepRefused>,
@@ -172,7 +172,7 @@ impl FixedLag {
     }
 
     /// Keeps a copy of `live` at `step`, reusing the buffers of the copy it retires.
-    fn keep(&mut self, live: &Estimator, step: u64, time: f64) {
+    fn keep(&mut self, live: &Filter, step: u64, time: f64) {
         let horizon = horizon_step(step);
         let mut retired = None;
         while self.kept.front().is_some_and(|k| k.step < horizon) {
@@ -195,11 +195,11 @@ impl FixedLag {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::estimator::{Assimilation, EstimatorConfig, FieldModel};
+    use crate::model::estimator::{Assimilation, Estimator, EstimatorConfig, FieldModel};
     use crate::model::grid::{Domain, Grid};
     use crate::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
 
-    fn filter(assimilation: Assimilation, shape: SpatialShape) -> Estimator {
+    fn filter(assimilation: Assimilation, shape: SpatialShape) -> Filter {
         let grid =
             Grid::regular(Domain::new(0.0, 0.0, 800.0, 600.0).unwrap(), 100.0, 100.0).unwrap();
         let model = FieldModel {
@@ -209,7 +209,7 @@ mod tests {
             components: 1,
         };
         let config = EstimatorConfig::for_model(&model, assimilation);
-        Estimator::new(grid, model, config, 0.0).unwrap()
+        Estimator::new(grid, model, config, 0.0).unwrap().into()
     }
 
     /// Agent `a`'s reading `k` (every 5 s, off the grid, a value that varies).
@@ -227,7 +227,7 @@ mod tests {
         }
     }
 
-    fn bits(e: &Estimator) -> Vec<u64> {
+    fn bits(e: &Filter) -> Vec<u64> {
         let mut v = vec![0.0; e.grid().len()];
         e.variance_map_into(&mut v).unwrap();
         let mut out: Vec<u64> = v.iter().map(|x| x.to_bits()).collect();
@@ -240,7 +240,7 @@ mod tests {
         (assimilation, shape): (Assimilation, SpatialShape),
         delay: &[(u32, u64)],
         by: u64,
-    ) -> (Estimator, usize) {
+    ) -> (Filter, usize) {
         let mut live = filter(assimilation, shape);
         let mut lag = FixedLag::new(&live, 0);
         let mut late = 0;

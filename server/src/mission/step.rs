@@ -14,7 +14,8 @@
 
 use crate::error::{ModelError, Result};
 use crate::mission::plan::{Conflict, Plan};
-use crate::model::estimator::{Estimator, Measurement};
+use crate::model::estimator::Measurement;
+use crate::model::filter::Filter;
 use serde::{Deserialize, Serialize};
 
 /// Puts readings in the one order every step assimilates them in: (time, agent, sequence).
@@ -60,7 +61,7 @@ pub const ASSIMILATION_BLOCK: usize = 64;
 /// time in turn and that time's readings go in updates of at most [`ASSIMILATION_BLOCK`]. On error the readings before the failing
 /// time have been assimilated; callers validate readings first (the estimator refuses bad ones
 /// without changing state, so a batch of valid readings never fails half way).
-pub fn assimilate_batch(estimator: &mut Estimator, batch: &mut [Reading]) -> Result<()> {
+pub fn assimilate_batch(estimator: &mut Filter, batch: &mut [Reading]) -> Result<()> {
     if let Some(r) = batch.iter().find(|r| !r.time.is_finite()) {
         return Err(ModelError::NotFinite {
             field: "reading.time",
@@ -119,11 +120,7 @@ pub fn refusal_message(refusals: &[StepRefused]) -> Option<String> {
 /// readings from the refused time on are dropped, the filter is still predicted to `time`, and the
 /// reasons come back (none when the whole step was taken).
 #[must_use = "a refused update must be counted or logged"]
-pub fn filter_step(
-    filter: &mut Estimator,
-    readings: &mut [Reading],
-    time: f64,
-) -> Vec<StepRefused> {
+pub fn filter_step(filter: &mut Filter, readings: &mut [Reading], time: f64) -> Vec<StepRefused> {
     let mut refused = Vec::new();
     if let Err(e) = assimilate_batch(filter, readings) {
         refused.push(StepRefused::Assimilation(e));

@@ -2475,7 +2475,6 @@ struct GridCorrelation {
 
 struct RegularTable {
     nx: usize,
-    ny: usize,
     /// ρ at offset (di, dj): table[dj nx + di].
     table: Vec<f64>,
     /// The table's rows mirrored about di = 0: ρ at offset (k − (nx − 1), dj) at
@@ -2502,7 +2501,6 @@ impl GridCorrelation {
                 .collect();
             RegularTable {
                 nx: g.nx,
-                ny: g.ny,
                 table,
                 mirrored,
                 coords: (0..g.ny)

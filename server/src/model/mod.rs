@@ -10,11 +10,13 @@
 //!   that a place read again pays for the repetition (server/docs/estimator.md).
 //! - [`tiles`]: the same filter over a large regular grid, cut into tiles with halos whose memory
 //!   grows with the area.
+//! - [`filter`]: a mission's filter, dense or tiled, behind one type.
 //!
 //! Nothing here knows of missions, agents or the wire: the mission layer and the agents call it.
 
 pub mod clarity;
 pub mod estimator;
+pub mod filter;
 pub mod grid;
 pub mod kernel;
 mod revisits;

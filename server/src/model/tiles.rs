@@ -107,10 +107,10 @@ impl Tile {
 
 /// The filter of a mission whose grid is cut into tiles with halos. A clone copies every tile, as
 /// the server's fixed-lag buffer copies a dense filter.
-#[derive(Clone)]
 pub struct TiledEstimator {
     grid: Grid,
     shape: RegularGrid,
+    model: FieldModel,
     layout: TileLayout,
     /// Row-major over the tiles, x fastest.
     tiles: Vec<Tile>,
@@ -132,20 +132,20 @@ impl TiledEstimator {
             field: "grid",
             reason: "tiles need a regular grid",
         })?;
-        let ranges = tile_ranges(shape, layout);
-        let points: usize = ranges.iter().map(|(w, _)| w.len()).sum();
-        let bytes: u128 = ranges
-            .iter()
-            .map(|(w, _)| covariance_bytes(w.len(), &model, &config))
-            .sum();
+        let bytes = tiled_covariance_bytes(shape, layout, &model, &config);
         if bytes > config.memory_budget as u128 {
+            let [xs, ys] = axis_ranges(shape, layout);
+            let width = |r: &[([usize; 2], [usize; 2])]| -> u128 {
+                r.iter().map(|(w, _)| (w[1] - w[0]) as u128).sum()
+            };
             return Err(ModelError::OverMemoryBudget {
-                points: points as u128,
+                points: width(&xs) * width(&ys),
                 states: model.temporal.order(),
                 bytes_needed: bytes,
                 budget: config.memory_budget,
             });
         }
+        let ranges = tile_ranges(shape, layout);
         // Every window has the grid's spacing, so the revisits' reach of the largest holds for all.
         let reach = match ranges.iter().max_by_key(|(w, _)| w.len()) {
             Some(&(largest, _)) => {
@@ -170,6 +170,7 @@ impl TiledEstimator {
             tiles_x: shape.nx.div_ceil(layout.tile[0]),
             grid,
             shape,
+            model,
             layout,
             tiles,
             time: t0,
@@ -178,6 +179,10 @@ impl TiledEstimator {
 
     pub fn grid(&self) -> &Grid {
         &self.grid
+    }
+
+    pub fn model(&self) -> &FieldModel {
+        &self.model
     }
 
     pub fn layout(&self) -> TileLayout {
@@ -215,8 +220,7 @@ impl TiledEstimator {
     /// reports more variance. The first such refusal is returned.
     pub fn assimilate(&mut self, t: f64, batch: &[Measurement]) -> Result<()> {
         check_time(t, self.time)?;
-        let components = self.tiles[0].filter.model().components;
-        check_batch(self.grid.domain(), components, batch)?;
+        check_batch(self.grid.domain(), self.model.components, batch)?;
         let cells: Vec<[f64; 2]> = batch
             .iter()
             .map(|m| self.cell_coordinates(m.position))
@@ -317,22 +321,90 @@ impl TiledEstimator {
     }
 }
 
+/// `clone_from` copies tile by tile into the buffers already held ([`Estimator`]'s own), as the
+/// fixed-lag buffer refreshes its kept copies.
+impl Clone for TiledEstimator {
+    fn clone(&self) -> Self {
+        TiledEstimator {
+            grid: self.grid.clone(),
+            shape: self.shape,
+            model: self.model,
+            layout: self.layout,
+            tiles: self.tiles.clone(),
+            tiles_x: self.tiles_x,
+            time: self.time,
+        }
+    }
+
+    fn clone_from(&mut self, source: &Self) {
+        if self.tiles.len() != source.tiles.len() || self.layout != source.layout {
+            *self = source.clone();
+            return;
+        }
+        self.tiles
+            .par_iter_mut()
+            .zip(&source.tiles)
+            .for_each(|(to, from)| to.filter.clone_from(&from.filter));
+        self.grid.clone_from(&source.grid);
+        self.time = source.time;
+    }
+}
+
 /// Each tile's (window, interior), row-major over the tiles, x fastest.
 fn tile_ranges(shape: RegularGrid, layout: TileLayout) -> Vec<(CellRange, CellRange)> {
-    let halo = |d: f64| (layout.halo_m / d * (1.0 - 1e-12)).ceil() as usize;
-    let (hx, hy) = (halo(shape.dx), halo(shape.dy));
-    let starts = |n: usize, step: usize| (0..n).step_by(step).map(move |a| [a, (a + step).min(n)]);
-    starts(shape.ny, layout.tile[1])
-        .flat_map(|j| {
-            starts(shape.nx, layout.tile[0]).map(move |i| {
-                let window = CellRange {
-                    i: [i[0].saturating_sub(hx), (i[1] + hx).min(shape.nx)],
-                    j: [j[0].saturating_sub(hy), (j[1] + hy).min(shape.ny)],
-                };
-                (window, CellRange { i, j })
-            })
+    let [xs, ys] = axis_ranges(shape, layout);
+    ys.iter()
+        .flat_map(|&(wj, j)| {
+            xs.iter()
+                .map(move |&(wi, i)| (CellRange { i: wi, j: wj }, CellRange { i, j }))
         })
         .collect()
+}
+
+/// Along x and along y: each tile's (window, interior) node range, the interiors `layout.tile`
+/// nodes wide and the windows wider by the halo on both sides, clipped at the grid's edge.
+fn axis_ranges(shape: RegularGrid, layout: TileLayout) -> [Vec<([usize; 2], [usize; 2])>; 2] {
+    let axis = |n: usize, step: usize, d: f64| {
+        let halo = (layout.halo_m / d * (1.0 - 1e-12)).ceil() as usize;
+        (0..n)
+            .step_by(step)
+            .map(|a| {
+                let i = [a, (a + step).min(n)];
+                ([i[0].saturating_sub(halo), (i[1] + halo).min(n)], i)
+            })
+            .collect()
+    };
+    [
+        axis(shape.nx, layout.tile[0], shape.dx),
+        axis(shape.ny, layout.tile[1], shape.dy),
+    ]
+}
+
+/// Bytes of dense covariance the tiles of `layout` need on a regular grid of `shape` before any
+/// reading ([`covariance_bytes`] of every window), in O(nx + ny): a window's bytes are its node
+/// count squared times one node's, and its node count is the product of its two axis widths.
+pub fn tiled_covariance_bytes(
+    shape: RegularGrid,
+    layout: TileLayout,
+    model: &FieldModel,
+    config: &EstimatorConfig,
+) -> u128 {
+    let [xs, ys] = axis_ranges(shape, layout);
+    let squares = |r: &[([usize; 2], [usize; 2])]| -> u128 {
+        r.iter().map(|(w, _)| ((w[1] - w[0]) as u128).pow(2)).sum()
+    };
+    covariance_bytes(1, model, config) * squares(&xs) * squares(&ys)
+}
+
+/// The tiles of `layout` on a regular grid of `shape`, and the node counts along x and y of the
+/// largest window.
+pub fn tile_extent(shape: RegularGrid, layout: TileLayout) -> (usize, [usize; 2]) {
+    let [xs, ys] = axis_ranges(shape, layout);
+    let widest = |r: &[([usize; 2], [usize; 2])]| r.iter().map(|(w, _)| w[1] - w[0]).max();
+    (
+        xs.len() * ys.len(),
+        [widest(&xs).unwrap_or(0), widest(&ys).unwrap_or(0)],
+    )
 }
 
 /// The regular grid over a window's cells: the same points as the full grid's there.
@@ -355,4 +427,61 @@ fn window_grid(grid: &Grid, shape: RegularGrid, w: CellRange) -> Result<Grid> {
         });
     }
     Ok(sub)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::estimator::{Assimilation, Kriging};
+    use crate::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
+
+    #[test]
+    fn the_budget_counts_every_window_as_the_tiles_are_built() {
+        let model = |nu| {
+            FieldModel::new(
+                TemporalKernel::new(nu, 1.0, 600.0).unwrap(),
+                SpatialKernel::new(SpatialShape::Matern12, 300.0).unwrap(),
+                0.5,
+                2,
+            )
+            .unwrap()
+        };
+        let shapes = [
+            (37, 23, 100.0, 150.0),
+            (5, 40, 250.0, 250.0),
+            (1, 1, 10.0, 10.0),
+        ];
+        let layouts = [
+            ([4, 3], 0.0),
+            ([7, 7], 320.0),
+            ([40, 2], 1e5),
+            ([1, 1], 90.0),
+        ];
+        for (nx, ny, dx, dy) in shapes {
+            let shape = RegularGrid { nx, ny, dx, dy };
+            for (tile, halo) in layouts {
+                let layout = TileLayout::new(tile, halo).unwrap();
+                let ranges = tile_ranges(shape, layout);
+                // Interiors cover every node once.
+                let interior: usize = ranges.iter().map(|(_, i)| i.len()).sum();
+                assert_eq!(interior, nx * ny);
+                assert_eq!(tile_extent(shape, layout).0, ranges.len());
+                for (nu, kriging) in [
+                    (Matern::Half, Kriging::Local { neighbours: 16 }),
+                    (Matern::ThreeHalves, Kriging::Exact),
+                ] {
+                    let m = model(nu);
+                    let config = EstimatorConfig {
+                        kriging,
+                        ..EstimatorConfig::for_model(&m, Assimilation::Conservative)
+                    };
+                    let each: u128 = ranges
+                        .iter()
+                        .map(|(w, _)| covariance_bytes(w.len(), &m, &config))
+                        .sum();
+                    assert_eq!(tiled_covariance_bytes(shape, layout, &m, &config), each);
+                }
+            }
+        }
+    }
 }
