@@ -42,8 +42,9 @@ struct Cli {
 
 #[derive(clap::Args, Clone)]
 struct MissionArgs {
-    /// A named scenario: `thesis` (synthetic truth from the thesis model) or `demo` (the 1996
-    /// blizzard on the thesis geometry, kernel fitted by variogram).
+    /// A named scenario: `thesis` (synthetic truth from the thesis model), `demo` (the 1996
+    /// blizzard on the thesis geometry, kernel fitted by variogram) or `large` (the blizzard over
+    /// 100 × 100 km at 250 m, 50 drones, the filter in tiles).
     #[arg(long, default_value = "demo", conflicts_with = "data")]
     scenario: String,
     /// Fly through any CF netCDF-3 wind file instead, laid onto the thesis geometry.
@@ -330,7 +331,7 @@ struct DwellArgs {
 struct FeasibilityArgs {
     /// A mission spec as JSON (the body of `POST /api/missions`): a file, or `-` for stdin.
     spec: Option<PathBuf>,
-    /// Without a spec: the mission of this preset (thesis or demo).
+    /// Without a spec: the mission of this preset (thesis, demo or large).
     #[arg(long, default_value = "thesis")]
     scenario: String,
     /// Print the report's exact JSON (the mission view's `feasibility`) instead of the summary.

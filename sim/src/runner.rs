@@ -181,6 +181,10 @@ impl Default for FleetConfig {
     }
 }
 
+/// The headless filter's memory budget (bytes): 8 GiB, what the server's missions may take together
+/// by default. A headless run keeps one filter, no copies for late readings.
+pub const HEADLESS_MEMORY_BUDGET: u64 = 8 << 30;
+
 /// What to run.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RunOptions {
@@ -797,13 +801,11 @@ impl<'a> HeadlessRun<'a> {
         let wind = scenario.wind(options.duration, options.seed)?;
         let region = safe_region(scenario)?;
         let tiles = scenario.tiles.map(|t| t.layout()).transpose()?;
-        let estimator = Filter::new(
-            grid.clone(),
-            scenario.model,
-            EstimatorConfig::for_model(&scenario.model, scenario.assimilation),
-            0.0,
-            tiles,
-        )?;
+        let config = EstimatorConfig {
+            memory_budget: HEADLESS_MEMORY_BUDGET,
+            ..EstimatorConfig::for_model(&scenario.model, scenario.assimilation)
+        };
+        let estimator = Filter::new(grid.clone(), scenario.model, config, 0.0, tiles)?;
         let agents: Vec<FleetAgent> = start_positions(scenario, n)
             .into_iter()
             .enumerate()

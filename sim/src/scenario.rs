@@ -8,6 +8,8 @@
 //! - `demo`: the same geometry flown through the real January 1996 blizzard, laid onto the domain by
 //!   [`DEMO_PLACEMENT`], with the kernel fitted to the data by variogram (thesis appendix) and one
 //!   no-fly zone.
+//! - `large`: the blizzard over 100 × 100 km at 250 m (160 000 points), 50 drones, the filter in
+//!   tiles ([`Scenario::large`]).
 
 use crate::synthetic::sample_gp_wind;
 use crate::variogram::{EmpiricalVariogram, KernelFit, fit_all, preferred};
@@ -28,7 +30,7 @@ use thiserror::Error;
 /// Why a scenario could not be built.
 #[derive(Debug, Error)]
 pub enum ScenarioError {
-    #[error("unknown scenario {0:?} (known: thesis, demo)")]
+    #[error("unknown scenario {0:?} (known: thesis, demo, large)")]
     Unknown(String),
     #[error(transparent)]
     Wind(#[from] WindError),
@@ -52,6 +54,9 @@ pub struct DataPlacement {
     pub time_scale: f64,
     pub start_s: f64,
 }
+
+/// The side of the `large` scenario's square domain (m).
+pub const LARGE_SIDE_M: f64 = 100_000.0;
 
 /// The demo lays 4318 × 2142 km of the storm (nearly the data's whole width) onto the 12.7 × 6.3 km domain
 /// (× 340) and plays 9.2 h of it, from 6 January 1996 00 UTC (the blizzard's first day), in the 2 h
@@ -339,6 +344,7 @@ impl Scenario {
         match name {
             "thesis" => Ok(Self::thesis()),
             "demo" => Self::from_dataset(&blizzard_1996_path(), DEMO_PLACEMENT, None, "demo"),
+            "large" => Self::large(),
             other => Err(ScenarioError::Unknown(other.to_string())),
         }
     }
@@ -365,6 +371,47 @@ impl Scenario {
             assimilation: Assimilation::default(),
             tiles: None,
         }
+    }
+
+    /// A large domain (server/docs/estimator.md, "Large domains"): the blizzard over 100 × 100 km
+    /// at 250 m (160 000 points), 50 drones, the filter in tiles of 14 × 14 nodes with a halo of
+    /// one spatial length scale. The storm is laid at the largest spatial scale that fits the
+    /// data (about × 21, against the demo's × 340) with the demo's start and time scale. The
+    /// kernel is the thesis's (ℓ_s = 1.61 km), not fitted: at this scale the storm's own length
+    /// scale is tens of kilometres, which a 250 m grid could tile only with halos of hundreds of
+    /// nodes. The filter so assumes a rougher field than the truth.
+    pub fn large() -> Result<Self, ScenarioError> {
+        let path = blizzard_1996_path();
+        let data = WindDataset::open(&path)?;
+        let domain = Domain::new(0.0, 0.0, LARGE_SIDE_M, LARGE_SIDE_M)?;
+        let (placement, _) = DataPlacement::fitting(
+            &data,
+            &domain,
+            thesis::DURATION_S,
+            None,
+            Some(DEMO_PLACEMENT.time_scale),
+            Some(DEMO_PLACEMENT.start_s),
+        );
+        let mut s = Self::from_opened(
+            &path,
+            Some(&data),
+            placement,
+            Some(thesis::field_model()),
+            "large",
+        )?;
+        s.domain = domain;
+        s.cell = [250.0, 250.0];
+        s.agents = 50;
+        s.zones = vec![NoFlyZone::Circle {
+            center: [65_000.0, 40_000.0],
+            radius_m: 3_000.0,
+        }];
+        s.tiles = Some(TilesSpec {
+            nodes_x: 14,
+            nodes_y: 14,
+            halo_m: thesis::SPATIAL_LENGTHSCALE_M,
+        });
+        Ok(s)
     }
 
     /// The thesis geometry flown through a wind file laid on by `placement`. The kernel is `model` if

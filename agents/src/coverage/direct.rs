@@ -9,7 +9,9 @@
 //! L = Σ_c ΔA (1 − q_c)² W_c ∇_r S(r, p_c) with W = Σ_l Λ_l (q̄_l − q_l) b_l, the inverse DCT of the
 //! weighted deficit coefficients. W depends on the maps only, so it is computed once per map (and
 //! cached: gatekeeper's rollout calls the controller many times on the same map); each command is
-//! then one pass of N sensing gradients — exactly the same L, not an approximation.
+//! then one pass of N sensing gradients — exactly the same L, not an approximation. On a grid larger
+//! than [`GRADIENT_REACH`] around the robot (a large domain) the pass reads only the cells within
+//! it: farther ones each add less than 1e-12 of the largest cell's term.
 //!
 //! The deficit. Thesis 5.46 weighs the signed deficit q̄ − q, so a cell above its target pushes the
 //! robot away as hard as a cell below it pulls. Next to a wall the over-covered cells behind the robot
@@ -30,7 +32,7 @@ use super::{
     PreparedMaps, SafeCommand, largest_deficit, point, positive, safe_or_greedy,
 };
 use clarity_server::model::clarity::SensingModel;
-use clarity_server::model::grid::Grid;
+use clarity_server::model::grid::{Grid, RegularGrid};
 use nalgebra::Vector2;
 
 /// Which deficit the direct objective weighs (see the module docs).
@@ -70,6 +72,8 @@ pub struct DirectController {
     config: DirectConfig,
     guard: SafeCommand,
     points: Vec<[f64; 2]>,
+    /// The grid's shape, origin and the distance beyond which cells are left out of L.
+    window: Option<(RegularGrid, [f64; 2], f64)>,
     /// The maps it was prepared for; the fields below depend on them alone.
     prepared: PreparedMaps,
     /// ΔA (1 − q_c)² W_c per cell.
@@ -101,6 +105,13 @@ impl DirectController {
             sensing,
             guard,
             points: grid.points().to_vec(),
+            window: grid.regular_shape().map(|shape| {
+                (
+                    shape,
+                    grid.domain().origin(),
+                    sensing.gradient_reach(GRADIENT_REACH),
+                )
+            }),
             prepared: PreparedMaps::default(),
             cell_weight: vec![0.0; n],
             deficit: vec![0.0; k2],
@@ -194,10 +205,41 @@ impl DirectController {
         maps: &CoverageMaps<'_>,
     ) -> (Vector2<f64>, f64) {
         self.prepare(maps);
-        let (l, bound) =
-            self.sensing
-                .weighted_gradient_sum([r.x, r.y], &self.points, &self.cell_weight);
+        let r = [r.x, r.y];
+        let (l, bound) = match self.cells_within_reach(r) {
+            None => self
+                .sensing
+                .weighted_gradient_sum(r, &self.points, &self.cell_weight),
+            Some((nx, [i0, i1], rows)) => rows.fold(([0.0, 0.0], 0.0), |(l, bound), j| {
+                let row = j * nx + i0..j * nx + i1;
+                let (g, b) = self.sensing.weighted_gradient_sum(
+                    r,
+                    &self.points[row.clone()],
+                    &self.cell_weight[row],
+                );
+                ([l[0] + g[0], l[1] + g[1]], bound + b)
+            }),
+        };
         (Vector2::new(l[0], l[1]), bound)
+    }
+
+    /// On a regular grid that reaches farther than the gradient's reach from `r`: nx, the columns
+    /// [i0, i1) and the rows of the cells within it (None: every cell counts).
+    fn cells_within_reach(
+        &self,
+        r: [f64; 2],
+    ) -> Option<(usize, [usize; 2], std::ops::Range<usize>)> {
+        let (shape, [x0, y0], reach) = self.window?;
+        // Cell centres at x0 + (i + ½) dx: those within the reach of r along one axis.
+        let span = |c: f64, o: f64, d: f64, n: usize| {
+            let lo = ((c - reach - o) / d - 0.5).floor().max(0.0) as usize;
+            let hi = (((c + reach - o) / d + 0.5).ceil().max(0.0) as usize).min(n);
+            [lo.min(hi), hi]
+        };
+        let [i0, i1] = span(r[0], x0, shape.dx, shape.nx);
+        let [j0, j1] = span(r[1], y0, shape.dy, shape.ny);
+        let whole = i0 == 0 && j0 == 0 && i1 == shape.nx && j1 == shape.ny;
+        (!whole).then_some((shape.nx, [i0, i1], j0..j1))
     }
 
     /// L(t, x) at robot position r.
@@ -238,6 +280,10 @@ impl DirectController {
         }
     }
 }
+
+/// Cells whose sensing gradient is below this fraction of the largest any cell has are left out
+/// of L on large grids ([`SensingModel::gradient_reach`]).
+pub const GRADIENT_REACH: f64 = 1e-12;
 
 /// Relative size below which L (or B) is treated as zero.
 pub(crate) const NEGLIGIBLE: f64 = 1e-9;

@@ -290,6 +290,26 @@ impl SensingModel {
         ([g * dx, g * dy], ds_dd.abs())
     }
 
+    /// The distance from which every point's sensing gradient ‖∇_r S(r, p)‖ is below `relative` of
+    /// the largest any point has: |dS/dd| = 2ρ (σ_m² + σ²) |dρ/dd| / (ΔT D²) with
+    /// σ_m² ≤ D ≤ σ_m² + σ², so it is below that once ρ |dρ/dd| is below
+    /// `relative` (σ_m²/(σ_m² + σ²))² of its largest value. Sampled out to 400 length scales.
+    pub fn gradient_reach(&self, relative: f64) -> f64 {
+        let l = self.spatial.lengthscale();
+        let m2 = self.noise_std * self.noise_std;
+        let ratio = m2 / (m2 + self.temporal.variance());
+        let f = |z: f64| {
+            let (rho, drho) = self.spatial.correlation_and_derivative_at(z * l);
+            (rho * drho).abs()
+        };
+        const STEP: f64 = 1.0 / 64.0;
+        let zs = (1..=400 * 64).map(|k| k as f64 * STEP);
+        let largest = zs.clone().map(f).fold(0.0, f64::max);
+        let threshold = relative * ratio * ratio * largest;
+        let last = zs.filter(|&z| f(z) > threshold).last().unwrap_or(0.0);
+        (last + STEP) * l
+    }
+
     /// (Σ_c w_c ∇_r S(r, p_c), Σ_c |w_c| ‖∇_r S(r, p_c)‖) over `points` and `weights`: the direct
     /// controller's L and its L1 bound (math.md §5) in one pass. The same sums as
     /// [`SensingModel::sensing_gradient_and_norm`] cell by cell, with the kernel's shape resolved once
