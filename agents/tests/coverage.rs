@@ -240,6 +240,48 @@ fn direct_lead_is_the_weighted_sum_of_dct_terms_and_the_gradient_of_the_sensing_
     }
 }
 
+#[test]
+fn on_a_grid_wider_than_the_gradients_reach_the_lead_is_still_the_whole_sum() {
+    // 60 × 60 km at 500 m: the thesis kernel's gradient reach (about 27 km) leaves most cells
+    // out around a robot near a corner or on an edge, and some around one in the middle.
+    let grid = Grid::regular(Domain::from_size(60_000.0, 60_000.0).unwrap(), 500.0, 500.0).unwrap();
+    let s = thesis_sensing();
+    let reach = s.gradient_reach(clarity_agents::coverage::direct::GRADIENT_REACH);
+    assert!(reach > 10.0 * 1610.0 && reach < 30_000.0, "{reach}");
+    let (q, t) = structured_maps(&grid, 13);
+    let m = maps(&grid, &q, &t);
+    let k = 6;
+    let mut ctl = DirectController::new(s, &grid, direct_config(k)).unwrap();
+    for r in [[1_234.5, 987.6], [30_111.1, 2_503.3], [31_000.7, 29_000.2]] {
+        let r = Vector2::new(r[0], r[1]);
+        let lead = ctl.lead(r, &m);
+        // The definition, L = Σ_l Λ_l d_l B̂_l, sums every cell.
+        let mut terms = vec![[0.0; 2]; k * k];
+        ctl.dct_terms(r, &m, &mut terms);
+        let mut coef = vec![0.0; k * k];
+        let positive: Vec<f64> = t.iter().zip(&q).map(|(a, b)| (a - b).max(0.0)).collect();
+        for (l, c) in coef.iter_mut().enumerate() {
+            *c = grid
+                .points()
+                .iter()
+                .zip(&positive)
+                .map(|(p, v)| v * naive_basis(grid.domain(), l % k, l / k, *p) * 500.0 * 500.0)
+                .sum();
+        }
+        let want = terms
+            .iter()
+            .zip(&coef)
+            .enumerate()
+            .fold(Vector2::zeros(), |acc, (l, (b, d))| {
+                acc + Vector2::new(b[0], b[1]) * (ctl.basis().weights()[l] * d)
+            });
+        assert!(
+            (lead - want).norm() <= 1e-9 * want.norm(),
+            "at {r}: {lead} vs {want}"
+        );
+    }
+}
+
 fn direct_lead_matches_its_definition(deficit: Deficit) {
     let grid = Grid::regular(Domain::from_size(4_000.0, 3_000.0).unwrap(), 400.0, 300.0).unwrap();
     let s = thesis_sensing();
