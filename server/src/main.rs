@@ -46,6 +46,10 @@ struct Args {
     /// Bytes of filter memory all missions may take together.
     #[arg(long, default_value_t = 8u64 << 30)]
     memory_budget: u64,
+    /// Bytes of filter memory one mission may take (its filter and the two copies kept for late
+    /// readings), at most `--memory-budget`. A large domain in tiles may need more than the default.
+    #[arg(long, default_value_t = clarity_server::model::estimator::DEFAULT_MEMORY_BUDGET)]
+    mission_budget: u64,
     /// The SQLite database missions are journaled to; its missions are restored at start. Default:
     /// a fresh temporary file (missions then last as long as the server).
     #[arg(long)]
@@ -355,7 +359,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
     config.web_dir = web_dir;
     config.open_reads = args.open_reads;
     config.total_budget = args.memory_budget;
-    config.mission_budget = config.mission_budget.min(args.memory_budget);
+    config.mission_budget = args.mission_budget.min(args.memory_budget);
     config.agent_rate = args.agent_rate;
     config.agent_burst = args.agent_burst;
     let temporary = args.db.is_none();

@@ -376,10 +376,10 @@ impl Scenario {
     /// A large domain (server/docs/estimator.md, "Large domains"): the blizzard over 100 × 100 km
     /// at 250 m (160 000 points), 50 drones, the filter in tiles of 14 × 14 nodes with a halo of
     /// one spatial length scale. The storm is laid at the largest spatial scale that fits the
-    /// data (about × 21, against the demo's × 340) with the demo's start and time scale. The
-    /// kernel is the thesis's (ℓ_s = 1.61 km), not fitted: at this scale the storm's own length
-    /// scale is tens of kilometres, which a 250 m grid could tile only with halos of hundreds of
-    /// nodes. The filter so assumes a rougher field than the truth.
+    /// data (× 44.5, against the demo's × 340) with the demo's start and time scale. The kernel
+    /// is the thesis's (ℓ_s = 1.61 km), not fitted: at this scale the storm's own length scale is
+    /// about 13 km (the demo's fitted 1.75 km × 340/44.5), which a 250 m grid could tile only with
+    /// halos of 54 nodes. The filter so assumes a rougher field than the truth.
     pub fn large() -> Result<Self, ScenarioError> {
         let path = blizzard_1996_path();
         let data = WindDataset::open(&path)?;

@@ -1,7 +1,7 @@
 //! The server's limits hold under concurrency. Each is reserved under the same
 //! lock that applies the change, so requests released at the same instant cannot pass a limit
-//! together: the memory budget (`--memory-budget`), the mission count (64) and the agents of a
-//! mission (256, through concurrent fleet launches).
+//! together: the memory budget (`--memory-budget`, and `--mission-budget` for one mission), the
+//! mission count (64) and the agents of a mission (256, through concurrent fleet launches).
 
 use clarity_sim::client::{Client, ClientError, Method, RawAnswer};
 use clarity_tests::{create_mission, start_server_with};
@@ -88,6 +88,26 @@ fn concurrent_creates_never_pass_the_memory_budget() -> anyhow::Result<()> {
     let r = admin.raw(Method::DELETE, &path, None, None)?;
     assert_eq!(r.status.as_u16(), 204, "{}", r.text());
     let r = admin.send_json(Method::POST, "/api/missions", Some(&spec(40, 30)))?;
+    assert_eq!(r.status.as_u16(), 201, "{}", r.text());
+    Ok(())
+}
+
+#[test]
+fn the_mission_budget_refuses_what_the_total_budget_would_hold() -> anyhow::Result<()> {
+    // 1 200 points need 3 × 11.5 MB; 300 points 3 × 0.7 MB.
+    let server = start_server_with(&[
+        "--bind",
+        "127.0.0.1:0",
+        "--admin-token",
+        ADMIN,
+        "--mission-budget",
+        "20000000",
+    ])?;
+    let admin = server.admin()?;
+    let r = admin.send_json(Method::POST, "/api/missions", Some(&spec(40, 30)))?;
+    assert_eq!(r.status.as_u16(), 422, "{}", r.text());
+    assert!(r.text().contains("\"grid\""), "{}", r.text());
+    let r = admin.send_json(Method::POST, "/api/missions", Some(&spec(20, 15)))?;
     assert_eq!(r.status.as_u16(), 201, "{}", r.text());
     Ok(())
 }
