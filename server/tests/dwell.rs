@@ -314,7 +314,7 @@ proptest! {
 #[test]
 fn the_fleet_bound_grows_with_the_fleet_and_counts_each_drones_own_point() {
     let (m, grid) = small();
-    let gamma = total_sensing_rate(&m, grid.points());
+    let gamma = total_sensing_rate(&m, &grid);
     assert!(
         gamma > m.dwell_sensing(),
         "Γ {gamma} must exceed S₀ {}",
@@ -327,4 +327,33 @@ fn the_fleet_bound_grows_with_the_fleet_and_counts_each_drones_own_point() {
         assert!(w[1] > w[0], "{bounds:?}");
     }
     assert!(bounds.iter().all(|b| *b < 1.0));
+}
+
+#[test]
+fn on_a_grid_wider_than_the_sensing_reach_the_total_rate_bounds_the_whole_sum() {
+    for (shape, l) in [
+        (SpatialShape::Matern12, 50.0),
+        (SpatialShape::SquaredExponential, 80.0),
+    ] {
+        let m = SensingModel::new(
+            TemporalKernel::new(Matern::Half, 1.0, 60.0).unwrap(),
+            SpatialKernel::new(shape, l).unwrap(),
+            0.5,
+            5.0,
+        )
+        .unwrap();
+        // 3.2 × 2.4 km at 40 m: 80 × 60 nodes, wider than twice the reach (about 0.7 km).
+        let grid = Grid::regular(Domain::from_size(3_200.0, 2_400.0).unwrap(), 40.0, 40.0).unwrap();
+        assert!(2.0 * m.sensing_reach(1e-12) < 2_400.0);
+        let points = grid.points();
+        let brute = points
+            .iter()
+            .map(|r| points.iter().map(|p| m.sensing(*r, *p)).sum::<f64>())
+            .fold(0.0, f64::max);
+        let gamma = total_sensing_rate(&m, &grid);
+        assert!(
+            gamma >= brute && gamma <= brute * (1.0 + 1e-9),
+            "{shape:?}: {gamma} against {brute}"
+        );
+    }
 }

@@ -290,6 +290,19 @@ impl SensingModel {
         ([g * dx, g * dy], ds_dd.abs())
     }
 
+    /// The distance from which S(r, p) is below `relative` of S₀ = S(r, r): S/S₀ ≤ ρ² (its
+    /// denominator is at least σ_m²), so once ρ² is. Sampled out to 400 length scales.
+    pub fn sensing_reach(&self, relative: f64) -> f64 {
+        let l = self.spatial.lengthscale();
+        const STEP: f64 = 1.0 / 64.0;
+        let last = (1..=400 * 64)
+            .map(|k| k as f64 * STEP)
+            .filter(|&z| self.spatial.correlation_at(z * l).powi(2) > relative)
+            .last()
+            .unwrap_or(0.0);
+        (last + STEP) * l
+    }
+
     /// The distance from which every point's sensing gradient ‖∇_r S(r, p)‖ is below `relative` of
     /// the largest any point has: |dS/dd| = 2ρ (σ_m² + σ²) |dρ/dd| / (ΔT D²) with
     /// σ_m² ≤ D ≤ σ_m² + σ², so it is below that once ρ |dρ/dd| is below

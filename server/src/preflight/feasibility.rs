@@ -230,7 +230,7 @@ pub fn report(spec: &MissionSpec, grid: &Grid) -> Result<FeasibilityReport, Fiel
     let mean_target = regions.iter().map(|r| target_of(spec, *r)).sum::<f64>() / m as f64;
     let prior = model.prior_clarity();
     let s0 = model.dwell_sensing();
-    let gamma = total_sensing_rate(&model, points);
+    let gamma = total_sensing_rate(&model, grid);
     let mut out = FeasibilityReport {
         prior_clarity: prior,
         dwell_sensing_per_s: s0,
