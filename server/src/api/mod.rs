@@ -382,15 +382,21 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_grid_over_budget_is_refused_with_the_bytes_needed_before_allocation() {
+    /// The example mission over a square of `side_m` at `cell_m`, without its no-fly zone.
+    fn square_spec(side_m: f64, cell_m: f64) -> MissionSpec {
         let mut spec = example_spec();
-        spec.domain.width_m = 1e7;
-        spec.domain.height_m = 1e7;
-        spec.grid.dx_m = 1.0;
-        spec.grid.dy_m = 1.0;
+        spec.domain.width_m = side_m;
+        spec.domain.height_m = side_m;
+        spec.grid.dx_m = cell_m;
+        spec.grid.dy_m = cell_m;
         spec.safety.no_fly.clear();
         spec.validate().unwrap();
+        spec
+    }
+
+    #[test]
+    fn a_grid_over_budget_is_refused_with_the_bytes_needed_before_allocation() {
+        let mut spec = square_spec(1e7, 1.0);
         let e = spec.grid(1 << 30).unwrap_err();
         assert_eq!(e.field, "grid");
         assert!(e.message.contains("bytes"), "{}", e.message);
@@ -412,14 +418,7 @@ mod tests {
     #[test]
     fn a_domain_too_large_for_one_filter_fits_in_tiles_that_the_budget_counts() {
         // 100 × 100 km at 250 m: 160 000 points.
-        let mut spec = example_spec();
-        spec.domain.width_m = 1e5;
-        spec.domain.height_m = 1e5;
-        spec.grid.dx_m = 250.0;
-        spec.grid.dy_m = 250.0;
-        spec.safety.no_fly.clear();
-        spec.target.regions.clear();
-        spec.validate().unwrap();
+        let mut spec = square_spec(1e5, 250.0);
         let dense = spec.grid(16 << 30).unwrap_err();
         assert!(dense.message.contains("tiles"), "{}", dense.message);
         spec.tiles = Some(TilesSpec {
