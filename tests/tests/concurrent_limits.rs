@@ -102,6 +102,8 @@ fn the_mission_budget_refuses_what_the_total_budget_would_hold() -> anyhow::Resu
         ADMIN,
         "--mission-budget",
         "20000000",
+        "--memory-budget",
+        "24000000",
     ])?;
     let admin = server.admin()?;
     let r = admin.send_json(Method::POST, "/api/missions", Some(&spec(40, 30)))?;
@@ -109,6 +111,14 @@ fn the_mission_budget_refuses_what_the_total_budget_would_hold() -> anyhow::Resu
     assert!(r.text().contains("\"grid\""), "{}", r.text());
     let r = admin.send_json(Method::POST, "/api/missions", Some(&spec(20, 15)))?;
     assert_eq!(r.status.as_u16(), 201, "{}", r.text());
+    // The same 1 200 points in 12 tiles of 10 × 10 with no halo: 3 × 12 × 80 kB and the maps. Both
+    // budgets count the tiles, not the dense filter.
+    let mut tiled = spec(40, 30);
+    tiled["tiles"] = json!({"nodes_x": 10, "nodes_y": 10, "halo_m": 0.0});
+    let r = admin.send_json(Method::POST, "/api/missions", Some(&tiled))?;
+    assert_eq!(r.status.as_u16(), 201, "{}", r.text());
+    let view: Value = serde_json::from_str(&r.text())?;
+    assert_eq!(view["spec"]["tiles"]["nodes_x"], 10, "{view}");
     Ok(())
 }
 

@@ -600,8 +600,7 @@ impl MissionSpec {
         ))
     }
 
-    /// Tiles over a regular grid of `shape`: every copy's tile covariances, and one set of maps
-    /// ([`MAP_BYTES_PER_POINT`] a point), within `budget`.
+    /// Tiles over a regular grid of `shape` within `budget` ([`MissionSpec::memory_bytes`]).
     fn check_tiled_budget(
         &self,
         shape: RegularGrid,
@@ -609,14 +608,11 @@ impl MissionSpec {
         budget: u64,
     ) -> Result<(), FieldError> {
         let layout = tiles.layout().map_err(|e| FieldError::model("tiles", &e))?;
-        let config = EstimatorConfig::for_model(&self.model, self.assimilation);
-        let copies = u128::from(crate::mission::lag::FILTER_COPIES);
-        let points = (shape.nx * shape.ny) as u128;
-        let maps = points * MAP_BYTES_PER_POINT * (2 + self.model.components as u128);
-        let bytes = copies * tiled_covariance_bytes(shape, layout, &self.model, &config) + maps;
+        let bytes = self.tiled_bytes(shape, layout);
         if bytes <= u128::from(budget) {
             return Ok(());
         }
+        let copies = crate::mission::lag::FILTER_COPIES;
         let (count, [wx, wy]) = tile_extent(shape, layout);
         // (t + 2h)⁴ / t² per area is least at t = 2h.
         let best = |d: f64| ((2.0 * tiles.halo_m / d).ceil() as usize).max(1);
@@ -633,6 +629,31 @@ impl MissionSpec {
                 best(shape.dy),
             ),
         ))
+    }
+
+    /// The bytes the memory budgets count of a mission on `grid` (which passed
+    /// [`MissionSpec::grid`]): its filter's dense covariance with the copies kept for late
+    /// readings ([`crate::mission::lag::filter_bytes`]), or with tiles every copy's tile windows
+    /// and one set of maps.
+    pub fn memory_bytes(&self, grid: &Grid) -> u128 {
+        let layout = self.tiles.and_then(|t| t.layout().ok());
+        match (grid.regular_shape(), layout) {
+            (Some(shape), Some(layout)) => self.tiled_bytes(shape, layout),
+            _ => {
+                let states = grid.len() as u128 * self.model.temporal.order() as u128;
+                crate::mission::lag::filter_bytes(states)
+            }
+        }
+    }
+
+    /// Tiles of `layout` over a regular grid of `shape`: every copy's tile covariances, and one set
+    /// of maps ([`MAP_BYTES_PER_POINT`] a point and map).
+    fn tiled_bytes(&self, shape: RegularGrid, layout: TileLayout) -> u128 {
+        let config = EstimatorConfig::for_model(&self.model, self.assimilation);
+        let copies = u128::from(crate::mission::lag::FILTER_COPIES);
+        let points = (shape.nx * shape.ny) as u128;
+        let maps = points * MAP_BYTES_PER_POINT * (2 + self.model.components as u128);
+        copies * tiled_covariance_bytes(shape, layout, &self.model, &config) + maps
     }
 
     /// What a refused grid's budget does hold: at most P points of `states` temporal states, and

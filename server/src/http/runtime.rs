@@ -646,11 +646,10 @@ impl MissionHandle {
     }
 }
 
-/// What the memory budgets count of a mission on `grid` ([`crate::mission::lag::filter_bytes`]); `grid`
+/// What the memory budgets count of a mission on `grid` ([`MissionSpec::memory_bytes`]); `grid`
 /// passed [`MissionSpec::grid`], which refuses what does not fit a u64.
 fn mission_bytes(grid: &crate::model::grid::Grid, spec: &MissionSpec) -> u64 {
-    let states = grid.len() as u128 * spec.model.temporal.order() as u128;
-    u64::try_from(crate::mission::lag::filter_bytes(states)).unwrap_or(u64::MAX)
+    u64::try_from(spec.memory_bytes(grid)).unwrap_or(u64::MAX)
 }
 
 /// Why a step gave no maps at all: the mission stops with it ([`step_failure`]).
