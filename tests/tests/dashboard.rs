@@ -437,6 +437,8 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
         ("f-factor", factor.to_string()),
         // The old update, so the mission panel must mark it over-confident.
         ("f-assimilation", "white".into()),
+        // In tiles of 8 × 8 nodes (the default halo of 1.61 km).
+        ("f-tiles", "8".into()),
     ];
     dash.set(&fields)?;
     // The demo's no-fly zone (centre 8.5, 3.8 km) is left in: it lies outside this 4 × 3 km
@@ -539,7 +541,15 @@ fn the_dashboard_sets_up_flies_and_replays_a_mission_in_chromium() -> anyhow::Re
         "{shown}"
     );
     assert_eq!(shown["warned"], true, "{shown}");
+    let tiles = dash.wait_for(
+        "the mission panel shows the tiles",
+        10,
+        "const e = document.getElementById('mission-tiles'); return e ? e.textContent : null",
+    )?;
+    assert_eq!(tiles, "tiles 8 × 8 nodes, halo 1.61 km");
     let view = admin.mission(id)?;
+    let t = view.spec.tiles.expect("the form sent tiles");
+    assert_eq!((t.nodes_x, t.nodes_y, t.halo_m), (8, 8, 1610.0));
     assert!(view.feasibility.warnings.is_empty(), "{view:?}");
     assert_eq!(view.spec.assimilation, Assimilation::White);
     assert_eq!(view.steps_refused, 0);

@@ -145,6 +145,10 @@ export function applyView(view) {
   info.push(`clock ${clockText}`, `ΔT ${sp.sample_period_s} s`);
   info.push(sp.source ? `simulated (${escapeHtml(sp.source.scenario)}, seed ${sp.source.seed})` : 'real agents');
   info.push(assimilationText(sp.assimilation));
+  if (sp.tiles) {
+    info.push(`<span id="mission-tiles" title="each tile is its own filter over its nodes and a halo around them: memory grows with the area">`
+      + `tiles ${sp.tiles.nodes_x} × ${sp.tiles.nodes_y} nodes, halo ${km(sp.tiles.halo_m)} km</span>`);
+  }
   if (view.steps_refused > 0) {
     const last = view.last_refusal;
     const title = last ? escapeHtml(`step ${last.step}: ${last.message}`) : '';

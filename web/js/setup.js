@@ -152,6 +152,10 @@ export function readSpec() {
     clock,
     duration_s: num('f-duration'),
     assimilation: $('f-assimilation').value,
+    // No tiles when the field is empty (undefined: left out of the JSON).
+    tiles: $('f-tiles').value.trim() === ''
+      ? undefined
+      : { nodes_x: num('f-tiles'), nodes_y: num('f-tiles'), halo_m: scaled(num('f-halo'), 1000) },
   };
   return spec;
 }
