@@ -297,8 +297,8 @@ impl SensingModel {
         const STEP: f64 = 1.0 / 64.0;
         let last = (1..=400 * 64)
             .map(|k| k as f64 * STEP)
-            .filter(|&z| self.spatial.correlation_at(z * l).powi(2) > relative)
-            .last()
+            .rev()
+            .find(|&z| self.spatial.correlation_at(z * l).powi(2) > relative)
             .unwrap_or(0.0);
         (last + STEP) * l
     }
@@ -319,7 +319,7 @@ impl SensingModel {
         let zs = (1..=400 * 64).map(|k| k as f64 * STEP);
         let largest = zs.clone().map(f).fold(0.0, f64::max);
         let threshold = relative * ratio * ratio * largest;
-        let last = zs.filter(|&z| f(z) > threshold).last().unwrap_or(0.0);
+        let last = zs.rev().find(|&z| f(z) > threshold).unwrap_or(0.0);
         (last + STEP) * l
     }
 
