@@ -291,35 +291,36 @@ impl SensingModel {
     }
 
     /// The distance from which S(r, p) is below `relative` of S₀ = S(r, r): S/S₀ ≤ ρ² (its
-    /// denominator is at least σ_m²), so once ρ² is. Sampled out to 400 length scales.
+    /// denominator is at least σ_m²), so once ρ² is.
     pub fn sensing_reach(&self, relative: f64) -> f64 {
-        let l = self.spatial.lengthscale();
-        const STEP: f64 = 1.0 / 64.0;
-        let last = (1..=400 * 64)
-            .map(|k| k as f64 * STEP)
-            .rev()
-            .find(|&z| self.spatial.correlation_at(z * l).powi(2) > relative)
-            .unwrap_or(0.0);
-        (last + STEP) * l
+        self.reach_where(|rho, _| rho * rho, |_| relative)
     }
 
     /// The distance from which every point's sensing gradient ‖∇_r S(r, p)‖ is below `relative` of
     /// the largest any point has: |dS/dd| = 2ρ (σ_m² + σ²) |dρ/dd| / (ΔT D²) with
     /// σ_m² ≤ D ≤ σ_m² + σ², so it is below that once ρ |dρ/dd| is below
-    /// `relative` (σ_m²/(σ_m² + σ²))² of its largest value. Sampled out to 400 length scales.
+    /// `relative` (σ_m²/(σ_m² + σ²))² of its largest value.
     pub fn gradient_reach(&self, relative: f64) -> f64 {
-        let l = self.spatial.lengthscale();
         let m2 = self.noise_std * self.noise_std;
         let ratio = m2 / (m2 + self.temporal.variance());
+        self.reach_where(
+            |rho, drho| (rho * drho).abs(),
+            |largest| relative * ratio * ratio * largest,
+        )
+    }
+
+    /// The distance past the last sample z = d/ℓ (every 1/64 out to 400 length scales) at which
+    /// `f(ρ, dρ/dd)` exceeds `threshold(its largest sampled value)`.
+    fn reach_where(&self, f: impl Fn(f64, f64) -> f64, threshold: impl Fn(f64) -> f64) -> f64 {
+        const STEP: f64 = 1.0 / 64.0;
+        let l = self.spatial.lengthscale();
         let f = |z: f64| {
             let (rho, drho) = self.spatial.correlation_and_derivative_at(z * l);
-            (rho * drho).abs()
+            f(rho, drho)
         };
-        const STEP: f64 = 1.0 / 64.0;
         let zs = (1..=400 * 64).map(|k| k as f64 * STEP);
-        let largest = zs.clone().map(f).fold(0.0, f64::max);
-        let threshold = relative * ratio * ratio * largest;
-        let last = zs.rev().find(|&z| f(z) > threshold).unwrap_or(0.0);
+        let limit = threshold(zs.clone().map(&f).fold(0.0, f64::max));
+        let last = zs.rev().find(|&z| f(z) > limit).unwrap_or(0.0);
         (last + STEP) * l
     }
 
