@@ -14,10 +14,16 @@
 //! whether the conservative assimilation's model of the residuals dominates the truth
 //! ([`Estimator::conditioning_certificate`]; server/docs/estimator.md, "When the default is
 //! provably conservative"). For the whole mission it needs about 3.5 GB and some minutes.
+//!
+//! `... offgrid_accuracy run DIR`: scores a logged run (`clarity-sim run --out DIR`: its
+//! `spec.json` and `readings.csv`) the same way, on the run's own grid, kernel and trajectories:
+//! the white and conservative filters against the exact dense batch GP over every reading, at the
+//! grid points at the last reading's time (the whole 2 h thesis mission: about 5 GB, some minutes).
 
 #[path = "../tests/common/batch_gp.rs"]
 mod batch_gp;
 
+use std::path::Path;
 use std::time::Instant;
 
 use batch_gp::{Kernel, Space, Time};
@@ -59,7 +65,129 @@ fn fly(est: &mut Estimator, obs: &[batch_gp::Obs], drones: usize) {
     }
 }
 
+/// The run's readings, parsed from its `t,x,y,value0,…` CSV (the example trusts a file the
+/// runner wrote, so a bad row is a panic naming it).
+fn run_readings(path: &Path) -> Vec<batch_gp::Obs> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .enumerate()
+        .skip(1)
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, line)| {
+            let v: Vec<f64> = line
+                .split(',')
+                .map(|c| {
+                    c.trim()
+                        .parse()
+                        .unwrap_or_else(|e| panic!("line {}: {c:?}: {e}", i + 1))
+                })
+                .collect();
+            assert!(v.len() >= 4, "line {}: t,x,y and a value", i + 1);
+            batch_gp::Obs {
+                t: v[0],
+                p: [v[1], v[2]],
+                y: v[3..].to_vec(),
+            }
+        })
+        .collect()
+}
+
+/// `run DIR`: the white and conservative filters on a logged run against the exact batch GP.
+fn score_run(dir: &Path) {
+    use clarity_server::api::MissionSpec;
+    use clarity_server::model::kernel::{Matern, SpatialShape};
+    let text = std::fs::read_to_string(dir.join("spec.json")).expect("the run's spec.json");
+    let spec: MissionSpec = serde_json::from_str(&text).expect("a mission spec");
+    let grid = spec.grid(u64::MAX).expect("the run's grid");
+    let model = spec.model;
+    let oracle = Kernel {
+        time: match model.temporal.smoothness() {
+            Matern::Half => Time::M12,
+            Matern::ThreeHalves => Time::M32,
+            Matern::FiveHalves => Time::M52,
+        },
+        space: match model.spatial.shape() {
+            SpatialShape::Matern12 => Space::M12,
+            SpatialShape::Matern32 => Space::M32,
+            SpatialShape::Matern52 => Space::M52,
+            SpatialShape::SquaredExponential => Space::Se,
+        },
+        sigma: model.temporal.sigma(),
+        ell_t: model.temporal.lengthscale(),
+        ell_s: model.spatial.lengthscale(),
+    };
+    let obs = run_readings(&dir.join("readings.csv"));
+    let t_end = obs.last().expect("the run has readings").t;
+    let started = Instant::now();
+    let post = batch_gp::posterior(&oracle, model.noise_std, &obs, t_end, grid.points());
+    eprintln!("exact batch GP: {:.0} s", started.elapsed().as_secs_f64());
+    println!(
+        "| readings | assimilation | grid: mean excess | max excess | worst | points over-confident | step |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for assimilation in [Assimilation::White, Assimilation::Conservative] {
+        let config = EstimatorConfig::for_model(&model, assimilation);
+        let mut est = Estimator::new(grid.clone(), model, config, 0.0).unwrap();
+        let started = Instant::now();
+        let mut steps = 0;
+        for batch in obs.chunk_by(|a, b| a.t == b.t) {
+            let readings: Vec<Measurement> = batch
+                .iter()
+                .map(|o| Measurement {
+                    position: o.p,
+                    values: o.y.clone(),
+                })
+                .collect();
+            est.assimilate(batch[0].t, &readings).unwrap();
+            steps += 1;
+        }
+        let step_ms = started.elapsed().as_secs_f64() * 1e3 / steps as f64;
+        let rel: Vec<f64> = est
+            .variance_map()
+            .iter()
+            .zip(&post.variance)
+            .map(|(f, b)| (f - b) / b)
+            .collect();
+        // Where the excess is: its spread over the nodes, and the nodes most above exact.
+        let mut order: Vec<usize> = (0..rel.len()).collect();
+        order.sort_by(|a, b| rel[*a].total_cmp(&rel[*b]));
+        let at = |q: f64| 100.0 * rel[order[((rel.len() - 1) as f64 * q) as usize]];
+        eprintln!(
+            "{}: excess at 10/50/90/99 % of the nodes {:+.1} / {:+.1} / {:+.1} / {:+.1} %",
+            assimilation.name(),
+            at(0.1),
+            at(0.5),
+            at(0.9),
+            at(0.99)
+        );
+        let variance = est.variance_map();
+        for &i in order.iter().rev().take(3) {
+            eprintln!(
+                "  node {i} at {:.0?} m: {:+.1} % (variance {:.4}, exact {:.4})",
+                grid.points()[i],
+                100.0 * rel[i],
+                variance[i],
+                post.variance[i]
+            );
+        }
+        println!(
+            "| {} | {} | {:+.1}% | {:+.1}% | {:+.1}% | {} of {} | {step_ms:.2} ms |",
+            obs.len(),
+            assimilation.name(),
+            100.0 * rel.iter().sum::<f64>() / rel.len() as f64,
+            100.0 * rel.iter().fold(f64::NEG_INFINITY, |a, r| a.max(*r)),
+            100.0 * rel.iter().fold(f64::INFINITY, |a, r| a.min(*r)),
+            rel.iter().filter(|r| **r < -1e-9).count(),
+            rel.len(),
+        );
+    }
+}
+
 fn main() {
+    if std::env::args().nth(1).as_deref() == Some("run") {
+        let dir = std::env::args().nth(2).expect("run DIR");
+        return score_run(Path::new(&dir));
+    }
     let (sigma, ell_t, ell_s, noise) = (
         thesis::SIGMA_M_S,
         thesis::TEMPORAL_LENGTHSCALE_S,

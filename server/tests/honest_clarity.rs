@@ -89,6 +89,10 @@ enum Flight {
     Hover,
     /// Back and forth over the same short segment: revisits of the same few positions.
     Revisit,
+    /// Back and forth between two places a step apart, a few tens of metres off each time: what
+    /// a controller stuck at an edge does (the thesis mission's most over-cautious place before
+    /// the revisits counted innovations, server/docs/estimator.md).
+    Chatter,
     /// Every drone on the first one's straight line, this many steps behind the one ahead of it:
     /// each place is read again by every drone, after the clone pool has dropped the reading
     /// before (server/docs/estimator.md, "Places read again after their clones are gone").
@@ -133,6 +137,14 @@ fn trajectories(flight: Flight, drones: usize, steps: usize, seed: u64) -> Vec<V
                     ],
                     Flight::Hover => *p,
                     Flight::Trail(_) => unreachable!("flown above"),
+                    Flight::Chatter => {
+                        let s = if k % 2 == 0 { 0.0 } else { speed };
+                        let jitter = [rng.random_range(-20.0..20.0), rng.random_range(-20.0..20.0)];
+                        [
+                            fold(p[0] + s * v[0] + jitter[0], W),
+                            fold(p[1] + s * v[1] + jitter[1], H),
+                        ]
+                    }
                     Flight::Revisit => {
                         let s = [0.0, 40.0, 80.0, 40.0][k % 4];
                         [fold(p[0] + s * v[0], W), fold(p[1] + s * v[1], H)]
@@ -337,6 +349,7 @@ fn any_flight() -> impl Strategy<Value = Flight> {
         Just(Flight::Waypoints),
         Just(Flight::Hover),
         Just(Flight::Revisit),
+        Just(Flight::Chatter),
         (8usize..16).prop_map(Flight::Trail),
     ]
 }
@@ -394,6 +407,32 @@ fn drones_in_trail_past_the_clone_pool_never_get_more_clarity_than_exact() {
     assert_not_over_confident(&model, Assimilation::Conservative, &flights, &queries).unwrap();
     // The flight is one that over-confidence shows on: the white update falls below exact.
     assert!(assert_not_over_confident(&model, Assimilation::White, &flights, &queries).is_err());
+}
+
+#[test]
+fn a_chattering_drone_is_never_over_confident_and_its_repetitions_count_as_innovations() {
+    // Three drones, each back and forth between two places for 20 minutes: hundreds of readings
+    // a few metres apart, whose clones are long gone. Each new reading's innovation (its residual
+    // less its own last readings' share) repeats almost nothing of theirs, so counting every
+    // remembered reading there as a full repetition made the spot 3-4 times more uncertain than
+    // exact on the thesis mission; counted by innovation it stays honest and near exact.
+    let model = Model {
+        ell_t: thesis::TEMPORAL_LENGTHSCALE_S,
+        ..rough()
+    };
+    let flights = trajectories(Flight::Chatter, 3, 240, 9);
+    let queries = query_points(10, 40);
+    assert_not_over_confident(&model, Assimilation::Conservative, &flights, &queries).unwrap();
+    let run = fly(&model, Assimilation::Conservative, &flights, 2);
+    let g = grid();
+    let post = batch_gp::posterior(&model.oracle(), model.noise, &run.obs, run.time, g.points());
+    let variance = run.est.variance_map();
+    let worst = variance
+        .iter()
+        .zip(&post.variance)
+        .map(|(v, e)| v / e - 1.0)
+        .fold(f64::NEG_INFINITY, f64::max);
+    assert!(worst < 0.5, "a node {:.0} % above exact", 100.0 * worst);
 }
 
 #[test]

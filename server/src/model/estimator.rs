@@ -349,6 +349,9 @@ struct ResidualClone {
     /// Shared with the revisits once the clone is dropped.
     weights: Arc<Weights>,
     time: f64,
+    /// The clones its residual was regressed on, η_j = z_j − Σ a_ji z_i: kept so that a later
+    /// reading's correlation with its innovation can be computed once both clones are gone.
+    regressors: Arc<[Regressor]>,
     /// Prior residual correlation c(r_j, r_j) (the residual variance over σ²).
     self_corr: f64,
     /// Var η_j/σ²: the prior variance of its innovation, before inflation.
@@ -358,6 +361,35 @@ struct ResidualClone {
     rho: Vec<f64>,
     /// Its reading's index in the conditioning log, when one is kept.
     logged: Option<usize>,
+}
+
+/// One term a_ji z_i of a reading's regression on the clones (a clone's position, time and kriging
+/// weights are all its residual's prior correlations need).
+#[derive(Debug, Clone)]
+struct Regressor {
+    position: [f64; 2],
+    time: f64,
+    weights: Arc<Weights>,
+    coefficient: f64,
+}
+
+/// One term α e(t, r) of an innovation written out over residuals: the reading itself (α = 1) or
+/// one of the clones it was regressed on (α = −a).
+struct InnovationTerm<'a> {
+    coefficient: f64,
+    position: [f64; 2],
+    time: f64,
+    weights: &'a Weights,
+    /// ρ(G, r) with exact kriging, when at hand (empty otherwise).
+    rho: &'a [f64],
+}
+
+/// What the revisits keep of a reading whose clone is dropped, besides its place and time: enough
+/// to compute a later reading's correlation with its innovation.
+#[derive(Debug, Clone)]
+struct DroppedReading {
+    weights: Arc<Weights>,
+    regressors: Arc<[Regressor]>,
 }
 
 /// Every reading a conservative filter assimilated since [`Estimator::record_conditioning`], with
@@ -494,7 +526,7 @@ struct ClonePool {
     /// Posterior mean of each clone, K × components.
     mean: DMatrix<f64>,
     /// The readings whose clones were dropped (conservative assimilation only).
-    revisits: Option<Revisits<Arc<Weights>>>,
+    revisits: Option<Revisits<DroppedReading>>,
 }
 
 /// Buffers reused across updates so that a step allocates (almost) nothing.
@@ -1512,15 +1544,31 @@ impl Estimator {
             .collect()
     }
 
+    /// The regression terms of a reading conditioned on `cond` (clone index, a_bj), for keeping.
+    fn regressors(&self, cond: &[(usize, f64)]) -> Arc<[Regressor]> {
+        cond.iter()
+            .map(|&(j, a)| {
+                let c = &self.clones.members[j];
+                Regressor {
+                    position: c.position,
+                    time: c.time,
+                    weights: c.weights.clone(),
+                    coefficient: a,
+                }
+            })
+            .collect()
+    }
+
     /// κ_b for each reading of a batch: [`innovation_inflation`], raised by [`revisits::inflation`]
     /// for the readings whose clones are gone that it repeats (server/docs/estimator.md, "Places
     /// read again after their clones are gone"). `innovation`: each reading's Var η_b/σ² before
     /// inflation.
     ///
-    /// A remembered reading p counts by ρ², ρ = Cov(η_b, e_p)/√(Var η_b · Var η_p): the part of
-    /// its residual that b's own conditioning leaves in b's innovation. Readings farther than b's
-    /// nearest conditioning clone are screened by it (for ν = 1/2 the residual at a place is
-    /// Markov in time).
+    /// A remembered reading p counts by ρ², ρ = Cov(η_b, η_p)/√(Var η_b · Var η_p): the
+    /// correlation of the two innovations, each its residual less its regression on its clones,
+    /// which is what the filter took as independent. Readings farther than b's nearest
+    /// conditioning clone are screened by it (for ν = 1/2 the residual at a place is Markov in
+    /// time).
     fn inflations(
         &self,
         readings: &Readings<'_>,
@@ -1547,34 +1595,78 @@ impl Estimator {
                         crate::model::kernel::distance(self.clones.members[j].position, r)
                     })
                     .fold(f64::INFINITY, f64::min);
-                let rho_b = column(readings.rho, b, big_n);
-                let n = revisits.repetitions(r, screened, |p| {
-                    let at_p = (p.position, &*p.weights);
-                    let mut cov = self.time_correlation(self.time - p.time)
-                        * self.residual_correlation((r, &weights[b]), at_p, (rho_b, &[]));
-                    for &(j, a) in &cond[b] {
-                        let c = &self.clones.members[j];
-                        if a.abs() < NEGLIGIBLE_REGRESSION
-                            || crate::model::kernel::distance(c.position, p.position) >= reach
-                        {
-                            // A term of a few percent at most: the clone explains little of the
-                            // reading, or their residuals are uncorrelated to within the reach's
-                            // threshold.
-                            continue;
-                        }
-                        cov -= a
-                            * self.time_correlation(c.time - p.time)
-                            * self.residual_correlation(
-                                (c.position, &c.weights),
-                                at_p,
-                                (&c.rho, &[]),
-                            );
+                let own: Vec<InnovationTerm<'_>> = std::iter::once(InnovationTerm {
+                    coefficient: 1.0,
+                    position: r,
+                    time: self.time,
+                    weights: &weights[b],
+                    rho: column(readings.rho, b, big_n),
+                })
+                .chain(cond[b].iter().map(|&(j, a)| {
+                    let c = &self.clones.members[j];
+                    InnovationTerm {
+                        coefficient: -a,
+                        position: c.position,
+                        time: c.time,
+                        weights: &c.weights,
+                        rho: &c.rho,
                     }
+                }))
+                .collect();
+                let n = revisits.repetitions(r, screened, |p| {
+                    let theirs: Vec<InnovationTerm<'_>> = std::iter::once(InnovationTerm {
+                        coefficient: 1.0,
+                        position: p.position,
+                        time: p.time,
+                        weights: &p.weights.weights,
+                        rho: &[],
+                    })
+                    .chain(p.weights.regressors.iter().map(|g| InnovationTerm {
+                        coefficient: -g.coefficient,
+                        position: g.position,
+                        time: g.time,
+                        weights: &g.weights,
+                        rho: &[],
+                    }))
+                    .collect();
+                    let cov = self.innovation_cross_correlation(&own, &theirs, reach);
                     (cov / (var_b * p.innovation).sqrt()).clamp(-1.0, 1.0)
                 });
                 revisits::inflation(kappa, n)
             })
             .collect()
+    }
+
+    /// Cov(η, η')/σ² for two innovations written out over residuals, Σ_x Σ_y α_x β_y c(x, y), with
+    /// c the time-weighted prior residual correlation. Terms with a coefficient below
+    /// [`NEGLIGIBLE_REGRESSION`] (a clone that explains little of its reading) or farther apart
+    /// than `reach` (residuals uncorrelated to within the reach's threshold) are left out: a few
+    /// percent at most.
+    fn innovation_cross_correlation(
+        &self,
+        own: &[InnovationTerm<'_>],
+        theirs: &[InnovationTerm<'_>],
+        reach: f64,
+    ) -> f64 {
+        let mut cov = 0.0;
+        for y in theirs {
+            for x in own {
+                let negligible = x.coefficient.abs() < NEGLIGIBLE_REGRESSION
+                    || y.coefficient.abs() < NEGLIGIBLE_REGRESSION
+                    || crate::model::kernel::distance(x.position, y.position) >= reach;
+                if !negligible {
+                    cov += x.coefficient
+                        * y.coefficient
+                        * self.time_correlation(x.time - y.time)
+                        * self.residual_correlation(
+                            (x.position, x.weights),
+                            (y.position, y.weights),
+                            (x.rho, y.rho),
+                        );
+                }
+            }
+        }
+        cov
     }
 
     /// How far apart two readings' residuals can still be correlated ([`coefficient_reach`]),
@@ -1748,17 +1840,20 @@ impl Estimator {
             }
             for (j, c) in self.clones.members.iter().enumerate() {
                 if !kept[j] {
-                    revisits.record(c.position, c.time, c.innovation, c.weights.clone());
+                    let dropped = DroppedReading {
+                        weights: c.weights.clone(),
+                        regressors: c.regressors.clone(),
+                    };
+                    revisits.record(c.position, c.time, c.innovation, dropped);
                 }
             }
             for (b, meas) in batch.iter().enumerate() {
                 if !kept[k + b] && context.cbb[(b, b)] > CLONE_MIN_CORRELATION {
-                    revisits.record(
-                        meas.position,
-                        self.time,
-                        context.innovation[b],
-                        Arc::new(weights[b].clone()),
-                    );
+                    let dropped = DroppedReading {
+                        weights: Arc::new(weights[b].clone()),
+                        regressors: self.regressors(&context.cond[b]),
+                    };
+                    revisits.record(meas.position, self.time, context.innovation[b], dropped);
                 }
             }
         }
@@ -1802,6 +1897,7 @@ impl Estimator {
                     position: batch[b].position,
                     weights: Arc::new(weights[b].clone()),
                     time: self.time,
+                    regressors: self.regressors(&cond[b]),
                     self_corr,
                     innovation: context.innovation[b],
                     rho: column(context.rho, b, self.grid.len()).to_vec(),

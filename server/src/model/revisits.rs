@@ -63,7 +63,7 @@ pub(crate) struct Remembered<W> {
 }
 
 /// The remembered readings a new one's correlation is computed with; farther ones count in full.
-pub(crate) const EXACT_CANDIDATES: usize = 8;
+pub(crate) const EXACT_CANDIDATES: usize = 64;
 
 /// The readings whose clones were dropped, in buckets of the reach so that a look-up reads
 /// 3 × 3 buckets. The buckets are shared between copies (the fixed-lag buffer refreshes one
