@@ -330,10 +330,13 @@ fn the_fleet_bound_grows_with_the_fleet_and_counts_each_drones_own_point() {
 }
 
 #[test]
-fn on_a_grid_wider_than_the_sensing_reach_the_total_rate_bounds_the_whole_sum() {
-    for (shape, l) in [
-        (SpatialShape::Matern12, 50.0),
-        (SpatialShape::SquaredExponential, 80.0),
+fn on_a_regular_grid_the_total_rate_is_the_largest_sum_over_the_nodes() {
+    for (shape, l, size) in [
+        (SpatialShape::Matern12, 50.0, [3_200.0, 2_400.0]),
+        (SpatialShape::SquaredExponential, 80.0, [3_200.0, 2_400.0]),
+        // Narrower than S's reach: every node sees the whole grid, the edges cut each differently.
+        (SpatialShape::Matern12, 400.0, [1_000.0, 600.0]),
+        (SpatialShape::Matern32, 300.0, [520.0, 1_000.0]),
     ] {
         let m = SensingModel::new(
             TemporalKernel::new(Matern::Half, 1.0, 60.0).unwrap(),
@@ -342,9 +345,7 @@ fn on_a_grid_wider_than_the_sensing_reach_the_total_rate_bounds_the_whole_sum() 
             5.0,
         )
         .unwrap();
-        // 3.2 × 2.4 km at 40 m: 80 × 60 nodes, wider than twice the reach (about 0.7 km).
-        let grid = Grid::regular(Domain::from_size(3_200.0, 2_400.0).unwrap(), 40.0, 40.0).unwrap();
-        assert!(2.0 * m.sensing_reach(1e-12) < 2_400.0);
+        let grid = Grid::regular(Domain::from_size(size[0], size[1]).unwrap(), 40.0, 40.0).unwrap();
         let points = grid.points();
         let brute = points
             .iter()
@@ -352,8 +353,8 @@ fn on_a_grid_wider_than_the_sensing_reach_the_total_rate_bounds_the_whole_sum() 
             .fold(0.0, f64::max);
         let gamma = total_sensing_rate(&m, &grid);
         assert!(
-            gamma >= brute && gamma <= brute * (1.0 + 1e-9),
-            "{shape:?}: {gamma} against {brute}"
+            (gamma - brute).abs() <= 1e-9 * brute,
+            "{shape:?}, ℓ = {l} m: {gamma} against {brute}"
         );
     }
 }

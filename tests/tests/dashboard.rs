@@ -1304,6 +1304,52 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
 
 /// Labels of drones close together are placed apart: none overlaps another or covers a marker
 /// (`placeLabels` of web/js/map.js, run in the page).
+/// A grid above the page's OVERVIEW_CELLS (pump.js) is fetched and drawn as a decimated overview:
+/// 300 × 300 nodes on tiles (30 × 30 km at 100 m) as every second node, 150 × 150.
+#[test]
+fn a_large_grid_is_drawn_as_a_decimated_overview_in_chromium() -> anyhow::Result<()> {
+    let _one = BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let server = start_server()?;
+    let admin = server.admin()?;
+    let mut spec = clarity_tests::small_mission_spec(
+        "large",
+        2,
+        json!({"mode": "lockstep", "deadline_s": 30.0}),
+        600.0,
+    );
+    spec["domain"] = json!({"x0_m": 0.0, "y0_m": 0.0, "width_m": 30000.0, "height_m": 30000.0});
+    spec["grid"] = json!({"dx_m": 100.0, "dy_m": 100.0});
+    // Small tiles and a one-cell halo: the test's memory stays near 100 MB.
+    spec["tiles"] = json!({"nodes_x": 4, "nodes_y": 4, "halo_m": 100.0});
+    let id = clarity_tests::create_mission(&admin, &spec)?.id;
+    let dash = Dashboard::open(&format!("{}/?mission={id}", server.url), "overview")?;
+    let drawn = dash.wait_for(
+        "the overview is drawn",
+        60,
+        "const d = clarity.debug(); const g = clarity.state.grid;
+         const e = document.getElementById('mission-grid');
+         return d.shown && g && e ? {nx: g.nx, ny: g.ny, dx: g.dx_m, text: e.textContent} : null",
+    )?;
+    assert_eq!(
+        drawn,
+        json!({"nx": 150, "ny": 150, "dx": 200, "text": "grid 300 × 300, drawn 150 × 150"}),
+    );
+    // Every map request asked for the stride (none fetched the 90 000 nodes).
+    let asked = dash.eval(
+        "return performance.getEntriesByType('resource').map((e) => e.name).filter((u) => u.includes('/maps/'))",
+    )?;
+    let asked = asked.as_array().cloned().unwrap_or_default();
+    assert!(!asked.is_empty(), "no map requests seen");
+    for url in &asked {
+        assert!(
+            url.as_str().is_some_and(|u| u.contains("stride=2")),
+            "{url}"
+        );
+    }
+    dash.screenshot("overview")?;
+    Ok(())
+}
+
 #[test]
 fn labels_of_drones_close_together_do_not_overlap_in_chromium() -> anyhow::Result<()> {
     let _one = BROWSER.lock().unwrap_or_else(|e| e.into_inner());

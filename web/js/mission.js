@@ -25,6 +25,7 @@ export const mission = {
   view: null, // its MissionView (`GET /api/missions/{id}`)
   spec: null, // view.spec
   grid: null, // the grid of its maps, from the first map fetched
+  stride: 1, // the maps' stride over the mission's grid (pump.js: a decimated overview)
   hist: [], // HistoryPoint by step: the SSE statistics, with the RMSE of `GET .../history`
   list: null, // every mission (`GET /api/missions`, polled by polls.js)
 };
@@ -58,7 +59,7 @@ function onStepEvent(ev) {
 
 export async function selectMission(id) {
   stopMission();
-  Object.assign(mission, { id, view: null, spec: null, grid: null, hist: [] });
+  Object.assign(mission, { id, view: null, spec: null, grid: null, stride: 1, hist: [] });
   resetTimeline(id);
   resetFrames();
   resetFleet();
@@ -124,6 +125,18 @@ function assimilationText(a) {
   return `<span id="mission-assimilation"${warn} title="${escapeHtml(help)}">assimilation: ${escapeHtml(name)}${note}</span>`;
 }
 
+/**
+ * The mission's grid, nodes per side; for a decimated overview also the grid drawn (each drawn
+ * cell `stride` nodes wide: the grid's spacing is the domain over its nodes).
+ */
+function gridText(drawn, stride, domain) {
+  if (stride === 1) return `grid ${drawn.nx} × ${drawn.ny}`;
+  const nx = Math.round(domain.width_m / (drawn.dx_m / stride));
+  const ny = Math.round(domain.height_m / (drawn.dy_m / stride));
+  return `<span id="mission-grid" title="a large grid is drawn from one node in ${stride} along each row and column">`
+    + `grid ${nx} × ${ny}, drawn ${drawn.nx} × ${drawn.ny}</span>`;
+}
+
 /** Takes the mission's view: its status, spec and latest step, and the mission panel. */
 export function applyView(view) {
   if (watch.changed(`mission ${view.id}`, view.status) && view.status === 'finished') {
@@ -140,7 +153,7 @@ export function applyView(view) {
   const sp = view.spec;
   info.push(`#${view.id} “${escapeHtml(sp.name)}”`);
   info.push(`${km(sp.domain.width_m)} × ${km(sp.domain.height_m)} km`);
-  if (mission.grid) info.push(`grid ${mission.grid.nx} × ${mission.grid.ny}`);
+  if (mission.grid) info.push(gridText(mission.grid, mission.stride, sp.domain));
   const clockText = sp.clock.mode === 'accelerated' ? `accelerated ×${sp.clock.factor}` : sp.clock.mode;
   info.push(`clock ${clockText}`, `ΔT ${sp.sample_period_s} s`);
   info.push(sp.source ? `simulated (${escapeHtml(sp.source.scenario)}, seed ${sp.source.seed})` : 'real agents');

@@ -15,7 +15,7 @@ import { message } from './messages.js';
 import { mission, applyView } from './mission.js';
 import { timeline } from './timeline.js';
 import { fleet, BATTERY_LOW } from './fleet.js';
-import { frames, pumpLive, serverAnswersSteps, FORCE_BUFFER } from './pump.js';
+import { frames, pumpLive, serverAnswersSteps, overviewStride, FORCE_BUFFER } from './pump.js';
 
 const $ = (id) => document.getElementById(id);
 
@@ -212,7 +212,7 @@ export async function probeSteps() {
   frames.probing = true;
   timers.probe = performance.now();
   try {
-    const m = await api.getMap(id, 'clarity', { step: 0 });
+    const m = await api.getMap(id, 'clarity', { step: 0, stride: overviewStride() });
     if (id === mission.id && m.step === 0) serverAnswersSteps();
   } catch {
     // Not supported (or not now): ask again later.

@@ -17,6 +17,19 @@ import { scene, layerDef } from './scene.js';
 const BUFFER_BUDGET = 24 << 20;
 /** Frames kept as a cache once it can. */
 const CACHE_FRAMES = 48;
+/**
+ * Most cells a map is fetched with. A larger grid (a large domain on tiles) is fetched as a
+ * decimated overview, every `overviewStride()`-th node of each row and column (the map routes'
+ * `?stride=`): a 400 × 400 grid as 200 × 200, a quarter of the bytes and of the drawing.
+ */
+export const OVERVIEW_CELLS = 256 * 256;
+
+/** The stride of the mission's overview: 1 up to OVERVIEW_CELLS grid nodes. */
+export function overviewStride() {
+  const n = mission.view ? mission.view.feasibility.grid_points : 0;
+  return n > OVERVIEW_CELLS ? Math.ceil(Math.sqrt(n / OVERVIEW_CELLS)) : 1;
+}
+
 /** `?replay=buffer`: replay from the page's own buffer even if the server answers `?step=`. */
 export const FORCE_BUFFER = new URL(window.location.href).searchParams.get('replay') === 'buffer';
 
@@ -74,19 +87,24 @@ function liveNames() {
 /** Fetches the maps `names` of `step` (live: the latest) into the store; the step filed under, or null. */
 export async function fetchInto(step, names, { live }) {
   const id = mission.id;
+  // The overview's stride needs the view's grid size.
+  if (!mission.view) return null;
   const truthStep = latestTruthStep();
+  const stride = overviewStride();
   const got = await Promise.all(names.map(async (n) => {
     // Live truth maps come from the latest step with a truth; with `?step=` support that step
     // is asked for by number so that it is the archived one even when no kept step has a truth.
     let at = live ? null : step;
     if (live && isTruthMap(n) && frames.serverSteps) at = truthStep;
-    const m = await api.getMap(id, n, { step: at });
+    const m = await api.getMap(id, n, { step: at, stride });
     stats.mapsFetched++;
     return [n, m];
   }));
   if (id !== mission.id) return null;
   if (!mission.grid) {
+    // The grid the maps are drawn on: the overview's when decimated.
     mission.grid = got[0][1].grid;
+    mission.stride = stride;
   }
   // A live frame is filed under the step of its first non-truth map.
   const main = got.find(([n]) => !isTruthMap(n)) || got[0];

@@ -290,12 +290,6 @@ impl SensingModel {
         ([g * dx, g * dy], ds_dd.abs())
     }
 
-    /// The distance from which S(r, p) is below `relative` of S₀ = S(r, r): S/S₀ ≤ ρ² (its
-    /// denominator is at least σ_m²), so once ρ² is.
-    pub fn sensing_reach(&self, relative: f64) -> f64 {
-        self.reach_where(|rho, _| rho * rho, |_| relative)
-    }
-
     /// The distance from which every point's sensing gradient ‖∇_r S(r, p)‖ is below `relative` of
     /// the largest any point has: |dS/dd| = 2ρ (σ_m² + σ²) |dρ/dd| / (ΔT D²) with
     /// σ_m² ≤ D ≤ σ_m² + σ², so it is below that once ρ |dρ/dd| is below

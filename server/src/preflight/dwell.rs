@@ -296,8 +296,8 @@ pub fn hold_limit(model: &SensingModel) -> Result<f64> {
 
 /// Γ = max over robot positions r of Σ_p S(r, p): the largest total sensing rate (1/s, summed over
 /// the grid points) one drone can spread. The maximum is taken over r at the grid points: S peaks
-/// sharply at ρ = 1, so that is the supremum to within the grid's resolution. O(M²) in the number
-/// of points M, over rayon; on a regular grid wider than S's reach, O(M) ([`lattice_sensing_rate`]).
+/// sharply at ρ = 1, so that is the supremum to within the grid's resolution. O(M) on a regular
+/// grid ([`lattice_sensing_rate`]), O(M²) over rayon otherwise.
 pub fn total_sensing_rate(model: &SensingModel, grid: &Grid) -> f64 {
     if let Some(gamma) = lattice_sensing_rate(model, grid) {
         return gamma;
@@ -309,38 +309,38 @@ pub fn total_sensing_rate(model: &SensingModel, grid: &Grid) -> f64 {
         .reduce(|| 0.0, f64::max)
 }
 
-/// Farther than this, S(r, p) is below this fraction of S₀ ([`SensingModel::sensing_reach`]).
-const SENSING_TAIL: f64 = 1e-12;
-
-/// Γ on a regular grid at least twice S's reach wide along both axes: every node at least the reach
-/// from the edges sees the same lattice of offsets within the reach, and a node nearer an edge a
-/// part of it (S ≥ 0), so the sum over the box of nodes within the reach of the centre node is the
-/// maximum of those sums. Each node outside its box is farther than d_out, where S ≤ S(d_out) (S
-/// falls with distance): Γ ≤ box sum + (M − box nodes) S(d_out), which is returned, an upper bound
-/// above the exact Γ by at most M · 1e-12 S₀. None when the grid is not that wide.
+/// Γ on a regular grid, exactly, in O(M): S(r, p) depends only on the offset between two nodes,
+/// T(|a|, |b|) for offsets of a columns and b rows, so node (i, j)'s sum runs over the offsets
+/// a ∈ [−i, nx − 1 − i], b ∈ [−j, ny − 1 − j]. With Q(x, y) = Σ_{a ≤ x, b ≤ y} T(a, b) over the
+/// quadrant (M evaluations of S) and c(y) = Q(i, y) + Q(u, y) − Q(0, y), u = nx − 1 − i, the
+/// sum is c(j) + c(v) − c(0), v = ny − 1 − j: each half-range counted from offset 0, the offset-0
+/// row and column once. None on an irregular grid.
 fn lattice_sensing_rate(model: &SensingModel, grid: &Grid) -> Option<f64> {
     let shape = grid.regular_shape()?;
-    let reach = model.sensing_reach(SENSING_TAIL);
-    let half = |d: f64| (reach / d).ceil() as usize;
-    let (kx, ky) = (half(shape.dx), half(shape.dy));
-    if shape.nx <= 2 * kx + 1 || shape.ny <= 2 * ky + 1 {
-        return None;
+    let (nx, ny) = (shape.nx, shape.ny);
+    let origin = *grid.points().first()?;
+    let mut q = vec![0.0; nx * ny];
+    for b in 0..ny {
+        let mut row = 0.0;
+        for a in 0..nx {
+            let p = [
+                origin[0] + a as f64 * shape.dx,
+                origin[1] + b as f64 * shape.dy,
+            ];
+            row += model.sensing(origin, p);
+            q[b * nx + a] = row + if b > 0 { q[(b - 1) * nx + a] } else { 0.0 };
+        }
     }
-    let points = grid.points();
-    let (ic, jc) = (shape.nx / 2, shape.ny / 2);
-    let r = points[jc * shape.nx + ic];
-    let rows = jc - ky..=jc + ky;
-    let inside: f64 = rows
-        .map(|j| {
-            points[j * shape.nx + ic - kx..=j * shape.nx + ic + kx]
-                .iter()
-                .map(|p| model.sensing(r, *p))
-                .sum::<f64>()
-        })
-        .sum();
-    let outside = points.len() - (2 * kx + 1) * (2 * ky + 1);
-    let d_out = ((kx + 1) as f64 * shape.dx).min((ky + 1) as f64 * shape.dy);
-    Some(inside + outside as f64 * model.sensing(r, [r[0] + d_out, r[1]]))
+    let at = |a: usize, b: usize| q[b * nx + a];
+    let mut gamma = 0.0f64;
+    for j in 0..ny {
+        for i in 0..nx {
+            let (u, v) = (nx - 1 - i, ny - 1 - j);
+            let c = |y: usize| at(i, y) + at(u, y) - at(0, y);
+            gamma = gamma.max(c(j) + c(v) - c(0));
+        }
+    }
+    Some(gamma)
 }
 
 /// An upper bound on the mean clarity a fleet can hold (see [`fleet_bound`]).
