@@ -256,7 +256,8 @@ struct CompareArgs {
 /// The options of `clarity-sim demo`.
 #[derive(Args)]
 struct DemoArgs {
-    /// Preset: demo (the 1996 blizzard) or thesis (synthetic GP truth).
+    /// Preset: demo (the 1996 blizzard), thesis (synthetic GP truth) or large (the blizzard over
+    /// 100 × 100 km on tiles, 50 drones; its filter needs about 12 GB).
     #[arg(long, default_value = "demo")]
     scenario: String,
     /// The server's address, HOST:PORT (port 0: any free one).
@@ -640,6 +641,54 @@ fn print_summary(r: &RunReport) {
     );
 }
 
+/// The server's memory budgets for `spec`: none past the defaults when its filter fits them;
+/// otherwise `--mission-budget` (and `--memory-budget` if need be) of what it takes, once this
+/// machine is seen to have that much memory available (a large domain on tiles).
+fn budget_args(spec: &clarity_server::api::MissionSpec) -> anyhow::Result<Vec<String>> {
+    use clarity_server::model::estimator::DEFAULT_MEMORY_BUDGET;
+    const DEFAULT_TOTAL: u64 = 8 << 30;
+    let grid = spec
+        .grid(u64::MAX)
+        .map_err(|e| anyhow::anyhow!("the scenario's grid: {}", e.message))?;
+    let need = u64::try_from(spec.memory_bytes(&grid)).unwrap_or(u64::MAX);
+    if need <= DEFAULT_MEMORY_BUDGET {
+        return Ok(Vec::new());
+    }
+    let gb = |b: u64| b as f64 / 1e9;
+    if let Some(available) = available_memory() {
+        anyhow::ensure!(
+            need < available,
+            "the scenario's filter needs {:.1} GB (with the two copies kept for late readings) and \
+             this machine has {:.1} GB available",
+            gb(need),
+            gb(available)
+        );
+    }
+    eprintln!(
+        "the scenario's filter needs {:.1} GB: the server gets --mission-budget {need}",
+        gb(need)
+    );
+    let mut args = vec!["--mission-budget".to_string(), need.to_string()];
+    if need > DEFAULT_TOTAL {
+        args.extend(["--memory-budget".to_string(), need.to_string()]);
+    }
+    Ok(args)
+}
+
+/// Bytes of memory available (Linux's `MemAvailable`), when known.
+fn available_memory() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kb: u64 = info
+        .lines()
+        .find_map(|l| l.strip_prefix("MemAvailable:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb * 1024)
+}
+
 /// `demo`: the server, the mission and the fleet on this machine until Ctrl-C (or the mission's end
 /// with `--until-finished`).
 fn demo(args: DemoArgs) -> anyhow::Result<()> {
@@ -671,19 +720,19 @@ fn demo(args: DemoArgs) -> anyhow::Result<()> {
     ctrlc::set_handler(move || {
         let _ = stop_tx.send(());
     })?;
-    let mut server = ServerProcess::start(
-        &server_bin,
-        &["--bind".to_string(), bind.to_string()],
-        false,
-    )
-    .context("starting the server")?;
-    let admin = server.admin()?;
     let clock = if lockstep {
         ClockSpec::Lockstep { deadline_s: 30.0 }
     } else {
         ClockSpec::Accelerated { factor: speedup }
     };
     let separation = FleetConfig::default().separation;
+    let mut server_args = vec!["--bind".to_string(), bind.to_string()];
+    server_args.extend(budget_args(
+        &scenario.mission_spec(seed, separation, clock),
+    )?);
+    let mut server =
+        ServerProcess::start(&server_bin, &server_args, false).context("starting the server")?;
+    let admin = server.admin()?;
     let mission = admin.create_mission(&scenario, seed, separation, clock)?;
     admin.launch_fleet(mission.id, agents, controller)?;
     let launched = std::time::Instant::now();
