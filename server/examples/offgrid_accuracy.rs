@@ -50,17 +50,20 @@ fn drone(k: usize, drones: usize, t: f64) -> [f64; 2] {
     ]
 }
 
+/// The oracle's observations as one batch of the filter's readings.
+fn measurements(obs: &[batch_gp::Obs]) -> Vec<Measurement> {
+    obs.iter()
+        .map(|o| Measurement {
+            position: o.p,
+            values: o.y.clone(),
+        })
+        .collect()
+}
+
 /// Assimilates the readings, one 5-s step of `drones` readings at a time.
 fn fly(est: &mut Estimator, obs: &[batch_gp::Obs], drones: usize) {
     for (s, chunk) in obs.chunks(drones).enumerate() {
-        let batch: Vec<Measurement> = chunk
-            .iter()
-            .map(|o| Measurement {
-                position: o.p,
-                values: o.y.clone(),
-            })
-            .collect();
-        est.assimilate(SAMPLE_PERIOD_S * (s + 1) as f64, &batch)
+        est.assimilate(SAMPLE_PERIOD_S * (s + 1) as f64, &measurements(chunk))
             .unwrap();
     }
 }
@@ -131,14 +134,7 @@ fn score_run(dir: &Path) {
         let started = Instant::now();
         let mut steps = 0;
         for batch in obs.chunk_by(|a, b| a.t == b.t) {
-            let readings: Vec<Measurement> = batch
-                .iter()
-                .map(|o| Measurement {
-                    position: o.p,
-                    values: o.y.clone(),
-                })
-                .collect();
-            est.assimilate(batch[0].t, &readings).unwrap();
+            est.assimilate(batch[0].t, &measurements(batch)).unwrap();
             steps += 1;
         }
         let step_ms = started.elapsed().as_secs_f64() * 1e3 / steps as f64;
