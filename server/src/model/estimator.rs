@@ -1613,25 +1613,25 @@ impl Estimator {
                     }
                 }))
                 .collect();
-                let n = revisits.repetitions(r, screened, |p| {
-                    let theirs: Vec<InnovationTerm<'_>> = std::iter::once(InnovationTerm {
-                        coefficient: 1.0,
-                        position: p.position,
-                        time: p.time,
-                        weights: &p.weights.weights,
-                        rho: &[],
-                    })
-                    .chain(p.weights.regressors.iter().map(|g| InnovationTerm {
-                        coefficient: -g.coefficient,
-                        position: g.position,
-                        time: g.time,
-                        weights: &g.weights,
-                        rho: &[],
-                    }))
-                    .collect();
-                    let cov = self.innovation_cross_correlation(&own, &theirs, reach);
-                    (cov / (var_b * p.innovation).sqrt()).clamp(-1.0, 1.0)
-                });
+                let n =
+                    revisits.repetitions(r, screened, |p| {
+                        let theirs = std::iter::once(InnovationTerm {
+                            coefficient: 1.0,
+                            position: p.position,
+                            time: p.time,
+                            weights: &p.weights.weights,
+                            rho: &[],
+                        })
+                        .chain(p.weights.regressors.iter().map(|g| InnovationTerm {
+                            coefficient: -g.coefficient,
+                            position: g.position,
+                            time: g.time,
+                            weights: &g.weights,
+                            rho: &[],
+                        }));
+                        let cov = self.innovation_cross_correlation(&own, theirs, reach);
+                        (cov / (var_b * p.innovation).sqrt()).clamp(-1.0, 1.0)
+                    });
                 revisits::inflation(kappa, n)
             })
             .collect()
@@ -1642,10 +1642,10 @@ impl Estimator {
     /// [`NEGLIGIBLE_REGRESSION`] (a clone that explains little of its reading) or farther apart
     /// than `reach` (residuals uncorrelated to within the reach's threshold) are left out: a few
     /// percent at most.
-    fn innovation_cross_correlation(
+    fn innovation_cross_correlation<'a>(
         &self,
         own: &[InnovationTerm<'_>],
-        theirs: &[InnovationTerm<'_>],
+        theirs: impl Iterator<Item = InnovationTerm<'a>>,
         reach: f64,
     ) -> f64 {
         let mut cov = 0.0;
