@@ -15,7 +15,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{CommandFactory, FromArgMatches, Parser};
 use clarity_server::http::auth::new_token;
-use clarity_server::http::runtime::{AGENT_RATE, RestoreReport};
+use clarity_server::http::runtime::{AGENT_RATE, DEFAULT_TOTAL_BUDGET, RestoreReport};
 use clarity_server::http::serve::{Timeouts, UnpackedDashboard, connection_limit, serve};
 use clarity_server::http::store::Store;
 use clarity_server::http::{App, ServerConfig, router};
@@ -44,7 +44,7 @@ struct Args {
     #[arg(long)]
     open_reads: bool,
     /// Bytes of filter memory all missions may take together.
-    #[arg(long, default_value_t = 8u64 << 30)]
+    #[arg(long, default_value_t = DEFAULT_TOTAL_BUDGET)]
     memory_budget: u64,
     /// Bytes of filter memory one mission may take (its filter and the two copies kept for late
     /// readings), at most `--memory-budget`. A large domain in tiles may need more than the default.

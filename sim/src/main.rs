@@ -645,8 +645,8 @@ fn print_summary(r: &RunReport) {
 /// otherwise `--mission-budget` (and `--memory-budget` if need be) of what it takes, once this
 /// machine is seen to have that much memory available (a large domain on tiles).
 fn budget_args(spec: &clarity_server::api::MissionSpec) -> anyhow::Result<Vec<String>> {
+    use clarity_server::http::runtime::DEFAULT_TOTAL_BUDGET;
     use clarity_server::model::estimator::DEFAULT_MEMORY_BUDGET;
-    const DEFAULT_TOTAL: u64 = 8 << 30;
     let grid = spec
         .grid(u64::MAX)
         .map_err(|e| anyhow::anyhow!("the scenario's grid: {}", e.message))?;
@@ -669,7 +669,7 @@ fn budget_args(spec: &clarity_server::api::MissionSpec) -> anyhow::Result<Vec<St
         gb(need)
     );
     let mut args = vec!["--mission-budget".to_string(), need.to_string()];
-    if need > DEFAULT_TOTAL {
+    if need > DEFAULT_TOTAL_BUDGET {
         args.extend(["--memory-budget".to_string(), need.to_string()]);
     }
     Ok(args)
@@ -1123,6 +1123,23 @@ mod tests {
                 out.push(format!("{path} {} (no about)", sub.get_name()));
             }
             undocumented(sub, &format!("{path} {}", sub.get_name()), out);
+        }
+    }
+
+    #[test]
+    fn the_demo_gives_the_server_the_budget_a_large_scenario_needs() {
+        let clock = ClockSpec::Lockstep { deadline_s: 30.0 };
+        let thesis = Scenario::thesis().mission_spec(1, 50.0, clock);
+        assert!(budget_args(&thesis).unwrap().is_empty());
+        let large = Scenario::preset("large")
+            .unwrap()
+            .mission_spec(1, 50.0, clock);
+        let grid = large.grid(u64::MAX).unwrap();
+        let need = large.memory_bytes(&grid).to_string();
+        match budget_args(&large) {
+            Ok(args) => assert_eq!(args, ["--mission-budget", &need, "--memory-budget", &need]),
+            // A machine without the 11.4 GB is told so before anything starts.
+            Err(e) => assert!(e.to_string().contains("GB available"), "{e}"),
         }
     }
 

@@ -49,6 +49,10 @@ pub struct ServerConfig {
     pub agent_burst: f64,
 }
 
+/// The default budget of all missions' filters together (`--memory-budget`): four missions at the
+/// default per-mission budget.
+pub const DEFAULT_TOTAL_BUDGET: u64 = 4 * DEFAULT_MEMORY_BUDGET;
+
 /// The default rate limit of one agent (requests/s, burst): over 5 times the most the fleet tests
 /// ask of it (about 900 writes/s from a lone agent stepping flat out, 2 shared cores), so that no
 /// mission is ever slowed by it, while a runaway client still is (server/docs/api.md).
@@ -63,7 +67,7 @@ impl ServerConfig {
             public_addr,
             open_reads: false,
             mission_budget: DEFAULT_MEMORY_BUDGET,
-            total_budget: 4 * DEFAULT_MEMORY_BUDGET,
+            total_budget: DEFAULT_TOTAL_BUDGET,
             web_dir: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../web")),
             agent_rate: AGENT_RATE.0,
             agent_burst: AGENT_RATE.1,
