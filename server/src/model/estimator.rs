@@ -307,8 +307,11 @@ pub struct Estimator {
     ss: StateSpace,
     nk: usize,
     time: f64,
-    /// Ẽ, n × n with n = N n_k, kept fully symmetric so any column is contiguous.
-    e_tilde: Mat<f64>,
+    /// Ẽ, n × n with n = N n_k, kept fully symmetric so any column is contiguous. Shared with the
+    /// copies taken since it last changed and copied on write (`e_tilde_mut`): the prediction and
+    /// an update that only adds pending columns leave it alone, so a kept copy of a filter (or of a
+    /// tile) that has not flushed since costs none of its N² memory.
+    e_tilde: Arc<Mat<f64>>,
     /// Rank-m updates not yet added to Ẽ: the true Ẽ is `e_tilde + Q Qᵀ` with Q = `pending`
     /// (n × pending_cols, column-major). Adding them in one pass every few steps reads and writes the
     /// N² matrix once per PENDING_RANK columns instead of once per step; the update is memory-bound,
@@ -557,7 +560,7 @@ impl Clone for Estimator {
             ss: self.ss.clone(),
             nk: self.nk,
             time: self.time,
-            e_tilde: Mat::zeros(0, 0),
+            e_tilde: Arc::new(Mat::zeros(0, 0)),
             pending: Vec::new(),
             pending_cols: 0,
             diagonal: Vec::new(),
@@ -606,7 +609,7 @@ impl Clone for Estimator {
         self.ss.clone_from(ss);
         self.nk = *nk;
         self.time = *time;
-        copy_mat(&mut self.e_tilde, e_tilde);
+        self.e_tilde.clone_from(e_tilde);
         self.pending.clone_from(pending);
         self.pending_cols = *pending_cols;
         self.diagonal.clone_from(diagonal);
@@ -702,7 +705,7 @@ impl Estimator {
             ss,
             nk,
             time: t0,
-            e_tilde: Mat::zeros(n, n),
+            e_tilde: Arc::new(Mat::zeros(n, n)),
             pending: Vec::with_capacity(n * PENDING_RANK),
             pending_cols: 0,
             diagonal: vec![0.0; n * nk],
@@ -802,10 +805,11 @@ impl Estimator {
         self.flush();
         let nk = self.nk;
         let n = self.e_tilde.nrows();
+        let e_tilde = Arc::make_mut(&mut self.e_tilde);
         if nk == 1 {
             let s = self.a[(0, 0)] * self.a[(0, 0)];
             for j in 0..n {
-                for v in self.e_tilde.col_as_slice_mut(j) {
+                for v in e_tilde.col_as_slice_mut(j) {
                     *v *= s;
                 }
             }
@@ -817,7 +821,7 @@ impl Estimator {
                 for bi in bj..n / nk {
                     for (r, row) in b.iter_mut().enumerate().take(nk) {
                         for (c, v) in row.iter_mut().enumerate().take(nk) {
-                            *v = self.e_tilde[(bi * nk + r, bj * nk + c)];
+                            *v = e_tilde[(bi * nk + r, bj * nk + c)];
                         }
                     }
                     for (r, row) in ab.iter_mut().enumerate().take(nk) {
@@ -829,8 +833,8 @@ impl Estimator {
                         for c in 0..nk {
                             let v: f64 = (0..nk).map(|k| ab_r[k] * a[(c, k)]).sum();
                             // Write the mirrored block too, so Ẽ stays exactly symmetric.
-                            self.e_tilde[(bi * nk + r, bj * nk + c)] = v;
-                            self.e_tilde[(bj * nk + c, bi * nk + r)] = v;
+                            e_tilde[(bi * nk + r, bj * nk + c)] = v;
+                            e_tilde[(bj * nk + c, bi * nk + r)] = v;
                         }
                     }
                 }
@@ -1470,15 +1474,14 @@ impl Estimator {
         let ex = self.exact.as_mut().expect("exact assimilation");
         if ex.capacity < nn {
             ex.capacity = nn + 64 * nk;
-            self.e_tilde.reserve(ex.capacity, ex.capacity);
+            Arc::make_mut(&mut self.e_tilde).reserve(ex.capacity, ex.capacity);
         }
-        self.e_tilde
-            .resize_with(nn, nn, |i, j| match (i < n, j < n) {
-                (false, true) => cols[(i - n) * n + j],
-                (true, false) => cols[(j - n) * n + i],
-                (false, false) => corner[(j - n) * nk + (i - n)],
-                (true, true) => unreachable!("old entries are kept"),
-            });
+        Arc::make_mut(&mut self.e_tilde).resize_with(nn, nn, |i, j| match (i < n, j < n) {
+            (false, true) => cols[(i - n) * n + j],
+            (true, false) => cols[(j - n) * n + i],
+            (false, false) => corner[(j - n) * nk + (i - n)],
+            (true, true) => unreachable!("old entries are kept"),
+        });
         // corner is column-major (index (cc) * nk + rr), the layout of the diagonal blocks.
         self.diagonal.extend_from_slice(&corner);
         let nc = self.model.components;
@@ -2009,7 +2012,7 @@ impl Estimator {
         let n = self.e_tilde.nrows();
         let q = MatRef::from_column_major_slice(&self.pending, n, self.pending_cols);
         matmul(
-            self.e_tilde.as_mut(),
+            Arc::make_mut(&mut self.e_tilde).as_mut(),
             Accum::Add,
             q,
             q.transpose(),
@@ -2484,7 +2487,7 @@ impl Estimator {
             Some(ex) => &ex.positions[..],
             None => self.grid.points(),
         };
-        let mut e = self.e_tilde.clone();
+        let mut e = Mat::clone(&self.e_tilde);
         if self.pending_cols > 0 {
             let q = MatRef::from_column_major_slice(&self.pending, e.nrows(), self.pending_cols);
             matmul(e.as_mut(), Accum::Add, q, q.transpose(), 1.0, Par::Seq);
