@@ -101,7 +101,7 @@ fn score_run(dir: &Path) {
     use clarity_server::model::kernel::{Matern, SpatialShape};
     let text = std::fs::read_to_string(dir.join("spec.json")).expect("the run's spec.json");
     let spec: MissionSpec = serde_json::from_str(&text).expect("a mission spec");
-    let grid = spec.grid(u64::MAX).expect("the run's grid");
+    let grid = spec.grid(u64::MAX, 1).expect("the run's grid");
     let model = spec.model;
     let oracle = Kernel {
         time: match model.temporal.smoothness() {

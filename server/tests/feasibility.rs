@@ -40,7 +40,12 @@ fn thesis() -> Value {
 fn report_of(spec: &Value) -> (MissionSpec, FeasibilityReport) {
     let spec: MissionSpec = serde_json::from_value(spec.clone()).unwrap();
     spec.validate().unwrap();
-    let grid = spec.grid(DEFAULT_MEMORY_BUDGET).unwrap();
+    let grid = spec
+        .grid(
+            DEFAULT_MEMORY_BUDGET,
+            clarity_server::mission::lag::FILTER_COPIES,
+        )
+        .unwrap();
     let r = report(&spec, &grid).unwrap();
     (spec, r)
 }
@@ -175,7 +180,12 @@ fn a_target_above_the_hold_limit_is_warned_with_the_drones_it_would_take() {
     assert!(r.warning("target.regions[1].target").is_none());
 
     // The cells of each target are those of the spec's target map.
-    let grid = spec.grid(DEFAULT_MEMORY_BUDGET).unwrap();
+    let grid = spec
+        .grid(
+            DEFAULT_MEMORY_BUDGET,
+            clarity_server::mission::lag::FILTER_COPIES,
+        )
+        .unwrap();
     let map = spec.target_map(&grid);
     let cells = |q: f64| map.iter().filter(|t| **t == q).count();
     assert_eq!(r.targets[0].cells, cells(TARGET_CLARITY));

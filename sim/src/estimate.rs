@@ -13,13 +13,13 @@ use std::fmt;
 
 use clarity_server::ModelError;
 use clarity_server::api::{FieldError, GridInfo, MissionSpec};
-use clarity_server::model::estimator::{
-    Assimilation, DEFAULT_MEMORY_BUDGET, EstimatorConfig, Measurement,
-};
+use clarity_server::model::estimator::{Assimilation, EstimatorConfig, Measurement};
 use clarity_server::model::filter::Filter;
 use clarity_server::model::grid::Domain;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
+
+use crate::runner::HEADLESS_MEMORY_BUDGET;
 
 /// The filtering posterior at the time of the last reading, on the mission's regular grid.
 ///
@@ -289,18 +289,21 @@ pub fn parse_readings(text: &str, components: usize) -> Result<Vec<ReadingRow>, 
     Ok(rows)
 }
 
-/// Runs the estimator of `spec` (validated, its grid within [`DEFAULT_MEMORY_BUDGET`], started at
-/// t0 = 0 with `method`) over the readings CSV `csv` and returns the posterior at the last
-/// reading's time.
+/// Runs the estimator of `spec` (validated) over the readings CSV `csv` and returns the posterior
+/// at the last reading's time: one filter, started at t0 = 0 with `method`, its grid and exact
+/// state within [`HEADLESS_MEMORY_BUDGET`] as a headless run's (no copies for late readings).
 pub fn estimate(
     spec: &MissionSpec,
     csv: &str,
     method: Assimilation,
 ) -> Result<Posterior, EstimateError> {
     spec.validate()?;
-    let grid = spec.grid(DEFAULT_MEMORY_BUDGET)?;
+    let grid = spec.grid(HEADLESS_MEMORY_BUDGET, 1)?;
     let rows = parse_readings(csv, spec.model.components)?;
-    let config = EstimatorConfig::for_model(&spec.model, method);
+    let config = EstimatorConfig {
+        memory_budget: HEADLESS_MEMORY_BUDGET,
+        ..EstimatorConfig::for_model(&spec.model, method)
+    };
     // The spec's tiles, as its mission ran; the exact GP is one filter over every position.
     let tiles = match method {
         Assimilation::Exact => None,
@@ -440,5 +443,24 @@ mod tests {
             "line 3, column 1 (t): time 4 s is before 5 s on line 2; rows must be in \
              non-decreasing time"
         );
+    }
+
+    /// An estimate holds one filter, not the server's three copies: the large scenario (4 GB of
+    /// tiles, 11.4 GB with the copies) gets past the grid's budget to its readings.
+    #[test]
+    fn an_estimate_counts_one_copy_of_the_filter() {
+        use clarity_server::api::ClockSpec;
+        let spec = crate::scenario::Scenario::preset("large")
+            .unwrap()
+            .mission_spec(1, 50.0, ClockSpec::Lockstep { deadline_s: 30.0 });
+        let grid = spec.grid(u64::MAX, 1).unwrap();
+        let copies = clarity_server::mission::lag::FILTER_COPIES;
+        assert!(spec.memory_bytes(&grid, copies) > u128::from(HEADLESS_MEMORY_BUDGET));
+        assert!(spec.memory_bytes(&grid, 1) <= u128::from(HEADLESS_MEMORY_BUDGET));
+        let header = "t,x,y,value0,value1\n";
+        match estimate(&spec, header, Assimilation::Conservative) {
+            Err(EstimateError::Csv(e)) => assert_eq!(e.kind, CsvErrorKind::NoReadings),
+            other => panic!("expected the readings to be refused, got {:?}", other.err()),
+        }
     }
 }

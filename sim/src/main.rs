@@ -11,6 +11,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Args, CommandFactory, FromArgMatches, Parser, Subcommand};
 use clarity_server::api::{ClockSpec, ErrorBody, MissionSpec};
+use clarity_server::mission::lag::FILTER_COPIES;
 use clarity_server::model::estimator::{Assimilation, DEFAULT_MEMORY_BUDGET, FieldModel};
 use clarity_server::preflight::feasibility;
 use clarity_server::preflight::requests::{
@@ -505,7 +506,7 @@ fn feasibility(spec: Option<PathBuf>, scenario: &str, json: bool) -> anyhow::Res
     };
     let report = spec
         .validate()
-        .and_then(|_| spec.grid(DEFAULT_MEMORY_BUDGET))
+        .and_then(|_| spec.grid(DEFAULT_MEMORY_BUDGET, FILTER_COPIES))
         .and_then(|grid| feasibility::report(&spec, &grid));
     match report {
         Ok(r) if json => print_json(&r),
@@ -648,9 +649,9 @@ fn budget_args(spec: &clarity_server::api::MissionSpec) -> anyhow::Result<Vec<St
     use clarity_server::http::runtime::DEFAULT_TOTAL_BUDGET;
     use clarity_server::model::estimator::DEFAULT_MEMORY_BUDGET;
     let grid = spec
-        .grid(u64::MAX)
+        .grid(u64::MAX, FILTER_COPIES)
         .map_err(|e| anyhow::anyhow!("the scenario's grid: {}", e.message))?;
-    let need = u64::try_from(spec.memory_bytes(&grid)).unwrap_or(u64::MAX);
+    let need = u64::try_from(spec.memory_bytes(&grid, FILTER_COPIES)).unwrap_or(u64::MAX);
     if need <= DEFAULT_MEMORY_BUDGET {
         return Ok(Vec::new());
     }
@@ -1134,8 +1135,8 @@ mod tests {
         let large = Scenario::preset("large")
             .unwrap()
             .mission_spec(1, 50.0, clock);
-        let grid = large.grid(u64::MAX).unwrap();
-        let need = large.memory_bytes(&grid).to_string();
+        let grid = large.grid(u64::MAX, FILTER_COPIES).unwrap();
+        let need = large.memory_bytes(&grid, FILTER_COPIES).to_string();
         match budget_args(&large) {
             Ok(args) => assert_eq!(args, ["--mission-budget", &need, "--memory-budget", &need]),
             // A machine without the 11.4 GB is told so before anything starts.

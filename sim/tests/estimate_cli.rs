@@ -106,7 +106,7 @@ fn run(dir: &Path, spec: &Value, csv: &str, method: Option<&str>) -> (Output, Pa
 /// update.
 fn in_process(spec: &Value, rows: &[(f64, [f64; 2], Vec<f64>)], method: Assimilation) -> Estimator {
     let spec: MissionSpec = serde_json::from_value(spec.clone()).unwrap();
-    let grid = spec.grid(DEFAULT_MEMORY_BUDGET).unwrap();
+    let grid = spec.grid(DEFAULT_MEMORY_BUDGET, 1).unwrap();
     let config = EstimatorConfig::for_model(&spec.model, method);
     let mut est = Estimator::new(grid, spec.model, config, 0.0).unwrap();
     for group in rows.chunk_by(|a, b| a.0 == b.0) {

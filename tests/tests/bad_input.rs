@@ -996,7 +996,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         .field("grid")
         .message(&format!(
             "{} bytes",
-            clarity_server::mission::lag::filter_bytes(12_000_000)
+            u128::from(clarity_server::mission::lag::FILTER_COPIES) * 8 * 12_000_000u128.pow(2)
         )),
     );
     big["grid"] = json!({"dx_m": 0.001, "dy_m": 0.001});
@@ -1028,7 +1028,9 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         .message_not("18446744073709551615")
         .message(&format!(
             "{} bytes",
-            clarity_server::mission::lag::filter_bytes(80_010_000_000_000)
+            u128::from(clarity_server::mission::lag::FILTER_COPIES)
+                * 8
+                * 80_010_000_000_000u128.pow(2)
         )),
     );
     big["grid"] = json!({"dx_m": 25.0, "dy_m": 25.0});

@@ -537,14 +537,15 @@ impl MissionSpec {
     }
 
     /// The estimation grid, refusing (field `grid`, with the bytes needed) any grid whose filter
-    /// (with its kept copies, [`crate::mission::lag::filter_bytes`]) would exceed `budget` bytes, before the
-    /// grid is allocated. Call after [`MissionSpec::validate`].
-    pub fn grid(&self, budget: u64) -> Result<Grid, FieldError> {
+    /// would exceed `budget` bytes in `copies` copies, before the grid is allocated: a mission on
+    /// the server holds [`crate::mission::lag::FILTER_COPIES`] (the live filter and the copies kept
+    /// for late readings), an offline estimate one. Call after [`MissionSpec::validate`].
+    pub fn grid(&self, budget: u64, copies: u64) -> Result<Grid, FieldError> {
         let domain = Domain::try_from(self.domain).map_err(|e| FieldError::model("domain", &e))?;
         let [w, h] = domain.size();
         let cells = [cell_count(w, self.grid.dx_m), cell_count(h, self.grid.dy_m)];
         match &self.tiles {
-            None => self.check_dense_budget(cells, budget)?,
+            None => self.check_dense_budget(cells, budget, copies)?,
             // Over Grid::regular's most points the grid is refused below, unallocated.
             Some(tiles) if cells[0] * cells[1] <= MAX_TILED_POINTS => {
                 let shape = RegularGrid {
@@ -553,7 +554,7 @@ impl MissionSpec {
                     dx: w / cells[0],
                     dy: h / cells[1],
                 };
-                self.check_tiled_budget(shape, tiles, budget)?
+                self.check_tiled_budget(shape, tiles, budget, copies)?
             }
             Some(_) => {}
         }
@@ -562,11 +563,15 @@ impl MissionSpec {
     }
 
     /// One dense filter over `cells` (nx, ny): its copies' n × n covariances within `budget`.
-    fn check_dense_budget(&self, [nx, ny]: [f64; 2], budget: u64) -> Result<(), FieldError> {
+    fn check_dense_budget(
+        &self,
+        [nx, ny]: [f64; 2],
+        budget: u64,
+        copies: u64,
+    ) -> Result<(), FieldError> {
         let points = nx * ny;
         let states = self.model.temporal.order();
         let n = points * states as f64;
-        let copies = crate::mission::lag::FILTER_COPIES;
         let bytes = n * n * 8.0 * copies as f64;
         if bytes <= budget as f64 {
             return Ok(());
@@ -577,13 +582,10 @@ impl MissionSpec {
             let e = ModelError::OverMemoryBudget {
                 points: points as u128,
                 states,
-                bytes_needed: crate::mission::lag::filter_bytes(n),
+                bytes_needed: dense_bytes(n, copies),
                 budget,
             };
-            format!(
-                "{e} (the filter and the {} copies kept for late readings)",
-                copies - 1
-            )
+            format!("{e}{}", kept_copies(copies))
         } else {
             format!(
                 "a grid of {points:.2e} points with {states} temporal states each needs \
@@ -595,7 +597,7 @@ impl MissionSpec {
             format!(
                 "{message}; {}, or cut the grid into tiles (`tiles`), whose memory grows with \
                  the area",
-                self.what_fits(budget, points, states)
+                self.what_fits(budget, copies, points, states)
             ),
         ))
     }
@@ -606,13 +608,13 @@ impl MissionSpec {
         shape: RegularGrid,
         tiles: &TilesSpec,
         budget: u64,
+        copies: u64,
     ) -> Result<(), FieldError> {
         let layout = tiles.layout().map_err(|e| FieldError::model("tiles", &e))?;
-        let bytes = self.tiled_bytes(shape, layout);
+        let bytes = self.tiled_bytes(shape, layout, copies);
         if bytes <= u128::from(budget) {
             return Ok(());
         }
-        let copies = crate::mission::lag::FILTER_COPIES;
         let (count, [wx, wy]) = tile_extent(shape, layout);
         // (t + 2h)⁴ / t² per area is least at t = 2h.
         let best = |d: f64| ((2.0 * tiles.halo_m / d).ceil() as usize).max(1);
@@ -620,11 +622,10 @@ impl MissionSpec {
             "grid",
             format!(
                 "{count} tiles of up to {wx} × {wy} nodes (interior and halo) with {} temporal \
-                 states need {bytes} bytes (the filter and the {} copies kept for late readings, \
-                 and the maps), over the memory budget of {budget} bytes; interiors of {} × {} \
-                 nodes need least for this halo, a narrower halo or a coarser grid less",
+                 states need {bytes} bytes ({copies} of the filter and the maps), over the memory \
+                 budget of {budget} bytes; interiors of {} × {} nodes need least for this halo, a \
+                 narrower halo or a coarser grid less",
                 self.model.temporal.order(),
-                copies - 1,
                 best(shape.dx),
                 best(shape.dy),
             ),
@@ -632,25 +633,24 @@ impl MissionSpec {
     }
 
     /// The bytes the memory budgets count of a mission on `grid` (which passed
-    /// [`MissionSpec::grid`]): its filter's dense covariance with the copies kept for late
-    /// readings ([`crate::mission::lag::filter_bytes`]), or with tiles every copy's tile windows
-    /// and one set of maps.
-    pub fn memory_bytes(&self, grid: &Grid) -> u128 {
+    /// [`MissionSpec::grid`]) whose filter is held in `copies` copies: each copy's dense
+    /// covariance, or with tiles each copy's tile windows and one set of maps.
+    pub fn memory_bytes(&self, grid: &Grid, copies: u64) -> u128 {
         let layout = self.tiles.and_then(|t| t.layout().ok());
         match (grid.regular_shape(), layout) {
-            (Some(shape), Some(layout)) => self.tiled_bytes(shape, layout),
-            _ => {
-                let states = grid.len() as u128 * self.model.temporal.order() as u128;
-                crate::mission::lag::filter_bytes(states)
-            }
+            (Some(shape), Some(layout)) => self.tiled_bytes(shape, layout, copies),
+            _ => dense_bytes(
+                grid.len() as u128 * self.model.temporal.order() as u128,
+                copies,
+            ),
         }
     }
 
     /// Tiles of `layout` over a regular grid of `shape`: every copy's tile covariances, and one set
     /// of maps ([`MAP_BYTES_PER_POINT`] a point and map).
-    fn tiled_bytes(&self, shape: RegularGrid, layout: TileLayout) -> u128 {
+    fn tiled_bytes(&self, shape: RegularGrid, layout: TileLayout, copies: u64) -> u128 {
         let config = EstimatorConfig::for_model(&self.model, self.assimilation);
-        let copies = u128::from(crate::mission::lag::FILTER_COPIES);
+        let copies = u128::from(copies);
         let points = (shape.nx * shape.ny) as u128;
         let maps = points * MAP_BYTES_PER_POINT * (2 + self.model.components as u128);
         copies * tiled_covariance_bytes(shape, layout, &self.model, &config) + maps
@@ -659,8 +659,8 @@ impl MissionSpec {
     /// What a refused grid's budget does hold: at most P points of `states` temporal states, and
     /// the spacing, coarser by one factor on both axes and rounded up to the metre, that brings
     /// this domain within it.
-    fn what_fits(&self, budget: u64, points: f64, states: usize) -> String {
-        let copies = crate::mission::lag::FILTER_COPIES as f64;
+    fn what_fits(&self, budget: u64, copies: u64, points: f64, states: usize) -> String {
+        let copies = copies as f64;
         let most = ((budget as f64 / (8.0 * copies)).sqrt() / states as f64).floor();
         if most < 1.0 {
             return format!("this budget holds no grid with {states} temporal states");
@@ -701,6 +701,23 @@ impl MissionSpec {
     /// Whether agents simulate the world (and post the truth).
     pub fn is_simulated(&self) -> bool {
         self.source.is_some()
+    }
+}
+
+/// The bytes of `copies` dense n × n covariances over `states` state dimensions.
+fn dense_bytes(states: u128, copies: u64) -> u128 {
+    u128::from(copies) * 8 * states * states
+}
+
+/// What a budget error says of the copies it counted.
+fn kept_copies(copies: u64) -> String {
+    match copies {
+        0 | 1 => String::new(),
+        2 => " (the filter and the copy kept for late readings)".into(),
+        c => format!(
+            " (the filter and the {} copies kept for late readings)",
+            c - 1
+        ),
     }
 }
 

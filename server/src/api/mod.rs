@@ -201,6 +201,7 @@ pub(crate) mod tests_support {
 mod tests {
     use super::tests_support::example_spec;
     use super::*;
+    use crate::mission::lag::FILTER_COPIES;
     use crate::mission::plan::Plan;
     use crate::mission::plan::{Disc, PositionTrack};
     use crate::model::estimator::{Assimilation, FieldModel};
@@ -285,7 +286,7 @@ mod tests {
     fn a_valid_spec_passes_and_round_trips() {
         let spec = example_spec();
         spec.validate().unwrap();
-        let grid = spec.grid(1 << 30).unwrap();
+        let grid = spec.grid(1 << 30, FILTER_COPIES).unwrap();
         assert_eq!(grid.len(), 80);
         let target = spec.target_map(&grid);
         assert_eq!(target[0], 0.9);
@@ -397,7 +398,7 @@ mod tests {
     #[test]
     fn a_grid_over_budget_is_refused_with_the_bytes_needed_before_allocation() {
         let mut spec = square_spec(1e7, 1.0);
-        let e = spec.grid(1 << 30).unwrap_err();
+        let e = spec.grid(1 << 30, FILTER_COPIES).unwrap_err();
         assert_eq!(e.field, "grid");
         assert!(e.message.contains("bytes"), "{}", e.message);
         // It says what the budget holds, and that spacing does fit.
@@ -407,19 +408,23 @@ mod tests {
         spec.grid.dx_m = dx.parse().unwrap();
         spec.grid.dy_m = dy.parse().unwrap();
         let grid = spec
-            .grid(1 << 30)
+            .grid(1 << 30, FILTER_COPIES)
             .expect("the spacing the refusal names fits");
         // And it is not much coarser than it has to be: 10 % finer does not fit.
         spec.grid.dx_m *= 0.9;
         spec.grid.dy_m *= 0.9;
-        assert!(spec.grid(1 << 30).is_err(), "{} points fit", grid.len());
+        assert!(
+            spec.grid(1 << 30, FILTER_COPIES).is_err(),
+            "{} points fit",
+            grid.len()
+        );
     }
 
     #[test]
     fn a_domain_too_large_for_one_filter_fits_in_tiles_that_the_budget_counts() {
         // 100 × 100 km at 250 m: 160 000 points.
         let mut spec = square_spec(1e5, 250.0);
-        let dense = spec.grid(16 << 30).unwrap_err();
+        let dense = spec.grid(16 << 30, FILTER_COPIES).unwrap_err();
         assert!(dense.message.contains("tiles"), "{}", dense.message);
         spec.tiles = Some(TilesSpec {
             nodes_x: 14,
@@ -427,10 +432,12 @@ mod tests {
             halo_m: 1610.0,
         });
         spec.validate().unwrap();
-        let grid = spec.grid(16 << 30).expect("tiles fit 16 GiB");
+        let grid = spec
+            .grid(16 << 30, FILTER_COPIES)
+            .expect("tiles fit 16 GiB");
         assert_eq!(grid.len(), 160_000);
         // 2 GiB holds neither; the refusal says which interiors need least for this halo.
-        let e = spec.grid(2 << 30).unwrap_err();
+        let e = spec.grid(2 << 30, FILTER_COPIES).unwrap_err();
         assert_eq!(e.field, "grid");
         assert!(
             e.message.contains("841 tiles of up to 28 × 28 nodes")

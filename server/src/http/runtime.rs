@@ -323,7 +323,7 @@ impl App {
 
     /// A stored mission rebuilt and registered, if it still fits the server's limits.
     fn reserve_restored(&self, id: u64, spec: MissionSpec) -> ApiResult<Arc<MissionHandle>> {
-        let grid = spec.grid(self.config.mission_budget)?;
+        let grid = spec.grid(self.config.mission_budget, FILTER_COPIES)?;
         let reservation = self.reserve(mission_bytes(&grid, &spec))?;
         let handle = self.build(id, spec)?;
         self.missions
@@ -359,7 +359,7 @@ impl App {
     /// fails or is abandoned gives its reservation back.
     pub async fn create(self: &Arc<Self>, spec: MissionSpec) -> ApiResult<Arc<MissionHandle>> {
         spec.validate()?;
-        let grid = spec.grid(self.config.mission_budget)?;
+        let grid = spec.grid(self.config.mission_budget, FILTER_COPIES)?;
         let reservation = self.reserve(mission_bytes(&grid, &spec))?;
         let id = self.next_id.fetch_add(1, Ordering::Relaxed);
         let app = self.clone();
@@ -416,7 +416,7 @@ impl App {
     /// the filter). Not registered, not stored, no driver.
     fn build(&self, id: u64, spec: MissionSpec) -> ApiResult<Arc<MissionHandle>> {
         spec.validate()?;
-        let grid = spec.grid(self.config.mission_budget)?;
+        let grid = spec.grid(self.config.mission_budget, FILTER_COPIES)?;
         let config = EstimatorConfig {
             // The live filter and its kept copies share the mission's budget.
             memory_budget: self.config.mission_budget / FILTER_COPIES,
@@ -653,7 +653,7 @@ impl MissionHandle {
 /// What the memory budgets count of a mission on `grid` ([`MissionSpec::memory_bytes`]); `grid`
 /// passed [`MissionSpec::grid`], which refuses what does not fit a u64.
 fn mission_bytes(grid: &crate::model::grid::Grid, spec: &MissionSpec) -> u64 {
-    u64::try_from(spec.memory_bytes(grid)).unwrap_or(u64::MAX)
+    u64::try_from(spec.memory_bytes(grid, FILTER_COPIES)).unwrap_or(u64::MAX)
 }
 
 /// Why a step gave no maps at all: the mission stops with it ([`step_failure`]).
@@ -855,7 +855,7 @@ mod tests {
     #[test]
     fn a_refused_update_closes_the_step_on_the_last_good_state_and_the_mission_goes_on() {
         let spec = example_spec();
-        let grid = spec.grid(1 << 30).unwrap();
+        let grid = spec.grid(1 << 30, FILTER_COPIES).unwrap();
         let filter = || {
             let config = EstimatorConfig::for_model(&spec.model, spec.assimilation);
             Mutex::new(Filter::new(grid.clone(), spec.model, config, 0.0, None).unwrap())

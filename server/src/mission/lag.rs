@@ -21,14 +21,9 @@ use crate::model::filter::Filter;
 pub const CHECKPOINT_PERIOD: u64 = 4;
 
 /// Copies of the filter's state a mission holds: the live one and two kept copies. The memory
-/// budget counts all of them.
+/// budget counts all of them in full, although a copy shares the covariance (of each tile) that
+/// has not changed since it was taken (server/docs/estimator.md, "Late readings").
 pub const FILTER_COPIES: u64 = 3;
-
-/// The bytes of covariance a mission's filter with `states` state dimensions holds: every copy's
-/// dense n × n matrix (what the memory budgets count).
-pub fn filter_bytes(states: u128) -> u128 {
-    u128::from(FILTER_COPIES) * 8 * states * states
-}
 
 /// The oldest step the filter can go back to once step `k` is assimilated (the step of its oldest
 /// kept copy): a reading must be later than this step's time.

@@ -2058,12 +2058,13 @@ impl MissionCore {
 mod tests {
     use super::*;
     use crate::api::tests_support::example_spec;
+    use crate::mission::lag::FILTER_COPIES;
     use proptest::prelude::*;
 
     fn core(steps: u64) -> MissionCore {
         let mut spec = example_spec();
         spec.duration_s = Some(steps as f64 * spec.sample_period_s);
-        let grid = spec.grid(1 << 30).unwrap();
+        let grid = spec.grid(1 << 30, FILTER_COPIES).unwrap();
         let feasibility = crate::preflight::feasibility::report(&spec, &grid).unwrap();
         let now = Instant::now();
         let mut core = MissionCore::new(1, spec, grid, feasibility, now).unwrap();
