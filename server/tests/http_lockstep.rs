@@ -8,6 +8,7 @@ mod http_support;
 
 use std::time::{Duration, Instant};
 
+use clarity_server::api::StepState;
 use clarity_server::mission::step::{Reading, assimilate_batch};
 use clarity_server::model::estimator::{Assimilation, Estimator, EstimatorConfig, FieldModel};
 use clarity_server::model::filter::Filter;
@@ -167,6 +168,23 @@ fn lockstep_maps_equal(spec: Value, mut est: Filter) {
             .all(|p| p.is_object())
     );
     assert_eq!(last["statuses"], json!(["active", "active", "active"]));
+
+    // The f64 form of a step (what `clarity-agent` reads) is its JSON form, bit for bit.
+    let answer = server.get_raw(&format!("/api/missions/{id}/steps/{steps}?format=f64"));
+    assert_eq!(answer.status(), 200);
+    assert_eq!(answer.headers()["content-type"], "application/octet-stream");
+    let binary = StepState::from_f64_body(&answer.bytes().unwrap()).unwrap();
+    let text: StepState = serde_json::from_value(last.clone()).unwrap();
+    let bits = |s: &StepState| -> Vec<u64> {
+        std::iter::once(&s.clarity)
+            .chain(&s.mean)
+            .flatten()
+            .map(|v| v.to_bits())
+            .collect()
+    };
+    assert_eq!(bits(&binary), bits(&text));
+    assert_eq!(binary.clarity.len(), expected.len());
+    assert_eq!(binary, text);
 }
 
 #[test]

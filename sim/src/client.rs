@@ -595,15 +595,21 @@ impl Client {
         self.post(&format!("{}/measurements", mission_path(id)), batch)
     }
 
-    /// `GET /api/missions/{id}/steps/{k}`: a long poll; `None` when it ended without the step (204:
-    /// ask again).
+    /// `GET /api/missions/{id}/steps/{k}?format=f64`: a long poll; `None` when it ended without the
+    /// step (204: ask again). The maps come as f64 bytes, the same values as the JSON form's.
     pub fn step(&self, id: u64, k: u64) -> Result<Option<StepState>, ClientError> {
-        let path = format!("{}/steps/{k}", mission_path(id));
+        let path = format!("{}/steps/{k}?format=f64", mission_path(id));
         let answer = self.request(Method::GET, &path, NO_BODY)?;
         if answer.status == StatusCode::NO_CONTENT {
             return Ok(None);
         }
-        parse(Method::GET, &path, &answer.body).map(Some)
+        StepState::from_f64_body(&answer.body)
+            .map(Some)
+            .map_err(|e| ClientError::BadAnswer {
+                method: Method::GET,
+                path,
+                reason: e.to_string(),
+            })
     }
 
     /// `PUT /api/missions/{id}/truth` (an agent of the mission, or admin).

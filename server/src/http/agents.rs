@@ -6,16 +6,17 @@ use std::time::Duration;
 
 use axum::Json;
 use axum::extract::State;
-use axum::http::StatusCode;
+use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 
 use crate::api::{
     AgentCredentials, AgentView, ClockSpec, ErrorBody, MeasurementAck, MeasurementBatch, Proposal,
-    ProposalOutcome, RegisterAgent, Rejoined, StepState, Telemetry, TruthUpload,
+    ProposalOutcome, RegisterAgent, Rejoined, StepFormat, StepQuery, StepState, Telemetry,
+    TruthUpload,
 };
 
 use super::auth::{Admin, MissionCaller, hash_token, new_token};
-use super::error::{ApiError, ApiResult, Body, PathParams};
+use super::error::{ApiError, ApiResult, Body, PathParams, QueryParams};
 use super::polls::PollPermit;
 use super::runtime::App;
 use crate::mission::lockstep::{Change, Effect, ProposalCheck};
@@ -169,22 +170,44 @@ pub async fn post_measurements(
 
 /// The state of step k, once ready: clarity, plans, visits, statuses. Long-polls up to 25 s, then
 /// answers 204 (ask again); 410 for a step no longer kept or one the mission will never reach.
+/// `?format=f64` sends the maps as little-endian f64 after a JSON header
+/// ([`StepState::to_f64_body`]).
 #[utoipa::path(get, path = "/api/missions/{id}/steps/{k}", tag = "lockstep",
-    params(("id" = u64, Path, description = "mission id"), ("k" = u64, Path, description = "step")),
+    params(("id" = u64, Path, description = "mission id"), ("k" = u64, Path, description = "step"),
+        StepQuery),
     responses(
-        (status = 200, body = StepState),
+        (status = 200, description = "StepState JSON, or with `?format=f64` a little-endian u32 \
+            length, that many bytes of StepState JSON with empty maps, then the clarity and each \
+            mean component as little-endian f64", content(
+            (StepState = "application/json"),
+            (Vec<u8> = "application/octet-stream"))),
         (status = 204, description = "not ready yet: ask again"),
         (status = 410, body = ErrorBody),
     ))]
 pub async fn get_step(
     State(app): State<Arc<App>>,
     PathParams((id, k)): PathParams<(u64, u64)>,
+    QueryParams(q): QueryParams<StepQuery>,
     _poll: PollPermit,
 ) -> ApiResult<Response> {
     let m = app.mission(id)?;
     let found = m.wait_for(&app, STEP_POLL, |core| core.snapshot(k)).await?;
     Ok(match found {
-        Some(s) => Json(s.state()).into_response(),
+        Some(s) => {
+            let body = tokio::task::spawn_blocking(move || s.state_body(q.format))
+                .await
+                .map_err(|e| ApiError::internal(e.to_string()))?
+                .map_err(|e| ApiError::internal(format!("step {k}: {e}")))?;
+            let content_type = match q.format {
+                StepFormat::Json => "application/json",
+                StepFormat::F64 => "application/octet-stream",
+            };
+            (
+                [(header::CONTENT_TYPE, content_type)],
+                axum::body::Bytes::from_owner(body),
+            )
+                .into_response()
+        }
         None => StatusCode::NO_CONTENT.into_response(),
     })
 }

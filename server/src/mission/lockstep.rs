@@ -40,14 +40,14 @@
 //! assimilates it at its own time. Only an older one is refused as too late, and counted.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
 use crate::api::{
     AgentBrief, AgentStatus, AgentSummary, AgentView, ClockSpec, CommitBrief, FeasibilityReport,
     GridInfo, HistoryPoint, MeasurementAck, MeasurementBatch, MissionSpec, MissionStatus,
-    MissionView, Phase, ProposalOutcome, ReadingIn, StatsView, StepEvent, StepRefusal, StepState,
-    Telemetry, TruthUpload,
+    MissionView, Phase, ProposalOutcome, ReadingIn, StatsView, StepEvent, StepFormat, StepRefusal,
+    StepState, Telemetry, TruthUpload,
 };
 use crate::mission::plan::Plan;
 use crate::mission::step::{Arbiter, ClarityStats, Reading, StepRefused, refusal_message};
@@ -177,9 +177,53 @@ pub struct StepSnapshot {
     pub truth_wanted: Option<u32>,
     /// The decisions on the proposals that led to this step.
     pub commits: Vec<CommitBrief>,
+    /// [`StepSnapshot::state`] as JSON, written once for all the agents that ask for it.
+    pub encoded: EncodedState,
+}
+
+/// A step's [`StepState`] in its wire forms ([`StepFormat`]), each written once and shared by
+/// every request for it: every agent reads the whole maps every step (a large mission's are 10 MB
+/// of JSON, which 50 agents each serialising took the server a second a step, and gigabytes of
+/// buffers). Not part of a snapshot's value: two snapshots are equal whether or not either has
+/// been encoded.
+#[derive(Default, Clone)]
+pub struct EncodedState {
+    json: OnceLock<Result<Arc<[u8]>, String>>,
+    f64: OnceLock<Result<Arc<[u8]>, String>>,
+}
+
+impl PartialEq for EncodedState {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for EncodedState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let written = |c: &OnceLock<_>| c.get().is_some();
+        f.debug_struct("EncodedState")
+            .field("json", &written(&self.json))
+            .field("f64", &written(&self.f64))
+            .finish()
+    }
 }
 
 impl StepSnapshot {
+    /// The step's state in `format`, written by the first call; a call while it is being written
+    /// waits for it (so call it off the async runtime's threads).
+    pub fn state_body(&self, format: StepFormat) -> Result<Arc<[u8]>, String> {
+        let (cell, encode): (_, fn(&StepState) -> serde_json::Result<Vec<u8>>) = match format {
+            StepFormat::Json => (&self.encoded.json, |s| serde_json::to_vec(s)),
+            StepFormat::F64 => (&self.encoded.f64, StepState::to_f64_body),
+        };
+        cell.get_or_init(|| {
+            encode(&self.state())
+                .map(Arc::from)
+                .map_err(|e| e.to_string())
+        })
+        .clone()
+    }
+
     pub fn state(&self) -> StepState {
         StepState {
             step: self.step,
@@ -1821,6 +1865,7 @@ impl MissionCore {
             statuses,
             truth_wanted,
             commits,
+            encoded: EncodedState::default(),
         }
     }
 
