@@ -126,9 +126,27 @@ fn bench(c: &mut Criterion) {
             })
         });
         // The server's fixed-lag buffer refreshes a kept copy every 4 steps (server/src/mission/lag.rs).
+        // The copy shares Ẽ, so the refresh alone is cheap and the live filter pays at its next
+        // flush: the step below is the server's, copy included.
         let mut copy = warm.clone();
         g.bench_function("refresh a kept copy", |b| {
             b.iter(|| copy.clone_from(black_box(&est)))
+        });
+        let (mut est, mut t, mut steps) = (warm.clone(), t_warm, 0u64);
+        g.bench_function("full step, a copy kept every 4", |b| {
+            b.iter(|| {
+                if t >= t_warm + CYCLE_S {
+                    est.clone_from(&warm);
+                    t = t_warm;
+                }
+                t += SAMPLE_PERIOD_S;
+                est.assimilate(t, &batch(t)).unwrap();
+                est.clarity_map_into(&mut clarity).unwrap();
+                steps += 1;
+                if steps.is_multiple_of(4) {
+                    copy.clone_from(&est);
+                }
+            })
         });
         g.finish();
     }

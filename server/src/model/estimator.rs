@@ -14,7 +14,7 @@
 //! ill-conditioned. All field components (wind u, v) share the one covariance; only their means
 //! differ.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use faer::linalg::matmul::matmul;
 use faer::linalg::solvers::Solve;
@@ -254,6 +254,32 @@ struct Weights {
     entries: Vec<(usize, f64)>,
 }
 
+/// A pool of unused Ẽ buffers ([`Estimator`]'s `spare`), at most [`SPARE_BUFFERS`].
+#[derive(Clone, Default)]
+pub(crate) struct SpareBuffers(Arc<Mutex<Vec<Mat<f64>>>>);
+
+/// Spare buffers a pool keeps: the dense filter's fixed-lag buffer frees one version of Ẽ every
+/// few steps and needs one; more would hold memory the sharing saved.
+const SPARE_BUFFERS: usize = 2;
+
+impl SpareBuffers {
+    /// A buffer of n × n, if the pool has one.
+    fn take(&self, n: usize) -> Option<Mat<f64>> {
+        let mut pool = self.0.lock().ok()?;
+        let i = pool.iter().position(|m| m.nrows() == n && m.ncols() == n)?;
+        Some(pool.swap_remove(i))
+    }
+
+    /// Keeps `m` if the pool has room.
+    fn give(&self, m: Mat<f64>) {
+        if let Ok(mut pool) = self.0.lock()
+            && pool.len() < SPARE_BUFFERS
+        {
+            pool.push(m);
+        }
+    }
+}
+
 /// Fold A into Ẽ when κ(A) = ‖A‖‖A⁻¹‖ or ‖A⁻¹‖ (Frobenius) exceeds this, so that Ẽ holds E to a
 /// factor of at most about 10³ and an update loses at most three digits to the scaling.
 const FOLD_CONDITION: f64 = 1e3;
@@ -312,6 +338,10 @@ pub struct Estimator {
     /// an update that only adds pending columns leave it alone, so a kept copy of a filter (or of a
     /// tile) that has not flushed since costs none of its N² memory.
     e_tilde: Arc<Mat<f64>>,
+    /// Versions of Ẽ the copies no longer hold, shared by a filter, its copies (and a tiled
+    /// filter's tiles), for the next copy on write to reuse: copying into a buffer already
+    /// touched costs a memcpy, a fresh one also its page faults (about as much again).
+    spare: SpareBuffers,
     /// Rank-m updates not yet added to Ẽ: the true Ẽ is `e_tilde + Q Qᵀ` with Q = `pending`
     /// (n × pending_cols, column-major). Adding them in one pass every few steps reads and writes the
     /// N² matrix once per PENDING_RANK columns instead of once per step; the update is memory-bound,
@@ -561,6 +591,7 @@ impl Clone for Estimator {
             nk: self.nk,
             time: self.time,
             e_tilde: Arc::new(Mat::zeros(0, 0)),
+            spare: self.spare.clone(),
             pending: Vec::new(),
             pending_cols: 0,
             diagonal: Vec::new(),
@@ -589,6 +620,7 @@ impl Clone for Estimator {
             nk,
             time,
             e_tilde,
+            spare,
             pending,
             pending_cols,
             diagonal,
@@ -609,7 +641,11 @@ impl Clone for Estimator {
         self.ss.clone_from(ss);
         self.nk = *nk;
         self.time = *time;
-        self.e_tilde.clone_from(e_tilde);
+        self.spare.clone_from(spare);
+        let old = std::mem::replace(&mut self.e_tilde, e_tilde.clone());
+        if let Ok(m) = Arc::try_unwrap(old) {
+            self.spare.give(m);
+        }
         self.pending.clone_from(pending);
         self.pending_cols = *pending_cols;
         self.diagonal.clone_from(diagonal);
@@ -706,6 +742,7 @@ impl Estimator {
             nk,
             time: t0,
             e_tilde: Arc::new(Mat::zeros(n, n)),
+            spare: SpareBuffers::default(),
             pending: Vec::with_capacity(n * PENDING_RANK),
             pending_cols: 0,
             diagonal: vec![0.0; n * nk],
@@ -760,6 +797,27 @@ impl Estimator {
         (n * n + r + x + k + self.pending.capacity()) * 8
     }
 
+    /// Ẽ to write: copied first if a kept copy shares it, into a spare buffer when there is one.
+    fn e_tilde_mut(&mut self) -> &mut Mat<f64> {
+        if Arc::get_mut(&mut self.e_tilde).is_none() {
+            let n = self.e_tilde.nrows();
+            let copy = match self.spare.take(n) {
+                Some(mut m) => {
+                    m.copy_from(&*self.e_tilde);
+                    m
+                }
+                None => Mat::clone(&self.e_tilde),
+            };
+            self.e_tilde = Arc::new(copy);
+        }
+        Arc::make_mut(&mut self.e_tilde)
+    }
+
+    /// Gives this filter the spare buffers of `other`: the tiles of one filter share one pool.
+    pub(crate) fn share_spare_buffers(&mut self, other: &Estimator) {
+        self.spare = other.spare.clone();
+    }
+
     /// Advances the filter to time `t` ≥ its time (math.md §3 predict, in O(N n_k) for the mean and
     /// O(1) for the covariance).
     pub fn predict_to(&mut self, t: f64) -> Result<()> {
@@ -805,6 +863,8 @@ impl Estimator {
         self.flush();
         let nk = self.nk;
         let n = self.e_tilde.nrows();
+        // Unshared first, so that make_mut below borrows only the field (A is read beside it).
+        self.e_tilde_mut();
         let e_tilde = Arc::make_mut(&mut self.e_tilde);
         if nk == 1 {
             let s = self.a[(0, 0)] * self.a[(0, 0)];
@@ -1474,14 +1534,16 @@ impl Estimator {
         let ex = self.exact.as_mut().expect("exact assimilation");
         if ex.capacity < nn {
             ex.capacity = nn + 64 * nk;
-            Arc::make_mut(&mut self.e_tilde).reserve(ex.capacity, ex.capacity);
+            let capacity = ex.capacity;
+            self.e_tilde_mut().reserve(capacity, capacity);
         }
-        Arc::make_mut(&mut self.e_tilde).resize_with(nn, nn, |i, j| match (i < n, j < n) {
-            (false, true) => cols[(i - n) * n + j],
-            (true, false) => cols[(j - n) * n + i],
-            (false, false) => corner[(j - n) * nk + (i - n)],
-            (true, true) => unreachable!("old entries are kept"),
-        });
+        self.e_tilde_mut()
+            .resize_with(nn, nn, |i, j| match (i < n, j < n) {
+                (false, true) => cols[(i - n) * n + j],
+                (true, false) => cols[(j - n) * n + i],
+                (false, false) => corner[(j - n) * nk + (i - n)],
+                (true, true) => unreachable!("old entries are kept"),
+            });
         // corner is column-major (index (cc) * nk + rr), the layout of the diagonal blocks.
         self.diagonal.extend_from_slice(&corner);
         let nc = self.model.components;
@@ -2010,6 +2072,7 @@ impl Estimator {
             return;
         }
         let n = self.e_tilde.nrows();
+        self.e_tilde_mut();
         let q = MatRef::from_column_major_slice(&self.pending, n, self.pending_cols);
         matmul(
             Arc::make_mut(&mut self.e_tilde).as_mut(),

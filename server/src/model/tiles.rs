@@ -154,7 +154,7 @@ impl TiledEstimator {
             }
             None => None,
         };
-        let tiles = ranges
+        let mut tiles = ranges
             .into_par_iter()
             .map(|(window, interior)| {
                 let window_grid = window_grid(&grid, shape, window)?;
@@ -166,6 +166,12 @@ impl TiledEstimator {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
+        // One pool of spare Ẽ buffers for all the tiles: most windows have one size.
+        if let Some((first, rest)) = tiles.split_first_mut() {
+            for tile in rest {
+                tile.filter.share_spare_buffers(&first.filter);
+            }
+        }
         Ok(TiledEstimator {
             tiles_x: shape.nx.div_ceil(layout.tile[0]),
             grid,
