@@ -212,14 +212,18 @@ impl StepSnapshot {
     /// The step's state in `format`, written by the first call; a call while it is being written
     /// waits for it (so call it off the async runtime's threads).
     pub fn state_body(&self, format: StepFormat) -> Result<Arc<[u8]>, String> {
-        let (cell, encode): (_, fn(&StepState) -> serde_json::Result<Vec<u8>>) = match format {
-            StepFormat::Json => (&self.encoded.json, |s| serde_json::to_vec(s)),
-            StepFormat::F64 => (&self.encoded.f64, StepState::to_f64_body),
+        let cell = match format {
+            StepFormat::Json => &self.encoded.json,
+            StepFormat::F64 => &self.encoded.f64,
         };
         cell.get_or_init(|| {
-            encode(&self.state())
-                .map(Arc::from)
-                .map_err(|e| e.to_string())
+            let state = self.state();
+            match format {
+                StepFormat::Json => serde_json::to_vec(&state),
+                StepFormat::F64 => state.to_f64_body(),
+            }
+            .map(Arc::from)
+            .map_err(|e| e.to_string())
         })
         .clone()
     }
