@@ -113,17 +113,18 @@ fn bench(c: &mut Criterion) {
         // remembers (the revisits), so a bench that ran on for as long as criterion chose would
         // measure a later mission time on a faster machine. The restart copies into kept buffers
         // (0.7-1.1 ms once every 120 steps).
+        let step = |est: &mut Estimator, t: &mut f64, clarity: &mut [f64]| {
+            if *t >= t_warm + CYCLE_S {
+                est.clone_from(&warm);
+                *t = t_warm;
+            }
+            *t += SAMPLE_PERIOD_S;
+            est.assimilate(*t, &batch(*t)).unwrap();
+            est.clarity_map_into(clarity).unwrap();
+        };
         let (mut est, mut t) = (warm.clone(), t_warm);
         g.bench_function("full step", |b| {
-            b.iter(|| {
-                if t >= t_warm + CYCLE_S {
-                    est.clone_from(&warm);
-                    t = t_warm;
-                }
-                t += SAMPLE_PERIOD_S;
-                est.assimilate(t, &batch(t)).unwrap();
-                est.clarity_map_into(&mut clarity).unwrap();
-            })
+            b.iter(|| step(&mut est, &mut t, &mut clarity))
         });
         // The server's fixed-lag buffer refreshes a kept copy every 4 steps (server/src/mission/lag.rs).
         // The copy shares Ẽ, so the refresh alone is cheap and the live filter pays at its next
@@ -135,13 +136,7 @@ fn bench(c: &mut Criterion) {
         let (mut est, mut t, mut steps) = (warm.clone(), t_warm, 0u64);
         g.bench_function("full step, a copy kept every 4", |b| {
             b.iter(|| {
-                if t >= t_warm + CYCLE_S {
-                    est.clone_from(&warm);
-                    t = t_warm;
-                }
-                t += SAMPLE_PERIOD_S;
-                est.assimilate(t, &batch(t)).unwrap();
-                est.clarity_map_into(&mut clarity).unwrap();
+                step(&mut est, &mut t, &mut clarity);
                 steps += 1;
                 if steps.is_multiple_of(4) {
                     copy.clone_from(&est);
