@@ -58,7 +58,7 @@ pub const BODY_LIMIT: usize = 16 << 20;
     ),
     modifiers(&BearerAuth),
     // Used by query parameters only, which utoipa does not collect schemas from.
-    components(schemas(queries::MapFormat)),
+    components(schemas(queries::MapFormat, crate::api::StepFormat)),
     tags(
         (name = "missions", description = "Mission setup (admin token)"),
         (name = "agents", description = "Agent registration and status"),
