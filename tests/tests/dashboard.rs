@@ -10,7 +10,8 @@
 //! Screenshots and the performance figures go to `target/dashboard-artifacts/`.
 
 use clarity_server::api::{
-    ClockSpec, FleetSeriesStep, GridInfo, MissionStatus, ProcessState, TruthUpload,
+    ClockSpec, FleetSeriesStep, GridInfo, MeasurementBatch, MissionStatus, ProcessState, Proposal,
+    ReadingIn, TruthUpload,
 };
 use clarity_server::model::estimator::Assimilation;
 use clarity_sim::client::{Client, MapKind, Method, StatusCode};
@@ -1148,6 +1149,9 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
         5,
         "const d = clarity.debug(); return d.following === null && d.zoom === 1",
     )?;
+    // A grid drawn whole is never asked for a window, however far zoomed in.
+    let d = dash.debug()?;
+    assert_eq!(d["windowFetches"], json!(0), "{d}");
 
     // The wind arrows have a key; σ's range can follow the data.
     dash.click("input[name=layer][value=wind]")?;
@@ -1302,15 +1306,9 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
     Ok(())
 }
 
-/// Labels of drones close together are placed apart: none overlaps another or covers a marker
-/// (`placeLabels` of web/js/map.js, run in the page).
-/// A grid above the page's OVERVIEW_CELLS (pump.js) is fetched and drawn as a decimated overview:
-/// 300 × 300 nodes on tiles (30 × 30 km at 100 m) as every second node, 150 × 150.
-#[test]
-fn a_large_grid_is_drawn_as_a_decimated_overview_in_chromium() -> anyhow::Result<()> {
-    let _one = BROWSER.lock().unwrap_or_else(|e| e.into_inner());
-    let server = start_server()?;
-    let admin = server.admin()?;
+/// A 30 × 30 km lockstep mission at 100 m on tiles (300 × 300 nodes, above the page's
+/// OVERVIEW_CELLS): its id.
+fn large_mission(admin: &Client) -> anyhow::Result<u64> {
     let mut spec = clarity_tests::small_mission_spec(
         "large",
         2,
@@ -1321,7 +1319,17 @@ fn a_large_grid_is_drawn_as_a_decimated_overview_in_chromium() -> anyhow::Result
     spec["grid"] = json!({"dx_m": 100.0, "dy_m": 100.0});
     // Small tiles and a one-cell halo: the test's memory stays near 100 MB.
     spec["tiles"] = json!({"nodes_x": 4, "nodes_y": 4, "halo_m": 100.0});
-    let id = clarity_tests::create_mission(&admin, &spec)?.id;
+    Ok(clarity_tests::create_mission(admin, &spec)?.id)
+}
+
+/// A grid above the page's OVERVIEW_CELLS (pump.js) is fetched and drawn as a decimated overview:
+/// 300 × 300 nodes on tiles (30 × 30 km at 100 m) as every second node, 150 × 150.
+#[test]
+fn a_large_grid_is_drawn_as_a_decimated_overview_in_chromium() -> anyhow::Result<()> {
+    let _one = BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let server = start_server()?;
+    let admin = server.admin()?;
+    let id = large_mission(&admin)?;
     let dash = Dashboard::open(&format!("{}/?mission={id}", server.url), "overview")?;
     let drawn = dash.wait_for(
         "the overview is drawn",
@@ -1350,6 +1358,279 @@ fn a_large_grid_is_drawn_as_a_decimated_overview_in_chromium() -> anyhow::Result
     Ok(())
 }
 
+/// Waits until the page draws a window (web/js/window.js) of the shown step that covers the
+/// visible part of the domain (nodes of 100 m from the origin) and `body` (given `d`, the page's
+/// `clarity.debug()`) returns something; that.
+fn drawn_window(dash: &Dashboard, what: &str, body: &str) -> anyhow::Result<Value> {
+    dash.wait_for(
+        what,
+        15,
+        &format!(
+            "const d = clarity.debug(); const w = d.window, v = d.visible;
+             if (!w || !w.drawn || !d.shown || !d.shown.window || w.step !== d.shown.step) return null;
+             const covers = 100 * w.i0 <= v[0] + 1e-6 && 100 * (w.i0 + w.ni) >= v[1] - 1e-6
+               && 100 * w.j0 <= v[2] + 1e-6 && 100 * (w.j0 + w.nj) >= v[3] - 1e-6;
+             if (!covers) return null;
+             {body}"
+        ),
+    )
+}
+
+/// Zoomed in on a large grid, the page fetches the part in view at full resolution and draws it
+/// over the overview; zoomed out again it drops it.
+#[test]
+fn zooming_into_a_large_grid_draws_a_full_resolution_window_in_chromium() -> anyhow::Result<()> {
+    let _one = BROWSER.lock().unwrap_or_else(|e| e.into_inner());
+    let server = start_server()?;
+    let admin = server.admin()?;
+    let id = large_mission(&admin)?;
+    // 900 readings (at most 1000 a step) 600 m apart over the middle 18 × 18 km close step 1:
+    // most tiles (of 400 m) there hold one, so its maps differ from node to node.
+    let agent = admin.with_token(&register_agent(&admin, id)?.token);
+    agent.propose(
+        id,
+        0,
+        &Proposal {
+            step: 0,
+            plan: None,
+        },
+    )?;
+    let tau = std::f64::consts::TAU;
+    let readings = (0..30u32)
+        .flat_map(|b| (0..30u32).map(move |a| (a, b)))
+        .zip(1u64..)
+        .map(|((a, b), sequence)| {
+            let p = [6137.0 + 600.0 * f64::from(a), 6263.0 + 600.0 * f64::from(b)];
+            ReadingIn {
+                agent: None,
+                sequence,
+                time: 5.0,
+                position: p,
+                values: vec![
+                    4.0 * (tau * p[0] / 8000.0).sin(),
+                    3.0 * (tau * p[1] / 6000.0).cos(),
+                ],
+            }
+        })
+        .collect();
+    agent.post_measurements(
+        id,
+        &MeasurementBatch {
+            agent: 0,
+            step: Some(1),
+            readings,
+        },
+    )?;
+    let dash = Dashboard::open(&format!("{}/?mission={id}", server.url), "window")?;
+    dash.wait_for(
+        "step 1 is drawn as the overview",
+        60,
+        "const d = clarity.debug(); return d.shown && d.shown.step === 1 && d.serverSteps
+           && document.getElementById('mission-grid') ? d : null",
+    )?;
+    let d = dash.debug()?;
+    assert_eq!(
+        (d["window"].clone(), d["windowFetches"].clone()),
+        (Value::Null, json!(0)),
+        "a window of the whole view: {d}"
+    );
+
+    // Keyboard + three times: ×3.375 about the centre, where every node can be drawn.
+    for _ in 0..3 {
+        dash.press("+")?;
+    }
+    dash.wait_for("+ zooms in", 5, "return clarity.debug().zoom === 3.375")?;
+    let first = drawn_window(&dash, "the window is drawn", "return d")?;
+    let w = &first["window"];
+    assert_eq!(
+        (
+            w["stride"].clone(),
+            w["layer"].clone(),
+            w["nx"].clone(),
+            w["ny"].clone()
+        ),
+        (json!(1), json!("clarity"), w["ni"].clone(), w["nj"].clone()),
+        "{first}"
+    );
+    let cells = w["ni"].as_u64().unwrap_or(0) * w["nj"].as_u64().unwrap_or(0);
+    assert!(cells > 0 && cells <= 256 * 256, "{first}");
+    let text = format!(
+        "grid 300 × 300, drawn 150 × 150, window {} × {} at full resolution",
+        w["ni"], w["nj"]
+    );
+    dash.wait_for(
+        "the mission panel says what is drawn",
+        5,
+        &format!(
+            "return document.getElementById('mission-grid').textContent === {}",
+            serde_json::to_string(&text)?
+        ),
+    )?;
+    dash.screenshot("zoomed")?;
+
+    // A real drag of 300 px to the left: the window follows the view once it settles (and a
+    // window drawn during the drag, of a view gone by, is replaced).
+    let mid = dash.eval(
+        "const r = document.getElementById('map-overlay').getBoundingClientRect();
+         return {x: r.left + r.width / 2, y: r.top + r.height / 2}",
+    )?;
+    let (mx, my) = (
+        mid["x"].as_f64().unwrap_or(0.0),
+        mid["y"].as_f64().unwrap_or(0.0),
+    );
+    dash.mouse(Input::DispatchMouseEventTypeOption::MouseMoved, mx, my)?;
+    dash.mouse(Input::DispatchMouseEventTypeOption::MousePressed, mx, my)?;
+    for step in 1..=4 {
+        dash.mouse(
+            Input::DispatchMouseEventTypeOption::MouseMoved,
+            mx - 75.0 * f64::from(step),
+            my,
+        )?;
+    }
+    dash.mouse(
+        Input::DispatchMouseEventTypeOption::MouseReleased,
+        mx - 300.0,
+        my,
+    )?;
+    let panned = drawn_window(
+        &dash,
+        "the window follows a drag",
+        &format!(
+            "return d.window.i0 > {} && d.center && d.center[0] > 15000 ? d : null",
+            w["i0"]
+        ),
+    )?;
+    let w = &panned["window"];
+    assert_eq!(w["stride"], json!(1), "{panned}");
+
+    // The values the page holds (and draws) for the window are the server's at stride 1 there.
+    let compare = "const w = clarity.state.window; const out = {};
+         for (const [n, m] of Object.entries(w.maps)) {
+           const [, route, c] = /^([a-z]+)(\\d*)$/.exec(n);
+           // The parameters in another order than the page's: this request is the test's.
+           const url = `/api/missions/${clarity.state.id}/maps/${route}?i0=${w.i0}&j0=${w.j0}&ni=${w.ni}&nj=${w.nj}`
+             + `&format=f32&step=${m.step}${c ? `&component=${c}` : ''}`;
+           const r = await fetch(url);
+           const direct = new Float32Array(await r.arrayBuffer());
+           let same = direct.length === m.values.length, pairs = 0;
+           for (let k = 0; same && k < direct.length; k++) same = Object.is(direct[k], m.values[k]);
+           // A magnified overview repeats each value along a row: here neighbours differ.
+           for (let k = 0; k + 1 < direct.length; k += 2) if (direct[k] !== direct[k + 1]) pairs++;
+           out[n] = {same, nodes: direct.length, pairs, nx: Number(r.headers.get('x-grid-nx')),
+             dx: Number(r.headers.get('x-grid-dx')), held: [w.grid.nx, w.grid.dx_m]};
+         }
+         return out";
+    let check = |layer: &str, names: &[&str], w: &Value| -> anyhow::Result<()> {
+        let got = dash.eval(compare)?;
+        let nodes = w["ni"].as_u64().unwrap_or(0) * w["nj"].as_u64().unwrap_or(0);
+        for n in names {
+            let m = &got[*n];
+            assert_eq!(m["same"], json!(true), "{layer}: {n}: {got}");
+            assert_eq!(m["nodes"], json!(nodes), "{layer}: {n}: {got}");
+            assert_eq!(
+                (m["nx"].clone(), m["dx"].clone()),
+                (w["ni"].clone(), json!(100)),
+                "{got}"
+            );
+            assert_eq!(m["held"], json!([w["ni"], 100]), "{layer}: {n}: {got}");
+            let pairs = m["pairs"].as_u64().unwrap_or(0);
+            assert!(
+                pairs * 10 > nodes,
+                "{layer}: {n}: too uniform to tell: {got}"
+            );
+        }
+        Ok(())
+    };
+    check("clarity", &["clarity"], w)?;
+    // Drawn where it belongs: on screen, the centre of each of 49 nodes across the view has that
+    // node's colour (viridis over 0..1).
+    let misplaced = dash.eval(
+        "const { lut } = await import('/js/colors.js');
+         const table = lut('viridis');
+         const w = clarity.state.window, g = w.grid, [vx0, vx1, vy0, vy1] = clarity.debug().visible;
+         const c = document.getElementById('map-field'), r = c.getBoundingClientRect();
+         const dpr = c.width / r.width, ctx = c.getContext('2d');
+         const bad = [];
+         for (let a = 1; a < 8; a++) for (let b = 1; b < 8; b++) {
+           const i = Math.floor((vx0 + (vx1 - vx0) * a / 8 - g.x0_m) / g.dx_m);
+           const j = Math.floor((vy0 + (vy1 - vy0) * b / 8 - g.y0_m) / g.dy_m);
+           const p = clarity.screenOf(g.x0_m + (i + 0.5) * g.dx_m, g.y0_m + (j + 0.5) * g.dy_m);
+           const px = ctx.getImageData(Math.floor((p.x - r.left) * dpr), Math.floor((p.y - r.top) * dpr), 1, 1).data;
+           const k = 4 * Math.max(0, Math.min(255, Math.round(w.maps.clarity.values[j * g.nx + i] * 255)));
+           if ([0, 1, 2].some((q) => Math.abs(px[q] - table[k + q]) > 1)) bad.push({i, j, drawn: [...px], want: [...table.slice(k, k + 3)]});
+         }
+         return bad",
+    )?;
+    assert_eq!(misplaced, json!([]), "nodes drawn in the wrong colour");
+
+    // A layer change refetches the window for what is shown.
+    dash.click("input[name=layer][value=wind]")?;
+    let wind = drawn_window(
+        &dash,
+        "the wind layer's window is drawn",
+        "return d.window.layer === 'wind' && d.shown.layer === 'wind' ? d : null",
+    )?;
+    assert_eq!(wind["window"]["stride"], json!(1), "{wind}");
+    check("wind", &["mean0", "mean1"], &wind["window"])?;
+
+    // A replayed step refetches the window for it; going live again, for the latest.
+    dash.press("ArrowLeft")?;
+    drawn_window(
+        &dash,
+        "the replayed step's window is drawn",
+        "return d.mode === 'replay' && d.window.step === 0 && d.window.stride === 1 ? d : null",
+    )?;
+    dash.press("l")?;
+    drawn_window(
+        &dash,
+        "the live window is drawn again",
+        "return d.mode === 'live' && d.window.step === 1 && d.window.layer === 'wind' ? d : null",
+    )?;
+
+    // Every window request asked for a window at stride 1, every other map request for the
+    // overview's stride.
+    let asked = dash.eval(
+        "return performance.getEntriesByType('resource').map((e) => e.name)
+           .filter((u) => u.includes('/maps/') && !u.includes('?i0='))",
+    )?;
+    let asked: Vec<String> = asked
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|u| u.as_str().map(str::to_string))
+                .collect()
+        })
+        .unwrap_or_default();
+    let windows: Vec<&String> = asked.iter().filter(|u| u.contains("i0=")).collect();
+    assert!(windows.len() >= 4, "{asked:#?}");
+    for u in &asked {
+        let window = ["&i0=", "&j0=", "&ni=", "&nj="]
+            .iter()
+            .all(|p| u.contains(p))
+            && u.ends_with("&stride=1");
+        let overview = u.ends_with("&stride=2") && !u.contains("i0=");
+        assert!(window || overview, "{u}");
+    }
+
+    // Zoomed out again the overview suffices: the window goes, and nothing more is asked.
+    dash.press("0")?;
+    dash.wait_for(
+        "0 drops the window",
+        5,
+        "const d = clarity.debug();
+         return d.zoom === 1 && d.window === null && d.shown && d.shown.window === null
+           && document.getElementById('mission-grid').textContent === 'grid 300 × 300, drawn 150 × 150'",
+    )?;
+    let fetched = dash.debug()?["windowFetches"].clone();
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(dash.debug()?["windowFetches"], fetched);
+    let errors = dash.unexpected_errors(|_| false);
+    assert!(errors.is_empty(), "console errors: {errors:#?}");
+    Ok(())
+}
+
+/// Labels of drones close together are placed apart: none overlaps another or covers a marker
+/// (`placeLabels` of web/js/map.js, run in the page).
 #[test]
 fn labels_of_drones_close_together_do_not_overlap_in_chromium() -> anyhow::Result<()> {
     let _one = BROWSER.lock().unwrap_or_else(|e| e.into_inner());

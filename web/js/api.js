@@ -64,25 +64,27 @@ const LITTLE_ENDIAN = new Uint8Array(new Uint16Array([1]).buffer)[0] === 1;
 
 /**
  * The route of a map name: clarity, variance, mean0, mean1, truth0, error1, ...; `stride` > 1
- * asks for every stride-th node of each row and column (a decimated view).
+ * asks for every stride-th node of each row and column (a decimated view); `win` {i0, j0, ni, nj}
+ * (grid nodes) for a window of the grid, whose stride is then always said.
  */
-export function mapPath(mission, name, step, stride = 1) {
+export function mapPath(mission, name, step, stride = 1, win = null) {
   const m = /^(clarity|variance|mean|truth|error)(\d*)$/.exec(name);
   if (!m) throw new Error(`unknown map ${name}`);
   const q = ['format=f32'];
   if (m[2] !== '') q.push(`component=${m[2]}`);
   if (step !== null && step !== undefined) q.push(`step=${step}`);
-  if (stride > 1) q.push(`stride=${stride}`);
+  if (win) q.push(`i0=${win.i0}`, `j0=${win.j0}`, `ni=${win.ni}`, `nj=${win.nj}`);
+  if (stride > 1 || win) q.push(`stride=${stride}`);
   return `/api/missions/${mission}/maps/${m[1]}?${q.join('&')}`;
 }
 
 /**
  * One map in the f32 form: `{grid, step, time_s, values: Float32Array}`, the grid (of the nodes
- * returned: with a stride, cells `stride` times as wide) and step read from the `x-grid-*`,
- * `x-step` and `x-time-s` headers.
+ * returned: with a stride, cells `stride` times as wide; of a window, from its first node) and
+ * step read from the `x-grid-*`, `x-step` and `x-time-s` headers.
  */
-export async function getMap(mission, name, { step = null, stride = 1, signal } = {}) {
-  const path = mapPath(mission, name, step, stride);
+export async function getMap(mission, name, { step = null, stride = 1, win = null, signal } = {}) {
+  const path = mapPath(mission, name, step, stride, win);
   const r = await fetch(path, { headers: headers(), signal });
   if (!r.ok) throw await failure(r, path);
   const h = (k) => Number(r.headers.get(k));

@@ -31,15 +31,18 @@ function niceCeil(v) {
 
 /**
  * The range the layer is drawn over: its fixed one, or with "range of the data" (not for clarity,
- * whose 0..1 is its meaning) one that follows the values drawn: 0 to their maximum, or ± their
- * largest magnitude for a signed layer, rounded up to a nice number.
+ * whose 0..1 is its meaning) one that follows the values drawn (`values`, and `more`, a window's
+ * drawn over them): 0 to their maximum, or ± their largest magnitude for a signed layer, rounded
+ * up to a nice number.
  */
-export function layerRange(def, values, mode) {
+export function layerRange(def, values, mode, more = null) {
   if (!def.follows || mode !== 'data' || !values) return def.range;
   let hi = 0;
-  for (let i = 0; i < values.length; i++) {
-    const v = Math.abs(values[i]);
-    if (v > hi && Number.isFinite(v)) hi = v;
+  for (const a of more ? [values, more] : [values]) {
+    for (let i = 0; i < a.length; i++) {
+      const v = Math.abs(a[i]);
+      if (v > hi && Number.isFinite(v)) hi = v;
+    }
   }
   if (!(hi > 0)) return def.range;
   const top = niceCeil(hi);

@@ -14,9 +14,10 @@
 // timeline.js).
 //
 // The modules: mission.js (the selected mission), timeline.js (live or replay, the header),
-// pump.js (the maps), polls.js (the periodic GETs and their alerts), scene.js (the map: field and
-// drones), panels.js (charts, battery legend, fleet table), fleet.js (the fleet and its table),
-// redraw.js (the dirty flags and counters), messages.js, debug.js (`window.clarity`); and
+// pump.js (the maps), window.js (a large grid's zoomed window), polls.js (the periodic GETs and
+// their alerts), scene.js (the map: field and drones), panels.js (charts, battery legend, fleet
+// table), fleet.js (the fleet and its table), redraw.js (the dirty flags and counters),
+// messages.js, debug.js (`window.clarity`); and
 // point.js, actions.js, setup.js, keys.js, navigate.js for the point readout, the actions, the
 // new-mission form, the keys and moving around the map. Each owns its part of the state and
 // exports it to the others; none reads another's at load time, so their import cycles are

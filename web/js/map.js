@@ -30,8 +30,8 @@ export class MapView {
     this.fieldCanvas = fieldCanvas;
     this.overlayCanvas = overlayCanvas;
     this.domain = null;
-    this.off = document.createElement('canvas');
-    this.image = null;
+    /** The offscreen canvases the field is painted through: the overview's and the window's. */
+    this.slots = {};
     this.cssW = 0;
     this.cssH = 0;
     this.dpr = 1;
@@ -169,80 +169,106 @@ export class MapView {
 
   /**
    * The field layer: `values` (one scalar per cell, grid order, row 0 in the south) coloured by
-   * `table` over the fixed `range`; optional `arrows` {u, v, max} (m/s) from the same grid.
+   * `table` over the fixed `range`; `part` {grid, values}, a window of finer cells drawn over it;
+   * optional `arrows` {at(x, y) → [u, v] m/s or null, max} sampled on the finest grid drawn.
    */
-  drawField({ grid, values, table, range, arrows }) {
+  drawField({ grid, values, table, range, arrows, part = null }) {
     const c = this.ctx(this.fieldCanvas);
     const d = this.domain;
     this.arrowKey = null;
     if (!d) return;
     c.save();
     this.clipPlot(c);
-    this.fieldInPlot(c, { grid, values, table, range, arrows });
+    this.fieldInPlot(c, { grid, values, table, range, arrows, part });
     c.restore();
     if (this.arrowKey) this.drawArrowKey(c);
   }
 
-  fieldInPlot(c, { grid, values, table, range, arrows }) {
+  fieldInPlot(c, { grid, values, table, range, arrows, part }) {
     const d = this.domain;
     c.fillStyle = '#22262d';
     c.fillRect(this.sx(d.x0), this.sy(d.y0 + d.h), d.w * this.s, d.h * this.s);
     if (!grid || !values) return;
+    this.paint(c, 'overview', grid, values, table, range);
+    if (part) this.paint(c, 'window', part.grid, part.values, table, range);
+    if (arrows) this.drawArrows(c, part ? part.grid : grid, arrows);
+  }
+
+  /** Draws `values` on `grid` through the offscreen canvas `slot` (one per grid, kept between draws). */
+  paint(c, slot, grid, values, table, range) {
     const { nx, ny } = grid;
-    if (this.off.width !== nx || this.off.height !== ny || !this.image) {
-      this.off.width = nx;
-      this.off.height = ny;
-      this.image = this.off.getContext('2d').createImageData(nx, ny);
+    const o = this.slots[slot] || (this.slots[slot] = { canvas: document.createElement('canvas'), image: null });
+    if (o.canvas.width !== nx || o.canvas.height !== ny || !o.image) {
+      o.canvas.width = nx;
+      o.canvas.height = ny;
+      o.image = o.canvas.getContext('2d').createImageData(nx, ny);
     }
-    const px = this.image.data;
+    const px = o.image.data;
     const [lo, hi] = range;
     const scale = 255 / (hi - lo);
     for (let j = 0; j < ny; j++) {
       const row = (ny - 1 - j) * nx;
       for (let i = 0; i < nx; i++) {
         const v = values[j * nx + i];
-        const o = 4 * (row + i);
+        const q = 4 * (row + i);
         if (!Number.isFinite(v)) {
-          px[o + 3] = 0;
+          px[q + 3] = 0;
           continue;
         }
         const k = Math.max(0, Math.min(255, Math.round((v - lo) * scale))) * 4;
-        px[o] = table[k];
-        px[o + 1] = table[k + 1];
-        px[o + 2] = table[k + 2];
-        px[o + 3] = 255;
+        px[q] = table[k];
+        px[q + 1] = table[k + 1];
+        px[q + 2] = table[k + 2];
+        px[q + 3] = 255;
       }
     }
-    this.off.getContext('2d').putImageData(this.image, 0, 0);
+    o.canvas.getContext('2d').putImageData(o.image, 0, 0);
     c.imageSmoothingEnabled = false;
     const x = this.sx(grid.x0_m);
     const y = this.sy(grid.y0_m + ny * grid.dy_m);
-    c.drawImage(this.off, x, y, nx * grid.dx_m * this.s, ny * grid.dy_m * this.s);
-    if (arrows) this.drawArrows(c, grid, arrows);
+    c.drawImage(o.canvas, x, y, nx * grid.dx_m * this.s, ny * grid.dy_m * this.s);
   }
 
-  /** Arrows of the wind (u, v) m/s, `max` m/s drawn as long as `stride` cells (longer ones are capped). */
-  drawArrows(c, grid, { u, v, max }) {
-    const { nx, ny, dx_m, dy_m } = grid;
+  /**
+   * Arrows of the wind at(x, y) = [u, v] m/s, every `stride`-th cell of `grid`'s lattice (extended
+   * past a window's edges) over the visible domain; `max` m/s is drawn `stride` cells long (longer
+   * ones are capped).
+   */
+  drawArrows(c, grid, { at, max }) {
+    const { dx_m, dy_m } = grid;
+    const d = this.domain;
     const cell = Math.min(dx_m, dy_m) * this.s;
     const stride = Math.max(1, Math.ceil(26 / Math.max(cell, 1e-6)));
     const len = stride * cell * 0.9;
     this.arrowKey = { px: len, value: max };
+    // Arrows centred just outside the visible part still reach into it.
+    const pad = len / this.s;
+    const [vx0, vx1, vy0, vy1] = this.visible().map((v, k) => v + (k % 2 ? pad : -pad));
+    const half = Math.floor(stride / 2);
+    // The first lattice index ≥ the visible part's edge that is `half` past a multiple of stride.
+    const first = (v0, o, dd) => {
+      const k = Math.ceil((v0 - o) / dd - 0.5);
+      return k + ((((half - k) % stride) + stride) % stride);
+    };
     c.lineCap = 'round';
     for (const pass of [0, 1]) {
       c.strokeStyle = pass === 0 ? 'rgba(0,0,0,0.55)' : 'rgba(255,255,255,0.9)';
       c.lineWidth = pass === 0 ? 3 : 1.3;
       c.beginPath();
-      for (let j = Math.floor(stride / 2); j < ny; j += stride) {
-        for (let i = Math.floor(stride / 2); i < nx; i += stride) {
-          const k = j * nx + i;
-          const su = u[k];
-          const sv = v[k];
+      for (let j = first(vy0, grid.y0_m, dy_m); grid.y0_m + (j + 0.5) * dy_m <= vy1; j += stride) {
+        const py = grid.y0_m + (j + 0.5) * dy_m;
+        if (py < d.y0 || py > d.y0 + d.h) continue;
+        for (let i = first(vx0, grid.x0_m, dx_m); grid.x0_m + (i + 0.5) * dx_m <= vx1; i += stride) {
+          const pxm = grid.x0_m + (i + 0.5) * dx_m;
+          if (pxm < d.x0 || pxm > d.x0 + d.w) continue;
+          const w = at(pxm, py);
+          if (!w) continue;
+          const [su, sv] = w;
           const speed = Math.hypot(su, sv);
           if (!(speed > 0)) continue;
           const l = Math.min(speed / max, 1) * len;
-          const cx = this.sx(grid.x0_m + (i + 0.5) * dx_m);
-          const cy = this.sy(grid.y0_m + (j + 0.5) * dy_m);
+          const cx = this.sx(pxm);
+          const cy = this.sy(py);
           const ex = (su / speed) * l;
           const ey = (-sv / speed) * l;
           const x0 = cx - ex / 2;

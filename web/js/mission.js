@@ -11,6 +11,7 @@ import { markDirty, stats } from './redraw.js';
 import { message } from './messages.js';
 import { timeline, resetTimeline, drawHeader } from './timeline.js';
 import { resetFrames, pumpLive } from './pump.js';
+import { resetWindow } from './window.js';
 import { fleet, resetFleet, agentCount } from './fleet.js';
 import { scene, resetScene, setLayer, map } from './scene.js';
 import {
@@ -62,6 +63,7 @@ export async function selectMission(id) {
   Object.assign(mission, { id, view: null, spec: null, grid: null, stride: 1, hist: [] });
   resetTimeline(id);
   resetFrames();
+  resetWindow();
   resetFleet();
   resetScene();
   watch.clear();
@@ -127,14 +129,16 @@ function assimilationText(a) {
 
 /**
  * The mission's grid, nodes per side; for a decimated overview also the grid drawn (each drawn
- * cell `stride` nodes wide: the grid's spacing is the domain over its nodes).
+ * cell `stride` nodes wide: the grid's spacing is the domain over its nodes), and the zoomed
+ * window drawn over it (`win`: its nodes and stride), if any.
  */
-function gridText(drawn, stride, domain) {
+function gridText(drawn, stride, domain, win) {
   if (stride === 1) return `grid ${drawn.nx} × ${drawn.ny}`;
   const nx = Math.round(domain.width_m / (drawn.dx_m / stride));
   const ny = Math.round(domain.height_m / (drawn.dy_m / stride));
-  return `<span id="mission-grid" title="a large grid is drawn from one node in ${stride} along each row and column">`
-    + `grid ${nx} × ${ny}, drawn ${drawn.nx} × ${drawn.ny}</span>`;
+  const part = !win ? '' : `, window ${win.ni} × ${win.nj} ${win.stride === 1 ? 'at full resolution' : `at stride ${win.stride}`}`;
+  return `<span id="mission-grid" title="a large grid is drawn from one node in ${stride} along each row and column; zoomed in, the part in view is fetched finer">`
+    + `grid ${nx} × ${ny}, drawn ${drawn.nx} × ${drawn.ny}${part}</span>`;
 }
 
 /** Takes the mission's view: its status, spec and latest step, and the mission panel. */
@@ -149,11 +153,26 @@ export function applyView(view) {
   const label = `#${view.id} ${view.spec.name} (${view.status})`;
   if (option && option.textContent !== label) option.textContent = label;
   if (view.step > timeline.latest.step) timeline.latest = { step: view.step, time_s: view.time_s };
+  drawMissionInfo();
+  // The report is fixed at creation: drawn once per mission.
+  const report = JSON.stringify(view.feasibility);
+  if ($('feasibility').dataset.report !== report) {
+    $('feasibility').dataset.report = report;
+    feasibility.render($('feasibility'), view.feasibility);
+  }
+  updateFleetNote();
+  drawHeader();
+}
+
+/** The mission panel's details line, of the view and of what the map draws. */
+export function drawMissionInfo() {
+  const view = mission.view;
+  if (!view) return;
   const info = [];
   const sp = view.spec;
   info.push(`#${view.id} “${escapeHtml(sp.name)}”`);
   info.push(`${km(sp.domain.width_m)} × ${km(sp.domain.height_m)} km`);
-  if (mission.grid) info.push(gridText(mission.grid, mission.stride, sp.domain));
+  if (mission.grid) info.push(gridText(mission.grid, mission.stride, sp.domain, scene.windowDrawn));
   const clockText = sp.clock.mode === 'accelerated' ? `accelerated ×${sp.clock.factor}` : sp.clock.mode;
   info.push(`clock ${clockText}`, `ΔT ${sp.sample_period_s} s`);
   info.push(sp.source ? `simulated (${escapeHtml(sp.source.scenario)}, seed ${sp.source.seed})` : 'real agents');
@@ -175,14 +194,6 @@ export function applyView(view) {
     $('mission-info').dataset.html = html;
     $('mission-info').innerHTML = html;
   }
-  // The report is fixed at creation: drawn once per mission.
-  const report = JSON.stringify(view.feasibility);
-  if ($('feasibility').dataset.report !== report) {
-    $('feasibility').dataset.report = report;
-    feasibility.render($('feasibility'), view.feasibility);
-  }
-  updateFleetNote();
-  drawHeader();
 }
 
 /** Under the fleet form: when the count chosen cannot hold the mean target (math.md §4). */

@@ -9,6 +9,7 @@ import { mission } from './mission.js';
 import { timeline } from './timeline.js';
 import { frames, fetchInto, hasTruth } from './pump.js';
 import { map, scene } from './scene.js';
+import { win, cellIndex } from './window.js';
 
 const $ = (id) => document.getElementById(id);
 
@@ -39,12 +40,18 @@ export function initPointQuery() {
     return lines.join('\n');
   }
 
-  /** The readout at `p` from the maps of the replayed step (whatever of them the page has). */
+  /**
+   * The readout at `p` from the maps of the replayed step (whatever of them the page has): of the
+   * zoomed window where it covers `p` and holds that map of that step, else of the overview.
+   */
   function replayReadout(p) {
     const k = timeline.replayStep;
     const names = ['clarity', 'mean0', 'mean1', 'variance', 'truth0', 'truth1'];
     const i = cellOf(p);
+    const w = win.frame;
+    const iw = w && w.step === k ? cellIndex(w.grid, p[0], p[1]) : -1;
     const val = (n) => {
+      if (iw >= 0 && w.maps[n]) return w.maps[n].values[iw];
       const f = frames.store.atOrBefore(k, [n]);
       return f && (frames.serverSteps ? f.step === k : true) ? f.maps[n].values[i] : null;
     };

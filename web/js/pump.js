@@ -20,7 +20,8 @@ const CACHE_FRAMES = 48;
 /**
  * Most cells a map is fetched with. A larger grid (a large domain on tiles) is fetched as a
  * decimated overview, every `overviewStride()`-th node of each row and column (the map routes'
- * `?stride=`): a 400 × 400 grid as 200 × 200, a quarter of the bytes and of the drawing.
+ * `?stride=`): a 400 × 400 grid as 200 × 200, a quarter of the bytes and of the drawing. Zoomed
+ * in, window.js draws the part in view finer over it, also within OVERVIEW_CELLS.
  */
 export const OVERVIEW_CELLS = 256 * 256;
 

@@ -1,8 +1,9 @@
-// The map: the field of the active layer (the frames pump.js fetched), its colour bar, and the
-// drones over it (each drone's position, heading, trail from the fleet's tracks, plans from the
-// polled agents live or from the server's archive in replay), with the pinned and hovered points
-// (point.js). Owns the MapView and its navigation (navigate.js) and what the map shows; main.js's
-// frame loop calls drawMap() when the field or the overlay is dirty.
+// The map: the field of the active layer (the frames pump.js fetched, and zoomed into a large
+// grid the finer window of window.js over them), its colour bar, and the drones over it (each
+// drone's position, heading, trail from the fleet's tracks, plans from the polled agents live or
+// from the server's archive in replay), with the pinned and hovered points (point.js). Owns the
+// MapView and its navigation (navigate.js) and what the map shows; main.js's frame loop calls
+// drawMap() when the field or the overlay is dirty.
 
 import { lut, droneColour } from './colors.js';
 import { MapView, drawColorbar } from './map.js';
@@ -10,8 +11,9 @@ import { layerOf, layerRange, ticks } from './layers.js';
 import { initNavigate } from './navigate.js';
 import { dirty, markDirty, stats } from './redraw.js';
 import { mapMessage } from './messages.js';
-import { mission } from './mission.js';
+import { mission, drawMissionInfo } from './mission.js';
 import { timeline, past } from './timeline.js';
+import { windowFor, sampler } from './window.js';
 import { fleet, agentCount, liveStatus } from './fleet.js';
 import { frames, currentFrame, pumpLive, pumpReplay, FORCE_BUFFER } from './pump.js';
 
@@ -28,18 +30,19 @@ export const scene = {
   pin: null, // the point clicked (point.js)
   hover: null, // the point under the cursor (point.js)
   plansDrawn: undefined, // how many drones' plans the overlay drew last
+  windowDrawn: null, // the window drawn over a large grid's overview (window.js), or null
 };
 
 /** A newly selected mission: no field drawn, no points, all of the map in view. */
 export function resetScene() {
-  Object.assign(scene, { pin: null, hover: null, shown: null });
+  Object.assign(scene, { pin: null, hover: null, shown: null, windowDrawn: null });
   nav.fit();
 }
 
 /** What layer `name` draws (layers.js) for this mission. */
 export const layerDef = (name) => layerOf(mission.spec, name);
-/** The range of `def` for `values`, as the Range select says (layers.js). */
-const rangeOf = (def, values) => layerRange(def, values, $('range').value);
+/** The range of `def` for `values` (and a window's), as the Range select says (layers.js). */
+const rangeOf = (def, values, more) => layerRange(def, values, $('range').value, more);
 
 export function setLayer(name) {
   scene.layer = name;
@@ -50,6 +53,13 @@ export function setLayer(name) {
     pumpLive();
     pumpReplay();
   }
+}
+
+/** The window drawn now (or null): the mission panel says what is drawn. */
+function noteWindow(w) {
+  if (JSON.stringify(w) === JSON.stringify(scene.windowDrawn)) return;
+  scene.windowDrawn = w;
+  drawMissionInfo();
 }
 
 function drawField() {
@@ -69,6 +79,7 @@ function drawField() {
     colorbar(def.range);
     map.drawField({ grid: null });
     scene.shown = null;
+    noteWindow(null);
     if (def.truth && !mission.spec.source) mapMessage('not a simulated mission: no truth');
     else if (def.truth) mapMessage(replay ? 'no truth at this step' : 'waiting for the first truth');
     else if (replay && !frames.serverSteps && (frames.probed || FORCE_BUFFER)) mapMessage('no frame buffered this early: the page keeps the frames received since it loaded');
@@ -79,12 +90,27 @@ function drawField() {
   for (const n of def.maps) m[n] = f.maps[n].values;
   const grid = mission.grid;
   const values = def.value(m);
-  const range = rangeOf(def, values);
+  // A large grid's finer window over the overview, where the view has one (window.js).
+  const w = windowFor(f, def, scene.layer);
+  const wm = {};
+  if (w) for (const n of def.maps) wm[n] = w.maps[n].values;
+  const part = w ? { grid: w.grid, values: def.value(wm) } : null;
+  const range = rangeOf(def, values, part && part.values);
   colorbar(range);
-  const arrows = def.arrows ? { ...def.arrows(m), max: range[1] } : null;
-  map.drawField({ grid, values, table, range, arrows });
+  let arrows = null;
+  if (def.arrows) {
+    // Read from the window where it covers an arrow, else from the overview.
+    const uv = (maps) => {
+      const a = def.arrows(maps);
+      return [a.u, a.v];
+    };
+    arrows = { at: sampler({ grid, values: uv(m) }, w && { grid: w.grid, values: uv(wm) }), max: range[1] };
+  }
+  map.drawField({ grid, values, table, range, arrows, part });
   const mapStep = f.maps[def.maps[0]].step;
-  scene.shown = { step: f.step, mapStep, layer: scene.layer };
+  const shownWindow = w ? { i0: w.i0, j0: w.j0, ni: w.ni, nj: w.nj, stride: w.stride, step: w.step, mapStep: w.steps[0] } : null;
+  scene.shown = { step: f.step, mapStep, layer: scene.layer, window: shownWindow };
+  noteWindow(shownWindow);
   stats.fieldDraws++;
   stats.drawnStep = f.step;
   if (replay && mapStep !== timeline.replayStep) {
