@@ -7,7 +7,9 @@ use clarity_agents::coverage::baselines::{
     GreedyController, LawnmowerConfig, LawnmowerController, RandomWaypoints,
 };
 use clarity_agents::coverage::direct::{Deficit, DirectConfig, DirectController};
-use clarity_agents::coverage::ergodic::{ErgodicConfig, ErgodicController, VisitHistory};
+use clarity_agents::coverage::ergodic::{
+    CELLS_PER_MODE, ErgodicConfig, ErgodicController, VisitHistory,
+};
 use clarity_agents::coverage::{
     ClarityView, CosineBasis, CoverageController, CoverageError, CoverageMaps, FleetContext,
 };
@@ -482,6 +484,58 @@ fn tsd_is_time_to_target_where_short_zero_where_met_and_finite_where_unreachable
     assert!(ctl.tsd(&m).iter().all(|v| (v - 0.25).abs() < 1e-15));
     // φ_0 = 1/h_0 for any probability mass.
     assert!((ctl.target_coefficients(&m)[0] - 1.0 / 1_000.0).abs() < 1e-15);
+}
+
+/// On a grid finer than CELLS_PER_MODE × K cells along an axis the TSD is taken on a coarsening of
+/// it (ergodic.rs, `Blocks`): its target coefficients stay within 1 % (Sobolev-weighted) of the
+/// full-resolution ones computed here from their definition, and a grid at the limit is not
+/// coarsened at all (bit for bit the definition).
+#[test]
+fn a_large_grid_s_tsd_is_taken_on_a_coarsening_that_keeps_its_modes() {
+    let s = thesis_sensing();
+    let k = 6;
+    let at_limit = CELLS_PER_MODE * k;
+    for (cells, coarsened) in [(at_limit, false), (5 * at_limit / 2 + 3, true)] {
+        let grid = Grid::regular(
+            Domain::from_size(12_000.0, 9_000.0).unwrap(),
+            12_000.0 / cells as f64,
+            9_000.0 / cells as f64,
+        )
+        .unwrap();
+        let (q, _) = structured_maps(&grid, 7);
+        let target = vec![0.8; grid.len()];
+        let m = maps(&grid, &q, &target);
+        let mut ctl = ErgodicController::new(s, &grid, ergodic_config(k)).unwrap();
+        assert_eq!(ctl.tsd(&m).len() < grid.len(), coarsened, "{cells} cells");
+        let phi = ctl.target_coefficients(&m).to_vec();
+        // The definition on every cell: TSD_c ∝ T(q_c, q̄_c), φ = ⟨TSD/ΔA, b_l⟩.
+        let basis = CosineBasis::new(&grid, k).unwrap();
+        let t: Vec<f64> = q
+            .iter()
+            .zip(&target)
+            .map(|(a, b)| {
+                if a < b {
+                    s.time_to_target(*a, *b).unwrap().unwrap()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let total: f64 = t.iter().sum();
+        let density: Vec<f64> = t.iter().map(|v| v / total / basis.cell_area()).collect();
+        let mut want = vec![0.0; basis.len()];
+        basis.project(&density, &mut want, &mut Vec::new());
+        let w = basis.weights();
+        let norm = |v: &[f64]| v.iter().zip(w).map(|(a, w)| w * a * a).sum::<f64>().sqrt();
+        let diff: Vec<f64> = phi.iter().zip(&want).map(|(a, b)| a - b).collect();
+        let rel = norm(&diff) / norm(&want);
+        if coarsened {
+            assert!(rel < 0.01, "{cells} cells: φ off by {rel:.2e}");
+            assert!(rel > 0.0);
+        } else {
+            assert!(rel < 1e-14, "{cells} cells: φ off by {rel:.2e}");
+        }
+    }
 }
 
 /// A simple closed loop: one single integrator on a fixed map (fixed TSD), with the fleet history

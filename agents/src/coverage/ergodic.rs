@@ -7,6 +7,13 @@
 //! cells are the neediest, but an infinity would swamp every other cell. The TSD is normalised to a
 //! probability mass over the cells; when it is all zero (every target met) it falls back to uniform.
 //!
+//! On a grid finer than [`CELLS_PER_MODE`] × K cells along an axis (a large domain), the TSD is taken
+//! on a coarsening of it instead ([`Blocks`]): each coarse cell has the mean clarity and target of the
+//! cells whose centres it holds, and their number as its weight. K modes cannot resolve the finer
+//! cells (a coarse cell's mean changes mode l's coefficient by sinc(π l / (2 · 8K)), under 0.7 %), and
+//! the TSD's transcendental time per cell, which dominated the controller's step there, is paid once
+//! per coarse cell.
+//!
 //! Spectral multiscale coverage: φ_l = ⟨TSD, b_l⟩, c_l the fleet's visit coefficients from the shared
 //! [`VisitHistory`], B = Σ_l Λ_l (c_l − φ_l) ∇b_l(x) with ∇b_l carrying π l_i / L_i, and
 //! u = −u_max B/‖B‖ through the safe command ([`super::SafeCommand`]). When ‖B‖ is negligible, or the
@@ -20,6 +27,95 @@ use super::{
 use clarity_server::model::clarity::SensingModel;
 use clarity_server::model::grid::Grid;
 use nalgebra::Vector2;
+
+/// Cells along each axis of the grid the TSD is taken on, per mode: finer grids are coarsened to
+/// this ([`Blocks`]).
+pub const CELLS_PER_MODE: usize = 8;
+
+/// The grid the TSD is taken on: the maps' own, or a coarsening of a grid finer than
+/// [`CELLS_PER_MODE`] × K cells along an axis, with which coarse cell holds each cell's centre.
+#[derive(Debug, Clone)]
+struct Blocks {
+    /// The basis on the coarse grid (the same functions; only the quadrature differs).
+    basis: CosineBasis,
+    /// For each cell of the maps' grid, its coarse cell (none: the maps' grid itself).
+    cell_of: Option<Vec<u32>>,
+    /// How many cells of the maps' grid each coarse cell holds.
+    counts: Vec<f64>,
+    /// Each coarse cell's mean clarity and mean target.
+    q: Vec<f64>,
+    target: Vec<f64>,
+}
+
+impl Blocks {
+    fn new(grid: &Grid, basis: &CosineBasis) -> Result<Self, CoverageError> {
+        let shape = grid
+            .regular_shape()
+            .ok_or(CoverageError::NotRegular { field: "grid" })?;
+        let most = CELLS_PER_MODE * basis.modes();
+        if shape.nx <= most && shape.ny <= most {
+            let n = grid.len();
+            return Ok(Self {
+                basis: basis.clone(),
+                cell_of: None,
+                counts: vec![1.0; n],
+                q: Vec::new(),
+                target: Vec::new(),
+            });
+        }
+        let (cx, cy) = (shape.nx.min(most), shape.ny.min(most));
+        let domain = *grid.domain();
+        let [w, h] = domain.size();
+        let coarse = Grid::regular(domain, w / cx as f64, h / cy as f64)
+            .map_err(|_| super::param("grid", "cannot be coarsened", (cx * cy) as f64))?;
+        let coarse_basis = CosineBasis::new(&coarse, basis.modes())?
+            .with_sobolev_length(basis.sobolev_length())?;
+        // Cell (i, j) of the maps' grid has its centre in coarse column ⌊(i + ½) cx / nx⌋.
+        let axis = |n: usize, c: usize| -> Vec<u32> {
+            (0..n)
+                .map(|i| (((2 * i + 1) * c) / (2 * n)) as u32)
+                .collect()
+        };
+        let (ix, iy) = (axis(shape.nx, cx), axis(shape.ny, cy));
+        let cell_of: Vec<u32> = iy
+            .iter()
+            .flat_map(|&j| ix.iter().map(move |&i| j * cx as u32 + i))
+            .collect();
+        let mut counts = vec![0.0; cx * cy];
+        for &c in &cell_of {
+            counts[c as usize] += 1.0;
+        }
+        Ok(Self {
+            basis: coarse_basis,
+            cell_of: Some(cell_of),
+            counts,
+            q: vec![0.0; cx * cy],
+            target: vec![0.0; cx * cy],
+        })
+    }
+
+    /// Clarity, target and each cell's weight on the TSD's grid.
+    fn maps<'m>(
+        &'m mut self,
+        q: &'m [f64],
+        target: &'m [f64],
+    ) -> (&'m [f64], &'m [f64], &'m [f64]) {
+        let Some(cell_of) = &self.cell_of else {
+            return (q, target, &self.counts);
+        };
+        self.q.fill(0.0);
+        self.target.fill(0.0);
+        for ((&c, a), b) in cell_of.iter().zip(q).zip(target) {
+            self.q[c as usize] += a;
+            self.target[c as usize] += b;
+        }
+        for ((a, b), n) in self.q.iter_mut().zip(&mut self.target).zip(&self.counts) {
+            *a /= n;
+            *b /= n;
+        }
+        (&self.q, &self.target, &self.counts)
+    }
+}
 
 /// The fleet's shared visit history: c_l(t) = Σ_agents ∫ w(t, τ) b_l(x_i(τ)) dτ / Σ_agents ∫ w(t, τ) dτ,
 /// a probability measure's coefficients, comparable to φ_l of the normalised TSD (math.md §6:
@@ -131,7 +227,8 @@ pub struct ErgodicController {
     basis: CosineBasis,
     config: ErgodicConfig,
     guard: SafeCommand,
-    points: Vec<[f64; 2]>,
+    /// The grid the TSD is taken on.
+    blocks: Blocks,
     /// The maps it was prepared for; the fields below depend on them alone.
     prepared: PreparedMaps,
     tsd: Vec<f64>,
@@ -161,11 +258,12 @@ impl ErgodicController {
             basis = basis.with_sobolev_length(l)?;
         }
         let guard = SafeCommand::domain(grid.domain(), config.boundary_time)?;
-        let (n, k2) = (grid.len(), basis.len());
+        let blocks = Blocks::new(grid, &basis)?;
+        let (n, k2) = (blocks.counts.len(), basis.len());
         Ok(Self {
             sensing,
             guard,
-            points: grid.points().to_vec(),
+            blocks,
             prepared: PreparedMaps::default(),
             tsd: vec![0.0; n],
             phi: vec![0.0; k2],
@@ -196,14 +294,16 @@ impl ErgodicController {
     }
 
     fn prepare(&mut self, maps: &CoverageMaps<'_>) {
-        let q = maps.clarity().values();
-        let qb = maps.target().values();
         if self.prepared.changed(maps) == MapsChanged::Neither {
             return;
         }
-        // (5.49), with unreachable cells marked NaN until the largest finite time is known.
+        let (q, qb, counts) = self
+            .blocks
+            .maps(maps.clarity().values(), maps.target().values());
+        // (5.49), with unreachable cells marked NaN until the largest finite time is known; a
+        // coarse cell weighs as many cells as it holds.
         let mut t_max: f64 = 0.0;
-        for ((s, a), b) in self.tsd.iter_mut().zip(q).zip(qb) {
+        for (((s, a), b), n) in self.tsd.iter_mut().zip(q).zip(qb).zip(counts) {
             *s = if a < b {
                 match self.sensing.time_to_target(*a, *b) {
                     Ok(Some(t)) if t.is_finite() => t.max(0.0),
@@ -215,6 +315,7 @@ impl ErgodicController {
             };
             if s.is_finite() {
                 t_max = t_max.max(*s);
+                *s *= n;
             }
         }
         let unreachable = if t_max > 0.0 {
@@ -223,32 +324,36 @@ impl ErgodicController {
             1.0
         };
         let mut total = 0.0;
-        for s in self.tsd.iter_mut() {
+        for (s, n) in self.tsd.iter_mut().zip(&self.blocks.counts) {
             if s.is_nan() {
-                *s = unreachable;
+                *s = unreachable * n;
             }
             total += *s;
         }
-        let n = self.tsd.len() as f64;
         if total > 0.0 && total.is_finite() {
             self.tsd.iter_mut().for_each(|s| *s /= total);
         } else {
             // Every target met: a uniform TSD keeps the fleet sweeping (math.md §6).
-            self.tsd.iter_mut().for_each(|s| *s = 1.0 / n);
+            let n: f64 = self.blocks.counts.iter().sum();
+            for (s, c) in self.tsd.iter_mut().zip(&self.blocks.counts) {
+                *s = c / n;
+            }
         }
         // φ_l = Σ_c TSD_c b_l(p_c): `project` integrates a density, so divide the mass by ΔA.
-        let da = self.basis.cell_area();
+        let basis = &self.blocks.basis;
+        let da = basis.cell_area();
         self.scratch.clear();
         self.scratch.extend(self.tsd.iter().map(|s| s / da));
         let density = std::mem::take(&mut self.scratch);
         let mut scratch = Vec::new();
-        self.basis.project(&density, &mut self.phi, &mut scratch);
+        basis.project(&density, &mut self.phi, &mut scratch);
         self.scratch = density;
-        self.greedy_goal = largest_deficit(maps).map(|i| point(self.points[i]));
+        self.greedy_goal = largest_deficit(maps).map(|i| point(maps.grid().points()[i]));
         self.prepared.record(maps);
     }
 
-    /// The normalised TSD of these maps (one mass per cell, summing to 1).
+    /// The normalised TSD of these maps (one mass per cell, summing to 1), on the grid it is taken on:
+    /// the maps' own, or the coarsening of a large one (the module docs).
     pub fn tsd(&mut self, maps: &CoverageMaps<'_>) -> &[f64] {
         self.prepare(maps);
         &self.tsd
