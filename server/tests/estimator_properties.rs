@@ -5,7 +5,7 @@
 use clarity_server::ModelError;
 use clarity_server::model::clarity::clarity;
 use clarity_server::model::estimator::{
-    Estimator, EstimatorConfig, FieldModel, Kriging, Measurement,
+    Assimilation, Estimator, EstimatorConfig, FieldModel, FilterBytes, Kriging, Measurement,
 };
 use clarity_server::model::grid::{Domain, Grid};
 use clarity_server::model::kernel::{Matern, SpatialKernel, SpatialShape, TemporalKernel};
@@ -325,8 +325,10 @@ fn memory_budget_refuses_large_grids_and_names_grid_and_bytes() {
         .err()
         .expect("3200² doubles exceed 50 MiB");
     let msg = err.to_string();
+    // Ẽ, 3200² doubles; the pending columns, 3200 × PENDING_RANK; the clones' covariance with the
+    // state, 3200 × MAX_CLONES, and their own, MAX_CLONES².
     assert!(
-        msg.contains("1600 points") && msg.contains("81920000 bytes"),
+        msg.contains("1600 points") && msg.contains("84795392 bytes"),
         "{msg}"
     );
     let config = EstimatorConfig {
@@ -334,6 +336,65 @@ fn memory_budget_refuses_large_grids_and_names_grid_and_bytes() {
         ..config
     };
     assert!(Estimator::new(grid, model, config, 0.0).is_ok());
+}
+
+/// What the memory budgets count of a filter (FilterBytes) covers what it holds once its clone
+/// pool and pending columns are full, for every assimilation, kriging and temporal order, and
+/// stays close to it: batches of 7 readings, so that the pending block would overshoot its 80
+/// columns if it were not flushed first.
+#[test]
+fn the_memory_budget_covers_what_a_filter_holds() {
+    let grid = Grid::regular(Domain::from_size(1000.0, 700.0).unwrap(), 50.0, 50.0).unwrap();
+    for (nu, shape, kriging) in [
+        (
+            Matern::Half,
+            SpatialShape::Matern12,
+            Kriging::Local { neighbours: 16 },
+        ),
+        (
+            Matern::ThreeHalves,
+            SpatialShape::SquaredExponential,
+            Kriging::Exact,
+        ),
+    ] {
+        let model = FieldModel::new(
+            TemporalKernel::new(nu, SIGMA_M_S, 900.0).unwrap(),
+            SpatialKernel::new(shape, 300.0).unwrap(),
+            0.5,
+            1,
+        )
+        .unwrap();
+        for assimilation in [Assimilation::Conservative, Assimilation::White] {
+            let config = EstimatorConfig {
+                kriging,
+                assimilation,
+                ..Default::default()
+            };
+            let budget = FilterBytes::of(grid.len(), &model, &config).total(1);
+            let mut est = Estimator::new(grid.clone(), model, config, 0.0).unwrap();
+            let mut most = 0;
+            for step in 1..=40 {
+                let batch: Vec<Measurement> = (0..7)
+                    .map(|k| {
+                        let s = (step * 7 + k) as f64;
+                        Measurement {
+                            position: [
+                                (37.0 * s + 13.0 * k as f64) % 1000.0,
+                                (23.0 * s + 11.0) % 700.0,
+                            ],
+                            values: vec![0.1 * k as f64],
+                        }
+                    })
+                    .collect();
+                est.assimilate(5.0 * step as f64, &batch).unwrap();
+                most = most.max(est.dense_bytes() as u128);
+            }
+            assert!(
+                most <= budget && most * 100 >= 95 * budget,
+                "{nu:?} {kriging:?} {assimilation:?}: holds {most} bytes, the budget counts {budget}"
+            );
+        }
+    }
 }
 
 #[test]

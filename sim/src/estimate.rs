@@ -446,7 +446,7 @@ mod tests {
     }
 
     /// An estimate holds one filter, not the server's three copies: the large scenario (4 GB of
-    /// tiles, 11.4 GB with the copies) gets past the grid's budget to its readings.
+    /// tiles, 13.2 GB with the copies) gets past the grid's budget to its readings.
     #[test]
     fn an_estimate_counts_one_copy_of_the_filter() {
         use clarity_server::api::ClockSpec;

@@ -258,7 +258,7 @@ struct CompareArgs {
 #[derive(Args)]
 struct DemoArgs {
     /// Preset: demo (the 1996 blizzard), thesis (synthetic GP truth) or large (the blizzard over
-    /// 100 × 100 km on tiles, 50 drones; its filter is budgeted 11.4 GB, the server peaks near 10 GB).
+    /// 100 × 100 km on tiles, 50 drones; its filter is budgeted 13.2 GB, the server peaks near 10 GB).
     #[arg(long, default_value = "demo")]
     scenario: String,
     /// The server's address, HOST:PORT (port 0: any free one).
@@ -1139,7 +1139,7 @@ mod tests {
         let need = large.memory_bytes(&grid, FILTER_COPIES).to_string();
         match budget_args(&large) {
             Ok(args) => assert_eq!(args, ["--mission-budget", &need, "--memory-budget", &need]),
-            // A machine without the 11.4 GB is told so before anything starts.
+            // A machine without the 13.2 GB is told so before anything starts.
             Err(e) => assert!(e.to_string().contains("GB available"), "{e}"),
         }
     }

@@ -982,7 +982,15 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         );
     }
     // Grids whose filter would not fit the memory budget: refused before allocation, naming the
-    // bytes. 1 m over 4 × 3 km: 12e6 cells, (12e6)² · 8 bytes.
+    // bytes. 1 m over 4 × 3 km: 12e6 cells; in each copy (12e6)² doubles of covariance, 12e6 ×
+    // PENDING_RANK of pending columns and 12e6 × MAX_CLONES of the clones' covariance with the
+    // grid, and MAX_CLONES² of their own; once, the four maps of the two components.
+    let filter_bytes = |n: u128| {
+        use clarity_server::model::estimator::{MAX_CLONES, PENDING_RANK};
+        let (rank, clones) = (PENDING_RANK as u128, MAX_CLONES as u128);
+        let copy = 8 * (n * n + (rank + clones) * n + clones * clones);
+        u128::from(clarity_server::mission::lag::FILTER_COPIES) * copy + 4 * 8 * n
+    };
     let mut big = with(&base, &p("grid"), json!({"dx_m": 1.0, "dy_m": 1.0}));
     cases.push(
         Case::new(
@@ -994,10 +1002,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         .json(&big)
         .expect(&[422])
         .field("grid")
-        .message(&format!(
-            "{} bytes",
-            u128::from(clarity_server::mission::lag::FILTER_COPIES) * 8 * 12_000_000u128.pow(2)
-        )),
+        .message(&format!("{} bytes", filter_bytes(12_000_000))),
     );
     big["grid"] = json!({"dx_m": 0.001, "dy_m": 0.001});
     big["domain"] = json!({"x0_m": 0.0, "y0_m": 0.0, "width_m": 12700.0, "height_m": 6300.0});
@@ -1026,12 +1031,7 @@ fn corpus(w: &World, admin_token: &str) -> Vec<(&'static str, Vec<Case>)> {
         .expect(&[422])
         .field("grid")
         .message_not("18446744073709551615")
-        .message(&format!(
-            "{} bytes",
-            u128::from(clarity_server::mission::lag::FILTER_COPIES)
-                * 8
-                * 80_010_000_000_000u128.pow(2)
-        )),
+        .message(&format!("{} bytes", filter_bytes(80_010_000_000_000))),
     );
     big["grid"] = json!({"dx_m": 25.0, "dy_m": 25.0});
     big["domain"] = json!({"x0_m": 0.0, "y0_m": 0.0, "width_m": 4000.0, "height_m": 3000.0});

@@ -3,11 +3,11 @@
 
 use crate::error::ModelError;
 use crate::model::estimator::FieldModel;
-use crate::model::estimator::{Assimilation, EstimatorConfig};
+use crate::model::estimator::{Assimilation, EstimatorConfig, FilterBytes};
 use crate::model::grid::DomainSpec;
 use crate::model::grid::Grid;
 use crate::model::grid::{Domain, RegularGrid, cell_count};
-use crate::model::tiles::{TileLayout, tile_extent, tiled_covariance_bytes};
+use crate::model::tiles::{TileLayout, tile_extent, tiled_filter_bytes};
 use serde::Deserialize;
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -562,7 +562,8 @@ impl MissionSpec {
             .map_err(|e| FieldError::model("grid", &e))
     }
 
-    /// One dense filter over `cells` (nx, ny): its copies' n × n covariances within `budget`.
+    /// One dense filter over `cells` (nx, ny) within `budget` in `copies` copies
+    /// ([`MissionSpec::memory_bytes`]).
     fn check_dense_budget(
         &self,
         [nx, ny]: [f64; 2],
@@ -571,25 +572,26 @@ impl MissionSpec {
     ) -> Result<(), FieldError> {
         let points = nx * ny;
         let states = self.model.temporal.order();
-        let n = points * states as f64;
-        let bytes = n * n * 8.0 * copies as f64;
-        if bytes <= budget as f64 {
-            return Ok(());
-        }
-        // Exact in u128 while 8 c n² fits it; past that (n ≥ 2^61) to three digits.
-        let message = if n < 2f64.powi(61) {
-            let n = n as u128;
+        // Exact in u128 up to 10¹⁵ points (10³⁰ squared, times a few bytes); past that the
+        // covariance alone, to three digits.
+        let message = if points <= 1e15 {
+            let bytes = self.bytes_of(self.filter_bytes_of(points as u128), points as u128, copies);
+            if bytes <= u128::from(budget) {
+                return Ok(());
+            }
             let e = ModelError::OverMemoryBudget {
                 points: points as u128,
                 states,
-                bytes_needed: dense_bytes(n, copies),
+                bytes_needed: bytes,
                 budget,
             };
             format!("{e}{}", kept_copies(copies))
         } else {
+            let n = points * states as f64;
             format!(
                 "a grid of {points:.2e} points with {states} temporal states each needs \
-                 {bytes:.2e} bytes of covariance, over the memory budget of {budget} bytes"
+                 {:.2e} bytes of covariance, over the memory budget of {budget} bytes",
+                n * n * 8.0 * copies as f64
             )
         };
         Err(FieldError::new(
@@ -611,7 +613,8 @@ impl MissionSpec {
         copies: u64,
     ) -> Result<(), FieldError> {
         let layout = tiles.layout().map_err(|e| FieldError::model("tiles", &e))?;
-        let bytes = self.tiled_bytes(shape, layout, copies);
+        let filter = tiled_filter_bytes(shape, layout, &self.model, &self.config());
+        let bytes = self.bytes_of(filter, (shape.nx * shape.ny) as u128, copies);
         if bytes <= u128::from(budget) {
             return Ok(());
         }
@@ -633,35 +636,56 @@ impl MissionSpec {
     }
 
     /// The bytes the memory budgets count of a mission on `grid` (which passed
-    /// [`MissionSpec::grid`]) whose filter is held in `copies` copies: each copy's dense
-    /// covariance, or with tiles each copy's tile windows and one set of maps.
+    /// [`MissionSpec::grid`]) whose filter is held in `copies` copies: the filter's
+    /// ([`FilterBytes`]: each copy's covariance and pending columns, the kriging factor they
+    /// share), dense or over its tile windows, and one set of maps.
     pub fn memory_bytes(&self, grid: &Grid, copies: u64) -> u128 {
         let layout = self.tiles.and_then(|t| t.layout().ok());
-        match (grid.regular_shape(), layout) {
-            (Some(shape), Some(layout)) => self.tiled_bytes(shape, layout, copies),
-            _ => dense_bytes(
-                grid.len() as u128 * self.model.temporal.order() as u128,
-                copies,
-            ),
-        }
+        let filter = match (grid.regular_shape(), layout) {
+            (Some(shape), Some(layout)) => {
+                tiled_filter_bytes(shape, layout, &self.model, &self.config())
+            }
+            _ => self.filter_bytes_of(grid.len() as u128),
+        };
+        self.bytes_of(filter, grid.len() as u128, copies)
     }
 
-    /// Tiles of `layout` over a regular grid of `shape`: every copy's tile covariances, and one set
-    /// of maps ([`MAP_BYTES_PER_POINT`] a point and map).
-    fn tiled_bytes(&self, shape: RegularGrid, layout: TileLayout, copies: u64) -> u128 {
-        let config = EstimatorConfig::for_model(&self.model, self.assimilation);
-        let copies = u128::from(copies);
-        let points = (shape.nx * shape.ny) as u128;
-        let maps = points * MAP_BYTES_PER_POINT * (2 + self.model.components as u128);
-        copies * tiled_covariance_bytes(shape, layout, &self.model, &config) + maps
+    /// The filter configuration a mission of this spec runs.
+    fn config(&self) -> EstimatorConfig {
+        EstimatorConfig::for_model(&self.model, self.assimilation)
+    }
+
+    /// One dense filter over `points` grid points.
+    fn filter_bytes_of(&self, points: u128) -> FilterBytes {
+        FilterBytes::over(points * points, points, 1, &self.model, &self.config())
+    }
+
+    /// `filter` in `copies` copies and one set of maps over `points` grid points
+    /// ([`MAP_BYTES_PER_POINT`] a point and map).
+    fn bytes_of(&self, filter: FilterBytes, points: u128, copies: u64) -> u128 {
+        filter.total(copies) + points * MAP_BYTES_PER_POINT * (2 + self.model.components as u128)
     }
 
     /// What a refused grid's budget does hold: at most P points of `states` temporal states, and
     /// the spacing, coarser by one factor on both axes and rounded up to the metre, that brings
     /// this domain within it.
     fn what_fits(&self, budget: u64, copies: u64, points: f64, states: usize) -> String {
-        let copies = copies as f64;
-        let most = ((budget as f64 / (8.0 * copies)).sqrt() / states as f64).floor();
+        // The bytes are a P² + b P + c in the points P (FilterBytes::over is linear in Σ N², Σ N
+        // and the filters).
+        let part = |sq, p, f, maps| {
+            let filter = FilterBytes::over(sq, p, f, &self.model, &self.config());
+            self.bytes_of(filter, maps, copies) as f64
+        };
+        let (a, b, c) = (part(1, 0, 0, 0), part(0, 1, 0, 1), part(0, 0, 1, 0));
+        let room = budget as f64 - c;
+        let mut most = ((-b + (b * b + 4.0 * a * room.max(0.0)).sqrt()) / (2.0 * a)).floor();
+        // The f64 root can land one above what fits.
+        while most >= 1.0
+            && self.bytes_of(self.filter_bytes_of(most as u128), most as u128, copies)
+                > u128::from(budget)
+        {
+            most -= 1.0;
+        }
         if most < 1.0 {
             return format!("this budget holds no grid with {states} temporal states");
         }
@@ -702,11 +726,6 @@ impl MissionSpec {
     pub fn is_simulated(&self) -> bool {
         self.source.is_some()
     }
-}
-
-/// The bytes of `copies` dense n × n covariances over `states` state dimensions.
-fn dense_bytes(states: u128, copies: u64) -> u128 {
-    u128::from(copies) * 8 * states * states
 }
 
 /// What a budget error says of the copies it counted.

@@ -205,17 +205,63 @@ pub struct PointEstimate {
     pub clarity: f64,
 }
 
-/// Bytes of dense covariance a filter over `points` grid points needs before any reading: the
-/// (N n_k)² of Ẽ, and R's Cholesky factor or the exact mode's N² on top. The memory budget is
-/// checked against this.
-pub fn covariance_bytes(points: usize, model: &FieldModel, config: &EstimatorConfig) -> u128 {
-    let big_n = points as u128;
-    let n = big_n * model.temporal.order() as u128;
-    let mut bytes = n * n * 8;
-    if config.kriging == Kriging::Exact || config.assimilation == Assimilation::Exact {
-        bytes += big_n * big_n * 8;
+/// The bytes a filter holds that grow with its grid, before any reading: what each copy of it
+/// holds on its own, and what the filter and all its copies share. The memory budgets are checked
+/// against [`FilterBytes::total`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FilterBytes {
+    /// Each copy's own: Ẽ, (N n_k)²; the pending low-rank columns, N n_k × [`PENDING_RANK`]; with
+    /// conservative assimilation the clones' covariance with the state, N n_k × `MAX_CLONES`, and
+    /// their own, `MAX_CLONES`² (with exact kriging also their correlations with the grid,
+    /// N × `MAX_CLONES`); with exact assimilation the factor of its node set, N² to start with.
+    /// (Left out: the revisits' memory of dropped readings, which grows with the readings, and
+    /// what does not grow with N beyond a few kB.)
+    pub per_copy: u128,
+    /// Shared by the filter and its copies: exact kriging's Cholesky factor of R, N².
+    pub shared: u128,
+}
+
+impl FilterBytes {
+    /// One filter over `points` grid points.
+    pub fn of(points: usize, model: &FieldModel, config: &EstimatorConfig) -> Self {
+        let n = points as u128;
+        Self::over(n * n, n, 1, model, config)
     }
-    bytes
+
+    /// `filters` filters over node sets (tiles) together, given Σ N² and Σ N over the sets:
+    /// every term is a multiple of N², of N or of one, so the sums are all it needs.
+    pub fn over(
+        squares: u128,
+        points: u128,
+        filters: u128,
+        model: &FieldModel,
+        config: &EstimatorConfig,
+    ) -> Self {
+        let nk = model.temporal.order() as u128;
+        let clones = MAX_CLONES as u128;
+        let mut per_copy = 8 * (nk * nk * squares + nk * PENDING_RANK as u128 * points);
+        match config.assimilation {
+            Assimilation::Exact => per_copy += 8 * squares,
+            Assimilation::Conservative => {
+                per_copy += 8 * (nk * clones * points + clones * clones * filters);
+                if config.kriging == Kriging::Exact {
+                    per_copy += 8 * clones * points;
+                }
+            }
+            Assimilation::White => {}
+        }
+        let shared = if config.kriging == Kriging::Exact {
+            8 * squares
+        } else {
+            0
+        };
+        Self { per_copy, shared }
+    }
+
+    /// The filter held in `copies` copies (the live one among them).
+    pub fn total(self, copies: u64) -> u128 {
+        u128::from(copies) * self.per_copy + self.shared
+    }
 }
 
 /// A filter at `filter_time` can step to `t`: finite and not before it.
@@ -288,7 +334,7 @@ const FOLD_CONDITION: f64 = 1e3;
 const JITTER_PER_POINT: f64 = 1e-10;
 
 /// Columns of pending rank-m updates collected before they are added to Ẽ in one pass.
-const PENDING_RANK: usize = 80;
+pub const PENDING_RANK: usize = 80;
 
 /// Conservative assimilation: the variance of each reading's innovation η (its kriging residual
 /// less what the residuals of the nearest earlier readings predict) is multiplied by this, to
@@ -320,7 +366,7 @@ const NEGLIGIBLE_REGRESSION: f64 = 0.05;
 const CONDITIONING_SET: usize = 4;
 
 /// Conservative assimilation: most residual clones kept (the readings of the latest batches).
-const MAX_CLONES: usize = 32;
+pub const MAX_CLONES: usize = 32;
 
 /// Sparse kriging rows with at most this many entries use column gathers instead of a dense product.
 const SPARSE_ROW_LIMIT: usize = 256;
@@ -697,7 +743,7 @@ impl Estimator {
         }
         let big_n = grid.len();
         let nk = model.temporal.order();
-        let bytes = covariance_bytes(big_n, &model, &config);
+        let bytes = FilterBytes::of(big_n, &model, &config).total(1);
         if bytes > config.memory_budget as u128 {
             return Err(ModelError::OverMemoryBudget {
                 points: big_n as u128,
@@ -1014,6 +1060,11 @@ impl Estimator {
                 &x,
                 &scratch.z,
             );
+        }
+        // The pending block never outgrows the PENDING_RANK columns reserved for it (what the
+        // memory budget counts, FilterBytes) unless one batch alone has more: flush before it would.
+        if self.pending_cols > 0 && self.pending_cols + m > PENDING_RANK {
+            self.flush();
         }
         self.pending.extend_from_slice(&scratch.z);
         self.pending_cols += m;

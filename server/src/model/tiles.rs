@@ -14,8 +14,8 @@ use rayon::prelude::*;
 
 use crate::error::{ModelError, Result, finite, positive};
 use crate::model::estimator::{
-    Estimator, EstimatorConfig, FieldModel, Measurement, PointEstimate, check_batch, check_time,
-    covariance_bytes,
+    Estimator, EstimatorConfig, FieldModel, FilterBytes, Measurement, PointEstimate, check_batch,
+    check_time,
 };
 use crate::model::grid::{Domain, Grid, RegularGrid};
 
@@ -132,7 +132,7 @@ impl TiledEstimator {
             field: "grid",
             reason: "tiles need a regular grid",
         })?;
-        let bytes = tiled_covariance_bytes(shape, layout, &model, &config);
+        let bytes = tiled_filter_bytes(shape, layout, &model, &config).total(1);
         if bytes > config.memory_budget as u128 {
             let [xs, ys] = axis_ranges(shape, layout);
             let width = |r: &[([usize; 2], [usize; 2])]| -> u128 {
@@ -386,20 +386,28 @@ fn axis_ranges(shape: RegularGrid, layout: TileLayout) -> [Vec<([usize; 2], [usi
     ]
 }
 
-/// Bytes of dense covariance the tiles of `layout` need on a regular grid of `shape` before any
-/// reading ([`covariance_bytes`] of every window), in O(nx + ny): a window's bytes are its node
-/// count squared times one node's, and its node count is the product of its two axis widths.
-pub fn tiled_covariance_bytes(
+/// What the tiles of `layout` hold on a regular grid of `shape` before any reading
+/// ([`FilterBytes::of`] of every window, summed), in O(nx + ny): a window's node count is the
+/// product of its two axis widths, so Σ N² and Σ N over the windows are products of sums per axis.
+pub fn tiled_filter_bytes(
     shape: RegularGrid,
     layout: TileLayout,
     model: &FieldModel,
     config: &EstimatorConfig,
-) -> u128 {
+) -> FilterBytes {
     let [xs, ys] = axis_ranges(shape, layout);
-    let squares = |r: &[([usize; 2], [usize; 2])]| -> u128 {
-        r.iter().map(|(w, _)| ((w[1] - w[0]) as u128).pow(2)).sum()
+    let sum = |r: &[([usize; 2], [usize; 2])], power: u32| -> u128 {
+        r.iter()
+            .map(|(w, _)| ((w[1] - w[0]) as u128).pow(power))
+            .sum()
     };
-    covariance_bytes(1, model, config) * squares(&xs) * squares(&ys)
+    FilterBytes::over(
+        sum(&xs, 2) * sum(&ys, 2),
+        sum(&xs, 1) * sum(&ys, 1),
+        (xs.len() * ys.len()) as u128,
+        model,
+        config,
+    )
 }
 
 /// The tiles of `layout` on a regular grid of `shape`, and the node counts along x and y of the
@@ -481,11 +489,14 @@ mod tests {
                         kriging,
                         ..EstimatorConfig::for_model(&m, Assimilation::Conservative)
                     };
-                    let each: u128 = ranges
+                    let each = ranges
                         .iter()
-                        .map(|(w, _)| covariance_bytes(w.len(), &m, &config))
-                        .sum();
-                    assert_eq!(tiled_covariance_bytes(shape, layout, &m, &config), each);
+                        .map(|(w, _)| FilterBytes::of(w.len(), &m, &config))
+                        .fold(FilterBytes::default(), |a, b| FilterBytes {
+                            per_copy: a.per_copy + b.per_copy,
+                            shared: a.shared + b.shared,
+                        });
+                    assert_eq!(tiled_filter_bytes(shape, layout, &m, &config), each);
                 }
             }
         }
