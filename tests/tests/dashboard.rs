@@ -341,6 +341,18 @@ impl Dashboard {
         Ok(())
     }
 
+    /// A real drag with the left button from (x, y) by (dx, dy) px, in `moves` equal moves.
+    fn drag(&self, [x, y]: [f64; 2], [dx, dy]: [f64; 2], moves: u32) -> anyhow::Result<()> {
+        use Input::DispatchMouseEventTypeOption::{MouseMoved, MousePressed, MouseReleased};
+        self.mouse(MouseMoved, x, y)?;
+        self.mouse(MousePressed, x, y)?;
+        for k in 1..=moves {
+            let f = f64::from(k) / f64::from(moves);
+            self.mouse(MouseMoved, x + f * dx, y + f * dy)?;
+        }
+        self.mouse(MouseReleased, x + dx, y + dy)
+    }
+
     /// Lays the page out as a window of `width` × `height` CSS px (`mobile`: a phone's viewport).
     fn viewport(&self, width: u32, height: u32, mobile: bool) -> anyhow::Result<()> {
         self.tab.call_method(Emulation::SetDeviceMetricsOverride {
@@ -1098,21 +1110,7 @@ fn after_a_reload_replay_shows_every_drone_and_states_stay_true_in_chromium() ->
         mid["x"].as_f64().unwrap_or(0.0),
         mid["y"].as_f64().unwrap_or(0.0),
     );
-    dash.mouse(Input::DispatchMouseEventTypeOption::MouseMoved, mx, my)?;
-    dash.mouse(Input::DispatchMouseEventTypeOption::MousePressed, mx, my)?;
-    for step in 1..=6 {
-        let d = 15.0 * f64::from(step);
-        dash.mouse(
-            Input::DispatchMouseEventTypeOption::MouseMoved,
-            mx + d,
-            my + d,
-        )?;
-    }
-    dash.mouse(
-        Input::DispatchMouseEventTypeOption::MouseReleased,
-        mx + 90.0,
-        my + 90.0,
-    )?;
+    dash.drag([mx, my], [90.0, 90.0], 6)?;
     let panned = dash.wait_for(
         "a drag pans the map",
         5,
@@ -1478,20 +1476,7 @@ fn zooming_into_a_large_grid_draws_a_full_resolution_window_in_chromium() -> any
         mid["x"].as_f64().unwrap_or(0.0),
         mid["y"].as_f64().unwrap_or(0.0),
     );
-    dash.mouse(Input::DispatchMouseEventTypeOption::MouseMoved, mx, my)?;
-    dash.mouse(Input::DispatchMouseEventTypeOption::MousePressed, mx, my)?;
-    for step in 1..=4 {
-        dash.mouse(
-            Input::DispatchMouseEventTypeOption::MouseMoved,
-            mx - 75.0 * f64::from(step),
-            my,
-        )?;
-    }
-    dash.mouse(
-        Input::DispatchMouseEventTypeOption::MouseReleased,
-        mx - 300.0,
-        my,
-    )?;
+    dash.drag([mx, my], [-300.0, 0.0], 4)?;
     let panned = drawn_window(
         &dash,
         "the window follows a drag",
