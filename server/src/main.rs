@@ -298,22 +298,15 @@ fn announce(local: SocketAddr, generated_token: Option<&str>) {
     let _ = out.flush();
 }
 
-/// Caps glibc's malloc at two arenas, one per core of the machines it is measured on, before any
-/// thread starts. By default each thread that allocates gets an arena of its own, up to eight per
-/// core: the filter steps on rayon's threads, the handlers encode maps on tokio's, and what one
-/// step frees in one arena is not reused by the next step's allocations in another. On the large
-/// mission through the server (server/docs/estimator.md, "Large domains") the server was resident
-/// at 6.67 GB at step 378 with the default and 6.22 GB with two arenas, stepping as fast.
-fn limit_malloc_arenas() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt(3) with a valid parameter, before this process starts another thread.
-    unsafe {
-        libc::mallopt(libc::M_ARENA_MAX, 2);
-    }
-}
+/// jemalloc, not glibc's malloc: a step frees large buffers on rayon's threads while tokio's
+/// threads allocate the next step's maps and bodies, and glibc kept what each thread freed in that
+/// thread's arena, so resident memory grew far past the live heap (even capped at two arenas). On
+/// the large mission through the server (server/docs/estimator.md, "Large domains"), at step 265 of
+/// two 200-s runs, 4.9 GB resident against 5.6 GB with glibc's two arenas, stepping as fast.
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
 fn main() -> ExitCode {
-    limit_malloc_arenas();
     let matches = negative_numbers_are_values(Args::command()).get_matches();
     let args = match Args::from_arg_matches(&matches) {
         Ok(a) => a,

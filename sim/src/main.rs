@@ -258,7 +258,7 @@ struct CompareArgs {
 #[derive(Args)]
 struct DemoArgs {
     /// Preset: demo (the 1996 blizzard), thesis (synthetic GP truth) or large (the blizzard over
-    /// 100 × 100 km on tiles, 50 drones; its filter is budgeted 13.2 GB, the server peaks near 9.6 GB).
+    /// 100 × 100 km on tiles, 50 drones; its filter is budgeted 13.2 GB, the server peaks near 6.7 GB).
     #[arg(long, default_value = "demo")]
     scenario: String,
     /// The server's address, HOST:PORT (port 0: any free one).
