@@ -302,7 +302,8 @@ fn announce(local: SocketAddr, generated_token: Option<&str>) {
 /// threads allocate the next step's maps and bodies, and glibc kept what each thread freed in that
 /// thread's arena, so resident memory grew far past the live heap (even capped at two arenas). On
 /// the large mission through the server (server/docs/estimator.md, "Large domains"), at step 265 of
-/// two 200-s runs, 4.9 GB resident against 5.6 GB with glibc's two arenas, stepping as fast.
+/// two 200-s runs, 4.9 GB resident against 5.6 GB with glibc's two arenas, stepping as fast; at
+/// the whole mission's peak 6.7 GB against 9.55 GB.
 #[global_allocator]
 static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
