@@ -264,6 +264,16 @@ impl FilterBytes {
     }
 }
 
+/// Filters over separate node sets (tiles) together.
+impl std::iter::Sum for FilterBytes {
+    fn sum<I: Iterator<Item = Self>>(iter: I) -> Self {
+        iter.fold(Self::default(), |a, b| Self {
+            per_copy: a.per_copy + b.per_copy,
+            shared: a.shared + b.shared,
+        })
+    }
+}
+
 /// A filter at `filter_time` can step to `t`: finite and not before it.
 pub(crate) fn check_time(t: f64, filter_time: f64) -> Result<()> {
     finite("time", t)?;

@@ -489,13 +489,10 @@ mod tests {
                         kriging,
                         ..EstimatorConfig::for_model(&m, Assimilation::Conservative)
                     };
-                    let each = ranges
+                    let each: FilterBytes = ranges
                         .iter()
                         .map(|(w, _)| FilterBytes::of(w.len(), &m, &config))
-                        .fold(FilterBytes::default(), |a, b| FilterBytes {
-                            per_copy: a.per_copy + b.per_copy,
-                            shared: a.shared + b.shared,
-                        });
+                        .sum();
                     assert_eq!(tiled_filter_bytes(shape, layout, &m, &config), each);
                 }
             }
